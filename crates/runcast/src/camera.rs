@@ -1,0 +1,186 @@
+//! Orbit cameras: one ray per pixel through its centre, in world coordinates (index × spacing).
+
+use crate::error::{Error, Result};
+use glam::Vec3;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Projection {
+    #[default]
+    Orthographic,
+    Perspective,
+}
+
+/// A camera orbiting the volume centre. At azimuth 0 and elevation 0 it looks along +y with +z
+/// up, which shows a head in the usual RAS-like index order upright and facing the viewer.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Camera {
+    pub projection: Projection,
+    /// Degrees around the up axis.
+    pub azimuth: f32,
+    /// Degrees above the horizontal plane, within ±89.
+    pub elevation: f32,
+    /// 1 fits the volume's bounding sphere in the image; larger magnifies.
+    pub zoom: f32,
+    /// Vertical field of view in degrees (perspective only).
+    pub fov: f32,
+    pub up: [f32; 3],
+    pub width: u32,
+    pub height: u32,
+}
+
+impl Default for Camera {
+    fn default() -> Self {
+        Camera {
+            projection: Projection::Orthographic,
+            azimuth: 0.0,
+            elevation: 0.0,
+            zoom: 1.0,
+            fov: 30.0,
+            up: [0.0, 0.0, 1.0],
+            width: 512,
+            height: 512,
+        }
+    }
+}
+
+/// Images larger than this on a side are refused: the run cache grows with the pixel count.
+pub const MAX_IMAGE_SIDE: u32 = 8192;
+
+#[derive(Clone, Copy, Debug)]
+pub struct Ray {
+    pub origin: Vec3,
+    /// Unit length.
+    pub dir: Vec3,
+}
+
+/// A camera set up for one volume extent: pixel → ray in O(1).
+#[derive(Clone, Debug)]
+pub struct View {
+    pub width: u32,
+    pub height: u32,
+    projection: Projection,
+    eye: Vec3,
+    forward: Vec3,
+    right: Vec3,
+    up: Vec3,
+    half_w: f32,
+    half_h: f32,
+}
+
+impl Camera {
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::Camera(m));
+        if self.width == 0 || self.height == 0 || self.width > MAX_IMAGE_SIDE || self.height > MAX_IMAGE_SIDE {
+            return bad(format!("image size {}x{} must be within 1..={MAX_IMAGE_SIDE}", self.width, self.height));
+        }
+        if !(self.zoom.is_finite() && self.zoom > 1e-3 && self.zoom < 1e3) {
+            return bad(format!("zoom {} must be within 0.001..1000", self.zoom));
+        }
+        if !(self.fov.is_finite() && self.fov > 0.5 && self.fov < 170.0) {
+            return bad(format!("field of view {} must be within 0.5..170 degrees", self.fov));
+        }
+        if !self.azimuth.is_finite() || !self.elevation.is_finite() {
+            return bad("azimuth and elevation must be finite".into());
+        }
+        let up = Vec3::from(self.up);
+        if !up.is_finite() || up.length() < 1e-6 {
+            return bad(format!("up vector {:?} must be non-zero", self.up));
+        }
+        Ok(())
+    }
+
+    /// Sets the camera up for a volume of the given physical extent (centred at extent / 2).
+    pub fn view(&self, extent: [f32; 3]) -> Result<View> {
+        self.validate()?;
+        let ext = Vec3::from(extent);
+        let centre = ext * 0.5;
+        let radius = (ext.length() * 0.5).max(1e-3);
+        let u = Vec3::from(self.up).normalize();
+        // Front reference: -y made perpendicular to up (or -x if up is along y).
+        let mut f0 = Vec3::NEG_Y - u * u.dot(Vec3::NEG_Y);
+        if f0.length() < 1e-3 {
+            f0 = Vec3::NEG_X - u * u.dot(Vec3::NEG_X);
+        }
+        let f0 = f0.normalize();
+        let r0 = u.cross(f0);
+        let (az, el) = (self.azimuth.to_radians(), self.elevation.clamp(-89.0, 89.0).to_radians());
+        let to_eye = (el.cos() * (az.sin() * r0 + az.cos() * f0) + el.sin() * u).normalize();
+        let forward = -to_eye;
+        let right = forward.cross(u).normalize();
+        let up = right.cross(forward);
+        let aspect = self.width as f32 / self.height as f32;
+        let (eye, half_h) = match self.projection {
+            Projection::Orthographic => (centre + to_eye * (radius * 2.0), radius / self.zoom),
+            Projection::Perspective => {
+                let t = (self.fov.to_radians() * 0.5).tan();
+                let dist = radius / (self.fov.to_radians() * 0.5).sin();
+                (centre + to_eye * dist, t / self.zoom)
+            }
+        };
+        Ok(View {
+            width: self.width,
+            height: self.height,
+            projection: self.projection,
+            eye,
+            forward,
+            right,
+            up,
+            half_w: half_h * aspect,
+            half_h,
+        })
+    }
+}
+
+impl View {
+    /// The ray through the centre of pixel (x, y), y = 0 at the top.
+    #[inline]
+    pub fn ray(&self, x: u32, y: u32) -> Ray {
+        let sx = ((x as f32 + 0.5) / self.width as f32 * 2.0 - 1.0) * self.half_w;
+        let sy = (1.0 - (y as f32 + 0.5) / self.height as f32 * 2.0) * self.half_h;
+        match self.projection {
+            Projection::Orthographic => Ray { origin: self.eye + self.right * sx + self.up * sy, dir: self.forward },
+            Projection::Perspective => Ray {
+                origin: self.eye,
+                dir: (self.forward + self.right * sx + self.up * sy).normalize(),
+            },
+        }
+    }
+    /// Unit vector from the scene towards the viewer (for a headlight and the half vector).
+    pub fn to_eye(&self) -> Vec3 {
+        -self.forward
+    }
+    /// Camera-space direction (x right, y up, z towards the viewer) in world space.
+    pub fn camera_to_world(&self, v: Vec3) -> Vec3 {
+        self.right * v.x + self.up * v.y - self.forward * v.z
+    }
+    pub fn pixel_count(&self) -> usize {
+        self.width as usize * self.height as usize
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_looks_along_y() {
+        let v = Camera { width: 4, height: 4, ..Default::default() }.view([10.0, 10.0, 10.0]).unwrap();
+        let r = v.ray(2, 2);
+        assert!((r.dir - Vec3::Y).length() < 1e-6);
+        // Right of the image is +x, top is +z.
+        assert!(v.ray(3, 0).origin.x > v.ray(0, 0).origin.x);
+        assert!(v.ray(0, 0).origin.z > v.ray(0, 3).origin.z);
+    }
+
+    #[test]
+    fn json_round_trip_and_validation() {
+        let c = Camera { azimuth: 30.0, projection: Projection::Perspective, ..Default::default() };
+        let s = serde_json::to_string(&c).unwrap();
+        assert_eq!(serde_json::from_str::<Camera>(&s).unwrap(), c);
+        assert!(Camera { width: 0, ..Default::default() }.validate().is_err());
+        assert!(Camera { zoom: f32::NAN, ..Default::default() }.validate().is_err());
+        assert!(serde_json::from_str::<Camera>(r#"{"zooom": 2}"#).is_err());
+    }
+}

@@ -1,0 +1,207 @@
+//! Front-to-back compositing with early ray termination, and the direct ray caster that
+//! samples, classifies and composites every frame (the reference and the baseline).
+
+use crate::camera::{Camera, View};
+use crate::error::Result;
+use crate::image::Image;
+use crate::sampler::Sampler;
+use crate::shading::{Lighting, Shader, shade};
+use crate::transfer::Lut;
+use crate::volume::Volume;
+use rayon::prelude::*;
+
+/// Default opacity at which a ray stops.
+pub const DEFAULT_ERT: f32 = 0.99;
+
+/// Premultiplied colour and opacity accumulated front to back.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Accum(pub [f32; 4]);
+
+impl Accum {
+    /// Composites `s` behind what has been accumulated.
+    #[inline(always)]
+    pub fn add(&mut self, s: [f32; 4]) {
+        let t = 1.0 - self.0[3];
+        self.0[0] += t * s[0];
+        self.0[1] += t * s[1];
+        self.0[2] += t * s[2];
+        self.0[3] += t * s[3];
+    }
+    #[inline(always)]
+    pub fn alpha(&self) -> f32 {
+        self.0[3]
+    }
+}
+
+/// Settings shared by every renderer.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RenderSettings {
+    /// Sampling step in world units; `None` = one voxel of the smallest spacing.
+    pub step: Option<f32>,
+    /// Early ray termination opacity.
+    pub ert: f32,
+    /// Blinn-Phong shading, or unshaded when `None`.
+    pub shading: Option<Lighting>,
+}
+
+impl Default for RenderSettings {
+    fn default() -> Self {
+        RenderSettings { step: None, ert: DEFAULT_ERT, shading: None }
+    }
+}
+
+impl RenderSettings {
+    pub fn validate(&self) -> Result<()> {
+        if !(self.ert.is_finite() && self.ert > 0.0 && self.ert <= 1.0) {
+            return Err(crate::Error::Invalid(format!("early termination opacity {} must be in (0, 1]", self.ert)));
+        }
+        if let Some(l) = &self.shading {
+            l.validate()?;
+        }
+        Ok(())
+    }
+}
+
+/// Side of the square tiles the image is split into for threads.
+pub const TILE: u32 = 16;
+
+/// Calls `f(x, y)` for every pixel in parallel over tiles and gathers the results in an image.
+pub fn render_tiles(width: u32, height: u32, f: impl Fn(u32, u32) -> [f32; 4] + Sync) -> Image {
+    let tx = width.div_ceil(TILE);
+    let ty = height.div_ceil(TILE);
+    let tiles: Vec<(u32, u32, Vec<[f32; 4]>)> = (0..tx * ty)
+        .into_par_iter()
+        .map(|t| {
+            let (x0, y0) = ((t % tx) * TILE, (t / tx) * TILE);
+            let (x1, y1) = ((x0 + TILE).min(width), (y0 + TILE).min(height));
+            let mut buf = Vec::with_capacity(((x1 - x0) * (y1 - y0)) as usize);
+            for y in y0..y1 {
+                for x in x0..x1 {
+                    buf.push(f(x, y));
+                }
+            }
+            (x0, y0, buf)
+        })
+        .collect();
+    let mut img = Image::new(width, height);
+    for (x0, y0, buf) in tiles {
+        let w = (x0 + TILE).min(width) - x0;
+        for (i, row) in buf.chunks(w as usize).enumerate() {
+            let start = ((y0 as usize + i) * width as usize) + x0 as usize;
+            img.pixels[start..start + row.len()].copy_from_slice(row);
+        }
+    }
+    img
+}
+
+/// Samples, classifies and composites from the volume for every frame.
+pub struct DirectRenderer<'a> {
+    sampler: Sampler<'a>,
+    view: View,
+    settings: RenderSettings,
+    shader: Option<Shader>,
+}
+
+impl<'a> DirectRenderer<'a> {
+    pub fn new(vol: &'a Volume, camera: &Camera, settings: &RenderSettings) -> Result<Self> {
+        settings.validate()?;
+        let sampler = Sampler::new(vol, settings.step)?;
+        let view = camera.view(vol.extent())?;
+        let shader = settings.shading.as_ref().map(|l| Shader::new(l, &view));
+        Ok(DirectRenderer { sampler, view, settings: settings.clone(), shader })
+    }
+
+    pub fn sampler(&self) -> &Sampler<'a> {
+        &self.sampler
+    }
+
+    pub fn render(&self, lut: &Lut) -> Image {
+        render_tiles(self.view.width, self.view.height, |x, y| self.pixel(lut, x, y))
+    }
+
+    /// One ray, as every strategy sees it: same span, same samples, same quantisation.
+    pub fn pixel(&self, lut: &Lut, x: u32, y: u32) -> [f32; 4] {
+        let s = &self.sampler;
+        let ray = self.view.ray(x, y);
+        let span = s.span(&ray);
+        let dom = s.domain();
+        let (scale, offset) = (dom.scale as f32, dom.offset as f32);
+        let mut acc = Accum::default();
+        let ert = self.settings.ert;
+        let l = self.settings.shading.as_ref();
+        for k in 0..span.count as i64 {
+            let p = s.position(&ray, span.first + k);
+            let q = dom.quantise(s.value_at(p) * scale + offset);
+            let mut e = lut.get(q);
+            if e[3] <= 0.0 {
+                continue;
+            }
+            if let (Some(sh), Some(l)) = (&self.shader, l) {
+                let (d, sp) = sh.factors(s.gradient(p));
+                e = shade(e, l.ambient, l.diffuse, l.specular, quantise_unit(d), quantise_unit(sp));
+            }
+            acc.add(e);
+            if acc.alpha() >= ert {
+                break;
+            }
+        }
+        acc.0
+    }
+}
+
+/// Shading factors are kept as 8-bit values in the run cache; the direct renderer rounds them
+/// the same way so that both produce the same image.
+#[inline(always)]
+pub fn quantise_unit(x: f32) -> f32 {
+    (x.clamp(0.0, 1.0) * 255.0 + 0.5).floor() / 255.0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::transfer::{LutContext, TransferFunction, Units};
+    use crate::volume::Scalars;
+
+    #[test]
+    fn accum_is_front_to_back_over() {
+        let mut a = Accum::default();
+        a.add([0.5, 0.0, 0.0, 0.5]);
+        a.add([0.0, 1.0, 0.0, 1.0]);
+        assert_eq!(a.0, [0.5, 0.5, 0.0, 1.0]);
+    }
+
+    #[test]
+    fn tiles_cover_odd_sizes() {
+        let img = render_tiles(37, 19, |x, y| [x as f32, y as f32, 0.0, 1.0]);
+        for y in 0..19 {
+            for x in 0..37 {
+                assert_eq!(img.pixels[(y * 37 + x) as usize], [x as f32, y as f32, 0.0, 1.0]);
+            }
+        }
+    }
+
+    #[test]
+    fn direct_matches_closed_form_on_slab() {
+        // A constant volume of value 100 with 10 samples through it along y:
+        // colour = c (1 - (1 - a)^n).
+        let n = 11;
+        let v = Volume::new([n, n, n], [1.0; 3], Scalars::U8(vec![100; n * n * n])).unwrap();
+        let tf = TransferFunction {
+            name: String::new(),
+            units: Units::Data,
+            opacity: vec![[0.0, 0.1]],
+            color: vec![[0.0, 1.0, 0.5, 0.25]],
+            shading: None,
+        };
+        let cam = Camera { width: 8, height: 8, zoom: 2.0, ..Default::default() };
+        let r = DirectRenderer::new(&v, &cam, &RenderSettings { ert: 1.0, ..Default::default() }).unwrap();
+        let lut = Lut::new(&tf, &LutContext::new(&v, r.sampler().step_ratio()));
+        let img = r.render(&lut);
+        let cnt = r.sampler().span(&cam.view(v.extent()).unwrap().ray(4, 4)).count;
+        assert!(cnt == 10 || cnt == 11, "{cnt}");
+        let a = 1.0 - 0.9f32.powi(cnt as i32);
+        let p = img.pixels[4 * 8 + 4];
+        assert!((p[3] - a).abs() < 1e-5 && (p[1] - 0.5 * a).abs() < 1e-5, "{p:?} vs {a}");
+    }
+}

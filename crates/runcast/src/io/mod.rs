@@ -1,0 +1,100 @@
+//! Volume readers. [`open`] picks a reader by name prefix, extension and magic bytes.
+
+mod nrrd;
+mod raw;
+
+pub use nrrd::read_nrrd;
+pub use raw::{RawSpec, parse_raw_name, read_raw};
+
+use crate::error::{Error, Result};
+use crate::phantom;
+use crate::volume::{DEFAULT_MAX_VOXELS, Volume};
+use std::io::Read;
+use std::path::Path;
+
+/// Options every reader honours.
+#[derive(Clone, Debug)]
+pub struct ReadOptions {
+    /// Layout for headerless raw files; otherwise parsed from the file name.
+    pub raw: Option<RawSpec>,
+    /// Refuse volumes with more voxels than this, before allocating.
+    pub max_voxels: u64,
+}
+
+impl Default for ReadOptions {
+    fn default() -> Self {
+        ReadOptions { raw: None, max_voxels: DEFAULT_MAX_VOXELS }
+    }
+}
+
+/// Opens a volume by name: `phantom:NAME[:N]`, or a file whose format is known from its
+/// extension or first bytes.
+pub fn open(name: &str, opts: &ReadOptions) -> Result<Volume> {
+    if let Some(spec) = name.strip_prefix("phantom:") {
+        return phantom::from_spec(spec, opts.max_voxels);
+    }
+    let path = Path::new(name);
+    if opts.raw.is_some() {
+        return read_raw(path, opts.raw.as_ref(), opts.max_voxels);
+    }
+    let lower = name.to_ascii_lowercase();
+    if lower.ends_with(".nrrd") || lower.ends_with(".nhdr") {
+        return read_nrrd(path, opts.max_voxels);
+    }
+    if lower.ends_with(".raw") || lower.ends_with(".bin") || lower.ends_with(".dat") {
+        return read_raw(path, None, opts.max_voxels);
+    }
+    let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
+    if meta.is_file() {
+        let mut head = [0u8; 8];
+        let n = std::fs::File::open(path)
+            .and_then(|mut f| f.read(&mut head))
+            .map_err(|e| Error::io(path, e))?;
+        if head[..n].starts_with(b"NRRD") {
+            return read_nrrd(path, opts.max_voxels);
+        }
+    }
+    Err(Error::Unsupported(format!(
+        "{name}: unknown volume format (known: .nrrd, .nhdr, NAME_XxYxZ_TYPE.raw, \
+         raw with --dims/--type, phantom:shepp-logan, phantom:marschner-lobb)"
+    )))
+}
+
+/// Reads a whole file, refusing files far larger than `max_bytes` so a wrong path to a huge
+/// file fails fast instead of filling memory.
+pub(crate) fn read_file_limited(path: &Path, max_bytes: u64) -> Result<Vec<u8>> {
+    let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let len = f.metadata().map_err(|e| Error::io(path, e))?.len();
+    if len > max_bytes {
+        return Err(Error::format(format!(
+            "{}: file is {len} bytes, more than the {max_bytes} a volume within the voxel limit can need",
+            path.display()
+        )));
+    }
+    let mut buf = Vec::with_capacity(len as usize);
+    f.take(max_bytes).read_to_end(&mut buf).map_err(|e| Error::io(path, e))?;
+    Ok(buf)
+}
+
+/// Inflates gzip or zlib data to exactly `expected` bytes; more or less is an error, and no
+/// more than `expected + 1` bytes are ever produced (a compression bomb stops there).
+pub(crate) fn inflate_exact(data: &[u8], expected: usize, what: &str) -> Result<Vec<u8>> {
+    use flate2::read::{GzDecoder, ZlibDecoder};
+    let mut out = Vec::with_capacity(expected);
+    let limit = expected as u64 + 1;
+    let res = if data.starts_with(&[0x1f, 0x8b]) {
+        flate2::read::MultiGzDecoder::new(data).take(limit).read_to_end(&mut out)
+    } else if data.len() >= 2 && (u16::from(data[0]) << 8 | u16::from(data[1])) % 31 == 0 {
+        ZlibDecoder::new(data).take(limit).read_to_end(&mut out)
+    } else {
+        GzDecoder::new(data).take(limit).read_to_end(&mut out)
+    };
+    res.map_err(|e| Error::format(format!("{what}: compressed data is corrupt: {e}")))?;
+    if out.len() != expected {
+        return Err(Error::format(format!(
+            "{what}: compressed data holds {} bytes, expected {expected}",
+            if out.len() > expected { format!("more than {expected}") } else { out.len().to_string() }
+        )));
+    }
+    Ok(out)
+}

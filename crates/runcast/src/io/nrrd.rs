@@ -1,0 +1,338 @@
+//! NRRD (`.nrrd` attached, `.nhdr` detached): the header is a few `key: value` lines.
+
+use super::raw::prefix;
+use crate::error::{Error, Result};
+use crate::volume::{ScalarType, Scalars, Volume, check_voxels};
+use std::path::{Path, PathBuf};
+
+#[derive(Default)]
+struct Header {
+    ty: Option<ScalarType>,
+    dimension: Option<usize>,
+    sizes: Vec<u64>,
+    spacings: Option<Vec<f32>>,
+    directions: Option<Vec<Option<[f64; 3]>>>,
+    origin: Option<String>,
+    big_endian: bool,
+    encoding: String,
+    data_file: Option<String>,
+    byte_skip: i64,
+    line_skip: usize,
+}
+
+/// Reads an NRRD volume: types uint8/uint16/int16/float, encodings raw and gzip.
+pub fn read_nrrd(path: &Path, max_voxels: u64) -> Result<Volume> {
+    let bytes = super::read_file_limited(path, max_voxels.saturating_mul(4).saturating_add(1 << 20))?;
+    read_nrrd_bytes(&bytes, path, max_voxels).map_err(|e| prefix(path, e))
+}
+
+fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume> {
+    if !bytes.starts_with(b"NRRD000") {
+        return Err(Error::format("not an NRRD file (no NRRD000x magic)"));
+    }
+    // The header ends at the first empty line; attached data follows it.
+    let mut pos = 0;
+    let mut lines = Vec::new();
+    loop {
+        let Some(nl) = bytes[pos..].iter().position(|&b| b == b'\n') else {
+            if lines.is_empty() {
+                return Err(Error::format("header has no line end"));
+            }
+            pos = bytes.len();
+            break;
+        };
+        let line = &bytes[pos..pos + nl];
+        pos += nl + 1;
+        let line = std::str::from_utf8(line)
+            .map_err(|_| Error::format("header is not text"))?
+            .trim_end_matches('\r');
+        if line.is_empty() {
+            break;
+        }
+        lines.push(line.to_string());
+        if lines.len() > 10_000 {
+            return Err(Error::format("header is implausibly long"));
+        }
+    }
+    let h = parse_header(&lines[1..])?;
+    let ty = h.ty.ok_or_else(|| Error::format("header has no 'type' field"))?;
+    if h.dimension != Some(3) {
+        return Err(Error::Unsupported(format!(
+            "NRRD dimension {} (only 3D volumes are rendered)",
+            h.dimension.map_or("missing".into(), |d| d.to_string())
+        )));
+    }
+    if h.sizes.len() != 3 {
+        return Err(Error::format(format!("'sizes' has {} entries, dimension is 3", h.sizes.len())));
+    }
+    let dims = [h.sizes[0], h.sizes[1], h.sizes[2]];
+    let n = check_voxels(dims, max_voxels)?;
+    let need = n * ty.size();
+
+    let detached;
+    let payload: &[u8] = match &h.data_file {
+        Some(f) => {
+            let f = f.trim();
+            if f.starts_with("LIST") || f.contains(' ') && f.contains('%') {
+                return Err(Error::Unsupported("NRRD multi-file data (LIST or pattern)".into()));
+            }
+            let dp = data_path(path, f);
+            detached = super::read_file_limited(&dp, (need as u64).saturating_mul(2).saturating_add(1 << 20))
+                .map_err(|e| match e {
+                    Error::Io { source, .. } => Error::format(format!(
+                        "data file {} cannot be read: {source}",
+                        dp.display()
+                    )),
+                    e => e,
+                })?;
+            &detached
+        }
+        None => &bytes[pos..],
+    };
+    let payload = skip_lines(payload, h.line_skip)?;
+    let raw = match h.encoding.as_str() {
+        "raw" => {
+            let data = if h.byte_skip == -1 {
+                // -1 means the data is the last bytes of the file.
+                if payload.len() < need {
+                    return Err(truncated(payload.len(), need));
+                }
+                &payload[payload.len() - need..]
+            } else {
+                let skip = h.byte_skip.max(0) as usize;
+                if payload.len() < skip {
+                    return Err(truncated(payload.len(), need));
+                }
+                &payload[skip..]
+            };
+            if data.len() < need {
+                return Err(truncated(data.len(), need));
+            }
+            if data.len() > need {
+                return Err(Error::format(format!(
+                    "data has {} bytes, the header describes {need}",
+                    data.len()
+                )));
+            }
+            data.to_vec()
+        }
+        "gzip" | "gz" => {
+            let skip = h.byte_skip.max(0) as usize;
+            let data = payload.get(skip..).ok_or_else(|| truncated(payload.len(), need))?;
+            super::inflate_exact(data, need, "gzip data")?
+        }
+        other => return Err(Error::Unsupported(format!("NRRD encoding '{other}'"))),
+    };
+    let scalars = Scalars::from_bytes(ty, &raw, h.big_endian)?;
+    let spacing = spacing_of(&h)?;
+    let mut vol = Volume::new(dims.map(|d| d as usize), spacing, scalars)?;
+    if let Some(dirs) = &h.directions {
+        let axis_aligned = dirs.iter().flatten().enumerate().all(|(i, d)| {
+            (0..3).all(|j| j == i || d[j].abs() < 1e-6 * d[i].abs().max(1e-12))
+        });
+        if !axis_aligned {
+            vol = vol.with_metadata(
+                "orientation",
+                "space directions are not axis-aligned; rendered in index order",
+            );
+        }
+        vol = vol.with_metadata("space directions", format!("{dirs:?}"));
+    }
+    if let Some(o) = &h.origin {
+        vol = vol.with_metadata("origin", o.clone());
+    }
+    Ok(vol)
+}
+
+fn truncated(have: usize, need: usize) -> Error {
+    Error::format(format!("data is truncated: {have} bytes, the header describes {need}"))
+}
+
+fn skip_lines(mut data: &[u8], n: usize) -> Result<&[u8]> {
+    for _ in 0..n {
+        let nl = data
+            .iter()
+            .position(|&b| b == b'\n')
+            .ok_or_else(|| Error::format("'line skip' runs past the data"))?;
+        data = &data[nl + 1..];
+    }
+    Ok(data)
+}
+
+fn data_path(header: &Path, file: &str) -> PathBuf {
+    let p = Path::new(file);
+    if p.is_absolute() { p.to_path_buf() } else { header.parent().unwrap_or(Path::new(".")).join(p) }
+}
+
+fn parse_header(lines: &[String]) -> Result<Header> {
+    let mut h = Header { encoding: "raw".into(), ..Default::default() };
+    let mut endian_given = false;
+    for line in lines {
+        if line.starts_with('#') {
+            continue;
+        }
+        // Key/value pairs (`key:=value`) are free-form metadata.
+        if line.contains(":=") && !line.contains(": ") {
+            continue;
+        }
+        let Some((key, value)) = line.split_once(':') else {
+            return Err(Error::format(format!("header line '{line}' has no ':'")));
+        };
+        let key = key.trim().to_ascii_lowercase();
+        let value = value.trim();
+        match key.as_str() {
+            "type" => {
+                h.ty = Some(match value.to_ascii_lowercase().as_str() {
+                    "uchar" | "unsigned char" | "uint8" | "uint8_t" => ScalarType::U8,
+                    "ushort" | "unsigned short" | "unsigned short int" | "uint16" | "uint16_t" => {
+                        ScalarType::U16
+                    }
+                    "short" | "short int" | "signed short" | "signed short int" | "int16" | "int16_t" => {
+                        ScalarType::I16
+                    }
+                    "float" => ScalarType::F32,
+                    other => return Err(Error::Unsupported(format!("NRRD type '{other}'"))),
+                })
+            }
+            "dimension" => {
+                h.dimension = Some(value.parse().map_err(|_| Error::format(format!("bad dimension '{value}'")))?)
+            }
+            "sizes" => {
+                h.sizes = value
+                    .split_whitespace()
+                    .map(|s| s.parse::<u64>().map_err(|_| Error::format(format!("bad size '{s}' in 'sizes'"))))
+                    .collect::<Result<_>>()?
+            }
+            "spacings" => {
+                h.spacings = Some(
+                    value
+                        .split_whitespace()
+                        .map(|s| {
+                            s.parse::<f32>().map_err(|_| Error::format(format!("bad spacing '{s}'")))
+                        })
+                        .collect::<Result<_>>()?,
+                )
+            }
+            "space directions" => h.directions = Some(parse_directions(value)?),
+            "space origin" => h.origin = Some(value.to_string()),
+            "endian" => {
+                endian_given = true;
+                h.big_endian = match value {
+                    "big" => true,
+                    "little" => false,
+                    other => return Err(Error::format(format!("unknown endian '{other}'"))),
+                }
+            }
+            "encoding" => h.encoding = value.to_ascii_lowercase(),
+            "data file" | "datafile" => h.data_file = Some(value.to_string()),
+            "byte skip" | "byteskip" => {
+                h.byte_skip = value.parse().map_err(|_| Error::format(format!("bad byte skip '{value}'")))?;
+                if h.byte_skip < -1 {
+                    return Err(Error::format(format!("bad byte skip '{value}'")));
+                }
+            }
+            "line skip" | "lineskip" => {
+                h.line_skip = value.parse().map_err(|_| Error::format(format!("bad line skip '{value}'")))?
+            }
+            _ => {}
+        }
+    }
+    if !endian_given && h.ty.is_some_and(|t| t.size() > 1) {
+        return Err(Error::format("multi-byte data needs an 'endian' field"));
+    }
+    Ok(h)
+}
+
+fn parse_directions(value: &str) -> Result<Vec<Option<[f64; 3]>>> {
+    let mut out = Vec::new();
+    for tok in value.split_whitespace() {
+        if tok == "none" {
+            out.push(None);
+            continue;
+        }
+        let inner = tok
+            .strip_prefix('(')
+            .and_then(|t| t.strip_suffix(')'))
+            .ok_or_else(|| Error::format(format!("bad space direction '{tok}'")))?;
+        let v: Vec<f64> = inner
+            .split(',')
+            .map(|s| s.trim().parse::<f64>().map_err(|_| Error::format(format!("bad space direction '{tok}'"))))
+            .collect::<Result<_>>()?;
+        let v: [f64; 3] = v
+            .try_into()
+            .map_err(|_| Error::Unsupported(format!("space direction '{tok}' is not 3D")))?;
+        out.push(Some(v));
+    }
+    Ok(out)
+}
+
+fn spacing_of(h: &Header) -> Result<[f32; 3]> {
+    if let Some(dirs) = &h.directions {
+        let dirs: Vec<[f64; 3]> = dirs.iter().flatten().copied().collect();
+        if dirs.len() == 3 {
+            return Ok(std::array::from_fn(|i| {
+                (dirs[i].iter().map(|x| x * x).sum::<f64>()).sqrt() as f32
+            }));
+        }
+    }
+    if let Some(s) = &h.spacings {
+        if s.len() != 3 {
+            return Err(Error::format(format!("'spacings' has {} entries, dimension is 3", s.len())));
+        }
+        return Ok([s[0], s[1], s[2]].map(|x| if x.is_nan() { 1.0 } else { x }));
+    }
+    Ok([1.0; 3])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn nrrd(header: &str, data: &[u8]) -> Vec<u8> {
+        let mut v = header.as_bytes().to_vec();
+        v.extend_from_slice(data);
+        v
+    }
+
+    #[test]
+    fn attached_raw_and_directions() {
+        let h = "NRRD0004\ntype: short\ndimension: 3\nsizes: 2 1 1\nendian: big\n\
+                 space directions: (0.5,0,0) (0,0.5,0) (0,0,2)\nencoding: raw\n\n";
+        let v = read_nrrd_bytes(&nrrd(h, &[0xff, 0x00, 0x00, 0x07]), Path::new("x.nrrd"), 1000).unwrap();
+        assert_eq!(v.spacing(), [0.5, 0.5, 2.0]);
+        let Scalars::I16(d) = v.scalars() else { panic!() };
+        assert_eq!(d, &[-256, 7]);
+    }
+
+    #[test]
+    fn attached_gzip() {
+        use std::io::Write;
+        let mut e = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
+        e.write_all(&[1, 2, 3, 4, 5, 6, 7, 8]).unwrap();
+        let gz = e.finish().unwrap();
+        let h = "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 2 2 2\nspacings: 1 1 3\nencoding: gzip\n\n";
+        let v = read_nrrd_bytes(&nrrd(h, &gz), Path::new("x.nrrd"), 1000).unwrap();
+        assert_eq!(v.spacing(), [1.0, 1.0, 3.0]);
+        // One byte short: a clear error.
+        let h2 = h.replace("sizes: 2 2 2", "sizes: 3 2 2");
+        let e = read_nrrd_bytes(&nrrd(&h2, &gz), Path::new("x.nrrd"), 1000).unwrap_err();
+        assert!(e.to_string().contains("expected 12"), "{e}");
+    }
+
+    #[test]
+    fn errors() {
+        let base = "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 2 2 2\nencoding: raw\n\n";
+        let p = Path::new("x.nrrd");
+        assert!(read_nrrd_bytes(&nrrd(base, &[0; 7]), p, 1000).unwrap_err().to_string().contains("truncated"));
+        assert!(read_nrrd_bytes(&nrrd(base, &[0; 9]), p, 1000).is_err());
+        assert!(read_nrrd_bytes(&nrrd(&base.replace("uchar", "complex"), &[0; 8]), p, 1000).is_err());
+        assert!(read_nrrd_bytes(&nrrd(&base.replace("2 2 2", "0 2 2"), &[]), p, 1000).is_err());
+        let huge = base.replace("2 2 2", "100000 100000 100000");
+        assert!(matches!(read_nrrd_bytes(&nrrd(&huge, &[]), p, 1000), Err(Error::TooLarge { .. })));
+        assert!(read_nrrd_bytes(&nrrd(&base.replace("2 2 2", "2 -2 2"), &[0; 8]), p, 1000).is_err());
+        let short = base.replace("uchar", "ushort");
+        assert!(read_nrrd_bytes(&nrrd(&short, &[0; 16]), p, 1000).unwrap_err().to_string().contains("endian"));
+        assert!(read_nrrd_bytes(b"NRRD0004", p, 1000).is_err());
+        assert!(read_nrrd_bytes(b"P6 nope", p, 1000).is_err());
+    }
+}

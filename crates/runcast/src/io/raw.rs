@@ -1,0 +1,81 @@
+use crate::error::{Error, Result};
+use crate::volume::{ScalarType, Scalars, Volume, check_voxels};
+use std::path::Path;
+
+/// Layout of a headerless raw file.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RawSpec {
+    pub dims: [u64; 3],
+    pub scalar_type: ScalarType,
+    pub spacing: [f32; 3],
+    pub big_endian: bool,
+    /// Bytes to skip at the start of the file.
+    pub header_bytes: u64,
+}
+
+/// Parses the common `name_XxYxZ_type.raw` naming, e.g. `neghip_64x64x64_uint8.raw`.
+pub fn parse_raw_name(path: &Path) -> Option<RawSpec> {
+    let stem = path.file_stem()?.to_str()?;
+    let mut parts = stem.rsplit('_');
+    let ty = ScalarType::parse(parts.next()?)?;
+    let dims: Vec<u64> = parts.next()?.split('x').map(|d| d.parse().ok()).collect::<Option<_>>()?;
+    let dims: [u64; 3] = dims.try_into().ok()?;
+    Some(RawSpec { dims, scalar_type: ty, spacing: [1.0; 3], big_endian: false, header_bytes: 0 })
+}
+
+/// Reads a raw volume with the given layout, or the layout in its file name.
+pub fn read_raw(path: &Path, spec: Option<&RawSpec>, max_voxels: u64) -> Result<Volume> {
+    let spec = match spec {
+        Some(s) => s.clone(),
+        None => parse_raw_name(path).ok_or_else(|| {
+            Error::format(format!(
+                "{}: a raw file needs --dims X,Y,Z and --type, or a name like NAME_64x64x64_uint8.raw",
+                path.display()
+            ))
+        })?,
+    };
+    let n = check_voxels(spec.dims, max_voxels)?;
+    let need = n as u64 * spec.scalar_type.size() as u64;
+    let len = std::fs::metadata(path).map_err(|e| Error::io(path, e))?.len();
+    if len != need + spec.header_bytes {
+        return Err(Error::format(format!(
+            "{}: {}x{}x{} {} needs {} bytes{}, the file has {len}",
+            path.display(),
+            spec.dims[0],
+            spec.dims[1],
+            spec.dims[2],
+            spec.scalar_type.name(),
+            need,
+            if spec.header_bytes > 0 { format!(" after {} header bytes", spec.header_bytes) } else { String::new() },
+        )));
+    }
+    let bytes = super::read_file_limited(path, len)?;
+    let scalars =
+        Scalars::from_bytes(spec.scalar_type, &bytes[spec.header_bytes as usize..], spec.big_endian)?;
+    let dims = spec.dims.map(|d| d as usize);
+    Volume::new(dims, spec.spacing, scalars).map_err(|e| prefix(path, e))
+}
+
+pub(crate) fn prefix(path: &Path, e: Error) -> Error {
+    match e {
+        Error::Format(m) => Error::Format(format!("{}: {m}", path.display())),
+        other => other,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_names() {
+        let s = parse_raw_name(Path::new("a/neghip_64x64x64_uint8.raw")).unwrap();
+        assert_eq!(s.dims, [64, 64, 64]);
+        assert_eq!(s.scalar_type, ScalarType::U8);
+        let s = parse_raw_name(Path::new("CThead_256x256x113_uint16.raw")).unwrap();
+        assert_eq!(s.dims, [256, 256, 113]);
+        assert_eq!(s.scalar_type, ScalarType::U16);
+        assert!(parse_raw_name(Path::new("head.raw")).is_none());
+        assert!(parse_raw_name(Path::new("x_1x2_uint8.raw")).is_none());
+    }
+}

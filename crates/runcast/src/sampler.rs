@@ -1,0 +1,226 @@
+//! Ray–box clipping, samples at a fixed step on a global lattice along each ray, trilinear
+//! interpolation and central-difference gradients.
+//!
+//! Sample k of a ray sits at t = (span.first + k) · step: a lattice fixed by the ray, not by
+//! where it enters the box, so two bricks of one volume sample a ray at the same points.
+
+use crate::camera::Ray;
+use crate::error::{Error, Result};
+use crate::volume::{Domain, Scalars, Volume};
+use glam::Vec3;
+
+/// The stretch of one ray inside the volume: samples `first .. first + count` of its lattice.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Span {
+    pub first: i64,
+    pub count: u32,
+}
+
+/// Samples a volume along rays. Cheap to create; holds only a borrow of the volume.
+#[derive(Clone, Copy)]
+pub struct Sampler<'a> {
+    vol: &'a Volume,
+    step: f32,
+    inv_spacing: Vec3,
+    spacing: Vec3,
+    box_max: Vec3,
+    hi: [f32; 3],
+    stride: [usize; 3],
+    domain: Domain,
+}
+
+impl<'a> Sampler<'a> {
+    /// `step` is in world units; `None` means one voxel of the smallest spacing.
+    pub fn new(vol: &'a Volume, step: Option<f32>) -> Result<Self> {
+        let sp = vol.spacing();
+        let min_sp = sp.iter().copied().fold(f32::INFINITY, f32::min);
+        let step = step.unwrap_or(min_sp);
+        if !(step.is_finite() && step >= min_sp * 0.05 && step <= min_sp * 64.0) {
+            return Err(Error::Invalid(format!(
+                "step {step} must be within 0.05..64 times the smallest spacing ({min_sp})"
+            )));
+        }
+        let d = vol.dims();
+        Ok(Sampler {
+            vol,
+            step,
+            inv_spacing: Vec3::ONE / Vec3::from(sp),
+            spacing: Vec3::from(sp),
+            box_max: Vec3::from(vol.extent()),
+            hi: std::array::from_fn(|i| (d[i] - 1) as f32),
+            stride: [1, d[0], d[0] * d[1]],
+            domain: vol.domain(),
+        })
+    }
+
+    pub fn step(&self) -> f32 {
+        self.step
+    }
+    /// Step relative to the smallest spacing: the exponent of opacity correction.
+    pub fn step_ratio(&self) -> f32 {
+        let sp = self.vol.spacing();
+        self.step / sp.iter().copied().fold(f32::INFINITY, f32::min)
+    }
+    pub fn volume(&self) -> &'a Volume {
+        self.vol
+    }
+    pub fn domain(&self) -> Domain {
+        self.domain
+    }
+
+    /// Clips a ray against the volume box.
+    pub fn span(&self, ray: &Ray) -> Span {
+        let mut t0 = 0.0f32;
+        let mut t1 = f32::INFINITY;
+        for a in 0..3 {
+            let o = ray.origin[a];
+            let d = ray.dir[a];
+            let (lo, hi) = (0.0, self.box_max[a]);
+            if d.abs() < 1e-12 {
+                if o < lo - 1e-4 || o > hi + 1e-4 {
+                    return Span::default();
+                }
+            } else {
+                let inv = 1.0 / d;
+                let (mut a0, mut a1) = ((lo - o) * inv, (hi - o) * inv);
+                if a0 > a1 {
+                    std::mem::swap(&mut a0, &mut a1);
+                }
+                t0 = t0.max(a0);
+                t1 = t1.min(a1);
+            }
+        }
+        if !(t1 >= t0) || !t1.is_finite() {
+            return Span::default();
+        }
+        let first = (t0 / self.step).ceil() as i64;
+        let last = (t1 / self.step).floor() as i64;
+        if last < first {
+            return Span::default();
+        }
+        Span { first, count: (last - first + 1).min(u32::MAX as i64) as u32 }
+    }
+
+    /// Index-space position of sample `k` of the lattice (absolute lattice index).
+    #[inline(always)]
+    pub fn position(&self, ray: &Ray, k: i64) -> Vec3 {
+        (ray.origin + ray.dir * (k as f32 * self.step)) * self.inv_spacing
+    }
+
+    /// Appends the span's samples, in domain units (not yet quantised), to `out`.
+    pub fn samples(&self, ray: &Ray, span: Span, out: &mut Vec<f32>) {
+        out.reserve(span.count as usize);
+        let (s, o) = (self.domain.scale as f32, self.domain.offset as f32);
+        match self.vol.scalars() {
+            Scalars::U8(d) => self.fill(d, ray, span, out, |v| v),
+            Scalars::U16(d) => self.fill(d, ray, span, out, |v| v),
+            Scalars::I16(d) => self.fill(d, ray, span, out, |v| v),
+            Scalars::F32(d) => self.fill(d, ray, span, out, |v| v * s + o),
+        }
+    }
+
+    /// Appends the span's samples quantised to domain integers.
+    pub fn quantised(&self, ray: &Ray, span: Span, out: &mut Vec<i32>) {
+        let mut tmp = Vec::with_capacity(span.count as usize);
+        self.samples(ray, span, &mut tmp);
+        out.extend(tmp.iter().map(|&v| self.domain.quantise(v)));
+    }
+
+    #[inline(always)]
+    fn fill<T: Copy + Into<f32>>(&self, d: &[T], ray: &Ray, span: Span, out: &mut Vec<f32>, map: impl Fn(f32) -> f32) {
+        for k in 0..span.count as i64 {
+            let p = self.position(ray, span.first + k);
+            out.push(map(self.trilinear(d, p)));
+        }
+    }
+
+    /// Interpolated value at an index-space position, in data units.
+    #[inline(always)]
+    pub fn value_at(&self, p: Vec3) -> f32 {
+        match self.vol.scalars() {
+            Scalars::U8(d) => self.trilinear(d, p),
+            Scalars::U16(d) => self.trilinear(d, p),
+            Scalars::I16(d) => self.trilinear(d, p),
+            Scalars::F32(d) => self.trilinear(d, p),
+        }
+    }
+
+    #[inline(always)]
+    fn trilinear<T: Copy + Into<f32>>(&self, d: &[T], p: Vec3) -> f32 {
+        let mut base = 0usize;
+        let mut f = [0f32; 3];
+        let mut off = [0usize; 3];
+        for a in 0..3 {
+            let x = p[a].clamp(0.0, self.hi[a]);
+            // The last cell is [hi-1, hi]: clamp the cell index so i0 + 1 stays inside.
+            let i0 = (x as usize).min((self.hi[a] as usize).saturating_sub(1));
+            f[a] = x - i0 as f32;
+            base += i0 * self.stride[a];
+            off[a] = if self.hi[a] >= 1.0 { self.stride[a] } else { 0 };
+        }
+        let g = |i: usize| -> f32 { d[i].into() };
+        let (ox, oy, oz) = (off[0], off[1], off[2]);
+        let c00 = g(base) + (g(base + ox) - g(base)) * f[0];
+        let c10 = g(base + oy) + (g(base + oy + ox) - g(base + oy)) * f[0];
+        let c01 = g(base + oz) + (g(base + oz + ox) - g(base + oz)) * f[0];
+        let c11 = g(base + oz + oy) + (g(base + oz + oy + ox) - g(base + oz + oy)) * f[0];
+        let c0 = c00 + (c10 - c00) * f[1];
+        let c1 = c01 + (c11 - c01) * f[1];
+        c0 + (c1 - c0) * f[2]
+    }
+
+    /// World-space gradient by central differences of the interpolated field, one voxel apart.
+    pub fn gradient(&self, p: Vec3) -> Vec3 {
+        let dx = Vec3::X;
+        let dy = Vec3::Y;
+        let dz = Vec3::Z;
+        let gx = self.value_at(p + dx) - self.value_at(p - dx);
+        let gy = self.value_at(p + dy) - self.value_at(p - dy);
+        let gz = self.value_at(p + dz) - self.value_at(p - dz);
+        Vec3::new(gx, gy, gz) / (2.0 * self.spacing)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::volume::Scalars;
+
+    fn ramp() -> Volume {
+        // value = x + 10 y + 100 z on a 4x4x4 grid: trilinear reproduces it exactly.
+        let mut d = Vec::new();
+        for z in 0..4 {
+            for y in 0..4 {
+                for x in 0..4 {
+                    d.push((x + 10 * y + 100 * z) as u16);
+                }
+            }
+        }
+        Volume::new([4, 4, 4], [1.0, 1.0, 2.0], Scalars::U16(d)).unwrap()
+    }
+
+    #[test]
+    fn trilinear_is_exact_on_linear_field() {
+        let v = ramp();
+        let s = Sampler::new(&v, None).unwrap();
+        assert!((s.value_at(Vec3::new(1.5, 2.25, 0.5)) - (1.5 + 22.5 + 50.0)).abs() < 1e-4);
+        assert_eq!(s.value_at(Vec3::new(3.0, 3.0, 3.0)), 333.0);
+        let g = s.gradient(Vec3::new(1.5, 1.5, 1.5));
+        assert!((g - Vec3::new(1.0, 10.0, 50.0)).length() < 1e-3, "{g}");
+    }
+
+    #[test]
+    fn spans_follow_the_lattice() {
+        let v = ramp(); // extent 3 x 3 x 6
+        let s = Sampler::new(&v, Some(1.0)).unwrap();
+        let r = Ray { origin: Vec3::new(1.0, -2.5, 1.0), dir: Vec3::Y };
+        let sp = s.span(&r);
+        assert_eq!(sp, Span { first: 3, count: 3 }); // t = 3, 4, 5 → y = 0.5, 1.5, 2.5
+        let miss = Ray { origin: Vec3::new(10.0, -2.5, 1.0), dir: Vec3::Y };
+        assert_eq!(s.span(&miss).count, 0);
+        let mut out = Vec::new();
+        s.samples(&r, sp, &mut out);
+        assert_eq!(out.len(), 3);
+        assert!((out[0] - (1.0 + 5.0 + 50.0)).abs() < 1e-4);
+    }
+}

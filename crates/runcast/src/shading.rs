@@ -1,0 +1,92 @@
+//! Blinn-Phong with light and eye at infinity, split so that the TF-independent part (diffuse
+//! and specular factors) can be computed once per sample and cached.
+
+use crate::camera::View;
+use glam::Vec3;
+
+/// Shading coefficients. `light` is a direction in camera space (x right, y up, z towards the
+/// viewer); `None` is a headlight.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Lighting {
+    pub ambient: f32,
+    pub diffuse: f32,
+    pub specular: f32,
+    pub shininess: f32,
+    pub light: Option<[f32; 3]>,
+}
+
+impl Default for Lighting {
+    fn default() -> Self {
+        Lighting { ambient: 0.25, diffuse: 0.7, specular: 0.35, shininess: 24.0, light: None }
+    }
+}
+
+impl Lighting {
+    pub fn validate(&self) -> crate::Result<()> {
+        let ok = |x: f32, hi: f32| x.is_finite() && (0.0..=hi).contains(&x);
+        if !(ok(self.ambient, 4.0) && ok(self.diffuse, 4.0) && ok(self.specular, 4.0) && ok(self.shininess, 1000.0)) {
+            return Err(crate::Error::Invalid(
+                "shading coefficients must be within 0..4 (shininess 0..1000)".into(),
+            ));
+        }
+        if let Some(l) = self.light {
+            let l = Vec3::from(l);
+            if !l.is_finite() || l.length() < 1e-6 {
+                return Err(crate::Error::Invalid("light direction must be a non-zero vector".into()));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Lighting set up for one view: world-space light and half vectors.
+#[derive(Clone, Copy, Debug)]
+pub struct Shader {
+    light: Vec3,
+    half: Vec3,
+    to_eye: Vec3,
+    shininess: f32,
+}
+
+impl Shader {
+    pub fn new(lighting: &Lighting, view: &View) -> Self {
+        let to_eye = view.to_eye();
+        let light = match lighting.light {
+            None => to_eye,
+            Some(l) => view.camera_to_world(Vec3::from(l)).normalize(),
+        };
+        Shader { light, half: (light + to_eye).normalize(), to_eye, shininess: lighting.shininess }
+    }
+
+    /// Diffuse and specular factors in 0..1 for a density gradient. Surfaces are lit two-sided
+    /// (the normal is turned towards the viewer); where the gradient vanishes the sample is
+    /// treated as unshaded (diffuse 1, specular 0).
+    #[inline]
+    pub fn factors(&self, gradient: Vec3) -> (f32, f32) {
+        let len = gradient.length();
+        if !(len > 1e-6) {
+            return (1.0, 0.0);
+        }
+        let mut n = -gradient / len;
+        if n.dot(self.to_eye) < 0.0 {
+            n = -n;
+        }
+        let d = n.dot(self.light).max(0.0);
+        let s = if d > 0.0 { n.dot(self.half).max(0.0).powf(self.shininess) } else { 0.0 };
+        (d, s)
+    }
+}
+
+/// Shaded premultiplied colour of a sample: `rgb·(ka + kd·diffuse) + ks·specular`, times α.
+#[inline(always)]
+pub fn shade(premul: [f32; 4], ka: f32, kd: f32, ks: f32, diffuse: f32, specular: f32) -> [f32; 4] {
+    let m = ka + kd * diffuse;
+    let s = ks * specular * premul[3];
+    [
+        (premul[0] * m + s).min(premul[3]),
+        (premul[1] * m + s).min(premul[3]),
+        (premul[2] * m + s).min(premul[3]),
+        premul[3],
+    ]
+}

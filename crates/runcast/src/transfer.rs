@@ -1,0 +1,335 @@
+//! Transfer functions: piecewise-linear opacity and colour over data values, and their
+//! rasterisation to a lookup table over the integer domain.
+
+use crate::error::{Error, Result};
+use crate::shading::Lighting;
+use crate::volume::{Domain, Volume};
+
+/// Units of a transfer function's x coordinates.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Units {
+    /// The volume's own values (HU for a CT in HU).
+    #[default]
+    Data,
+    /// Hounsfield units; shifted by 1024 on unsigned CT data stored as CT numbers.
+    Hu,
+    /// 0..1 over the volume's value range.
+    Relative,
+}
+
+/// Most control points a transfer function may have, per curve.
+pub const MAX_POINTS: usize = 4096;
+
+/// A 1D transfer function in the style of ParaView's editor. JSON format in `docs/formats.md`.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TransferFunction {
+    #[serde(default)]
+    pub name: String,
+    #[serde(default)]
+    pub units: Units,
+    /// `[value, opacity]`, opacity in 0..1.
+    pub opacity: Vec<[f64; 2]>,
+    /// `[value, r, g, b]`, components in 0..1. Empty means white.
+    #[serde(default)]
+    pub color: Vec<[f64; 4]>,
+    /// Shading coefficients suggested by the preset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shading: Option<Lighting>,
+}
+
+impl TransferFunction {
+    pub fn from_json(s: &str) -> Result<Self> {
+        let tf: TransferFunction =
+            serde_json::from_str(s).map_err(|e| Error::TransferFunction(e.to_string()))?;
+        tf.validate()?;
+        Ok(tf)
+    }
+    pub fn to_json(&self) -> String {
+        serde_json::to_string_pretty(self).expect("a transfer function always serialises")
+    }
+
+    /// Checks ranges and sorts the points by value (stable, so equal values keep their order and
+    /// make a step).
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::TransferFunction(m));
+        if self.opacity.is_empty() {
+            return bad("needs at least one opacity point".into());
+        }
+        if self.opacity.len() > MAX_POINTS || self.color.len() > MAX_POINTS {
+            return bad(format!("at most {MAX_POINTS} points per curve"));
+        }
+        for p in &self.opacity {
+            if !p[0].is_finite() || !(0.0..=1.0).contains(&p[1]) {
+                return bad(format!("opacity point {p:?} needs a finite value and an opacity in 0..1"));
+            }
+        }
+        for p in &self.color {
+            if !p[0].is_finite() || p[1..].iter().any(|c| !(0.0..=1.0).contains(c)) {
+                return bad(format!("colour point {p:?} needs a finite value and components in 0..1"));
+            }
+        }
+        if let Some(l) = &self.shading {
+            l.validate().map_err(|e| Error::TransferFunction(e.to_string()))?;
+        }
+        Ok(())
+    }
+
+    fn sorted(&self) -> (Vec<[f64; 2]>, Vec<[f64; 4]>) {
+        let mut o = self.opacity.clone();
+        o.sort_by(|a, b| a[0].total_cmp(&b[0]));
+        let mut c = self.color.clone();
+        c.sort_by(|a, b| a[0].total_cmp(&b[0]));
+        if c.is_empty() {
+            c.push([0.0, 1.0, 1.0, 1.0]);
+        }
+        (o, c)
+    }
+
+    /// Opacity and colour at a data value (before opacity correction).
+    pub fn eval(&self, x: f64) -> [f64; 4] {
+        let (o, c) = self.sorted();
+        let a = interp(&o, x, |p| [p[1]])[0];
+        let rgb = interp(&c, x, |p| [p[1], p[2], p[3]]);
+        [rgb[0], rgb[1], rgb[2], a]
+    }
+
+    /// Moves every x into the volume's data units.
+    fn to_data_units(&self, vol_range: (f64, f64), hu_offset: f64) -> (Vec<[f64; 2]>, Vec<[f64; 4]>) {
+        let (mut o, mut c) = self.sorted();
+        let map = |x: f64| match self.units {
+            Units::Data => x,
+            Units::Hu => x + hu_offset,
+            Units::Relative => vol_range.0 + x * (vol_range.1 - vol_range.0),
+        };
+        o.iter_mut().for_each(|p| p[0] = map(p[0]));
+        c.iter_mut().for_each(|p| p[0] = map(p[0]));
+        (o, c)
+    }
+}
+
+fn interp<const N: usize, P>(pts: &[P], x: f64, val: impl Fn(&P) -> [f64; N]) -> [f64; N]
+where
+    P: std::ops::Index<usize, Output = f64>,
+{
+    let i = pts.partition_point(|p| p[0] <= x);
+    if i == 0 {
+        return val(&pts[0]);
+    }
+    if i == pts.len() {
+        return val(&pts[pts.len() - 1]);
+    }
+    let (a, b) = (&pts[i - 1], &pts[i]);
+    let w = if b[0] > a[0] { (x - a[0]) / (b[0] - a[0]) } else { 1.0 };
+    let (va, vb) = (val(a), val(b));
+    std::array::from_fn(|k| va[k] + (vb[k] - va[k]) * w)
+}
+
+/// A transfer function rasterised over a volume's integer domain: premultiplied RGBA with
+/// opacity corrected for the sampling step.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Lut {
+    pub domain: Domain,
+    /// Indexed by `value - domain.min`.
+    pub entries: Vec<[f32; 4]>,
+}
+
+/// What a rasterisation needs to know about the volume.
+#[derive(Clone, Copy, Debug)]
+pub struct LutContext {
+    pub domain: Domain,
+    pub value_range: (f64, f64),
+    pub hu_offset: f64,
+    /// Sampling step over the reference step (one voxel of the smallest spacing).
+    pub step_ratio: f32,
+}
+
+impl LutContext {
+    pub fn new(vol: &Volume, step_ratio: f32) -> Self {
+        LutContext { domain: vol.domain(), value_range: vol.value_range(), hu_offset: vol.hu_offset(), step_ratio }
+    }
+}
+
+impl Lut {
+    pub fn new(tf: &TransferFunction, ctx: &LutContext) -> Self {
+        let (o, c) = tf.to_data_units(ctx.value_range, ctx.hu_offset);
+        let d = ctx.domain;
+        let exp = ctx.step_ratio as f64;
+        let entries = (d.min..=d.max)
+            .map(|q| {
+                let x = d.to_data(q as f64);
+                let a = interp(&o, x, |p| [p[1]])[0].clamp(0.0, 1.0);
+                let rgb = interp(&c, x, |p| [p[1], p[2], p[3]]);
+                let a = if exp == 1.0 { a } else { 1.0 - (1.0 - a).powf(exp) };
+                [(rgb[0] * a) as f32, (rgb[1] * a) as f32, (rgb[2] * a) as f32, a as f32]
+            })
+            .collect();
+        Lut { domain: d, entries }
+    }
+
+    #[inline(always)]
+    pub fn get(&self, q: i32) -> [f32; 4] {
+        self.entries[(q - self.domain.min) as usize]
+    }
+
+    /// The smallest value range `lo..=hi` (domain units) outside which `self` and `other` agree.
+    pub fn changed_range(&self, other: &Lut) -> Option<(i32, i32)> {
+        if self.domain != other.domain {
+            return Some((self.domain.min, self.domain.max));
+        }
+        let first = self.entries.iter().zip(&other.entries).position(|(a, b)| a != b)?;
+        let last = self.entries.iter().zip(&other.entries).rposition(|(a, b)| a != b)?;
+        Some((self.domain.min + first as i32, self.domain.min + last as i32))
+    }
+
+    /// Prefix counts of non-transparent entries: a value interval is empty in O(1).
+    pub fn visible_prefix(&self) -> Vec<u32> {
+        let mut acc = 0u32;
+        let mut v = Vec::with_capacity(self.entries.len() + 1);
+        v.push(0);
+        for e in &self.entries {
+            acc += (e[3] > 0.0) as u32;
+            v.push(acc);
+        }
+        v
+    }
+}
+
+/// Names of the built-in presets.
+pub const PRESETS: &[&str] = &["grey", "ct-bone", "ct-skin-bone", "ct-soft", "mr-default", "neghip", "bonsai"];
+
+/// A built-in transfer function by name.
+pub fn preset(name: &str) -> Result<TransferFunction> {
+    let tf = |units, opacity: &[[f64; 2]], color: &[[f64; 4]], shading: Option<Lighting>| TransferFunction {
+        name: name.to_string(),
+        units,
+        opacity: opacity.to_vec(),
+        color: color.to_vec(),
+        shading,
+    };
+    Ok(match name {
+        "grey" => tf(Units::Relative, &[[0.0, 0.0], [1.0, 0.6]], &[[0.0, 0.0, 0.0, 0.0], [1.0, 1.0, 1.0, 1.0]], None),
+        "ct-bone" => tf(
+            Units::Hu,
+            &[[-1024.0, 0.0], [150.0, 0.0], [350.0, 0.35], [800.0, 0.9], [3071.0, 0.95]],
+            &[[-1024.0, 0.3, 0.1, 0.1], [150.0, 0.73, 0.25, 0.3], [350.0, 0.9, 0.82, 0.56], [1500.0, 1.0, 1.0, 0.95]],
+            Some(Lighting { ambient: 0.2, diffuse: 0.8, specular: 0.3, shininess: 20.0, light: None }),
+        ),
+        "ct-skin-bone" => tf(
+            Units::Hu,
+            &[
+                [-1024.0, 0.0], [-600.0, 0.0], [-450.0, 0.12], [-150.0, 0.12], [0.0, 0.0],
+                [200.0, 0.0], [400.0, 0.8], [3071.0, 0.9],
+            ],
+            &[
+                [-1024.0, 0.0, 0.0, 0.0], [-600.0, 0.85, 0.55, 0.42], [-150.0, 0.95, 0.7, 0.58],
+                [200.0, 0.95, 0.9, 0.8], [3071.0, 1.0, 1.0, 1.0],
+            ],
+            Some(Lighting { ambient: 0.2, diffuse: 0.8, specular: 0.2, shininess: 16.0, light: None }),
+        ),
+        "ct-soft" => tf(
+            Units::Hu,
+            &[[-1024.0, 0.0], [-200.0, 0.0], [0.0, 0.03], [100.0, 0.05], [300.0, 0.3], [3071.0, 0.5]],
+            &[[-200.0, 0.6, 0.3, 0.2], [40.0, 0.9, 0.55, 0.45], [300.0, 1.0, 0.95, 0.85]],
+            None,
+        ),
+        "mr-default" => tf(
+            Units::Relative,
+            &[[0.0, 0.0], [0.12, 0.0], [0.3, 0.08], [0.6, 0.3], [1.0, 0.6]],
+            &[[0.0, 0.0, 0.0, 0.0], [0.2, 0.55, 0.35, 0.3], [0.5, 0.9, 0.75, 0.65], [1.0, 1.0, 1.0, 1.0]],
+            None,
+        ),
+        "neghip" => tf(
+            Units::Data,
+            &[[0.0, 0.0], [20.0, 0.0], [40.0, 0.05], [90.0, 0.1], [140.0, 0.6], [255.0, 0.9]],
+            &[[0.0, 0.1, 0.2, 0.9], [60.0, 0.2, 0.8, 0.4], [140.0, 1.0, 0.8, 0.1], [255.0, 1.0, 0.2, 0.1]],
+            None,
+        ),
+        "bonsai" => tf(
+            Units::Data,
+            &[[0.0, 0.0], [30.0, 0.0], [40.0, 0.15], [80.0, 0.2], [110.0, 0.8], [255.0, 0.9]],
+            &[[30.0, 0.2, 0.6, 0.15], [70.0, 0.35, 0.8, 0.2], [110.0, 0.55, 0.35, 0.15], [255.0, 0.9, 0.8, 0.6]],
+            None,
+        ),
+        other => {
+            return Err(Error::TransferFunction(format!(
+                "unknown preset '{other}' (presets: {})",
+                PRESETS.join(", ")
+            )));
+        }
+    })
+}
+
+/// A preset name or a path to a JSON file.
+pub fn load(name_or_path: &str) -> Result<TransferFunction> {
+    if PRESETS.contains(&name_or_path) {
+        return preset(name_or_path);
+    }
+    let path = std::path::Path::new(name_or_path);
+    let meta = std::fs::metadata(path).map_err(|e| {
+        Error::TransferFunction(format!("'{name_or_path}' is neither a preset ({}) nor a readable file: {e}", PRESETS.join(", ")))
+    })?;
+    if meta.len() > 16 << 20 {
+        return Err(Error::TransferFunction(format!("{name_or_path}: file is larger than 16 MiB")));
+    }
+    let s = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    TransferFunction::from_json(&s).map_err(|e| Error::TransferFunction(format!("{name_or_path}: {e}")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ctx(min: i32, max: i32, ratio: f32) -> LutContext {
+        LutContext { domain: Domain::identity(min, max), value_range: (min as f64, max as f64), hu_offset: 0.0, step_ratio: ratio }
+    }
+
+    #[test]
+    fn rasterises_piecewise_linear() {
+        let tf = TransferFunction {
+            name: String::new(),
+            units: Units::Data,
+            opacity: vec![[10.0, 0.0], [20.0, 1.0]],
+            color: vec![[0.0, 1.0, 0.0, 0.0]],
+            shading: None,
+        };
+        let lut = Lut::new(&tf, &ctx(0, 30, 1.0));
+        assert_eq!(lut.get(5), [0.0; 4]);
+        assert_eq!(lut.get(15), [0.5, 0.0, 0.0, 0.5]);
+        assert_eq!(lut.get(25), [1.0, 0.0, 0.0, 1.0]);
+        // Half the step: 1 - (1 - 0.5)^0.5
+        let half = Lut::new(&tf, &ctx(0, 30, 0.5));
+        assert!((half.get(15)[3] - (1.0 - 0.5f32.sqrt())).abs() < 1e-6);
+        let mut tf2 = tf.clone();
+        tf2.opacity[1] = [22.0, 1.0];
+        let lut2 = Lut::new(&tf2, &ctx(0, 30, 1.0));
+        assert_eq!(lut.changed_range(&lut2), Some((11, 21)));
+        assert_eq!(lut.changed_range(&lut), None);
+    }
+
+    #[test]
+    fn json_and_presets() {
+        for p in PRESETS {
+            let tf = preset(p).unwrap();
+            tf.validate().unwrap();
+            assert_eq!(TransferFunction::from_json(&tf.to_json()).unwrap(), tf);
+        }
+        assert!(TransferFunction::from_json(r#"{"opacity": []}"#).is_err());
+        assert!(TransferFunction::from_json(r#"{"opacity": [[0, 2]]}"#).is_err());
+        assert!(TransferFunction::from_json(r#"{"opacity": [[0, 1]], "colour": []}"#).is_err());
+        assert!(TransferFunction::from_json(r#"{"opacity": [[0, 1]], "color": [[0, 1, 1, 7]]}"#).is_err());
+        assert!(TransferFunction::from_json("[").is_err());
+        assert!(preset("nope").is_err());
+    }
+
+    #[test]
+    fn hu_presets_shift_on_ct_numbers() {
+        let tf = preset("ct-bone").unwrap();
+        let mut c = ctx(0, 3000, 1.0);
+        c.hu_offset = 1024.0;
+        let lut = Lut::new(&tf, &c);
+        assert_eq!(lut.get(1024 + 100)[3], 0.0);
+        assert!(lut.get(1024 + 800)[3] > 0.8);
+    }
+}

@@ -1,0 +1,383 @@
+//! Volumes as read, and the integer transfer-function domain their samples are quantised to.
+
+use crate::error::{Error, Result};
+
+/// Default cap on the number of voxels a reader will allocate (about 2 GiB of f32).
+pub const DEFAULT_MAX_VOXELS: u64 = 1 << 29;
+
+/// The scalar type a volume was stored with. Samples keep it: a CT in HU stays in HU.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ScalarType {
+    U8,
+    U16,
+    I16,
+    F32,
+}
+
+impl ScalarType {
+    pub fn size(self) -> usize {
+        match self {
+            ScalarType::U8 => 1,
+            ScalarType::U16 | ScalarType::I16 => 2,
+            ScalarType::F32 => 4,
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            ScalarType::U8 => "uint8",
+            ScalarType::U16 => "uint16",
+            ScalarType::I16 => "int16",
+            ScalarType::F32 => "float32",
+        }
+    }
+    /// Parses the names used by raw file names, NRRD, MetaImage and the CLI.
+    pub fn parse(s: &str) -> Option<Self> {
+        Some(match s.trim().to_ascii_lowercase().as_str() {
+            "uint8" | "u8" | "uchar" | "unsigned char" | "uint8_t" | "met_uchar" => ScalarType::U8,
+            "uint16" | "u16" | "ushort" | "unsigned short" | "uint16_t" | "unsigned short int"
+            | "met_ushort" => ScalarType::U16,
+            "int16" | "i16" | "short" | "signed short" | "int16_t" | "short int"
+            | "signed short int" | "met_short" => ScalarType::I16,
+            "float32" | "f32" | "float" | "met_float" => ScalarType::F32,
+            _ => return None,
+        })
+    }
+}
+
+/// Voxel values in their stored type, x fastest, then y, then z.
+#[derive(Clone, Debug)]
+pub enum Scalars {
+    U8(Vec<u8>),
+    U16(Vec<u16>),
+    I16(Vec<i16>),
+    F32(Vec<f32>),
+}
+
+impl Scalars {
+    pub fn len(&self) -> usize {
+        match self {
+            Scalars::U8(v) => v.len(),
+            Scalars::U16(v) => v.len(),
+            Scalars::I16(v) => v.len(),
+            Scalars::F32(v) => v.len(),
+        }
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    pub fn scalar_type(&self) -> ScalarType {
+        match self {
+            Scalars::U8(_) => ScalarType::U8,
+            Scalars::U16(_) => ScalarType::U16,
+            Scalars::I16(_) => ScalarType::I16,
+            Scalars::F32(_) => ScalarType::F32,
+        }
+    }
+
+    /// Decodes little- or big-endian bytes of the given type. `bytes` must hold exactly `n`
+    /// values; callers check sizes first so that the message can name the file.
+    pub fn from_bytes(ty: ScalarType, bytes: &[u8], big_endian: bool) -> Result<Self> {
+        if bytes.len() % ty.size() != 0 {
+            return Err(Error::format(format!(
+                "{} bytes is not a whole number of {} values",
+                bytes.len(),
+                ty.name()
+            )));
+        }
+        Ok(match ty {
+            ScalarType::U8 => Scalars::U8(bytes.to_vec()),
+            ScalarType::U16 => Scalars::U16(
+                bytes
+                    .chunks_exact(2)
+                    .map(|c| {
+                        let b = [c[0], c[1]];
+                        if big_endian { u16::from_be_bytes(b) } else { u16::from_le_bytes(b) }
+                    })
+                    .collect(),
+            ),
+            ScalarType::I16 => Scalars::I16(
+                bytes
+                    .chunks_exact(2)
+                    .map(|c| {
+                        let b = [c[0], c[1]];
+                        if big_endian { i16::from_be_bytes(b) } else { i16::from_le_bytes(b) }
+                    })
+                    .collect(),
+            ),
+            ScalarType::F32 => Scalars::F32(
+                bytes
+                    .chunks_exact(4)
+                    .map(|c| {
+                        let b = [c[0], c[1], c[2], c[3]];
+                        if big_endian { f32::from_be_bytes(b) } else { f32::from_le_bytes(b) }
+                    })
+                    .collect(),
+            ),
+        })
+    }
+}
+
+/// Maps data values to the integer transfer-function domain `min..=max`.
+///
+/// Integer data maps to itself (u8 0..255, u16/i16 native values), float data to 0..4095 over
+/// its value range. A transfer function written in data units is rasterised over this domain.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Domain {
+    pub min: i32,
+    pub max: i32,
+    /// domain = data * scale + offset
+    pub scale: f64,
+    pub offset: f64,
+}
+
+impl Domain {
+    pub const FLOAT_LEVELS: i32 = 4096;
+
+    pub fn identity(min: i32, max: i32) -> Self {
+        Domain { min, max: max.max(min), scale: 1.0, offset: 0.0 }
+    }
+    /// Number of distinct integer values.
+    pub fn len(&self) -> usize {
+        (self.max - self.min) as usize + 1
+    }
+    pub fn is_empty(&self) -> bool {
+        false
+    }
+    pub fn to_data(&self, q: f64) -> f64 {
+        if self.scale == 0.0 { -self.offset } else { (q - self.offset) / self.scale }
+    }
+    pub fn from_data(&self, v: f64) -> f64 {
+        v * self.scale + self.offset
+    }
+    /// Quantises an interpolated domain-space value to the nearest domain integer.
+    #[inline(always)]
+    pub fn quantise(&self, v: f32) -> i32 {
+        let q = (v + 0.5).floor() as i32;
+        q.clamp(self.min, self.max)
+    }
+    /// Values are 16-bit in the run codec when the domain does not fit in 0..=255.
+    pub fn is_wide(&self) -> bool {
+        self.min < 0 || self.max > 255
+    }
+}
+
+/// A regular 3D grid of scalars with voxel spacing; world coordinates are index × spacing.
+#[derive(Clone, Debug)]
+pub struct Volume {
+    dims: [usize; 3],
+    spacing: [f32; 3],
+    scalars: Scalars,
+    range: (f64, f64),
+    domain: Domain,
+    /// Free-form facts a reader found (origin, orientation, modality, ...), for `runcast info`.
+    pub metadata: Vec<(String, String)>,
+    /// True where the reader knows the values are Hounsfield units.
+    pub hounsfield: bool,
+}
+
+impl Volume {
+    /// Builds a volume, checking that the dimensions, spacing and data agree. Float data must be
+    /// finite: NaN or infinity would poison every ray that meets it.
+    pub fn new(dims: [usize; 3], spacing: [f32; 3], scalars: Scalars) -> Result<Self> {
+        if dims.contains(&0) {
+            return Err(Error::format(format!(
+                "dimensions {}x{}x{} contain a zero",
+                dims[0], dims[1], dims[2]
+            )));
+        }
+        let n = dims.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+        if n != Some(scalars.len()) {
+            return Err(Error::format(format!(
+                "dimensions {}x{}x{} need {} voxels but the data has {}",
+                dims[0],
+                dims[1],
+                dims[2],
+                dims.iter().map(|&d| d as u128).product::<u128>(),
+                scalars.len()
+            )));
+        }
+        if spacing.iter().any(|s| !s.is_finite() || *s <= 0.0) {
+            return Err(Error::format(format!(
+                "spacing {:?} must be positive and finite",
+                spacing
+            )));
+        }
+        let range = value_range(&scalars)?;
+        let domain = match scalars {
+            Scalars::F32(_) => {
+                let (lo, hi) = range;
+                let scale = if hi > lo { (Domain::FLOAT_LEVELS - 1) as f64 / (hi - lo) } else { 0.0 };
+                Domain { min: 0, max: Domain::FLOAT_LEVELS - 1, scale, offset: -lo * scale }
+            }
+            _ => Domain::identity(range.0 as i32, range.1 as i32),
+        };
+        Ok(Volume { dims, spacing, scalars, range, domain, metadata: Vec::new(), hounsfield: false })
+    }
+
+    pub fn dims(&self) -> [usize; 3] {
+        self.dims
+    }
+    pub fn spacing(&self) -> [f32; 3] {
+        self.spacing
+    }
+    pub fn scalars(&self) -> &Scalars {
+        &self.scalars
+    }
+    pub fn scalar_type(&self) -> ScalarType {
+        self.scalars.scalar_type()
+    }
+    pub fn voxel_count(&self) -> usize {
+        self.scalars.len()
+    }
+    /// Smallest and largest stored value, in data units.
+    pub fn value_range(&self) -> (f64, f64) {
+        self.range
+    }
+    pub fn domain(&self) -> Domain {
+        self.domain
+    }
+    /// Physical extent, (dims − 1) × spacing: the box samples are taken in.
+    pub fn extent(&self) -> [f32; 3] {
+        std::array::from_fn(|i| (self.dims[i].max(2) - 1) as f32 * self.spacing[i])
+    }
+    pub fn with_metadata(mut self, key: &str, value: impl Into<String>) -> Self {
+        self.metadata.push((key.to_string(), value.into()));
+        self
+    }
+
+    /// Offset to add to Hounsfield units to get this volume's values: 0 for volumes in HU,
+    /// 1024 for unsigned CT numbers (the usual stored form, as in the UNC/Stanford head).
+    pub fn hu_offset(&self) -> f64 {
+        if self.hounsfield || self.range.0 < 0.0 || self.scalar_type() == ScalarType::F32 {
+            0.0
+        } else {
+            1024.0
+        }
+    }
+
+    /// Histogram of the domain values in `bins` equal bins over `domain.min..=domain.max`.
+    pub fn histogram(&self, bins: usize) -> Histogram {
+        let bins = bins.clamp(1, 1 << 16);
+        let d = self.domain;
+        let width = d.len() as f64 / bins as f64;
+        let mut counts = vec![0u64; bins];
+        let mut add = |q: f64| {
+            let b = ((q - d.min as f64) / width) as usize;
+            counts[b.min(bins - 1)] += 1;
+        };
+        match &self.scalars {
+            Scalars::U8(v) => {
+                // Counting per value first keeps this linear and branch-free on the big loop.
+                let mut c = [0u64; 256];
+                v.iter().for_each(|&x| c[x as usize] += 1);
+                for (x, &n) in c.iter().enumerate() {
+                    if n > 0 {
+                        let b = (((x as f64) - d.min as f64) / width) as usize;
+                        counts[b.min(bins - 1)] += n;
+                    }
+                }
+            }
+            Scalars::U16(v) => v.iter().for_each(|&x| add(x as f64)),
+            Scalars::I16(v) => v.iter().for_each(|&x| add(x as f64)),
+            Scalars::F32(v) => v.iter().for_each(|&x| add(d.from_data(x as f64))),
+        }
+        Histogram {
+            data_min: d.to_data(d.min as f64),
+            data_max: d.to_data(d.max as f64 + 1.0),
+            counts,
+        }
+    }
+}
+
+/// Counts of voxels per value bin, with the data-unit range the bins cover.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Histogram {
+    pub data_min: f64,
+    pub data_max: f64,
+    pub counts: Vec<u64>,
+}
+
+fn value_range(s: &Scalars) -> Result<(f64, f64)> {
+    fn mm<T: Copy + PartialOrd + Into<f64>>(v: &[T]) -> (f64, f64) {
+        let mut lo = v[0];
+        let mut hi = v[0];
+        for &x in v {
+            if x < lo {
+                lo = x;
+            }
+            if x > hi {
+                hi = x;
+            }
+        }
+        (lo.into(), hi.into())
+    }
+    if s.is_empty() {
+        return Err(Error::format("volume has no voxels"));
+    }
+    Ok(match s {
+        Scalars::U8(v) => mm(v),
+        Scalars::U16(v) => mm(v),
+        Scalars::I16(v) => mm(v),
+        Scalars::F32(v) => {
+            if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+                return Err(Error::format(format!(
+                    "float data has a non-finite value ({}) at voxel {}",
+                    v[i], i
+                )));
+            }
+            mm(v)
+        }
+    })
+}
+
+/// Checks a voxel count against a limit before anything is allocated.
+pub fn check_voxels(dims: [u64; 3], limit: u64) -> Result<usize> {
+    if dims.contains(&0) {
+        return Err(Error::format(format!(
+            "dimensions {}x{}x{} contain a zero",
+            dims[0], dims[1], dims[2]
+        )));
+    }
+    let n = dims.iter().map(|&d| d as u128).product::<u128>();
+    if n > limit as u128 {
+        return Err(Error::TooLarge { voxels: n, limit });
+    }
+    Ok(n as usize)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn domain_of_types() {
+        let v = Volume::new([2, 1, 1], [1.0; 3], Scalars::U8(vec![3, 200])).unwrap();
+        assert_eq!((v.domain().min, v.domain().max), (3, 200));
+        let v = Volume::new([2, 1, 1], [1.0; 3], Scalars::I16(vec![-1024, 3000])).unwrap();
+        assert_eq!((v.domain().min, v.domain().max), (-1024, 3000));
+        assert_eq!(v.hu_offset(), 0.0);
+        let v = Volume::new([2, 1, 1], [1.0; 3], Scalars::F32(vec![-1.0, 1.0])).unwrap();
+        assert_eq!((v.domain().min, v.domain().max), (0, 4095));
+        assert!((v.domain().from_data(1.0) - 4095.0).abs() < 1e-9);
+        assert!((v.domain().to_data(0.0) + 1.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn rejects_bad_shapes() {
+        assert!(Volume::new([2, 2, 1], [1.0; 3], Scalars::U8(vec![0; 3])).is_err());
+        assert!(Volume::new([0, 2, 1], [1.0; 3], Scalars::U8(vec![])).is_err());
+        assert!(Volume::new([1, 1, 1], [0.0, 1.0, 1.0], Scalars::U8(vec![0])).is_err());
+        assert!(Volume::new([1, 1, 1], [1.0; 3], Scalars::F32(vec![f32::NAN])).is_err());
+        assert!(check_voxels([1 << 20, 1 << 20, 1 << 20], DEFAULT_MAX_VOXELS).is_err());
+    }
+
+    #[test]
+    fn histogram_counts_everything() {
+        let v = Volume::new([4, 1, 1], [1.0; 3], Scalars::U16(vec![0, 10, 10, 1000])).unwrap();
+        let h = v.histogram(10);
+        assert_eq!(h.counts.iter().sum::<u64>(), 4);
+        assert_eq!(h.counts[0], 3);
+        assert_eq!(h.counts[9], 1);
+    }
+}
