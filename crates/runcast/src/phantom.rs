@@ -47,7 +47,7 @@ const SHEPP_LOGAN: [[f64; 10]; 10] = [
 
 pub fn shepp_logan(n: usize) -> Result<Volume> {
     // Precompute each ellipsoid's rotation (z-x-z Euler angles) scaled by its inverse axes.
-    let ells: Vec<([[f64; 3]; 3], [f64; 3], f64)> = SHEPP_LOGAN
+    let ells: Vec<([[f64; 3]; 3], [f64; 3], f64, f64)> = SHEPP_LOGAN
         .iter()
         .map(|e| {
             let (phi, theta, psi) = (e[7].to_radians(), e[8].to_radians(), e[9].to_radians());
@@ -59,7 +59,8 @@ pub fn shepp_logan(n: usize) -> Result<Volume> {
             ];
             let axes = [e[1], e[2], e[3]];
             let m = std::array::from_fn(|i| std::array::from_fn(|j| r[i][j] / axes[i]));
-            (m, [e[4], e[5], e[6]], e[0])
+            let w = 2.0 / n as f64 / axes.iter().copied().fold(f64::INFINITY, f64::min);
+            (m, [e[4], e[5], e[6]], e[0], w)
         })
         .collect();
     let coord = |i: usize| (2.0 * i as f64 + 1.0) / n as f64 - 1.0;
@@ -71,7 +72,7 @@ pub fn shepp_logan(n: usize) -> Result<Volume> {
             for x in 0..n {
                 let px = coord(x);
                 let mut v = 0.0;
-                for (m, c, a) in &ells {
+                for (m, c, a, w) in &ells {
                     let d = [px - c[0], py - c[1], pz - c[2]];
                     let s: f64 = (0..3)
                         .map(|i| {
@@ -79,9 +80,9 @@ pub fn shepp_logan(n: usize) -> Result<Volume> {
                             t * t
                         })
                         .sum();
-                    if s <= 1.0 {
-                        v += a;
-                    }
+                    // Edges ramp over about one voxel, so rays see no staircase.
+                    let cover = ((1.0 - s.sqrt()) / w + 0.5).clamp(0.0, 1.0);
+                    v += a * cover;
                 }
                 slab[y * n + x] = (v * 255.0).round().clamp(0.0, 255.0) as u8;
             }
@@ -124,7 +125,8 @@ mod tests {
         let Scalars::U8(d) = v.scalars() else { panic!() };
         let at = |x: usize, y: usize, z: usize| d[(z * 32 + y) * 32 + x];
         assert_eq!(at(0, 0, 0), 0); // outside
-        assert_eq!(at(16, 1, 16), 255); // skull (A = 1)
+        let skull = (0..16).map(|y| at(16, y, 16)).max().unwrap();
+        assert!(skull > 150, "{skull}"); // skull (A = 1), anti-aliased over a thin shell
         assert_eq!(at(16, 16, 16), 51); // brain: 1 - 0.8 = 0.2
     }
 

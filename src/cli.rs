@@ -1,0 +1,280 @@
+use anyhow::{Context, Result, bail};
+use clap::{Args as ClapArgs, Parser, Subcommand};
+use runcast::io::{RawSpec, ReadOptions};
+use runcast::{Camera, DirectRenderer, Lighting, Lut, LutContext, Projection, RenderSettings, ScalarType, Volume};
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(Parser, Debug)]
+#[command(name = "runcast", version, about = "Interactive transfer-function design for CPU volume rendering")]
+pub struct Args {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Print a volume's dimensions, type, spacing, value range and histogram.
+    Info(InfoArgs),
+    /// Render a volume to a PNG.
+    Render(RenderArgs),
+    /// Measure the engine the way the paper's Table 1 does.
+    Bench(crate::bench::BenchArgs),
+    /// Start the live transfer-function editor in the browser.
+    View(ViewArgs),
+}
+
+/// How to read a volume.
+#[derive(ClapArgs, Debug, Clone)]
+pub struct VolumeArgs {
+    /// A volume file (.nrrd, .nhdr, NAME_XxYxZ_TYPE.raw, ...) or phantom:shepp-logan[:N],
+    /// phantom:marschner-lobb[:N].
+    pub volume: String,
+    /// Raw files: dimensions X,Y,Z.
+    #[arg(long, value_delimiter = ',', num_args = 3)]
+    pub dims: Option<Vec<u64>>,
+    /// Raw files: uint8, uint16, int16 or float32.
+    #[arg(long = "type")]
+    pub scalar_type: Option<String>,
+    /// Raw files: voxel spacing X,Y,Z.
+    #[arg(long, value_delimiter = ',', num_args = 3)]
+    pub spacing: Option<Vec<f32>>,
+    /// Raw files: byte order (little or big).
+    #[arg(long, default_value = "little")]
+    pub endian: String,
+    /// Raw files: bytes to skip before the data.
+    #[arg(long, default_value_t = 0)]
+    pub header_bytes: u64,
+    /// Refuse volumes with more voxels than this.
+    #[arg(long, default_value_t = runcast::volume::DEFAULT_MAX_VOXELS)]
+    pub max_voxels: u64,
+}
+
+impl VolumeArgs {
+    pub fn load(&self) -> Result<Volume> {
+        let raw = match (&self.dims, &self.scalar_type) {
+            (Some(d), Some(t)) => {
+                let ty = ScalarType::parse(t).with_context(|| format!("unknown --type '{t}' (uint8, uint16, int16, float32)"))?;
+                let big_endian = match self.endian.as_str() {
+                    "little" => false,
+                    "big" => true,
+                    e => bail!("unknown --endian '{e}' (little or big)"),
+                };
+                let spacing = match &self.spacing {
+                    Some(s) => [s[0], s[1], s[2]],
+                    None => [1.0; 3],
+                };
+                Some(RawSpec { dims: [d[0], d[1], d[2]], scalar_type: ty, spacing, big_endian, header_bytes: self.header_bytes })
+            }
+            (None, None) => None,
+            _ => bail!("raw files need both --dims and --type"),
+        };
+        let start = Instant::now();
+        let mut vol = runcast::io::open(&self.volume, &ReadOptions { raw, max_voxels: self.max_voxels })?;
+        if let (Some(s), None) = (&self.spacing, &self.dims) {
+            vol = Volume::new(vol.dims(), [s[0], s[1], s[2]], vol.scalars().clone())?;
+        }
+        log_slow(start, &format!("read {}", self.volume));
+        Ok(vol)
+    }
+}
+
+/// The camera, from flags or a JSON file.
+#[derive(ClapArgs, Debug, Clone)]
+pub struct CameraArgs {
+    /// Image size WxH (or one number for a square).
+    #[arg(long, default_value = "512x512")]
+    pub size: String,
+    /// Camera JSON file (overrides the camera flags below, except --size when given).
+    #[arg(long)]
+    pub camera: Option<PathBuf>,
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub azimuth: f32,
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub elevation: f32,
+    #[arg(long, default_value_t = 1.0)]
+    pub zoom: f32,
+    /// Perspective projection with this vertical field of view (degrees).
+    #[arg(long)]
+    pub perspective: Option<f32>,
+}
+
+pub fn parse_size(s: &str) -> Result<(u32, u32)> {
+    let (w, h) = match s.split_once(['x', 'X']) {
+        Some((w, h)) => (w, h),
+        None => (s, s),
+    };
+    let w: u32 = w.trim().parse().with_context(|| format!("bad image size '{s}' (use WxH)"))?;
+    let h: u32 = h.trim().parse().with_context(|| format!("bad image size '{s}' (use WxH)"))?;
+    Ok((w, h))
+}
+
+impl CameraArgs {
+    pub fn camera(&self) -> Result<Camera> {
+        let (width, height) = parse_size(&self.size)?;
+        let cam = match &self.camera {
+            Some(p) => {
+                let s = std::fs::read_to_string(p).with_context(|| format!("reading camera {}", p.display()))?;
+                let mut c: Camera = serde_json::from_str(&s).with_context(|| format!("camera {}", p.display()))?;
+                c.width = width;
+                c.height = height;
+                c
+            }
+            None => Camera {
+                projection: if self.perspective.is_some() { Projection::Perspective } else { Projection::Orthographic },
+                azimuth: self.azimuth,
+                elevation: self.elevation,
+                zoom: self.zoom,
+                fov: self.perspective.unwrap_or(30.0),
+                width,
+                height,
+                ..Default::default()
+            },
+        };
+        cam.validate()?;
+        Ok(cam)
+    }
+}
+
+/// Sampling and shading flags.
+#[derive(ClapArgs, Debug, Clone)]
+pub struct ShadeArgs {
+    /// Blinn-Phong shading (headlight unless --light is given).
+    #[arg(long)]
+    pub shade: bool,
+    #[arg(long)]
+    pub ambient: Option<f32>,
+    #[arg(long)]
+    pub diffuse: Option<f32>,
+    #[arg(long)]
+    pub specular: Option<f32>,
+    #[arg(long)]
+    pub shininess: Option<f32>,
+    /// Light direction X,Y,Z in camera space (x right, y up, z towards the viewer).
+    #[arg(long, value_delimiter = ',', num_args = 3, allow_negative_numbers = true)]
+    pub light: Option<Vec<f32>>,
+    /// Sampling step in world units (default: one voxel of the smallest spacing).
+    #[arg(long)]
+    pub step: Option<f32>,
+    /// Early ray termination opacity.
+    #[arg(long, default_value_t = runcast::compositor::DEFAULT_ERT)]
+    pub ert: f32,
+}
+
+impl ShadeArgs {
+    pub fn settings(&self, preset: Option<&Lighting>) -> RenderSettings {
+        let shading = self.shade.then(|| {
+            let mut l = preset.cloned().unwrap_or_default();
+            if let Some(x) = self.ambient { l.ambient = x }
+            if let Some(x) = self.diffuse { l.diffuse = x }
+            if let Some(x) = self.specular { l.specular = x }
+            if let Some(x) = self.shininess { l.shininess = x }
+            if let Some(v) = &self.light { l.light = Some([v[0], v[1], v[2]]) }
+            l
+        });
+        RenderSettings { step: self.step, ert: self.ert, shading }
+    }
+}
+
+#[derive(ClapArgs, Debug)]
+pub struct InfoArgs {
+    #[command(flatten)]
+    pub vol: VolumeArgs,
+    /// Histogram bins to print.
+    #[arg(long, default_value_t = 16)]
+    pub bins: usize,
+}
+
+#[derive(ClapArgs, Debug)]
+pub struct RenderArgs {
+    #[command(flatten)]
+    pub vol: VolumeArgs,
+    /// Transfer function: a preset name or a JSON file.
+    #[arg(long, default_value = "grey")]
+    pub tf: String,
+    #[command(flatten)]
+    pub cam: CameraArgs,
+    #[command(flatten)]
+    pub shade: ShadeArgs,
+    /// Background colour R,G,B in 0..1.
+    #[arg(long, value_delimiter = ',', num_args = 3, default_value = "0,0,0")]
+    pub background: Vec<f32>,
+    /// Output PNG.
+    #[arg(short, long)]
+    pub output: PathBuf,
+}
+
+#[derive(ClapArgs, Debug)]
+pub struct ViewArgs {
+    /// Volume to open (default: the built-in Shepp-Logan phantom).
+    pub volume: Option<String>,
+    #[arg(long)]
+    pub port: Option<u16>,
+    #[arg(long)]
+    pub open: bool,
+}
+
+pub fn info(a: InfoArgs) -> Result<()> {
+    let v = a.vol.load()?;
+    let [x, y, z] = v.dims();
+    let s = v.spacing();
+    let (lo, hi) = v.value_range();
+    println!("volume:   {}", a.vol.volume);
+    println!("dims:     {x} x {y} x {z} ({} voxels)", v.voxel_count());
+    println!("type:     {}", v.scalar_type().name());
+    println!("spacing:  {} {} {}", s[0], s[1], s[2]);
+    println!("extent:   {:?}", v.extent());
+    println!("range:    {lo} .. {hi}");
+    let d = v.domain();
+    println!("TF domain: {} .. {} ({} values{})", d.min, d.max, d.len(), if d.scale != 1.0 { ", float data scaled" } else { "" });
+    if v.hounsfield {
+        println!("units:    Hounsfield");
+    } else if v.hu_offset() != 0.0 {
+        println!("units:    CT presets in HU are applied with +{} (unsigned CT numbers)", v.hu_offset());
+    }
+    for (k, val) in &v.metadata {
+        println!("{k}: {val}");
+    }
+    let h = v.histogram(a.bins.max(1));
+    let total: u64 = h.counts.iter().sum();
+    let max = h.counts.iter().copied().max().unwrap_or(1).max(1);
+    println!("histogram ({} bins over {} .. {}):", h.counts.len(), h.data_min, h.data_max);
+    let w = (h.data_max - h.data_min) / h.counts.len() as f64;
+    for (i, c) in h.counts.iter().enumerate() {
+        let bar = ((*c as f64 / max as f64) * 40.0).round() as usize;
+        println!(
+            "  {:>10.1} {:>6.2}% {}",
+            h.data_min + i as f64 * w,
+            100.0 * *c as f64 / total as f64,
+            "#".repeat(bar)
+        );
+    }
+    Ok(())
+}
+
+pub fn render(a: RenderArgs) -> Result<()> {
+    let vol = a.vol.load()?;
+    let tf = runcast::transfer::load(&a.tf)?;
+    let cam = a.cam.camera()?;
+    let settings = a.shade.settings(tf.shading.as_ref());
+    let start = Instant::now();
+    let r = DirectRenderer::new(&vol, &cam, &settings)?;
+    let lut = Lut::new(&tf, &LutContext::new(&vol, r.sampler().step_ratio()));
+    let img = r.render(&lut);
+    log_slow(start, "render");
+    let bg = [a.background[0], a.background[1], a.background[2]];
+    img.save_png(&a.output, bg).with_context(|| format!("writing {}", a.output.display()))?;
+    eprintln!("wrote {} ({}x{}, {:.0} ms)", a.output.display(), cam.width, cam.height, start.elapsed().as_secs_f64() * 1e3);
+    Ok(())
+}
+
+pub fn view(_a: ViewArgs) -> Result<()> {
+    bail!("the browser editor is not built yet")
+}
+
+fn log_slow(start: Instant, what: &str) {
+    let t = start.elapsed().as_secs_f64();
+    if t > 1.0 {
+        eprintln!("{what}: {t:.1} s");
+    }
+}
