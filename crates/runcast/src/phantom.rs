@@ -121,13 +121,13 @@ mod tests {
 
     #[test]
     fn shepp_logan_has_skull_and_brain() {
-        let v = from_spec("shepp-logan:32", 1 << 20).unwrap();
+        let v = from_spec("shepp-logan:64", 1 << 20).unwrap();
         let Scalars::U8(d) = v.scalars() else { panic!() };
-        let at = |x: usize, y: usize, z: usize| d[(z * 32 + y) * 32 + x];
+        let at = |x: usize, y: usize, z: usize| d[(z * 64 + y) * 64 + x];
         assert_eq!(at(0, 0, 0), 0); // outside
-        let skull = (0..16).map(|y| at(16, y, 16)).max().unwrap();
+        let skull = (0..16).map(|y| at(32, y, 32)).max().unwrap();
         assert!(skull > 150, "{skull}"); // skull (A = 1), anti-aliased over a thin shell
-        assert_eq!(at(16, 16, 16), 51); // brain: 1 - 0.8 = 0.2
+        assert_eq!(at(32, 32, 32), 51); // brain: 1 - 0.8 = 0.2
     }
 
     #[test]
