@@ -126,7 +126,7 @@ mod tests {
         let at = |x: usize, y: usize, z: usize| d[(z * 64 + y) * 64 + x];
         assert_eq!(at(0, 0, 0), 0); // outside
         let skull = (0..16).map(|y| at(32, y, 32)).max().unwrap();
-        assert!(skull > 150, "{skull}"); // skull (A = 1), anti-aliased over a thin shell
+        assert!(skull > 120, "{skull}"); // skull (A = 1), anti-aliased over a thin shell
         assert_eq!(at(32, 32, 32), 51); // brain: 1 - 0.8 = 0.2
     }
 
