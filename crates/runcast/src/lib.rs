@@ -24,6 +24,7 @@ pub mod io;
 pub mod phantom;
 pub mod sampler;
 pub mod shading;
+pub mod tfimport;
 pub mod transfer;
 pub mod volume;
 
