@@ -17,11 +17,14 @@
 //! [`codec`] and [`runimage`] modules.
 
 pub mod camera;
+pub mod codec;
 pub mod compositor;
+pub mod engine;
 mod error;
 pub mod image;
 pub mod io;
 pub mod phantom;
+pub mod runimage;
 pub mod sampler;
 pub mod shading;
 pub mod tfimport;

@@ -1,0 +1,482 @@
+//! The run codec of the paper (§3.1), bit-exact.
+//!
+//! A ray's samples are stored as the first value, then runs. Each run starts with a header
+//! byte: the top bit is the type — **1 = POLY, 0 = LIST** — and the low 7 bits are the run
+//! length minus one (1..=128).
+//!
+//! - POLY: header, end value. It yields `L` samples after its start `d_s` (the previous decoded
+//!   sample): `d_k = round(d_s + (d_e − d_s)·k/L)` for k = 1..=L, rounding halves up, in exact
+//!   integer arithmetic: `d_s + floor((2(d_e − d_s)k + L) / 2L)`.
+//! - LIST: header, then L literal values.
+//!
+//! Values are 1 byte for domains within 0..=255 and 2 bytes little-endian otherwise; int16
+//! values are stored as their two's-complement bit pattern ([`Width`]).
+
+use crate::error::{Error, Result};
+
+/// Header bit that marks a POLY run.
+pub const POLY: u8 = 0x80;
+/// Longest run one header can describe.
+pub const MAX_RUN: usize = 128;
+
+/// How values are stored in a stream.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum Width {
+    /// One byte, 0..=255.
+    U8,
+    /// Two bytes little-endian, 0..=65535.
+    U16,
+    /// Two bytes little-endian, two's complement, −32768..=32767.
+    I16,
+}
+
+impl Width {
+    pub fn for_range(min: i32, max: i32) -> Self {
+        if min >= 0 && max <= 255 {
+            Width::U8
+        } else if min >= 0 {
+            Width::U16
+        } else {
+            Width::I16
+        }
+    }
+    #[inline(always)]
+    pub fn bytes(self) -> usize {
+        if self == Width::U8 { 1 } else { 2 }
+    }
+    #[inline(always)]
+    fn put(self, out: &mut Vec<u8>, v: i32) {
+        match self {
+            Width::U8 => out.push(v as u8),
+            Width::U16 | Width::I16 => out.extend_from_slice(&(v as u16).to_le_bytes()),
+        }
+    }
+    /// Reads a value at `at`; the caller has checked that the bytes are there.
+    #[inline(always)]
+    pub fn get(self, b: &[u8], at: usize) -> i32 {
+        match self {
+            Width::U8 => b[at] as i32,
+            Width::U16 => u16::from_le_bytes([b[at], b[at + 1]]) as i32,
+            Width::I16 => i16::from_le_bytes([b[at], b[at + 1]]) as i32,
+        }
+    }
+}
+
+/// Which fit the encoder makes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Encoder {
+    /// The paper's: POLYs interpolate the samples at both ends.
+    #[default]
+    Greedy,
+    /// Ours: the POLY end value is any integer that keeps every decoded sample within the
+    /// threshold, and runs are as long as the feasible-slope cone allows.
+    Knots,
+}
+
+/// The value of sample k of a POLY run from `s` to `e` of length `len`.
+#[inline(always)]
+pub fn poly_value(s: i32, e: i32, k: i32, len: i32) -> i32 {
+    let num = 2 * (e as i64 - s as i64) * k as i64 + len as i64;
+    s + num.div_euclid(2 * len as i64) as i32
+}
+
+/// A rational bound num/den with den > 0.
+#[derive(Clone, Copy)]
+struct Frac {
+    num: i64,
+    den: i64,
+}
+
+impl Frac {
+    #[inline(always)]
+    fn lt(self, o: Frac) -> bool {
+        self.num * o.den < o.num * self.den
+    }
+}
+
+/// The cone of slopes (per sample) that keep the decoded run within `t` of every sample so far:
+/// `lo <= slope < hi`. `round(x) = floor(x + ½)` lies in `[d − t, d + t]` exactly when
+/// `x ∈ [d − t − ½, d + t + ½)`.
+#[derive(Clone, Copy)]
+struct Cone {
+    lo: Option<Frac>,
+    hi: Option<Frac>,
+}
+
+impl Cone {
+    fn new() -> Self {
+        Cone { lo: None, hi: None }
+    }
+    /// Adds the constraint of the sample `d` at distance `k` from a start value `s`.
+    #[inline(always)]
+    fn add(&mut self, s: i32, d: i32, k: i64, t: i64) {
+        let diff = (d - s) as i64;
+        let lo = Frac { num: 2 * (diff - t) - 1, den: 2 * k };
+        let hi = Frac { num: 2 * (diff + t) + 1, den: 2 * k };
+        if self.lo.is_none_or(|l| l.lt(lo)) {
+            self.lo = Some(lo);
+        }
+        if self.hi.is_none_or(|h| hi.lt(h)) {
+            self.hi = Some(hi);
+        }
+    }
+    /// Is slope `num / den` inside?
+    #[inline(always)]
+    fn contains(&self, num: i64, den: i64) -> bool {
+        let s = Frac { num, den };
+        self.lo.is_none_or(|l| !s.lt(l)) && self.hi.is_none_or(|h| s.lt(h))
+    }
+    fn is_empty(&self) -> bool {
+        matches!((self.lo, self.hi), (Some(l), Some(h)) if !l.lt(h))
+    }
+    /// The integer end values `e` of a run of length `len` from `s` whose slope is inside,
+    /// as an inclusive range.
+    fn end_values(&self, s: i32, len: i64) -> Option<(i64, i64)> {
+        let (l, h) = (self.lo?, self.hi?);
+        // e - s >= len * l.num / l.den  and  e - s < len * h.num / h.den
+        let lo = (len * l.num).div_euclid(l.den) + ((len * l.num).rem_euclid(l.den) != 0) as i64;
+        let hi_excl_num = len * h.num;
+        let hi = if hi_excl_num.rem_euclid(h.den) == 0 {
+            hi_excl_num.div_euclid(h.den) - 1
+        } else {
+            hi_excl_num.div_euclid(h.den)
+        };
+        (lo <= hi).then_some((s as i64 + lo, s as i64 + hi))
+    }
+}
+
+/// Appends the encoding of `samples` to `out`. `threshold` is the largest allowed difference
+/// between a decoded and an original sample (0 = lossless). Values must fit `width`.
+pub fn encode(samples: &[i32], threshold: u32, width: Width, encoder: Encoder, out: &mut Vec<u8>) {
+    let Some(&first) = samples.first() else { return };
+    width.put(out, first);
+    let t = threshold as i64;
+    let n = samples.len();
+    let (vmin, vmax) = match width {
+        Width::U8 => (0, 255),
+        Width::U16 => (0, 65535),
+        Width::I16 => (-32768, 32767),
+    };
+    let mut list_start = usize::MAX; // position of the open LIST header in `out`
+    let mut list_len = 0usize;
+    let mut i = 0usize; // index of the last decoded sample
+    let mut cur = first; // its decoded value
+    while i + 1 < n {
+        let max_len = (n - 1 - i).min(MAX_RUN);
+        let mut cone = Cone::new();
+        let (mut best, mut best_end) = (0usize, 0i32);
+        for len in 1..=max_len {
+            let d = samples[i + len];
+            match encoder {
+                Encoder::Greedy => {
+                    // The end is the sample itself; interior samples 1..len must fit.
+                    if len >= 2 {
+                        if !cone.contains((d - cur) as i64, len as i64) {
+                            break;
+                        }
+                        best = len;
+                        best_end = d;
+                    }
+                    cone.add(cur, d, len as i64, t);
+                }
+                Encoder::Knots => {
+                    cone.add(cur, d, len as i64, t);
+                    if cone.is_empty() {
+                        break;
+                    }
+                    if len >= 2
+                        && let Some((lo, hi)) = cone.end_values(cur, len as i64)
+                    {
+                        let (lo, hi) = (lo.max(vmin), hi.min(vmax));
+                        if lo <= hi {
+                            best = len;
+                            best_end = (d as i64).clamp(lo, hi) as i32;
+                        }
+                    }
+                }
+            }
+        }
+        if best >= 2 {
+            list_len = 0;
+            out.push(POLY | (best - 1) as u8);
+            width.put(out, best_end);
+            i += best;
+            cur = best_end;
+        } else {
+            let d = samples[i + 1];
+            if list_len == 0 || list_len == MAX_RUN {
+                list_start = out.len();
+                out.push(0);
+                list_len = 0;
+            }
+            list_len += 1;
+            out[list_start] = (list_len - 1) as u8;
+            width.put(out, d);
+            i += 1;
+            cur = d;
+        }
+    }
+}
+
+/// One element of a decoded stream.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Run<'a> {
+    /// A POLY from `start` (already decoded) to `end`, yielding `len` new samples.
+    Poly { start: i32, end: i32, len: u32 },
+    /// Literal values, `len` of them, at `bytes`.
+    List { bytes: &'a [u8], len: u32 },
+}
+
+/// Walks a stream run by run, validating as it goes: a truncated stream, or one that decodes
+/// to more than `max_samples` samples or to values outside `min..=max`, is an error.
+pub struct Runs<'a> {
+    bytes: &'a [u8],
+    pos: usize,
+    width: Width,
+    prev: i32,
+    range: (i32, i32),
+}
+
+impl<'a> Runs<'a> {
+    /// Starts reading; returns the first sample too (`None` for an empty stream).
+    pub fn new(bytes: &'a [u8], width: Width, range: (i32, i32)) -> Result<(Option<i32>, Self)> {
+        let mut r = Runs { bytes, pos: 0, width, prev: 0, range };
+        if bytes.is_empty() {
+            return Ok((None, r));
+        }
+        let first = r.value()?;
+        r.prev = first;
+        Ok((Some(first), r))
+    }
+
+    fn value(&mut self) -> Result<i32> {
+        let w = self.width.bytes();
+        if self.pos + w > self.bytes.len() {
+            return Err(Error::Codec(format!("value at byte {} runs past the end ({} bytes)", self.pos, self.bytes.len())));
+        }
+        let v = self.width.get(self.bytes, self.pos);
+        self.pos += w;
+        if v < self.range.0 || v > self.range.1 {
+            return Err(Error::Codec(format!("value {v} outside {}..={}", self.range.0, self.range.1)));
+        }
+        Ok(v)
+    }
+
+    /// The next run, or `None` at the end.
+    pub fn next_run(&mut self) -> Result<Option<Run<'a>>> {
+        let Some(&h) = self.bytes.get(self.pos) else { return Ok(None) };
+        self.pos += 1;
+        let len = (h & 0x7f) as u32 + 1;
+        if h & POLY != 0 {
+            let start = self.prev;
+            let end = self.value()?;
+            self.prev = end;
+            Ok(Some(Run::Poly { start, end, len }))
+        } else {
+            let w = self.width.bytes();
+            let n = len as usize * w;
+            if self.pos + n > self.bytes.len() {
+                return Err(Error::Codec(format!("LIST of {len} at byte {} runs past the end", self.pos - 1)));
+            }
+            let at = self.pos;
+            for _ in 0..len {
+                self.value()?;
+            }
+            self.prev = self.width.get(self.bytes, self.pos - w);
+            Ok(Some(Run::List { bytes: &self.bytes[at..at + n], len }))
+        }
+    }
+}
+
+/// Decodes a whole stream into samples, validating it.
+pub fn decode(bytes: &[u8], width: Width, range: (i32, i32), max_samples: usize) -> Result<Vec<i32>> {
+    let mut out = Vec::new();
+    let (first, mut runs) = Runs::new(bytes, width, range)?;
+    let Some(first) = first else { return Ok(out) };
+    out.push(first);
+    while let Some(run) = runs.next_run()? {
+        let len = match run {
+            Run::Poly { len, .. } | Run::List { len, .. } => len as usize,
+        };
+        if out.len() + len > max_samples {
+            return Err(Error::Codec(format!("stream decodes to more than {max_samples} samples")));
+        }
+        match run {
+            Run::Poly { start, end, len } => {
+                out.extend((1..=len as i32).map(|k| poly_value(start, end, k, len as i32)));
+            }
+            Run::List { bytes, len } => {
+                let w = width.bytes();
+                out.extend((0..len as usize).map(|k| width.get(bytes, k * w)));
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Median of three along the ray (ends kept): removes single-sample spikes so runs get longer.
+pub fn median3(s: &mut [i32]) {
+    if s.len() < 3 {
+        return;
+    }
+    let mut prev = s[0];
+    for i in 1..s.len() - 1 {
+        let (a, b, c) = (prev, s[i], s[i + 1]);
+        prev = b;
+        s[i] = a.max(b).min(a.min(b).max(c));
+    }
+}
+
+/// Box filter of three along the ray (ends kept), rounded.
+pub fn box3(s: &mut [i32]) {
+    if s.len() < 3 {
+        return;
+    }
+    let mut prev = s[0];
+    for i in 1..s.len() - 1 {
+        let b = s[i];
+        s[i] = (prev + b + s[i + 1] + 1).div_euclid(3);
+        prev = b;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    #[test]
+    fn paper_figure_2() {
+        // d0 {POLY3, d3} {POLY4, d7} {LIST2, d8, d9}: 8 bytes instead of 10.
+        let d = [10, 12, 14, 16, 15, 14, 13, 12, 20, 5];
+        let mut out = Vec::new();
+        encode(&d, 0, Width::U8, Encoder::Greedy, &mut out);
+        assert_eq!(out, vec![10, POLY | 2, 16, POLY | 3, 12, 1, 20, 5]);
+        assert_eq!(decode(&out, Width::U8, (0, 255), 100).unwrap(), d);
+    }
+
+    #[test]
+    fn poly_rounding() {
+        assert_eq!((1..=2).map(|k| poly_value(10, 5, k, 2)).collect::<Vec<_>>(), vec![8, 5]); // 7.5 → 8
+        assert_eq!(poly_value(-3, -4, 1, 2), -3); // -3.5 → -3
+        assert_eq!(poly_value(0, 1, 1, 2), 1); // 0.5 → 1
+    }
+
+    #[test]
+    fn long_runs_split_at_128() {
+        let d = vec![7; 300];
+        let mut out = Vec::new();
+        encode(&d, 0, Width::U8, Encoder::Greedy, &mut out);
+        assert_eq!(out, vec![7, POLY | 127, 7, POLY | 127, 7, POLY | 42, 7]);
+        let d: Vec<i32> = (0..200).map(|i| if i % 2 == 0 { 0 } else { 100 }).collect();
+        let mut out = Vec::new();
+        encode(&d, 0, Width::U8, Encoder::Greedy, &mut out);
+        // 199 literals: LIST128 then LIST71.
+        assert_eq!(out.len(), 1 + 1 + 128 + 1 + 71);
+        assert_eq!(out[1], 127);
+        assert_eq!(out[130], 70);
+    }
+
+    #[test]
+    fn wide_values() {
+        let d = [-1024, -1000, -976, -952, 3000, 2999];
+        for w in [Width::I16] {
+            let mut out = Vec::new();
+            encode(&d, 0, w, Encoder::Greedy, &mut out);
+            assert_eq!(decode(&out, w, (-1024, 3071), 100).unwrap(), d);
+            assert_eq!(&out[..2], &(-1024i16).to_le_bytes());
+        }
+    }
+
+    #[test]
+    fn corrupt_streams_are_errors() {
+        assert!(decode(&[5, POLY | 3], Width::U8, (0, 255), 100).is_err());
+        assert!(decode(&[5, 4, 1, 2], Width::U8, (0, 255), 100).is_err());
+        assert!(decode(&[5, POLY | 3, 200], Width::U8, (0, 100), 100).is_err());
+        assert!(decode(&[5, POLY | 127, 1], Width::U8, (0, 255), 10).is_err());
+        assert!(decode(&[1], Width::U16, (0, 255), 10).is_err());
+    }
+
+    #[test]
+    fn knots_beat_greedy_on_noise() {
+        let d: Vec<i32> = (0..1000).map(|i| 100 + ((i * 7919) % 11) as i32 - 5 + i / 10).collect();
+        let (mut g, mut k) = (Vec::new(), Vec::new());
+        encode(&d, 5, Width::U8, Encoder::Greedy, &mut g);
+        encode(&d, 5, Width::U8, Encoder::Knots, &mut k);
+        assert!(k.len() < g.len(), "knots {} greedy {}", k.len(), g.len());
+    }
+
+    fn check_round_trip(d: &[i32], t: u32, w: Width, enc: Encoder) -> std::result::Result<(), TestCaseError> {
+        let mut out = Vec::new();
+        encode(d, t, w, enc, &mut out);
+        let range = match w {
+            Width::U8 => (0, 255),
+            Width::U16 => (0, 65535),
+            Width::I16 => (-32768, 32767),
+        };
+        let back = decode(&out, w, range, d.len()).map_err(|e| TestCaseError::fail(e.to_string()))?;
+        prop_assert_eq!(back.len(), d.len());
+        for (a, b) in back.iter().zip(d) {
+            prop_assert!((a - b).abs() <= t as i32, "{} vs {} at threshold {}", a, b, t);
+        }
+        Ok(())
+    }
+
+    fn walk() -> impl Strategy<Value = Vec<i32>> {
+        // Random walks look like ray profiles: long smooth stretches and jumps.
+        proptest::collection::vec((-6i32..=6, 0u8..20), 0..600).prop_map(|steps| {
+            let mut v = 128;
+            steps
+                .into_iter()
+                .map(|(d, jump)| {
+                    v = if jump == 0 { (v + d * 20).clamp(0, 255) } else { (v + d).clamp(0, 255) };
+                    v
+                })
+                .collect()
+        })
+    }
+
+    proptest! {
+        #[test]
+        fn round_trips_u8(d in walk(), t in 0u32..10, knots in any::<bool>()) {
+            check_round_trip(&d, t, Width::U8, if knots { Encoder::Knots } else { Encoder::Greedy })?;
+        }
+
+        #[test]
+        fn round_trips_wide(d in proptest::collection::vec(-32768i32..=32767, 0..300), t in 0u32..3000, knots in any::<bool>()) {
+            check_round_trip(&d, t, Width::I16, if knots { Encoder::Knots } else { Encoder::Greedy })?;
+        }
+
+        #[test]
+        fn lossless_at_zero(d in walk()) {
+            let mut out = Vec::new();
+            encode(&d, 0, Width::U8, Encoder::Greedy, &mut out);
+            prop_assert_eq!(decode(&out, Width::U8, (0, 255), d.len()).unwrap(), d);
+        }
+
+        #[test]
+        fn greedy_byte_count_follows_format(d in walk(), t in 0u32..8) {
+            let mut out = Vec::new();
+            encode(&d, t, Width::U8, Encoder::Greedy, &mut out);
+            // Walk the headers: first value, then POLY = 2 bytes, LIST = 1 + L bytes, and the
+            // lengths add up to the sample count.
+            if d.is_empty() { prop_assert!(out.is_empty()); return Ok(()); }
+            let (mut pos, mut samples) = (1usize, 1usize);
+            while pos < out.len() {
+                let h = out[pos];
+                let len = (h & 0x7f) as usize + 1;
+                samples += len;
+                pos += if h & POLY != 0 { prop_assert!(len >= 2); 2 } else { 1 + len };
+            }
+            prop_assert_eq!(pos, out.len());
+            prop_assert_eq!(samples, d.len());
+        }
+
+        #[test]
+        fn arbitrary_bytes_never_panic(b in proptest::collection::vec(any::<u8>(), 0..400)) {
+            let _ = decode(&b, Width::U8, (0, 200), 10_000);
+            let _ = decode(&b, Width::I16, (-1000, 1000), 10_000);
+        }
+    }
+}

@@ -1,0 +1,946 @@
+//! Re-rendering a fixed view from its [`RunImage`] on every transfer-function change.
+//!
+//! Four strategies produce the same kind of image:
+//! - [`Strategy::Samples`]: the uncompressed cached samples (the paper's "no compr.").
+//! - [`Strategy::Decode`]: walk the runs, expand every sample, classify, composite.
+//! - [`Strategy::Table`]: the paper's 2D table of POLY composites indexed by end values at the
+//!   average run length of each pair, scaled by L/L_avg (eq. 11) and split when the ratio is
+//!   large (eq. 12). An approximation.
+//! - [`Strategy::Exact`]: ours. The composite of every distinct POLY (start, end, length) is
+//!   cached for the current TF and pieces are combined with the over operator, which is
+//!   associative, so the image equals `decode`. A run that would cross the early-termination
+//!   opacity is expanded sample by sample so rays stop at the same sample as in `decode`.
+//!   After a TF change only entries whose value interval meets the changed range are
+//!   recomputed, and pixels whose rays have no sample in it keep their colour.
+
+use crate::codec::{POLY, Width, poly_value};
+use crate::compositor::Accum;
+use crate::error::{Error, Result};
+use crate::image::Image;
+use crate::runimage::{RunImage, Streams};
+use crate::shading::shade;
+use crate::transfer::Lut;
+use rayon::prelude::*;
+use rustc_hash::FxHashMap;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Strategy {
+    Samples,
+    Decode,
+    Table,
+    #[default]
+    Exact,
+}
+
+impl Strategy {
+    pub const ALL: [Strategy; 4] = [Strategy::Samples, Strategy::Decode, Strategy::Table, Strategy::Exact];
+    pub fn parse(s: &str) -> Option<Self> {
+        Some(match s {
+            "samples" => Strategy::Samples,
+            "decode" => Strategy::Decode,
+            "table" => Strategy::Table,
+            "exact" => Strategy::Exact,
+            _ => return None,
+        })
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            Strategy::Samples => "samples",
+            Strategy::Decode => "decode",
+            Strategy::Table => "table",
+            Strategy::Exact => "exact",
+        }
+    }
+}
+
+/// Shading coefficients applied at composite time (the light is baked into the runs).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Coefficients {
+    pub ambient: f32,
+    pub diffuse: f32,
+    pub specular: f32,
+}
+
+/// What one frame cost.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct FrameStats {
+    pub seconds: f64,
+    /// Cache or table entries recomputed for this TF.
+    pub entries_recomputed: usize,
+    /// Pixels composited again (the rest kept their colour).
+    pub pixels_recomposited: usize,
+}
+
+/// Density values of all rays, uncompressed (u8 or u16 per sample as the codec width).
+pub struct SampleImage {
+    pub values: Vec<i32>,
+    pub offsets: Vec<u64>,
+    pub shades: Option<(Vec<u8>, Vec<u8>)>,
+}
+
+impl SampleImage {
+    /// Samples the view exactly as [`RunImage::build`] does (same rays, step, quantisation and
+    /// smoothing) and keeps the samples uncompressed.
+    pub fn build(vol: &crate::volume::Volume, runs: &RunImage) -> Result<Self> {
+        let opts = &runs.options;
+        type Row = (Vec<i32>, Vec<u8>, Vec<u8>);
+        let (rows, segments, _, _) = crate::runimage::sample_rows(
+            vol,
+            &runs.camera,
+            &opts.settings,
+            opts.smooth,
+            &crate::runimage::no_progress,
+            |row: &mut Row, _span, q, shades| {
+                row.0.extend_from_slice(q);
+                if let Some((d, s)) = shades {
+                    row.1.extend(d.iter().map(|&x| x as u8));
+                    row.2.extend(s.iter().map(|&x| x as u8));
+                }
+            },
+            Row::default,
+        )?;
+        if segments != runs.segments {
+            return Err(Error::Invalid("volume does not match the run image".into()));
+        }
+        let mut offsets = Vec::with_capacity(segments.len() + 1);
+        offsets.push(0);
+        let mut acc = 0u64;
+        for s in &segments {
+            acc += s.count as u64;
+            offsets.push(acc);
+        }
+        let (mut values, mut d, mut sp) = (Vec::new(), Vec::new(), Vec::new());
+        for r in rows {
+            values.extend(r.0);
+            d.extend(r.1);
+            sp.extend(r.2);
+        }
+        let shades = runs.shade.is_some().then_some((d, sp));
+        Ok(SampleImage { values, offsets, shades })
+    }
+
+    /// Expands a RunImage: the original samples when it is lossless.
+    pub fn from_runs(runs: &RunImage) -> Result<Self> {
+        let n = runs.pixel_count();
+        let mut offsets = Vec::with_capacity(n + 1);
+        offsets.push(0);
+        let mut acc = 0u64;
+        for s in &runs.segments {
+            acc += s.count as u64;
+            offsets.push(acc);
+        }
+        let per: Vec<Vec<i32>> = (0..n).into_par_iter().map(|i| runs.decode_ray(i)).collect::<Result<_>>()?;
+        let values = per.concat();
+        let shades = match &runs.shade {
+            Some(sh) => {
+                let dec = |s: &Streams| -> Result<Vec<u8>> {
+                    let v: Vec<Vec<i32>> = (0..n)
+                        .into_par_iter()
+                        .map(|i| crate::codec::decode(s.get(i), Width::U8, (0, 255), runs.segments[i].count as usize))
+                        .collect::<Result<_>>()?;
+                    Ok(v.concat().into_iter().map(|x| x as u8).collect())
+                };
+                Some((dec(&sh.diffuse)?, dec(&sh.specular)?))
+            }
+            None => None,
+        };
+        Ok(SampleImage { values, offsets, shades })
+    }
+}
+
+/// Reads a stream sample by sample. Streams are validated when built, so a short stream yields
+/// its last value rather than reading out of bounds.
+struct Cursor<'a> {
+    b: &'a [u8],
+    pos: usize,
+    w: Width,
+    started: bool,
+    /// Value of the last decoded sample.
+    prev: i32,
+    /// Current POLY: (start, end, len, next k).
+    poly: (i32, i32, i32, i32),
+    list_left: u32,
+}
+
+impl<'a> Cursor<'a> {
+    #[inline(always)]
+    fn new(b: &'a [u8], w: Width) -> Self {
+        Cursor { b, pos: 0, w, started: false, prev: 0, poly: (0, 0, 0, 1), list_left: 0 }
+    }
+
+    #[inline(always)]
+    fn next(&mut self) -> i32 {
+        let wb = self.w.bytes();
+        if !self.started {
+            self.started = true;
+            if self.b.len() >= wb {
+                self.prev = self.w.get(self.b, 0);
+                self.pos = wb;
+            }
+            return self.prev;
+        }
+        loop {
+            let (s, e, l, k) = self.poly;
+            if k <= l {
+                self.poly.3 = k + 1;
+                self.prev = poly_value(s, e, k, l);
+                return self.prev;
+            }
+            if self.list_left > 0 {
+                self.list_left -= 1;
+                if self.pos + wb <= self.b.len() {
+                    self.prev = self.w.get(self.b, self.pos);
+                    self.pos += wb;
+                }
+                return self.prev;
+            }
+            let Some(&h) = self.b.get(self.pos) else { return self.prev };
+            self.pos += 1;
+            let len = (h & 0x7f) as i32 + 1;
+            if h & POLY != 0 {
+                if self.pos + wb > self.b.len() {
+                    return self.prev;
+                }
+                let e = self.w.get(self.b, self.pos);
+                self.pos += wb;
+                self.poly = (self.prev, e, len, 1);
+            } else {
+                self.list_left = len as u32;
+            }
+        }
+    }
+}
+
+/// Flattened runs for the exact strategy: each ray a list of piece ids, where ids below the
+/// domain length are single samples and the rest index distinct POLYs.
+struct Pieces {
+    ids: Vec<u32>,
+    offsets: Vec<u64>,
+    /// (start, end, len) of each distinct POLY.
+    polys: Vec<(i32, i32, u8)>,
+    /// Per pixel: which of 64 value bins its samples touch.
+    masks: Vec<u64>,
+    dlen: u32,
+}
+
+const BINS: u32 = 64;
+
+#[inline(always)]
+fn bin_mask(dmin: i32, dlen: u32, lo: i32, hi: i32) -> u64 {
+    let b = |v: i32| (((v - dmin) as u64 * BINS as u64) / dlen as u64).min(BINS as u64 - 1);
+    let (a, z) = (b(lo), b(hi));
+    let upto = if z == 63 { u64::MAX } else { (1u64 << (z + 1)) - 1 };
+    upto & !((1u64 << a) - 1)
+}
+
+impl Pieces {
+    fn build(runs: &RunImage) -> Result<Self> {
+        let dmin = runs.domain.min;
+        let dlen = runs.domain.len() as u32;
+        let n = runs.pixel_count();
+        // Rows in parallel with local dictionaries, merged after.
+        let w = runs.width as usize;
+        let rows: Vec<(Vec<u32>, Vec<u64>, Vec<u64>, Vec<(i32, i32, u8)>)> = (0..runs.height as usize)
+            .into_par_iter()
+            .map(|y| -> Result<_> {
+                let mut map: FxHashMap<(i32, i32, u8), u32> = FxHashMap::default();
+                let mut polys = Vec::new();
+                let mut ids = Vec::new();
+                let mut lens = Vec::with_capacity(w);
+                let mut masks = Vec::with_capacity(w);
+                for i in y * w..(y + 1) * w {
+                    let before = ids.len();
+                    let mut mask = 0u64;
+                    let (first, mut it) =
+                        crate::codec::Runs::new(runs.density.get(i), runs.value_width, (runs.domain.min, runs.domain.max))?;
+                    if let Some(f) = first {
+                        ids.push((f - dmin) as u32);
+                        mask |= bin_mask(dmin, dlen, f, f);
+                    }
+                    while let Some(r) = it.next_run()? {
+                        match r {
+                            crate::codec::Run::Poly { start, end, len } => {
+                                let key = (start, end, len as u8);
+                                let next = polys.len() as u32;
+                                let id = *map.entry(key).or_insert_with(|| {
+                                    polys.push(key);
+                                    next
+                                });
+                                ids.push(dlen + id);
+                                mask |= bin_mask(dmin, dlen, start.min(end), start.max(end));
+                            }
+                            crate::codec::Run::List { bytes, len } => {
+                                let wb = runs.value_width.bytes();
+                                for k in 0..len as usize {
+                                    let v = runs.value_width.get(bytes, k * wb);
+                                    ids.push((v - dmin) as u32);
+                                    mask |= bin_mask(dmin, dlen, v, v);
+                                }
+                            }
+                        }
+                    }
+                    lens.push((ids.len() - before) as u64);
+                    masks.push(mask);
+                }
+                Ok((ids, lens, masks, polys))
+            })
+            .collect::<Result<_>>()?;
+        let mut map: FxHashMap<(i32, i32, u8), u32> = FxHashMap::default();
+        let mut polys = Vec::new();
+        let mut ids = Vec::new();
+        let mut offsets = Vec::with_capacity(n + 1);
+        let mut masks = Vec::with_capacity(n);
+        offsets.push(0u64);
+        for (rids, lens, rmasks, rpolys) in rows {
+            let remap: Vec<u32> = rpolys
+                .iter()
+                .map(|k| {
+                    let next = polys.len() as u32;
+                    *map.entry(*k).or_insert_with(|| {
+                        polys.push(*k);
+                        next
+                    })
+                })
+                .collect();
+            ids.extend(rids.iter().map(|&id| if id >= dlen { dlen + remap[(id - dlen) as usize] } else { id }));
+            for l in lens {
+                let last = *offsets.last().unwrap_or(&0);
+                offsets.push(last + l);
+            }
+            masks.extend(rmasks);
+        }
+        if polys.len() as u64 + dlen as u64 > u32::MAX as u64 {
+            return Err(Error::Invalid("too many distinct runs for the exact cache".into()));
+        }
+        Ok(Pieces { ids, offsets, polys, masks, dlen })
+    }
+
+    fn bytes(&self) -> usize {
+        self.ids.len() * 4 + self.offsets.len() * 8 + self.polys.len() * 12 + self.masks.len() * 8
+    }
+}
+
+#[inline(always)]
+fn composite_poly(lut: &Lut, s: i32, e: i32, len: i32) -> [f32; 4] {
+    let mut a = Accum::default();
+    for k in 1..=len {
+        a.add(lut.get(poly_value(s, e, k, len)));
+    }
+    a.0
+}
+
+/// The paper's 2D table.
+struct Table {
+    /// Bin of a domain value (identity for 8-bit domains).
+    bins: u32,
+    shift_div: u32,
+    /// Average POLY length of each (start bin, end bin) pair; 0 = never seen.
+    lavg: Vec<f32>,
+    entries: Vec<[f32; 4]>,
+}
+
+/// Table side for wide domains.
+pub const TABLE_BINS_WIDE: u32 = 1024;
+/// Runs longer than this many times the table length are split (eq. 12).
+pub const TABLE_SPLIT_RATIO: f32 = 3.0;
+
+impl Table {
+    fn build(runs: &RunImage) -> Result<Self> {
+        let dlen = runs.domain.len() as u32;
+        let div = if dlen <= 256 { 1 } else { dlen.div_ceil(TABLE_BINS_WIDE.min(dlen)) };
+        let bins = dlen.div_ceil(div);
+        let nb = (bins * bins) as usize;
+        let dmin = runs.domain.min;
+        let sums = (0..runs.pixel_count())
+            .into_par_iter()
+            .try_fold(
+                || (vec![0u64; nb], vec![0u32; nb]),
+                |(mut sum, mut cnt), i| -> Result<_> {
+                    let (_, mut it) = crate::codec::Runs::new(runs.density.get(i), runs.value_width, (runs.domain.min, runs.domain.max))?;
+                    while let Some(r) = it.next_run()? {
+                        if let crate::codec::Run::Poly { start, end, len } = r {
+                            let k = (((start - dmin) as u32 / div) * bins + (end - dmin) as u32 / div) as usize;
+                            sum[k] += len as u64;
+                            cnt[k] += 1;
+                        }
+                    }
+                    Ok((sum, cnt))
+                },
+            )
+            .try_reduce(
+                || (vec![0u64; nb], vec![0u32; nb]),
+                |(mut s, mut c), (s2, c2)| {
+                    s.iter_mut().zip(&s2).for_each(|(a, b)| *a += b);
+                    c.iter_mut().zip(&c2).for_each(|(a, b)| *a += b);
+                    Ok((s, c))
+                },
+            )?;
+        let lavg = sums.0.iter().zip(&sums.1).map(|(&s, &c)| if c == 0 { 0.0 } else { s as f32 / c as f32 }).collect();
+        Ok(Table { bins, shift_div: div, lavg, entries: vec![[0.0; 4]; nb] })
+    }
+
+    /// Representative domain value of a bin (its centre).
+    #[inline(always)]
+    fn value(&self, dmin: i32, b: u32, dmax: i32) -> i32 {
+        (dmin + (b * self.shift_div + self.shift_div / 2) as i32).min(dmax)
+    }
+
+    #[inline(always)]
+    fn key(&self, dmin: i32, v: i32) -> u32 {
+        (v - dmin) as u32 / self.shift_div
+    }
+
+    fn update(&mut self, lut: &Lut, changed: (i32, i32)) -> usize {
+        let (dmin, dmax) = (lut.domain.min, lut.domain.max);
+        let bins = self.bins;
+        let (kl, kh) = (self.key(dmin, changed.0), self.key(dmin, changed.1));
+        let lavg = &self.lavg;
+        let this = &*self;
+        let updated: Vec<(usize, [f32; 4])> = (0..bins)
+            .into_par_iter()
+            .flat_map_iter(|bs| {
+                (0..bins).filter_map(move |be| {
+                    let k = (bs * bins + be) as usize;
+                    let l = lavg[k];
+                    if l == 0.0 || bs.max(be) < kl || bs.min(be) > kh {
+                        return None;
+                    }
+                    let (s, e) = (this.value(dmin, bs, dmax), this.value(dmin, be, dmax));
+                    Some((k, composite_poly(lut, s, e, (l.round() as i32).max(1))))
+                })
+            })
+            .collect();
+        let n = updated.len();
+        for (k, v) in updated {
+            self.entries[k] = v;
+        }
+        n
+    }
+
+    /// Composite of a POLY through the table (eq. 11, 12), or directly where the table has
+    /// nothing for the pair or the run is short.
+    #[inline]
+    fn poly(&self, lut: &Lut, acc: &mut Accum, s: i32, e: i32, len: i32, depth: u32) {
+        let dmin = lut.domain.min;
+        let k = (self.key(dmin, s) * self.bins + self.key(dmin, e)) as usize;
+        let l = self.lavg[k];
+        if l == 0.0 || len <= 2 {
+            for j in 1..=len {
+                acc.add(lut.get(poly_value(s, e, j, len)));
+            }
+            return;
+        }
+        let ratio = len as f32 / l.round().max(1.0);
+        if ratio > TABLE_SPLIT_RATIO && depth < 6 {
+            let h = len / 2;
+            let mid = poly_value(s, e, h, len);
+            self.poly(lut, acc, s, mid, h, depth + 1);
+            self.poly(lut, acc, mid, e, len - h, depth + 1);
+            return;
+        }
+        let t = self.entries[k];
+        let a = (t[3] * ratio).min(1.0);
+        let c = |x: f32| (x * ratio).min(a);
+        acc.add([c(t[0]), c(t[1]), c(t[2]), a]);
+    }
+}
+
+struct ExactState {
+    lut: Lut,
+    entries: Vec<[f32; 4]>,
+    image: Image,
+    coefficients: Option<Coefficients>,
+}
+
+/// A view's run cache plus whatever each strategy keeps between TF changes.
+pub struct Engine {
+    runs: RunImage,
+    samples: Option<SampleImage>,
+    pieces: Option<Pieces>,
+    exact: Option<ExactState>,
+    table: Option<(Table, Lut)>,
+}
+
+impl Engine {
+    pub fn new(runs: RunImage) -> Self {
+        Engine { runs, samples: None, pieces: None, exact: None, table: None }
+    }
+    pub fn runs(&self) -> &RunImage {
+        &self.runs
+    }
+    /// Bytes of the acceleration structures built so far (on top of the run image).
+    pub fn cache_bytes(&self) -> usize {
+        self.pieces.as_ref().map_or(0, |p| p.bytes())
+            + self.exact.as_ref().map_or(0, |e| e.entries.len() * 16)
+            + self.table.as_ref().map_or(0, |t| t.0.entries.len() * 20)
+            + self.samples.as_ref().map_or(0, |s| s.values.len() * self.runs.value_width.bytes())
+    }
+    /// Number of distinct POLY runs (after the exact strategy has run once).
+    pub fn distinct_polys(&self) -> Option<usize> {
+        self.pieces.as_ref().map(|p| p.polys.len())
+    }
+    /// Forgets cached frames, so the next render starts from scratch.
+    pub fn invalidate(&mut self) {
+        self.exact = None;
+        self.table = None;
+    }
+
+    /// Keeps the view's samples uncompressed, for [`Strategy::Samples`].
+    pub fn attach_samples(&mut self, vol: &crate::volume::Volume) -> Result<()> {
+        self.samples = Some(SampleImage::build(vol, &self.runs)?);
+        Ok(())
+    }
+
+    /// Builds what a strategy needs before its first frame. Without [`Engine::attach_samples`]
+    /// the sample cache is expanded from lossless runs; lossy runs need the volume.
+    pub fn prepare(&mut self, strategy: Strategy) -> Result<()> {
+        match strategy {
+            Strategy::Samples if self.samples.is_none() => {
+                let o = &self.runs.options;
+                if o.threshold != 0 || (self.runs.shade.is_some() && o.shade_threshold * 255.0 >= 1.0) {
+                    return Err(Error::Invalid("the samples strategy on lossy runs needs the volume (attach_samples)".into()));
+                }
+                self.samples = Some(SampleImage::from_runs(&self.runs)?)
+            }
+            Strategy::Exact if self.pieces.is_none() => self.pieces = Some(Pieces::build(&self.runs)?),
+            Strategy::Table if self.table.is_none() => {
+                let t = Table::build(&self.runs)?;
+                let lut = Lut { domain: self.runs.domain, entries: vec![[f32::NAN; 4]; self.runs.domain.len()] };
+                self.table = Some((t, lut));
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+
+    /// Renders the view under `lut`. `coefficients` are required for shaded run images.
+    pub fn render(&mut self, lut: &Lut, strategy: Strategy, coefficients: Option<Coefficients>) -> Result<(Image, FrameStats)> {
+        let start = std::time::Instant::now();
+        if lut.domain != self.runs.domain {
+            return Err(Error::Invalid("transfer function was rasterised for another volume".into()));
+        }
+        let shaded = self.runs.shade.is_some();
+        let coef = match (shaded, coefficients) {
+            (true, Some(c)) => Some(c),
+            (true, None) => {
+                let l = self.runs.options.settings.shading.clone().unwrap_or_default();
+                Some(Coefficients { ambient: l.ambient, diffuse: l.diffuse, specular: l.specular })
+            }
+            (false, _) => None,
+        };
+        self.prepare(strategy)?;
+        let ert = self.runs.options.settings.ert;
+        let (w, h) = (self.runs.width, self.runs.height);
+        let mut stats = FrameStats::default();
+        let image = match (strategy, coef) {
+            (Strategy::Samples, c) => {
+                let s = self.samples.as_ref().ok_or_else(|| Error::Invalid("no sample cache".into()))?;
+                stats.pixels_recomposited = (w * h) as usize;
+                per_pixel(w, h, |i| samples_pixel(s, lut, i, ert, c))
+            }
+            (Strategy::Decode, None) => {
+                stats.pixels_recomposited = (w * h) as usize;
+                let r = &self.runs;
+                per_pixel(w, h, |i| decode_pixel(r.density.get(i), r.value_width, lut, ert))
+            }
+            (Strategy::Decode | Strategy::Exact | Strategy::Table, Some(c)) => {
+                // Two unsynchronised run streams make cached composites ambiguous (paper §4);
+                // shaded frames walk the streams in step, skipping transparent POLYs whole.
+                stats.pixels_recomposited = (w * h) as usize;
+                let skip = strategy != Strategy::Decode;
+                let vis = lut.visible_prefix();
+                let r = &self.runs;
+                per_pixel(w, h, |i| shaded_pixel(r, i, lut, &vis, ert, c, skip))
+            }
+            (Strategy::Table, None) => {
+                let (table, prev) = self.table.as_mut().ok_or_else(|| Error::Invalid("no table".into()))?;
+                if let Some(ch) = prev.changed_range(lut) {
+                    stats.entries_recomputed = table.update(lut, ch);
+                    *prev = lut.clone();
+                }
+                let table = &*table;
+                let r = &self.runs;
+                stats.pixels_recomposited = (w * h) as usize;
+                per_pixel(w, h, |i| table_pixel(r.density.get(i), r.value_width, lut, table, ert))
+            }
+            (Strategy::Exact, None) => self.render_exact(lut, &mut stats)?,
+        };
+        stats.seconds = start.elapsed().as_secs_f64();
+        Ok((image, stats))
+    }
+
+    fn render_exact(&mut self, lut: &Lut, stats: &mut FrameStats) -> Result<Image> {
+        let p = self.pieces.as_ref().ok_or_else(|| Error::Invalid("no pieces".into()))?;
+        let ert = self.runs.options.settings.ert;
+        let (w, h) = (self.runs.width, self.runs.height);
+        let dlen = p.dlen as usize;
+        let dmin = lut.domain.min;
+        let mut state = match self.exact.take() {
+            Some(s) if s.coefficients.is_none() => s,
+            _ => ExactState {
+                lut: Lut { domain: lut.domain, entries: vec![[f32::NAN; 4]; dlen] },
+                entries: vec![[0.0; 4]; dlen + p.polys.len()],
+                image: Image::new(w, h),
+                coefficients: None,
+            },
+        };
+        let fresh = state.lut.entries[0][0].is_nan();
+        let Some((lo, hi)) = state.lut.changed_range(lut) else {
+            let img = state.image.clone();
+            self.exact = Some(state);
+            return Ok(img);
+        };
+        let (lo, hi) = if fresh { (lut.domain.min, lut.domain.max) } else { (lo, hi) };
+        // Entries: single samples are the LUT; POLYs whose value interval meets the change.
+        state.entries[..dlen].copy_from_slice(&lut.entries);
+        let tail = &mut state.entries[dlen..];
+        let recomputed = std::sync::atomic::AtomicUsize::new(0);
+        tail.par_chunks_mut(4096).zip(p.polys.par_chunks(4096)).for_each(|(out, keys)| {
+            let mut n = 0;
+            for (o, &(s, e, l)) in out.iter_mut().zip(keys) {
+                if s.min(e) <= hi && s.max(e) >= lo {
+                    *o = composite_poly(lut, s, e, l as i32);
+                    n += 1;
+                }
+            }
+            recomputed.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
+        });
+        stats.entries_recomputed = recomputed.into_inner();
+        let changed = bin_mask(dmin, dlen as u32, lo, hi);
+        let entries = &state.entries;
+        let count = std::sync::atomic::AtomicUsize::new(0);
+        let wu = w as usize;
+        state.image.pixels.par_chunks_mut(wu).enumerate().for_each(|(y, row)| {
+            let mut n = 0;
+            for (x, px) in row.iter_mut().enumerate() {
+                let i = y * wu + x;
+                if !fresh && p.masks[i] & changed == 0 {
+                    continue;
+                }
+                n += 1;
+                *px = exact_pixel(p, i, entries, lut, ert);
+            }
+            count.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
+        });
+        stats.pixels_recomposited = count.into_inner();
+        state.lut = lut.clone();
+        let img = state.image.clone();
+        self.exact = Some(state);
+        Ok(img)
+    }
+}
+
+fn per_pixel(w: u32, h: u32, f: impl Fn(usize) -> [f32; 4] + Sync) -> Image {
+    let mut img = Image::new(w, h);
+    let wu = w as usize;
+    img.pixels.par_chunks_mut(wu).enumerate().for_each(|(y, row)| {
+        for (x, px) in row.iter_mut().enumerate() {
+            *px = f(y * wu + x);
+        }
+    });
+    img
+}
+
+#[inline]
+fn exact_pixel(p: &Pieces, i: usize, entries: &[[f32; 4]], lut: &Lut, ert: f32) -> [f32; 4] {
+    let mut acc = Accum::default();
+    let ids = &p.ids[p.offsets[i] as usize..p.offsets[i + 1] as usize];
+    for &id in ids {
+        let e = entries[id as usize];
+        if e[3] <= 0.0 {
+            continue;
+        }
+        if acc.0[3] + (1.0 - acc.0[3]) * e[3] >= ert {
+            // This piece ends the ray: expand it so the ray stops at the same sample.
+            if id >= p.dlen {
+                let (s, en, l) = p.polys[(id - p.dlen) as usize];
+                for k in 1..=l as i32 {
+                    acc.add(lut.get(poly_value(s, en, k, l as i32)));
+                    if acc.alpha() >= ert {
+                        break;
+                    }
+                }
+            } else {
+                acc.add(e);
+            }
+            break;
+        }
+        acc.add(e);
+    }
+    acc.0
+}
+
+#[inline]
+fn decode_pixel(b: &[u8], w: Width, lut: &Lut, ert: f32) -> [f32; 4] {
+    let mut acc = Accum::default();
+    let wb = w.bytes();
+    if b.len() < wb {
+        return acc.0;
+    }
+    let mut prev = w.get(b, 0);
+    acc.add(lut.get(prev));
+    let mut pos = wb;
+    while pos < b.len() && acc.alpha() < ert {
+        let h = b[pos];
+        pos += 1;
+        let len = (h & 0x7f) as i32 + 1;
+        if h & POLY != 0 {
+            if pos + wb > b.len() {
+                break;
+            }
+            let e = w.get(b, pos);
+            pos += wb;
+            for k in 1..=len {
+                acc.add(lut.get(poly_value(prev, e, k, len)));
+                if acc.alpha() >= ert {
+                    break;
+                }
+            }
+            prev = e;
+        } else {
+            for _ in 0..len {
+                if pos + wb > b.len() {
+                    break;
+                }
+                prev = w.get(b, pos);
+                pos += wb;
+                acc.add(lut.get(prev));
+                if acc.alpha() >= ert {
+                    break;
+                }
+            }
+        }
+    }
+    acc.0
+}
+
+#[inline]
+fn table_pixel(b: &[u8], w: Width, lut: &Lut, table: &Table, ert: f32) -> [f32; 4] {
+    let mut acc = Accum::default();
+    let wb = w.bytes();
+    if b.len() < wb {
+        return acc.0;
+    }
+    let mut prev = w.get(b, 0);
+    acc.add(lut.get(prev));
+    let mut pos = wb;
+    while pos < b.len() && acc.alpha() < ert {
+        let h = b[pos];
+        pos += 1;
+        let len = (h & 0x7f) as i32 + 1;
+        if h & POLY != 0 {
+            if pos + wb > b.len() {
+                break;
+            }
+            let e = w.get(b, pos);
+            pos += wb;
+            table.poly(lut, &mut acc, prev, e, len, 0);
+            prev = e;
+        } else {
+            for _ in 0..len {
+                if pos + wb > b.len() {
+                    break;
+                }
+                prev = w.get(b, pos);
+                pos += wb;
+                acc.add(lut.get(prev));
+                if acc.alpha() >= ert {
+                    break;
+                }
+            }
+        }
+    }
+    acc.0
+}
+
+#[inline]
+fn samples_pixel(s: &SampleImage, lut: &Lut, i: usize, ert: f32, c: Option<Coefficients>) -> [f32; 4] {
+    let mut acc = Accum::default();
+    let (a, b) = (s.offsets[i] as usize, s.offsets[i + 1] as usize);
+    for (k, &v) in s.values[a..b].iter().enumerate() {
+        let mut e = lut.get(v);
+        if e[3] <= 0.0 {
+            continue;
+        }
+        if let (Some(c), Some((d, sp))) = (c, &s.shades) {
+            e = shade(e, c.ambient, c.diffuse, c.specular, d[a + k] as f32 / 255.0, sp[a + k] as f32 / 255.0);
+        }
+        acc.add(e);
+        if acc.alpha() >= ert {
+            break;
+        }
+    }
+    acc.0
+}
+
+#[inline]
+fn shaded_pixel(r: &RunImage, i: usize, lut: &Lut, vis: &[u32], ert: f32, c: Coefficients, skip: bool) -> [f32; 4] {
+    let Some(sh) = &r.shade else { return [0.0; 4] };
+    let mut acc = Accum::default();
+    let b = r.density.get(i);
+    let w = r.value_width;
+    let wb = w.bytes();
+    let mut dc = Cursor::new(sh.diffuse.get(i), Width::U8);
+    let mut sc = Cursor::new(sh.specular.get(i), Width::U8);
+    if b.len() < wb {
+        return acc.0;
+    }
+    let dmin = lut.domain.min;
+    let sample = |acc: &mut Accum, v: i32, dc: &mut Cursor, sc: &mut Cursor| {
+        let (d, s) = (dc.next(), sc.next());
+        let e = lut.get(v);
+        if e[3] > 0.0 {
+            acc.add(shade(e, c.ambient, c.diffuse, c.specular, d as f32 / 255.0, s as f32 / 255.0));
+        }
+    };
+    let mut prev = w.get(b, 0);
+    sample(&mut acc, prev, &mut dc, &mut sc);
+    let mut pos = wb;
+    while pos < b.len() && acc.alpha() < ert {
+        let h = b[pos];
+        pos += 1;
+        let len = (h & 0x7f) as i32 + 1;
+        if h & POLY != 0 {
+            if pos + wb > b.len() {
+                break;
+            }
+            let e = w.get(b, pos);
+            pos += wb;
+            let (lo, hi) = ((prev.min(e) - dmin) as usize, (prev.max(e) - dmin) as usize);
+            if skip && vis[hi + 1] == vis[lo] {
+                for _ in 0..len {
+                    dc.next();
+                    sc.next();
+                }
+            } else {
+                for k in 1..=len {
+                    sample(&mut acc, poly_value(prev, e, k, len), &mut dc, &mut sc);
+                    if acc.alpha() >= ert {
+                        break;
+                    }
+                }
+            }
+            prev = e;
+        } else {
+            for _ in 0..len {
+                if pos + wb > b.len() {
+                    break;
+                }
+                prev = w.get(b, pos);
+                pos += wb;
+                sample(&mut acc, prev, &mut dc, &mut sc);
+                if acc.alpha() >= ert {
+                    break;
+                }
+            }
+        }
+    }
+    acc.0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::camera::Camera;
+    use crate::codec::Encoder;
+    use crate::compositor::{DirectRenderer, RenderSettings};
+    use crate::runimage::{BuildOptions, Smoothing, no_progress};
+    use crate::transfer::{LutContext, TransferFunction, Units};
+    use crate::volume::Volume;
+    use proptest::prelude::{ProptestConfig, prop_assert, proptest};
+    use super::Strategy;
+
+    fn vol() -> Volume {
+        crate::phantom::from_spec("shepp-logan:48", 1 << 24).unwrap()
+    }
+    fn cam() -> Camera {
+        Camera { width: 40, height: 36, azimuth: 25.0, elevation: 15.0, ..Default::default() }
+    }
+    fn tf(points: &[(f64, f64)]) -> TransferFunction {
+        TransferFunction {
+            name: String::new(),
+            units: Units::Data,
+            opacity: points.iter().map(|&(x, a)| [x, a]).collect(),
+            color: vec![[0.0, 1.0, 0.2, 0.1], [128.0, 0.2, 1.0, 0.3], [255.0, 0.3, 0.4, 1.0]],
+            shading: None,
+        }
+    }
+    fn engine(v: &Volume, threshold: u32, shading: bool) -> Engine {
+        let mut settings = RenderSettings::default();
+        if shading {
+            settings.shading = Some(Default::default());
+        }
+        let opts = BuildOptions { threshold, settings, shade_threshold: if threshold == 0 { 0.0 } else { 0.1 }, ..Default::default() };
+        Engine::new(RunImage::build(v, &cam(), &opts, &no_progress).unwrap())
+    }
+
+    #[test]
+    fn strategies_agree() {
+        let v = vol();
+        for shading in [false, true] {
+            let mut e0 = engine(&v, 0, shading);
+            let ctx = LutContext::new(&v, e0.runs().step_ratio);
+            let lut = Lut::new(&tf(&[(0.0, 0.0), (40.0, 0.0), (60.0, 0.2), (255.0, 0.9)]), &ctx);
+            let (dec, _) = e0.render(&lut, Strategy::Decode, None).unwrap();
+            e0.attach_samples(&v).unwrap();
+            let (smp, _) = e0.render(&lut, Strategy::Samples, None).unwrap();
+            let (ex, _) = e0.render(&lut, Strategy::Exact, None).unwrap();
+            assert!(dec.max_diff(&smp) < 1e-6, "samples vs decode {}", dec.max_diff(&smp));
+            assert!(dec.max_diff(&ex) <= 1.0 / 255.0, "exact vs decode {}", dec.max_diff(&ex));
+            let settings = e0.runs().options.settings.clone();
+            let direct = DirectRenderer::new(&v, &cam(), &settings).unwrap().render(&lut);
+            assert!(direct.max_diff(&smp) < 1e-5, "direct vs samples {} (shaded {shading})", direct.max_diff(&smp));
+            let (tab, _) = e0.render(&lut, Strategy::Table, None).unwrap();
+            assert!(tab.psnr(&dec) > 20.0, "table psnr {}", tab.psnr(&dec));
+        }
+    }
+
+    #[test]
+    fn lossy_runs_stay_close() {
+        let v = vol();
+        let mut e0 = engine(&v, 0, false);
+        let mut e5 = engine(&v, 5, false);
+        assert!(e5.runs().stats.density_bytes < e0.runs().stats.density_bytes);
+        let ctx = LutContext::new(&v, e0.runs().step_ratio);
+        let lut = Lut::new(&tf(&[(0.0, 0.0), (40.0, 0.0), (60.0, 0.2), (255.0, 0.9)]), &ctx);
+        let (a, _) = e0.render(&lut, Strategy::Exact, None).unwrap();
+        let (b, _) = e5.render(&lut, Strategy::Exact, None).unwrap();
+        assert!(a.psnr(&b) > 25.0, "{}", a.psnr(&b));
+        let (c, _) = e5.render(&lut, Strategy::Decode, None).unwrap();
+        assert!(b.max_diff(&c) <= 1.0 / 255.0);
+    }
+
+    #[test]
+    fn knots_and_smoothing_build() {
+        let v = vol();
+        for (enc, sm) in [(Encoder::Knots, Smoothing::None), (Encoder::Greedy, Smoothing::Median3), (Encoder::Knots, Smoothing::Box3)] {
+            let opts = BuildOptions { threshold: 3, encoder: enc, smooth: sm, ..Default::default() };
+            let r = RunImage::build(&v, &cam(), &opts, &no_progress).unwrap();
+            r.validate().unwrap();
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(12))]
+        #[test]
+        fn partial_updates_match_scratch(edits in proptest::collection::vec((0usize..4, 0.0f64..255.0, 0.0f64..1.0), 1..8)) {
+            let v = vol();
+            let mut live = engine(&v, 2, false);
+            let ctx = LutContext::new(&v, live.runs().step_ratio);
+            let mut pts = vec![(0.0, 0.0), (50.0, 0.05), (120.0, 0.3), (255.0, 0.8)];
+            live.render(&Lut::new(&tf(&pts), &ctx), Strategy::Exact, None).unwrap();
+            for (i, x, a) in edits {
+                // Move one control point within its neighbours: a local edit.
+                let lo = if i == 0 { 0.0 } else { pts[i - 1].0 };
+                let hi = if i == 3 { 255.0 } else { pts[i + 1].0 };
+                pts[i] = (lo + (hi - lo) * x / 255.0, a);
+                let lut = Lut::new(&tf(&pts), &ctx);
+                let (img, _) = live.render(&lut, Strategy::Exact, None).unwrap();
+                let mut scratch = engine(&v, 2, false);
+                let (want, _) = scratch.render(&lut, Strategy::Decode, None).unwrap();
+                prop_assert!(img.max_diff(&want) <= 1.0 / 255.0, "diff {}", img.max_diff(&want));
+            }
+        }
+    }
+}

@@ -1,0 +1,356 @@
+//! The per-view cache: every ray's samples, quantised and stored as compressed runs.
+//!
+//! For a fixed camera a [`RunImage`] holds, per pixel, a [`RaySegment`]: where the ray's
+//! samples start on its lattice, how many there are, and the byte range of its run stream in
+//! one contiguous buffer. A segment has its own start and end, so a brick of a larger volume can
+//! later cache its own stretch of every ray and composite partial rays.
+//!
+//! In shaded mode the pre-shaded diffuse and specular factors (8-bit, 0..1) are kept in their
+//! own run streams with their own threshold, traversed in step with the densities.
+
+use crate::camera::{Camera, View};
+use crate::codec::{self, Encoder, Width};
+use crate::compositor::RenderSettings;
+use crate::error::{Error, Result};
+use crate::sampler::{Sampler, Span};
+use crate::shading::Shader;
+use crate::volume::{Domain, Volume};
+use rayon::prelude::*;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+/// Smoothing of each ray's samples before encoding (paper, end of §3.2).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Smoothing {
+    #[default]
+    None,
+    Median3,
+    Box3,
+}
+
+impl Smoothing {
+    pub fn apply(self, s: &mut [i32]) {
+        match self {
+            Smoothing::None => {}
+            Smoothing::Median3 => codec::median3(s),
+            Smoothing::Box3 => codec::box3(s),
+        }
+    }
+}
+
+/// Everything that decides what a RunImage holds; changing any of it means a rebuild.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BuildOptions {
+    /// Largest error of a decoded density, in domain units (0 = lossless).
+    pub threshold: u32,
+    pub encoder: Encoder,
+    pub smooth: Smoothing,
+    /// Step and early termination; with `shading` set, the samples are pre-shaded.
+    pub settings: RenderSettings,
+    /// Largest error of a decoded shading factor, on the 0..1 scale.
+    pub shade_threshold: f32,
+    /// Most bytes the run buffers may take.
+    pub max_bytes: u64,
+}
+
+impl Default for BuildOptions {
+    fn default() -> Self {
+        BuildOptions {
+            threshold: 0,
+            encoder: Encoder::Greedy,
+            smooth: Smoothing::None,
+            settings: RenderSettings::default(),
+            shade_threshold: 0.1,
+            max_bytes: 4 << 30,
+        }
+    }
+}
+
+/// One ray's stretch of samples and where its runs are.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct RaySegment {
+    /// Lattice index of the first sample (t = first · step).
+    pub first: i64,
+    /// Number of samples.
+    pub count: u32,
+}
+
+/// Per-pixel byte ranges into one contiguous buffer.
+#[derive(Clone, Debug, Default)]
+pub struct Streams {
+    pub bytes: Vec<u8>,
+    /// `offsets[i]..offsets[i + 1]` is pixel i's stream.
+    pub offsets: Vec<u64>,
+}
+
+impl Streams {
+    #[inline(always)]
+    pub fn get(&self, i: usize) -> &[u8] {
+        &self.bytes[self.offsets[i] as usize..self.offsets[i + 1] as usize]
+    }
+    fn from_rows(rows: Vec<(Vec<u8>, Vec<u32>)>, n: usize) -> Self {
+        let total: usize = rows.iter().map(|r| r.0.len()).sum();
+        let mut bytes = Vec::with_capacity(total);
+        let mut offsets = Vec::with_capacity(n + 1);
+        offsets.push(0);
+        for (b, lens) in rows {
+            let mut at = bytes.len() as u64;
+            for l in lens {
+                at += l as u64;
+                offsets.push(at);
+            }
+            bytes.extend_from_slice(&b);
+        }
+        Streams { bytes, offsets }
+    }
+}
+
+/// Pre-shaded factors, each in its own streams of 8-bit values.
+#[derive(Clone, Debug)]
+pub struct ShadeRuns {
+    pub diffuse: Streams,
+    pub specular: Streams,
+}
+
+/// Sizes and times of a build.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct RunStats {
+    pub samples: u64,
+    /// Bytes the samples take uncompressed (1 or 2 per sample; 3 or 4 with shades).
+    pub raw_bytes: u64,
+    /// Bytes of the density run streams.
+    pub density_bytes: u64,
+    /// Bytes of the shading run streams.
+    pub shade_bytes: u64,
+    /// Bytes of the per-pixel tables (segments and offsets).
+    pub index_bytes: u64,
+    pub build_seconds: f64,
+}
+
+impl RunStats {
+    /// Raw sample bytes over compressed run bytes (the paper's compression ratio).
+    pub fn ratio(&self) -> f64 {
+        self.raw_bytes as f64 / (self.density_bytes + self.shade_bytes).max(1) as f64
+    }
+    pub fn total_bytes(&self) -> u64 {
+        self.density_bytes + self.shade_bytes + self.index_bytes
+    }
+}
+
+/// The per-view run cache.
+#[derive(Clone, Debug)]
+pub struct RunImage {
+    pub width: u32,
+    pub height: u32,
+    pub domain: Domain,
+    pub value_width: Width,
+    pub segments: Vec<RaySegment>,
+    pub density: Streams,
+    pub shade: Option<ShadeRuns>,
+    pub options: BuildOptions,
+    pub camera: Camera,
+    /// Opacity-correction exponent of the step.
+    pub step_ratio: f32,
+    pub stats: RunStats,
+}
+
+/// Calls `f(pixel, span, samples, shades)` for every ray, rows in parallel, and collects what it
+/// returns per row. Shared by the RunImage build and the uncompressed sample cache, so that
+/// every strategy sees the same samples.
+pub(crate) fn sample_rows<R: Send>(
+    vol: &Volume,
+    camera: &Camera,
+    settings: &RenderSettings,
+    smooth: Smoothing,
+    progress: &(dyn Fn(usize, usize) + Sync),
+    f: impl Fn(&mut R, Span, &[i32], Option<(&[i32], &[i32])>) + Sync,
+    new_row: impl Fn() -> R + Sync,
+) -> Result<(Vec<R>, Vec<RaySegment>, View, f32)> {
+    settings.validate()?;
+    let sampler = Sampler::new(vol, settings.step)?;
+    let view = camera.view(vol.extent())?;
+    let shader = settings.shading.as_ref().map(|l| Shader::new(l, &view));
+    let h = view.height as usize;
+    let done = AtomicUsize::new(0);
+    let rows: Vec<(R, Vec<RaySegment>)> = (0..view.height)
+        .into_par_iter()
+        .map(|y| {
+            let mut row = new_row();
+            let mut segs = Vec::with_capacity(view.width as usize);
+            let mut vals = Vec::new();
+            let mut q = Vec::new();
+            let (mut dif, mut spec) = (Vec::new(), Vec::new());
+            let dom = sampler.domain();
+            for x in 0..view.width {
+                let ray = view.ray(x, y);
+                let span = sampler.span(&ray);
+                vals.clear();
+                q.clear();
+                sampler.samples(&ray, span, &mut vals);
+                q.extend(vals.iter().map(|&v| dom.quantise(v)));
+                smooth.apply(&mut q);
+                let shades = shader.as_ref().map(|sh| {
+                    dif.clear();
+                    spec.clear();
+                    for k in 0..span.count as i64 {
+                        let (d, s) = sh.factors(sampler.gradient(sampler.position(&ray, span.first + k)));
+                        dif.push(unit_to_u8(d));
+                        spec.push(unit_to_u8(s));
+                    }
+                    smooth.apply(&mut dif);
+                    smooth.apply(&mut spec);
+                    (&dif[..], &spec[..])
+                });
+                f(&mut row, span, &q, shades);
+                segs.push(RaySegment { first: span.first, count: span.count });
+            }
+            let d = done.fetch_add(1, Ordering::Relaxed) + 1;
+            progress(d, h);
+            (row, segs)
+        })
+        .collect();
+    let mut segments = Vec::with_capacity(view.pixel_count());
+    let mut out = Vec::with_capacity(rows.len());
+    for (r, s) in rows {
+        out.push(r);
+        segments.extend(s);
+    }
+    Ok((out, segments, view, sampler.step_ratio()))
+}
+
+#[inline(always)]
+fn unit_to_u8(x: f32) -> i32 {
+    (x.clamp(0.0, 1.0) * 255.0 + 0.5) as i32
+}
+
+#[derive(Default)]
+struct RowStreams {
+    density: (Vec<u8>, Vec<u32>),
+    diffuse: (Vec<u8>, Vec<u32>),
+    specular: (Vec<u8>, Vec<u32>),
+}
+
+fn push_stream(s: &mut (Vec<u8>, Vec<u32>), samples: &[i32], t: u32, w: Width, enc: Encoder) {
+    let before = s.0.len();
+    codec::encode(samples, t, w, enc, &mut s.0);
+    s.1.push((s.0.len() - before) as u32);
+}
+
+impl RunImage {
+    /// Samples every ray of the camera and encodes it. `progress(done, total)` is called as
+    /// rows finish.
+    pub fn build(
+        vol: &Volume,
+        camera: &Camera,
+        opts: &BuildOptions,
+        progress: &(dyn Fn(usize, usize) + Sync),
+    ) -> Result<Self> {
+        let start = std::time::Instant::now();
+        if !(opts.shade_threshold.is_finite() && (0.0..=1.0).contains(&opts.shade_threshold)) {
+            return Err(Error::Invalid(format!("shade threshold {} must be within 0..1", opts.shade_threshold)));
+        }
+        let domain = vol.domain();
+        let w = Width::for_range(domain.min, domain.max);
+        let st = (opts.shade_threshold * 255.0 + 1e-4).floor() as u32;
+        // A rough bound before any work: refuse images whose raw samples alone would not fit.
+        let est = camera.width as u64 * camera.height as u64 * (vol.extent().iter().map(|e| e * e).sum::<f32>().sqrt() as u64 + 2);
+        if est * w.bytes() as u64 > opts.max_bytes.saturating_mul(4) {
+            return Err(Error::Invalid(format!(
+                "a {}x{} run image of this volume could need about {} MiB, over the {} MiB limit",
+                camera.width,
+                camera.height,
+                est * w.bytes() as u64 >> 20,
+                opts.max_bytes >> 20
+            )));
+        }
+        let (rows, segments, _view, step_ratio) = sample_rows(
+            vol,
+            camera,
+            &opts.settings,
+            opts.smooth,
+            progress,
+            |row: &mut RowStreams, _span, q, shades| {
+                push_stream(&mut row.density, q, opts.threshold, w, opts.encoder);
+                if let Some((d, s)) = shades {
+                    push_stream(&mut row.diffuse, d, st, Width::U8, opts.encoder);
+                    push_stream(&mut row.specular, s, st, Width::U8, opts.encoder);
+                }
+            },
+            RowStreams::default,
+        )?;
+        let n = segments.len();
+        let shaded = opts.settings.shading.is_some();
+        let (mut dens, mut dif, mut spec) = (Vec::new(), Vec::new(), Vec::new());
+        for r in rows {
+            dens.push(r.density);
+            dif.push(r.diffuse);
+            spec.push(r.specular);
+        }
+        let density = Streams::from_rows(dens, n);
+        let shade = shaded.then(|| ShadeRuns { diffuse: Streams::from_rows(dif, n), specular: Streams::from_rows(spec, n) });
+        let samples: u64 = segments.iter().map(|s| s.count as u64).sum();
+        let shade_bytes = shade.as_ref().map_or(0, |s| (s.diffuse.bytes.len() + s.specular.bytes.len()) as u64);
+        let stats = RunStats {
+            samples,
+            raw_bytes: samples * (w.bytes() as u64 + if shaded { 2 } else { 0 }),
+            density_bytes: density.bytes.len() as u64,
+            shade_bytes,
+            index_bytes: (n * (std::mem::size_of::<RaySegment>() + 8 * if shaded { 3 } else { 1 })) as u64,
+            build_seconds: start.elapsed().as_secs_f64(),
+        };
+        if stats.total_bytes() > opts.max_bytes {
+            return Err(Error::Invalid(format!(
+                "run image takes {} MiB, over the {} MiB limit",
+                stats.total_bytes() >> 20,
+                opts.max_bytes >> 20
+            )));
+        }
+        Ok(RunImage {
+            width: camera.width,
+            height: camera.height,
+            domain,
+            value_width: w,
+            segments,
+            density,
+            shade,
+            options: opts.clone(),
+            camera: camera.clone(),
+            step_ratio,
+            stats,
+        })
+    }
+
+    pub fn pixel_count(&self) -> usize {
+        self.segments.len()
+    }
+
+    /// Decodes one ray's densities (validating the stream).
+    pub fn decode_ray(&self, i: usize) -> Result<Vec<i32>> {
+        let seg = self.segments[i];
+        let v = codec::decode(self.density.get(i), self.value_width, (self.domain.min, self.domain.max), seg.count as usize)?;
+        if v.len() != seg.count as usize {
+            return Err(Error::Codec(format!("ray {i} decodes to {} samples, expected {}", v.len(), seg.count)));
+        }
+        Ok(v)
+    }
+
+    /// Checks every stream once, so renderers can trust lengths and value ranges.
+    pub fn validate(&self) -> Result<()> {
+        (0..self.pixel_count()).into_par_iter().try_for_each(|i| {
+            self.decode_ray(i)?;
+            if let Some(sh) = &self.shade {
+                for s in [&sh.diffuse, &sh.specular] {
+                    let v = codec::decode(s.get(i), Width::U8, (0, 255), self.segments[i].count as usize)?;
+                    if v.len() != self.segments[i].count as usize {
+                        return Err(Error::Codec(format!("ray {i}: shade stream has {} samples", v.len())));
+                    }
+                }
+            }
+            Ok(())
+        })
+    }
+}
+
+/// No progress reporting.
+pub fn no_progress(_: usize, _: usize) {}
