@@ -1,8 +1,12 @@
 //! Volume readers. [`open`] picks a reader by name prefix, extension and magic bytes.
 
+mod elements;
+mod metaimage;
 mod nrrd;
+mod orient;
 mod raw;
 
+pub use metaimage::read_metaimage;
 pub use nrrd::read_nrrd;
 pub use raw::{RawSpec, parse_raw_name, read_raw};
 
@@ -27,8 +31,8 @@ impl Default for ReadOptions {
     }
 }
 
-/// Opens a volume by name: `phantom:NAME[:N]`, or a file whose format is known from its
-/// extension or first bytes.
+/// Opens a volume by name: `phantom:NAME[:N]`, or a file (or, for DICOM, a folder) whose format
+/// is known from its extension or first bytes.
 pub fn open(name: &str, opts: &ReadOptions) -> Result<Volume> {
     if let Some(spec) = name.strip_prefix("phantom:") {
         return phantom::from_spec(spec, opts.max_voxels);
@@ -38,26 +42,52 @@ pub fn open(name: &str, opts: &ReadOptions) -> Result<Volume> {
         return read_raw(path, opts.raw.as_ref(), opts.max_voxels);
     }
     let lower = name.to_ascii_lowercase();
-    if lower.ends_with(".nrrd") || lower.ends_with(".nhdr") {
+    let ext = |e: &[&str]| e.iter().any(|e| lower.ends_with(e));
+    if ext(&[".nrrd", ".nhdr"]) {
         return read_nrrd(path, opts.max_voxels);
     }
-    if lower.ends_with(".raw") || lower.ends_with(".bin") || lower.ends_with(".dat") {
+    if ext(&[".mha", ".mhd"]) {
+        return read_metaimage(path, opts.max_voxels);
+    }
+    if ext(&[".raw", ".bin", ".dat"]) {
         return read_raw(path, None, opts.max_voxels);
     }
     let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
     if meta.is_file() {
-        let mut head = [0u8; 8];
-        let n = std::fs::File::open(path)
-            .and_then(|mut f| f.read(&mut head))
+        let mut head = Vec::with_capacity(512);
+        std::fs::File::open(path)
+            .and_then(|f| f.take(512).read_to_end(&mut head))
             .map_err(|e| Error::io(path, e))?;
-        if head[..n].starts_with(b"NRRD") {
-            return read_nrrd(path, opts.max_voxels);
+        match sniff(&head) {
+            Some(Format::Nrrd) => return read_nrrd(path, opts.max_voxels),
+            Some(Format::MetaImage) => return read_metaimage(path, opts.max_voxels),
+            None => {}
         }
     }
     Err(Error::Unsupported(format!(
-        "{name}: unknown volume format (known: .nrrd, .nhdr, NAME_XxYxZ_TYPE.raw, \
-         raw with --dims/--type, phantom:shepp-logan, phantom:marschner-lobb)"
+        "{name}: unknown volume format (known: .nrrd, .nhdr, .mha, .mhd, \
+         NAME_XxYxZ_TYPE.raw, raw with --dims/--type, phantom:shepp-logan, phantom:marschner-lobb)"
     )))
+}
+
+#[derive(Debug, PartialEq)]
+enum Format {
+    Nrrd,
+    MetaImage,
+}
+
+/// Recognises a format from the first bytes of a file.
+fn sniff(head: &[u8]) -> Option<Format> {
+    if head.starts_with(b"NRRD") {
+        return Some(Format::Nrrd);
+    }
+    // MetaImage has no magic; its headers start with one of these keys.
+    let text = String::from_utf8_lossy(head);
+    let first = text.trim_start().split(['=', '\n']).next().unwrap_or("").trim();
+    if ["ObjectType", "NDims"].iter().any(|k| first.eq_ignore_ascii_case(k)) {
+        return Some(Format::MetaImage);
+    }
+    None
 }
 
 /// Reads a whole file, refusing files far larger than `max_bytes` so a wrong path to a huge

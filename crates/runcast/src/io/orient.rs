@@ -1,0 +1,216 @@
+//! Bringing a volume's index axes to the renderer's orientation.
+//!
+//! The default camera looks along +y with +z up and +x to the right of the image (camera.rs), so
+//! a head is upright and facing the viewer when index x runs to the patient's left, y to the
+//! back and z up: the LPS patient frame of DICOM and ITK. Readers hand over the direction of
+//! each index axis in LPS; axes are flipped and, for axis-aligned data acquired in another plane
+//! (sagittal, coronal), reordered to match. Nothing is resampled: oblique data keeps its grid
+//! and is drawn with its axes matched to the nearest patient axes, and the metadata says so.
+
+use crate::error::{Error, Result};
+use crate::volume::Scalars;
+
+/// What the reader found, for `runcast info`, and how the data was rearranged.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct Plan {
+    /// Output axis `o` is source axis `src_of[o]`.
+    pub src_of: [usize; 3],
+    /// Indexed by source axis: reverse it.
+    pub flip: [bool; 3],
+    /// Largest angle between an index axis and its nearest patient axis, in degrees.
+    pub oblique_deg: f64,
+    /// Letters each source axis points to, e.g. "RAS".
+    pub code: String,
+}
+
+impl Plan {
+    pub fn is_identity(&self) -> bool {
+        self.src_of == [0, 1, 2] && self.flip == [false; 3]
+    }
+}
+
+/// Plans the rearrangement for index-axis directions `axes[i]` in LPS, or `None` if they are
+/// degenerate (zero, non-finite, or two axes nearest to the same patient axis).
+pub(crate) fn plan(axes: [[f64; 3]; 3]) -> Option<Plan> {
+    let mut src_of = [usize::MAX; 3];
+    let mut flip = [false; 3];
+    let mut worst_cos: f64 = 1.0;
+    let mut code = String::new();
+    for (i, a) in axes.iter().enumerate() {
+        let len = a.iter().map(|x| x * x).sum::<f64>().sqrt();
+        if !len.is_finite() || len < 1e-12 {
+            return None;
+        }
+        let (k, c) = (0..3)
+            .map(|k| (k, a[k] / len))
+            .max_by(|x, y| x.1.abs().total_cmp(&y.1.abs()))?;
+        if src_of[k] != usize::MAX {
+            return None;
+        }
+        src_of[k] = i;
+        flip[i] = c < 0.0;
+        worst_cos = worst_cos.min(c.abs());
+        code.push(match (k, c < 0.0) {
+            (0, false) => 'L',
+            (0, true) => 'R',
+            (1, false) => 'P',
+            (1, true) => 'A',
+            (2, false) => 'S',
+            _ => 'I',
+        });
+    }
+    let oblique_deg = worst_cos.clamp(-1.0, 1.0).acos().to_degrees();
+    Some(Plan {
+        src_of,
+        flip,
+        oblique_deg,
+        code,
+    })
+}
+
+/// Applies `plan` to dims, spacing and data; returns the new ones and a line for the metadata.
+pub(crate) fn apply(
+    plan: &Plan,
+    dims: [usize; 3],
+    spacing: [f32; 3],
+    scalars: Scalars,
+) -> Result<([usize; 3], [f32; 3], Scalars, String)> {
+    let n = dims.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+    if n != Some(scalars.len()) {
+        return Err(Error::format(format!(
+            "dimensions {}x{}x{} do not match {} voxels",
+            dims[0],
+            dims[1],
+            dims[2],
+            scalars.len()
+        )));
+    }
+    let out_dims = plan.src_of.map(|a| dims[a]);
+    let out_spacing = plan.src_of.map(|a| spacing[a]);
+    let scalars = match scalars {
+        Scalars::U8(v) => Scalars::U8(rearrange(&v, dims, plan)),
+        Scalars::U16(v) => Scalars::U16(rearrange(&v, dims, plan)),
+        Scalars::I16(v) => Scalars::I16(rearrange(&v, dims, plan)),
+        Scalars::F32(v) => Scalars::F32(rearrange(&v, dims, plan)),
+    };
+    Ok((out_dims, out_spacing, scalars, describe(plan)))
+}
+
+fn describe(plan: &Plan) -> String {
+    let axis = ['x', 'y', 'z'];
+    let flipped: Vec<String> = (0..3)
+        .filter(|&i| plan.flip[i])
+        .map(|i| axis[i].to_string())
+        .collect();
+    let mut s = format!("file axes point {}", plan.code);
+    if plan.is_identity() {
+        s.push_str(", as rendered");
+    } else {
+        s.push_str("; rendered as LPS");
+        if plan.src_of != [0, 1, 2] {
+            let order: String = plan.src_of.iter().map(|&a| axis[a]).collect();
+            s.push_str(&format!(", axes reordered (file {order} → x y z)"));
+        }
+        if !flipped.is_empty() {
+            s.push_str(&format!(", {} flipped", flipped.join(" and ")));
+        }
+    }
+    if plan.oblique_deg > 0.5 {
+        s.push_str(&format!(
+            "; not axis-aligned (oblique by up to {:.1}°): drawn on the index grid, not resampled",
+            plan.oblique_deg
+        ));
+    }
+    s
+}
+
+fn rearrange<T: Copy>(v: &[T], d: [usize; 3], plan: &Plan) -> Vec<T> {
+    if plan.is_identity() {
+        return v.to_vec();
+    }
+    let stride = [1usize, d[0], d[0] * d[1]];
+    let od = plan.src_of.map(|a| d[a]);
+    let mut start = 0usize;
+    let mut step = [0isize; 3];
+    for o in 0..3 {
+        let a = plan.src_of[o];
+        if plan.flip[a] {
+            start += (d[a] - 1) * stride[a];
+            step[o] = -(stride[a] as isize);
+        } else {
+            step[o] = stride[a] as isize;
+        }
+    }
+    let mut out = Vec::with_capacity(v.len());
+    for z in 0..od[2] {
+        for y in 0..od[1] {
+            let base = start as isize + z as isize * step[2] + y as isize * step[1];
+            out.extend((0..od[0]).map(|x| v[(base + x as isize * step[0]) as usize]));
+        }
+    }
+    out
+}
+
+/// Direction cosines as written in RAS (NIfTI) turned into LPS.
+pub(crate) fn ras_to_lps(axes: [[f64; 3]; 3]) -> [[f64; 3]; 3] {
+    axes.map(|a| [-a[0], -a[1], a[2]])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn identity_and_flips() {
+        let p = plan([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]).unwrap();
+        assert!(p.is_identity());
+        assert_eq!(p.code, "LPS");
+        // NIfTI's usual RAS: x and y flip.
+        let p = plan(ras_to_lps([
+            [1.0, 0.0, 0.0],
+            [0.0, 1.0, 0.0],
+            [0.0, 0.0, 1.0],
+        ]))
+        .unwrap();
+        assert_eq!(p.flip, [true, true, false]);
+        assert_eq!(p.code, "RAS");
+        let v: Vec<u8> = (0..8).collect();
+        let (d, _, s, text) = apply(&p, [2, 2, 2], [1.0; 3], Scalars::U8(v)).unwrap();
+        assert_eq!(d, [2, 2, 2]);
+        let Scalars::U8(s) = s else { panic!() };
+        assert_eq!(s, [3, 2, 1, 0, 7, 6, 5, 4]);
+        assert!(text.contains("x and y flipped"), "{text}");
+    }
+
+    #[test]
+    fn sagittal_is_reordered_and_oblique_reported() {
+        // Index x runs anterior→posterior, y superior→inferior, z right→left (a sagittal stack).
+        let p = plan([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]).unwrap();
+        assert_eq!(p.src_of, [2, 0, 1]);
+        assert_eq!(p.flip, [false, true, false]);
+        let v: Vec<u16> = (0..24).collect();
+        let (d, sp, s, _) = apply(&p, [2, 3, 4], [1.0, 2.0, 3.0], Scalars::U16(v)).unwrap();
+        assert_eq!(d, [4, 2, 3]);
+        assert_eq!(sp, [3.0, 1.0, 2.0]);
+        let Scalars::U16(s) = s else { panic!() };
+        // Output (0,0,0): source x=0, y=last (flipped), z=0 → index 0 + 2*2 = 4.
+        assert_eq!(s[0], 4);
+        // Output x steps along source z (stride 6).
+        assert_eq!(s[1], 10);
+        let t = 10f64.to_radians();
+        let p = plan([
+            [t.cos(), t.sin(), 0.0],
+            [-t.sin(), t.cos(), 0.0],
+            [0.0, 0.0, 1.0],
+        ])
+        .unwrap();
+        assert!(p.is_identity());
+        assert!(
+            describe(&p).contains("oblique by up to 10.0°"),
+            "{}",
+            describe(&p)
+        );
+        assert!(plan([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]).is_none());
+        assert!(plan([[0.0; 3], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]).is_none());
+    }
+}
