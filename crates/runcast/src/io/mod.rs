@@ -2,11 +2,13 @@
 
 mod elements;
 mod metaimage;
+mod nifti;
 mod nrrd;
 mod orient;
 mod raw;
 
 pub use metaimage::read_metaimage;
+pub use self::nifti::read_nifti;
 pub use nrrd::read_nrrd;
 pub use raw::{RawSpec, parse_raw_name, read_raw};
 
@@ -49,6 +51,9 @@ pub fn open(name: &str, opts: &ReadOptions) -> Result<Volume> {
     if ext(&[".mha", ".mhd"]) {
         return read_metaimage(path, opts.max_voxels);
     }
+    if ext(&[".nii", ".nii.gz"]) {
+        return read_nifti(path, opts.max_voxels);
+    }
     if ext(&[".raw", ".bin", ".dat"]) {
         return read_raw(path, None, opts.max_voxels);
     }
@@ -61,11 +66,12 @@ pub fn open(name: &str, opts: &ReadOptions) -> Result<Volume> {
         match sniff(&head) {
             Some(Format::Nrrd) => return read_nrrd(path, opts.max_voxels),
             Some(Format::MetaImage) => return read_metaimage(path, opts.max_voxels),
+            Some(Format::Nifti) => return read_nifti(path, opts.max_voxels),
             None => {}
         }
     }
     Err(Error::Unsupported(format!(
-        "{name}: unknown volume format (known: .nrrd, .nhdr, .mha, .mhd, \
+        "{name}: unknown volume format (known: .nrrd, .nhdr, .mha, .mhd, .nii, .nii.gz, \
          NAME_XxYxZ_TYPE.raw, raw with --dims/--type, phantom:shepp-logan, phantom:marschner-lobb)"
     )))
 }
@@ -74,12 +80,19 @@ pub fn open(name: &str, opts: &ReadOptions) -> Result<Volume> {
 enum Format {
     Nrrd,
     MetaImage,
+    Nifti,
 }
 
 /// Recognises a format from the first bytes of a file.
 fn sniff(head: &[u8]) -> Option<Format> {
     if head.starts_with(b"NRRD") {
         return Some(Format::Nrrd);
+    }
+    if head.get(344..348).is_some_and(|m| m == b"n+1\0" || m == b"ni1\0") {
+        return Some(Format::Nifti);
+    }
+    if head.starts_with(&[0x1f, 0x8b]) && gunzipped_head(head).get(344..348).is_some_and(|m| m == b"n+1\0") {
+        return Some(Format::Nifti);
     }
     // MetaImage has no magic; its headers start with one of these keys.
     let text = String::from_utf8_lossy(head);
@@ -88,6 +101,13 @@ fn sniff(head: &[u8]) -> Option<Format> {
         return Some(Format::MetaImage);
     }
     None
+}
+
+/// The first bytes a gzip stream holds (as many as `head` yields), for sniffing.
+fn gunzipped_head(head: &[u8]) -> Vec<u8> {
+    let mut out = Vec::new();
+    let _ = flate2::read::GzDecoder::new(head).take(512).read_to_end(&mut out);
+    out
 }
 
 /// Reads a whole file, refusing files far larger than `max_bytes` so a wrong path to a huge
