@@ -1,11 +1,360 @@
-use anyhow::Result;
+//! `runcast bench`: the paper's Table 1, measured in one run on this machine.
+
+use crate::cli::{CameraArgs, parse_size};
+use anyhow::{Context, Result};
 use clap::Args;
+use runcast::codec::Encoder;
+use runcast::engine::{Coefficients, Engine, Strategy};
+use runcast::io::ReadOptions;
+use runcast::runimage::{BuildOptions, RunImage, Smoothing, no_progress};
+use runcast::transfer::{TransferFunction, Units};
+use runcast::{Camera, DirectRenderer, Image, Lighting, Lut, LutContext, RenderSettings, Volume};
+use serde::Serialize;
+use std::path::PathBuf;
+use std::time::Instant;
 
 #[derive(Args, Debug)]
 pub struct BenchArgs {
+    /// Volumes to measure (files or phantom:NAME).
+    #[arg(required = true)]
     pub volumes: Vec<String>,
+    /// Image side (or WxH).
+    #[arg(long, default_value = "512")]
+    pub size: String,
+    /// Camera JSON file.
+    #[arg(long)]
+    pub camera: Option<PathBuf>,
+    /// Use this TF (preset or file) instead of the two generated ones.
+    #[arg(long)]
+    pub tf: Option<String>,
+    /// TF changes timed per cell (the median is reported).
+    #[arg(long, default_value_t = 21)]
+    pub reps: usize,
+    /// Only the unshaded rows.
+    #[arg(long)]
+    pub unshaded_only: bool,
+    /// Only these unshaded thresholds (comma separated).
+    #[arg(long, value_delimiter = ',')]
+    pub thresholds: Option<Vec<u32>>,
+    /// Write the numbers as JSON too.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
 }
 
-pub fn run(_a: BenchArgs) -> Result<()> {
-    anyhow::bail!("not yet")
+#[derive(Serialize, Default, Clone)]
+struct Row {
+    dataset: String,
+    tf: String,
+    shaded: bool,
+    smoothed: bool,
+    threshold: f32,
+    direct_ms: f64,
+    samples_ms: f64,
+    ratio_greedy: f64,
+    ratio_knots: f64,
+    decode_ms: f64,
+    table_ms: Option<f64>,
+    exact_ms: f64,
+    exact_local_ms: f64,
+    psnr_db: f64,
+    table_psnr_db: Option<f64>,
+    table_max_err: Option<f32>,
+    exact_max_err: f32,
+    build_s: f64,
+    run_bytes: u64,
+    raw_bytes: u64,
+    distinct_polys: usize,
+    paper: Option<[f64; 4]>,
+}
+
+/// The paper's Table 1: (no compr. ms, ratio, with compr. ms, w/tables ms), per row.
+fn paper_reference(name: &str, shaded: bool, smoothed: bool, t: f32) -> Option<[f64; 4]> {
+    let n = name.to_ascii_lowercase();
+    let key = (shaded, smoothed, (t * 100.0).round() as i32);
+    let v = if n.contains("neghip") {
+        match key {
+            (false, false, 800) => [15.0, 9.5, 15.0, 10.0],
+            (false, false, 500) => [15.0, 7.5, 20.0, 10.0],
+            (false, false, 100) => [15.0, 4.0, 20.0, 10.0],
+            (false, false, 0) => [15.0, 2.0, 15.0, 10.0],
+            (true, false, 30) => [30.0, 10.7, 30.0, f64::NAN],
+            (true, false, 20) => [30.0, 6.8, 30.0, f64::NAN],
+            (true, false, 10) => [30.0, 4.1, 45.0, f64::NAN],
+            (true, false, 5) => [30.0, 2.6, 30.0, f64::NAN],
+            _ => return None,
+        }
+    } else if n.contains("cthead") || n.contains("ct-head") {
+        match key {
+            (false, false, 800) => [80.0, 11.0, 140.0, 50.0],
+            (false, false, 500) => [80.0, 8.0, 150.0, 50.0],
+            (false, false, 100) => [90.0, 3.4, 170.0, 70.0],
+            (false, false, 0) => [90.0, 1.5, 110.0, 110.0],
+            (false, true, 800) => [80.0, 13.8, 125.0, 50.0],
+            (false, true, 500) => [80.0, 10.0, 140.0, 50.0],
+            (false, true, 100) => [80.0, 4.2, 170.0, 60.0],
+            (false, true, 0) => [80.0, 1.9, 120.0, 100.0],
+            (true, false, 30) => [250.0, 5.4, 300.0, f64::NAN],
+            (true, false, 20) => [250.0, 3.6, 300.0, f64::NAN],
+            (true, false, 10) => [250.0, 2.3, 350.0, f64::NAN],
+            (true, false, 5) => [250.0, 1.8, 280.0, f64::NAN],
+            (true, true, 30) => [250.0, 7.3, 300.0, f64::NAN],
+            (true, true, 20) => [250.0, 4.6, 320.0, f64::NAN],
+            (true, true, 10) => [250.0, 2.7, 350.0, f64::NAN],
+            (true, true, 5) => [250.0, 2.1, 300.0, f64::NAN],
+            _ => return None,
+        }
+    } else {
+        return None;
+    };
+    Some(v)
+}
+
+/// The two TFs of every dataset, in relative units so they fit any value range: a
+/// semi-transparent one under which few rays terminate early, and a mostly opaque one.
+fn generated_tfs() -> Vec<TransferFunction> {
+    let color = vec![[0.0, 0.9, 0.4, 0.2], [0.4, 0.95, 0.85, 0.6], [1.0, 1.0, 1.0, 1.0]];
+    vec![
+        TransferFunction {
+            name: "semi".into(),
+            units: Units::Relative,
+            opacity: vec![[0.0, 0.0], [0.08, 0.0], [0.3, 0.02], [0.6, 0.06], [1.0, 0.12]],
+            color: color.clone(),
+            shading: None,
+        },
+        TransferFunction {
+            name: "opaque".into(),
+            units: Units::Relative,
+            opacity: vec![[0.0, 0.0], [0.15, 0.0], [0.3, 0.7], [0.6, 0.9], [1.0, 1.0]],
+            color,
+            shading: None,
+        },
+    ]
+}
+
+/// The i-th TF change: every opacity point but the first and last moves a little, so the
+/// whole TF changes (nothing can be served from a previous frame).
+fn global_change(tf: &TransferFunction, i: usize) -> TransferFunction {
+    let mut t = tf.clone();
+    let f = 0.8 + 0.4 * ((i * 7919) % 97) as f64 / 97.0;
+    let n = t.opacity.len();
+    for p in t.opacity[1..n.saturating_sub(1)].iter_mut() {
+        p[1] = (p[1] * f).min(1.0);
+    }
+    t.opacity[n - 1][1] = (tf.opacity[n - 1][1] * f).min(1.0);
+    t
+}
+
+/// The i-th local edit: one interior control point moves along x by a small amount.
+fn local_edit(tf: &TransferFunction, i: usize) -> TransferFunction {
+    let mut t = tf.clone();
+    let k = 2.min(t.opacity.len() - 1);
+    let (lo, hi) = (t.opacity[k - 1][0], t.opacity.get(k + 1).map_or(t.opacity[k][0], |p| p[0]));
+    let w = (hi - lo) * 0.1;
+    t.opacity[k][0] += w * (((i % 5) as f64) - 2.0) / 2.0;
+    t.opacity[k][1] = (t.opacity[k][1] * (1.0 + 0.05 * (i % 3) as f64)).min(1.0);
+    t
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn time_changes(reps: usize, mut f: impl FnMut(usize) -> Result<()>) -> Result<f64> {
+    // One warm-up frame builds the strategy's caches; then every timed frame has a new TF.
+    f(0)?;
+    let mut t = Vec::with_capacity(reps);
+    for i in 1..=reps.max(1) {
+        let s = Instant::now();
+        f(i)?;
+        t.push(s.elapsed().as_secs_f64() * 1e3);
+    }
+    Ok(median(t))
+}
+
+pub fn run(a: BenchArgs) -> Result<()> {
+    let (w, h) = parse_size(&a.size)?;
+    let camera = CameraArgs {
+        size: format!("{w}x{h}"),
+        camera: a.camera.clone(),
+        azimuth: 0.0,
+        elevation: 0.0,
+        zoom: 1.0,
+        perspective: None,
+    }
+    .camera()?;
+    let tfs = match &a.tf {
+        Some(t) => vec![runcast::transfer::load(t)?],
+        None => generated_tfs(),
+    };
+    let machine = machine_line();
+    println!("runcast bench — {machine}; image {w}x{h}; median of {} TF changes per cell", a.reps);
+    let mut all = Vec::new();
+    for name in &a.volumes {
+        let vol = runcast::io::open(name, &ReadOptions::default()).with_context(|| format!("opening {name}"))?;
+        let short = std::path::Path::new(name).file_stem().map_or(name.clone(), |s| s.to_string_lossy().into_owned());
+        for tf in &tfs {
+            let rows = bench_dataset(&vol, &short, &camera, tf, &a)?;
+            print_table(&short, tf, &vol, &rows);
+            all.extend(rows);
+        }
+    }
+    if let Some(p) = &a.json {
+        let doc = serde_json::json!({ "machine": machine, "width": w, "height": h, "reps": a.reps, "rows": all });
+        runcast::image::write_atomic(p, serde_json::to_string_pretty(&doc)?.as_bytes())?;
+        eprintln!("wrote {}", p.display());
+    }
+    Ok(())
+}
+
+fn bench_dataset(vol: &Volume, name: &str, camera: &Camera, tf: &TransferFunction, a: &BenchArgs) -> Result<Vec<Row>> {
+    let mut rows = Vec::new();
+    let unshaded: Vec<u32> = a.thresholds.clone().unwrap_or(vec![8, 5, 1, 0]);
+    let shaded = if a.unshaded_only { vec![] } else { vec![0.3f32, 0.2, 0.1, 0.05] };
+    for shading in [false, true] {
+        if shading && shaded.is_empty() {
+            continue;
+        }
+        let lighting = shading.then(Lighting::default);
+        let settings = RenderSettings { shading: lighting.clone(), ..Default::default() };
+        let coef = lighting.as_ref().map(|l| Coefficients { ambient: l.ambient, diffuse: l.diffuse, specular: l.specular });
+        // The direct ray caster: samples, classifies and composites from the volume each frame.
+        let direct = DirectRenderer::new(vol, camera, &settings)?;
+        let ctx = LutContext::new(vol, direct.sampler().step_ratio());
+        let direct_ms = time_changes(a.reps.min(7), |i| {
+            direct.render(&Lut::new(&global_change(tf, i), &ctx));
+            Ok(())
+        })?;
+        let base_lut = Lut::new(tf, &ctx);
+        for smooth in [Smoothing::None, Smoothing::Median3] {
+            // Reference: threshold 0, no smoothing.
+            let reference = {
+                let opts = BuildOptions { settings: settings.clone(), shade_threshold: 0.0, ..Default::default() };
+                let mut e = Engine::new(RunImage::build(vol, camera, &opts, &no_progress)?);
+                e.render(&base_lut, Strategy::Decode, coef)?.0
+            };
+            let mut samples_ms = f64::NAN;
+            let thresholds: Vec<f32> = if shading { shaded.clone() } else { unshaded.iter().map(|&t| t as f32).collect() };
+            for t in thresholds {
+                let mut opts = BuildOptions { settings: settings.clone(), smooth, ..Default::default() };
+                if shading {
+                    opts.threshold = 0;
+                    opts.shade_threshold = t;
+                } else {
+                    opts.threshold = t as u32;
+                }
+                let runs = RunImage::build(vol, camera, &opts, &no_progress)?;
+                let build_s = runs.stats.build_seconds;
+                let knots = RunImage::build(vol, camera, &BuildOptions { encoder: Encoder::Knots, ..opts.clone() }, &no_progress)?;
+                let mut row = Row {
+                    dataset: name.into(),
+                    tf: tf.name.clone(),
+                    shaded: shading,
+                    smoothed: smooth != Smoothing::None,
+                    threshold: t,
+                    direct_ms,
+                    ratio_greedy: runs.stats.ratio(),
+                    ratio_knots: knots.stats.ratio(),
+                    build_s,
+                    run_bytes: runs.stats.density_bytes + runs.stats.shade_bytes,
+                    raw_bytes: runs.stats.raw_bytes,
+                    paper: paper_reference(name, shading, smooth != Smoothing::None, t),
+                    ..Default::default()
+                };
+                drop(knots);
+                let mut e = Engine::new(runs);
+                if samples_ms.is_nan() {
+                    e.attach_samples(vol)?;
+                    samples_ms = time_changes(a.reps, |i| {
+                        e.render(&Lut::new(&global_change(tf, i), &ctx), Strategy::Samples, coef)?;
+                        Ok(())
+                    })?;
+                }
+                row.samples_ms = samples_ms;
+                let (decode_img, _) = e.render(&base_lut, Strategy::Decode, coef)?;
+                row.psnr_db = decode_img.psnr(&reference);
+                row.decode_ms = time_changes(a.reps, |i| {
+                    e.render(&Lut::new(&global_change(tf, i), &ctx), Strategy::Decode, coef)?;
+                    Ok(())
+                })?;
+                if !shading {
+                    e.invalidate();
+                    let (timg, _) = e.render(&base_lut, Strategy::Table, coef)?;
+                    row.table_psnr_db = Some(timg.psnr(&decode_img));
+                    row.table_max_err = Some(timg.max_diff(&decode_img));
+                    row.table_ms = Some(time_changes(a.reps, |i| {
+                        e.render(&Lut::new(&global_change(tf, i), &ctx), Strategy::Table, coef)?;
+                        Ok(())
+                    })?);
+                }
+                e.invalidate();
+                let (ximg, _) = e.render(&base_lut, Strategy::Exact, coef)?;
+                row.exact_max_err = ximg.max_diff(&decode_img);
+                row.exact_ms = time_changes(a.reps, |i| {
+                    e.render(&Lut::new(&global_change(tf, i), &ctx), Strategy::Exact, coef)?;
+                    Ok(())
+                })?;
+                // Local edits start from a rendered base TF so only the edit is new.
+                e.render(&base_lut, Strategy::Exact, coef)?;
+                row.exact_local_ms = time_changes(a.reps, |i| {
+                    e.render(&Lut::new(&local_edit(tf, i), &ctx), Strategy::Exact, coef)?;
+                    Ok(())
+                })?;
+                row.distinct_polys = e.distinct_polys().unwrap_or(0);
+                eprintln!(
+                    "  {name} {} {}{} t={t}: exact {:.1} ms, decode {:.1} ms",
+                    tf.name,
+                    if shading { "shaded " } else { "" },
+                    if smooth != Smoothing::None { "median " } else { "" },
+                    row.exact_ms,
+                    row.decode_ms
+                );
+                rows.push(row);
+            }
+        }
+    }
+    Ok(rows)
+}
+
+fn print_table(name: &str, tf: &TransferFunction, vol: &Volume, rows: &[Row]) {
+    let [x, y, z] = vol.dims();
+    println!();
+    println!("## {name} ({x}x{y}x{z} {}), TF '{}'", vol.scalar_type().name(), tf.name);
+    println!();
+    println!(
+        "| mode | err | direct ms | samples ms | ratio greedy | ratio knots | decode ms | table ms | exact ms | exact local ms | PSNR dB | table PSNR dB | build s | MiB | paper: no compr. ms / ratio / with compr. ms / tables ms |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    for r in rows {
+        let mode = format!("{}{}", if r.shaded { "shaded" } else { "unshaded" }, if r.smoothed { " + median" } else { "" });
+        let opt = |v: Option<f64>, p: usize| v.map_or("–".to_string(), |v| format!("{v:.p$}"));
+        let paper = r.paper.map_or("–".into(), |p| {
+            format!("{} / {} / {} / {}", p[0], p[1], p[2], if p[3].is_nan() { "–".into() } else { p[3].to_string() })
+        });
+        println!(
+            "| {mode} | {} | {:.1} | {:.1} | {:.2} | {:.2} | {:.1} | {} | {:.2} | {:.2} | {} | {} | {:.2} | {:.1} | {paper} |",
+            r.threshold,
+            r.direct_ms,
+            r.samples_ms,
+            r.ratio_greedy,
+            r.ratio_knots,
+            r.decode_ms,
+            opt(r.table_ms, 1),
+            r.exact_ms,
+            r.exact_local_ms,
+            if r.psnr_db.is_infinite() { "∞".into() } else { format!("{:.1}", r.psnr_db) },
+            opt(r.table_psnr_db.map(|v| if v.is_infinite() { 99.0 } else { v }), 1),
+            r.build_s,
+            r.run_bytes as f64 / (1 << 20) as f64,
+        );
+    }
+    let _ = Image::new(1, 1);
+}
+
+fn machine_line() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| s.lines().find(|l| l.starts_with("model name")).map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string()))
+        .unwrap_or_else(|| "unknown CPU".into());
+    format!("{cpu}, {} threads", rayon::current_num_threads())
 }
