@@ -206,12 +206,33 @@ pub struct RenderArgs {
 
 #[derive(ClapArgs, Debug)]
 pub struct ViewArgs {
-    /// Volume to open (default: the built-in Shepp-Logan phantom).
+    /// Volume to open (default: the built-in Shepp-Logan phantom at 256^3).
     pub volume: Option<String>,
+    /// Port to listen on (default: a free one).
     #[arg(long)]
     pub port: Option<u16>,
+    /// Open the URL in the default browser (xdg-open).
     #[arg(long)]
     pub open: bool,
+    /// Listen on this address instead of 127.0.0.1. Anything but loopback exposes the editor to
+    /// the network (token-protected, unencrypted) and prints a warning.
+    #[arg(long)]
+    pub bind: Option<std::net::IpAddr>,
+    /// Transfer function to start with: a preset name or a JSON file.
+    #[arg(long)]
+    pub tf: Option<String>,
+    /// Largest image side a page may ask for.
+    #[arg(long, default_value_t = 2048)]
+    pub max_size: u32,
+    /// Most memory one page's run cache may use, in MiB.
+    #[arg(long, default_value_t = 1024)]
+    pub max_cache_mib: usize,
+    /// Render every frame directly instead of from the run cache (the reference).
+    #[arg(long)]
+    pub direct: bool,
+    /// Refuse volumes with more voxels than this.
+    #[arg(long, default_value_t = runcast::volume::DEFAULT_MAX_VOXELS)]
+    pub max_voxels: u64,
 }
 
 pub fn info(a: InfoArgs) -> Result<()> {
@@ -268,8 +289,25 @@ pub fn render(a: RenderArgs) -> Result<()> {
     Ok(())
 }
 
-pub fn view(_a: ViewArgs) -> Result<()> {
-    bail!("the browser editor is not built yet")
+pub fn view(a: ViewArgs) -> Result<()> {
+    let name = a.volume.clone().unwrap_or_else(|| "phantom:shepp-logan:256".to_string());
+    let start = Instant::now();
+    let vol = runcast::io::open(&name, &ReadOptions { raw: None, max_voxels: a.max_voxels })?;
+    log_slow(start, &format!("read {name}"));
+    let mut config = runcast_server::ServerConfig::new(vol, &name);
+    if let Some(ip) = a.bind {
+        config.bind = ip;
+        config.allow_remote = true;
+    }
+    config.port = a.port.unwrap_or(0);
+    config.open_browser = a.open;
+    config.initial_tf = a.tf.as_deref().map(runcast::transfer::load).transpose()?;
+    config.limits.max_side = a.max_size.clamp(16, runcast::camera::MAX_IMAGE_SIDE);
+    config.limits.max_cache_bytes = a.max_cache_mib.saturating_mul(1 << 20);
+    if a.direct {
+        config.source = runcast_server::direct_factory();
+    }
+    runcast_server::serve(config)
 }
 
 fn log_slow(start: Instant, what: &str) {

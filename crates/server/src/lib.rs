@@ -1,1 +1,586 @@
-//! placeholder
+//! # runcast-server — the live transfer-function editor behind `runcast view`
+//!
+//! A small axum server on loopback that serves an embedded page (plain HTML/CSS/JS modules, no
+//! build step) and one WebSocket per page. The page sends TF, settings and camera changes; a
+//! worker per page renders the latest state with a [`FrameSource`] and sends frames back tagged
+//! with the version they show (see [`protocol`]).
+//!
+//! Security (any page in the user's browser can try to reach a loopback port): the server binds
+//! 127.0.0.1 unless told otherwise; the WebSocket needs the random per-run token printed in the
+//! URL and an `Origin` equal to the page's own; `Host` is checked against the loopback names to
+//! defeat DNS rebinding; only embedded assets are served; messages are size- and rate-limited and
+//! validated, and image size, sessions and cache memory are capped.
+
+pub mod protocol;
+pub mod session;
+pub mod source;
+
+pub use source::{
+    BuildSettings, BuildStats, DirectSource, Encoder, EngineSource, FrameSettings, FrameSource,
+    FrameStats, Smoothing, SourceFactory, Strategy, direct_factory, engine_factory,
+};
+
+use anyhow::{Context, Result, bail};
+use axum::Router;
+use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
+use axum::extract::{Path, RawQuery, State};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+use futures_util::{SinkExt, StreamExt};
+use protocol::{ClientMsg, ImportFormat, MAX_MESSAGE, ViewSettings};
+use runcast::{Camera, TransferFunction, Volume};
+use serde_json::json;
+use std::net::{IpAddr, Ipv4Addr, SocketAddr};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Instant;
+use tokio::sync::mpsc;
+
+/// Caps on what one server will do for its clients.
+#[derive(Clone, Debug)]
+pub struct Limits {
+    /// Largest image side a page may ask for.
+    pub max_side: u32,
+    /// Pages connected at once; more are refused with 503.
+    pub max_sessions: usize,
+    /// Memory one page's cache may use ([`BuildSettings::max_bytes`]).
+    pub max_cache_bytes: usize,
+    /// Client messages per second per page, with bursts up to `burst`; excess is dropped.
+    pub rate_per_sec: f64,
+    pub burst: f64,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            max_side: 2048,
+            max_sessions: 32,
+            max_cache_bytes: 1 << 30,
+            rate_per_sec: 2000.0,
+            burst: 2000.0,
+        }
+    }
+}
+
+pub struct ServerConfig {
+    pub volume: Arc<Volume>,
+    /// Shown in the page.
+    pub volume_name: String,
+    /// Address to listen on; anything but loopback needs `allow_remote`.
+    pub bind: IpAddr,
+    /// 0 picks a free port.
+    pub port: u16,
+    pub allow_remote: bool,
+    /// The TF a new page starts with (default: a preset that suits the volume).
+    pub initial_tf: Option<TransferFunction>,
+    pub limits: Limits,
+    pub source: SourceFactory,
+    /// Run `xdg-open` on the URL once listening (ignoring failure).
+    pub open_browser: bool,
+    /// Settings a new page starts with (the page may change them at once).
+    pub settings: ViewSettings,
+}
+
+impl ServerConfig {
+    pub fn new(volume: Volume, volume_name: impl Into<String>) -> Self {
+        ServerConfig {
+            volume: Arc::new(volume),
+            volume_name: volume_name.into(),
+            bind: IpAddr::V4(Ipv4Addr::LOCALHOST),
+            port: 0,
+            allow_remote: false,
+            initial_tf: None,
+            limits: Limits::default(),
+            source: engine_factory(),
+            open_browser: false,
+            settings: ViewSettings::default(),
+        }
+    }
+}
+
+/// A running server.
+pub struct Server {
+    pub addr: SocketAddr,
+    pub token: String,
+    task: tokio::task::JoinHandle<()>,
+}
+
+impl Server {
+    /// The URL to open, token included.
+    pub fn url(&self) -> String {
+        let host = match self.addr.ip() {
+            ip if ip.is_unspecified() => "127.0.0.1".to_string(),
+            IpAddr::V6(ip) => format!("[{ip}]"),
+            ip => ip.to_string(),
+        };
+        format!("http://{host}:{}/?token={}", self.addr.port(), self.token)
+    }
+    /// Runs until the process ends.
+    pub async fn wait(self) -> Result<()> {
+        self.task.await.context("server task")
+    }
+    pub fn stop(&self) {
+        self.task.abort();
+    }
+}
+
+/// Blocking entry point for the CLI: listens, prints the URL, serves until killed.
+pub fn serve(config: ServerConfig) -> Result<()> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    rt.block_on(async move {
+        let open = config.open_browser;
+        let server = start(config).await?;
+        let url = server.url();
+        println!("runcast view: {url}");
+        use std::io::Write;
+        let _ = std::io::stdout().flush();
+        if open {
+            // Best effort: a missing xdg-open or display is not an error.
+            let _ = std::process::Command::new("xdg-open")
+                .arg(&url)
+                .stdout(std::process::Stdio::null())
+                .stderr(std::process::Stdio::null())
+                .spawn();
+        }
+        server.wait().await
+    })
+}
+
+struct App {
+    vol: Arc<Volume>,
+    token: String,
+    port: u16,
+    loopback: bool,
+    limits: Limits,
+    source: SourceFactory,
+    hello: serde_json::Value,
+    initial_tf: TransferFunction,
+    settings: ViewSettings,
+    sessions: AtomicUsize,
+}
+
+/// Listens and serves in the current tokio runtime; returns once the port is bound.
+pub async fn start(config: ServerConfig) -> Result<Server> {
+    let loopback = config.bind.is_loopback();
+    if !loopback && !config.allow_remote {
+        bail!(
+            "refusing to listen on {} without the explicit remote flag (--bind)",
+            config.bind
+        );
+    }
+    if !loopback {
+        eprintln!(
+            "runcast view: WARNING: listening on {} — anyone who can reach it and has the token can use the \
+             editor; the connection is unencrypted",
+            config.bind
+        );
+    }
+    let listener = tokio::net::TcpListener::bind((config.bind, config.port))
+        .await
+        .with_context(|| format!("listening on {}:{}", config.bind, config.port))?;
+    let addr = listener.local_addr()?;
+    let token = random_token()?;
+    let initial_tf = match config.initial_tf {
+        Some(tf) => tf,
+        None => default_tf(&config.volume),
+    };
+    config
+        .settings
+        .validate(config.limits.max_side)
+        .map_err(|e| anyhow::anyhow!("initial settings: {e}"))?;
+    let hello = hello(
+        &config.volume,
+        &config.volume_name,
+        &initial_tf,
+        &config.settings,
+        &config.limits,
+    );
+    let app = Arc::new(App {
+        vol: config.volume,
+        token: token.clone(),
+        port: addr.port(),
+        loopback,
+        limits: config.limits,
+        source: config.source,
+        hello,
+        initial_tf,
+        settings: config.settings,
+        sessions: AtomicUsize::new(0),
+    });
+    let router = Router::new()
+        .route("/", get(index))
+        .route("/ws", get(ws_handler))
+        .route("/{file}", get(asset))
+        .with_state(app);
+    let task = tokio::spawn(async move {
+        if let Err(e) = axum::serve(listener, router).await {
+            eprintln!("runcast view: server stopped: {e}");
+        }
+    });
+    Ok(Server { addr, token, task })
+}
+
+fn random_token() -> Result<String> {
+    let mut b = [0u8; 16];
+    getrandom::fill(&mut b).map_err(|e| anyhow::anyhow!("no randomness for the token: {e}"))?;
+    Ok(b.iter().map(|x| format!("{x:02x}")).collect())
+}
+
+/// CT-like volumes (HU, or unsigned CT numbers spanning more than 8 bits) start with skin and
+/// bone; everything else with a grey ramp.
+fn default_tf(vol: &Volume) -> TransferFunction {
+    let ct = vol.hounsfield
+        || (vol.scalar_type() != runcast::ScalarType::U8 && vol.value_range().1 > 1500.0);
+    let name = if ct { "ct-skin-bone" } else { "grey" };
+    runcast::transfer::preset(name).unwrap_or_else(|_| TransferFunction {
+        name: "ramp".into(),
+        units: runcast::transfer::Units::Relative,
+        opacity: vec![[0.0, 0.0], [1.0, 0.5]],
+        color: vec![],
+        shading: None,
+    })
+}
+
+fn hello(
+    vol: &Volume,
+    name: &str,
+    tf: &TransferFunction,
+    settings: &ViewSettings,
+    limits: &Limits,
+) -> serde_json::Value {
+    let d = vol.domain();
+    let hist = vol.histogram(d.len().clamp(1, 1024));
+    let presets: Vec<TransferFunction> = runcast::transfer::PRESETS
+        .iter()
+        .filter_map(|p| runcast::transfer::preset(p).ok())
+        .collect();
+    json!({
+        "type": "hello",
+        "server": env!("CARGO_PKG_VERSION"),
+        "volume": {
+            "name": name,
+            "dims": vol.dims(),
+            "spacing": vol.spacing(),
+            "scalar_type": vol.scalar_type().name(),
+            "value_range": [vol.value_range().0, vol.value_range().1],
+            "domain": d,
+            "hu_offset": vol.hu_offset(),
+            "hounsfield": vol.hounsfield,
+        },
+        "histogram": hist,
+        "presets": presets,
+        "tf": tf,
+        "settings": settings,
+        "camera": Camera::default(),
+        "limits": {
+            "max_side": limits.max_side,
+            "max_points": runcast::transfer::MAX_POINTS,
+            "max_message": MAX_MESSAGE,
+            "preview_side": session::PREVIEW_SIDE,
+        },
+    })
+}
+
+/// The embedded page: nothing is ever read from disk.
+const ASSETS: &[(&str, &str, &str)] = &[
+    (
+        "index.html",
+        "text/html; charset=utf-8",
+        include_str!("../assets/index.html"),
+    ),
+    (
+        "style.css",
+        "text/css; charset=utf-8",
+        include_str!("../assets/style.css"),
+    ),
+    (
+        "main.js",
+        "text/javascript; charset=utf-8",
+        include_str!("../assets/main.js"),
+    ),
+    (
+        "tfeditor.js",
+        "text/javascript; charset=utf-8",
+        include_str!("../assets/tfeditor.js"),
+    ),
+    (
+        "tfmodel.js",
+        "text/javascript; charset=utf-8",
+        include_str!("../assets/tfmodel.js"),
+    ),
+    (
+        "favicon.svg",
+        "image/svg+xml",
+        include_str!("../assets/favicon.svg"),
+    ),
+];
+
+fn host_ok(app: &App, headers: &HeaderMap) -> bool {
+    let Some(host) = headers.get(header::HOST).and_then(|h| h.to_str().ok()) else {
+        return false;
+    };
+    if !app.loopback {
+        return true;
+    }
+    let p = app.port;
+    [
+        format!("127.0.0.1:{p}"),
+        format!("localhost:{p}"),
+        format!("[::1]:{p}"),
+    ]
+    .iter()
+    .any(|h| h == host)
+}
+
+fn forbidden(why: &'static str) -> Response {
+    (StatusCode::FORBIDDEN, why).into_response()
+}
+
+async fn index(State(app): State<Arc<App>>, headers: HeaderMap) -> Response {
+    serve_asset(&app, &headers, "index.html")
+}
+
+async fn asset(
+    State(app): State<Arc<App>>,
+    headers: HeaderMap,
+    Path(file): Path<String>,
+) -> Response {
+    serve_asset(&app, &headers, &file)
+}
+
+fn serve_asset(app: &App, headers: &HeaderMap, file: &str) -> Response {
+    if !host_ok(app, headers) {
+        return forbidden("unexpected Host header");
+    }
+    let Some((_, ty, body)) = ASSETS.iter().find(|(n, _, _)| *n == file) else {
+        return (StatusCode::NOT_FOUND, "not found").into_response();
+    };
+    let mut r = (*body).into_response();
+    let h = r.headers_mut();
+    h.insert(header::CONTENT_TYPE, HeaderValue::from_static(ty));
+    h.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
+    h.insert(
+        header::X_CONTENT_TYPE_OPTIONS,
+        HeaderValue::from_static("nosniff"),
+    );
+    // The token is in the URL: never send it on as a referrer.
+    h.insert(
+        header::REFERRER_POLICY,
+        HeaderValue::from_static("no-referrer"),
+    );
+    h.insert(
+        header::CONTENT_SECURITY_POLICY,
+        HeaderValue::from_static(
+            "default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' blob: data:; \
+             connect-src 'self'; frame-ancestors 'none'; base-uri 'none'; form-action 'none'",
+        ),
+    );
+    r
+}
+
+fn ct_eq(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+async fn ws_handler(
+    State(app): State<Arc<App>>,
+    headers: HeaderMap,
+    RawQuery(query): RawQuery,
+    ws: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
+) -> Response {
+    let token = query
+        .as_deref()
+        .unwrap_or("")
+        .split('&')
+        .find_map(|kv| kv.strip_prefix("token="))
+        .unwrap_or("");
+    if !ct_eq(token.as_bytes(), app.token.as_bytes()) {
+        return forbidden("missing or wrong token");
+    }
+    if !host_ok(&app, &headers) {
+        return forbidden("unexpected Host header");
+    }
+    // Only the page this server served may connect: its origin is http://<Host>.
+    let host = headers
+        .get(header::HOST)
+        .and_then(|h| h.to_str().ok())
+        .unwrap_or("");
+    let origin = headers
+        .get(header::ORIGIN)
+        .and_then(|h| h.to_str().ok())
+        .unwrap_or("");
+    if origin != format!("http://{host}") {
+        return forbidden("foreign Origin");
+    }
+    let ws = match ws {
+        Ok(ws) => ws,
+        Err(e) => return e.into_response(),
+    };
+    let n = app.sessions.fetch_add(1, Ordering::SeqCst);
+    if n >= app.limits.max_sessions {
+        app.sessions.fetch_sub(1, Ordering::SeqCst);
+        return (StatusCode::SERVICE_UNAVAILABLE, "too many pages connected").into_response();
+    }
+    // Frames above the app limit are still read (up to 2x) so that they get an error reply
+    // instead of a dropped connection.
+    ws.max_message_size(2 * MAX_MESSAGE)
+        .max_frame_size(2 * MAX_MESSAGE)
+        .on_upgrade(move |socket| async move {
+            page(app.clone(), socket).await;
+            app.sessions.fetch_sub(1, Ordering::SeqCst);
+        })
+}
+
+/// A token bucket: never waits, only says whether a message may pass.
+struct Bucket {
+    tokens: f64,
+    last: Instant,
+    rate: f64,
+    burst: f64,
+    dropped: u64,
+    last_warned: Option<Instant>,
+}
+
+impl Bucket {
+    fn take(&mut self) -> bool {
+        let now = Instant::now();
+        self.tokens =
+            (self.tokens + now.duration_since(self.last).as_secs_f64() * self.rate).min(self.burst);
+        self.last = now;
+        if self.tokens >= 1.0 {
+            self.tokens -= 1.0;
+            true
+        } else {
+            self.dropped += 1;
+            false
+        }
+    }
+}
+
+fn text(v: serde_json::Value) -> Message {
+    Message::Text(v.to_string().into())
+}
+
+fn error_msg(message: impl Into<String>, version: Option<u32>) -> Message {
+    text(json!({"type": "error", "message": message.into(), "version": version}))
+}
+
+async fn page(app: Arc<App>, socket: WebSocket) {
+    let (mut sink, mut stream) = socket.split();
+    // Bounded: the worker waits for a slow page (its mailbox coalesces meanwhile); the reader
+    // only ever try_sends, so input handling never blocks.
+    let (tx, mut rx) = mpsc::channel::<Message>(16);
+    let writer = tokio::spawn(async move {
+        while let Some(m) = rx.recv().await {
+            if sink.send(m).await.is_err() {
+                break;
+            }
+        }
+        let _ = sink.close().await;
+    });
+    let _ = tx.send(text(app.hello.clone())).await;
+    let init = session::SessionInit {
+        vol: app.vol.clone(),
+        source: (app.source)(app.vol.clone()),
+        tf: app.initial_tf.clone(),
+        settings: app.settings.clone(),
+        camera: Camera::default(),
+        max_cache_bytes: app.limits.max_cache_bytes,
+        out: tx.clone(),
+    };
+    let mb = match session::start(init) {
+        Ok(mb) => mb,
+        Err(e) => {
+            let _ = tx
+                .send(error_msg(format!("could not start a renderer: {e}"), None))
+                .await;
+            drop(tx);
+            let _ = writer.await;
+            return;
+        }
+    };
+    let mut bucket = Bucket {
+        tokens: app.limits.burst,
+        last: Instant::now(),
+        rate: app.limits.rate_per_sec,
+        burst: app.limits.burst,
+        dropped: 0,
+        last_warned: None,
+    };
+    let importing = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    while let Some(msg) = stream.next().await {
+        let msg = match msg {
+            Ok(m) => m,
+            Err(_) => break, // protocol error or oversized frame: the socket is unusable
+        };
+        let t = match msg {
+            Message::Text(t) => t,
+            Message::Binary(_) => {
+                let _ = tx.try_send(error_msg("binary messages are not accepted", None));
+                continue;
+            }
+            Message::Close(_) => break,
+            _ => continue,
+        };
+        if !bucket.take() {
+            if bucket
+                .last_warned
+                .is_none_or(|w| w.elapsed().as_secs_f64() >= 1.0)
+            {
+                bucket.last_warned = Some(Instant::now());
+                let m = format!("rate limit: {} messages dropped so far", bucket.dropped);
+                let _ = tx.try_send(error_msg(m, None));
+            }
+            continue;
+        }
+        match protocol::parse(t.as_str(), app.limits.max_side) {
+            Err(e) => {
+                let _ = tx.try_send(error_msg(e.message, e.version));
+            }
+            Ok(ClientMsg::Tf { version, tf }) => mb.tf(version, tf),
+            Ok(ClientMsg::Settings { version, settings }) => mb.settings(version, settings),
+            Ok(ClientMsg::Camera {
+                version,
+                camera,
+                interactive,
+            }) => mb.camera(version, camera, interactive),
+            Ok(ClientMsg::Ping { id }) => {
+                let _ = tx.try_send(text(json!({"type": "pong", "id": id})));
+            }
+            Ok(ClientMsg::Import { format, text: body }) => {
+                if importing.swap(true, Ordering::SeqCst) {
+                    let _ = tx.try_send(error_msg("an import is already running", None));
+                    continue;
+                }
+                let (tx, importing) = (tx.clone(), importing.clone());
+                tokio::spawn(async move {
+                    let res = tokio::task::spawn_blocking(move || import(format, &body)).await;
+                    importing.store(false, Ordering::SeqCst);
+                    let reply = match res {
+                        Ok(Ok(tfs)) => text(json!({"type": "imported", "tfs": tfs})),
+                        Ok(Err(e)) => error_msg(format!("import: {e:#}"), None),
+                        Err(_) => error_msg("import failed", None),
+                    };
+                    let _ = tx.send(reply).await;
+                });
+            }
+        }
+    }
+    mb.close();
+    drop(tx);
+    // The worker's sender keeps the writer alive until it exits; don't wait on a dead peer.
+    writer.abort();
+}
+
+fn import(format: ImportFormat, text: &str) -> Result<Vec<TransferFunction>> {
+    Ok(match format {
+        ImportFormat::Slicer => runcast::tfimport::from_slicer_presets(text)?,
+        ImportFormat::Paraview => runcast::tfimport::from_paraview_json(text)?,
+        ImportFormat::Runcast => vec![TransferFunction::from_json(text)?],
+    })
+}

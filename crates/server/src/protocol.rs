@@ -1,0 +1,377 @@
+//! The WebSocket protocol: client messages (JSON text), their validation, and the binary frame
+//! header. Everything here treats its input as hostile: unknown fields, NaN, huge sizes and too
+//! many control points are errors, never panics.
+//!
+//! Client → server (each carries a `version`, one counter per page that every change increments):
+//! - `{"type":"tf", "version":N, "tf":{...runcast TF JSON...}}`
+//! - `{"type":"settings", "version":N, ...ViewSettings fields}`
+//! - `{"type":"camera", "version":N, "camera":{...runcast Camera JSON...}, "interactive":bool}`
+//!   (`interactive` while dragging: preview only; false on release: rebuild). The camera's
+//!   width/height are ignored; the image size is a setting.
+//! - `{"type":"import", "format":"slicer"|"paraview"|"runcast", "text":"..."}`
+//! - `{"type":"ping", "id":N}`
+//!
+//! Server → client: text `hello`, `progress`, `built`, `frame` (stats of the frame just sent),
+//! `imported`, `pong`, `error`; binary frames with [`FrameHeader`] then pixels.
+
+use crate::source::{BuildSettings, Encoder, FrameSettings, Smoothing, Strategy};
+use runcast::{Camera, Lighting, TransferFunction};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+/// Largest client message accepted (larger ones get an error reply).
+pub const MAX_MESSAGE: usize = 1 << 20;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    #[default]
+    Dvr,
+    Shaded,
+}
+
+/// The page's settings, sent whole on every change.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ViewSettings {
+    pub mode: Mode,
+    pub ambient: f32,
+    pub diffuse: f32,
+    pub specular: f32,
+    pub shininess: f32,
+    /// Camera-space light direction; `null` is a headlight.
+    pub light: Option<[f32; 3]>,
+    pub error_threshold: u32,
+    pub encoder: Encoder,
+    pub smoothing: Smoothing,
+    pub width: u32,
+    pub height: u32,
+    pub strategy: Strategy,
+    /// Send frames as PNG instead of raw RGBA (for remote use).
+    pub png: bool,
+    /// Background colour the frame is composited over, 0..1.
+    pub background: [f32; 3],
+}
+
+impl Default for ViewSettings {
+    fn default() -> Self {
+        let l = Lighting::default();
+        ViewSettings {
+            mode: Mode::Dvr,
+            ambient: l.ambient,
+            diffuse: l.diffuse,
+            specular: l.specular,
+            shininess: l.shininess,
+            light: None,
+            error_threshold: 1,
+            encoder: Encoder::Greedy,
+            smoothing: Smoothing::None,
+            width: 512,
+            height: 512,
+            strategy: Strategy::Exact,
+            png: false,
+            background: [0.0, 0.0, 0.0],
+        }
+    }
+}
+
+impl ViewSettings {
+    pub fn validate(&self, max_side: u32) -> Result<(), String> {
+        if !(16..=max_side).contains(&self.width) || !(16..=max_side).contains(&self.height) {
+            return Err(format!(
+                "image size {}x{} must be within 16..={max_side} per side",
+                self.width, self.height
+            ));
+        }
+        if self.error_threshold > 64 {
+            return Err(format!(
+                "error_threshold {} must be within 0..64",
+                self.error_threshold
+            ));
+        }
+        if self.background.iter().any(|c| !(0.0..=1.0).contains(c)) {
+            return Err("background components must be within 0..1".into());
+        }
+        self.lighting().validate().map_err(|e| e.to_string())
+    }
+
+    pub fn lighting(&self) -> Lighting {
+        Lighting {
+            ambient: self.ambient,
+            diffuse: self.diffuse,
+            specular: self.specular,
+            shininess: self.shininess,
+            light: self.light,
+        }
+    }
+
+    pub fn build(&self, max_bytes: usize) -> BuildSettings {
+        let shaded = self.mode == Mode::Shaded;
+        BuildSettings {
+            shaded,
+            // Unshaded caches do not depend on the light: keep them equal so a light change in
+            // DVR mode does not rebuild.
+            light: if shaded { self.light } else { None },
+            shininess: if shaded { self.shininess } else { 0.0 },
+            error_threshold: self.error_threshold,
+            encoder: self.encoder,
+            smoothing: self.smoothing,
+            max_bytes,
+        }
+    }
+
+    pub fn frame(&self) -> FrameSettings {
+        FrameSettings {
+            shading: (self.mode == Mode::Shaded).then(|| self.lighting()),
+            strategy: self.strategy,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ImportFormat {
+    Slicer,
+    Paraview,
+    Runcast,
+}
+
+/// A validated client message.
+#[derive(Debug)]
+pub enum ClientMsg {
+    Tf {
+        version: u32,
+        tf: TransferFunction,
+    },
+    Settings {
+        version: u32,
+        settings: ViewSettings,
+    },
+    Camera {
+        version: u32,
+        camera: Camera,
+        interactive: bool,
+    },
+    Import {
+        format: ImportFormat,
+        text: String,
+    },
+    Ping {
+        id: Value,
+    },
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TfBody {
+    version: u32,
+    tf: TransferFunction,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CameraBody {
+    version: u32,
+    camera: Camera,
+    #[serde(default)]
+    interactive: bool,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ImportBody {
+    format: ImportFormat,
+    text: String,
+}
+
+/// A parse failure, with the version of the message when it had one so the page can tell which
+/// change was refused.
+#[derive(Debug)]
+pub struct ParseError {
+    pub message: String,
+    pub version: Option<u32>,
+}
+
+/// Parses and validates one text message.
+pub fn parse(text: &str, max_side: u32) -> Result<ClientMsg, ParseError> {
+    let perr = |message: String, version: Option<u32>| ParseError { message, version };
+    if text.len() > MAX_MESSAGE {
+        return Err(perr(
+            format!(
+                "message of {} bytes exceeds the limit of {MAX_MESSAGE}",
+                text.len()
+            ),
+            None,
+        ));
+    }
+    let mut v: Value =
+        serde_json::from_str(text).map_err(|e| perr(format!("malformed JSON: {e}"), None))?;
+    let Some(obj) = v.as_object_mut() else {
+        return Err(perr("a message must be a JSON object".into(), None));
+    };
+    let version = obj
+        .get("version")
+        .and_then(Value::as_u64)
+        .and_then(|v| u32::try_from(v).ok());
+    let ty = match obj.remove("type") {
+        Some(Value::String(s)) => s,
+        _ => return Err(perr("message needs a string \"type\"".into(), version)),
+    };
+    let body = |what: &str, e: serde_json::Error| perr(format!("bad {what} message: {e}"), version);
+    match ty.as_str() {
+        "tf" => {
+            let b: TfBody = serde_json::from_value(v).map_err(|e| body("tf", e))?;
+            b.tf.validate().map_err(|e| perr(e.to_string(), version))?;
+            Ok(ClientMsg::Tf {
+                version: b.version,
+                tf: b.tf,
+            })
+        }
+        "settings" => {
+            let version = obj
+                .remove("version")
+                .and_then(|v| v.as_u64())
+                .and_then(|v| u32::try_from(v).ok());
+            let Some(version) = version else {
+                return Err(perr("settings needs a version (u32)".into(), None));
+            };
+            let s: ViewSettings = serde_json::from_value(v).map_err(|e| body("settings", e))?;
+            s.validate(max_side).map_err(|m| perr(m, Some(version)))?;
+            Ok(ClientMsg::Settings {
+                version,
+                settings: s,
+            })
+        }
+        "camera" => {
+            let b: CameraBody = serde_json::from_value(v).map_err(|e| body("camera", e))?;
+            // Size comes from the settings; check the rest with a valid size.
+            let mut c = b.camera;
+            c.width = 16;
+            c.height = 16;
+            c.validate().map_err(|e| perr(e.to_string(), version))?;
+            Ok(ClientMsg::Camera {
+                version: b.version,
+                camera: c,
+                interactive: b.interactive,
+            })
+        }
+        "import" => {
+            let b: ImportBody = serde_json::from_value(v).map_err(|e| body("import", e))?;
+            Ok(ClientMsg::Import {
+                format: b.format,
+                text: b.text,
+            })
+        }
+        "ping" => Ok(ClientMsg::Ping {
+            id: obj.remove("id").unwrap_or(Value::Null),
+        }),
+        other => Err(perr(
+            format!(
+                "unknown message type '{}'",
+                other.chars().take(40).collect::<String>()
+            ),
+            version,
+        )),
+    }
+}
+
+/// Pixel encoding of a binary frame.
+pub const KIND_RGBA: u8 = 0;
+pub const KIND_PNG: u8 = 1;
+/// Flag: a reduced-resolution preview, not the full frame.
+pub const FLAG_PREVIEW: u8 = 1;
+pub const HEADER_LEN: usize = 16;
+
+/// 16 bytes before the pixels: version u32 LE, width u32 LE, height u32 LE, kind u8, flags u8,
+/// two reserved zero bytes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct FrameHeader {
+    pub version: u32,
+    pub width: u32,
+    pub height: u32,
+    pub kind: u8,
+    pub flags: u8,
+}
+
+impl FrameHeader {
+    pub fn encode(&self, payload: &[u8]) -> Vec<u8> {
+        let mut out = Vec::with_capacity(HEADER_LEN + payload.len());
+        out.extend_from_slice(&self.version.to_le_bytes());
+        out.extend_from_slice(&self.width.to_le_bytes());
+        out.extend_from_slice(&self.height.to_le_bytes());
+        out.extend_from_slice(&[self.kind, self.flags, 0, 0]);
+        out.extend_from_slice(payload);
+        out
+    }
+
+    pub fn decode(b: &[u8]) -> Option<FrameHeader> {
+        let u = |i: usize| Some(u32::from_le_bytes(b.get(i..i + 4)?.try_into().ok()?));
+        Some(FrameHeader {
+            version: u(0)?,
+            width: u(4)?,
+            height: u(8)?,
+            kind: *b.get(12)?,
+            flags: *b.get(13)?,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_and_rejects() {
+        let ok = r#"{"type":"tf","version":3,"tf":{"opacity":[[0,0],[1,1]]}}"#;
+        assert!(matches!(
+            parse(ok, 2048),
+            Ok(ClientMsg::Tf { version: 3, .. })
+        ));
+        let e = parse(
+            r#"{"type":"tf","version":4,"tf":{"opacity":[[0,2]]}}"#,
+            2048,
+        )
+        .unwrap_err();
+        assert_eq!(e.version, Some(4));
+        assert!(
+            parse(
+                r#"{"type":"tf","version":4,"tf":{"opacity":[[0,0]]},"x":1}"#,
+                2048
+            )
+            .is_err()
+        );
+        assert!(parse(r#"{"type":"settings","version":1,"width":100000}"#, 2048).is_err());
+        assert!(
+            parse(
+                r#"{"type":"settings","version":1,"width":512,"bogus":1}"#,
+                2048
+            )
+            .is_err()
+        );
+        assert!(matches!(
+            parse(r#"{"type":"settings","version":1,"mode":"shaded"}"#, 2048),
+            Ok(ClientMsg::Settings { .. })
+        ));
+        assert!(parse(r#"{"type":"camera","version":1,"camera":{"zoom":0}}"#, 2048).is_err());
+        assert!(
+            parse(
+                r#"{"type":"camera","version":1,"camera":{"azimuth":10}}"#,
+                2048
+            )
+            .is_ok()
+        );
+        assert!(parse(r#"{"type":"camera","version":-1,"camera":{}}"#, 2048).is_err());
+        assert!(parse("[1]", 2048).is_err());
+        assert!(parse("{", 2048).is_err());
+        assert!(parse(r#"{"type":"nope"}"#, 2048).is_err());
+        let h = FrameHeader {
+            version: 7,
+            width: 3,
+            height: 2,
+            kind: KIND_PNG,
+            flags: FLAG_PREVIEW,
+        };
+        assert_eq!(FrameHeader::decode(&h.encode(&[1, 2])), Some(h));
+        assert_eq!(FrameHeader::decode(&[0; 5]), None);
+    }
+}

@@ -1,0 +1,370 @@
+//! One page's rendering: a single-slot mailbox the WebSocket reader writes into, and a worker
+//! thread that renders the latest state. Newer changes overwrite older ones in the mailbox, so
+//! the work queued per page is bounded by one TF, one settings and one camera whatever the
+//! client sends, and frames are only ever made for the newest state.
+
+use crate::protocol::{FLAG_PREVIEW, FrameHeader, KIND_PNG, KIND_RGBA, ViewSettings};
+use crate::source::{BuildSettings, BuildStats, FrameSource, preview};
+use axum::extract::ws::Message;
+use runcast::{Camera, Image, TransferFunction, Volume};
+use serde_json::json;
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+use tokio::sync::mpsc;
+
+/// Longest side of a preview frame.
+pub const PREVIEW_SIDE: u32 = 256;
+
+#[derive(Default)]
+struct Inbox {
+    tf: Option<(u32, TransferFunction)>,
+    settings: Option<(u32, ViewSettings)>,
+    camera: Option<(u32, Camera, bool)>,
+    build_done: Option<(Box<dyn FrameSource>, anyhow::Result<BuildStats>)>,
+    closed: bool,
+}
+
+impl Inbox {
+    fn is_empty(&self) -> bool {
+        self.tf.is_none()
+            && self.settings.is_none()
+            && self.camera.is_none()
+            && self.build_done.is_none()
+    }
+}
+
+/// The reader's handle on a page's worker.
+#[derive(Clone)]
+pub struct Mailbox(Arc<(Mutex<Inbox>, Condvar)>);
+
+impl Mailbox {
+    fn with(&self, f: impl FnOnce(&mut Inbox)) {
+        // A poisoned lock means the worker panicked; the page then gets no more frames, which
+        // is all that can be done, and the reader must not panic too.
+        if let Ok(mut g) = self.0.0.lock() {
+            f(&mut g);
+            self.0.1.notify_one();
+        }
+    }
+    pub fn tf(&self, version: u32, tf: TransferFunction) {
+        self.with(|i| i.tf = Some((version, tf)));
+    }
+    pub fn settings(&self, version: u32, s: ViewSettings) {
+        self.with(|i| i.settings = Some((version, s)));
+    }
+    pub fn camera(&self, version: u32, c: Camera, interactive: bool) {
+        self.with(|i| i.camera = Some((version, c, interactive)));
+    }
+    pub fn close(&self) {
+        self.with(|i| i.closed = true);
+    }
+}
+
+pub struct SessionInit {
+    pub vol: Arc<Volume>,
+    pub source: Box<dyn FrameSource>,
+    pub tf: TransferFunction,
+    pub settings: ViewSettings,
+    pub camera: Camera,
+    pub max_cache_bytes: usize,
+    pub out: mpsc::Sender<Message>,
+}
+
+/// Starts a page's worker thread; it ends when the mailbox is closed or the page goes away.
+pub fn start(init: SessionInit) -> std::io::Result<Mailbox> {
+    let mb = Mailbox(Arc::new((Mutex::new(Inbox::default()), Condvar::new())));
+    let worker_mb = mb.clone();
+    std::thread::Builder::new()
+        .name("runcast-view".into())
+        .spawn(move || {
+            let mut w = Worker::new(init, worker_mb);
+            w.run();
+        })?;
+    Ok(mb)
+}
+
+/// What the cache was built for.
+#[derive(Clone, PartialEq)]
+struct BuildKey {
+    camera: Camera,
+    build: BuildSettings,
+}
+
+struct Worker {
+    vol: Arc<Volume>,
+    mb: Mailbox,
+    out: mpsc::Sender<Message>,
+    max_cache_bytes: usize,
+    tf: TransferFunction,
+    settings: ViewSettings,
+    camera: Camera,
+    interactive: bool,
+    version: u32,
+    /// `None` while a build thread holds it.
+    source: Option<Box<dyn FrameSource>>,
+    built: Option<BuildKey>,
+    building: Option<BuildKey>,
+    /// The version of the last frame sent and whether it was a full frame.
+    shown: Option<(u32, bool)>,
+    /// A build failed for this key; don't retry until something changes.
+    failed: Option<BuildKey>,
+}
+
+impl Worker {
+    fn new(i: SessionInit, mb: Mailbox) -> Self {
+        Worker {
+            vol: i.vol,
+            mb,
+            out: i.out,
+            max_cache_bytes: i.max_cache_bytes,
+            tf: i.tf,
+            settings: i.settings,
+            camera: i.camera,
+            interactive: false,
+            version: 0,
+            source: Some(i.source),
+            built: None,
+            building: None,
+            shown: None,
+            failed: None,
+        }
+    }
+
+    fn key(&self) -> BuildKey {
+        let mut camera = self.camera.clone();
+        camera.width = self.settings.width;
+        camera.height = self.settings.height;
+        BuildKey {
+            camera,
+            build: self.settings.build(self.max_cache_bytes),
+        }
+    }
+
+    fn run(&mut self) {
+        if self.step().is_err() {
+            return;
+        }
+        loop {
+            let taken = {
+                let Ok(mut g) = self.mb.0.0.lock() else {
+                    return;
+                };
+                while g.is_empty() && !g.closed {
+                    g = match self.mb.0.1.wait(g) {
+                        Ok(g) => g,
+                        Err(_) => return,
+                    };
+                }
+                if g.closed {
+                    return;
+                }
+                std::mem::take(&mut *g)
+            };
+            if let Some((v, tf)) = taken.tf {
+                self.tf = tf;
+                self.version = self.version.max(v);
+            }
+            if let Some((v, s)) = taken.settings {
+                self.settings = s;
+                self.version = self.version.max(v);
+            }
+            if let Some((v, c, interactive)) = taken.camera {
+                self.camera = c;
+                self.interactive = interactive;
+                self.version = self.version.max(v);
+            }
+            if let Some((src, res)) = taken.build_done {
+                self.source = Some(src);
+                let key = self.building.take();
+                match res {
+                    Ok(stats) => {
+                        self.built = key;
+                        self.send_json(json!({"type": "built", "stats": stats}));
+                    }
+                    Err(e) => {
+                        self.built = None;
+                        self.failed = key;
+                        self.send_json(
+                            json!({"type": "error", "message": format!("build failed: {e:#}")}),
+                        );
+                    }
+                }
+            }
+            if self.step().is_err() {
+                return; // the page has gone
+            }
+        }
+    }
+
+    /// Renders whatever the current state calls for. Errs when the page has gone.
+    fn step(&mut self) -> Result<(), ()> {
+        let key = self.key();
+        if self.interactive {
+            return self.send_preview();
+        }
+        if self.built.as_ref() == Some(&key) {
+            if self.shown == Some((self.version, true)) {
+                return Ok(());
+            }
+            return self.send_full();
+        }
+        if self.failed.as_ref() == Some(&key) {
+            return Ok(());
+        }
+        if self.building.is_none() {
+            if let Some(src) = self.source.take() {
+                self.spawn_build(src, key);
+            }
+        }
+        // Until the cache matches, TF edits are answered by previews.
+        if self.shown.map(|(v, _)| v) != Some(self.version) {
+            self.send_preview()?;
+        }
+        Ok(())
+    }
+
+    fn spawn_build(&mut self, mut src: Box<dyn FrameSource>, key: BuildKey) {
+        self.building = Some(key.clone());
+        // The source's cache is being replaced: nothing is built until this build reports.
+        self.built = None;
+        self.failed = None;
+        let mb = self.mb.clone();
+        let out = self.out.clone();
+        let version = self.version;
+        let last = Mutex::new(Instant::now() - Duration::from_secs(1));
+        let spawned = std::thread::Builder::new()
+            .name("runcast-build".into())
+            .spawn(move || {
+                let progress = |f: f32| {
+                    // At most ~20 progress messages a second; dropped when the page is behind.
+                    if let Ok(mut l) = last.lock() {
+                        if l.elapsed() >= Duration::from_millis(50) || f >= 1.0 {
+                            *l = Instant::now();
+                            let f = if f.is_finite() {
+                                f.clamp(0.0, 1.0)
+                            } else {
+                                0.0
+                            };
+                            let msg =
+                                json!({"type": "progress", "fraction": f, "version": version});
+                            let _ = out.try_send(Message::Text(msg.to_string().into()));
+                        }
+                    }
+                };
+                let t = Instant::now();
+                let res = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                    src.rebuild(&key.camera, &key.build, &progress)
+                }));
+                let res = match res {
+                    Ok(Ok(mut s)) => {
+                        if s.build_ms == 0.0 {
+                            s.build_ms = t.elapsed().as_secs_f64() * 1e3;
+                        }
+                        Ok(s)
+                    }
+                    Ok(Err(e)) => Err(e),
+                    Err(_) => Err(anyhow::anyhow!("the renderer panicked while building")),
+                };
+                mb.with(|i| i.build_done = Some((src, res)));
+            });
+        if spawned.is_err() {
+            self.building = None;
+            self.send_json(json!({"type": "error", "message": "could not start a build thread"}));
+        }
+    }
+
+    fn send_preview(&mut self) -> Result<(), ()> {
+        let mut cam = self.camera.clone();
+        cam.width = self.settings.width;
+        cam.height = self.settings.height;
+        let t = Instant::now();
+        let shading = self.settings.frame().shading;
+        match preview(&self.vol, &cam, &self.tf, shading.as_ref(), PREVIEW_SIDE) {
+            Ok(img) => {
+                let ms = t.elapsed().as_secs_f64() * 1e3;
+                self.send_frame(&img, true, json!({"render_ms": ms, "strategy": "preview"}))
+            }
+            Err(e) => {
+                self.shown = Some((self.version, false));
+                self.send_json(json!({"type": "error", "message": format!("preview: {e:#}"), "version": self.version}));
+                Ok(())
+            }
+        }
+    }
+
+    fn send_full(&mut self) -> Result<(), ()> {
+        let Some(src) = self.source.as_mut() else {
+            return Ok(());
+        };
+        let fs = self.settings.frame();
+        let res =
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| src.render(&self.tf, &fs)));
+        match res {
+            Ok(Ok((img, stats))) => {
+                let extra = serde_json::to_value(&stats).unwrap_or_default();
+                self.send_frame(&img, false, extra)
+            }
+            Ok(Err(e)) => {
+                self.shown = Some((self.version, true));
+                self.send_json(json!({"type": "error", "message": format!("render: {e:#}"), "version": self.version}));
+                Ok(())
+            }
+            Err(_) => {
+                // A panicking source may be inconsistent: drop it and fall back to previews.
+                self.shown = Some((self.version, true));
+                self.built = None;
+                self.failed = Some(self.key());
+                self.send_json(json!({"type": "error", "message": "the renderer panicked", "version": self.version}));
+                Ok(())
+            }
+        }
+    }
+
+    fn send_frame(
+        &mut self,
+        img: &Image,
+        is_preview: bool,
+        mut stats: serde_json::Value,
+    ) -> Result<(), ()> {
+        let t = Instant::now();
+        let bg = self.settings.background;
+        let (kind, payload) = if self.settings.png {
+            match img.encode_png(bg, true) {
+                Ok(p) => (KIND_PNG, p),
+                Err(_) => (KIND_RGBA, img.to_rgba8(bg)),
+            }
+        } else {
+            (KIND_RGBA, img.to_rgba8(bg))
+        };
+        let header = FrameHeader {
+            version: self.version,
+            width: img.width,
+            height: img.height,
+            kind,
+            flags: if is_preview { FLAG_PREVIEW } else { 0 },
+        };
+        let bytes = header.encode(&payload);
+        let n_bytes = bytes.len();
+        let encode_ms = t.elapsed().as_secs_f64() * 1e3;
+        self.shown = Some((self.version, !is_preview));
+        self.out
+            .blocking_send(Message::Binary(bytes.into()))
+            .map_err(|_| ())?;
+        if let Some(o) = stats.as_object_mut() {
+            o.insert("type".into(), "frame".into());
+            o.insert("version".into(), self.version.into());
+            o.insert("preview".into(), is_preview.into());
+            o.insert("width".into(), img.width.into());
+            o.insert("height".into(), img.height.into());
+            o.insert("encode_ms".into(), encode_ms.into());
+            o.insert("bytes".into(), n_bytes.into());
+        }
+        self.out
+            .blocking_send(Message::Text(stats.to_string().into()))
+            .map_err(|_| ())
+    }
+
+    fn send_json(&self, v: serde_json::Value) {
+        let _ = self.out.blocking_send(Message::Text(v.to_string().into()));
+    }
+}

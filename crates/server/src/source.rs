@@ -1,0 +1,311 @@
+//! What the server renders frames with: the [`FrameSource`] trait, its direct-ray-casting
+//! stand-in, and the reduced-resolution preview used while the camera moves.
+//!
+//! The server owns one source per page. It calls [`FrameSource::rebuild`] when the camera is
+//! released or a build setting changes (on a thread of its own, so TF edits still get previews
+//! meanwhile), and [`FrameSource::render`] for every TF or frame-setting change after that.
+//! Previews do not go through the source: they must run while a rebuild holds it.
+
+use anyhow::{Result, bail};
+use runcast::engine::{Coefficients, Engine};
+use runcast::runimage::{BuildOptions, RunImage};
+use runcast::{
+    Camera, DirectRenderer, Image, Lighting, Lut, LutContext, RenderSettings, TransferFunction,
+    Volume,
+};
+use serde::Serialize;
+use std::sync::Arc;
+use std::time::Instant;
+
+pub use runcast::codec::Encoder;
+pub use runcast::engine::Strategy;
+pub use runcast::runimage::Smoothing;
+
+/// Everything a cache build depends on besides the camera. A change of any of these means a
+/// rebuild; everything else is a re-render.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BuildSettings {
+    /// Cache shading factors (shaded mode) or densities only (DVR).
+    pub shaded: bool,
+    /// Light direction in camera space (x right, y up, z towards the viewer); `None` = headlight.
+    pub light: Option<[f32; 3]>,
+    /// Specular exponent; baked into the cached specular factors.
+    pub shininess: f32,
+    /// Largest density error a linear run may have, in domain units (paper eq. 10).
+    pub error_threshold: u32,
+    pub encoder: Encoder,
+    pub smoothing: Smoothing,
+    /// Memory the cache may use; a build that would exceed it must fail with an error.
+    pub max_bytes: usize,
+}
+
+/// What a re-render depends on besides the TF.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FrameSettings {
+    /// Shading coefficients (ambient, diffuse, specular applied at frame time), or `None` for DVR.
+    /// `light` and `shininess` here equal the build's and may be ignored by a cache that baked them.
+    pub shading: Option<Lighting>,
+    pub strategy: Strategy,
+}
+
+/// Reported to the page after a build.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct BuildStats {
+    pub build_ms: f64,
+    /// Bytes the cache holds.
+    pub bytes: usize,
+    /// Uncompressed sample bytes over cache bytes (1 when nothing is compressed).
+    pub compression: f64,
+    /// Ray samples cached.
+    pub samples: u64,
+}
+
+/// Reported to the page after each frame.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct FrameStats {
+    pub render_ms: f64,
+    /// The strategy actually used (a source may fall back).
+    pub strategy: Option<Strategy>,
+    /// Cache or table entries recomputed for this TF (engine only).
+    pub entries_recomputed: Option<usize>,
+    /// Pixels composited again; the rest kept their colour (engine only).
+    pub pixels_recomposited: Option<usize>,
+    /// Bytes held by the cache and the strategy's structures.
+    pub cache_bytes: Option<usize>,
+    /// A remark for the status line, e.g. that a setting is ignored.
+    pub note: Option<String>,
+}
+
+/// A per-page renderer with a per-view cache.
+///
+/// Contract: `rebuild` is always called once before the first `render`, and again whenever the
+/// camera or a [`BuildSettings`] field changes; `render` is then called with the latest TF. Both
+/// run on blocking threads, never on the async executor, and should not panic on valid inputs (the
+/// server validates cameras, TFs and settings before calling). `progress` takes 0..=1 and may be
+/// called as often as the source likes; the server throttles what it sends.
+pub trait FrameSource: Send {
+    fn rebuild(
+        &mut self,
+        cam: &Camera,
+        opts: &BuildSettings,
+        progress: &(dyn Fn(f32) + Sync),
+    ) -> Result<BuildStats>;
+    fn render(
+        &mut self,
+        tf: &TransferFunction,
+        settings: &FrameSettings,
+    ) -> Result<(Image, FrameStats)>;
+}
+
+/// Makes a page's source for the server's volume.
+pub type SourceFactory = Arc<dyn Fn(Arc<Volume>) -> Box<dyn FrameSource> + Send + Sync>;
+
+/// The default factory: [`EngineSource`], the paper's run cache.
+pub fn engine_factory() -> SourceFactory {
+    Arc::new(|vol| Box::new(EngineSource::new(vol)))
+}
+
+/// Every frame a full direct ray cast: [`DirectSource`].
+pub fn direct_factory() -> SourceFactory {
+    Arc::new(|vol| Box::new(DirectSource::new(vol)))
+}
+
+/// The run engine: [`RunImage`] per view, [`Engine`] strategies per TF change.
+pub struct EngineSource {
+    vol: Arc<Volume>,
+    engine: Option<Engine>,
+    max_bytes: usize,
+}
+
+impl EngineSource {
+    pub fn new(vol: Arc<Volume>) -> Self {
+        EngineSource {
+            vol,
+            engine: None,
+            max_bytes: usize::MAX,
+        }
+    }
+}
+
+impl FrameSource for EngineSource {
+    fn rebuild(
+        &mut self,
+        cam: &Camera,
+        opts: &BuildSettings,
+        progress: &(dyn Fn(f32) + Sync),
+    ) -> Result<BuildStats> {
+        // Free the old cache first: two at once could double the memory.
+        self.engine = None;
+        let shading = opts.shaded.then(|| Lighting {
+            light: opts.light,
+            shininess: opts.shininess,
+            ..Lighting::default()
+        });
+        let bo = BuildOptions {
+            threshold: opts.error_threshold,
+            encoder: opts.encoder,
+            smooth: opts.smoothing,
+            settings: RenderSettings {
+                shading,
+                ..Default::default()
+            },
+            max_bytes: opts.max_bytes as u64,
+            ..Default::default()
+        };
+        let t = Instant::now();
+        let report = |d: usize, total: usize| {
+            progress(if total == 0 {
+                1.0
+            } else {
+                d as f32 / total as f32
+            })
+        };
+        let runs = RunImage::build(&self.vol, cam, &bo, &report)?;
+        progress(1.0);
+        let stats = BuildStats {
+            build_ms: t.elapsed().as_secs_f64() * 1e3,
+            bytes: runs.stats.total_bytes() as usize,
+            compression: runs.stats.ratio(),
+            samples: runs.stats.samples,
+        };
+        self.max_bytes = opts.max_bytes;
+        self.engine = Some(Engine::new(runs));
+        Ok(stats)
+    }
+
+    fn render(
+        &mut self,
+        tf: &TransferFunction,
+        settings: &FrameSettings,
+    ) -> Result<(Image, FrameStats)> {
+        let Some(engine) = self.engine.as_mut() else {
+            bail!("render before rebuild")
+        };
+        let t = Instant::now();
+        let runs = engine.runs();
+        let lut = Lut::new(tf, &LutContext::new(&self.vol, runs.step_ratio));
+        let lossy = runs.options.threshold != 0 || runs.shade.is_some();
+        if settings.strategy == Strategy::Samples && lossy {
+            // Raw samples cost about as much as the uncompressed cache: check the cap first.
+            let raw = runs.stats.raw_bytes as usize;
+            if runs.stats.total_bytes() as usize + raw > self.max_bytes {
+                bail!(
+                    "the samples strategy would need {} MiB, over the cache limit",
+                    raw >> 20
+                );
+            }
+            engine.attach_samples(&self.vol)?;
+        }
+        let coef = settings.shading.as_ref().map(|l| Coefficients {
+            ambient: l.ambient,
+            diffuse: l.diffuse,
+            specular: l.specular,
+        });
+        let (img, st) = engine.render(&lut, settings.strategy, coef)?;
+        let cache = engine.runs().stats.total_bytes() as usize + engine.cache_bytes();
+        Ok((
+            img,
+            FrameStats {
+                render_ms: t.elapsed().as_secs_f64() * 1e3,
+                strategy: Some(settings.strategy),
+                entries_recomputed: Some(st.entries_recomputed),
+                pixels_recomposited: Some(st.pixels_recomposited),
+                cache_bytes: Some(cache),
+                note: None,
+            },
+        ))
+    }
+}
+
+/// Reference and fallback: every frame is a full direct ray cast, so it is correct but not
+/// fast. Ignores the codec settings and the strategy.
+pub struct DirectSource {
+    vol: Arc<Volume>,
+    cam: Option<Camera>,
+    build: Option<BuildSettings>,
+}
+
+impl DirectSource {
+    pub fn new(vol: Arc<Volume>) -> Self {
+        DirectSource {
+            vol,
+            cam: None,
+            build: None,
+        }
+    }
+}
+
+impl FrameSource for DirectSource {
+    fn rebuild(
+        &mut self,
+        cam: &Camera,
+        opts: &BuildSettings,
+        progress: &(dyn Fn(f32) + Sync),
+    ) -> Result<BuildStats> {
+        cam.validate()?;
+        progress(1.0);
+        self.cam = Some(cam.clone());
+        self.build = Some(opts.clone());
+        Ok(BuildStats {
+            build_ms: 0.0,
+            bytes: 0,
+            compression: 1.0,
+            samples: 0,
+        })
+    }
+
+    fn render(
+        &mut self,
+        tf: &TransferFunction,
+        settings: &FrameSettings,
+    ) -> Result<(Image, FrameStats)> {
+        let (Some(cam), Some(_)) = (&self.cam, &self.build) else {
+            bail!("render before rebuild")
+        };
+        let t = Instant::now();
+        let img = direct(&self.vol, cam, tf, settings.shading.as_ref())?;
+        let note = (settings.strategy != Strategy::Exact)
+            .then(|| "direct renderer: strategy ignored".to_string());
+        Ok((
+            img,
+            FrameStats {
+                render_ms: t.elapsed().as_secs_f64() * 1e3,
+                strategy: Some(Strategy::Exact),
+                note,
+                ..Default::default()
+            },
+        ))
+    }
+}
+
+fn direct(
+    vol: &Volume,
+    cam: &Camera,
+    tf: &TransferFunction,
+    shading: Option<&Lighting>,
+) -> Result<Image> {
+    let settings = RenderSettings {
+        shading: shading.cloned(),
+        ..Default::default()
+    };
+    let r = DirectRenderer::new(vol, cam, &settings)?;
+    let lut = Lut::new(tf, &LutContext::new(vol, r.sampler().step_ratio()));
+    Ok(r.render(&lut))
+}
+
+/// A direct ray cast at reduced resolution (longest side at most `max_side`, never above the
+/// camera's own), for camera drags and for TF edits while a rebuild runs.
+pub fn preview(
+    vol: &Volume,
+    cam: &Camera,
+    tf: &TransferFunction,
+    shading: Option<&Lighting>,
+    max_side: u32,
+) -> Result<Image> {
+    let side = cam.width.max(cam.height);
+    let scale = (max_side.max(16) as f32 / side as f32).min(1.0);
+    let mut c = cam.clone();
+    c.width = ((cam.width as f32 * scale).round() as u32).max(1);
+    c.height = ((cam.height as f32 * scale).round() as u32).max(1);
+    direct(vol, &c, tf, shading)
+}

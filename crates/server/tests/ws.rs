@@ -1,0 +1,448 @@
+//! The editor's server against a real WebSocket client on an ephemeral port.
+
+use futures_util::{SinkExt, StreamExt};
+use runcast_server::protocol::{
+    FLAG_PREVIEW, FrameHeader, HEADER_LEN, KIND_PNG, KIND_RGBA, ViewSettings,
+};
+use runcast_server::{Server, ServerConfig};
+use serde_json::{Value, json};
+use std::time::Duration;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio_tungstenite::tungstenite::Message;
+use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+
+type Ws =
+    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+const SIDE: u32 = 128;
+
+async fn server() -> Server {
+    let vol = runcast::io::open("phantom:shepp-logan:64", &Default::default()).unwrap();
+    let mut c = ServerConfig::new(vol, "phantom:shepp-logan:64");
+    c.settings = ViewSettings {
+        width: SIDE,
+        height: SIDE,
+        ..Default::default()
+    };
+    runcast_server::start(c).await.unwrap()
+}
+
+async fn connect_with(
+    s: &Server,
+    token: &str,
+    origin: Option<&str>,
+    host: Option<&str>,
+) -> Result<Ws, u16> {
+    let url = format!("ws://127.0.0.1:{}/ws?token={token}", s.addr.port());
+    let mut req = url.into_client_request().unwrap();
+    if let Some(o) = origin {
+        req.headers_mut().insert("origin", o.parse().unwrap());
+    }
+    if let Some(h) = host {
+        req.headers_mut().insert("host", h.parse().unwrap());
+    }
+    match tokio_tungstenite::connect_async(req).await {
+        Ok((ws, _)) => Ok(ws),
+        Err(tokio_tungstenite::tungstenite::Error::Http(r)) => Err(r.status().as_u16()),
+        Err(e) => panic!("unexpected connection error: {e}"),
+    }
+}
+
+async fn connect(s: &Server) -> Ws {
+    let origin = format!("http://127.0.0.1:{}", s.addr.port());
+    connect_with(s, &s.token, Some(&origin), None)
+        .await
+        .unwrap()
+}
+
+enum In {
+    Json(Value),
+    Frame(FrameHeader, Vec<u8>),
+}
+
+async fn next(ws: &mut Ws) -> In {
+    loop {
+        let m = tokio::time::timeout(Duration::from_secs(60), ws.next())
+            .await
+            .expect("timed out waiting for the server")
+            .expect("socket closed")
+            .expect("socket error");
+        match m {
+            Message::Text(t) => return In::Json(serde_json::from_str(t.as_str()).unwrap()),
+            Message::Binary(b) => {
+                let h = FrameHeader::decode(&b).expect("frame header");
+                return In::Frame(h, b[HEADER_LEN..].to_vec());
+            }
+            _ => continue,
+        }
+    }
+}
+
+/// Reads until a full (non-preview) frame of `version`; returns it and how many frames came.
+async fn full_frame(ws: &mut Ws, version: u32) -> (FrameHeader, Vec<u8>, usize) {
+    let mut frames = 0;
+    loop {
+        match next(ws).await {
+            In::Frame(h, p) => {
+                frames += 1;
+                assert!(
+                    h.version <= version,
+                    "frame {} from the future (waiting for {version})",
+                    h.version
+                );
+                if h.version == version && h.flags & FLAG_PREVIEW == 0 {
+                    return (h, p, frames);
+                }
+            }
+            In::Json(v) => assert_ne!(v["type"], "error", "unexpected error {v}"),
+        }
+    }
+}
+
+async fn next_error(ws: &mut Ws) -> Value {
+    loop {
+        if let In::Json(v) = next(ws).await {
+            if v["type"] == "error" {
+                return v;
+            }
+        }
+    }
+}
+
+async fn send(ws: &mut Ws, v: Value) {
+    ws.send(Message::Text(v.to_string().into())).await.unwrap();
+}
+
+fn tf(version: u32, peak: f64) -> Value {
+    json!({"type": "tf", "version": version, "tf": {
+        "name": "t", "units": "data",
+        "opacity": [[0, 0], [60, 0], [120, peak], [255, peak]],
+        "color": [[0, 1, 0.5, 0.2], [255, 1, 1, 1]]
+    }})
+}
+
+async fn hello_and_first(ws: &mut Ws) -> Value {
+    let In::Json(hello) = next(ws).await else {
+        panic!("first message must be hello")
+    };
+    assert_eq!(hello["type"], "hello");
+    let (h, p, _) = full_frame(ws, 0).await;
+    assert_eq!((h.width, h.height, h.kind), (SIDE, SIDE, KIND_RGBA));
+    assert_eq!(p.len(), (SIDE * SIDE * 4) as usize);
+    hello
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn hello_first_frame_and_versions() {
+    let s = server().await;
+    let mut ws = connect(&s).await;
+    let hello = hello_and_first(&mut ws).await;
+    let counts = hello["histogram"]["counts"].as_array().unwrap();
+    assert!(
+        counts.len() > 16
+            && counts.iter().map(|c| c.as_u64().unwrap()).sum::<u64>() == 64 * 64 * 64
+    );
+    assert!(
+        hello["histogram"]["data_max"].as_f64().unwrap()
+            > hello["histogram"]["data_min"].as_f64().unwrap()
+    );
+    assert!(hello["presets"].as_array().unwrap().len() >= 5);
+    assert_eq!(hello["volume"]["dims"], json!([64, 64, 64]));
+
+    let mut last = Vec::new();
+    for v in 1..=3u32 {
+        send(&mut ws, tf(v, 0.2 * v as f64)).await;
+        let (h, p, _) = full_frame(&mut ws, v).await;
+        assert_eq!(h.version, v);
+        assert_ne!(p, last, "a different TF must change the image");
+        last = p;
+    }
+    // PNG on request.
+    let mut st = ViewSettings {
+        width: SIDE,
+        height: SIDE,
+        png: true,
+        ..Default::default()
+    };
+    let mut m = serde_json::to_value(&st).unwrap();
+    m["type"] = "settings".into();
+    m["version"] = 4.into();
+    send(&mut ws, m).await;
+    let (h, p, _) = full_frame(&mut ws, 4).await;
+    assert_eq!(h.kind, KIND_PNG);
+    assert_eq!(&p[1..4], b"PNG");
+    // Shaded mode rebuilds and still answers.
+    st.png = false;
+    st.mode = runcast_server::protocol::Mode::Shaded;
+    let mut m = serde_json::to_value(&st).unwrap();
+    m["type"] = "settings".into();
+    m["version"] = 5.into();
+    send(&mut ws, m).await;
+    let (_, p, _) = full_frame(&mut ws, 5).await;
+    assert_ne!(p, last);
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn burst_is_coalesced_and_latest_wins() {
+    let s = server().await;
+    let mut ws = connect(&s).await;
+    hello_and_first(&mut ws).await;
+    const N: u32 = 500;
+    for v in 1..N {
+        send(&mut ws, tf(v, 0.05 + 0.9 * (v % 7) as f64 / 7.0)).await;
+    }
+    // The last TF is fully transparent: its frame is the background everywhere.
+    send(&mut ws, tf(N, 0.0)).await;
+    let (h, p, frames) = full_frame(&mut ws, N).await;
+    assert_eq!(h.version, N);
+    assert!(
+        frames < 60,
+        "{frames} frames for {N} changes: the queue grew"
+    );
+    assert!(
+        p.chunks_exact(4).all(|px| px == [0, 0, 0, 255]),
+        "last frame does not show the last TF"
+    );
+    // Nothing more comes for older versions.
+    send(&mut ws, json!({"type": "ping", "id": 1})).await;
+    loop {
+        match next(&mut ws).await {
+            In::Frame(h, _) => assert!(h.version >= N),
+            In::Json(v) if v["type"] == "pong" => break,
+            In::Json(_) => {}
+        }
+    }
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn malformed_messages_get_errors_and_the_socket_stays_usable() {
+    let s = server().await;
+    let mut ws = connect(&s).await;
+    hello_and_first(&mut ws).await;
+    let many: Vec<[f64; 2]> = (0..5000).map(|i| [i as f64, 0.5]).collect();
+    let bad: Vec<String> = vec![
+        "{".into(),
+        "[1,2]".into(),
+        "null".into(),
+        r#"{"type":"frobnicate"}"#.into(),
+        r#"{"version":1}"#.into(),
+        r#"{"type":"tf","version":1}"#.into(),
+        r#"{"type":"tf","version":1,"tf":{"opacity":[[0,0]]},"extra":true}"#.into(),
+        r#"{"type":"tf","version":1,"tf":{"opacity":[[0,0]],"colour":[]}}"#.into(),
+        r#"{"type":"tf","version":1,"tf":{"opacity":[[1e999,0]]}}"#.into(),
+        r#"{"type":"tf","version":1,"tf":{"opacity":[[0,NaN]]}}"#.into(),
+        r#"{"type":"tf","version":1,"tf":{"opacity":[[0,7]]}}"#.into(),
+        json!({"type":"tf","version":1,"tf":{"opacity": many}}).to_string(),
+        r#"{"type":"settings","version":1,"width":100000,"height":100000}"#.into(),
+        r#"{"type":"settings","version":1,"width":0}"#.into(),
+        r#"{"type":"settings","version":1,"ambient":-1}"#.into(),
+        r#"{"type":"settings","version":1,"strategy":"magic"}"#.into(),
+        r#"{"type":"camera","version":1,"camera":{"zoom":0}}"#.into(),
+        r#"{"type":"camera","version":1,"camera":{"azimuth":"x"}}"#.into(),
+        r#"{"type":"import","format":"slicer","text":"<VolumeProperty"}"#.into(),
+        r#"{"type":"import","format":"exe","text":""}"#.into(),
+        format!(
+            r#"{{"type":"tf","version":1,"pad":"{}"}}"#,
+            "x".repeat(1_500_000)
+        ),
+    ];
+    for b in &bad {
+        ws.send(Message::Text(b.clone().into())).await.unwrap();
+        let e = next_error(&mut ws).await;
+        assert!(e["message"].as_str().is_some_and(|m| !m.is_empty()), "{e}");
+    }
+    ws.send(Message::Binary(vec![1, 2, 3].into()))
+        .await
+        .unwrap();
+    next_error(&mut ws).await;
+    // Still usable.
+    send(&mut ws, tf(2, 0.5)).await;
+    let (h, _, _) = full_frame(&mut ws, 2).await;
+    assert_eq!(h.version, 2);
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn camera_drag_previews_then_rebuilds() {
+    let s = server().await;
+    let mut ws = connect(&s).await;
+    hello_and_first(&mut ws).await;
+    send(&mut ws, json!({"type":"camera","version":1,"camera":{"azimuth":30,"elevation":10},"interactive":true})).await;
+    let mut got_preview = false;
+    while !got_preview {
+        if let In::Frame(h, p) = next(&mut ws).await {
+            if h.version == 1 {
+                assert!(h.flags & FLAG_PREVIEW != 0);
+                assert_eq!(p.len(), (h.width * h.height * 4) as usize);
+                got_preview = true;
+            }
+        }
+    }
+    send(&mut ws, json!({"type":"camera","version":2,"camera":{"azimuth":35,"elevation":10},"interactive":false})).await;
+    let (mut progress, mut built) = (false, false);
+    loop {
+        match next(&mut ws).await {
+            In::Json(v) if v["type"] == "progress" => progress = true,
+            In::Json(v) if v["type"] == "built" => {
+                built = true;
+                assert!(v["stats"]["bytes"].as_u64().unwrap() > 0);
+                assert!(v["stats"]["compression"].as_f64().unwrap() > 1.0);
+            }
+            In::Json(v) => assert_ne!(v["type"], "error", "{v}"),
+            In::Frame(h, _) if h.version == 2 && h.flags & FLAG_PREVIEW == 0 => {
+                assert_eq!((h.width, h.height), (SIDE, SIDE));
+                break;
+            }
+            In::Frame(..) => {}
+        }
+    }
+    assert!(progress && built);
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn imports_slicer_and_paraview() {
+    let s = server().await;
+    let mut ws = connect(&s).await;
+    hello_and_first(&mut ws).await;
+    let xml = r#"<VolumeProperties><VolumeProperty name="CT-Bone" scalarOpacity="4 -1000 0 1000 1" colorTransfer="4 0 1 1 1"/></VolumeProperties>"#;
+    let pv = r#"[{"Name":"Jet","RGBPoints":[0,0,0,1, 1,1,0,0]}]"#;
+    let mut names = Vec::new();
+    for (format, text) in [("slicer", xml), ("paraview", pv)] {
+        send(
+            &mut ws,
+            json!({"type":"import","format":format,"text":text}),
+        )
+        .await;
+        loop {
+            if let In::Json(v) = next(&mut ws).await {
+                assert_ne!(v["type"], "error", "{v}");
+                if v["type"] == "imported" {
+                    names.push(v["tfs"][0]["name"].as_str().unwrap().to_string());
+                    break;
+                }
+            }
+        }
+    }
+    names.sort();
+    assert_eq!(names, ["CT-Bone", "Jet"]);
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn rejects_wrong_token_origin_and_host() {
+    let s = server().await;
+    let port = s.addr.port();
+    let good = format!("http://127.0.0.1:{port}");
+    assert_eq!(
+        connect_with(&s, "nope", Some(&good), None).await.err(),
+        Some(403)
+    );
+    assert_eq!(
+        connect_with(&s, "", Some(&good), None).await.err(),
+        Some(403)
+    );
+    assert_eq!(
+        connect_with(&s, &s.token, Some("http://evil.example"), None)
+            .await
+            .err(),
+        Some(403)
+    );
+    assert_eq!(
+        connect_with(
+            &s,
+            &s.token,
+            Some(&format!("http://127.0.0.1:{}", port + 1)),
+            None
+        )
+        .await
+        .err(),
+        Some(403)
+    );
+    assert_eq!(
+        connect_with(&s, &s.token, None, None).await.err(),
+        Some(403)
+    );
+    let evil_host = format!("evil.example:{port}");
+    assert_eq!(
+        connect_with(
+            &s,
+            &s.token,
+            Some(&format!("http://{evil_host}")),
+            Some(&evil_host)
+        )
+        .await
+        .err(),
+        Some(403),
+        "DNS rebinding"
+    );
+    // localhost is the same page.
+    let lh = format!("localhost:{port}");
+    assert!(
+        connect_with(&s, &s.token, Some(&format!("http://{lh}")), Some(&lh))
+            .await
+            .is_ok()
+    );
+    s.stop();
+}
+
+async fn http_get(s: &Server, path: &str, host: &str) -> String {
+    let mut c = tokio::net::TcpStream::connect(s.addr).await.unwrap();
+    let req = format!("GET {path} HTTP/1.1\r\nHost: {host}\r\nConnection: close\r\n\r\n");
+    c.write_all(req.as_bytes()).await.unwrap();
+    let mut out = Vec::new();
+    tokio::time::timeout(Duration::from_secs(10), c.read_to_end(&mut out))
+        .await
+        .unwrap()
+        .unwrap();
+    String::from_utf8_lossy(&out).into_owned()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn serves_only_embedded_assets() {
+    let s = server().await;
+    let host = format!("127.0.0.1:{}", s.addr.port());
+    let index = http_get(&s, "/", &host).await;
+    assert!(index.starts_with("HTTP/1.1 200"), "{index}");
+    assert!(
+        index
+            .to_ascii_lowercase()
+            .contains("content-security-policy")
+    );
+    assert!(index.contains("<html"));
+    assert!(
+        http_get(&s, "/main.js", &host)
+            .await
+            .starts_with("HTTP/1.1 200")
+    );
+    for p in [
+        "/../Cargo.toml",
+        "/%2e%2e/Cargo.toml",
+        "/etc/passwd",
+        "/Cargo.toml",
+        "/src/lib.rs",
+        "/assets/main.js",
+    ] {
+        let r = http_get(&s, p, &host).await;
+        assert!(
+            r.starts_with("HTTP/1.1 404") || r.starts_with("HTTP/1.1 400"),
+            "{p}: {r}"
+        );
+    }
+    assert!(
+        http_get(&s, "/", "evil.example")
+            .await
+            .starts_with("HTTP/1.1 403")
+    );
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn refuses_remote_bind_without_the_flag() {
+    let vol = runcast::io::open("phantom:shepp-logan:8", &Default::default()).unwrap();
+    let mut c = ServerConfig::new(vol, "p");
+    c.bind = "0.0.0.0".parse().unwrap();
+    assert!(runcast_server::start(c).await.is_err());
+}
