@@ -31,13 +31,13 @@ pub struct VolumeArgs {
     /// phantom:marschner-lobb[:N].
     pub volume: String,
     /// Raw files: dimensions X,Y,Z.
-    #[arg(long, value_delimiter = ',', num_args = 3)]
+    #[arg(long, value_delimiter = ',')]
     pub dims: Option<Vec<u64>>,
     /// Raw files: uint8, uint16, int16 or float32.
     #[arg(long = "type")]
     pub scalar_type: Option<String>,
     /// Raw files: voxel spacing X,Y,Z.
-    #[arg(long, value_delimiter = ',', num_args = 3)]
+    #[arg(long, value_delimiter = ',')]
     pub spacing: Option<Vec<f32>>,
     /// Raw files: byte order (little or big).
     #[arg(long, default_value = "little")]
@@ -52,6 +52,8 @@ pub struct VolumeArgs {
 
 impl VolumeArgs {
     pub fn load(&self) -> Result<Volume> {
+        three("--dims", self.dims.as_deref())?;
+        three("--spacing", self.spacing.as_deref())?;
         let raw = match (&self.dims, &self.scalar_type) {
             (Some(d), Some(t)) => {
                 let ty = ScalarType::parse(t).with_context(|| format!("unknown --type '{t}' (uint8, uint16, int16, float32)"))?;
@@ -97,6 +99,14 @@ pub struct CameraArgs {
     /// Perspective projection with this vertical field of view (degrees).
     #[arg(long)]
     pub perspective: Option<f32>,
+}
+
+/// Checks that a comma-separated flag has exactly three values.
+pub fn three<T>(flag: &str, v: Option<&[T]>) -> Result<()> {
+    match v {
+        Some(v) if v.len() != 3 => bail!("{flag} takes three comma-separated values, got {}", v.len()),
+        _ => Ok(()),
+    }
 }
 
 pub fn parse_size(s: &str) -> Result<(u32, u32)> {
@@ -151,7 +161,7 @@ pub struct ShadeArgs {
     #[arg(long)]
     pub shininess: Option<f32>,
     /// Light direction X,Y,Z in camera space (x right, y up, z towards the viewer).
-    #[arg(long, value_delimiter = ',', num_args = 3, allow_negative_numbers = true)]
+    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
     pub light: Option<Vec<f32>>,
     /// Sampling step in world units (default: one voxel of the smallest spacing).
     #[arg(long)]
@@ -162,7 +172,8 @@ pub struct ShadeArgs {
 }
 
 impl ShadeArgs {
-    pub fn settings(&self, preset: Option<&Lighting>) -> RenderSettings {
+    pub fn settings(&self, preset: Option<&Lighting>) -> Result<RenderSettings> {
+        three("--light", self.light.as_deref())?;
         let shading = self.shade.then(|| {
             let mut l = preset.cloned().unwrap_or_default();
             if let Some(x) = self.ambient { l.ambient = x }
@@ -172,7 +183,7 @@ impl ShadeArgs {
             if let Some(v) = &self.light { l.light = Some([v[0], v[1], v[2]]) }
             l
         });
-        RenderSettings { step: self.step, ert: self.ert, shading }
+        Ok(RenderSettings { step: self.step, ert: self.ert, shading })
     }
 }
 
@@ -197,7 +208,7 @@ pub struct RenderArgs {
     #[command(flatten)]
     pub shade: ShadeArgs,
     /// Background colour R,G,B in 0..1.
-    #[arg(long, value_delimiter = ',', num_args = 3, default_value = "0,0,0")]
+    #[arg(long, value_delimiter = ',', default_value = "0,0,0")]
     pub background: Vec<f32>,
     /// Output PNG.
     #[arg(short, long)]
@@ -277,7 +288,8 @@ pub fn render(a: RenderArgs) -> Result<()> {
     let vol = a.vol.load()?;
     let tf = runcast::transfer::load(&a.tf)?;
     let cam = a.cam.camera()?;
-    let settings = a.shade.settings(tf.shading.as_ref());
+    let settings = a.shade.settings(tf.shading.as_ref())?;
+    three("--background", Some(&a.background))?;
     let start = Instant::now();
     let r = DirectRenderer::new(&vol, &cam, &settings)?;
     let lut = Lut::new(&tf, &LutContext::new(&vol, r.sampler().step_ratio()));
