@@ -181,6 +181,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
         elevation: 0.0,
         zoom: 1.0,
         perspective: None,
+        up: None,
     }
     .camera()?;
     let tfs = match &a.tf {

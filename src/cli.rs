@@ -99,6 +99,9 @@ pub struct CameraArgs {
     /// Perspective projection with this vertical field of view (degrees).
     #[arg(long)]
     pub perspective: Option<f32>,
+    /// Up vector X,Y,Z (default 0,0,1; 0,0,-1 for volumes whose first slice is the top).
+    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
+    pub up: Option<Vec<f32>>,
 }
 
 /// Checks that a comma-separated flag has exactly three values.
@@ -122,6 +125,7 @@ pub fn parse_size(s: &str) -> Result<(u32, u32)> {
 impl CameraArgs {
     pub fn camera(&self) -> Result<Camera> {
         let (width, height) = parse_size(&self.size)?;
+        three("--up", self.up.as_deref())?;
         let cam = match &self.camera {
             Some(p) => {
                 let s = std::fs::read_to_string(p).with_context(|| format!("reading camera {}", p.display()))?;
@@ -136,9 +140,9 @@ impl CameraArgs {
                 elevation: self.elevation,
                 zoom: self.zoom,
                 fov: self.perspective.unwrap_or(30.0),
+                up: self.up.as_ref().map_or([0.0, 0.0, 1.0], |u| [u[0], u[1], u[2]]),
                 width,
                 height,
-                ..Default::default()
             },
         };
         cam.validate()?;
