@@ -23,6 +23,7 @@ pub mod engine;
 mod error;
 pub mod image;
 pub mod io;
+pub mod modes;
 pub mod phantom;
 pub mod runimage;
 pub mod sampler;
