@@ -1,1 +1,371 @@
+// runcast view: one WebSocket, a versioned stream of edits out, frames tagged with the version
+// they show back. The server renders the latest state only, so the page sends every edit.
 
+import { TFEditor } from './tfeditor.js';
+import { toDataUnits, clone, forWire, store, load, hexToRgb, rgbToHex } from './tfmodel.js';
+
+const $ = (id) => document.getElementById(id);
+const token = new URLSearchParams(location.search).get('token') || '';
+
+// Everything a test or a curious user may want to read.
+const state = window.runcast = {
+  version: 0, hello: null, tf: null, camera: null, settings: null,
+  frames: 0, fullFrames: 0, previews: 0, lastFrame: null, latencies: [], errors: [],
+  presets: [], imported: [],
+};
+const sentAt = new Map(); // version -> input time (performance.now clock)
+let ws = null;
+let storeKey = 'runcast.tf';
+
+const editor = new TFEditor($('tf'), $('colors'), $('picker'), (t) => { sendTF(t); persist(); });
+state.editor = editor;
+state.forWire = () => forWire(state.tf);
+
+function log(msg, err = false) {
+  const d = document.createElement('div');
+  d.textContent = `${new Date().toLocaleTimeString()}  ${msg}`;
+  if (err) { d.className = 'err'; state.errors.push(msg); }
+  $('messages').prepend(d);
+  while ($('messages').childNodes.length > 40) $('messages').lastChild.remove();
+}
+
+function send(msg, t = performance.now()) {
+  if (!ws || ws.readyState !== WebSocket.OPEN) return;
+  if ('version' in msg) sentAt.set(msg.version, t);
+  ws.send(JSON.stringify(msg));
+}
+
+function next() { return ++state.version; }
+
+function sendTF(t) {
+  send({ type: 'tf', version: next(), tf: forWire(state.tf) }, t);
+}
+
+function persist() {
+  store(storeKey, { tf: state.tf, settings: state.settings });
+}
+
+// Settings --------------------------------------------------------------------------------------
+function readSettings() {
+  const f = $('settings').elements;
+  const num = (n, d) => { const v = parseFloat(f[n].value); return Number.isFinite(v) ? v : d; };
+  const d = state.hello.settings;
+  const size = parseInt(f.size.value, 10) || 512;
+  let light = null;
+  if (!f.headlight.checked) {
+    const v = f.light.value.split(',').map(Number);
+    light = v.length === 3 && v.every(Number.isFinite) && v.some((x) => x !== 0) ? v : null;
+  }
+  return {
+    mode: f.mode.value, strategy: f.strategy.value,
+    width: size, height: size,
+    error_threshold: Math.round(Math.min(64, Math.max(0, num('error_threshold', d.error_threshold)))),
+    encoder: f.encoder.value, smoothing: f.smoothing.value,
+    ambient: num('ambient', d.ambient), diffuse: num('diffuse', d.diffuse),
+    specular: num('specular', d.specular), shininess: num('shininess', d.shininess),
+    light, png: f.png.checked, background: hexToRgb(f.background.value),
+  };
+}
+
+function writeSettings(s) {
+  const f = $('settings').elements;
+  f.mode.value = s.mode; f.strategy.value = s.strategy;
+  if (![...f.size.options].some((o) => o.value === String(s.width))) f.size.add(new Option(String(s.width)));
+  f.size.value = String(s.width);
+  f.error_threshold.value = s.error_threshold;
+  f.encoder.value = s.encoder; f.smoothing.value = s.smoothing;
+  f.ambient.value = s.ambient; f.diffuse.value = s.diffuse; f.specular.value = s.specular;
+  f.shininess.value = s.shininess;
+  f.headlight.checked = !s.light;
+  if (s.light) f.light.value = s.light.join(',');
+  f.png.checked = !!s.png;
+  f.background.value = rgbToHex(s.background || [0, 0, 0]);
+}
+
+function sendSettings(t) {
+  state.settings = readSettings();
+  const c = $('frame');
+  if (c.width !== state.settings.width) { c.width = state.settings.width; c.height = state.settings.height; }
+  send({ type: 'settings', version: next(), ...state.settings }, t);
+  persist();
+}
+
+$('settings').addEventListener('change', (e) => sendSettings(e.timeStamp));
+$('settings').addEventListener('submit', (e) => e.preventDefault());
+
+// Presets, files ------------------------------------------------------------------------------
+function fillPresets() {
+  const sel = $('presets');
+  sel.replaceChildren(new Option('Presets…', ''));
+  const group = (label, list, prefix) => {
+    if (!list.length) return;
+    const g = document.createElement('optgroup');
+    g.label = label;
+    list.forEach((p, i) => g.append(new Option(p.name || `#${i + 1}`, `${prefix}${i}`)));
+    sel.append(g);
+  };
+  group('Built-in', state.presets, 'b');
+  group('Imported', state.imported, 'i');
+}
+
+function applyTF(tf, t) {
+  state.tf = toDataUnits(tf, state.hello.volume);
+  // A preset's suggested shading fills the coefficients (mode stays the user's choice).
+  if (tf.shading) {
+    const f = $('settings').elements;
+    f.ambient.value = tf.shading.ambient; f.diffuse.value = tf.shading.diffuse;
+    f.specular.value = tf.shading.specular; f.shininess.value = tf.shading.shininess;
+    sendSettings(t);
+  }
+  editor.setTF(state.tf);
+  sendTF(t);
+  persist();
+}
+
+$('presets').addEventListener('change', (e) => {
+  const v = e.target.value;
+  if (!v) return;
+  const list = v[0] === 'b' ? state.presets : state.imported;
+  const tf = list[parseInt(v.slice(1), 10)];
+  if (tf) applyTF(clone(tf), e.timeStamp);
+});
+
+let fileMode = 'import';
+$('save').addEventListener('click', () => {
+  const tf = forWire(state.tf);
+  download(new Blob([JSON.stringify(tf, null, 2)], { type: 'application/json' }), `${slug(tf.name || 'transfer-function')}.json`);
+});
+$('load').addEventListener('click', () => { fileMode = 'load'; $('file').click(); });
+$('import').addEventListener('click', () => { fileMode = 'import'; $('file').click(); });
+$('file').addEventListener('change', async (e) => {
+  const file = e.target.files[0];
+  e.target.value = '';
+  if (!file) return;
+  if (file.size > state.hello.limits.max_message - 4096) { log(`${file.name}: too large`, true); return; }
+  const text = await file.text();
+  let format = 'runcast';
+  if (text.trimStart().startsWith('<')) format = 'slicer';
+  else {
+    try {
+      const j = JSON.parse(text);
+      if (Array.isArray(j) || (j && j.RGBPoints)) format = 'paraview';
+    } catch { /* the server reports the error */ }
+  }
+  pendingImport = { name: file.name, load: fileMode === 'load' || format === 'runcast' };
+  send({ type: 'import', format, text });
+});
+let pendingImport = null;
+
+$('png').addEventListener('click', () => {
+  $('frame').toBlob((b) => b && download(b, `runcast-${slug(state.tf.name || 'frame')}.png`), 'image/png');
+});
+
+function download(blob, name) {
+  const a = document.createElement('a');
+  a.href = URL.createObjectURL(blob);
+  a.download = name;
+  document.body.append(a);
+  a.click();
+  a.remove();
+  setTimeout(() => URL.revokeObjectURL(a.href), 5000);
+}
+const slug = (s) => s.replace(/[^A-Za-z0-9._-]+/g, '_').slice(0, 60);
+
+// Editor view controls ------------------------------------------------------------------------
+$('loghist').addEventListener('change', (e) => { editor.logHist = e.target.checked; editor.draw(); });
+$('logopacity').addEventListener('change', (e) => { editor.logOpacity = e.target.checked; editor.draw(); });
+$('resetview').addEventListener('click', () => { editor.setView(...editor.range); syncWindow(); });
+for (const id of ['vlo', 'vhi']) {
+  $(id).addEventListener('change', () => {
+    const lo = parseFloat($('vlo').value), hi = parseFloat($('vhi').value);
+    if (Number.isFinite(lo) && Number.isFinite(hi) && hi > lo) editor.setView(lo, hi);
+    syncWindow();
+  });
+}
+function syncWindow() {
+  $('vlo').value = +editor.view[0].toPrecision(6);
+  $('vhi').value = +editor.view[1].toPrecision(6);
+}
+$('tf').addEventListener('wheel', () => requestAnimationFrame(syncWindow));
+$('colors').addEventListener('wheel', () => requestAnimationFrame(syncWindow));
+
+// Camera --------------------------------------------------------------------------------------
+const frame = $('frame');
+let orbit = null;
+let wheelTimer = 0;
+function sendCamera(interactive, t) {
+  send({ type: 'camera', version: next(), camera: state.camera, interactive }, t);
+}
+frame.addEventListener('pointerdown', (e) => {
+  if (e.button !== 0) return;
+  frame.setPointerCapture(e.pointerId);
+  orbit = { x: e.clientX, y: e.clientY, az: state.camera.azimuth, el: state.camera.elevation, moved: false };
+});
+frame.addEventListener('pointermove', (e) => {
+  if (!orbit) return;
+  const dx = e.clientX - orbit.x, dy = e.clientY - orbit.y;
+  if (!orbit.moved && Math.hypot(dx, dy) < 2) return;
+  orbit.moved = true;
+  state.camera.azimuth = ((orbit.az - dx * 0.5) % 360 + 540) % 360 - 180;
+  state.camera.elevation = Math.max(-89, Math.min(89, orbit.el + dy * 0.5));
+  sendCamera(true, e.timeStamp);
+});
+const release = (e) => {
+  if (!orbit) return;
+  const moved = orbit.moved;
+  orbit = null;
+  if (moved) sendCamera(false, e.timeStamp);
+};
+frame.addEventListener('pointerup', release);
+frame.addEventListener('pointercancel', release);
+frame.addEventListener('wheel', (e) => {
+  e.preventDefault();
+  state.camera.zoom = Math.min(50, Math.max(0.1, state.camera.zoom * Math.exp(-e.deltaY * 0.001)));
+  sendCamera(true, e.timeStamp);
+  clearTimeout(wheelTimer);
+  wheelTimer = setTimeout(() => sendCamera(false), 250);
+}, { passive: false });
+
+// Frames --------------------------------------------------------------------------------------
+const scratch = document.createElement('canvas');
+async function paint(buf) {
+  const dv = new DataView(buf);
+  if (buf.byteLength < 16) return;
+  const version = dv.getUint32(0, true), w = dv.getUint32(4, true), h = dv.getUint32(8, true);
+  const kind = dv.getUint8(12), preview = (dv.getUint8(13) & 1) === 1;
+  const ctx = frame.getContext('2d');
+  const full = [state.settings ? state.settings.width : w, state.settings ? state.settings.height : h];
+  if (frame.width !== full[0] || frame.height !== full[1]) { frame.width = full[0]; frame.height = full[1]; }
+  let src;
+  if (kind === 1) {
+    src = await createImageBitmap(new Blob([new Uint8Array(buf, 16)], { type: 'image/png' }));
+  } else {
+    if (buf.byteLength !== 16 + w * h * 4) return;
+    const img = new ImageData(new Uint8ClampedArray(buf, 16), w, h);
+    if (w === frame.width && h === frame.height) {
+      ctx.putImageData(img, 0, 0);
+    } else {
+      scratch.width = w; scratch.height = h;
+      scratch.getContext('2d').putImageData(img, 0, 0);
+      src = scratch;
+    }
+  }
+  if (src) {
+    ctx.imageSmoothingEnabled = true;
+    ctx.imageSmoothingQuality = 'high';
+    ctx.drawImage(src, 0, 0, frame.width, frame.height);
+  }
+  state.frames++;
+  if (preview) state.previews++; else state.fullFrames++;
+  state.lastFrame = { version, width: w, height: h, preview };
+  frame.dataset.version = String(version);
+  frame.dataset.kind = preview ? 'preview' : 'full';
+  $('badge').classList.toggle('hidden', !preview);
+  // Latency: from the input event of this version to the frame being on screen.
+  const t0 = sentAt.get(version);
+  for (const v of sentAt.keys()) if (v <= version) sentAt.delete(v);
+  if (t0 !== undefined) {
+    requestAnimationFrame(() => {
+      const ms = performance.now() - t0;
+      state.latencies.push({ version, ms, preview });
+      if (state.latencies.length > 1000) state.latencies.shift();
+      $('st-latency').textContent = `latency ${ms.toFixed(0)} ms${preview ? ' (preview)' : ''}`;
+    });
+  }
+  $('st-frame').textContent = `${w}×${h}${preview ? ' preview' : ''} · v${version}`;
+}
+
+const mib = (b) => `${(b / 1048576).toFixed(b < 10485760 ? 1 : 0)} MiB`;
+
+function onText(m) {
+  switch (m.type) {
+    case 'hello': return onHello(m);
+    case 'frame':
+      if (!m.preview) {
+        $('st-render').textContent = `render ${m.render_ms.toFixed(1)} ms (${m.strategy || '?'})`;
+        if (m.cache_bytes != null) $('st-mem').textContent = `memory ${mib(m.cache_bytes)}`;
+      } else {
+        $('st-render').textContent = `preview ${m.render_ms.toFixed(1)} ms`;
+      }
+      if (m.note) log(m.note);
+      return;
+    case 'progress': {
+      $('progress').classList.remove('hidden');
+      $('progressbar').style.width = `${(m.fraction * 100).toFixed(1)}%`;
+      $('progresstext').textContent = `building run image ${(m.fraction * 100).toFixed(0)}%`;
+      return;
+    }
+    case 'built': {
+      $('progress').classList.add('hidden');
+      const s = m.stats;
+      $('st-build').textContent = `build ${s.build_ms.toFixed(0)} ms`;
+      $('st-ratio').textContent = `ratio ${s.compression.toFixed(1)}×`;
+      $('st-mem').textContent = `memory ${mib(s.bytes)}`;
+      return;
+    }
+    case 'imported': {
+      const tfs = m.tfs || [];
+      const imp = pendingImport || { name: 'file', load: false };
+      pendingImport = null;
+      if (!imp.load) {
+        state.imported.push(...tfs);
+        fillPresets();
+        log(`imported ${tfs.length} transfer function${tfs.length === 1 ? '' : 's'} from ${imp.name}`);
+      } else {
+        log(`loaded ${imp.name}`);
+      }
+      if (tfs[0]) applyTF(tfs[0]);
+      return;
+    }
+    case 'error':
+      $('progress').classList.add('hidden');
+      log(m.message, true);
+      if (pendingImport && m.message.startsWith('import')) pendingImport = null;
+      return;
+    default: return;
+  }
+}
+
+function onHello(h) {
+  state.hello = h;
+  state.presets = h.presets;
+  state.camera = { ...h.camera };
+  delete state.camera.width; delete state.camera.height;
+  const v = h.volume;
+  storeKey = `runcast.v1:${v.name}:${v.dims.join('x')}`;
+  $('volinfo').textContent = `${v.name} · ${v.dims.join('×')} ${v.scalar_type} · values ${v.value_range[0]} … ${v.value_range[1]}`;
+  editor.setVolume(v, h.histogram);
+  syncWindow();
+  fillPresets();
+  const saved = load(storeKey);
+  writeSettings(saved && saved.settings ? { ...h.settings, ...saved.settings } : h.settings);
+  state.settings = readSettings();
+  const tf = saved && saved.tf && Array.isArray(saved.tf.opacity) ? saved.tf : toDataUnits(h.tf, v);
+  state.tf = toDataUnits(tf, v);
+  editor.setTF(state.tf);
+  // The server starts from its defaults; bring it to what this page shows.
+  sendSettings();
+  sendTF();
+  log(saved ? 'restored the transfer function from the last session' : `started with ${h.tf.name || 'the default TF'}`);
+}
+
+function connect() {
+  const proto = location.protocol === 'https:' ? 'wss' : 'ws';
+  ws = new WebSocket(`${proto}://${location.host}/ws?token=${encodeURIComponent(token)}`);
+  ws.binaryType = 'arraybuffer';
+  ws.onopen = () => { $('conn').textContent = 'connected'; $('conn').classList.add('ok'); };
+  ws.onclose = () => {
+    $('conn').textContent = 'disconnected';
+    $('conn').classList.remove('ok');
+    log('connection closed (is the server still running? is the token in the URL?)', true);
+  };
+  ws.onmessage = (ev) => {
+    if (typeof ev.data === 'string') {
+      try { onText(JSON.parse(ev.data)); } catch (e) { log(`bad message: ${e}`, true); }
+    } else {
+      paint(ev.data);
+    }
+  };
+}
+
+connect();

@@ -1,1 +1,414 @@
+// The transfer-function editor: histogram behind an opacity curve, colour stops below.
+// Opacity: click to add, drag to move, double-click or right-click to remove.
+// Colour: click a stop for the colour picker, drag to move, click the bar to add,
+// double-click or right-click to remove. Wheel zooms the value window, shift-drag pans it.
 
+import { interpColor, interpOpacity, rgbToHex, hexToRgb } from './tfmodel.js';
+
+const PAD = { l: 40, r: 10, t: 8, b: 20 };
+const HIT = 8;
+const K = 100; // log opacity scale: y = ln(1 + K a) / ln(1 + K)
+
+export class TFEditor {
+  constructor(canvas, colorCanvas, picker, onChange) {
+    this.cv = canvas;
+    this.cc = colorCanvas;
+    this.picker = picker;
+    this.onChange = onChange;
+    this.tf = null;
+    this.hist = null;
+    this.range = [0, 1];
+    this.view = [0, 1];
+    this.logHist = true;
+    this.logOpacity = false;
+    this.drag = null;
+    this.hover = -1;
+    this.cursor = null;
+    this.huOffset = 0;
+    this.bindOpacity();
+    this.bindColor();
+    new ResizeObserver(() => this.draw()).observe(canvas);
+  }
+
+  setVolume(vol, hist) {
+    this.hist = hist;
+    this.range = [hist.data_min, hist.data_max];
+    this.view = [...this.range];
+    this.huOffset = vol.hu_offset;
+    this.hounsfield = vol.hounsfield;
+  }
+
+  setTF(tf) { this.tf = tf; this.draw(); }
+
+  setView(lo, hi) {
+    const [a, b] = this.range;
+    const span = b - a;
+    lo = Math.max(a - 0.05 * span, lo);
+    hi = Math.min(b + 0.05 * span, hi);
+    if (hi - lo < span * 1e-3) return;
+    this.view = [lo, hi];
+    this.draw();
+  }
+
+  // Geometry ---------------------------------------------------------------------------------
+  size(cv) {
+    const dpr = window.devicePixelRatio || 1;
+    const w = cv.clientWidth, h = cv.clientHeight;
+    if (cv.width !== Math.round(w * dpr) || cv.height !== Math.round(h * dpr)) {
+      cv.width = Math.round(w * dpr);
+      cv.height = Math.round(h * dpr);
+    }
+    const ctx = cv.getContext('2d');
+    ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+    return { ctx, w, h };
+  }
+  xToPx(x, w) { return PAD.l + (x - this.view[0]) / (this.view[1] - this.view[0]) * (w - PAD.l - PAD.r); }
+  pxToX(px, w) { return this.view[0] + (px - PAD.l) / (w - PAD.l - PAD.r) * (this.view[1] - this.view[0]); }
+  aToY(a, h) {
+    const t = this.logOpacity ? Math.log1p(K * a) / Math.log1p(K) : a;
+    return PAD.t + (1 - t) * (h - PAD.t - PAD.b);
+  }
+  yToA(y, h) {
+    const t = Math.min(1, Math.max(0, 1 - (y - PAD.t) / (h - PAD.t - PAD.b)));
+    return this.logOpacity ? Math.expm1(t * Math.log1p(K)) / K : t;
+  }
+  pos(ev, cv) {
+    const r = cv.getBoundingClientRect();
+    return [ev.clientX - r.left, ev.clientY - r.top, r.width, r.height];
+  }
+  clampX(x) { return Math.min(this.range[1], Math.max(this.range[0], x)); }
+
+  // Drawing ----------------------------------------------------------------------------------
+  draw() {
+    if (!this.tf || !this.hist) return;
+    this.drawOpacity();
+    this.drawColor();
+  }
+
+  drawOpacity() {
+    const { ctx, w, h } = this.size(this.cv);
+    ctx.clearRect(0, 0, w, h);
+    ctx.fillStyle = '#15181d';
+    ctx.fillRect(PAD.l, PAD.t, w - PAD.l - PAD.r, h - PAD.t - PAD.b);
+    // Histogram, coloured by the TF colour at each bin.
+    const c = this.hist.counts, n = c.length;
+    const bw = (this.range[1] - this.range[0]) / n;
+    let max = 1;
+    for (let i = 0; i < n; i++) max = Math.max(max, c[i]);
+    const ph = h - PAD.t - PAD.b;
+    for (let i = 0; i < n; i++) {
+      if (c[i] === 0) continue;
+      const x0 = this.xToPx(this.range[0] + i * bw, w), x1 = this.xToPx(this.range[0] + (i + 1) * bw, w);
+      if (x1 < PAD.l || x0 > w - PAD.r) continue;
+      const v = this.logHist ? Math.log1p(c[i]) / Math.log1p(max) : c[i] / max;
+      const rgb = interpColor(this.tf, this.range[0] + (i + 0.5) * bw);
+      ctx.fillStyle = `rgba(${rgb.map((q) => Math.round(60 + q * 90)).join(',')},0.75)`;
+      const l = Math.max(PAD.l, x0), r = Math.min(w - PAD.r, Math.max(x1, x0 + 1));
+      ctx.fillRect(l, PAD.t + ph * (1 - v), r - l, ph * v);
+    }
+    // Grid and axes.
+    ctx.strokeStyle = '#2c313a';
+    ctx.lineWidth = 1;
+    ctx.fillStyle = '#8b93a1';
+    ctx.font = '10px system-ui, sans-serif';
+    ctx.textAlign = 'right';
+    ctx.textBaseline = 'middle';
+    for (const a of this.logOpacity ? [0, 0.01, 0.05, 0.2, 0.5, 1] : [0, 0.25, 0.5, 0.75, 1]) {
+      const y = this.aToY(a, h);
+      ctx.beginPath(); ctx.moveTo(PAD.l, y + 0.5); ctx.lineTo(w - PAD.r, y + 0.5); ctx.stroke();
+      ctx.fillText(String(a), PAD.l - 4, y);
+    }
+    ctx.textAlign = 'center';
+    ctx.textBaseline = 'top';
+    for (const x of ticks(this.view[0], this.view[1], Math.max(2, Math.floor(w / 70)))) {
+      const px = this.xToPx(x, w);
+      ctx.beginPath(); ctx.moveTo(px + 0.5, PAD.t); ctx.lineTo(px + 0.5, h - PAD.b); ctx.stroke();
+      ctx.fillText(fmt(x), px, h - PAD.b + 4);
+    }
+    // Opacity curve, filled under with the TF colours.
+    const o = this.tf.opacity;
+    const y0 = this.aToY(0, h);
+    const grad = ctx.createLinearGradient(PAD.l, 0, w - PAD.r, 0);
+    for (let i = 0; i <= 16; i++) {
+      const x = this.view[0] + i / 16 * (this.view[1] - this.view[0]);
+      grad.addColorStop(i / 16, rgbToHex(interpColor(this.tf, x)) + '55');
+    }
+    ctx.save();
+    ctx.beginPath(); ctx.rect(PAD.l, PAD.t, w - PAD.l - PAD.r, ph); ctx.clip();
+    const pts = [[this.range[0] - 1e9, o[0][1]], ...o, [this.range[1] + 1e9, o[o.length - 1][1]]];
+    const path = new Path2D();
+    // Sample between points so the log scale draws the true (linear-in-opacity) segments.
+    path.moveTo(this.xToPx(pts[0][0], w), y0);
+    for (let i = 0; i < pts.length; i++) {
+      if (i > 0 && this.logOpacity) {
+        const [a, b] = [pts[i - 1], pts[i]];
+        const pa = Math.max(PAD.l - 2, this.xToPx(a[0], w)), pb = Math.min(w, this.xToPx(b[0], w));
+        for (let s = 1; s < 24 && pb > pa; s++) {
+          const px = pa + (pb - pa) * s / 24, x = this.pxToX(px, w);
+          path.lineTo(px, this.aToY(interpOpacity(this.tf, x), h));
+        }
+      }
+      path.lineTo(this.xToPx(pts[i][0], w), this.aToY(pts[i][1], h));
+    }
+    path.lineTo(this.xToPx(pts[pts.length - 1][0], w), y0);
+    path.closePath();
+    ctx.fillStyle = grad;
+    ctx.fill(path);
+    ctx.strokeStyle = '#e8ecf2';
+    ctx.lineWidth = 1.5;
+    ctx.beginPath();
+    let first = true;
+    for (let i = 0; i < pts.length; i++) {
+      if (i > 0 && this.logOpacity) {
+        const [a, b] = [pts[i - 1], pts[i]];
+        const pa = Math.max(PAD.l - 2, this.xToPx(a[0], w)), pb = Math.min(w, this.xToPx(b[0], w));
+        for (let s = 1; s < 24 && pb > pa; s++) {
+          const px = pa + (pb - pa) * s / 24;
+          ctx.lineTo(px, this.aToY(interpOpacity(this.tf, this.pxToX(px, w)), h));
+        }
+      }
+      const X = this.xToPx(pts[i][0], w), Y = this.aToY(pts[i][1], h);
+      if (first) { ctx.moveTo(X, Y); first = false; } else ctx.lineTo(X, Y);
+    }
+    ctx.stroke();
+    ctx.restore();
+    // Control points.
+    o.forEach((p, i) => {
+      const X = this.xToPx(p[0], w), Y = this.aToY(p[1], h);
+      if (X < PAD.l - HIT || X > w - PAD.r + HIT) return;
+      ctx.beginPath();
+      ctx.arc(X, Y, i === this.hover || (this.drag && this.drag.kind === 'o' && this.drag.i === i) ? 6 : 4.5, 0, 2 * Math.PI);
+      ctx.fillStyle = rgbToHex(interpColor(this.tf, p[0]));
+      ctx.fill();
+      ctx.lineWidth = 1.5;
+      ctx.strokeStyle = i === this.hover ? '#ffb347' : '#f4f6f9';
+      ctx.stroke();
+    });
+    // Cursor read-out.
+    if (this.cursor) {
+      const [x, a] = this.cursor;
+      let t = `value ${fmt(x)}`;
+      if (this.huOffset && !this.hounsfield) t += ` (${fmt(x - this.huOffset)} HU)`;
+      t += `  opacity ${a.toFixed(3)}`;
+      ctx.textAlign = 'right';
+      ctx.textBaseline = 'top';
+      ctx.fillStyle = '#c9d1dc';
+      ctx.fillText(t, w - PAD.r - 4, PAD.t + 4);
+    }
+  }
+
+  drawColor() {
+    const { ctx, w, h } = this.size(this.cc);
+    ctx.clearRect(0, 0, w, h);
+    const barH = h - 12;
+    const n = Math.max(2, Math.round(w - PAD.l - PAD.r));
+    for (let i = 0; i < n; i++) {
+      const x = this.pxToX(PAD.l + i, w);
+      ctx.fillStyle = rgbToHex(interpColor(this.tf, x));
+      ctx.fillRect(PAD.l + i, 0, 1.5, barH);
+    }
+    ctx.strokeStyle = '#3a3f48';
+    ctx.strokeRect(PAD.l + 0.5, 0.5, w - PAD.l - PAD.r - 1, barH - 1);
+    this.tf.color.forEach((p, i) => {
+      const X = this.xToPx(p[0], w);
+      if (X < PAD.l - HIT || X > w - PAD.r + HIT) return;
+      ctx.beginPath();
+      ctx.moveTo(X, barH - 5); ctx.lineTo(X - 6, h - 1); ctx.lineTo(X + 6, h - 1); ctx.closePath();
+      ctx.fillStyle = rgbToHex(p.slice(1));
+      ctx.fill();
+      ctx.lineWidth = 1.2;
+      ctx.strokeStyle = this.drag && this.drag.kind === 'c' && this.drag.i === i ? '#ffb347' : '#f4f6f9';
+      ctx.stroke();
+    });
+  }
+
+  // Interaction ------------------------------------------------------------------------------
+  hitOpacity(px, py, w, h) {
+    let best = -1, bd = HIT * HIT;
+    this.tf.opacity.forEach((p, i) => {
+      const dx = this.xToPx(p[0], w) - px, dy = this.aToY(p[1], h) - py;
+      if (dx * dx + dy * dy <= bd) { bd = dx * dx + dy * dy; best = i; }
+    });
+    return best;
+  }
+
+  bindOpacity() {
+    const cv = this.cv;
+    cv.addEventListener('contextmenu', (e) => e.preventDefault());
+    cv.addEventListener('pointerdown', (e) => {
+      if (!this.tf) return;
+      const [px, py, w, h] = this.pos(e, cv);
+      cv.setPointerCapture(e.pointerId);
+      if (e.shiftKey || e.button === 1) {
+        this.drag = { kind: 'pan', x0: px, view: [...this.view], w };
+        return;
+      }
+      const i = this.hitOpacity(px, py, w, h);
+      if (e.button === 2) {
+        if (i >= 0) this.removeOpacity(i, e);
+        return;
+      }
+      if (i >= 0) {
+        this.drag = { kind: 'o', i, moved: false };
+      } else if (px >= PAD.l && px <= w - PAD.r) {
+        // Click to add: the new point is dragged straight away.
+        const p = [this.clampX(this.pxToX(px, w)), this.yToA(py, h)];
+        this.tf.opacity.push(p);
+        this.tf.opacity.sort((a, b) => a[0] - b[0]);
+        this.drag = { kind: 'o', i: this.tf.opacity.indexOf(p), moved: true };
+        this.changed(e);
+      }
+    });
+    cv.addEventListener('pointermove', (e) => {
+      if (!this.tf) return;
+      const [px, py, w, h] = this.pos(e, cv);
+      this.cursor = [this.pxToX(px, w), this.yToA(py, h)];
+      const d = this.drag;
+      if (d && d.kind === 'pan') {
+        const dx = (px - d.x0) / (d.w - PAD.l - PAD.r) * (d.view[1] - d.view[0]);
+        this.setView(d.view[0] - dx, d.view[1] - dx);
+        return;
+      }
+      if (d && d.kind === 'o') {
+        const o = this.tf.opacity;
+        // Points keep their order: a point moves between its neighbours.
+        const lo = d.i > 0 ? o[d.i - 1][0] : this.range[0];
+        const hi = d.i < o.length - 1 ? o[d.i + 1][0] : this.range[1];
+        o[d.i] = [Math.min(hi, Math.max(lo, this.pxToX(px, w))), this.yToA(py, h)];
+        d.moved = true;
+        this.changed(e);
+        return;
+      }
+      const hv = this.hitOpacity(px, py, w, h);
+      cv.style.cursor = hv >= 0 ? 'grab' : 'crosshair';
+      this.hover = hv;
+      this.drawOpacity();
+    });
+    const end = (e) => {
+      this.drag = null;
+      try { cv.releasePointerCapture(e.pointerId); } catch { /* not captured */ }
+      this.drawOpacity();
+    };
+    cv.addEventListener('pointerup', end);
+    cv.addEventListener('pointercancel', end);
+    cv.addEventListener('pointerleave', () => { this.cursor = null; this.hover = -1; this.drawOpacity(); });
+    cv.addEventListener('dblclick', (e) => {
+      const [px, py, w, h] = this.pos(e, cv);
+      const i = this.hitOpacity(px, py, w, h);
+      if (i >= 0) this.removeOpacity(i, e);
+    });
+    const zoom = (e) => {
+      e.preventDefault();
+      const [px, , w] = this.pos(e, e.currentTarget);
+      const x = this.pxToX(px, w);
+      const f = Math.exp(e.deltaY * 0.0015);
+      this.setView(x - (x - this.view[0]) * f, x + (this.view[1] - x) * f);
+    };
+    cv.addEventListener('wheel', zoom, { passive: false });
+    this.cc.addEventListener('wheel', zoom, { passive: false });
+  }
+
+  removeOpacity(i, e) {
+    if (this.tf.opacity.length <= 1) return;
+    this.tf.opacity.splice(i, 1);
+    this.hover = -1;
+    this.changed(e);
+  }
+
+  hitColor(px, w) {
+    let best = -1, bd = HIT;
+    this.tf.color.forEach((p, i) => {
+      const d = Math.abs(this.xToPx(p[0], w) - px);
+      if (d <= bd) { bd = d; best = i; }
+    });
+    return best;
+  }
+
+  bindColor() {
+    const cc = this.cc;
+    cc.addEventListener('contextmenu', (e) => e.preventDefault());
+    cc.addEventListener('pointerdown', (e) => {
+      if (!this.tf) return;
+      const [px, , w] = this.pos(e, cc);
+      const i = this.hitColor(px, w);
+      if (e.button === 2) {
+        if (i >= 0) { this.tf.color.splice(i, 1); this.changed(e); }
+        return;
+      }
+      cc.setPointerCapture(e.pointerId);
+      if (i >= 0) {
+        this.drag = { kind: 'c', i, moved: false, x0: px };
+      } else if (px >= PAD.l && px <= w - PAD.r) {
+        const x = this.clampX(this.pxToX(px, w));
+        const p = [x, ...interpColor(this.tf, x)];
+        this.tf.color.push(p);
+        this.tf.color.sort((a, b) => a[0] - b[0]);
+        this.drag = { kind: 'c', i: this.tf.color.indexOf(p), moved: false, x0: px };
+        this.changed(e);
+      }
+    });
+    cc.addEventListener('pointermove', (e) => {
+      const d = this.drag;
+      const [px, , w] = this.pos(e, cc);
+      if (!d || d.kind !== 'c') {
+        cc.style.cursor = this.tf && this.hitColor(px, w) >= 0 ? 'grab' : 'copy';
+        return;
+      }
+      if (!d.moved && Math.abs(px - d.x0) < 3) return;
+      const c = this.tf.color;
+      const lo = d.i > 0 ? c[d.i - 1][0] : this.range[0];
+      const hi = d.i < c.length - 1 ? c[d.i + 1][0] : this.range[1];
+      c[d.i][0] = Math.min(hi, Math.max(lo, this.pxToX(px, w)));
+      d.moved = true;
+      this.changed(e);
+    });
+    cc.addEventListener('pointerup', (e) => {
+      const d = this.drag;
+      this.drag = null;
+      if (d && d.kind === 'c' && !d.moved) this.pick(d.i);
+      this.drawColor();
+    });
+    cc.addEventListener('dblclick', (e) => {
+      const [px, , w] = this.pos(e, cc);
+      const i = this.hitColor(px, w);
+      if (i >= 0 && this.tf.color.length > 1) { this.tf.color.splice(i, 1); this.changed(e); }
+    });
+  }
+
+  pick(i) {
+    const p = this.tf.color[i];
+    if (!p) return;
+    this.picker.value = rgbToHex(p.slice(1));
+    this.picker.oninput = (ev) => {
+      const q = this.tf.color[i];
+      if (!q) return;
+      const rgb = hexToRgb(this.picker.value);
+      q[1] = rgb[0]; q[2] = rgb[1]; q[3] = rgb[2];
+      this.changed(ev);
+    };
+    this.picker.click();
+  }
+
+  changed(e) {
+    this.draw();
+    this.onChange(e ? e.timeStamp : performance.now());
+  }
+}
+
+function ticks(lo, hi, n) {
+  const span = hi - lo;
+  const step0 = span / n;
+  const mag = Math.pow(10, Math.floor(Math.log10(step0)));
+  const step = [1, 2, 5, 10].map((m) => m * mag).find((s) => s >= step0) || mag * 10;
+  const out = [];
+  for (let x = Math.ceil(lo / step) * step; x <= hi + 1e-9; x += step) out.push(x);
+  return out;
+}
+
+function fmt(x) {
+  const a = Math.abs(x);
+  if (a >= 1000 || a === 0) return String(Math.round(x));
+  if (a >= 10) return x.toFixed(0);
+  if (a >= 1) return x.toFixed(1);
+  return x.toPrecision(2);
+}

@@ -1,0 +1,235 @@
+// End-to-end tests of `runcast view` in Debian's Chromium, driven by playwright-core.
+// Run with ./run.sh (installs chromium and the pinned playwright-core) or `npm test`.
+// RUNCAST_BIN overrides the binary (default: target/release/runcast, else target/debug/runcast
+// under CARGO_TARGET_DIR or the repository's target/).
+
+import { test, before, after } from 'node:test';
+import assert from 'node:assert/strict';
+import { spawn } from 'node:child_process';
+import fs from 'node:fs';
+import os from 'node:os';
+import path from 'node:path';
+import { fileURLToPath } from 'node:url';
+import { chromium } from 'playwright-core';
+
+const here = path.dirname(fileURLToPath(import.meta.url));
+const root = path.resolve(here, '..');
+const artifacts = path.join(here, 'artifacts');
+fs.mkdirSync(artifacts, { recursive: true });
+const CHROMIUM = process.env.CHROMIUM || '/usr/bin/chromium';
+
+function binary() {
+  if (process.env.RUNCAST_BIN) return process.env.RUNCAST_BIN;
+  const target = process.env.CARGO_TARGET_DIR || path.join(root, 'target');
+  for (const p of ['release', 'debug'].map((k) => path.join(target, k, 'runcast'))) {
+    if (fs.existsSync(p)) return p;
+  }
+  throw new Error(`no runcast binary under ${target}: run cargo build --release first`);
+}
+
+// Starts `runcast view` on a free port and resolves with the URL it prints.
+function startServer(args) {
+  const proc = spawn(binary(), ['view', ...args, '--port', '0'], { stdio: ['ignore', 'pipe', 'pipe'] });
+  let err = '';
+  proc.stderr.on('data', (d) => { err += d; });
+  return new Promise((resolve, reject) => {
+    const timer = setTimeout(() => reject(new Error(`runcast view printed no URL in 120 s: ${err}`)), 120000);
+    let out = '';
+    proc.stdout.on('data', (d) => {
+      out += d;
+      const m = out.match(/(http:\/\/127\.0\.0\.1:\d+\/\?token=[0-9a-f]+)/);
+      if (m) { clearTimeout(timer); resolve({ proc, url: m[1] }); }
+    });
+    proc.on('exit', (code) => { clearTimeout(timer); reject(new Error(`runcast view exited (${code}): ${err}`)); });
+  });
+}
+
+async function launch() {
+  const dir = fs.mkdtempSync(path.join(os.tmpdir(), 'runcast-e2e-'));
+  const ctx = await chromium.launchPersistentContext(dir, {
+    executablePath: CHROMIUM,
+    headless: true,
+    acceptDownloads: true,
+    viewport: { width: 1400, height: 860 },
+    args: ['--headless', '--no-sandbox', '--disable-gpu', '--disable-quic', '--no-first-run',
+      '--disable-background-networking', '--disable-component-update', '--disable-sync'],
+  });
+  return { ctx, dir };
+}
+
+// Waits until the page shows a full frame of the latest edit it sent.
+async function settled(page, timeout = 60000) {
+  await page.waitForFunction(() => {
+    const r = window.runcast;
+    return r && r.lastFrame && !r.lastFrame.preview && r.lastFrame.version === r.version && r.version > 0;
+  }, null, { timeout, polling: 10 });
+}
+
+async function frameDigest(page) {
+  return page.evaluate(() => {
+    const c = document.getElementById('frame');
+    const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+    let h = 2166136261 >>> 0, lit = 0;
+    for (let i = 0; i < d.length; i += 4) {
+      if (d[i] | d[i + 1] | d[i + 2]) lit++;
+      h = Math.imul(h ^ (d[i] + 3 * d[i + 1] + 7 * d[i + 2]), 16777619) >>> 0;
+    }
+    return { hash: h, lit, w: c.width, h: c.height };
+  });
+}
+
+// The page position of opacity point i.
+async function pointPos(page, i) {
+  return page.evaluate((i) => {
+    const e = window.runcast.editor;
+    const r = e.cv.getBoundingClientRect();
+    const p = e.tf.opacity[i];
+    return { x: r.left + e.xToPx(p[0], r.width), y: r.top + e.aToY(p[1], r.height), n: e.tf.opacity.length };
+  }, i);
+}
+
+let server, browser, page;
+
+before(async () => {
+  server = await startServer(['phantom:shepp-logan:96']);
+  browser = await launch();
+  page = browser.ctx.pages()[0] || await browser.ctx.newPage();
+  page.on('pageerror', (e) => console.error('page error:', e.message));
+});
+
+after(async () => {
+  if (browser) { await browser.ctx.close(); fs.rmSync(browser.dir, { recursive: true, force: true }); }
+  if (server) server.proc.kill();
+});
+
+test('page loads and shows a frame', async () => {
+  await page.goto(server.url);
+  await settled(page);
+  const d = await frameDigest(page);
+  assert.equal(d.w, 512);
+  assert.ok(d.lit > 1000, `frame is (nearly) empty: ${d.lit} lit pixels`);
+  const errors = await page.evaluate(() => window.runcast.errors);
+  assert.deepEqual(errors, []);
+  await page.screenshot({ path: path.join(artifacts, 'loaded.png') });
+});
+
+test('dragging an opacity point changes the image', async () => {
+  await settled(page);
+  const before = await frameDigest(page);
+  const last = (await pointPos(page, 0)).n - 1;
+  const p = await pointPos(page, last);
+  await page.mouse.move(p.x, p.y);
+  await page.mouse.down();
+  for (let k = 1; k <= 8; k++) await page.mouse.move(p.x - 4 * k, p.y + 12 * k);
+  await page.mouse.up();
+  await settled(page);
+  const after = await frameDigest(page);
+  assert.notEqual(after.hash, before.hash, 'image did not change');
+  await page.screenshot({ path: path.join(artifacts, 'dragged-point.png') });
+});
+
+test('choosing a preset changes the image', async () => {
+  const before = await frameDigest(page);
+  await page.selectOption('#presets', { label: 'neghip' });
+  await settled(page);
+  const after = await frameDigest(page);
+  assert.notEqual(after.hash, before.hash);
+  assert.equal(await page.evaluate(() => window.runcast.tf.name), 'neghip');
+  await page.screenshot({ path: path.join(artifacts, 'preset.png') });
+});
+
+test('an orbit drag shows a preview, then a full frame', async () => {
+  await settled(page);
+  const before = await frameDigest(page);
+  const box = await page.locator('#frame').boundingBox();
+  const cx = box.x + box.width / 2, cy = box.y + box.height / 2;
+  const previews0 = await page.evaluate(() => window.runcast.previews);
+  await page.mouse.move(cx, cy);
+  await page.mouse.down();
+  for (let k = 1; k <= 10; k++) await page.mouse.move(cx + 8 * k, cy + 3 * k);
+  await page.waitForFunction(() => window.runcast.lastFrame.preview, null, { timeout: 30000, polling: 10 });
+  assert.equal(await page.locator('#frame').getAttribute('data-kind'), 'preview');
+  await page.screenshot({ path: path.join(artifacts, 'orbit-preview.png') });
+  await page.mouse.up();
+  await settled(page);
+  const s = await page.evaluate(() => ({ previews: window.runcast.previews, cam: window.runcast.camera, last: window.runcast.lastFrame }));
+  assert.ok(s.previews > previews0);
+  assert.ok(Math.abs(s.cam.azimuth) > 10, `azimuth ${s.cam.azimuth}`);
+  assert.equal(s.last.width, 512);
+  assert.notEqual((await frameDigest(page)).hash, before.hash);
+  await page.screenshot({ path: path.join(artifacts, 'orbit-full.png') });
+});
+
+test('a saved TF loads back identical, and survives a reload', async () => {
+  await settled(page);
+  const saved = await page.evaluate(() => window.runcast.forWire());
+  const [download] = await Promise.all([page.waitForEvent('download'), page.click('#save')]);
+  const file = path.join(artifacts, 'saved-tf.json');
+  await download.saveAs(file);
+  assert.deepEqual(JSON.parse(fs.readFileSync(file, 'utf8')), saved);
+  // Change the TF, then load the file back.
+  await page.selectOption('#presets', { label: 'grey' });
+  await settled(page);
+  assert.notDeepEqual(await page.evaluate(() => window.runcast.forWire()), saved);
+  const [chooser] = await Promise.all([page.waitForEvent('filechooser'), page.click('#load')]);
+  await chooser.setFiles(file);
+  await page.waitForFunction((n) => window.runcast.tf.name === n, saved.name, { timeout: 30000 });
+  await settled(page);
+  assert.deepEqual(await page.evaluate(() => window.runcast.forWire()), saved);
+  await page.reload();
+  await settled(page);
+  assert.deepEqual(await page.evaluate(() => window.runcast.forWire()), saved, 'reload lost the TF');
+});
+
+test('imports a 3D Slicer preset through the server', async () => {
+  const xml = path.join(artifacts, 'presets.xml');
+  fs.writeFileSync(xml, `<?xml version="1.0"?><VolumeProperties>
+    <VolumeProperty name="Test-Slicer" shade="1" ambient="0.1" diffuse="0.9" specular="0.2" specularPower="10"
+      scalarOpacity="8 0 0 60 0 120 0.4 255 0.8" colorTransfer="8 0 0.2 0.4 1 255 1 0.8 0.3"/></VolumeProperties>`);
+  const [chooser] = await Promise.all([page.waitForEvent('filechooser'), page.click('#import')]);
+  await chooser.setFiles(xml);
+  await page.waitForFunction(() => window.runcast.tf.name === 'Test-Slicer', null, { timeout: 30000 });
+  await settled(page);
+  const labels = await page.locator('#presets optgroup[label=Imported] option').allTextContents();
+  assert.deepEqual(labels, ['Test-Slicer']);
+  await page.screenshot({ path: path.join(artifacts, 'imported.png') });
+});
+
+test('median input-to-frame latency over 50 edits at 512x512 on the CT head', async (t) => {
+  const ct = path.resolve(root, '../shared/data/cthead.nhdr');
+  if (!fs.existsSync(ct)) { t.skip(`${ct} not found`); return; }
+  const srv = await startServer([ct]);
+  const p2 = await browser.ctx.newPage();
+  try {
+    await p2.goto(srv.url);
+    await p2.evaluate(() => localStorage.clear());
+    await p2.reload();
+    await settled(p2, 120000);
+    // Drag the skin opacity point up and down: each mouse move is one edit.
+    const n = (await pointPos(p2, 0)).n;
+    const idx = Math.min(3, n - 1);
+    const start = await pointPos(p2, idx);
+    await p2.mouse.move(start.x, start.y);
+    await p2.mouse.down();
+    const from = await p2.evaluate(() => window.runcast.latencies.length);
+    for (let k = 1; k <= 50; k++) {
+      const v0 = await p2.evaluate(() => window.runcast.version);
+      await p2.mouse.move(start.x + (k % 5), start.y - 2 * (k % 20) - 1);
+      await p2.waitForFunction((v) => window.runcast.version > v, v0, { timeout: 10000, polling: 5 }).catch(() => {});
+      await settled(p2);
+      await p2.waitForFunction((v) => window.runcast.latencies.some((l) => l.version >= v), v0 + 1, { timeout: 10000, polling: 5 });
+    }
+    await p2.mouse.up();
+    const lat = (await p2.evaluate((f) => window.runcast.latencies.slice(f), from)).filter((l) => !l.preview).map((l) => l.ms);
+    lat.sort((a, b) => a - b);
+    const median = lat[Math.floor(lat.length / 2)];
+    const status = await p2.locator('#status').innerText();
+    console.log(`# latency: median input-to-painted-frame ${median.toFixed(1)} ms over ${lat.length} edits (512x512, cthead; min ${lat[0].toFixed(1)}, max ${lat[lat.length - 1].toFixed(1)})`);
+    console.log(`# status: ${status.replace(/\s+/g, ' ')}`);
+    assert.ok(lat.length >= 40, `only ${lat.length} measured frames`);
+    await p2.screenshot({ path: path.join(artifacts, 'cthead.png') });
+  } finally {
+    await p2.close();
+    srv.proc.kill();
+  }
+});
