@@ -105,6 +105,28 @@ pub(crate) fn narrow_floats(v: Vec<f64>) -> Scalars {
     }
 }
 
+/// Like [`narrow_floats`] for values already in float32 (DICOM modality values: 16-bit stored
+/// values with integer rescaling are exact in f32).
+pub(crate) fn narrow_f32(v: Vec<f32>) -> Scalars {
+    let integral = v
+        .iter()
+        .all(|x| x.fract() == 0.0 && x.abs() <= (1 << 24) as f32);
+    if !integral {
+        return Scalars::F32(v);
+    }
+    let lo = v.iter().copied().fold(f32::MAX, f32::min);
+    let hi = v.iter().copied().fold(f32::MIN, f32::max);
+    if lo >= 0.0 && hi <= u8::MAX as f32 {
+        Scalars::U8(v.into_iter().map(|x| x as u8).collect())
+    } else if lo >= i16::MIN as f32 && hi <= i16::MAX as f32 {
+        Scalars::I16(v.into_iter().map(|x| x as i16).collect())
+    } else if lo >= 0.0 && hi <= u16::MAX as f32 {
+        Scalars::U16(v.into_iter().map(|x| x as u16).collect())
+    } else {
+        Scalars::F32(v)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -1,5 +1,6 @@
 //! Volume readers. [`open`] picks a reader by name prefix, extension and magic bytes.
 
+mod dicom;
 mod elements;
 mod metaimage;
 mod nifti;
@@ -7,6 +8,7 @@ mod nrrd;
 mod orient;
 mod raw;
 
+pub use dicom::read_dicom;
 pub use metaimage::read_metaimage;
 pub use self::nifti::read_nifti;
 pub use nrrd::read_nrrd;
@@ -54,10 +56,16 @@ pub fn open(name: &str, opts: &ReadOptions) -> Result<Volume> {
     if ext(&[".nii", ".nii.gz"]) {
         return read_nifti(path, opts.max_voxels);
     }
+    if ext(&[".dcm"]) {
+        return read_dicom(path, None, opts.max_voxels);
+    }
     if ext(&[".raw", ".bin", ".dat"]) {
         return read_raw(path, None, opts.max_voxels);
     }
     let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
+    if meta.is_dir() {
+        return read_dicom(path, None, opts.max_voxels);
+    }
     if meta.is_file() {
         let mut head = Vec::with_capacity(512);
         std::fs::File::open(path)
@@ -67,11 +75,13 @@ pub fn open(name: &str, opts: &ReadOptions) -> Result<Volume> {
             Some(Format::Nrrd) => return read_nrrd(path, opts.max_voxels),
             Some(Format::MetaImage) => return read_metaimage(path, opts.max_voxels),
             Some(Format::Nifti) => return read_nifti(path, opts.max_voxels),
+            Some(Format::Dicom) => return read_dicom(path, None, opts.max_voxels),
             None => {}
         }
     }
     Err(Error::Unsupported(format!(
         "{name}: unknown volume format (known: .nrrd, .nhdr, .mha, .mhd, .nii, .nii.gz, \
+         a DICOM folder or .dcm file, \
          NAME_XxYxZ_TYPE.raw, raw with --dims/--type, phantom:shepp-logan, phantom:marschner-lobb)"
     )))
 }
@@ -81,12 +91,16 @@ enum Format {
     Nrrd,
     MetaImage,
     Nifti,
+    Dicom,
 }
 
 /// Recognises a format from the first bytes of a file.
 fn sniff(head: &[u8]) -> Option<Format> {
     if head.starts_with(b"NRRD") {
         return Some(Format::Nrrd);
+    }
+    if head.get(128..132) == Some(b"DICM".as_slice()) {
+        return Some(Format::Dicom);
     }
     if head.get(344..348).is_some_and(|m| m == b"n+1\0" || m == b"ni1\0") {
         return Some(Format::Nifti);

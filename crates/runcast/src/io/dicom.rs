@@ -1,0 +1,952 @@
+//! DICOM series: a folder of single-frame slices, through dicom-rs.
+//!
+//! Headers are read first (up to the pixel data) to group the files by SeriesInstanceUID, order
+//! them along the slice normal and check the voxel limit; only then is pixel data decoded.
+//! Slices are ordered by ImagePositionPatient projected on the normal (row × column direction),
+//! never by file name or InstanceNumber, which scanners and anonymisers do not keep in order.
+
+use super::orient;
+use crate::error::{Error, Result};
+use crate::volume::{Scalars, Volume, check_voxels};
+use dicom_dictionary_std::tags;
+use dicom_object::mem::InMemElement;
+use dicom_object::{DefaultDicomObject, FileMetaTable, OpenFileOptions, Tag};
+use dicom_pixeldata::PixelDecoder;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+/// Folders with more entries than this are refused rather than scanned.
+const MAX_FILES: usize = 100_000;
+
+#[derive(Clone, Debug)]
+struct Slice {
+    path: PathBuf,
+    series_uid: String,
+    series_description: Option<String>,
+    series_number: Option<i64>,
+    modality: Option<String>,
+    rows: u32,
+    cols: u32,
+    frames: u32,
+    samples: u16,
+    pixel_spacing: Option<[f64; 2]>,
+    position: Option<[f64; 3]>,
+    orientation: Option<[f64; 6]>,
+    thickness: Option<f64>,
+    spacing_between: Option<f64>,
+    instance: Option<i64>,
+}
+
+/// Reads the DICOM series in `path` (a folder, or one file of the series). Where the folder holds
+/// several series, `series` (1-based, in the order the error message lists them) picks one.
+pub fn read_dicom(path: &Path, series: Option<usize>, max_voxels: u64) -> Result<Volume> {
+    let (dir, only) = if path.is_dir() {
+        (path.to_path_buf(), None)
+    } else {
+        (
+            path.parent()
+                .map_or_else(|| PathBuf::from("."), Path::to_path_buf),
+            Some(path),
+        )
+    };
+    read_series(&dir, only, series, max_voxels).map_err(|e| match e {
+        Error::Format(m) => Error::Format(format!("{}: {m}", dir.display())),
+        e => e,
+    })
+}
+
+fn read_series(
+    dir: &Path,
+    only: Option<&Path>,
+    choice: Option<usize>,
+    max_voxels: u64,
+) -> Result<Volume> {
+    let mut names = Vec::new();
+    for entry in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
+        let entry = entry.map_err(|e| Error::io(dir, e))?;
+        if entry
+            .file_type()
+            .map(|t| t.is_file() || t.is_symlink())
+            .unwrap_or(false)
+        {
+            names.push(entry.path());
+            if names.len() > MAX_FILES {
+                return Err(Error::format(format!(
+                    "folder has more than {MAX_FILES} files"
+                )));
+            }
+        }
+    }
+    names.sort();
+
+    let (mut not_dicom, mut no_image) = (0usize, 0usize);
+    let mut slices = Vec::new();
+    for p in &names {
+        if !has_dicom_magic(p) {
+            not_dicom += 1;
+            continue;
+        }
+        match read_header(p) {
+            Some(s) if s.rows > 0 && s.cols > 0 => slices.push(s),
+            Some(_) => no_image += 1,
+            None => not_dicom += 1,
+        }
+    }
+    if slices.is_empty() {
+        return Err(Error::format(format!(
+            "no DICOM images in the folder ({} files: {not_dicom} not DICOM or unreadable, \
+             {no_image} DICOM without an image)",
+            names.len()
+        )));
+    }
+
+    // Group by series, in series-number order.
+    let mut groups: Vec<Vec<Slice>> = Vec::new();
+    for s in slices {
+        match groups.iter_mut().find(|g| g[0].series_uid == s.series_uid) {
+            Some(g) => g.push(s),
+            None => groups.push(vec![s]),
+        }
+    }
+    groups.sort_by(|a, b| {
+        (a[0].series_number.unwrap_or(i64::MAX), &a[0].path)
+            .cmp(&(b[0].series_number.unwrap_or(i64::MAX), &b[0].path))
+    });
+    let group = if let Some(file) = only.filter(|_| choice.is_none()) {
+        groups
+            .iter()
+            .position(|g| g.iter().any(|s| s.path == file))
+            .ok_or_else(|| {
+                Error::format(format!("{} is not a readable DICOM image", file.display()))
+            })?
+    } else {
+        match (groups.len(), choice) {
+            (1, None | Some(1)) => 0,
+            (n, Some(k)) if (1..=n).contains(&k) => k - 1,
+            (n, c) => {
+                let list: Vec<String> = groups
+                    .iter()
+                    .enumerate()
+                    .map(|(i, g)| format!("  {}: {}", i + 1, describe_series(g)))
+                    .collect();
+                let ask = match c {
+                    Some(k) => format!("series {k} does not exist; choose 1..={n}"),
+                    None => "choose one with the series option (--series N)".to_string(),
+                };
+                return Err(Error::Invalid(format!(
+                    "{} holds {n} DICOM series; {ask}:\n{}",
+                    dir.display(),
+                    list.join("\n")
+                )));
+            }
+        }
+    };
+    let skipped = not_dicom
+        + no_image
+        + groups
+            .iter()
+            .enumerate()
+            .filter(|&(i, _)| i != group)
+            .map(|(_, g)| g.len())
+            .sum::<usize>();
+    let slices = groups.swap_remove(group);
+    build(slices, skipped, max_voxels)
+}
+
+fn describe_series(g: &[Slice]) -> String {
+    let s = &g[0];
+    format!(
+        "series {} {} '{}', {} images of {}x{}",
+        s.series_number.map_or("?".to_string(), |n| n.to_string()),
+        s.modality.as_deref().unwrap_or("?"),
+        s.series_description.as_deref().unwrap_or(""),
+        g.len(),
+        s.cols,
+        s.rows
+    )
+}
+
+fn has_dicom_magic(p: &Path) -> bool {
+    let mut head = [0u8; 132];
+    std::fs::File::open(p)
+        .and_then(|mut f| f.read_exact(&mut head))
+        .is_ok()
+        && &head[128..132] == b"DICM"
+}
+
+/// The header of a DICOM file, or `None` if dicom-rs cannot parse it. The parser is third-party
+/// code fed untrusted bytes, so a panic in it is caught and taken as "not readable".
+fn read_header(p: &Path) -> Option<Slice> {
+    let obj = std::panic::catch_unwind(|| {
+        OpenFileOptions::new()
+            .read_until(tags::PIXEL_DATA)
+            .open_file(p)
+    })
+    .ok()?
+    .ok()?;
+    let text = |t: Tag| -> Option<String> {
+        let s = obj.get(t)?.to_str().ok()?;
+        let s = s.trim_matches(|c: char| c.is_whitespace() || c == '\0');
+        (!s.is_empty()).then(|| s.to_string())
+    };
+    let floats = |t: Tag| -> Option<Vec<f64>> {
+        obj.get(t)?
+            .to_multi_float64()
+            .ok()
+            .filter(|v| v.iter().all(|x| x.is_finite()))
+    };
+    let int = |t: Tag| -> Option<i64> { obj.get(t)?.to_int::<i64>().ok() };
+    Some(Slice {
+        path: p.to_path_buf(),
+        series_uid: text(tags::SERIES_INSTANCE_UID).unwrap_or_default(),
+        series_description: text(tags::SERIES_DESCRIPTION),
+        series_number: int(tags::SERIES_NUMBER),
+        modality: text(tags::MODALITY),
+        rows: int(tags::ROWS)
+            .and_then(|v| u32::try_from(v).ok())
+            .unwrap_or(0),
+        cols: int(tags::COLUMNS)
+            .and_then(|v| u32::try_from(v).ok())
+            .unwrap_or(0),
+        frames: int(tags::NUMBER_OF_FRAMES)
+            .and_then(|v| u32::try_from(v).ok())
+            .unwrap_or(1),
+        samples: int(tags::SAMPLES_PER_PIXEL)
+            .and_then(|v| u16::try_from(v).ok())
+            .unwrap_or(1),
+        pixel_spacing: floats(tags::PIXEL_SPACING)
+            .or_else(|| floats(tags::IMAGER_PIXEL_SPACING))
+            .and_then(|v| (v.len() == 2 && v[0] > 0.0 && v[1] > 0.0).then(|| [v[0], v[1]])),
+        position: floats(tags::IMAGE_POSITION_PATIENT).and_then(|v| v.try_into().ok()),
+        orientation: floats(tags::IMAGE_ORIENTATION_PATIENT).and_then(|v| v.try_into().ok()),
+        thickness: floats(tags::SLICE_THICKNESS)
+            .and_then(|v| v.first().copied())
+            .filter(|&t| t > 0.0),
+        spacing_between: floats(tags::SPACING_BETWEEN_SLICES)
+            .and_then(|v| v.first().copied())
+            .filter(|&t| t > 0.0),
+        instance: int(tags::INSTANCE_NUMBER),
+    })
+}
+
+fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+
+fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+fn build(mut slices: Vec<Slice>, skipped: usize, max_voxels: u64) -> Result<Volume> {
+    let first = slices[0].clone();
+    if let Some(s) = slices
+        .iter()
+        .find(|s| s.rows != first.rows || s.cols != first.cols)
+    {
+        return Err(Error::format(format!(
+            "images differ in size: {} is {}x{}, {} is {}x{}",
+            name(&first.path),
+            first.cols,
+            first.rows,
+            name(&s.path),
+            s.cols,
+            s.rows
+        )));
+    }
+    if slices.iter().any(|s| s.samples != 1) {
+        return Err(Error::Unsupported(
+            "colour DICOM images (SamplesPerPixel > 1)".into(),
+        ));
+    }
+    if slices.iter().any(|s| s.frames != 1) {
+        return Err(Error::Unsupported(
+            "multi-frame DICOM (NumberOfFrames > 1); only series of single-frame slices are read"
+                .into(),
+        ));
+    }
+    let dims = [first.cols as u64, first.rows as u64, slices.len() as u64];
+    check_voxels(dims, max_voxels)?;
+
+    let mut warnings = Vec::new();
+    let mut notes: Vec<(String, String)> = Vec::new();
+    // Directions of the index axes (LPS), when the series has them.
+    let mut axes = None;
+    let geometry = first.orientation.filter(|_| {
+        slices
+            .iter()
+            .all(|s| s.position.is_some() && s.orientation.is_some())
+    });
+    let z_spacing;
+    if let Some(iop) = geometry {
+        if let Some(s) = slices.iter().find(|s| {
+            s.orientation
+                .is_some_and(|o| o.iter().zip(&iop).any(|(a, b)| (a - b).abs() > 1e-3))
+        }) {
+            return Err(Error::format(format!(
+                "images of the series have different orientations ({} and {}); \
+                 is a localizer mixed in?",
+                name(&first.path),
+                name(&s.path)
+            )));
+        }
+        let row = [iop[0], iop[1], iop[2]];
+        let col = [iop[3], iop[4], iop[5]];
+        let normal = cross(row, col);
+        let len = dot(normal, normal).sqrt();
+        if !(len > 0.5) {
+            return Err(Error::format(format!(
+                "ImageOrientationPatient {iop:?} is degenerate"
+            )));
+        }
+        let normal = normal.map(|x| x / len);
+        let at = |s: &Slice| s.position.map_or(0.0, |p| dot(p, normal));
+        slices.sort_by(|a, b| at(a).total_cmp(&at(b)));
+        let d: Vec<f64> = slices.iter().map(at).collect();
+        let gaps: Vec<f64> = d.windows(2).map(|w| w[1] - w[0]).collect();
+        if let Some(i) = gaps.iter().position(|&g| g.abs() < 1e-3) {
+            return Err(Error::format(format!(
+                "{} and {} are at the same position ({:.3} mm along the normal): the series holds \
+                 several volumes (echoes or time points), which is not supported",
+                name(&slices[i].path),
+                name(&slices[i + 1].path),
+                d[i]
+            )));
+        }
+        z_spacing = if gaps.is_empty() {
+            first.spacing_between.or(first.thickness).unwrap_or(1.0)
+        } else {
+            let mut sorted = gaps.clone();
+            sorted.sort_by(f64::total_cmp);
+            let median = sorted[sorted.len() / 2];
+            if let Some(w) = gap_warning(&gaps, &d, median) {
+                warnings.push(w);
+            }
+            let lo = gaps.iter().copied().fold(f64::MAX, f64::min);
+            let hi = gaps.iter().copied().fold(f64::MIN, f64::max);
+            notes.push((
+                "slice gaps".into(),
+                format!("{lo:.3} to {hi:.3} mm, median {median:.3} mm"),
+            ));
+            median
+        };
+        axes = Some([row, col, normal]);
+        if let (Some(p0), Some(p1)) = (slices[0].position, slices[slices.len() - 1].position) {
+            notes.push((
+                "origin".into(),
+                format!("{:.3} {:.3} {:.3} (LPS)", p0[0], p0[1], p0[2]),
+            ));
+            notes.push((
+                "slice positions".into(),
+                format!("{:.3} to {:.3} mm along the normal; first slice at {:.1} {:.1} {:.1}, last at {:.1} {:.1} {:.1}",
+                    d[0], d[d.len() - 1], p0[0], p0[1], p0[2], p1[0], p1[1], p1[2]),
+            ));
+        }
+    } else {
+        slices.sort_by(|a, b| (a.instance, &a.path).cmp(&(b.instance, &b.path)));
+        z_spacing = first.spacing_between.or(first.thickness).unwrap_or(1.0);
+        warnings.push(format!(
+            "no ImagePositionPatient/ImageOrientationPatient on every image: slices ordered by \
+             InstanceNumber, {z_spacing} mm apart (from {})",
+            if first.spacing_between.is_some() {
+                "SpacingBetweenSlices"
+            } else if first.thickness.is_some() {
+                "SliceThickness"
+            } else {
+                "nothing: a guess"
+            }
+        ));
+    }
+    let [row_spacing, col_spacing] = first.pixel_spacing.unwrap_or_else(|| {
+        warnings.push("no PixelSpacing: 1 mm assumed".into());
+        [1.0, 1.0]
+    });
+    // PixelSpacing is (between rows, between columns): y first.
+    let spacing = [col_spacing as f32, row_spacing as f32, z_spacing as f32];
+
+    let per_slice = first.rows as usize * first.cols as usize;
+    let mut values: Vec<f32> = Vec::with_capacity(per_slice * slices.len());
+    let mut rescaled = false;
+    for s in &slices {
+        let (v, r) = read_pixels(s, per_slice)?;
+        rescaled |= r;
+        values.extend(v);
+    }
+    let scalars = super::elements::narrow_f32(values);
+
+    let mut dims = dims.map(|d| d as usize);
+    let mut spacing = spacing;
+    let mut scalars = scalars;
+    match axes.and_then(|a| orient::plan(a).map(|p| (a, p))) {
+        Some((_, p)) => {
+            let (d, s, v, text) = orient::apply(&p, dims, spacing, scalars)?;
+            (dims, spacing, scalars) = (d, s, v);
+            notes.push(("orientation".into(), text));
+        }
+        None => notes.push((
+            "orientation".into(),
+            "unknown or degenerate: rendered in index order".into(),
+        )),
+    }
+    let mut vol = Volume::new(dims, spacing, scalars)?;
+    let modality = first.modality.clone().unwrap_or_default();
+    vol.hounsfield = modality.eq_ignore_ascii_case("CT");
+    if !modality.is_empty() {
+        vol = vol.with_metadata("modality", modality);
+    }
+    if let Some(d) = &first.series_description {
+        vol = vol.with_metadata("series description", d.clone());
+    }
+    if let Some(n) = first.series_number {
+        vol = vol.with_metadata("series number", n.to_string());
+    }
+    vol = vol.with_metadata("images", slices.len().to_string());
+    if rescaled {
+        vol = vol.with_metadata("rescale", "RescaleSlope/RescaleIntercept applied");
+    }
+    if skipped > 0 {
+        vol = vol.with_metadata("skipped files", skipped.to_string());
+    }
+    vol.metadata.extend(notes);
+    if !warnings.is_empty() {
+        vol = vol.with_metadata("warning", warnings.join("; "));
+    }
+    Ok(vol)
+}
+
+fn name(p: &Path) -> String {
+    p.file_name().map_or_else(
+        || p.display().to_string(),
+        |n| n.to_string_lossy().into_owned(),
+    )
+}
+
+/// Describes uneven gaps and likely missing slices, with the numbers, or `None` if even.
+fn gap_warning(gaps: &[f64], d: &[f64], median: f64) -> Option<String> {
+    // Scanners round positions (DS strings) to 0.1 mm or so: jitter below this is not reported.
+    let tol = 0.05 * median.abs() + 0.05;
+    if gaps.iter().all(|g| (g - median).abs() <= tol) {
+        return None;
+    }
+    let lo = gaps.iter().copied().fold(f64::MAX, f64::min);
+    let hi = gaps.iter().copied().fold(f64::MIN, f64::max);
+    let mut msg = format!(
+        "uneven slice gaps: {lo:.3} to {hi:.3} mm (median {median:.3} mm, used as the spacing)"
+    );
+    let mut missing = 0i64;
+    let mut first_hole = None;
+    for (i, &g) in gaps.iter().enumerate() {
+        let k = (g / median).round() as i64;
+        if k >= 2 && (g - k as f64 * median).abs() <= tol * k as f64 {
+            missing += k - 1;
+            first_hole.get_or_insert((d[i], d[i + 1]));
+        }
+    }
+    if let Some((a, b)) = first_hole {
+        msg.push_str(&format!(
+            "; about {missing} slice{} missing (first gap between {a:.3} and {b:.3} mm)",
+            if missing == 1 { "" } else { "s" }
+        ));
+    }
+    Some(msg)
+}
+
+/// Decodes one slice to modality values (RescaleSlope/Intercept applied), and whether they were
+/// rescaled.
+fn read_pixels(s: &Slice, per_slice: usize) -> Result<(Vec<f32>, bool)> {
+    let bad = |e: String| Error::format(format!("{}: pixel data: {e}", name(&s.path)));
+    // The parser is third-party code fed untrusted bytes: a panic in it becomes an error.
+    std::panic::catch_unwind(|| {
+        let mut obj: DefaultDicomObject = OpenFileOptions::new()
+            .read_until(tags::PIXEL_DATA)
+            .open_file(&s.path)
+            .map_err(|e| bad(e.to_string()))?;
+        obj.put(pixel_element(&s.path).map_err(|e| bad(e))?);
+        let px = obj.decode_pixel_data().map_err(|e| bad(e.to_string()))?;
+        if px.rows() != s.rows || px.columns() != s.cols {
+            return Err(bad(format!(
+                "{}x{} where the header says {}x{}",
+                px.columns(),
+                px.rows(),
+                s.cols,
+                s.rows
+            )));
+        }
+        let bytes = per_slice * px.bits_allocated().div_ceil(8) as usize;
+        if px.data().len() < bytes {
+            return Err(bad(format!(
+                "truncated: {} bytes, {bytes} needed",
+                px.data().len()
+            )));
+        }
+        let rescaled = px
+            .rescale()
+            .is_ok_and(|r| r.iter().any(|r| r.slope != 1.0 || r.intercept != 0.0));
+        let v: Vec<f32> = px.to_vec_frame(0).map_err(|e| bad(e.to_string()))?;
+        if v.len() != per_slice {
+            return Err(bad(format!("{} values, {per_slice} expected", v.len())));
+        }
+        Ok((v, rescaled))
+    })
+    .map_err(|_| bad("the DICOM decoder failed".into()))?
+}
+
+/// The top-level Pixel Data element alone. Reading stops right after it, because some files
+/// carry bytes after the data set (the shared GE series pads with 2.4 MB of zeros) that a
+/// whole-file parse rejects.
+fn pixel_element(path: &Path) -> std::result::Result<InMemElement, String> {
+    use dicom_core::value::{PixelFragmentSequence, Value};
+    use dicom_core::{DataElement, VR};
+    use dicom_parser::dataset::{DataSetReader, DataToken};
+    use dicom_transfer_syntax_registry::{TransferSyntaxIndex, TransferSyntaxRegistry};
+
+    let mut r = std::io::BufReader::new(std::fs::File::open(path).map_err(|e| e.to_string())?);
+    let mut preamble = [0u8; 128];
+    r.read_exact(&mut preamble).map_err(|e| e.to_string())?;
+    let meta = FileMetaTable::from_reader(&mut r).map_err(|e| e.to_string())?;
+    let ts = TransferSyntaxRegistry
+        .get(meta.transfer_syntax())
+        .ok_or_else(|| format!("unknown transfer syntax {}", meta.transfer_syntax()))?;
+    if !ts.can_decode_dataset() {
+        return Err(format!(
+            "transfer syntax {} ({}) is not supported",
+            ts.uid(),
+            ts.name()
+        ));
+    }
+    let mut tokens = DataSetReader::new_with_ts(r, ts).map_err(|e| e.to_string())?;
+    let mut depth = 0i64;
+    while let Some(tok) = tokens.next() {
+        match tok.map_err(|e| e.to_string())? {
+            DataToken::ElementHeader(h) if depth == 0 && h.tag == tags::PIXEL_DATA => {
+                return match tokens.next() {
+                    Some(Ok(DataToken::PrimitiveValue(v))) => Ok(DataElement::new(
+                        tags::PIXEL_DATA,
+                        h.vr,
+                        Value::Primitive(v),
+                    )),
+                    Some(Err(e)) => Err(e.to_string()),
+                    _ => Err("Pixel Data has no value".into()),
+                };
+            }
+            DataToken::PixelSequenceStart if depth == 0 => {
+                let (mut table, mut fragments) = (Vec::new(), Vec::new());
+                loop {
+                    match tokens.next() {
+                        Some(Ok(DataToken::OffsetTable(t))) => table = t,
+                        Some(Ok(DataToken::ItemValue(b))) => fragments.push(b),
+                        Some(Ok(DataToken::ItemStart { .. } | DataToken::ItemEnd)) => {}
+                        Some(Ok(DataToken::SequenceEnd)) => break,
+                        Some(Err(e)) => return Err(e.to_string()),
+                        _ => return Err("encapsulated pixel data ends early".into()),
+                    }
+                }
+                let seq = PixelFragmentSequence::new(table, fragments);
+                return Ok(DataElement::new(
+                    tags::PIXEL_DATA,
+                    VR::OB,
+                    Value::PixelSequence(seq),
+                ));
+            }
+            DataToken::SequenceStart { .. }
+            | DataToken::ItemStart { .. }
+            | DataToken::PixelSequenceStart => depth += 1,
+            DataToken::SequenceEnd | DataToken::ItemEnd => depth -= 1,
+            _ => {}
+        }
+    }
+    Err("the file has no Pixel Data".into())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::volume::ScalarType;
+    use dicom_core::{DataElement, PrimitiveValue, VR, dicom_value};
+    use dicom_object::{FileMetaTableBuilder, InMemDicomObject};
+
+    struct Spec<'a> {
+        series: &'a str,
+        number: i32,
+        pos: Option<[f64; 3]>,
+        iop: [f64; 6],
+        instance: i32,
+        modality: &'a str,
+        slope: f64,
+        intercept: f64,
+        pixels: Vec<i16>,
+        size: (u16, u16),
+    }
+
+    fn spec(series: &str, z: f64, instance: i32, fill: i16) -> Spec<'_> {
+        Spec {
+            series,
+            number: 1,
+            pos: Some([-10.0, -20.0, z]),
+            iop: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0],
+            instance,
+            modality: "CT",
+            slope: 1.0,
+            intercept: -1024.0,
+            pixels: (0..6).map(|i| fill + i).collect(),
+            size: (3, 2),
+        }
+    }
+
+    fn write_slice(p: &Path, s: &Spec) {
+        let ds = |v: &[f64]| {
+            v.iter()
+                .map(|x| format!("{x}"))
+                .collect::<Vec<_>>()
+                .join("\\")
+        };
+        let mut obj = InMemDicomObject::new_empty();
+        let sop = format!("1.2.3.{}.{}", s.number, s.instance);
+        let put = |obj: &mut InMemDicomObject, t, vr, v: PrimitiveValue| {
+            obj.put(DataElement::new(t, vr, v))
+        };
+        put(
+            &mut obj,
+            tags::SOP_CLASS_UID,
+            VR::UI,
+            PrimitiveValue::from("1.2.840.10008.5.1.4.1.1.2"),
+        );
+        put(
+            &mut obj,
+            tags::SOP_INSTANCE_UID,
+            VR::UI,
+            PrimitiveValue::from(sop.as_str()),
+        );
+        put(
+            &mut obj,
+            tags::MODALITY,
+            VR::CS,
+            PrimitiveValue::from(s.modality),
+        );
+        put(
+            &mut obj,
+            tags::SERIES_DESCRIPTION,
+            VR::LO,
+            PrimitiveValue::from("test series"),
+        );
+        put(
+            &mut obj,
+            tags::PATIENT_NAME,
+            VR::PN,
+            PrimitiveValue::from("Doe^Jane"),
+        );
+        put(
+            &mut obj,
+            tags::SERIES_INSTANCE_UID,
+            VR::UI,
+            PrimitiveValue::from(s.series),
+        );
+        put(
+            &mut obj,
+            tags::SERIES_NUMBER,
+            VR::IS,
+            PrimitiveValue::from(s.number.to_string()),
+        );
+        put(
+            &mut obj,
+            tags::INSTANCE_NUMBER,
+            VR::IS,
+            PrimitiveValue::from(s.instance.to_string()),
+        );
+        if let Some(p) = s.pos {
+            put(
+                &mut obj,
+                tags::IMAGE_POSITION_PATIENT,
+                VR::DS,
+                PrimitiveValue::from(ds(&p)),
+            );
+        }
+        put(
+            &mut obj,
+            tags::IMAGE_ORIENTATION_PATIENT,
+            VR::DS,
+            PrimitiveValue::from(ds(&s.iop)),
+        );
+        put(
+            &mut obj,
+            tags::SAMPLES_PER_PIXEL,
+            VR::US,
+            dicom_value!(U16, [1]),
+        );
+        put(
+            &mut obj,
+            tags::PHOTOMETRIC_INTERPRETATION,
+            VR::CS,
+            PrimitiveValue::from("MONOCHROME2"),
+        );
+        put(&mut obj, tags::ROWS, VR::US, dicom_value!(U16, [s.size.1]));
+        put(
+            &mut obj,
+            tags::COLUMNS,
+            VR::US,
+            dicom_value!(U16, [s.size.0]),
+        );
+        put(
+            &mut obj,
+            tags::PIXEL_SPACING,
+            VR::DS,
+            PrimitiveValue::from("0.5\\0.25"),
+        );
+        put(
+            &mut obj,
+            tags::BITS_ALLOCATED,
+            VR::US,
+            dicom_value!(U16, [16]),
+        );
+        put(&mut obj, tags::BITS_STORED, VR::US, dicom_value!(U16, [16]));
+        put(&mut obj, tags::HIGH_BIT, VR::US, dicom_value!(U16, [15]));
+        put(
+            &mut obj,
+            tags::PIXEL_REPRESENTATION,
+            VR::US,
+            dicom_value!(U16, [1]),
+        );
+        put(
+            &mut obj,
+            tags::RESCALE_INTERCEPT,
+            VR::DS,
+            PrimitiveValue::from(format!("{}", s.intercept)),
+        );
+        put(
+            &mut obj,
+            tags::RESCALE_SLOPE,
+            VR::DS,
+            PrimitiveValue::from(format!("{}", s.slope)),
+        );
+        let bytes: Vec<u8> = s.pixels.iter().flat_map(|v| v.to_le_bytes()).collect();
+        put(
+            &mut obj,
+            tags::PIXEL_DATA,
+            VR::OW,
+            PrimitiveValue::from(bytes),
+        );
+        let file = obj
+            .with_meta(
+                FileMetaTableBuilder::new()
+                    .media_storage_sop_class_uid("1.2.840.10008.5.1.4.1.1.2")
+                    .media_storage_sop_instance_uid(sop.as_str())
+                    .transfer_syntax("1.2.840.10008.1.2.1"),
+            )
+            .unwrap();
+        file.write_to_file(p).unwrap();
+    }
+
+    fn dir(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("runcast-dcm-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    fn meta<'a>(v: &'a Volume, k: &str) -> Option<&'a str> {
+        v.metadata
+            .iter()
+            .find(|(key, _)| key == k)
+            .map(|(_, v)| v.as_str())
+    }
+
+    #[test]
+    fn sorts_by_position_rescales_and_skips_other_files() {
+        let d = dir("sort");
+        // File names and instance numbers disagree with the positions on purpose.
+        write_slice(&d.join("a.dcm"), &spec("1.9.1", 4.0, 1, 300));
+        write_slice(&d.join("b.dcm"), &spec("1.9.1", 0.0, 3, 100));
+        write_slice(&d.join("c.dcm"), &spec("1.9.1", 2.0, 2, 200));
+        std::fs::write(d.join("README.txt"), "not dicom").unwrap();
+        std::fs::write(d.join("DICM"), [0u8; 10]).unwrap();
+        let v = read_dicom(&d, None, 1000).unwrap();
+        assert_eq!(v.dims(), [3, 2, 3]);
+        assert_eq!(v.spacing(), [0.25, 0.5, 2.0]);
+        assert_eq!(v.scalar_type(), ScalarType::I16);
+        assert!(v.hounsfield);
+        let Scalars::I16(s) = v.scalars() else {
+            panic!()
+        };
+        assert_eq!(&s[..2], &[100 - 1024, 101 - 1024]);
+        assert_eq!(s[6], 200 - 1024);
+        assert_eq!(s[12], 300 - 1024);
+        assert_eq!(meta(&v, "modality"), Some("CT"));
+        assert_eq!(meta(&v, "series description"), Some("test series"));
+        assert_eq!(meta(&v, "skipped files"), Some("2"));
+        assert!(meta(&v, "warning").is_none());
+        assert!(
+            !v.metadata.iter().any(|(_, t)| t.contains("Doe")),
+            "no patient data"
+        );
+        // A file of the series opens the whole series.
+        let v = read_dicom(&d.join("c.dcm"), None, 1000).unwrap();
+        assert_eq!(v.dims(), [3, 2, 3]);
+        // The voxel limit is checked from the headers.
+        assert!(matches!(
+            read_dicom(&d, None, 10),
+            Err(Error::TooLarge { .. })
+        ));
+    }
+
+    #[test]
+    fn several_series_ask_for_a_choice() {
+        let d = dir("series");
+        write_slice(&d.join("1.dcm"), &spec("1.9.1", 0.0, 1, 0));
+        write_slice(&d.join("2.dcm"), &spec("1.9.1", 1.0, 2, 0));
+        let mut s = spec("1.9.2", 0.0, 1, 50);
+        s.number = 7;
+        s.modality = "MR";
+        s.slope = 1.0;
+        s.intercept = 0.0;
+        write_slice(&d.join("3.dcm"), &s);
+        let e = read_dicom(&d, None, 1000).unwrap_err().to_string();
+        assert!(
+            e.contains("2 DICOM series")
+                && e.contains("1: series 1 CT")
+                && e.contains("2: series 7 MR"),
+            "{e}"
+        );
+        assert!(e.contains("--series"), "{e}");
+        let v = read_dicom(&d, Some(2), 1000).unwrap();
+        assert_eq!(v.dims(), [3, 2, 1]);
+        assert!(!v.hounsfield);
+        let v = read_dicom(&d, Some(1), 1000).unwrap();
+        assert_eq!(v.dims(), [3, 2, 2]);
+        let e = read_dicom(&d, Some(3), 1000).unwrap_err().to_string();
+        assert!(e.contains("series 3 does not exist"), "{e}");
+        // Opening one file picks its series.
+        let v = read_dicom(&d.join("3.dcm"), None, 1000).unwrap();
+        assert_eq!(v.dims(), [3, 2, 1]);
+    }
+
+    #[test]
+    fn gaps_missing_slices_and_flips() {
+        let d = dir("gaps");
+        for (i, z) in [0.0, 2.0, 4.0, 8.0, 10.0].iter().enumerate() {
+            write_slice(&d.join(format!("{i}.dcm")), &spec("1.9.1", *z, i as i32, 0));
+        }
+        let v = read_dicom(&d, None, 1000).unwrap();
+        let w = meta(&v, "warning").unwrap();
+        assert!(
+            w.contains("uneven slice gaps: 2.000 to 4.000 mm")
+                && w.contains("about 1 slice missing"),
+            "{w}"
+        );
+        assert_eq!(v.spacing()[2], 2.0);
+
+        // Rows running right-to-left (row direction -x): x is flipped to show the head facing us.
+        let d = dir("flip");
+        for (i, z) in [0.0, 1.0].iter().enumerate() {
+            let mut s = spec("1.9.1", *z, i as i32, 10 * i as i16);
+            s.iop = [-1.0, 0.0, 0.0, 0.0, 1.0, 0.0];
+            write_slice(&d.join(format!("{i}.dcm")), &s);
+        }
+        let v = read_dicom(&d, None, 1000).unwrap();
+        let Scalars::I16(s) = v.scalars() else {
+            panic!()
+        };
+        // Row direction -x makes the normal -z: slices sort by position along -z (z = 1 first),
+        // then z flips back to superior; x flips so the first value is the row's last.
+        assert_eq!(&s[..3], &[2 - 1024, 1 - 1024, -1024]);
+        let o = meta(&v, "orientation").unwrap();
+        assert!(o.contains("RPI") && o.contains("x and z flipped"), "{o}");
+    }
+
+    #[test]
+    fn malformed_series() {
+        let d = dir("empty");
+        std::fs::write(d.join("notes.txt"), "hello").unwrap();
+        let e = read_dicom(&d, None, 1000).unwrap_err().to_string();
+        assert!(
+            e.contains("no DICOM images") && e.contains("1 files"),
+            "{e}"
+        );
+        let d = dir("nothing");
+        assert!(
+            read_dicom(&d, None, 1000)
+                .unwrap_err()
+                .to_string()
+                .contains("no DICOM images")
+        );
+
+        // A DICM magic on garbage.
+        let d = dir("garbage");
+        let mut b = vec![0u8; 128];
+        b.extend(b"DICM");
+        b.extend([0xffu8; 64]);
+        std::fs::write(d.join("x.dcm"), &b).unwrap();
+        assert!(
+            read_dicom(&d, None, 1000)
+                .unwrap_err()
+                .to_string()
+                .contains("no DICOM images")
+        );
+
+        // Two slices at one position.
+        let d = dir("dup");
+        write_slice(&d.join("1.dcm"), &spec("1.9.1", 0.0, 1, 0));
+        write_slice(&d.join("2.dcm"), &spec("1.9.1", 0.0, 2, 0));
+        let e = read_dicom(&d, None, 1000).unwrap_err().to_string();
+        assert!(e.contains("same position"), "{e}");
+
+        // Sizes differ.
+        let d = dir("size");
+        write_slice(&d.join("1.dcm"), &spec("1.9.1", 0.0, 1, 0));
+        let mut s = spec("1.9.1", 1.0, 2, 0);
+        s.size = (2, 3);
+        write_slice(&d.join("2.dcm"), &s);
+        let e = read_dicom(&d, None, 1000).unwrap_err().to_string();
+        assert!(e.contains("differ in size"), "{e}");
+
+        // Pixel data shorter than rows × columns.
+        let d = dir("short");
+        let mut s = spec("1.9.1", 0.0, 1, 0);
+        s.pixels.truncate(4);
+        write_slice(&d.join("1.dcm"), &s);
+        let e = read_dicom(&d, None, 1000).unwrap_err().to_string();
+        assert!(e.contains("truncated") || e.contains("pixel data"), "{e}");
+
+        // No positions: instance order, with a warning.
+        let d = dir("nopos");
+        for i in 0..2 {
+            let mut s = spec("1.9.1", 0.0, 2 - i, 10 * i as i16);
+            s.pos = None;
+            write_slice(&d.join(format!("{i}.dcm")), &s);
+        }
+        let v = read_dicom(&d, None, 1000).unwrap();
+        assert!(meta(&v, "warning").unwrap().contains("InstanceNumber"));
+        let Scalars::I16(s) = v.scalars() else {
+            panic!()
+        };
+        assert_eq!(s[0], 10 - 1024);
+    }
+
+    #[test]
+    fn shared_mr_brain() {
+        let p = Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../../shared/data/dicom_mr_brain"
+        ));
+        if !p.exists() {
+            eprintln!("skipping: ../shared/data not found");
+            return;
+        }
+        let v = read_dicom(p, None, crate::volume::DEFAULT_MAX_VOXELS).unwrap();
+        for (k, t) in &v.metadata {
+            eprintln!("{k}: {t}");
+        }
+        assert_eq!(v.dims(), [256, 256, 20]);
+        assert_eq!(v.scalar_type(), ScalarType::I16);
+        let s = v.spacing();
+        assert!(
+            (s[0] - 0.859).abs() < 0.01 && (s[1] - 0.859).abs() < 0.01,
+            "{s:?}"
+        );
+        assert!((s[2] - 7.0).abs() < 0.6, "{s:?}");
+        assert_eq!(meta(&v, "modality"), Some("MR"));
+        assert!(!v.hounsfield);
+    }
+}
