@@ -217,6 +217,84 @@ pub struct RenderArgs {
     /// Output PNG.
     #[arg(short, long)]
     pub output: PathBuf,
+    /// direct (sample the volume), or render from a run image: exact, table, decode, samples.
+    #[arg(long, default_value = "direct")]
+    pub strategy: String,
+    #[command(flatten)]
+    pub runs: RunArgs,
+}
+
+/// How a run image is built.
+#[derive(ClapArgs, Debug, Clone)]
+pub struct RunArgs {
+    /// Density error threshold of the run codec (domain units; 0 = lossless).
+    #[arg(long, default_value_t = 0)]
+    pub threshold: u32,
+    /// greedy (the paper's) or knots.
+    #[arg(long, default_value = "greedy")]
+    pub encoder: String,
+    /// none, median3 or box3.
+    #[arg(long, default_value = "none")]
+    pub smooth: String,
+    /// Error threshold of the pre-shaded factors (0..1).
+    #[arg(long, default_value_t = 0.1)]
+    pub shade_threshold: f32,
+}
+
+impl RunArgs {
+    pub fn options(&self, settings: RenderSettings) -> Result<runcast::runimage::BuildOptions> {
+        use runcast::codec::Encoder;
+        use runcast::runimage::Smoothing;
+        let encoder = match self.encoder.as_str() {
+            "greedy" => Encoder::Greedy,
+            "knots" => Encoder::Knots,
+            e => bail!("unknown --encoder '{e}' (greedy or knots)"),
+        };
+        let smooth = match self.smooth.as_str() {
+            "none" => Smoothing::None,
+            "median3" => Smoothing::Median3,
+            "box3" => Smoothing::Box3,
+            s => bail!("unknown --smooth '{s}' (none, median3 or box3)"),
+        };
+        Ok(runcast::runimage::BuildOptions {
+            threshold: self.threshold,
+            encoder,
+            smooth,
+            settings,
+            shade_threshold: self.shade_threshold,
+            ..Default::default()
+        })
+    }
+}
+
+/// Builds a run image with a progress bar on stderr when it takes more than a moment.
+pub fn build_runs(vol: &Volume, cam: &Camera, opts: &runcast::runimage::BuildOptions) -> Result<runcast::runimage::RunImage> {
+    let bar = indicatif::ProgressBar::new(cam.height as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("building run image {bar:40} {pos}/{len} rows {elapsed}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    let start = Instant::now();
+    let shown = std::sync::atomic::AtomicBool::new(false);
+    let progress = |done: usize, _total: usize| {
+        if start.elapsed().as_secs_f64() > 1.0 && !shown.swap(true, std::sync::atomic::Ordering::Relaxed) {
+            bar.set_draw_target(indicatif::ProgressDrawTarget::stderr());
+        }
+        bar.set_position(done as u64);
+    };
+    let runs = runcast::runimage::RunImage::build(vol, cam, opts, &progress)?;
+    bar.finish_and_clear();
+    let s = &runs.stats;
+    eprintln!(
+        "run image: {:.2} s, {} samples, {:.1} MiB runs ({:.2}x smaller than {:.1} MiB of samples)",
+        s.build_seconds,
+        s.samples,
+        (s.density_bytes + s.shade_bytes) as f64 / 1048576.0,
+        s.ratio(),
+        s.raw_bytes as f64 / 1048576.0
+    );
+    Ok(runs)
 }
 
 #[derive(ClapArgs, Debug)]
@@ -295,9 +373,23 @@ pub fn render(a: RenderArgs) -> Result<()> {
     let settings = a.shade.settings(tf.shading.as_ref())?;
     three("--background", Some(&a.background))?;
     let start = Instant::now();
-    let r = DirectRenderer::new(&vol, &cam, &settings)?;
-    let lut = Lut::new(&tf, &LutContext::new(&vol, r.sampler().step_ratio()));
-    let img = r.render(&lut);
+    let img = if a.strategy == "direct" {
+        let r = DirectRenderer::new(&vol, &cam, &settings)?;
+        let lut = Lut::new(&tf, &LutContext::new(&vol, r.sampler().step_ratio()));
+        r.render(&lut)
+    } else {
+        let strategy = runcast::engine::Strategy::parse(&a.strategy)
+            .with_context(|| format!("unknown --strategy '{}' (direct, exact, table, decode, samples)", a.strategy))?;
+        let runs = build_runs(&vol, &cam, &a.runs.options(settings.clone())?)?;
+        let lut = Lut::new(&tf, &LutContext::new(&vol, runs.step_ratio));
+        let mut engine = runcast::engine::Engine::new(runs);
+        if strategy == runcast::engine::Strategy::Samples {
+            engine.attach_samples(&vol)?;
+        }
+        let (img, stats) = engine.render(&lut, strategy, None)?;
+        eprintln!("{} frame: {:.1} ms", strategy.name(), stats.seconds * 1e3);
+        img
+    };
     log_slow(start, "render");
     let bg = [a.background[0], a.background[1], a.background[2]];
     img.save_png(&a.output, bg).with_context(|| format!("writing {}", a.output.display()))?;
