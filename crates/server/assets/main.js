@@ -74,8 +74,8 @@ function writeSettings(s) {
   f.size.value = String(s.width);
   f.error_threshold.value = s.error_threshold;
   f.encoder.value = s.encoder; f.smoothing.value = s.smoothing;
-  f.ambient.value = s.ambient; f.diffuse.value = s.diffuse; f.specular.value = s.specular;
-  f.shininess.value = s.shininess;
+  f.ambient.value = r3(s.ambient); f.diffuse.value = r3(s.diffuse); f.specular.value = r3(s.specular);
+  f.shininess.value = r3(s.shininess);
   f.headlight.checked = !s.light;
   if (s.light) f.light.value = s.light.join(',');
   f.png.checked = !!s.png;
@@ -113,8 +113,8 @@ function applyTF(tf, t) {
   // A preset's suggested shading fills the coefficients (mode stays the user's choice).
   if (tf.shading) {
     const f = $('settings').elements;
-    f.ambient.value = tf.shading.ambient; f.diffuse.value = tf.shading.diffuse;
-    f.specular.value = tf.shading.specular; f.shininess.value = tf.shading.shininess;
+    f.ambient.value = r3(tf.shading.ambient); f.diffuse.value = r3(tf.shading.diffuse);
+    f.specular.value = r3(tf.shading.specular); f.shininess.value = r3(tf.shading.shininess);
     sendSettings(t);
   }
   editor.setTF(state.tf);
@@ -275,6 +275,7 @@ async function paint(buf) {
   $('st-frame').textContent = `${w}×${h}${preview ? ' preview' : ''} · v${version}`;
 }
 
+const r3 = (x) => +Number(x).toFixed(3);
 const mib = (b) => `${(b / 1048576).toFixed(b < 10485760 ? 1 : 0)} MiB`;
 
 function onText(m) {
