@@ -7,12 +7,14 @@ mod nifti;
 mod nrrd;
 mod orient;
 mod raw;
+mod vti;
 
 pub use dicom::read_dicom;
 pub use metaimage::read_metaimage;
 pub use self::nifti::read_nifti;
 pub use nrrd::read_nrrd;
 pub use raw::{RawSpec, parse_raw_name, read_raw};
+pub use vti::read_vti;
 
 use crate::error::{Error, Result};
 use crate::phantom;
@@ -56,6 +58,9 @@ pub fn open(name: &str, opts: &ReadOptions) -> Result<Volume> {
     if ext(&[".nii", ".nii.gz"]) {
         return read_nifti(path, opts.max_voxels);
     }
+    if ext(&[".vti"]) {
+        return read_vti(path, opts.max_voxels);
+    }
     if ext(&[".dcm"]) {
         return read_dicom(path, None, opts.max_voxels);
     }
@@ -75,13 +80,14 @@ pub fn open(name: &str, opts: &ReadOptions) -> Result<Volume> {
             Some(Format::Nrrd) => return read_nrrd(path, opts.max_voxels),
             Some(Format::MetaImage) => return read_metaimage(path, opts.max_voxels),
             Some(Format::Nifti) => return read_nifti(path, opts.max_voxels),
+            Some(Format::Vti) => return read_vti(path, opts.max_voxels),
             Some(Format::Dicom) => return read_dicom(path, None, opts.max_voxels),
             None => {}
         }
     }
     Err(Error::Unsupported(format!(
         "{name}: unknown volume format (known: .nrrd, .nhdr, .mha, .mhd, .nii, .nii.gz, \
-         a DICOM folder or .dcm file, \
+         .vti, a DICOM folder or .dcm file, \
          NAME_XxYxZ_TYPE.raw, raw with --dims/--type, phantom:shepp-logan, phantom:marschner-lobb)"
     )))
 }
@@ -92,6 +98,7 @@ enum Format {
     MetaImage,
     Nifti,
     Dicom,
+    Vti,
 }
 
 /// Recognises a format from the first bytes of a file.
@@ -108,8 +115,11 @@ fn sniff(head: &[u8]) -> Option<Format> {
     if head.starts_with(&[0x1f, 0x8b]) && gunzipped_head(head).get(344..348).is_some_and(|m| m == b"n+1\0") {
         return Some(Format::Nifti);
     }
-    // MetaImage has no magic; its headers start with one of these keys.
     let text = String::from_utf8_lossy(head);
+    if text.trim_start().starts_with('<') && text.contains("<VTKFile") {
+        return Some(Format::Vti);
+    }
+    // MetaImage has no magic; its headers start with one of these keys.
     let first = text.trim_start().split(['=', '\n']).next().unwrap_or("").trim();
     if ["ObjectType", "NDims"].iter().any(|k| first.eq_ignore_ascii_case(k)) {
         return Some(Format::MetaImage);
