@@ -412,6 +412,7 @@ pub fn view(a: ViewArgs) -> Result<()> {
     config.initial_tf = a.tf.as_deref().map(runcast::transfer::load).transpose()?;
     config.limits.max_side = a.max_size.clamp(16, runcast::camera::MAX_IMAGE_SIDE);
     config.limits.max_cache_bytes = a.max_cache_mib.saturating_mul(1 << 20);
+    config.limits.max_total_cache_bytes = config.limits.max_total_cache_bytes.max(config.limits.max_cache_bytes);
     if a.direct {
         config.source = runcast_server::direct_factory();
     }

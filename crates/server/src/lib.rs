@@ -46,6 +46,9 @@ pub struct Limits {
     pub max_sessions: usize,
     /// Memory one page's cache may use ([`BuildSettings::max_bytes`]).
     pub max_cache_bytes: usize,
+    /// Memory all pages' caches may use together: each page gets at most this over the number
+    /// of pages connected when its build starts.
+    pub max_total_cache_bytes: usize,
     /// Client messages per second per page, with bursts up to `burst`; excess is dropped.
     pub rate_per_sec: f64,
     pub burst: f64,
@@ -57,6 +60,7 @@ impl Default for Limits {
             max_side: 2048,
             max_sessions: 32,
             max_cache_bytes: 1 << 30,
+            max_total_cache_bytes: 4 << 30,
             rate_per_sec: 2000.0,
             burst: 2000.0,
         }
@@ -490,7 +494,15 @@ async fn page(app: Arc<App>, socket: WebSocket) {
         tf: app.initial_tf.clone(),
         settings: app.settings.clone(),
         camera: Camera::default(),
-        max_cache_bytes: app.limits.max_cache_bytes,
+        max_cache_bytes: {
+            let app = app.clone();
+            Arc::new(move || {
+                let pages = app.sessions.load(Ordering::SeqCst).max(1);
+                app.limits
+                    .max_cache_bytes
+                    .min(app.limits.max_total_cache_bytes / pages)
+            })
+        },
         out: tx.clone(),
     };
     let mb = match session::start(init) {

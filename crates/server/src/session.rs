@@ -66,7 +66,8 @@ pub struct SessionInit {
     pub tf: TransferFunction,
     pub settings: ViewSettings,
     pub camera: Camera,
-    pub max_cache_bytes: usize,
+    /// Cache memory this page may use now (shrinks as other pages connect).
+    pub max_cache_bytes: Arc<dyn Fn() -> usize + Send + Sync>,
     pub out: mpsc::Sender<Message>,
 }
 
@@ -94,7 +95,7 @@ struct Worker {
     vol: Arc<Volume>,
     mb: Mailbox,
     out: mpsc::Sender<Message>,
-    max_cache_bytes: usize,
+    max_cache_bytes: Arc<dyn Fn() -> usize + Send + Sync>,
     tf: TransferFunction,
     settings: ViewSettings,
     camera: Camera,
@@ -134,9 +135,10 @@ impl Worker {
         let mut camera = self.camera.clone();
         camera.width = self.settings.width;
         camera.height = self.settings.height;
+        // The memory cap is not part of what was built: it is filled in when a build starts.
         BuildKey {
             camera,
-            build: self.settings.build(self.max_cache_bytes),
+            build: self.settings.build(0),
         }
     }
 
@@ -208,10 +210,7 @@ impl Worker {
             }
             return self.send_full();
         }
-        if self.failed.as_ref() == Some(&key) {
-            return Ok(());
-        }
-        if self.building.is_none() {
+        if self.building.is_none() && self.failed.as_ref() != Some(&key) {
             if let Some(src) = self.source.take() {
                 self.spawn_build(src, key);
             }
@@ -231,6 +230,8 @@ impl Worker {
         let mb = self.mb.clone();
         let out = self.out.clone();
         let version = self.version;
+        let mut opts = key.build.clone();
+        opts.max_bytes = (self.max_cache_bytes)();
         let last = Mutex::new(Instant::now() - Duration::from_secs(1));
         let spawned = std::thread::Builder::new()
             .name("runcast-build".into())
@@ -253,7 +254,7 @@ impl Worker {
                 };
                 let t = Instant::now();
                 let res = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                    src.rebuild(&key.camera, &key.build, &progress)
+                    src.rebuild(&key.camera, &opts, &progress)
                 }));
                 let res = match res {
                     Ok(Ok(mut s)) => {

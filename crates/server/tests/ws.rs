@@ -446,3 +446,32 @@ async fn refuses_remote_bind_without_the_flag() {
     c.bind = "0.0.0.0".parse().unwrap();
     assert!(runcast_server::start(c).await.is_err());
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cache_memory_is_capped_and_previews_still_answer() {
+    let vol = runcast::io::open("phantom:shepp-logan:64", &Default::default()).unwrap();
+    let mut c = ServerConfig::new(vol, "p");
+    c.settings = ViewSettings {
+        width: SIDE,
+        height: SIDE,
+        ..Default::default()
+    };
+    c.limits.max_cache_bytes = 1000;
+    let s = runcast_server::start(c).await.unwrap();
+    let mut ws = connect(&s).await;
+    let e = next_error(&mut ws).await;
+    assert!(
+        e["message"].as_str().unwrap().contains("build failed"),
+        "{e}"
+    );
+    send(&mut ws, tf(1, 0.5)).await;
+    loop {
+        if let In::Frame(h, _) = next(&mut ws).await {
+            if h.version == 1 {
+                assert!(h.flags & FLAG_PREVIEW != 0);
+                break;
+            }
+        }
+    }
+    s.stop();
+}
