@@ -546,7 +546,10 @@ async fn page(app: Arc<App>, socket: WebSocket) {
             {
                 bucket.last_warned = Some(Instant::now());
                 let m = format!("rate limit: {} messages dropped so far", bucket.dropped);
-                let _ = tx.try_send(error_msg(m, None));
+                // At most one notice a second, delivered even when the queue is full right
+                // now, without making the reader wait for it.
+                let tx = tx.clone();
+                tokio::spawn(async move { tx.send(error_msg(m, None)).await });
             }
             continue;
         }

@@ -475,3 +475,51 @@ async fn cache_memory_is_capped_and_previews_still_answer() {
     }
     s.stop();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn rate_limit_drops_excess_without_blocking() {
+    let vol = runcast::io::open("phantom:shepp-logan:32", &Default::default()).unwrap();
+    let mut c = ServerConfig::new(vol, "p");
+    c.settings = ViewSettings {
+        width: 32,
+        height: 32,
+        ..Default::default()
+    };
+    c.limits.rate_per_sec = 20.0;
+    c.limits.burst = 20.0;
+    let s = runcast_server::start(c).await.unwrap();
+    let mut ws = connect(&s).await;
+    for i in 0..200 {
+        send(&mut ws, json!({"type": "ping", "id": i})).await;
+    }
+    let (mut pongs, mut limited) = (0, false);
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(3);
+    while tokio::time::Instant::now() < deadline {
+        let Ok(Some(Ok(m))) = tokio::time::timeout(Duration::from_millis(300), ws.next()).await
+        else {
+            break;
+        };
+        if let Message::Text(t) = m {
+            let v: Value = serde_json::from_str(t.as_str()).unwrap();
+            pongs += (v["type"] == "pong") as u32;
+            limited |=
+                v["type"] == "error" && v["message"].as_str().unwrap().contains("rate limit");
+        }
+    }
+    assert!(limited, "no rate-limit notice");
+    assert!(
+        (1..60).contains(&pongs),
+        "{pongs} pongs: the excess must be dropped"
+    );
+    // The bucket refills: the socket is usable again.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    send(&mut ws, json!({"type": "ping", "id": "again"})).await;
+    loop {
+        if let In::Json(v) = next(&mut ws).await {
+            if v["type"] == "pong" && v["id"] == "again" {
+                break;
+            }
+        }
+    }
+    s.stop();
+}
