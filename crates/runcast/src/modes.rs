@@ -1,2 +1,1193 @@
 //! Compositing modes on the cached runs: MIP, MinIP, average and X-ray, two transfer
 //! functions, two-level rendering.
+//!
+//! Every mode works from the [`RunImage`] of the current view; nothing is re-sampled.
+//!
+//! - **DVR**: the engine's exact strategy.
+//! - **MIP / MinIP**: the largest / smallest value along the ray through the TF. The extrema do
+//!   not depend on the TF, so they are found once per RunImage ([`RayStats`]) and a TF change
+//!   costs one lookup per pixel. Plain: the TF colour at the extremum, opaque wherever the TF
+//!   gives that value any opacity. Attenuated: that colour weighted by the TF's opacity (per
+//!   reference step, i.e. the Lut's step correction undone), as in "attenuated MIP".
+//! - **Average**: the mean value along the ray through a grey window (centre and width in data
+//!   units); opaque grey on every ray that meets the volume. Also served from [`RayStats`].
+//! - **X-ray**: `I = 1 − exp(−Σ τ(d)·step)`, with `τ = −ln(1 − α)` per reference step from the
+//!   TF's opacity α. The Lut's opacity is already corrected for the step,
+//!   `α_s = 1 − (1 − α)^step`, so `τ(d)·step = −ln(1 − α_s(d))` exactly. The pixel is white at
+//!   opacity `I`, a radiograph over a black background.
+//! - **Merge**: two images (TF A, TF B) rendered with the exact strategy, each in its own engine
+//!   so both exact caches survive alternating frames, then added with clamp or blended.
+//! - **Intermix**: both TFs classify each sample, `α = 1 − (1 − α₁)(1 − α₂)` and
+//!   `c = (α₁c₁ + α₂c₂)/(α₁ + α₂)`. That is a function of the value only, so it is a new Lut
+//!   ([`intermix`]) rendered with the exact strategy and its cache. The α's are the Lut's
+//!   step-corrected ones; `1 − (1 − α₁ₛ)(1 − α₂ₛ)` is then exactly the step correction of the
+//!   combined opacity.
+//! - **Two-level** (Hauser et al.): value ranges each with a local mode. A stretch is a maximal
+//!   run of consecutive samples inside one range (the first listed range that contains the
+//!   value); samples outside every range form DVR stretches. Each stretch is composited
+//!   locally, and the stretches front to back with the over operator, stopping at the
+//!   RunImage's early-termination opacity. Local DVR composites straight into the ray (over is
+//!   associative), so a two-level image without ranges is the DVR image.
+//!
+//! X-ray and two-level walk every sample of the runs; shading, when the RunImage has it, is
+//! used by DVR, merge and intermix (through the engine) and ignored by the other modes.
+
+use crate::codec::{POLY, Run, Runs, Width, poly_value};
+use crate::compositor::Accum;
+use crate::engine::{Engine, Strategy};
+use crate::error::{Error, Result};
+use crate::image::Image;
+use crate::runimage::RunImage;
+use crate::transfer::Lut;
+use rayon::prelude::*;
+
+/// A grey window in data units: `center − width/2` is black, `center + width/2` white.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Window {
+    pub center: f64,
+    pub width: f64,
+}
+
+/// How a stretch of a two-level ray is composited.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LocalMode {
+    /// Front to back with the TF.
+    #[default]
+    Dvr,
+    /// The TF entry of the stretch's largest value.
+    Mip,
+    /// Opacity `1 − exp(−Σ τ)`, colour the τ-weighted mean of the TF colours (so a stretch
+    /// of one colour gives the same as DVR).
+    Xray,
+    /// The TF entry of the stretch's mean value (rounded to the nearest domain value).
+    Average,
+}
+
+/// One value range of a two-level rendering, inclusive, in data units.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Level {
+    pub min: f64,
+    pub max: f64,
+    pub mode: LocalMode,
+}
+
+/// Most ranges a two-level rendering may have (ids are bytes).
+pub const MAX_LEVELS: usize = 64;
+
+/// A compositing mode and its parameters. JSON: `{"mode": "mip", "attenuated": true}`,
+/// `{"mode": "two-level", "levels": [{"min": 0, "max": 80, "mode": "xray"}]}`.
+#[derive(Clone, Debug, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(tag = "mode", rename_all = "lowercase")]
+pub enum Mode {
+    #[default]
+    Dvr,
+    Mip {
+        #[serde(default)]
+        attenuated: bool,
+    },
+    MinIp {
+        #[serde(default)]
+        attenuated: bool,
+    },
+    Average {
+        /// `None`: the whole domain, black to white.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        window: Option<Window>,
+    },
+    Xray,
+    /// Two rendered images: `None` adds them with clamp, `Some(w)` blends `(1 − w)·A + w·B`.
+    Merge {
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        weight: Option<f32>,
+    },
+    Intermix,
+    #[serde(rename = "two-level")]
+    TwoLevel {
+        #[serde(default)]
+        levels: Vec<Level>,
+    },
+}
+
+/// What [`render_mode`] takes.
+pub type ModeParams = Mode;
+
+impl Mode {
+    pub const NAMES: [&'static str; 8] = [
+        "dvr",
+        "mip",
+        "minip",
+        "average",
+        "xray",
+        "merge",
+        "intermix",
+        "two-level",
+    ];
+
+    /// A mode by name with default parameters.
+    pub fn parse(s: &str) -> Option<Self> {
+        Some(match s {
+            "dvr" => Mode::Dvr,
+            "mip" => Mode::Mip { attenuated: false },
+            "minip" => Mode::MinIp { attenuated: false },
+            "average" => Mode::Average { window: None },
+            "xray" => Mode::Xray,
+            "merge" => Mode::Merge { weight: None },
+            "intermix" => Mode::Intermix,
+            "two-level" => Mode::TwoLevel { levels: Vec::new() },
+            _ => return None,
+        })
+    }
+
+    pub fn name(&self) -> &'static str {
+        match self {
+            Mode::Dvr => "dvr",
+            Mode::Mip { .. } => "mip",
+            Mode::MinIp { .. } => "minip",
+            Mode::Average { .. } => "average",
+            Mode::Xray => "xray",
+            Mode::Merge { .. } => "merge",
+            Mode::Intermix => "intermix",
+            Mode::TwoLevel { .. } => "two-level",
+        }
+    }
+
+    /// Does the mode need a second transfer function?
+    pub fn needs_two(&self) -> bool {
+        matches!(self, Mode::Merge { .. } | Mode::Intermix)
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::Invalid(m));
+        match self {
+            Mode::Average { window: Some(w) }
+                if !(w.center.is_finite() && w.width.is_finite() && w.width > 0.0) =>
+            {
+                bad(format!(
+                    "average window {w:?} needs a finite centre and a positive width"
+                ))
+            }
+            Mode::Merge { weight: Some(w) } if !(0.0..=1.0).contains(w) => {
+                bad(format!("merge weight {w} must be within 0..1"))
+            }
+            Mode::TwoLevel { levels } => {
+                if levels.len() > MAX_LEVELS {
+                    return bad(format!("at most {MAX_LEVELS} two-level ranges"));
+                }
+                for l in levels {
+                    if !(l.min.is_finite() && l.max.is_finite() && l.min <= l.max) {
+                        return bad(format!(
+                            "two-level range {}..{} needs finite ends, min <= max",
+                            l.min, l.max
+                        ));
+                    }
+                }
+                Ok(())
+            }
+            _ => Ok(()),
+        }
+    }
+}
+
+/// Per-pixel extrema, sums and counts of the samples: everything MIP, MinIP and average need,
+/// independent of the TF.
+#[derive(Clone, Debug)]
+pub struct RayStats {
+    pub width: u32,
+    pub height: u32,
+    /// Domain units; 0 on rays without samples.
+    pub min: Vec<i32>,
+    pub max: Vec<i32>,
+    pub sum: Vec<i64>,
+    pub count: Vec<u32>,
+}
+
+impl RayStats {
+    /// Walks every ray's runs once (validating them): a POLY contributes its end points to the
+    /// extrema (it is monotone, and its start is the previous sample) and Σ poly_value to the sum.
+    pub fn build(runs: &RunImage) -> Result<Self> {
+        let per: Vec<(i32, i32, i64, u32)> = (0..runs.pixel_count())
+            .into_par_iter()
+            .map(|i| {
+                let range = (runs.domain.min, runs.domain.max);
+                let (first, mut it) = Runs::new(runs.density.get(i), runs.value_width, range)?;
+                let Some(f) = first else {
+                    return Ok((0, 0, 0, 0));
+                };
+                let (mut lo, mut hi, mut sum, mut n) = (f, f, f as i64, 1u64);
+                let wb = runs.value_width.bytes();
+                while let Some(r) = it.next_run()? {
+                    match r {
+                        Run::Poly { start, end, len } => {
+                            lo = lo.min(end);
+                            hi = hi.max(end);
+                            let l = len as i32;
+                            sum += (1..=l)
+                                .map(|k| poly_value(start, end, k, l) as i64)
+                                .sum::<i64>();
+                            n += len as u64;
+                        }
+                        Run::List { bytes, len } => {
+                            for k in 0..len as usize {
+                                let v = runs.value_width.get(bytes, k * wb);
+                                lo = lo.min(v);
+                                hi = hi.max(v);
+                                sum += v as i64;
+                            }
+                            n += len as u64;
+                        }
+                    }
+                }
+                if n != runs.segments[i].count as u64 {
+                    return Err(Error::Codec(format!(
+                        "ray {i} has {n} samples, expected {}",
+                        runs.segments[i].count
+                    )));
+                }
+                Ok((lo, hi, sum, n as u32))
+            })
+            .collect::<Result<_>>()?;
+        let mut s = RayStats {
+            width: runs.width,
+            height: runs.height,
+            min: Vec::with_capacity(per.len()),
+            max: Vec::with_capacity(per.len()),
+            sum: Vec::with_capacity(per.len()),
+            count: Vec::with_capacity(per.len()),
+        };
+        for (lo, hi, sum, n) in per {
+            s.min.push(lo);
+            s.max.push(hi);
+            s.sum.push(sum);
+            s.count.push(n);
+        }
+        Ok(s)
+    }
+
+    pub fn bytes(&self) -> usize {
+        self.min.len() * (4 + 4 + 8 + 4)
+    }
+}
+
+/// The TF entry of an extremum: opaque TF colour, or (attenuated) the colour at the TF's
+/// per-reference-step opacity. `inv_ratio` undoes the Lut's opacity correction.
+#[inline(always)]
+fn extremum_colour(e: [f32; 4], attenuated: bool, inv_ratio: f32) -> [f32; 4] {
+    let a = e[3];
+    if a <= 0.0 {
+        return [0.0; 4];
+    }
+    let a0 = if !attenuated {
+        1.0
+    } else if inv_ratio == 1.0 {
+        a
+    } else {
+        1.0 - (1.0 - a).max(0.0).powf(inv_ratio)
+    };
+    let k = a0 / a;
+    [
+        (e[0] * k).min(a0),
+        (e[1] * k).min(a0),
+        (e[2] * k).min(a0),
+        a0,
+    ]
+}
+
+/// MIP, MinIP and average from precomputed [`RayStats`]: one lookup per pixel.
+/// `step_ratio` is the RunImage's (the Lut's opacity correction).
+pub fn render_stats(stats: &RayStats, lut: &Lut, mode: &Mode, step_ratio: f32) -> Result<Image> {
+    mode.validate()?;
+    let n = stats.width as usize * stats.height as usize;
+    if [
+        stats.min.len(),
+        stats.max.len(),
+        stats.sum.len(),
+        stats.count.len(),
+    ]
+    .iter()
+    .any(|&l| l != n)
+    {
+        return Err(Error::Invalid(
+            "ray statistics do not match their image size".into(),
+        ));
+    }
+    let d = lut.domain;
+    let inv = if step_ratio > 0.0 && step_ratio.is_finite() {
+        1.0 / step_ratio
+    } else {
+        1.0
+    };
+    let get = |v: i32| {
+        lut.entries
+            .get((v.clamp(d.min, d.max) - d.min) as usize)
+            .copied()
+            .unwrap_or([0.0; 4])
+    };
+    let img = match mode {
+        Mode::Mip { attenuated } => per_pixel(stats.width, stats.height, |i| {
+            if stats.count[i] == 0 {
+                [0.0; 4]
+            } else {
+                extremum_colour(get(stats.max[i]), *attenuated, inv)
+            }
+        }),
+        Mode::MinIp { attenuated } => per_pixel(stats.width, stats.height, |i| {
+            if stats.count[i] == 0 {
+                [0.0; 4]
+            } else {
+                extremum_colour(get(stats.min[i]), *attenuated, inv)
+            }
+        }),
+        Mode::Average { window } => {
+            let (lo, hi) = match window {
+                Some(w) => {
+                    let (a, b) = (
+                        d.from_data(w.center - w.width / 2.0),
+                        d.from_data(w.center + w.width / 2.0),
+                    );
+                    (a.min(b), a.max(b))
+                }
+                None => (d.min as f64, d.max as f64),
+            };
+            let scale = 1.0 / (hi - lo).max(1e-9);
+            per_pixel(stats.width, stats.height, |i| {
+                let n = stats.count[i];
+                if n == 0 {
+                    return [0.0; 4];
+                }
+                let g = ((stats.sum[i] as f64 / n as f64 - lo) * scale).clamp(0.0, 1.0) as f32;
+                [g, g, g, 1.0]
+            })
+        }
+        other => {
+            return Err(Error::Invalid(format!(
+                "mode {} is not served from ray statistics",
+                other.name()
+            )));
+        }
+    };
+    Ok(img)
+}
+
+/// `−ln(1 − α)` of a step-corrected opacity, finite for α = 1 (there `1 − exp(−τ)` is 1 in f32).
+#[inline(always)]
+fn tau(a: f32) -> f32 {
+    -(1.0 - a).max(1e-7).ln()
+}
+
+/// Above this optical depth `1 − exp(−τ)` is 1 in f32, so a ray can stop.
+const OPAQUE_DEPTH: f32 = 17.0;
+
+/// Calls `f` for every sample of a ray's stream, front to back, until it returns false.
+/// Streams are validated when built; a short stream just ends, and values are clamped into the
+/// domain so table lookups stay in bounds.
+#[inline(always)]
+fn walk(b: &[u8], w: Width, lo: i32, hi: i32, mut f: impl FnMut(i32) -> bool) {
+    let wb = w.bytes();
+    if b.len() < wb {
+        return;
+    }
+    let mut prev = w.get(b, 0).clamp(lo, hi);
+    if !f(prev) {
+        return;
+    }
+    let mut pos = wb;
+    while pos < b.len() {
+        let h = b[pos];
+        pos += 1;
+        let len = (h & 0x7f) as i32 + 1;
+        if h & POLY != 0 {
+            if pos + wb > b.len() {
+                return;
+            }
+            let e = w.get(b, pos).clamp(lo, hi);
+            pos += wb;
+            for k in 1..=len {
+                if !f(poly_value(prev, e, k, len)) {
+                    return;
+                }
+            }
+            prev = e;
+        } else {
+            for _ in 0..len {
+                if pos + wb > b.len() {
+                    return;
+                }
+                prev = w.get(b, pos).clamp(lo, hi);
+                pos += wb;
+                if !f(prev) {
+                    return;
+                }
+            }
+        }
+    }
+}
+
+fn check_domain(runs: &RunImage, lut: &Lut) -> Result<()> {
+    if lut.domain != runs.domain || lut.entries.len() != runs.domain.len() {
+        return Err(Error::Invalid(
+            "transfer function was rasterised for another volume".into(),
+        ));
+    }
+    Ok(())
+}
+
+/// X-ray: white at opacity `1 − exp(−Σ τ)`, walking every sample.
+pub fn render_xray(runs: &RunImage, lut: &Lut) -> Result<Image> {
+    check_domain(runs, lut)?;
+    let d = lut.domain;
+    let taus: Vec<f32> = lut.entries.iter().map(|e| tau(e[3])).collect();
+    Ok(per_pixel(runs.width, runs.height, |i| {
+        let mut t = 0.0f32;
+        walk(runs.density.get(i), runs.value_width, d.min, d.max, |v| {
+            t += taus[(v - d.min) as usize];
+            t < OPAQUE_DEPTH
+        });
+        let a = 1.0 - (-t).exp();
+        [a, a, a, a]
+    }))
+}
+
+/// The per-sample intermixing of two TFs as one Lut (premultiplied, like its inputs).
+pub fn intermix(a: &Lut, b: &Lut) -> Result<Lut> {
+    if a.domain != b.domain || a.entries.len() != b.entries.len() {
+        return Err(Error::Invalid(
+            "the two transfer functions were rasterised for different volumes".into(),
+        ));
+    }
+    let entries = a
+        .entries
+        .iter()
+        .zip(&b.entries)
+        .map(|(p, q)| {
+            let s = p[3] + q[3];
+            if s <= 0.0 {
+                return [0.0; 4];
+            }
+            let al = 1.0 - (1.0 - p[3]) * (1.0 - q[3]);
+            // Premultiplied inputs: α₁c₁ + α₂c₂ = p + q, so c·α = (p + q)·α / (α₁ + α₂).
+            let k = al / s;
+            [(p[0] + q[0]) * k, (p[1] + q[1]) * k, (p[2] + q[2]) * k, al]
+        })
+        .collect();
+    Ok(Lut {
+        domain: a.domain,
+        entries,
+    })
+}
+
+/// Merges two rendered images: add with clamp (`None`) or `(1 − w)·a + w·b`.
+pub fn merge(a: &Image, b: &Image, weight: Option<f32>) -> Result<Image> {
+    if a.width != b.width || a.height != b.height {
+        return Err(Error::Invalid("merged images differ in size".into()));
+    }
+    let pixels = a
+        .pixels
+        .par_iter()
+        .zip(&b.pixels)
+        .map(|(p, q)| match weight {
+            None => std::array::from_fn(|c| (p[c] + q[c]).min(1.0)),
+            Some(w) => std::array::from_fn(|c| p[c] + w * (q[c] - p[c])),
+        })
+        .collect();
+    Ok(Image {
+        width: a.width,
+        height: a.height,
+        pixels,
+    })
+}
+
+/// Stretch id of samples outside every two-level range.
+const OUTSIDE: u8 = u8::MAX;
+
+/// Per domain value: the id of the first range containing it, or [`OUTSIDE`].
+fn level_ids(lut: &Lut, levels: &[Level]) -> Vec<u8> {
+    let d = lut.domain;
+    (d.min..=d.max)
+        .map(|q| {
+            let x = d.to_data(q as f64);
+            levels
+                .iter()
+                .position(|l| l.min <= x && x <= l.max)
+                .map_or(OUTSIDE, |p| p as u8)
+        })
+        .collect()
+}
+
+/// Two-level rendering (see the module docs), rows in parallel.
+pub fn render_two_level(runs: &RunImage, lut: &Lut, levels: &[Level]) -> Result<Image> {
+    check_domain(runs, lut)?;
+    Mode::TwoLevel {
+        levels: levels.to_vec(),
+    }
+    .validate()?;
+    let d = lut.domain;
+    let ids = level_ids(lut, levels);
+    let mode_of = |id: u8| levels.get(id as usize).map_or(LocalMode::Dvr, |l| l.mode);
+    // X-ray stretches: τ and τ·colour per value (colour = premultiplied / α).
+    let xray: Vec<[f32; 4]> = lut
+        .entries
+        .iter()
+        .map(|e| {
+            if e[3] <= 0.0 {
+                return [0.0; 4];
+            }
+            let t = tau(e[3]);
+            let k = t / e[3];
+            [e[0] * k, e[1] * k, e[2] * k, t]
+        })
+        .collect();
+    let ert = runs.options.settings.ert;
+    let ids = &ids[..];
+    let xray = &xray[..];
+    Ok(per_pixel(runs.width, runs.height, |i| {
+        let mut acc = Accum::default();
+        let mut st = Stretch {
+            id: OUTSIDE,
+            mode: LocalMode::Dvr,
+            max: i32::MIN,
+            sum: 0,
+            n: 0,
+            x: [0.0; 4],
+        };
+        walk(runs.density.get(i), runs.value_width, d.min, d.max, |v| {
+            let k = (v - d.min) as usize;
+            let id = ids[k];
+            if id != st.id {
+                st.flush(&mut acc, lut);
+                if acc.alpha() >= ert {
+                    return false;
+                }
+                st.id = id;
+                st.mode = mode_of(id);
+            }
+            match st.mode {
+                LocalMode::Dvr => {
+                    let e = lut.entries[k];
+                    if e[3] > 0.0 {
+                        acc.add(e);
+                        return acc.alpha() < ert;
+                    }
+                }
+                LocalMode::Mip => st.max = st.max.max(v),
+                LocalMode::Average => {
+                    st.sum += v as i64;
+                    st.n += 1;
+                }
+                LocalMode::Xray => {
+                    let x = xray[k];
+                    for c in 0..4 {
+                        st.x[c] += x[c];
+                    }
+                }
+            }
+            true
+        });
+        if acc.alpha() < ert {
+            st.flush(&mut acc, lut);
+        }
+        acc.0
+    }))
+}
+
+/// The open stretch of a two-level ray.
+struct Stretch {
+    id: u8,
+    mode: LocalMode,
+    max: i32,
+    sum: i64,
+    n: u32,
+    /// X-ray: Σ τ·colour and Σ τ.
+    x: [f32; 4],
+}
+
+impl Stretch {
+    /// Composites the stretch behind `acc` and empties it (DVR stretches are already in).
+    #[inline(always)]
+    fn flush(&mut self, acc: &mut Accum, lut: &Lut) {
+        let d = lut.domain;
+        let get = |v: i32| {
+            lut.entries
+                .get((v.clamp(d.min, d.max) - d.min) as usize)
+                .copied()
+                .unwrap_or([0.0; 4])
+        };
+        match self.mode {
+            LocalMode::Dvr => {}
+            LocalMode::Mip => {
+                if self.max != i32::MIN {
+                    acc.add(get(self.max));
+                }
+            }
+            LocalMode::Average => {
+                if self.n > 0 {
+                    acc.add(get((self.sum as f64 / self.n as f64).round() as i32));
+                }
+            }
+            LocalMode::Xray => {
+                let t = self.x[3];
+                if t > 0.0 {
+                    let a = 1.0 - (-t).exp();
+                    let k = a / t;
+                    acc.add([self.x[0] * k, self.x[1] * k, self.x[2] * k, a]);
+                }
+            }
+        }
+        self.max = i32::MIN;
+        self.sum = 0;
+        self.n = 0;
+        self.x = [0.0; 4];
+    }
+}
+
+fn per_pixel(w: u32, h: u32, f: impl Fn(usize) -> [f32; 4] + Sync) -> Image {
+    let mut img = Image::new(w, h);
+    let wu = (w as usize).max(1);
+    img.pixels
+        .par_chunks_mut(wu)
+        .enumerate()
+        .for_each(|(y, row)| {
+            for (x, px) in row.iter_mut().enumerate() {
+                *px = f(y * wu + x);
+            }
+        });
+    img
+}
+
+/// A view's engine plus what the modes keep between TF changes: the ray statistics and a
+/// second engine for the second TF of a merge, so each TF keeps its own exact cache.
+pub struct ModeRenderer {
+    engine: Engine,
+    second: Option<Engine>,
+    stats: Option<RayStats>,
+}
+
+impl ModeRenderer {
+    pub fn new(runs: RunImage) -> Self {
+        Self::from_engine(Engine::new(runs))
+    }
+    pub fn from_engine(engine: Engine) -> Self {
+        ModeRenderer {
+            engine,
+            second: None,
+            stats: None,
+        }
+    }
+    pub fn engine(&self) -> &Engine {
+        &self.engine
+    }
+    pub fn engine_mut(&mut self) -> &mut Engine {
+        &mut self.engine
+    }
+    pub fn runs(&self) -> &RunImage {
+        self.engine.runs()
+    }
+    /// The ray statistics, built on first use.
+    pub fn stats(&mut self) -> Result<&RayStats> {
+        if self.stats.is_none() {
+            self.stats = Some(RayStats::build(self.engine.runs())?);
+        }
+        self.stats
+            .as_ref()
+            .ok_or_else(|| Error::Invalid("no ray statistics".into()))
+    }
+    /// Bytes kept on top of the engine's own caches.
+    pub fn cache_bytes(&self) -> usize {
+        self.stats.as_ref().map_or(0, |s| s.bytes())
+            + self.second.as_ref().map_or(0, |e| e.cache_bytes())
+    }
+
+    /// Renders the view in `mode`. `second` is the second TF of merge and intermix.
+    pub fn render(&mut self, mode: &Mode, lut: &Lut, second: Option<&Lut>) -> Result<Image> {
+        mode.validate()?;
+        check_domain(self.engine.runs(), lut)?;
+        if let Some(b) = second {
+            check_domain(self.engine.runs(), b)?;
+        }
+        let need_second = || {
+            second.ok_or_else(|| {
+                Error::Invalid(format!(
+                    "mode {} needs a second transfer function",
+                    mode.name()
+                ))
+            })
+        };
+        match mode {
+            Mode::Dvr => Ok(self.engine.render(lut, Strategy::Exact, None)?.0),
+            Mode::Mip { .. } | Mode::MinIp { .. } | Mode::Average { .. } => {
+                let ratio = self.engine.runs().step_ratio;
+                render_stats(self.stats()?, lut, mode, ratio)
+            }
+            Mode::Xray => render_xray(self.engine.runs(), lut),
+            Mode::Merge { weight } => {
+                let b = need_second()?;
+                let a = self.engine.render(lut, Strategy::Exact, None)?.0;
+                let runs = self.engine.runs();
+                let e2 = self.second.get_or_insert_with(|| Engine::new(runs.clone()));
+                let bimg = e2.render(b, Strategy::Exact, None)?.0;
+                merge(&a, &bimg, *weight)
+            }
+            Mode::Intermix => {
+                let combined = intermix(lut, need_second()?)?;
+                Ok(self.engine.render(&combined, Strategy::Exact, None)?.0)
+            }
+            Mode::TwoLevel { levels } => render_two_level(self.engine.runs(), lut, levels),
+        }
+    }
+}
+
+/// Renders `mode` from the renderer's RunImage; `second` is the second TF of merge/intermix.
+pub fn render_mode(
+    r: &mut ModeRenderer,
+    lut: &Lut,
+    second: Option<&Lut>,
+    params: &ModeParams,
+) -> Result<Image> {
+    r.render(params, lut, second)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::camera::Camera;
+    use crate::runimage::{BuildOptions, no_progress};
+    use crate::transfer::{LutContext, TransferFunction, Units};
+    use crate::volume::Volume;
+
+    const TOL: f32 = 1.0 / 255.0;
+
+    fn vol() -> Volume {
+        crate::phantom::from_spec("shepp-logan:32", 1 << 24).unwrap()
+    }
+    fn runs(v: &Volume, threshold: u32, step: Option<f32>) -> RunImage {
+        let cam = Camera {
+            width: 24,
+            height: 24,
+            azimuth: 30.0,
+            elevation: 20.0,
+            ..Default::default()
+        };
+        let mut opts = BuildOptions {
+            threshold,
+            ..Default::default()
+        };
+        opts.settings.step = step;
+        RunImage::build(v, &cam, &opts, &no_progress).unwrap()
+    }
+    fn tf(points: &[(f64, f64)], hue: f64) -> TransferFunction {
+        TransferFunction {
+            name: String::new(),
+            units: Units::Data,
+            opacity: points.iter().map(|&(x, a)| [x, a]).collect(),
+            color: vec![
+                [0.0, 1.0, 0.2, hue],
+                [100.0, 0.2, 1.0, 0.3],
+                [255.0, hue, 0.4, 1.0],
+            ],
+            shading: None,
+        }
+    }
+    fn luts(v: &Volume, r: &RunImage) -> (Lut, Lut) {
+        let ctx = LutContext::new(v, r.step_ratio);
+        (
+            Lut::new(
+                &tf(&[(0.0, 0.0), (20.0, 0.0), (60.0, 0.15), (255.0, 0.9)], 0.1),
+                &ctx,
+            ),
+            Lut::new(
+                &tf(&[(0.0, 0.0), (80.0, 0.0), (120.0, 0.5), (200.0, 0.0)], 0.8),
+                &ctx,
+            ),
+        )
+    }
+    fn rays(r: &RunImage) -> Vec<Vec<i32>> {
+        (0..r.pixel_count())
+            .map(|i| r.decode_ray(i).unwrap())
+            .collect()
+    }
+    fn reference(r: &RunImage, f: impl Fn(&[i32]) -> [f32; 4]) -> Image {
+        Image {
+            width: r.width,
+            height: r.height,
+            pixels: rays(r).iter().map(|s| f(s)).collect(),
+        }
+    }
+    fn close(a: &Image, b: &Image, what: &str) {
+        assert!(
+            b.pixels.iter().any(|p| p[3] > 0.05),
+            "{what}: the reference is empty"
+        );
+        let d = a.max_diff(b);
+        assert!(d <= TOL, "{what}: max diff {d}");
+    }
+    /// Plain front-to-back over a list of entries, with early termination.
+    fn dvr(entries: impl Iterator<Item = [f32; 4]>, ert: f32) -> [f32; 4] {
+        let mut acc = Accum::default();
+        for e in entries {
+            acc.add(e);
+            if acc.alpha() >= ert {
+                break;
+            }
+        }
+        acc.0
+    }
+
+    #[test]
+    fn stats_modes_match_brute_force() {
+        let v = vol();
+        // A step of half a voxel: the attenuated variant must undo the Lut's correction.
+        for (t, step) in [(0, None), (3, Some(0.5))] {
+            let r = runs(&v, t, step);
+            let (a, b) = luts(&v, &r);
+            let ratio = r.step_ratio;
+            let mut mr = ModeRenderer::new(r.clone());
+            // MinIP mostly finds the air around the head: this TF makes it visible.
+            let c = Lut::new(
+                &tf(&[(0.0, 0.3), (255.0, 0.8)], 0.5),
+                &LutContext::new(&v, ratio),
+            );
+            for lut in [&a, &b, &c] {
+                for att in [false, true] {
+                    let colour = |q: i32| {
+                        // Straight from the definition: unit-step opacity, colour = premult / α.
+                        let e = lut.get(q);
+                        if e[3] <= 0.0 {
+                            return [0.0; 4];
+                        }
+                        let a0 = if att {
+                            1.0 - (1.0 - e[3] as f64).powf(1.0 / ratio as f64)
+                        } else {
+                            1.0
+                        } as f32;
+                        [e[0] / e[3] * a0, e[1] / e[3] * a0, e[2] / e[3] * a0, a0]
+                    };
+                    let mip = mr
+                        .render(&Mode::Mip { attenuated: att }, lut, None)
+                        .unwrap();
+                    let want = reference(&r, |s| s.iter().max().map_or([0.0; 4], |&m| colour(m)));
+                    close(&mip, &want, "mip");
+                    let min = mr
+                        .render(&Mode::MinIp { attenuated: att }, lut, None)
+                        .unwrap();
+                    let want = reference(&r, |s| s.iter().min().map_or([0.0; 4], |&m| colour(m)));
+                    if std::ptr::eq(lut, &c) {
+                        close(&min, &want, "minip");
+                    } else {
+                        assert!(min.max_diff(&want) <= TOL, "minip: {}", min.max_diff(&want));
+                    }
+                }
+            }
+            for window in [
+                None,
+                Some(Window {
+                    center: 40.0,
+                    width: 60.0,
+                }),
+            ] {
+                let img = mr.render(&Mode::Average { window }, &a, None).unwrap();
+                let d = a.domain;
+                let (lo, w) = window.map_or((d.min as f64, (d.max - d.min) as f64), |w| {
+                    (w.center - w.width / 2.0, w.width)
+                });
+                let want = reference(&r, |s| {
+                    if s.is_empty() {
+                        return [0.0; 4];
+                    }
+                    let m = s.iter().map(|&x| x as f64).sum::<f64>() / s.len() as f64;
+                    let g = ((m - lo) / w).clamp(0.0, 1.0) as f32;
+                    [g, g, g, 1.0]
+                });
+                close(&img, &want, "average");
+            }
+            let st = mr.stats().unwrap();
+            assert!(st.count.iter().any(|&n| n == 0) && st.count.iter().any(|&n| n > 10));
+        }
+    }
+
+    #[test]
+    fn xray_matches_brute_force() {
+        let v = vol();
+        for (t, step) in [(0, None), (4, Some(0.7))] {
+            let r = runs(&v, t, step);
+            let (a, b) = luts(&v, &r);
+            let mut mr = ModeRenderer::new(r.clone());
+            for lut in [&a, &b] {
+                let img = mr.render(&Mode::Xray, lut, None).unwrap();
+                // Unit-step τ from the unit-step opacity, times the step: same as −ln(1 − α_s).
+                let ratio = r.step_ratio as f64;
+                let want = reference(&r, |s| {
+                    let depth: f64 = s
+                        .iter()
+                        .map(|&q| {
+                            let a_s = lut.get(q)[3] as f64;
+                            let a_unit = 1.0 - (1.0 - a_s).powf(1.0 / ratio);
+                            -(1.0 - a_unit).max(1e-12).ln() * ratio
+                        })
+                        .sum();
+                    let i = (1.0 - (-depth).exp()) as f32;
+                    [i, i, i, i]
+                });
+                close(&img, &want, "xray");
+            }
+        }
+    }
+
+    #[test]
+    fn dvr_merge_and_intermix_match_brute_force() {
+        let v = vol();
+        let r = runs(&v, 0, None);
+        let ert = r.options.settings.ert;
+        let (a, b) = luts(&v, &r);
+        let mut mr = ModeRenderer::new(r.clone());
+        let img_a = mr.render(&Mode::Dvr, &a, None).unwrap();
+        close(
+            &img_a,
+            &reference(&r, |s| dvr(s.iter().map(|&q| a.get(q)), ert)),
+            "dvr",
+        );
+        let img_b = reference(&r, |s| dvr(s.iter().map(|&q| b.get(q)), ert));
+        // Alternate frames: each TF keeps its own engine.
+        for _ in 0..2 {
+            let add = mr
+                .render(&Mode::Merge { weight: None }, &a, Some(&b))
+                .unwrap();
+            let want = Image {
+                width: r.width,
+                height: r.height,
+                pixels: img_a
+                    .pixels
+                    .iter()
+                    .zip(&img_b.pixels)
+                    .map(|(p, q)| std::array::from_fn(|c| (p[c] + q[c]).min(1.0)))
+                    .collect(),
+            };
+            close(&add, &want, "merge add");
+            let bl = mr
+                .render(&Mode::Merge { weight: Some(0.25) }, &a, Some(&b))
+                .unwrap();
+            let want = Image {
+                width: r.width,
+                height: r.height,
+                pixels: img_a
+                    .pixels
+                    .iter()
+                    .zip(&img_b.pixels)
+                    .map(|(p, q)| std::array::from_fn(|c| 0.75 * p[c] + 0.25 * q[c]))
+                    .collect(),
+            };
+            close(&bl, &want, "merge blend");
+        }
+        let mixed = mr.render(&Mode::Intermix, &a, Some(&b)).unwrap();
+        let want = reference(&r, |s| {
+            dvr(
+                s.iter().map(|&q| {
+                    // Classify with both TFs, then combine un-premultiplied colours.
+                    let (p, o) = (a.get(q), b.get(q));
+                    let (a1, a2) = (p[3], o[3]);
+                    if a1 + a2 <= 0.0 {
+                        return [0.0; 4];
+                    }
+                    let c = |k: usize| {
+                        let c1 = if a1 > 0.0 { p[k] / a1 } else { 0.0 };
+                        let c2 = if a2 > 0.0 { o[k] / a2 } else { 0.0 };
+                        (a1 * c1 + a2 * c2) / (a1 + a2)
+                    };
+                    let al = 1.0 - (1.0 - a1) * (1.0 - a2);
+                    [c(0) * al, c(1) * al, c(2) * al, al]
+                }),
+                ert,
+            )
+        });
+        close(&mixed, &want, "intermix");
+        assert!(mr.render(&Mode::Intermix, &a, None).is_err());
+        assert!(
+            mr.render(&Mode::Merge { weight: Some(2.0) }, &a, Some(&b))
+                .is_err()
+        );
+    }
+
+    /// Two-level from the definition: split into stretches, composite each, then over.
+    fn two_level_ref(s: &[i32], lut: &Lut, levels: &[Level], ert: f32) -> [f32; 4] {
+        let d = lut.domain;
+        let id = |q: i32| {
+            let x = d.to_data(q as f64);
+            levels.iter().position(|l| l.min <= x && x <= l.max)
+        };
+        let mut acc = Accum::default();
+        let mut k = 0;
+        while k < s.len() && acc.alpha() < ert {
+            let cur = id(s[k]);
+            let end = (k..s.len()).find(|&j| id(s[j]) != cur).unwrap_or(s.len());
+            let st = &s[k..end];
+            match cur.map_or(LocalMode::Dvr, |i| levels[i].mode) {
+                LocalMode::Dvr => {
+                    for &q in st {
+                        acc.add(lut.get(q));
+                        if acc.alpha() >= ert {
+                            break;
+                        }
+                    }
+                }
+                LocalMode::Mip => acc.add(lut.get(*st.iter().max().unwrap())),
+                LocalMode::Average => {
+                    let m = st.iter().map(|&q| q as f64).sum::<f64>() / st.len() as f64;
+                    acc.add(lut.get(m.round() as i32));
+                }
+                LocalMode::Xray => {
+                    let taus: Vec<f64> = st
+                        .iter()
+                        .map(|&q| -(1.0 - lut.get(q)[3] as f64).max(1e-7).ln())
+                        .collect();
+                    let t: f64 = taus.iter().sum();
+                    if t > 0.0 {
+                        let a = 1.0 - (-t).exp();
+                        let c = |ch: usize| {
+                            st.iter()
+                                .zip(&taus)
+                                .map(|(&q, &tq)| {
+                                    let e = lut.get(q);
+                                    if e[3] > 0.0 {
+                                        tq * (e[ch] / e[3]) as f64
+                                    } else {
+                                        0.0
+                                    }
+                                })
+                                .sum::<f64>()
+                                / t
+                        };
+                        acc.add([
+                            (c(0) * a) as f32,
+                            (c(1) * a) as f32,
+                            (c(2) * a) as f32,
+                            a as f32,
+                        ]);
+                    }
+                }
+            }
+            k = end;
+        }
+        acc.0
+    }
+
+    #[test]
+    fn two_level_matches_brute_force() {
+        let v = vol();
+        for t in [0, 3] {
+            let r = runs(&v, t, None);
+            let ert = r.options.settings.ert;
+            let (a, b) = luts(&v, &r);
+            let mut mr = ModeRenderer::new(r.clone());
+            // Without ranges it is DVR.
+            let plain = mr
+                .render(&Mode::TwoLevel { levels: vec![] }, &a, None)
+                .unwrap();
+            close(
+                &plain,
+                &mr.render(&Mode::Dvr, &a, None).unwrap(),
+                "two-level without ranges vs dvr",
+            );
+            let sets = [
+                vec![
+                    Level {
+                        min: 0.0,
+                        max: 40.0,
+                        mode: LocalMode::Xray,
+                    },
+                    Level {
+                        min: 41.0,
+                        max: 90.0,
+                        mode: LocalMode::Dvr,
+                    },
+                    Level {
+                        min: 91.0,
+                        max: 255.0,
+                        mode: LocalMode::Mip,
+                    },
+                ],
+                vec![
+                    Level {
+                        min: 10.0,
+                        max: 70.0,
+                        mode: LocalMode::Average,
+                    },
+                    Level {
+                        min: 50.0,
+                        max: 200.0,
+                        mode: LocalMode::Xray,
+                    },
+                ],
+                vec![Level {
+                    min: 0.0,
+                    max: 255.0,
+                    mode: LocalMode::Mip,
+                }],
+            ];
+            for levels in &sets {
+                for lut in [&a, &b] {
+                    let img = mr
+                        .render(
+                            &Mode::TwoLevel {
+                                levels: levels.clone(),
+                            },
+                            lut,
+                            None,
+                        )
+                        .unwrap();
+                    let want = reference(&r, |s| two_level_ref(s, lut, levels, ert));
+                    close(&img, &want, "two-level");
+                }
+            }
+            let bad = Mode::TwoLevel {
+                levels: vec![Level {
+                    min: 5.0,
+                    max: 1.0,
+                    mode: LocalMode::Mip,
+                }],
+            };
+            assert!(mr.render(&bad, &a, None).is_err());
+        }
+    }
+
+    #[test]
+    fn modes_round_trip_through_json_and_names() {
+        let modes = [
+            Mode::Dvr,
+            Mode::Mip { attenuated: true },
+            Mode::MinIp { attenuated: false },
+            Mode::Average {
+                window: Some(Window {
+                    center: 100.0,
+                    width: 50.0,
+                }),
+            },
+            Mode::Xray,
+            Mode::Merge { weight: Some(0.5) },
+            Mode::Intermix,
+            Mode::TwoLevel {
+                levels: vec![Level {
+                    min: 0.0,
+                    max: 10.0,
+                    mode: LocalMode::Xray,
+                }],
+            },
+        ];
+        for m in &modes {
+            let s = serde_json::to_string(m).unwrap();
+            assert_eq!(&serde_json::from_str::<Mode>(&s).unwrap(), m, "{s}");
+            assert_eq!(Mode::parse(m.name()).map(|p| p.name()), Some(m.name()));
+        }
+        assert_eq!(
+            serde_json::from_str::<Mode>(r#"{"mode":"mip"}"#).unwrap(),
+            Mode::Mip { attenuated: false }
+        );
+        assert_eq!(
+            serde_json::from_str::<Mode>(r#"{"mode":"two-level"}"#).unwrap(),
+            Mode::TwoLevel { levels: vec![] }
+        );
+        assert!(serde_json::from_str::<Mode>(r#"{"mode":"nope"}"#).is_err());
+        assert!(Mode::parse("nope").is_none());
+        assert_eq!(Mode::NAMES.iter().filter_map(|n| Mode::parse(n)).count(), 8);
+    }
+}
