@@ -7,7 +7,7 @@
 
 use super::orient;
 use crate::error::{Error, Result};
-use crate::volume::{Scalars, Volume, check_voxels};
+use crate::volume::{Volume, check_voxels};
 use dicom_dictionary_std::tags;
 use dicom_object::mem::InMemElement;
 use dicom_object::{DefaultDicomObject, FileMetaTable, OpenFileOptions, Tag};
@@ -297,7 +297,7 @@ fn build(mut slices: Vec<Slice>, skipped: usize, max_voxels: u64) -> Result<Volu
         let col = [iop[3], iop[4], iop[5]];
         let normal = cross(row, col);
         let len = dot(normal, normal).sqrt();
-        if !(len > 0.5) {
+        if len.is_nan() || len <= 0.5 {
             return Err(Error::format(format!(
                 "ImageOrientationPatient {iop:?} is degenerate"
             )));
@@ -464,7 +464,7 @@ fn read_pixels(s: &Slice, per_slice: usize) -> Result<(Vec<f32>, bool)> {
             .read_until(tags::PIXEL_DATA)
             .open_file(&s.path)
             .map_err(|e| bad(e.to_string()))?;
-        obj.put(pixel_element(&s.path).map_err(|e| bad(e))?);
+        obj.put(pixel_element(&s.path).map_err(bad)?);
         let px = obj.decode_pixel_data().map_err(|e| bad(e.to_string()))?;
         if px.rows() != s.rows || px.columns() != s.cols {
             return Err(bad(format!(
@@ -562,13 +562,13 @@ fn pixel_element(path: &Path) -> std::result::Result<InMemElement, String> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
-    use crate::volume::ScalarType;
+    use crate::volume::{ScalarType, Scalars};
     use dicom_core::{DataElement, PrimitiveValue, VR, dicom_value};
     use dicom_object::{FileMetaTableBuilder, InMemDicomObject};
 
-    struct Spec<'a> {
+    pub(crate) struct Spec<'a> {
         series: &'a str,
         number: i32,
         pos: Option<[f64; 3]>,
@@ -581,7 +581,7 @@ mod tests {
         size: (u16, u16),
     }
 
-    fn spec(series: &str, z: f64, instance: i32, fill: i16) -> Spec<'_> {
+    pub(crate) fn spec(series: &str, z: f64, instance: i32, fill: i16) -> Spec<'_> {
         Spec {
             series,
             number: 1,
@@ -596,7 +596,7 @@ mod tests {
         }
     }
 
-    fn write_slice(p: &Path, s: &Spec) {
+    pub(crate) fn write_slice(p: &Path, s: &Spec) {
         let ds = |v: &[f64]| {
             v.iter()
                 .map(|x| format!("{x}"))

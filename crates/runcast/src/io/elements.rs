@@ -32,7 +32,7 @@ impl Elem {
     /// Decodes `bytes` (a whole number of elements; callers check the count against the header).
     pub(crate) fn decode(self, bytes: &[u8], big_endian: bool) -> Result<Scalars> {
         use crate::volume::ScalarType as T;
-        if bytes.len() % self.size() != 0 {
+        if !bytes.len().is_multiple_of(self.size()) {
             return Err(Error::format(format!(
                 "{} bytes is not a whole number of {}-byte values",
                 bytes.len(),

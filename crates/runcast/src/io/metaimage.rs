@@ -8,7 +8,7 @@ use super::elements::Elem;
 use super::orient;
 use super::raw::prefix;
 use crate::error::{Error, Result};
-use crate::volume::{Scalars, Volume, check_voxels};
+use crate::volume::{Volume, check_voxels};
 use std::fs::File;
 use std::io::{BufRead, BufReader, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
@@ -582,7 +582,7 @@ fn axes_of(m: &[f64], ndims: usize) -> Result<[[f64; 3]; 3]> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::volume::ScalarType;
+    use crate::volume::{ScalarType, Scalars};
     use std::io::Write;
 
     fn tmp(name: &str) -> PathBuf {

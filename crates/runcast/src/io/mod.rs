@@ -29,11 +29,14 @@ pub struct ReadOptions {
     pub raw: Option<RawSpec>,
     /// Refuse volumes with more voxels than this, before allocating.
     pub max_voxels: u64,
+    /// Which series to read from a DICOM folder that holds several: 1-based, in the order the
+    /// error message lists them.
+    pub dicom_series: Option<usize>,
 }
 
 impl Default for ReadOptions {
     fn default() -> Self {
-        ReadOptions { raw: None, max_voxels: DEFAULT_MAX_VOXELS }
+        ReadOptions { raw: None, max_voxels: DEFAULT_MAX_VOXELS, dicom_series: None }
     }
 }
 
@@ -62,14 +65,14 @@ pub fn open(name: &str, opts: &ReadOptions) -> Result<Volume> {
         return read_vti(path, opts.max_voxels);
     }
     if ext(&[".dcm"]) {
-        return read_dicom(path, None, opts.max_voxels);
+        return read_dicom(path, opts.dicom_series, opts.max_voxels);
     }
     if ext(&[".raw", ".bin", ".dat"]) {
         return read_raw(path, None, opts.max_voxels);
     }
     let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
     if meta.is_dir() {
-        return read_dicom(path, None, opts.max_voxels);
+        return read_dicom(path, opts.dicom_series, opts.max_voxels);
     }
     if meta.is_file() {
         let mut head = Vec::with_capacity(512);
@@ -81,7 +84,7 @@ pub fn open(name: &str, opts: &ReadOptions) -> Result<Volume> {
             Some(Format::MetaImage) => return read_metaimage(path, opts.max_voxels),
             Some(Format::Nifti) => return read_nifti(path, opts.max_voxels),
             Some(Format::Vti) => return read_vti(path, opts.max_voxels),
-            Some(Format::Dicom) => return read_dicom(path, None, opts.max_voxels),
+            Some(Format::Dicom) => return read_dicom(path, opts.dicom_series, opts.max_voxels),
             None => {}
         }
     }
@@ -171,4 +174,97 @@ pub(crate) fn inflate_exact(data: &[u8], expected: usize, what: &str) -> Result<
         )));
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::volume::Scalars;
+
+    fn tmp(name: &str) -> std::path::PathBuf {
+        let d = std::env::temp_dir().join(format!("runcast-open-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        d.join(name)
+    }
+
+    fn open_bytes(name: &str, bytes: &[u8]) -> Result<Volume> {
+        let p = tmp(name);
+        std::fs::write(&p, bytes).unwrap();
+        open(p.to_str().unwrap(), &ReadOptions::default())
+    }
+
+    fn nifti_bytes() -> Vec<u8> {
+        let mut h = vec![0u8; 352];
+        h[0..4].copy_from_slice(&348i32.to_le_bytes());
+        for (i, d) in [3i16, 2, 1, 1, 1, 1, 1, 1].iter().enumerate() {
+            h[40 + 2 * i..42 + 2 * i].copy_from_slice(&d.to_le_bytes());
+        }
+        h[70..72].copy_from_slice(&2i16.to_le_bytes());
+        h[72..74].copy_from_slice(&8i16.to_le_bytes());
+        for i in 0..4 {
+            h[76 + 4 * i..80 + 4 * i].copy_from_slice(&1f32.to_le_bytes());
+        }
+        h[108..112].copy_from_slice(&352f32.to_le_bytes());
+        h[344..348].copy_from_slice(b"n+1\0");
+        h.extend([4, 5]);
+        h
+    }
+
+    #[test]
+    fn detects_by_extension_and_magic() {
+        let mha = b"ObjectType = Image\nNDims = 3\nDimSize = 2 1 1\nElementType = MET_UCHAR\nElementDataFile = LOCAL\n\x01\x02";
+        assert_eq!(open_bytes("a.mha", mha).unwrap().dims(), [2, 1, 1]);
+        assert_eq!(open_bytes("a-metaimage", mha).unwrap().dims(), [2, 1, 1]);
+        assert_eq!(sniff(b"NDims = 3\n"), Some(Format::MetaImage));
+
+        let nii = nifti_bytes();
+        assert_eq!(open_bytes("b.nii", &nii).unwrap().dims(), [2, 1, 1]);
+        assert_eq!(open_bytes("b-nifti", &nii).unwrap().dims(), [2, 1, 1]);
+        let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
+        std::io::Write::write_all(&mut gz, &nii).unwrap();
+        let gz = gz.finish().unwrap();
+        let v = open_bytes("b.nii.gz", &gz).unwrap();
+        let Scalars::U8(d) = v.scalars() else { panic!() };
+        assert_eq!(d, &[4, 5]);
+        assert_eq!(open_bytes("b-gz", &gz).unwrap().dims(), [2, 1, 1]);
+
+        let vti = b"<?xml version=\"1.0\"?>\n<VTKFile type=\"ImageData\" version=\"1.0\">\n\
+            <ImageData WholeExtent=\"0 2 0 0 0 0\" Origin=\"0 0 0\" Spacing=\"1 1 1\"><Piece Extent=\"0 2 0 0 0 0\">\
+            <PointData><DataArray type=\"UInt8\" Name=\"v\" format=\"ascii\">1 2 3</DataArray></PointData>\
+            </Piece></ImageData></VTKFile>";
+        assert_eq!(open_bytes("c.vti", vti).unwrap().dims(), [3, 1, 1]);
+        assert_eq!(open_bytes("c-vtk.xml", vti).unwrap().dims(), [3, 1, 1]);
+
+        // DICOM: a folder, one of its files by extension, and one without.
+        let dir = tmp("dicom-folder");
+        std::fs::create_dir_all(&dir).unwrap();
+        dicom::tests::write_slice(&dir.join("x.dcm"), &dicom::tests::spec("1.2.3", 0.0, 1, 0));
+        dicom::tests::write_slice(&dir.join("IM0002"), &dicom::tests::spec("1.2.3", 1.0, 2, 0));
+        let o = ReadOptions::default();
+        assert_eq!(open(dir.to_str().unwrap(), &o).unwrap().dims(), [3, 2, 2]);
+        assert_eq!(open(dir.join("x.dcm").to_str().unwrap(), &o).unwrap().dims(), [3, 2, 2]);
+        assert_eq!(open(dir.join("IM0002").to_str().unwrap(), &o).unwrap().dims(), [3, 2, 2]);
+
+        let e = open_bytes("d.unknown", b"hello").unwrap_err().to_string();
+        assert!(e.contains(".mha") && e.contains(".nii.gz") && e.contains(".vti") && e.contains("DICOM"), "{e}");
+    }
+
+    #[test]
+    fn shared_files_open_by_name() {
+        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/data");
+        if !Path::new(dir).exists() {
+            eprintln!("skipping: ../shared/data not found");
+            return;
+        }
+        let o = ReadOptions::default();
+        for (name, dims) in [
+            ("cranium_ct.mha", [256, 256, 108]),
+            ("lobster.mhd", [301, 324, 56]),
+            ("colin27_t1.nii.gz", [181, 217, 181]),
+            ("dicom_mr_brain", [256, 256, 20]),
+        ] {
+            let v = open(&format!("{dir}/{name}"), &o).unwrap_or_else(|e| panic!("{name}: {e}"));
+            assert_eq!(v.dims(), dims, "{name}");
+        }
+    }
 }
