@@ -577,9 +577,8 @@ pub fn render_two_level(runs: &RunImage, lut: &Lut, levels: &[Level]) -> Result<
                     st.n += 1;
                 }
                 LocalMode::Xray => {
-                    let x = xray[k];
-                    for c in 0..4 {
-                        st.x[c] += x[c];
+                    for (s, x) in st.x.iter_mut().zip(xray[k]) {
+                        *s += x;
                     }
                 }
             }
@@ -902,7 +901,7 @@ mod tests {
                 close(&img, &want, "average");
             }
             let st = mr.stats().unwrap();
-            assert!(st.count.iter().any(|&n| n == 0) && st.count.iter().any(|&n| n > 10));
+            assert!(st.count.contains(&0) && st.count.iter().any(|&n| n > 10));
         }
     }
 
