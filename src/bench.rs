@@ -239,7 +239,8 @@ fn bench_dataset(vol: &Volume, name: &str, camera: &Camera, tf: &TransferFunctio
             for t in thresholds {
                 let mut opts = BuildOptions { settings: settings.clone(), smooth, ..Default::default() };
                 if shading {
-                    opts.threshold = 0;
+                    // Shaded rows keep the densities at error 5, the working threshold.
+                    opts.threshold = 5;
                     opts.shade_threshold = t;
                 } else {
                     opts.threshold = t as u32;

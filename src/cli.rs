@@ -72,7 +72,7 @@ impl VolumeArgs {
             _ => bail!("raw files need both --dims and --type"),
         };
         let start = Instant::now();
-        let mut vol = runcast::io::open(&self.volume, &ReadOptions { raw, max_voxels: self.max_voxels })?;
+        let mut vol = runcast::io::open(&self.volume, &ReadOptions { raw, max_voxels: self.max_voxels, ..Default::default() })?;
         if let (Some(s), None) = (&self.spacing, &self.dims) {
             vol = Volume::new(vol.dims(), [s[0], s[1], s[2]], vol.scalars().clone())?;
         }
@@ -220,6 +220,17 @@ pub struct RenderArgs {
     /// direct (sample the volume), or render from a run image: exact, table, decode, samples.
     #[arg(long, default_value = "direct")]
     pub strategy: String,
+    /// Compositing mode: dvr, mip, minip, average, xray, merge, intermix or two-level.
+    /// Anything but dvr renders from a run image of the view.
+    #[arg(long, default_value = "dvr")]
+    pub mode: String,
+    /// Mode parameters as JSON, inline or a file path, e.g. '{"mode":"mip","attenuated":true}' or
+    /// '{"mode":"two-level","levels":[{"min":0,"max":80,"mode":"xray"}]}'. Overrides --mode.
+    #[arg(long)]
+    pub mode_params: Option<String>,
+    /// Second transfer function for merge and intermix (preset or JSON file).
+    #[arg(long)]
+    pub tf2: Option<String>,
     #[command(flatten)]
     pub runs: RunArgs,
 }
@@ -372,8 +383,34 @@ pub fn render(a: RenderArgs) -> Result<()> {
     let cam = a.cam.camera()?;
     let settings = a.shade.settings(tf.shading.as_ref())?;
     three("--background", Some(&a.background))?;
+    use runcast::modes::{Mode, ModeRenderer, render_mode};
+    let mode = match &a.mode_params {
+        Some(p) => {
+            let s = if p.trim_start().starts_with('{') {
+                p.clone()
+            } else {
+                std::fs::read_to_string(p).with_context(|| format!("reading mode parameters {p}"))?
+            };
+            serde_json::from_str::<Mode>(&s).with_context(|| format!("mode parameters {p}"))?
+        }
+        None => Mode::parse(&a.mode).with_context(|| format!("unknown --mode '{}' ({})", a.mode, Mode::NAMES.join(", ")))?,
+    };
+    mode.validate()?;
+    if mode.needs_two() && a.tf2.is_none() {
+        bail!("--mode {} needs --tf2", mode.name());
+    }
     let start = Instant::now();
-    let img = if a.strategy == "direct" {
+    let img = if mode != Mode::Dvr {
+        let runs = build_runs(&vol, &cam, &a.runs.options(settings.clone())?)?;
+        let ctx = LutContext::new(&vol, runs.step_ratio);
+        let lut = Lut::new(&tf, &ctx);
+        let lut2 = match &a.tf2 {
+            Some(t) => Some(Lut::new(&runcast::transfer::load(t)?, &ctx)),
+            None => None,
+        };
+        let mut r = ModeRenderer::new(runs);
+        render_mode(&mut r, &lut, lut2.as_ref(), &mode)?
+    } else if a.strategy == "direct" {
         let r = DirectRenderer::new(&vol, &cam, &settings)?;
         let lut = Lut::new(&tf, &LutContext::new(&vol, r.sampler().step_ratio()));
         r.render(&lut)
@@ -400,7 +437,7 @@ pub fn render(a: RenderArgs) -> Result<()> {
 pub fn view(a: ViewArgs) -> Result<()> {
     let name = a.volume.clone().unwrap_or_else(|| "phantom:shepp-logan:256".to_string());
     let start = Instant::now();
-    let vol = runcast::io::open(&name, &ReadOptions { raw: None, max_voxels: a.max_voxels })?;
+    let vol = runcast::io::open(&name, &ReadOptions { raw: None, max_voxels: a.max_voxels, ..Default::default() })?;
     log_slow(start, &format!("read {name}"));
     let mut config = runcast_server::ServerConfig::new(vol, &name);
     if let Some(ip) = a.bind {

@@ -169,6 +169,59 @@ impl<'a> Cursor<'a> {
         Cursor { b, pos: 0, w, started: false, prev: 0, poly: (0, 0, 0, 1), list_left: 0 }
     }
 
+    /// Advances past `n` samples, jumping whole runs where it can.
+    #[inline]
+    fn skip(&mut self, mut n: u32) {
+        if n == 0 {
+            return;
+        }
+        if !self.started {
+            self.next();
+            n -= 1;
+        }
+        let wb = self.w.bytes();
+        while n > 0 {
+            let (s, e, l, k) = self.poly;
+            if k <= l {
+                let left = (l - k + 1) as u32;
+                if left > n {
+                    let k2 = k + n as i32;
+                    self.poly.3 = k2;
+                    self.prev = poly_value(s, e, k2 - 1, l);
+                    return;
+                }
+                self.poly.3 = l + 1;
+                self.prev = e;
+                n -= left;
+                continue;
+            }
+            if self.list_left > 0 {
+                let r = self.list_left.min(n);
+                self.list_left -= r;
+                n -= r;
+                let end = (self.pos + r as usize * wb).min(self.b.len());
+                self.pos = end;
+                if end >= wb {
+                    self.prev = self.w.get(self.b, end - wb);
+                }
+                continue;
+            }
+            let Some(&h) = self.b.get(self.pos) else { return };
+            self.pos += 1;
+            let len = (h & 0x7f) as i32 + 1;
+            if h & POLY != 0 {
+                if self.pos + wb > self.b.len() {
+                    return;
+                }
+                let e = self.w.get(self.b, self.pos);
+                self.pos += wb;
+                self.poly = (self.prev, e, len, 1);
+            } else {
+                self.list_left = len as u32;
+            }
+        }
+    }
+
     #[inline(always)]
     fn next(&mut self) -> i32 {
         let wb = self.w.bytes();
@@ -781,21 +834,29 @@ fn shaded_pixel(r: &RunImage, i: usize, lut: &Lut, vis: &[u32], ert: f32, c: Coe
     let b = r.density.get(i);
     let w = r.value_width;
     let wb = w.bytes();
-    let mut dc = Cursor::new(sh.diffuse.get(i), Width::U8);
-    let mut sc = Cursor::new(sh.specular.get(i), Width::U8);
     if b.len() < wb {
         return acc.0;
     }
+    let mut dc = Cursor::new(sh.diffuse.get(i), Width::U8);
+    let mut sc = Cursor::new(sh.specular.get(i), Width::U8);
     let dmin = lut.domain.min;
-    let sample = |acc: &mut Accum, v: i32, dc: &mut Cursor, sc: &mut Cursor| {
-        let (d, s) = (dc.next(), sc.next());
+    // Transparent samples only advance the shade streams, in bulk when the next visible one
+    // comes; `pending` counts them.
+    let mut pending = 0u32;
+    let mut sample = |acc: &mut Accum, v: i32, pending: &mut u32| {
         let e = lut.get(v);
         if e[3] > 0.0 {
+            dc.skip(*pending);
+            sc.skip(*pending);
+            *pending = 0;
+            let (d, s) = (dc.next(), sc.next());
             acc.add(shade(e, c.ambient, c.diffuse, c.specular, d as f32 / 255.0, s as f32 / 255.0));
+        } else {
+            *pending += 1;
         }
     };
     let mut prev = w.get(b, 0);
-    sample(&mut acc, prev, &mut dc, &mut sc);
+    sample(&mut acc, prev, &mut pending);
     let mut pos = wb;
     while pos < b.len() && acc.alpha() < ert {
         let h = b[pos];
@@ -809,13 +870,10 @@ fn shaded_pixel(r: &RunImage, i: usize, lut: &Lut, vis: &[u32], ert: f32, c: Coe
             pos += wb;
             let (lo, hi) = ((prev.min(e) - dmin) as usize, (prev.max(e) - dmin) as usize);
             if skip && vis[hi + 1] == vis[lo] {
-                for _ in 0..len {
-                    dc.next();
-                    sc.next();
-                }
+                pending += len as u32;
             } else {
                 for k in 1..=len {
-                    sample(&mut acc, poly_value(prev, e, k, len), &mut dc, &mut sc);
+                    sample(&mut acc, poly_value(prev, e, k, len), &mut pending);
                     if acc.alpha() >= ert {
                         break;
                     }
@@ -829,7 +887,7 @@ fn shaded_pixel(r: &RunImage, i: usize, lut: &Lut, vis: &[u32], ert: f32, c: Coe
                 }
                 prev = w.get(b, pos);
                 pos += wb;
-                sample(&mut acc, prev, &mut dc, &mut sc);
+                sample(&mut acc, prev, &mut pending);
                 if acc.alpha() >= ert {
                     break;
                 }
@@ -893,6 +951,24 @@ mod tests {
             assert!(direct.max_diff(&smp) < 1e-5, "direct vs samples {} (shaded {shading})", direct.max_diff(&smp));
             let (tab, _) = e0.render(&lut, Strategy::Table, None).unwrap();
             assert!(tab.psnr(&dec) > 20.0, "table psnr {}", tab.psnr(&dec));
+        }
+    }
+
+    #[test]
+    fn cursor_skip_matches_next() {
+        let d: Vec<i32> = (0..300).map(|i| ((i * 37) % 17 + i / 3) as i32).collect();
+        let mut bytes = Vec::new();
+        crate::codec::encode(&d, 2, Width::U8, Encoder::Greedy, &mut bytes);
+        let dec = crate::codec::decode(&bytes, Width::U8, (0, 255), 300).unwrap();
+        for step in [1u32, 2, 3, 7, 50, 129] {
+            let mut c = Cursor::new(&bytes, Width::U8);
+            let mut at = 0usize;
+            while at + (step as usize) < dec.len() {
+                c.skip(step);
+                at += step as usize;
+                assert_eq!(c.next(), dec[at], "step {step} at {at}");
+                at += 1;
+            }
         }
     }
 
