@@ -48,6 +48,9 @@ pub struct VolumeArgs {
     /// Refuse volumes with more voxels than this.
     #[arg(long, default_value_t = runcast::volume::DEFAULT_MAX_VOXELS)]
     pub max_voxels: u64,
+    /// DICOM folders with several series: which one (numbered as `runcast info` lists them).
+    #[arg(long)]
+    pub series: Option<usize>,
 }
 
 impl VolumeArgs {
@@ -72,7 +75,7 @@ impl VolumeArgs {
             _ => bail!("raw files need both --dims and --type"),
         };
         let start = Instant::now();
-        let mut vol = runcast::io::open(&self.volume, &ReadOptions { raw, max_voxels: self.max_voxels, ..Default::default() })?;
+        let mut vol = runcast::io::open(&self.volume, &ReadOptions { raw, max_voxels: self.max_voxels, dicom_series: self.series })?;
         if let (Some(s), None) = (&self.spacing, &self.dims) {
             vol = Volume::new(vol.dims(), [s[0], s[1], s[2]], vol.scalars().clone())?;
         }
@@ -340,40 +343,44 @@ pub struct ViewArgs {
 }
 
 pub fn info(a: InfoArgs) -> Result<()> {
+    use std::fmt::Write as _;
+    // Written at once, ignoring a closed pipe (`runcast info X | head` is not an error).
+    let mut o = String::new();
     let v = a.vol.load()?;
     let [x, y, z] = v.dims();
     let s = v.spacing();
     let (lo, hi) = v.value_range();
-    println!("volume:   {}", a.vol.volume);
-    println!("dims:     {x} x {y} x {z} ({} voxels)", v.voxel_count());
-    println!("type:     {}", v.scalar_type().name());
-    println!("spacing:  {} {} {}", s[0], s[1], s[2]);
-    println!("extent:   {:?}", v.extent());
-    println!("range:    {lo} .. {hi}");
+    let _ = writeln!(o, "volume:   {}", a.vol.volume);
+    let _ = writeln!(o, "dims:     {x} x {y} x {z} ({} voxels)", v.voxel_count());
+    let _ = writeln!(o, "type:     {}", v.scalar_type().name());
+    let _ = writeln!(o, "spacing:  {} {} {}", s[0], s[1], s[2]);
+    let _ = writeln!(o, "extent:   {:?}", v.extent());
+    let _ = writeln!(o, "range:    {lo} .. {hi}");
     let d = v.domain();
-    println!("TF domain: {} .. {} ({} values{})", d.min, d.max, d.len(), if d.scale != 1.0 { ", float data scaled" } else { "" });
+    let _ = writeln!(o, "TF domain: {} .. {} ({} values{})", d.min, d.max, d.len(), if d.scale != 1.0 { ", float data scaled" } else { "" });
     if v.hounsfield {
-        println!("units:    Hounsfield");
+        let _ = writeln!(o, "units:    Hounsfield");
     } else if v.hu_offset() != 0.0 {
-        println!("units:    CT presets in HU are applied with +{} (unsigned CT numbers)", v.hu_offset());
+        let _ = writeln!(o, "units:    CT presets in HU are applied with +{} (unsigned CT numbers)", v.hu_offset());
     }
     for (k, val) in &v.metadata {
-        println!("{k}: {val}");
+        let _ = writeln!(o, "{k}: {val}");
     }
     let h = v.histogram(a.bins.max(1));
     let total: u64 = h.counts.iter().sum();
     let max = h.counts.iter().copied().max().unwrap_or(1).max(1);
-    println!("histogram ({} bins over {} .. {}):", h.counts.len(), h.data_min, h.data_max);
+    let _ = writeln!(o, "histogram ({} bins over {} .. {}):", h.counts.len(), h.data_min, h.data_max);
     let w = (h.data_max - h.data_min) / h.counts.len() as f64;
     for (i, c) in h.counts.iter().enumerate() {
         let bar = ((*c as f64 / max as f64) * 40.0).round() as usize;
-        println!(
+        let _ = writeln!(o, 
             "  {:>10.1} {:>6.2}% {}",
             h.data_min + i as f64 * w,
             100.0 * *c as f64 / total as f64,
             "#".repeat(bar)
         );
     }
+    let _ = std::io::Write::write_all(&mut std::io::stdout(), o.as_bytes());
     Ok(())
 }
 
