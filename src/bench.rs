@@ -112,12 +112,22 @@ fn paper_reference(name: &str, shaded: bool, smoothed: bool, t: f32) -> Option<[
 /// The two TFs of every dataset, in relative units so they fit any value range: a
 /// semi-transparent one under which few rays terminate early, and a mostly opaque one.
 fn generated_tfs() -> Vec<TransferFunction> {
-    let color = vec![[0.0, 0.9, 0.4, 0.2], [0.4, 0.95, 0.85, 0.6], [1.0, 1.0, 1.0, 1.0]];
+    let color = vec![
+        [0.0, 0.9, 0.4, 0.2],
+        [0.4, 0.95, 0.85, 0.6],
+        [1.0, 1.0, 1.0, 1.0],
+    ];
     vec![
         TransferFunction {
             name: "semi".into(),
             units: Units::Relative,
-            opacity: vec![[0.0, 0.0], [0.08, 0.0], [0.3, 0.02], [0.6, 0.06], [1.0, 0.12]],
+            opacity: vec![
+                [0.0, 0.0],
+                [0.08, 0.0],
+                [0.3, 0.02],
+                [0.6, 0.06],
+                [1.0, 0.12],
+            ],
             color: color.clone(),
             shading: None,
         },
@@ -148,7 +158,10 @@ fn global_change(tf: &TransferFunction, i: usize) -> TransferFunction {
 fn local_edit(tf: &TransferFunction, i: usize) -> TransferFunction {
     let mut t = tf.clone();
     let k = 2.min(t.opacity.len() - 1);
-    let (lo, hi) = (t.opacity[k - 1][0], t.opacity.get(k + 1).map_or(t.opacity[k][0], |p| p[0]));
+    let (lo, hi) = (
+        t.opacity[k - 1][0],
+        t.opacity.get(k + 1).map_or(t.opacity[k][0], |p| p[0]),
+    );
     let w = (hi - lo) * 0.1;
     t.opacity[k][0] += w * (((i % 5) as f64) - 2.0) / 2.0;
     t.opacity[k][1] = (t.opacity[k][1] * (1.0 + 0.05 * (i % 3) as f64)).min(1.0);
@@ -189,11 +202,17 @@ pub fn run(a: BenchArgs) -> Result<()> {
         None => generated_tfs(),
     };
     let machine = machine_line();
-    println!("runcast bench — {machine}; image {w}x{h}; median of {} TF changes per cell", a.reps);
+    println!(
+        "runcast bench — {machine}; image {w}x{h}; median of {} TF changes per cell",
+        a.reps
+    );
     let mut all = Vec::new();
     for name in &a.volumes {
-        let vol = runcast::io::open(name, &ReadOptions::default()).with_context(|| format!("opening {name}"))?;
-        let short = std::path::Path::new(name).file_stem().map_or(name.clone(), |s| s.to_string_lossy().into_owned());
+        let vol = runcast::io::open(name, &ReadOptions::default())
+            .with_context(|| format!("opening {name}"))?;
+        let short = std::path::Path::new(name)
+            .file_stem()
+            .map_or(name.clone(), |s| s.to_string_lossy().into_owned());
         for tf in &tfs {
             let rows = bench_dataset(&vol, &short, &camera, tf, &a)?;
             print_table(&short, tf, &vol, &rows);
@@ -208,17 +227,34 @@ pub fn run(a: BenchArgs) -> Result<()> {
     Ok(())
 }
 
-fn bench_dataset(vol: &Volume, name: &str, camera: &Camera, tf: &TransferFunction, a: &BenchArgs) -> Result<Vec<Row>> {
+fn bench_dataset(
+    vol: &Volume,
+    name: &str,
+    camera: &Camera,
+    tf: &TransferFunction,
+    a: &BenchArgs,
+) -> Result<Vec<Row>> {
     let mut rows = Vec::new();
     let unshaded: Vec<u32> = a.thresholds.clone().unwrap_or(vec![8, 5, 1, 0]);
-    let shaded = if a.unshaded_only { vec![] } else { vec![0.3f32, 0.2, 0.1, 0.05] };
+    let shaded = if a.unshaded_only {
+        vec![]
+    } else {
+        vec![0.3f32, 0.2, 0.1, 0.05]
+    };
     for shading in [false, true] {
         if shading && shaded.is_empty() {
             continue;
         }
         let lighting = shading.then(Lighting::default);
-        let settings = RenderSettings { shading: lighting.clone(), ..Default::default() };
-        let coef = lighting.as_ref().map(|l| Coefficients { ambient: l.ambient, diffuse: l.diffuse, specular: l.specular });
+        let settings = RenderSettings {
+            shading: lighting.clone(),
+            ..Default::default()
+        };
+        let coef = lighting.as_ref().map(|l| Coefficients {
+            ambient: l.ambient,
+            diffuse: l.diffuse,
+            specular: l.specular,
+        });
         // The direct ray caster: samples, classifies and composites from the volume each frame.
         let direct = DirectRenderer::new(vol, camera, &settings)?;
         let ctx = LutContext::new(vol, direct.sampler().step_ratio());
@@ -230,14 +266,26 @@ fn bench_dataset(vol: &Volume, name: &str, camera: &Camera, tf: &TransferFunctio
         for smooth in [Smoothing::None, Smoothing::Median3] {
             // Reference: threshold 0, no smoothing.
             let reference = {
-                let opts = BuildOptions { settings: settings.clone(), shade_threshold: 0.0, ..Default::default() };
+                let opts = BuildOptions {
+                    settings: settings.clone(),
+                    shade_threshold: 0.0,
+                    ..Default::default()
+                };
                 let mut e = Engine::new(RunImage::build(vol, camera, &opts, &no_progress)?);
                 e.render(&base_lut, Strategy::Decode, coef)?.0
             };
             let mut samples_ms = f64::NAN;
-            let thresholds: Vec<f32> = if shading { shaded.clone() } else { unshaded.iter().map(|&t| t as f32).collect() };
+            let thresholds: Vec<f32> = if shading {
+                shaded.clone()
+            } else {
+                unshaded.iter().map(|&t| t as f32).collect()
+            };
             for t in thresholds {
-                let mut opts = BuildOptions { settings: settings.clone(), smooth, ..Default::default() };
+                let mut opts = BuildOptions {
+                    settings: settings.clone(),
+                    smooth,
+                    ..Default::default()
+                };
                 if shading {
                     // Shaded rows keep the densities at error 5, the working threshold.
                     opts.threshold = 5;
@@ -247,7 +295,15 @@ fn bench_dataset(vol: &Volume, name: &str, camera: &Camera, tf: &TransferFunctio
                 }
                 let runs = RunImage::build(vol, camera, &opts, &no_progress)?;
                 let build_s = runs.stats.build_seconds;
-                let knots = RunImage::build(vol, camera, &BuildOptions { encoder: Encoder::Knots, ..opts.clone() }, &no_progress)?;
+                let knots = RunImage::build(
+                    vol,
+                    camera,
+                    &BuildOptions {
+                        encoder: Encoder::Knots,
+                        ..opts.clone()
+                    },
+                    &no_progress,
+                )?;
                 let mut row = Row {
                     dataset: name.into(),
                     tf: tf.name.clone(),
@@ -268,7 +324,11 @@ fn bench_dataset(vol: &Volume, name: &str, camera: &Camera, tf: &TransferFunctio
                 if samples_ms.is_nan() {
                     e.attach_samples(vol)?;
                     samples_ms = time_changes(a.reps, |i| {
-                        e.render(&Lut::new(&global_change(tf, i), &ctx), Strategy::Samples, coef)?;
+                        e.render(
+                            &Lut::new(&global_change(tf, i), &ctx),
+                            Strategy::Samples,
+                            coef,
+                        )?;
                         Ok(())
                     })?;
                 }
@@ -276,7 +336,11 @@ fn bench_dataset(vol: &Volume, name: &str, camera: &Camera, tf: &TransferFunctio
                 let (decode_img, _) = e.render(&base_lut, Strategy::Decode, coef)?;
                 row.psnr_db = decode_img.psnr(&reference);
                 row.decode_ms = time_changes(a.reps, |i| {
-                    e.render(&Lut::new(&global_change(tf, i), &ctx), Strategy::Decode, coef)?;
+                    e.render(
+                        &Lut::new(&global_change(tf, i), &ctx),
+                        Strategy::Decode,
+                        coef,
+                    )?;
                     Ok(())
                 })?;
                 if !shading {
@@ -285,7 +349,11 @@ fn bench_dataset(vol: &Volume, name: &str, camera: &Camera, tf: &TransferFunctio
                     row.table_psnr_db = Some(timg.psnr(&decode_img));
                     row.table_max_err = Some(timg.max_diff(&decode_img));
                     row.table_ms = Some(time_changes(a.reps, |i| {
-                        e.render(&Lut::new(&global_change(tf, i), &ctx), Strategy::Table, coef)?;
+                        e.render(
+                            &Lut::new(&global_change(tf, i), &ctx),
+                            Strategy::Table,
+                            coef,
+                        )?;
                         Ok(())
                     })?);
                 }
@@ -293,7 +361,11 @@ fn bench_dataset(vol: &Volume, name: &str, camera: &Camera, tf: &TransferFunctio
                 let (ximg, _) = e.render(&base_lut, Strategy::Exact, coef)?;
                 row.exact_max_err = ximg.max_diff(&decode_img);
                 row.exact_ms = time_changes(a.reps, |i| {
-                    e.render(&Lut::new(&global_change(tf, i), &ctx), Strategy::Exact, coef)?;
+                    e.render(
+                        &Lut::new(&global_change(tf, i), &ctx),
+                        Strategy::Exact,
+                        coef,
+                    )?;
                     Ok(())
                 })?;
                 // Local edits start from a rendered base TF so only the edit is new.
@@ -307,7 +379,11 @@ fn bench_dataset(vol: &Volume, name: &str, camera: &Camera, tf: &TransferFunctio
                     "  {name} {} {}{} t={t}: exact {:.1} ms, decode {:.1} ms",
                     tf.name,
                     if shading { "shaded " } else { "" },
-                    if smooth != Smoothing::None { "median " } else { "" },
+                    if smooth != Smoothing::None {
+                        "median "
+                    } else {
+                        ""
+                    },
                     row.exact_ms,
                     row.decode_ms
                 );
@@ -321,17 +397,35 @@ fn bench_dataset(vol: &Volume, name: &str, camera: &Camera, tf: &TransferFunctio
 fn print_table(name: &str, tf: &TransferFunction, vol: &Volume, rows: &[Row]) {
     let [x, y, z] = vol.dims();
     println!();
-    println!("## {name} ({x}x{y}x{z} {}), TF '{}'", vol.scalar_type().name(), tf.name);
+    println!(
+        "## {name} ({x}x{y}x{z} {}), TF '{}'",
+        vol.scalar_type().name(),
+        tf.name
+    );
     println!();
     println!(
         "| mode | err | direct ms | samples ms | ratio greedy | ratio knots | decode ms | table ms | exact ms | exact local ms | PSNR dB | table PSNR dB | build s | MiB | paper: no compr. ms / ratio / with compr. ms / tables ms |"
     );
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     for r in rows {
-        let mode = format!("{}{}", if r.shaded { "shaded" } else { "unshaded" }, if r.smoothed { " + median" } else { "" });
+        let mode = format!(
+            "{}{}",
+            if r.shaded { "shaded" } else { "unshaded" },
+            if r.smoothed { " + median" } else { "" }
+        );
         let opt = |v: Option<f64>, p: usize| v.map_or("–".to_string(), |v| format!("{v:.p$}"));
         let paper = r.paper.map_or("–".into(), |p| {
-            format!("{} / {} / {} / {}", p[0], p[1], p[2], if p[3].is_nan() { "–".into() } else { p[3].to_string() })
+            format!(
+                "{} / {} / {} / {}",
+                p[0],
+                p[1],
+                p[2],
+                if p[3].is_nan() {
+                    "–".into()
+                } else {
+                    p[3].to_string()
+                }
+            )
         });
         println!(
             "| {mode} | {} | {:.1} | {:.1} | {:.2} | {:.2} | {:.1} | {} | {:.2} | {:.2} | {} | {} | {:.2} | {:.1} | {paper} |",
@@ -344,8 +438,16 @@ fn print_table(name: &str, tf: &TransferFunction, vol: &Volume, rows: &[Row]) {
             opt(r.table_ms, 1),
             r.exact_ms,
             r.exact_local_ms,
-            if r.psnr_db.is_infinite() { "∞".into() } else { format!("{:.1}", r.psnr_db) },
-            opt(r.table_psnr_db.map(|v| if v.is_infinite() { 99.0 } else { v }), 1),
+            if r.psnr_db.is_infinite() {
+                "∞".into()
+            } else {
+                format!("{:.1}", r.psnr_db)
+            },
+            opt(
+                r.table_psnr_db
+                    .map(|v| if v.is_infinite() { 99.0 } else { v }),
+                1
+            ),
             r.build_s,
             r.run_bytes as f64 / (1 << 20) as f64,
         );
@@ -356,7 +458,11 @@ fn print_table(name: &str, tf: &TransferFunction, vol: &Volume, rows: &[Row]) {
 fn machine_line() -> String {
     let cpu = std::fs::read_to_string("/proc/cpuinfo")
         .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("model name")).map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string()))
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
         .unwrap_or_else(|| "unknown CPU".into());
     format!("{cpu}, {} threads", rayon::current_num_threads())
 }

@@ -1,12 +1,19 @@
 use anyhow::{Context, Result, bail};
 use clap::{Args as ClapArgs, Parser, Subcommand};
 use runcast::io::{RawSpec, ReadOptions};
-use runcast::{Camera, DirectRenderer, Lighting, Lut, LutContext, Projection, RenderSettings, ScalarType, Volume};
+use runcast::{
+    Camera, DirectRenderer, Lighting, Lut, LutContext, Projection, RenderSettings, ScalarType,
+    Volume,
+};
 use std::path::PathBuf;
 use std::time::Instant;
 
 #[derive(Parser, Debug)]
-#[command(name = "runcast", version, about = "Interactive transfer-function design for CPU volume rendering")]
+#[command(
+    name = "runcast",
+    version,
+    about = "Interactive transfer-function design for CPU volume rendering"
+)]
 pub struct Args {
     #[command(subcommand)]
     pub command: Command,
@@ -59,7 +66,9 @@ impl VolumeArgs {
         three("--spacing", self.spacing.as_deref())?;
         let raw = match (&self.dims, &self.scalar_type) {
             (Some(d), Some(t)) => {
-                let ty = ScalarType::parse(t).with_context(|| format!("unknown --type '{t}' (uint8, uint16, int16, float32)"))?;
+                let ty = ScalarType::parse(t).with_context(|| {
+                    format!("unknown --type '{t}' (uint8, uint16, int16, float32)")
+                })?;
                 let big_endian = match self.endian.as_str() {
                     "little" => false,
                     "big" => true,
@@ -69,13 +78,26 @@ impl VolumeArgs {
                     Some(s) => [s[0], s[1], s[2]],
                     None => [1.0; 3],
                 };
-                Some(RawSpec { dims: [d[0], d[1], d[2]], scalar_type: ty, spacing, big_endian, header_bytes: self.header_bytes })
+                Some(RawSpec {
+                    dims: [d[0], d[1], d[2]],
+                    scalar_type: ty,
+                    spacing,
+                    big_endian,
+                    header_bytes: self.header_bytes,
+                })
             }
             (None, None) => None,
             _ => bail!("raw files need both --dims and --type"),
         };
         let start = Instant::now();
-        let mut vol = runcast::io::open(&self.volume, &ReadOptions { raw, max_voxels: self.max_voxels, dicom_series: self.series })?;
+        let mut vol = runcast::io::open(
+            &self.volume,
+            &ReadOptions {
+                raw,
+                max_voxels: self.max_voxels,
+                dicom_series: self.series,
+            },
+        )?;
         if let (Some(s), None) = (&self.spacing, &self.dims) {
             vol = Volume::new(vol.dims(), [s[0], s[1], s[2]], vol.scalars().clone())?;
         }
@@ -110,7 +132,9 @@ pub struct CameraArgs {
 /// Checks that a comma-separated flag has exactly three values.
 pub fn three<T>(flag: &str, v: Option<&[T]>) -> Result<()> {
     match v {
-        Some(v) if v.len() != 3 => bail!("{flag} takes three comma-separated values, got {}", v.len()),
+        Some(v) if v.len() != 3 => {
+            bail!("{flag} takes three comma-separated values, got {}", v.len())
+        }
         _ => Ok(()),
     }
 }
@@ -120,8 +144,14 @@ pub fn parse_size(s: &str) -> Result<(u32, u32)> {
         Some((w, h)) => (w, h),
         None => (s, s),
     };
-    let w: u32 = w.trim().parse().with_context(|| format!("bad image size '{s}' (use WxH)"))?;
-    let h: u32 = h.trim().parse().with_context(|| format!("bad image size '{s}' (use WxH)"))?;
+    let w: u32 = w
+        .trim()
+        .parse()
+        .with_context(|| format!("bad image size '{s}' (use WxH)"))?;
+    let h: u32 = h
+        .trim()
+        .parse()
+        .with_context(|| format!("bad image size '{s}' (use WxH)"))?;
     Ok((w, h))
 }
 
@@ -131,19 +161,28 @@ impl CameraArgs {
         three("--up", self.up.as_deref())?;
         let cam = match &self.camera {
             Some(p) => {
-                let s = std::fs::read_to_string(p).with_context(|| format!("reading camera {}", p.display()))?;
-                let mut c: Camera = serde_json::from_str(&s).with_context(|| format!("camera {}", p.display()))?;
+                let s = std::fs::read_to_string(p)
+                    .with_context(|| format!("reading camera {}", p.display()))?;
+                let mut c: Camera =
+                    serde_json::from_str(&s).with_context(|| format!("camera {}", p.display()))?;
                 c.width = width;
                 c.height = height;
                 c
             }
             None => Camera {
-                projection: if self.perspective.is_some() { Projection::Perspective } else { Projection::Orthographic },
+                projection: if self.perspective.is_some() {
+                    Projection::Perspective
+                } else {
+                    Projection::Orthographic
+                },
                 azimuth: self.azimuth,
                 elevation: self.elevation,
                 zoom: self.zoom,
                 fov: self.perspective.unwrap_or(30.0),
-                up: self.up.as_ref().map_or([0.0, 0.0, 1.0], |u| [u[0], u[1], u[2]]),
+                up: self
+                    .up
+                    .as_ref()
+                    .map_or([0.0, 0.0, 1.0], |u| [u[0], u[1], u[2]]),
                 width,
                 height,
             },
@@ -183,14 +222,28 @@ impl ShadeArgs {
         three("--light", self.light.as_deref())?;
         let shading = self.shade.then(|| {
             let mut l = preset.cloned().unwrap_or_default();
-            if let Some(x) = self.ambient { l.ambient = x }
-            if let Some(x) = self.diffuse { l.diffuse = x }
-            if let Some(x) = self.specular { l.specular = x }
-            if let Some(x) = self.shininess { l.shininess = x }
-            if let Some(v) = &self.light { l.light = Some([v[0], v[1], v[2]]) }
+            if let Some(x) = self.ambient {
+                l.ambient = x
+            }
+            if let Some(x) = self.diffuse {
+                l.diffuse = x
+            }
+            if let Some(x) = self.specular {
+                l.specular = x
+            }
+            if let Some(x) = self.shininess {
+                l.shininess = x
+            }
+            if let Some(v) = &self.light {
+                l.light = Some([v[0], v[1], v[2]])
+            }
             l
         });
-        Ok(RenderSettings { step: self.step, ert: self.ert, shading })
+        Ok(RenderSettings {
+            step: self.step,
+            ert: self.ert,
+            shading,
+        })
     }
 }
 
@@ -282,17 +335,25 @@ impl RunArgs {
 }
 
 /// Builds a run image with a progress bar on stderr when it takes more than a moment.
-pub fn build_runs(vol: &Volume, cam: &Camera, opts: &runcast::runimage::BuildOptions) -> Result<runcast::runimage::RunImage> {
+pub fn build_runs(
+    vol: &Volume,
+    cam: &Camera,
+    opts: &runcast::runimage::BuildOptions,
+) -> Result<runcast::runimage::RunImage> {
     let bar = indicatif::ProgressBar::new(cam.height as u64);
     bar.set_style(
-        indicatif::ProgressStyle::with_template("building run image {bar:40} {pos}/{len} rows {elapsed}")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        indicatif::ProgressStyle::with_template(
+            "building run image {bar:40} {pos}/{len} rows {elapsed}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     let start = Instant::now();
     let shown = std::sync::atomic::AtomicBool::new(false);
     let progress = |done: usize, _total: usize| {
-        if start.elapsed().as_secs_f64() > 1.0 && !shown.swap(true, std::sync::atomic::Ordering::Relaxed) {
+        if start.elapsed().as_secs_f64() > 1.0
+            && !shown.swap(true, std::sync::atomic::Ordering::Relaxed)
+        {
             bar.set_draw_target(indicatif::ProgressDrawTarget::stderr());
         }
         bar.set_position(done as u64);
@@ -357,11 +418,26 @@ pub fn info(a: InfoArgs) -> Result<()> {
     let _ = writeln!(o, "extent:   {:?}", v.extent());
     let _ = writeln!(o, "range:    {lo} .. {hi}");
     let d = v.domain();
-    let _ = writeln!(o, "TF domain: {} .. {} ({} values{})", d.min, d.max, d.len(), if d.scale != 1.0 { ", float data scaled" } else { "" });
+    let _ = writeln!(
+        o,
+        "TF domain: {} .. {} ({} values{})",
+        d.min,
+        d.max,
+        d.len(),
+        if d.scale != 1.0 {
+            ", float data scaled"
+        } else {
+            ""
+        }
+    );
     if v.hounsfield {
         let _ = writeln!(o, "units:    Hounsfield");
     } else if v.hu_offset() != 0.0 {
-        let _ = writeln!(o, "units:    CT presets in HU are applied with +{} (unsigned CT numbers)", v.hu_offset());
+        let _ = writeln!(
+            o,
+            "units:    CT presets in HU are applied with +{} (unsigned CT numbers)",
+            v.hu_offset()
+        );
     }
     for (k, val) in &v.metadata {
         let _ = writeln!(o, "{k}: {val}");
@@ -369,11 +445,18 @@ pub fn info(a: InfoArgs) -> Result<()> {
     let h = v.histogram(a.bins.max(1));
     let total: u64 = h.counts.iter().sum();
     let max = h.counts.iter().copied().max().unwrap_or(1).max(1);
-    let _ = writeln!(o, "histogram ({} bins over {} .. {}):", h.counts.len(), h.data_min, h.data_max);
+    let _ = writeln!(
+        o,
+        "histogram ({} bins over {} .. {}):",
+        h.counts.len(),
+        h.data_min,
+        h.data_max
+    );
     let w = (h.data_max - h.data_min) / h.counts.len() as f64;
     for (i, c) in h.counts.iter().enumerate() {
         let bar = ((*c as f64 / max as f64) * 40.0).round() as usize;
-        let _ = writeln!(o, 
+        let _ = writeln!(
+            o,
             "  {:>10.1} {:>6.2}% {}",
             h.data_min + i as f64 * w,
             100.0 * *c as f64 / total as f64,
@@ -396,11 +479,13 @@ pub fn render(a: RenderArgs) -> Result<()> {
             let s = if p.trim_start().starts_with('{') {
                 p.clone()
             } else {
-                std::fs::read_to_string(p).with_context(|| format!("reading mode parameters {p}"))?
+                std::fs::read_to_string(p)
+                    .with_context(|| format!("reading mode parameters {p}"))?
             };
             serde_json::from_str::<Mode>(&s).with_context(|| format!("mode parameters {p}"))?
         }
-        None => Mode::parse(&a.mode).with_context(|| format!("unknown --mode '{}' ({})", a.mode, Mode::NAMES.join(", ")))?,
+        None => Mode::parse(&a.mode)
+            .with_context(|| format!("unknown --mode '{}' ({})", a.mode, Mode::NAMES.join(", ")))?,
     };
     mode.validate()?;
     if mode.needs_two() && a.tf2.is_none() {
@@ -422,8 +507,12 @@ pub fn render(a: RenderArgs) -> Result<()> {
         let lut = Lut::new(&tf, &LutContext::new(&vol, r.sampler().step_ratio()));
         r.render(&lut)
     } else {
-        let strategy = runcast::engine::Strategy::parse(&a.strategy)
-            .with_context(|| format!("unknown --strategy '{}' (direct, exact, table, decode, samples)", a.strategy))?;
+        let strategy = runcast::engine::Strategy::parse(&a.strategy).with_context(|| {
+            format!(
+                "unknown --strategy '{}' (direct, exact, table, decode, samples)",
+                a.strategy
+            )
+        })?;
         let runs = build_runs(&vol, &cam, &a.runs.options(settings.clone())?)?;
         let lut = Lut::new(&tf, &LutContext::new(&vol, runs.step_ratio));
         let mut engine = runcast::engine::Engine::new(runs);
@@ -436,15 +525,32 @@ pub fn render(a: RenderArgs) -> Result<()> {
     };
     log_slow(start, "render");
     let bg = [a.background[0], a.background[1], a.background[2]];
-    img.save_png(&a.output, bg).with_context(|| format!("writing {}", a.output.display()))?;
-    eprintln!("wrote {} ({}x{}, {:.0} ms)", a.output.display(), cam.width, cam.height, start.elapsed().as_secs_f64() * 1e3);
+    img.save_png(&a.output, bg)
+        .with_context(|| format!("writing {}", a.output.display()))?;
+    eprintln!(
+        "wrote {} ({}x{}, {:.0} ms)",
+        a.output.display(),
+        cam.width,
+        cam.height,
+        start.elapsed().as_secs_f64() * 1e3
+    );
     Ok(())
 }
 
 pub fn view(a: ViewArgs) -> Result<()> {
-    let name = a.volume.clone().unwrap_or_else(|| "phantom:shepp-logan:256".to_string());
+    let name = a
+        .volume
+        .clone()
+        .unwrap_or_else(|| "phantom:shepp-logan:256".to_string());
     let start = Instant::now();
-    let vol = runcast::io::open(&name, &ReadOptions { raw: None, max_voxels: a.max_voxels, ..Default::default() })?;
+    let vol = runcast::io::open(
+        &name,
+        &ReadOptions {
+            raw: None,
+            max_voxels: a.max_voxels,
+            ..Default::default()
+        },
+    )?;
     log_slow(start, &format!("read {name}"));
     let mut config = runcast_server::ServerConfig::new(vol, &name);
     if let Some(ip) = a.bind {
@@ -456,7 +562,10 @@ pub fn view(a: ViewArgs) -> Result<()> {
     config.initial_tf = a.tf.as_deref().map(runcast::transfer::load).transpose()?;
     config.limits.max_side = a.max_size.clamp(16, runcast::camera::MAX_IMAGE_SIDE);
     config.limits.max_cache_bytes = a.max_cache_mib.saturating_mul(1 << 20);
-    config.limits.max_total_cache_bytes = config.limits.max_total_cache_bytes.max(config.limits.max_cache_bytes);
+    config.limits.max_total_cache_bytes = config
+        .limits
+        .max_total_cache_bytes
+        .max(config.limits.max_cache_bytes);
     if a.direct {
         config.source = runcast_server::direct_factory();
     }

@@ -44,7 +44,9 @@ fn full_range(w: Width) -> (i32, i32) {
 /// range of the width or a narrower one), the encoder (bit 4) and the threshold (bits 5–7) of the
 /// round trip; the rest is the stream to decode, and also the seed of the round-trip samples.
 pub fn run_decoder(data: &[u8]) {
-    let Some((&sel, rest)) = data.split_first() else { return };
+    let Some((&sel, rest)) = data.split_first() else {
+        return;
+    };
     let width = [Width::U8, Width::U16, Width::I16][(sel % 3) as usize];
     let full = full_range(width);
     let range = match (sel >> 2) & 3 {
@@ -57,8 +59,15 @@ pub fn run_decoder(data: &[u8]) {
     // 1. Decoding arbitrary bytes.
     let decoded = codec::decode(rest, width, range, MAX_SAMPLES);
     if let Ok(d) = &decoded {
-        assert!(d.len() <= MAX_SAMPLES, "decode returned {} samples", d.len());
-        assert!(d.iter().all(|v| (range.0..=range.1).contains(v)), "decoded value outside {range:?}");
+        assert!(
+            d.len() <= MAX_SAMPLES,
+            "decode returned {} samples",
+            d.len()
+        );
+        assert!(
+            d.iter().all(|v| (range.0..=range.1).contains(v)),
+            "decoded value outside {range:?}"
+        );
     }
 
     // 2. Walking the same stream run by run: it must agree with `decode`.
@@ -71,7 +80,10 @@ pub fn run_decoder(data: &[u8]) {
                 Ok(Some(run)) => {
                     let len = match run {
                         Run::Poly { start, end, len } => {
-                            assert!((range.0..=range.1).contains(&start) && (range.0..=range.1).contains(&end));
+                            assert!(
+                                (range.0..=range.1).contains(&start)
+                                    && (range.0..=range.1).contains(&end)
+                            );
                             len
                         }
                         Run::List { bytes, len } => {
@@ -90,8 +102,15 @@ pub fn run_decoder(data: &[u8]) {
             }
         }
         match &decoded {
-            Ok(d) => assert!(ok && d.len() == total, "decode gave {} samples, Runs {total} (ok {ok})", d.len()),
-            Err(_) => assert!(!ok || total > MAX_SAMPLES, "Runs accepted what decode refused"),
+            Ok(d) => assert!(
+                ok && d.len() == total,
+                "decode gave {} samples, Runs {total} (ok {ok})",
+                d.len()
+            ),
+            Err(_) => assert!(
+                !ok || total > MAX_SAMPLES,
+                "Runs accepted what decode refused"
+            ),
         }
     } else {
         assert!(decoded.is_err(), "decode accepted what Runs::new refused");
@@ -100,8 +119,16 @@ pub fn run_decoder(data: &[u8]) {
     // 3. Round trip: encode samples derived from the bytes (a start value, then small deltas so
     //    that POLY runs happen), decode, and check every sample is within the threshold.
     let threshold = (sel >> 5) as u32;
-    let encoder = if sel & 0x10 != 0 { Encoder::Knots } else { Encoder::Greedy };
-    let scale = if width == Width::U8 { 1 } else { 1 + (sel as i32 >> 5) * 37 };
+    let encoder = if sel & 0x10 != 0 {
+        Encoder::Knots
+    } else {
+        Encoder::Greedy
+    };
+    let scale = if width == Width::U8 {
+        1
+    } else {
+        1 + (sel as i32 >> 5) * 37
+    };
     let mut samples = Vec::with_capacity(rest.len());
     let mut cur = match rest.first() {
         Some(&b) => (b as i32 * (full.1 - full.0) / 255 + full.0).clamp(full.0, full.1),
@@ -132,21 +159,42 @@ pub fn run_decoder(data: &[u8]) {
 /// and a quantised float domain, each with and without opacity correction.
 fn lut_contexts() -> [LutContext; 4] {
     [
-        LutContext { domain: Domain::identity(0, 255), value_range: (0.0, 255.0), hu_offset: 0.0, step_ratio: 1.0 },
-        LutContext { domain: Domain::identity(-1024, 3071), value_range: (-1024.0, 3071.0), hu_offset: 0.0, step_ratio: 0.5 },
         LutContext {
-            domain: Domain { min: 0, max: 4095, scale: 4095.0 / 2.0, offset: 2047.5 },
+            domain: Domain::identity(0, 255),
+            value_range: (0.0, 255.0),
+            hu_offset: 0.0,
+            step_ratio: 1.0,
+        },
+        LutContext {
+            domain: Domain::identity(-1024, 3071),
+            value_range: (-1024.0, 3071.0),
+            hu_offset: 0.0,
+            step_ratio: 0.5,
+        },
+        LutContext {
+            domain: Domain {
+                min: 0,
+                max: 4095,
+                scale: 4095.0 / 2.0,
+                offset: 2047.5,
+            },
             value_range: (-1.0, 1.0),
             hu_offset: 1024.0,
             step_ratio: 2.0,
         },
-        LutContext { domain: Domain::identity(7, 7), value_range: (7.0, 7.0), hu_offset: 0.0, step_ratio: 0.0 },
+        LutContext {
+            domain: Domain::identity(7, 7),
+            value_range: (7.0, 7.0),
+            hu_offset: 0.0,
+            step_ratio: 0.0,
+        },
     ]
 }
 
 /// Everything a parsed transfer function must survive.
 fn exercise_tf(tf: &TransferFunction) {
-    tf.validate().unwrap_or_else(|e| panic!("a parsed transfer function does not validate: {e}"));
+    tf.validate()
+        .unwrap_or_else(|e| panic!("a parsed transfer function does not validate: {e}"));
     for ctx in &lut_contexts() {
         let lut = Lut::new(tf, ctx);
         assert_eq!(lut.entries.len(), ctx.domain.len());
@@ -160,7 +208,10 @@ fn exercise_tf(tf: &TransferFunction) {
     let json = tf.to_json();
     let back = TransferFunction::from_json(&json)
         .unwrap_or_else(|e| panic!("to_json output does not parse back: {e}\n{json}"));
-    assert!(same_tf(&back, tf), "to_json/from_json round trip changed the transfer function:\n{tf:?}\n{back:?}");
+    assert!(
+        same_tf(&back, tf),
+        "to_json/from_json round trip changed the transfer function:\n{tf:?}\n{back:?}"
+    );
 }
 
 /// How far (relative) a number may move through `to_json`/`from_json`. serde_json without its
@@ -175,7 +226,8 @@ fn close(a: f64, b: f64) -> bool {
 }
 
 fn same_tf(a: &TransferFunction, b: &TransferFunction) -> bool {
-    let pts = |x: &[f64], y: &[f64]| x.len() == y.len() && x.iter().zip(y).all(|(p, q)| close(*p, *q));
+    let pts =
+        |x: &[f64], y: &[f64]| x.len() == y.len() && x.iter().zip(y).all(|(p, q)| close(*p, *q));
     a.name == b.name
         && a.units == b.units
         && a.shading == b.shading
@@ -184,14 +236,18 @@ fn same_tf(a: &TransferFunction, b: &TransferFunction) -> bool {
 }
 
 pub fn tf_json(data: &[u8]) {
-    let Ok(s) = std::str::from_utf8(data) else { return };
+    let Ok(s) = std::str::from_utf8(data) else {
+        return;
+    };
     if let Ok(tf) = TransferFunction::from_json(s) {
         exercise_tf(&tf);
     }
 }
 
 pub fn slicer_presets(data: &[u8]) {
-    let Ok(s) = std::str::from_utf8(data) else { return };
+    let Ok(s) = std::str::from_utf8(data) else {
+        return;
+    };
     if let Ok(tfs) = runcast::tfimport::from_slicer_presets(s) {
         assert!(tfs.len() <= runcast::tfimport::MAX_PRESETS);
         tfs.iter().for_each(exercise_tf);
@@ -199,7 +255,9 @@ pub fn slicer_presets(data: &[u8]) {
 }
 
 pub fn paraview_json(data: &[u8]) {
-    let Ok(s) = std::str::from_utf8(data) else { return };
+    let Ok(s) = std::str::from_utf8(data) else {
+        return;
+    };
     if let Ok(tfs) = runcast::tfimport::from_paraview_json(s) {
         assert!(tfs.len() <= runcast::tfimport::MAX_PRESETS);
         tfs.iter().for_each(exercise_tf);
@@ -230,10 +288,18 @@ fn scratch() -> PathBuf {
 
 /// Opens `path` the way the CLI does, with the fuzzing voxel limit, and checks what comes back.
 fn open_and_check(path: &Path) {
-    let opts = ReadOptions { max_voxels: MAX_VOXELS, ..Default::default() };
-    let Ok(vol) = runcast::io::open(path.to_str().expect("scratch paths are UTF-8"), &opts) else { return };
+    let opts = ReadOptions {
+        max_voxels: MAX_VOXELS,
+        ..Default::default()
+    };
+    let Ok(vol) = runcast::io::open(path.to_str().expect("scratch paths are UTF-8"), &opts) else {
+        return;
+    };
     let n = vol.voxel_count();
-    assert!(n as u64 <= MAX_VOXELS, "reader returned {n} voxels, over the limit of {MAX_VOXELS}");
+    assert!(
+        n as u64 <= MAX_VOXELS,
+        "reader returned {n} voxels, over the limit of {MAX_VOXELS}"
+    );
     assert_eq!(n, vol.dims().iter().product::<usize>());
     assert_eq!(vol.scalars().len(), n);
     let (lo, hi) = vol.value_range();
@@ -270,7 +336,14 @@ pub fn metaimage(data: &[u8]) {
 
 /// `.nii.gz` when the input is gzip, `.nii` otherwise.
 pub fn nifti(data: &[u8]) {
-    open_as(if data.starts_with(&[0x1f, 0x8b]) { "in.nii.gz" } else { "in.nii" }, data);
+    open_as(
+        if data.starts_with(&[0x1f, 0x8b]) {
+            "in.nii.gz"
+        } else {
+            "in.nii"
+        },
+        data,
+    );
 }
 
 pub fn vti(data: &[u8]) {
@@ -284,7 +357,9 @@ pub fn raw(data: &[u8]) {
     if data.len() < 7 {
         return;
     }
-    const TYPES: &[&str] = &["uint8", "uint16", "int16", "float32", "uchar", "short", "float64", "u8"];
+    const TYPES: &[&str] = &[
+        "uint8", "uint16", "int16", "float32", "uchar", "short", "float64", "u8",
+    ];
     let ty = TYPES[data[0] as usize % TYPES.len()];
     let dim = |i: usize| u16::from_le_bytes([data[1 + 2 * i], data[2 + 2 * i]]) as u64;
     // The top bit of byte 0 multiplies the dims by 2^16, for overflowing products.

@@ -2,8 +2,15 @@ use crate::tmp;
 use std::process::Command;
 
 fn runcast(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_runcast")).args(args).output().expect("run runcast");
-    (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+    let out = Command::new(env!("CARGO_BIN_EXE_runcast"))
+        .args(args)
+        .output()
+        .expect("run runcast");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
 }
 
 /// Bad input: a clear one-line error and a non-zero exit, never a panic.
@@ -11,14 +18,31 @@ fn fails_cleanly(args: &[&str], needle: &str) {
     let (ok, _, err) = runcast(args);
     assert!(!ok, "{args:?} should fail");
     assert!(!err.contains("panicked"), "{args:?} panicked: {err}");
-    assert!(err.contains(needle), "{args:?}: expected '{needle}' in: {err}");
-    assert_eq!(err.trim().lines().count(), 1, "{args:?}: error is not one line: {err}");
+    assert!(
+        err.contains(needle),
+        "{args:?}: expected '{needle}' in: {err}"
+    );
+    assert_eq!(
+        err.trim().lines().count(),
+        1,
+        "{args:?}: error is not one line: {err}"
+    );
 }
 
 #[test]
 fn renders_the_phantom() {
     let out = tmp("phantom.png");
-    let (ok, _, err) = runcast(&["render", "phantom:shepp-logan:64", "--size", "96x80", "--tf", "grey", "--shade", "-o", out.to_str().unwrap()]);
+    let (ok, _, err) = runcast(&[
+        "render",
+        "phantom:shepp-logan:64",
+        "--size",
+        "96x80",
+        "--tf",
+        "grey",
+        "--shade",
+        "-o",
+        out.to_str().unwrap(),
+    ]);
     assert!(ok, "{err}");
     let bytes = std::fs::read(&out).unwrap();
     assert_eq!(&bytes[1..4], b"PNG");
@@ -28,7 +52,10 @@ fn renders_the_phantom() {
 fn info_prints_the_volume() {
     let (ok, out, err) = runcast(&["info", "phantom:marschner-lobb:16"]);
     assert!(ok, "{err}");
-    assert!(out.contains("16 x 16 x 16") && out.contains("float32"), "{out}");
+    assert!(
+        out.contains("16 x 16 x 16") && out.contains("float32"),
+        "{out}"
+    );
 }
 
 #[test]
@@ -40,20 +67,89 @@ fn bad_inputs_are_clear_errors() {
     fails_cleanly(&["info", &p("short_4x4x4_uint8.raw")], "needs 64 bytes");
     std::fs::write(p("noname.raw"), [0u8; 8]).unwrap();
     fails_cleanly(&["info", &p("noname.raw")], "--dims");
-    fails_cleanly(&["info", &p("noname.raw"), "--dims", "2,2,2", "--type", "complex"], "unknown --type");
-    fails_cleanly(&["info", &p("noname.raw"), "--dims", "100000,100000,100000", "--type", "uint8"], "too large");
+    fails_cleanly(
+        &[
+            "info",
+            &p("noname.raw"),
+            "--dims",
+            "2,2,2",
+            "--type",
+            "complex",
+        ],
+        "unknown --type",
+    );
+    fails_cleanly(
+        &[
+            "info",
+            &p("noname.raw"),
+            "--dims",
+            "100000,100000,100000",
+            "--type",
+            "uint8",
+        ],
+        "too large",
+    );
     fails_cleanly(&["info", &p("missing.nrrd")], "missing.nrrd");
-    std::fs::write(p("t.nrrd"), b"NRRD0004\ntype: uchar\ndimension: 3\nsizes: 4 4 4\nencoding: raw\n\n1234").unwrap();
+    std::fs::write(
+        p("t.nrrd"),
+        b"NRRD0004\ntype: uchar\ndimension: 3\nsizes: 4 4 4\nencoding: raw\n\n1234",
+    )
+    .unwrap();
     fails_cleanly(&["info", &p("t.nrrd")], "truncated");
-    std::fs::write(p("u.nrrd"), b"NRRD0004\ntype: complex\ndimension: 3\nsizes: 1 1 1\nencoding: raw\n\n1").unwrap();
+    std::fs::write(
+        p("u.nrrd"),
+        b"NRRD0004\ntype: complex\ndimension: 3\nsizes: 1 1 1\nencoding: raw\n\n1",
+    )
+    .unwrap();
     fails_cleanly(&["info", &p("u.nrrd")], "complex");
-    std::fs::write(p("z.nrrd"), b"NRRD0004\ntype: uchar\ndimension: 3\nsizes: 0 4 4\nencoding: raw\n\n").unwrap();
+    std::fs::write(
+        p("z.nrrd"),
+        b"NRRD0004\ntype: uchar\ndimension: 3\nsizes: 0 4 4\nencoding: raw\n\n",
+    )
+    .unwrap();
     fails_cleanly(&["info", &p("z.nrrd")], "zero");
-    std::fs::write(p("o.nrrd"), b"NRRD0004\ntype: uchar\ndimension: 3\nsizes: 18446744073709551615 2 2\nencoding: raw\n\n").unwrap();
+    std::fs::write(
+        p("o.nrrd"),
+        b"NRRD0004\ntype: uchar\ndimension: 3\nsizes: 18446744073709551615 2 2\nencoding: raw\n\n",
+    )
+    .unwrap();
     fails_cleanly(&["info", &p("o.nrrd")], "too large");
     std::fs::write(p("bad.json"), b"{\"opacity\": [[0, 7]]}").unwrap();
-    fails_cleanly(&["render", "phantom:shepp-logan:8", "--tf", &p("bad.json"), "-o", &p("x.png")], "opacity");
-    fails_cleanly(&["render", "phantom:shepp-logan:8", "--tf", "nope", "-o", &p("x.png")], "preset");
-    fails_cleanly(&["render", "phantom:shepp-logan:8", "--size", "0x10", "-o", &p("x.png")], "image size");
-    fails_cleanly(&["render", "phantom:shepp-logan:100000", "-o", &p("x.png")], "phantom size");
+    fails_cleanly(
+        &[
+            "render",
+            "phantom:shepp-logan:8",
+            "--tf",
+            &p("bad.json"),
+            "-o",
+            &p("x.png"),
+        ],
+        "opacity",
+    );
+    fails_cleanly(
+        &[
+            "render",
+            "phantom:shepp-logan:8",
+            "--tf",
+            "nope",
+            "-o",
+            &p("x.png"),
+        ],
+        "preset",
+    );
+    fails_cleanly(
+        &[
+            "render",
+            "phantom:shepp-logan:8",
+            "--size",
+            "0x10",
+            "-o",
+            &p("x.png"),
+        ],
+        "image size",
+    );
+    fails_cleanly(
+        &["render", "phantom:shepp-logan:100000", "-o", &p("x.png")],
+        "phantom size",
+    );
 }

@@ -13,12 +13,16 @@ mod harness;
 use std::path::{Path, PathBuf};
 
 fn fuzz_dir(sub: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fuzz").join(sub)
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("fuzz")
+        .join(sub)
 }
 
 /// Runs every file under `root/TARGET/` through its target; returns how many ran.
 fn replay(root: &Path) -> usize {
-    let Ok(dirs) = std::fs::read_dir(root) else { return 0 };
+    let Ok(dirs) = std::fs::read_dir(root) else {
+        return 0;
+    };
     let mut failures = Vec::new();
     let mut count = 0;
     for dir in dirs.map(|d| d.expect("reading fuzz directory").path()) {
@@ -29,8 +33,11 @@ fn replay(root: &Path) -> usize {
         let Some(&(_, target)) = harness::TARGETS.iter().find(|(t, _)| *t == name) else {
             panic!("{}: no fuzz target named {name}", dir.display());
         };
-        let mut files: Vec<PathBuf> =
-            std::fs::read_dir(&dir).unwrap().map(|f| f.unwrap().path()).filter(|p| p.is_file()).collect();
+        let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|f| f.unwrap().path())
+            .filter(|p| p.is_file())
+            .collect();
         files.sort();
         for f in files {
             let data = std::fs::read(&f).unwrap();
@@ -45,7 +52,12 @@ fn replay(root: &Path) -> usize {
             }
         }
     }
-    assert!(failures.is_empty(), "{} fuzz input(s) panic:\n{}", failures.len(), failures.join("\n"));
+    assert!(
+        failures.is_empty(),
+        "{} fuzz input(s) panic:\n{}",
+        failures.len(),
+        failures.join("\n")
+    );
     count
 }
 

@@ -1,5 +1,8 @@
 use runcast::transfer::Units;
-use runcast::{Camera, DirectRenderer, Image, Lut, LutContext, RenderSettings, Scalars, TransferFunction, Volume};
+use runcast::{
+    Camera, DirectRenderer, Image, Lut, LutContext, RenderSettings, Scalars, TransferFunction,
+    Volume,
+};
 use std::path::PathBuf;
 
 /// An axis-aligned orthographic view of a volume whose value depends on z only: every ray along
@@ -21,11 +24,29 @@ fn closed_form_compositing() {
         name: String::new(),
         units: Units::Data,
         opacity: vec![[0.0, 0.05], [255.0, 0.05]],
-        color: vec![[0.0, 1.0, 0.0, 0.0], [100.0, 1.0, 0.0, 0.0], [150.0, 0.0, 0.0, 1.0], [255.0, 0.0, 0.0, 1.0]],
+        color: vec![
+            [0.0, 1.0, 0.0, 0.0],
+            [100.0, 1.0, 0.0, 0.0],
+            [150.0, 0.0, 0.0, 1.0],
+            [255.0, 0.0, 0.0, 1.0],
+        ],
         shading: None,
     };
-    let cam = Camera { width: 64, height: 64, zoom: 1.8, ..Default::default() };
-    let r = DirectRenderer::new(&v, &cam, &RenderSettings { ert: 1.0, ..Default::default() }).unwrap();
+    let cam = Camera {
+        width: 64,
+        height: 64,
+        zoom: 1.8,
+        ..Default::default()
+    };
+    let r = DirectRenderer::new(
+        &v,
+        &cam,
+        &RenderSettings {
+            ert: 1.0,
+            ..Default::default()
+        },
+    )
+    .unwrap();
     let lut = Lut::new(&tf, &LutContext::new(&v, 1.0));
     let img = r.render(&lut);
     let view = cam.view(v.extent()).unwrap();
@@ -41,9 +62,16 @@ fn closed_form_compositing() {
             }
             let a = 1.0 - 0.95f32.powi(span.count as i32);
             let p = img.pixels[(y * 64 + x) as usize];
-            let want = if z < 9.5 { [a, 0.0, 0.0, a] } else { [0.0, 0.0, a, a] };
+            let want = if z < 9.5 {
+                [a, 0.0, 0.0, a]
+            } else {
+                [0.0, 0.0, a, a]
+            };
             for c in 0..4 {
-                assert!((p[c] - want[c]).abs() < 1e-4, "pixel {x},{y}: {p:?} vs {want:?}");
+                assert!(
+                    (p[c] - want[c]).abs() < 1e-4,
+                    "pixel {x},{y}: {p:?} vs {want:?}"
+                );
             }
             checked += 1;
         }
@@ -58,10 +86,22 @@ fn golden_path() -> PathBuf {
 fn render_phantom() -> Image {
     let v = runcast::io::open("phantom:shepp-logan:96", &Default::default()).unwrap();
     let tf = runcast::transfer::preset("grey").unwrap();
-    let cam = Camera { width: 128, height: 128, azimuth: 30.0, elevation: 20.0, ..Default::default() };
-    let settings = RenderSettings { shading: Some(Default::default()), ..Default::default() };
+    let cam = Camera {
+        width: 128,
+        height: 128,
+        azimuth: 30.0,
+        elevation: 20.0,
+        ..Default::default()
+    };
+    let settings = RenderSettings {
+        shading: Some(Default::default()),
+        ..Default::default()
+    };
     let r = DirectRenderer::new(&v, &cam, &settings).unwrap();
-    r.render(&Lut::new(&tf, &LutContext::new(&v, r.sampler().step_ratio())))
+    r.render(&Lut::new(
+        &tf,
+        &LutContext::new(&v, r.sampler().step_ratio()),
+    ))
 }
 
 fn read_png(p: &std::path::Path) -> Image {
@@ -71,7 +111,12 @@ fn read_png(p: &std::path::Path) -> Image {
     let info = r.next_frame(&mut buf).unwrap();
     let mut img = Image::new(info.width, info.height);
     for (px, c) in img.pixels.iter_mut().zip(buf.chunks_exact(4)) {
-        *px = [c[0] as f32 / 255.0, c[1] as f32 / 255.0, c[2] as f32 / 255.0, 1.0];
+        *px = [
+            c[0] as f32 / 255.0,
+            c[1] as f32 / 255.0,
+            c[2] as f32 / 255.0,
+            1.0,
+        ];
     }
     img
 }
@@ -91,8 +136,16 @@ fn phantom_golden_image() {
     let mut opaque = a.clone();
     let rgba = a.to_rgba8([0.0; 3]);
     for (px, c) in opaque.pixels.iter_mut().zip(rgba.chunks_exact(4)) {
-        *px = [c[0] as f32 / 255.0, c[1] as f32 / 255.0, c[2] as f32 / 255.0, 1.0];
+        *px = [
+            c[0] as f32 / 255.0,
+            c[1] as f32 / 255.0,
+            c[2] as f32 / 255.0,
+            1.0,
+        ];
     }
     let psnr = opaque.psnr(&golden);
-    assert!(psnr >= 50.0, "golden image differs: {psnr} dB (RUNCAST_BLESS=1 rewrites it)");
+    assert!(
+        psnr >= 50.0,
+        "golden image differs: {psnr} dB (RUNCAST_BLESS=1 rewrites it)"
+    );
 }

@@ -9,7 +9,9 @@ fn open(p: &std::path::Path) -> runcast::Volume {
 
 #[test]
 fn nrrd_detached_cthead() {
-    let Some(p) = shared_data("cthead.nhdr") else { return };
+    let Some(p) = shared_data("cthead.nhdr") else {
+        return;
+    };
     let v = open(&p);
     assert_eq!(v.dims(), [256, 256, 113]);
     assert_eq!(v.scalar_type(), ScalarType::U16);
@@ -19,7 +21,9 @@ fn nrrd_detached_cthead() {
 
 #[test]
 fn nrrd_gzip_bonsai() {
-    let Some(p) = shared_data("bonsai.nrrd") else { return };
+    let Some(p) = shared_data("bonsai.nrrd") else {
+        return;
+    };
     let v = open(&p);
     assert_eq!(v.dims(), [256, 256, 256]);
     let h = v.histogram(256);
@@ -29,13 +33,20 @@ fn nrrd_gzip_bonsai() {
 
 #[test]
 fn raw_by_name_neghip() {
-    let Some(p) = shared_data("neghip_64x64x64_uint8.raw") else { return };
+    let Some(p) = shared_data("neghip_64x64x64_uint8.raw") else {
+        return;
+    };
     let v = open(&p);
     assert_eq!(v.dims(), [64, 64, 64]);
-    let runcast::Scalars::U8(d) = v.scalars() else { panic!("not u8") };
+    let runcast::Scalars::U8(d) = v.scalars() else {
+        panic!("not u8")
+    };
     let zeros = d.iter().filter(|&&x| x == 0).count() as f64 / d.len() as f64;
     let mean = d.iter().map(|&x| x as f64).sum::<f64>() / d.len() as f64;
-    assert!((zeros - 0.54).abs() < 0.01 && (mean - 18.4).abs() < 0.1, "{zeros} {mean}");
+    assert!(
+        (zeros - 0.54).abs() < 0.01 && (mean - 18.4).abs() < 0.1,
+        "{zeros} {mean}"
+    );
 }
 
 /// `exact` equals `decode` within 1/255 on real data under random TFs, and keeps doing so
@@ -45,14 +56,31 @@ fn exact_equals_decode_on_real_data() {
     for name in ["neghip_64x64x64_uint8.raw", "cthead.nhdr"] {
         let Some(p) = shared_data(name) else { return };
         let v = open(&p);
-        let cam = Camera { width: 96, height: 96, azimuth: 40.0, elevation: 10.0, ..Default::default() };
+        let cam = Camera {
+            width: 96,
+            height: 96,
+            azimuth: 40.0,
+            elevation: 10.0,
+            ..Default::default()
+        };
         for threshold in [0, 5] {
-            let runs = RunImage::build(&v, &cam, &BuildOptions { threshold, ..Default::default() }, &no_progress).unwrap();
+            let runs = RunImage::build(
+                &v,
+                &cam,
+                &BuildOptions {
+                    threshold,
+                    ..Default::default()
+                },
+                &no_progress,
+            )
+            .unwrap();
             let ctx = LutContext::new(&v, runs.step_ratio);
             let mut e = Engine::new(runs);
             let mut seed = 12345u64;
             let mut rnd = || {
-                seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                seed = seed
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
                 (seed >> 33) as f64 / (1u64 << 31) as f64
             };
             for _ in 0..6 {
@@ -68,7 +96,11 @@ fn exact_equals_decode_on_real_data() {
                 let lut = Lut::new(&tf, &ctx);
                 let (x, _) = e.render(&lut, Strategy::Exact, None).unwrap();
                 let (d, _) = e.render(&lut, Strategy::Decode, None).unwrap();
-                assert!(x.max_diff(&d) <= 1.0 / 255.0, "{name} t={threshold}: {}", x.max_diff(&d));
+                assert!(
+                    x.max_diff(&d) <= 1.0 / 255.0,
+                    "{name} t={threshold}: {}",
+                    x.max_diff(&d)
+                );
             }
         }
     }

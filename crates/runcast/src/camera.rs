@@ -72,14 +72,24 @@ pub struct View {
 impl Camera {
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(Error::Camera(m));
-        if self.width == 0 || self.height == 0 || self.width > MAX_IMAGE_SIDE || self.height > MAX_IMAGE_SIDE {
-            return bad(format!("image size {}x{} must be within 1..={MAX_IMAGE_SIDE}", self.width, self.height));
+        if self.width == 0
+            || self.height == 0
+            || self.width > MAX_IMAGE_SIDE
+            || self.height > MAX_IMAGE_SIDE
+        {
+            return bad(format!(
+                "image size {}x{} must be within 1..={MAX_IMAGE_SIDE}",
+                self.width, self.height
+            ));
         }
         if !(self.zoom.is_finite() && self.zoom > 1e-3 && self.zoom < 1e3) {
             return bad(format!("zoom {} must be within 0.001..1000", self.zoom));
         }
         if !(self.fov.is_finite() && self.fov > 0.5 && self.fov < 170.0) {
-            return bad(format!("field of view {} must be within 0.5..170 degrees", self.fov));
+            return bad(format!(
+                "field of view {} must be within 0.5..170 degrees",
+                self.fov
+            ));
         }
         if !self.azimuth.is_finite() || !self.elevation.is_finite() {
             return bad("azimuth and elevation must be finite".into());
@@ -105,7 +115,10 @@ impl Camera {
         }
         let f0 = f0.normalize();
         let r0 = u.cross(f0);
-        let (az, el) = (self.azimuth.to_radians(), self.elevation.clamp(-89.0, 89.0).to_radians());
+        let (az, el) = (
+            self.azimuth.to_radians(),
+            self.elevation.clamp(-89.0, 89.0).to_radians(),
+        );
         let to_eye = (el.cos() * (az.sin() * r0 + az.cos() * f0) + el.sin() * u).normalize();
         let forward = -to_eye;
         let right = forward.cross(u).normalize();
@@ -140,7 +153,10 @@ impl View {
         let sx = ((x as f32 + 0.5) / self.width as f32 * 2.0 - 1.0) * self.half_w;
         let sy = (1.0 - (y as f32 + 0.5) / self.height as f32 * 2.0) * self.half_h;
         match self.projection {
-            Projection::Orthographic => Ray { origin: self.eye + self.right * sx + self.up * sy, dir: self.forward },
+            Projection::Orthographic => Ray {
+                origin: self.eye + self.right * sx + self.up * sy,
+                dir: self.forward,
+            },
             Projection::Perspective => Ray {
                 origin: self.eye,
                 dir: (self.forward + self.right * sx + self.up * sy).normalize(),
@@ -166,7 +182,13 @@ mod tests {
 
     #[test]
     fn default_looks_along_y() {
-        let v = Camera { width: 4, height: 4, ..Default::default() }.view([10.0, 10.0, 10.0]).unwrap();
+        let v = Camera {
+            width: 4,
+            height: 4,
+            ..Default::default()
+        }
+        .view([10.0, 10.0, 10.0])
+        .unwrap();
         let r = v.ray(2, 2);
         assert!((r.dir - Vec3::Y).length() < 1e-6);
         // Right of the image is +x, top is +z.
@@ -176,11 +198,29 @@ mod tests {
 
     #[test]
     fn json_round_trip_and_validation() {
-        let c = Camera { azimuth: 30.0, projection: Projection::Perspective, ..Default::default() };
+        let c = Camera {
+            azimuth: 30.0,
+            projection: Projection::Perspective,
+            ..Default::default()
+        };
         let s = serde_json::to_string(&c).unwrap();
         assert_eq!(serde_json::from_str::<Camera>(&s).unwrap(), c);
-        assert!(Camera { width: 0, ..Default::default() }.validate().is_err());
-        assert!(Camera { zoom: f32::NAN, ..Default::default() }.validate().is_err());
+        assert!(
+            Camera {
+                width: 0,
+                ..Default::default()
+            }
+            .validate()
+            .is_err()
+        );
+        assert!(
+            Camera {
+                zoom: f32::NAN,
+                ..Default::default()
+            }
+            .validate()
+            .is_err()
+        );
         assert!(serde_json::from_str::<Camera>(r#"{"zooom": 2}"#).is_err());
     }
 }

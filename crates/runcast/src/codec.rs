@@ -112,8 +112,14 @@ impl Cone {
     #[inline(always)]
     fn add(&mut self, s: i32, d: i32, k: i64, t: i64) {
         let diff = (d - s) as i64;
-        let lo = Frac { num: 2 * (diff - t) - 1, den: 2 * k };
-        let hi = Frac { num: 2 * (diff + t) + 1, den: 2 * k };
+        let lo = Frac {
+            num: 2 * (diff - t) - 1,
+            den: 2 * k,
+        };
+        let hi = Frac {
+            num: 2 * (diff + t) + 1,
+            den: 2 * k,
+        };
         if self.lo.is_none_or(|l| l.lt(lo)) {
             self.lo = Some(lo);
         }
@@ -149,7 +155,9 @@ impl Cone {
 /// Appends the encoding of `samples` to `out`. `threshold` is the largest allowed difference
 /// between a decoded and an original sample (0 = lossless). Values must fit `width`.
 pub fn encode(samples: &[i32], threshold: u32, width: Width, encoder: Encoder, out: &mut Vec<u8>) {
-    let Some(&first) = samples.first() else { return };
+    let Some(&first) = samples.first() else {
+        return;
+    };
     width.put(out, first);
     let t = threshold as i64;
     let n = samples.len();
@@ -241,7 +249,13 @@ pub struct Runs<'a> {
 impl<'a> Runs<'a> {
     /// Starts reading; returns the first sample too (`None` for an empty stream).
     pub fn new(bytes: &'a [u8], width: Width, range: (i32, i32)) -> Result<(Option<i32>, Self)> {
-        let mut r = Runs { bytes, pos: 0, width, prev: 0, range };
+        let mut r = Runs {
+            bytes,
+            pos: 0,
+            width,
+            prev: 0,
+            range,
+        };
         if bytes.is_empty() {
             return Ok((None, r));
         }
@@ -253,19 +267,28 @@ impl<'a> Runs<'a> {
     fn value(&mut self) -> Result<i32> {
         let w = self.width.bytes();
         if self.pos + w > self.bytes.len() {
-            return Err(Error::Codec(format!("value at byte {} runs past the end ({} bytes)", self.pos, self.bytes.len())));
+            return Err(Error::Codec(format!(
+                "value at byte {} runs past the end ({} bytes)",
+                self.pos,
+                self.bytes.len()
+            )));
         }
         let v = self.width.get(self.bytes, self.pos);
         self.pos += w;
         if v < self.range.0 || v > self.range.1 {
-            return Err(Error::Codec(format!("value {v} outside {}..={}", self.range.0, self.range.1)));
+            return Err(Error::Codec(format!(
+                "value {v} outside {}..={}",
+                self.range.0, self.range.1
+            )));
         }
         Ok(v)
     }
 
     /// The next run, or `None` at the end.
     pub fn next_run(&mut self) -> Result<Option<Run<'a>>> {
-        let Some(&h) = self.bytes.get(self.pos) else { return Ok(None) };
+        let Some(&h) = self.bytes.get(self.pos) else {
+            return Ok(None);
+        };
         self.pos += 1;
         let len = (h & 0x7f) as u32 + 1;
         if h & POLY != 0 {
@@ -277,20 +300,31 @@ impl<'a> Runs<'a> {
             let w = self.width.bytes();
             let n = len as usize * w;
             if self.pos + n > self.bytes.len() {
-                return Err(Error::Codec(format!("LIST of {len} at byte {} runs past the end", self.pos - 1)));
+                return Err(Error::Codec(format!(
+                    "LIST of {len} at byte {} runs past the end",
+                    self.pos - 1
+                )));
             }
             let at = self.pos;
             for _ in 0..len {
                 self.value()?;
             }
             self.prev = self.width.get(self.bytes, self.pos - w);
-            Ok(Some(Run::List { bytes: &self.bytes[at..at + n], len }))
+            Ok(Some(Run::List {
+                bytes: &self.bytes[at..at + n],
+                len,
+            }))
         }
     }
 }
 
 /// Decodes a whole stream into samples, validating it.
-pub fn decode(bytes: &[u8], width: Width, range: (i32, i32), max_samples: usize) -> Result<Vec<i32>> {
+pub fn decode(
+    bytes: &[u8],
+    width: Width,
+    range: (i32, i32),
+    max_samples: usize,
+) -> Result<Vec<i32>> {
     let mut out = Vec::new();
     let (first, mut runs) = Runs::new(bytes, width, range)?;
     let Some(first) = first else { return Ok(out) };
@@ -300,7 +334,9 @@ pub fn decode(bytes: &[u8], width: Width, range: (i32, i32), max_samples: usize)
             Run::Poly { len, .. } | Run::List { len, .. } => len as usize,
         };
         if out.len() + len > max_samples {
-            return Err(Error::Codec(format!("stream decodes to more than {max_samples} samples")));
+            return Err(Error::Codec(format!(
+                "stream decodes to more than {max_samples} samples"
+            )));
         }
         match run {
             Run::Poly { start, end, len } => {
@@ -358,7 +394,10 @@ mod tests {
 
     #[test]
     fn poly_rounding() {
-        assert_eq!((1..=2).map(|k| poly_value(10, 5, k, 2)).collect::<Vec<_>>(), vec![8, 5]); // 7.5 → 8
+        assert_eq!(
+            (1..=2).map(|k| poly_value(10, 5, k, 2)).collect::<Vec<_>>(),
+            vec![8, 5]
+        ); // 7.5 → 8
         assert_eq!(poly_value(-3, -4, 1, 2), -3); // -3.5 → -3
         assert_eq!(poly_value(0, 1, 1, 2), 1); // 0.5 → 1
     }
@@ -400,14 +439,21 @@ mod tests {
 
     #[test]
     fn knots_beat_greedy_on_noise() {
-        let d: Vec<i32> = (0..1000).map(|i| 100 + ((i * 7919) % 11) as i32 - 5 + i / 10).collect();
+        let d: Vec<i32> = (0..1000)
+            .map(|i| 100 + ((i * 7919) % 11) as i32 - 5 + i / 10)
+            .collect();
         let (mut g, mut k) = (Vec::new(), Vec::new());
         encode(&d, 5, Width::U8, Encoder::Greedy, &mut g);
         encode(&d, 5, Width::U8, Encoder::Knots, &mut k);
         assert!(k.len() < g.len(), "knots {} greedy {}", k.len(), g.len());
     }
 
-    fn check_round_trip(d: &[i32], t: u32, w: Width, enc: Encoder) -> std::result::Result<(), TestCaseError> {
+    fn check_round_trip(
+        d: &[i32],
+        t: u32,
+        w: Width,
+        enc: Encoder,
+    ) -> std::result::Result<(), TestCaseError> {
         let mut out = Vec::new();
         encode(d, t, w, enc, &mut out);
         let range = match w {
@@ -415,10 +461,17 @@ mod tests {
             Width::U16 => (0, 65535),
             Width::I16 => (-32768, 32767),
         };
-        let back = decode(&out, w, range, d.len()).map_err(|e| TestCaseError::fail(e.to_string()))?;
+        let back =
+            decode(&out, w, range, d.len()).map_err(|e| TestCaseError::fail(e.to_string()))?;
         prop_assert_eq!(back.len(), d.len());
         for (a, b) in back.iter().zip(d) {
-            prop_assert!((a - b).abs() <= t as i32, "{} vs {} at threshold {}", a, b, t);
+            prop_assert!(
+                (a - b).abs() <= t as i32,
+                "{} vs {} at threshold {}",
+                a,
+                b,
+                t
+            );
         }
         Ok(())
     }
@@ -430,7 +483,11 @@ mod tests {
             steps
                 .into_iter()
                 .map(|(d, jump)| {
-                    v = if jump == 0 { (v + d * 20).clamp(0, 255) } else { (v + d).clamp(0, 255) };
+                    v = if jump == 0 {
+                        (v + d * 20).clamp(0, 255)
+                    } else {
+                        (v + d).clamp(0, 255)
+                    };
                     v
                 })
                 .collect()

@@ -47,14 +47,21 @@ pub struct RenderSettings {
 
 impl Default for RenderSettings {
     fn default() -> Self {
-        RenderSettings { step: None, ert: DEFAULT_ERT, shading: None }
+        RenderSettings {
+            step: None,
+            ert: DEFAULT_ERT,
+            shading: None,
+        }
     }
 }
 
 impl RenderSettings {
     pub fn validate(&self) -> Result<()> {
         if !(self.ert.is_finite() && self.ert > 0.0 && self.ert <= 1.0) {
-            return Err(crate::Error::Invalid(format!("early termination opacity {} must be in (0, 1]", self.ert)));
+            return Err(crate::Error::Invalid(format!(
+                "early termination opacity {} must be in (0, 1]",
+                self.ert
+            )));
         }
         if let Some(l) = &self.shading {
             l.validate()?;
@@ -109,7 +116,12 @@ impl<'a> DirectRenderer<'a> {
         let sampler = Sampler::new(vol, settings.step)?;
         let view = camera.view(vol.extent())?;
         let shader = settings.shading.as_ref().map(|l| Shader::new(l, &view));
-        Ok(DirectRenderer { sampler, view, settings: settings.clone(), shader })
+        Ok(DirectRenderer {
+            sampler,
+            view,
+            settings: settings.clone(),
+            shader,
+        })
     }
 
     pub fn sampler(&self) -> &Sampler<'a> {
@@ -117,7 +129,9 @@ impl<'a> DirectRenderer<'a> {
     }
 
     pub fn render(&self, lut: &Lut) -> Image {
-        render_tiles(self.view.width, self.view.height, |x, y| self.pixel(lut, x, y))
+        render_tiles(self.view.width, self.view.height, |x, y| {
+            self.pixel(lut, x, y)
+        })
     }
 
     /// One ray, as every strategy sees it: same span, same samples, same quantisation.
@@ -139,7 +153,14 @@ impl<'a> DirectRenderer<'a> {
             }
             if let (Some(sh), Some(l)) = (&self.shader, l) {
                 let (d, sp) = sh.factors(s.gradient(p));
-                e = shade(e, l.ambient, l.diffuse, l.specular, quantise_unit(d), quantise_unit(sp));
+                e = shade(
+                    e,
+                    l.ambient,
+                    l.diffuse,
+                    l.specular,
+                    quantise_unit(d),
+                    quantise_unit(sp),
+                );
             }
             acc.add(e);
             if acc.alpha() >= ert {
@@ -176,7 +197,10 @@ mod tests {
         let img = render_tiles(37, 19, |x, y| [x as f32, y as f32, 0.0, 1.0]);
         for y in 0..19 {
             for x in 0..37 {
-                assert_eq!(img.pixels[(y * 37 + x) as usize], [x as f32, y as f32, 0.0, 1.0]);
+                assert_eq!(
+                    img.pixels[(y * 37 + x) as usize],
+                    [x as f32, y as f32, 0.0, 1.0]
+                );
             }
         }
     }
@@ -194,14 +218,33 @@ mod tests {
             color: vec![[0.0, 1.0, 0.5, 0.25]],
             shading: None,
         };
-        let cam = Camera { width: 8, height: 8, zoom: 2.0, ..Default::default() };
-        let r = DirectRenderer::new(&v, &cam, &RenderSettings { ert: 1.0, ..Default::default() }).unwrap();
+        let cam = Camera {
+            width: 8,
+            height: 8,
+            zoom: 2.0,
+            ..Default::default()
+        };
+        let r = DirectRenderer::new(
+            &v,
+            &cam,
+            &RenderSettings {
+                ert: 1.0,
+                ..Default::default()
+            },
+        )
+        .unwrap();
         let lut = Lut::new(&tf, &LutContext::new(&v, r.sampler().step_ratio()));
         let img = r.render(&lut);
-        let cnt = r.sampler().span(&cam.view(v.extent()).unwrap().ray(4, 4)).count;
+        let cnt = r
+            .sampler()
+            .span(&cam.view(v.extent()).unwrap().ray(4, 4))
+            .count;
         assert!(cnt == 10 || cnt == 11, "{cnt}");
         let a = 1.0 - 0.9f32.powi(cnt as i32);
         let p = img.pixels[4 * 8 + 4];
-        assert!((p[3] - a).abs() < 1e-5 && (p[1] - 0.5 * a).abs() < 1e-5, "{p:?} vs {a}");
+        assert!(
+            (p[3] - a).abs() < 1e-5 && (p[1] - 0.5 * a).abs() < 1e-5,
+            "{p:?} vs {a}"
+        );
     }
 }

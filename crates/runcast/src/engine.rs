@@ -34,7 +34,12 @@ pub enum Strategy {
 }
 
 impl Strategy {
-    pub const ALL: [Strategy; 4] = [Strategy::Samples, Strategy::Decode, Strategy::Table, Strategy::Exact];
+    pub const ALL: [Strategy; 4] = [
+        Strategy::Samples,
+        Strategy::Decode,
+        Strategy::Table,
+        Strategy::Exact,
+    ];
     pub fn parse(s: &str) -> Option<Self> {
         Some(match s {
             "samples" => Strategy::Samples,
@@ -117,7 +122,11 @@ impl SampleImage {
             sp.extend(r.2);
         }
         let shades = runs.shade.is_some().then_some((d, sp));
-        Ok(SampleImage { values, offsets, shades })
+        Ok(SampleImage {
+            values,
+            offsets,
+            shades,
+        })
     }
 
     /// Expands a RunImage: the original samples when it is lossless.
@@ -130,14 +139,24 @@ impl SampleImage {
             acc += s.count as u64;
             offsets.push(acc);
         }
-        let per: Vec<Vec<i32>> = (0..n).into_par_iter().map(|i| runs.decode_ray(i)).collect::<Result<_>>()?;
+        let per: Vec<Vec<i32>> = (0..n)
+            .into_par_iter()
+            .map(|i| runs.decode_ray(i))
+            .collect::<Result<_>>()?;
         let values = per.concat();
         let shades = match &runs.shade {
             Some(sh) => {
                 let dec = |s: &Streams| -> Result<Vec<u8>> {
                     let v: Vec<Vec<i32>> = (0..n)
                         .into_par_iter()
-                        .map(|i| crate::codec::decode(s.get(i), Width::U8, (0, 255), runs.segments[i].count as usize))
+                        .map(|i| {
+                            crate::codec::decode(
+                                s.get(i),
+                                Width::U8,
+                                (0, 255),
+                                runs.segments[i].count as usize,
+                            )
+                        })
                         .collect::<Result<_>>()?;
                     Ok(v.concat().into_iter().map(|x| x as u8).collect())
                 };
@@ -145,7 +164,11 @@ impl SampleImage {
             }
             None => None,
         };
-        Ok(SampleImage { values, offsets, shades })
+        Ok(SampleImage {
+            values,
+            offsets,
+            shades,
+        })
     }
 }
 
@@ -166,7 +189,15 @@ struct Cursor<'a> {
 impl<'a> Cursor<'a> {
     #[inline(always)]
     fn new(b: &'a [u8], w: Width) -> Self {
-        Cursor { b, pos: 0, w, started: false, prev: 0, poly: (0, 0, 0, 1), list_left: 0 }
+        Cursor {
+            b,
+            pos: 0,
+            w,
+            started: false,
+            prev: 0,
+            poly: (0, 0, 0, 1),
+            list_left: 0,
+        }
     }
 
     /// Advances past `n` samples, jumping whole runs where it can.
@@ -206,7 +237,9 @@ impl<'a> Cursor<'a> {
                 }
                 continue;
             }
-            let Some(&h) = self.b.get(self.pos) else { return };
+            let Some(&h) = self.b.get(self.pos) else {
+                return;
+            };
             self.pos += 1;
             let len = (h & 0x7f) as i32 + 1;
             if h & POLY != 0 {
@@ -248,7 +281,9 @@ impl<'a> Cursor<'a> {
                 }
                 return self.prev;
             }
-            let Some(&h) = self.b.get(self.pos) else { return self.prev };
+            let Some(&h) = self.b.get(self.pos) else {
+                return self.prev;
+            };
             self.pos += 1;
             let len = (h & 0x7f) as i32 + 1;
             if h & POLY != 0 {
@@ -283,7 +318,11 @@ const BINS: u32 = 64;
 fn bin_mask(dmin: i32, dlen: u32, lo: i32, hi: i32) -> u64 {
     let b = |v: i32| (((v - dmin) as u64 * BINS as u64) / dlen as u64).min(BINS as u64 - 1);
     let (a, z) = (b(lo), b(hi));
-    let upto = if z == 63 { u64::MAX } else { (1u64 << (z + 1)) - 1 };
+    let upto = if z == 63 {
+        u64::MAX
+    } else {
+        (1u64 << (z + 1)) - 1
+    };
     upto & !((1u64 << a) - 1)
 }
 
@@ -294,7 +333,8 @@ impl Pieces {
         let n = runs.pixel_count();
         // Rows in parallel with local dictionaries, merged after.
         let w = runs.width as usize;
-        let rows: Vec<(Vec<u32>, Vec<u64>, Vec<u64>, Vec<(i32, i32, u8)>)> = (0..runs.height as usize)
+        let rows: Vec<(Vec<u32>, Vec<u64>, Vec<u64>, Vec<(i32, i32, u8)>)> = (0..runs.height
+            as usize)
             .into_par_iter()
             .map(|y| -> Result<_> {
                 let mut map: FxHashMap<(i32, i32, u8), u32> = FxHashMap::default();
@@ -305,8 +345,11 @@ impl Pieces {
                 for i in y * w..(y + 1) * w {
                     let before = ids.len();
                     let mut mask = 0u64;
-                    let (first, mut it) =
-                        crate::codec::Runs::new(runs.density.get(i), runs.value_width, (runs.domain.min, runs.domain.max))?;
+                    let (first, mut it) = crate::codec::Runs::new(
+                        runs.density.get(i),
+                        runs.value_width,
+                        (runs.domain.min, runs.domain.max),
+                    )?;
                     if let Some(f) = first {
                         ids.push((f - dmin) as u32);
                         mask |= bin_mask(dmin, dlen, f, f);
@@ -356,7 +399,13 @@ impl Pieces {
                     })
                 })
                 .collect();
-            ids.extend(rids.iter().map(|&id| if id >= dlen { dlen + remap[(id - dlen) as usize] } else { id }));
+            ids.extend(rids.iter().map(|&id| {
+                if id >= dlen {
+                    dlen + remap[(id - dlen) as usize]
+                } else {
+                    id
+                }
+            }));
             for l in lens {
                 let last = *offsets.last().unwrap_or(&0);
                 offsets.push(last + l);
@@ -364,9 +413,17 @@ impl Pieces {
             masks.extend(rmasks);
         }
         if polys.len() as u64 + dlen as u64 > u32::MAX as u64 {
-            return Err(Error::Invalid("too many distinct runs for the exact cache".into()));
+            return Err(Error::Invalid(
+                "too many distinct runs for the exact cache".into(),
+            ));
         }
-        Ok(Pieces { ids, offsets, polys, masks, dlen })
+        Ok(Pieces {
+            ids,
+            offsets,
+            polys,
+            masks,
+            dlen,
+        })
     }
 
     fn bytes(&self) -> usize {
@@ -401,7 +458,11 @@ pub const TABLE_SPLIT_RATIO: f32 = 3.0;
 impl Table {
     fn build(runs: &RunImage) -> Result<Self> {
         let dlen = runs.domain.len() as u32;
-        let div = if dlen <= 256 { 1 } else { dlen.div_ceil(TABLE_BINS_WIDE.min(dlen)) };
+        let div = if dlen <= 256 {
+            1
+        } else {
+            dlen.div_ceil(TABLE_BINS_WIDE.min(dlen))
+        };
         let bins = dlen.div_ceil(div);
         let nb = (bins * bins) as usize;
         let dmin = runs.domain.min;
@@ -410,10 +471,16 @@ impl Table {
             .try_fold(
                 || (vec![0u64; nb], vec![0u32; nb]),
                 |(mut sum, mut cnt), i| -> Result<_> {
-                    let (_, mut it) = crate::codec::Runs::new(runs.density.get(i), runs.value_width, (runs.domain.min, runs.domain.max))?;
+                    let (_, mut it) = crate::codec::Runs::new(
+                        runs.density.get(i),
+                        runs.value_width,
+                        (runs.domain.min, runs.domain.max),
+                    )?;
                     while let Some(r) = it.next_run()? {
                         if let crate::codec::Run::Poly { start, end, len } = r {
-                            let k = (((start - dmin) as u32 / div) * bins + (end - dmin) as u32 / div) as usize;
+                            let k = (((start - dmin) as u32 / div) * bins
+                                + (end - dmin) as u32 / div)
+                                as usize;
                             sum[k] += len as u64;
                             cnt[k] += 1;
                         }
@@ -429,8 +496,18 @@ impl Table {
                     Ok((s, c))
                 },
             )?;
-        let lavg = sums.0.iter().zip(&sums.1).map(|(&s, &c)| if c == 0 { 0.0 } else { s as f32 / c as f32 }).collect();
-        Ok(Table { bins, shift_div: div, lavg, entries: vec![[0.0; 4]; nb] })
+        let lavg = sums
+            .0
+            .iter()
+            .zip(&sums.1)
+            .map(|(&s, &c)| if c == 0 { 0.0 } else { s as f32 / c as f32 })
+            .collect();
+        Ok(Table {
+            bins,
+            shift_div: div,
+            lavg,
+            entries: vec![[0.0; 4]; nb],
+        })
     }
 
     /// Representative domain value of a bin (its centre).
@@ -517,7 +594,13 @@ pub struct Engine {
 
 impl Engine {
     pub fn new(runs: RunImage) -> Self {
-        Engine { runs, samples: None, pieces: None, exact: None, table: None }
+        Engine {
+            runs,
+            samples: None,
+            pieces: None,
+            exact: None,
+            table: None,
+        }
     }
     pub fn runs(&self) -> &RunImage {
         &self.runs
@@ -527,7 +610,10 @@ impl Engine {
         self.pieces.as_ref().map_or(0, |p| p.bytes())
             + self.exact.as_ref().map_or(0, |e| e.entries.len() * 16)
             + self.table.as_ref().map_or(0, |t| t.0.entries.len() * 20)
-            + self.samples.as_ref().map_or(0, |s| s.values.len() * self.runs.value_width.bytes())
+            + self
+                .samples
+                .as_ref()
+                .map_or(0, |s| s.values.len() * self.runs.value_width.bytes())
     }
     /// Number of distinct POLY runs (after the exact strategy has run once).
     pub fn distinct_polys(&self) -> Option<usize> {
@@ -551,15 +637,25 @@ impl Engine {
         match strategy {
             Strategy::Samples if self.samples.is_none() => {
                 let o = &self.runs.options;
-                if o.threshold != 0 || (self.runs.shade.is_some() && o.shade_threshold * 255.0 >= 1.0) {
-                    return Err(Error::Invalid("the samples strategy on lossy runs needs the volume (attach_samples)".into()));
+                if o.threshold != 0
+                    || (self.runs.shade.is_some() && o.shade_threshold * 255.0 >= 1.0)
+                {
+                    return Err(Error::Invalid(
+                        "the samples strategy on lossy runs needs the volume (attach_samples)"
+                            .into(),
+                    ));
                 }
                 self.samples = Some(SampleImage::from_runs(&self.runs)?)
             }
-            Strategy::Exact if self.pieces.is_none() => self.pieces = Some(Pieces::build(&self.runs)?),
+            Strategy::Exact if self.pieces.is_none() => {
+                self.pieces = Some(Pieces::build(&self.runs)?)
+            }
             Strategy::Table if self.table.is_none() => {
                 let t = Table::build(&self.runs)?;
-                let lut = Lut { domain: self.runs.domain, entries: vec![[f32::NAN; 4]; self.runs.domain.len()] };
+                let lut = Lut {
+                    domain: self.runs.domain,
+                    entries: vec![[f32::NAN; 4]; self.runs.domain.len()],
+                };
                 self.table = Some((t, lut));
             }
             _ => {}
@@ -568,17 +664,34 @@ impl Engine {
     }
 
     /// Renders the view under `lut`. `coefficients` are required for shaded run images.
-    pub fn render(&mut self, lut: &Lut, strategy: Strategy, coefficients: Option<Coefficients>) -> Result<(Image, FrameStats)> {
+    pub fn render(
+        &mut self,
+        lut: &Lut,
+        strategy: Strategy,
+        coefficients: Option<Coefficients>,
+    ) -> Result<(Image, FrameStats)> {
         let start = std::time::Instant::now();
         if lut.domain != self.runs.domain {
-            return Err(Error::Invalid("transfer function was rasterised for another volume".into()));
+            return Err(Error::Invalid(
+                "transfer function was rasterised for another volume".into(),
+            ));
         }
         let shaded = self.runs.shade.is_some();
         let coef = match (shaded, coefficients) {
             (true, Some(c)) => Some(c),
             (true, None) => {
-                let l = self.runs.options.settings.shading.clone().unwrap_or_default();
-                Some(Coefficients { ambient: l.ambient, diffuse: l.diffuse, specular: l.specular })
+                let l = self
+                    .runs
+                    .options
+                    .settings
+                    .shading
+                    .clone()
+                    .unwrap_or_default();
+                Some(Coefficients {
+                    ambient: l.ambient,
+                    diffuse: l.diffuse,
+                    specular: l.specular,
+                })
             }
             (false, _) => None,
         };
@@ -588,14 +701,19 @@ impl Engine {
         let mut stats = FrameStats::default();
         let image = match (strategy, coef) {
             (Strategy::Samples, c) => {
-                let s = self.samples.as_ref().ok_or_else(|| Error::Invalid("no sample cache".into()))?;
+                let s = self
+                    .samples
+                    .as_ref()
+                    .ok_or_else(|| Error::Invalid("no sample cache".into()))?;
                 stats.pixels_recomposited = (w * h) as usize;
                 per_pixel(w, h, |i| samples_pixel(s, lut, i, ert, c))
             }
             (Strategy::Decode, None) => {
                 stats.pixels_recomposited = (w * h) as usize;
                 let r = &self.runs;
-                per_pixel(w, h, |i| decode_pixel(r.density.get(i), r.value_width, lut, ert))
+                per_pixel(w, h, |i| {
+                    decode_pixel(r.density.get(i), r.value_width, lut, ert)
+                })
             }
             (Strategy::Decode | Strategy::Exact | Strategy::Table, Some(c)) => {
                 // Two unsynchronised run streams make cached composites ambiguous (paper §4);
@@ -607,7 +725,10 @@ impl Engine {
                 per_pixel(w, h, |i| shaded_pixel(r, i, lut, &vis, ert, c, skip))
             }
             (Strategy::Table, None) => {
-                let (table, prev) = self.table.as_mut().ok_or_else(|| Error::Invalid("no table".into()))?;
+                let (table, prev) = self
+                    .table
+                    .as_mut()
+                    .ok_or_else(|| Error::Invalid("no table".into()))?;
                 if let Some(ch) = prev.changed_range(lut) {
                     stats.entries_recomputed = table.update(lut, ch);
                     *prev = lut.clone();
@@ -615,7 +736,9 @@ impl Engine {
                 let table = &*table;
                 let r = &self.runs;
                 stats.pixels_recomposited = (w * h) as usize;
-                per_pixel(w, h, |i| table_pixel(r.density.get(i), r.value_width, lut, table, ert))
+                per_pixel(w, h, |i| {
+                    table_pixel(r.density.get(i), r.value_width, lut, table, ert)
+                })
             }
             (Strategy::Exact, None) => self.render_exact(lut, &mut stats)?,
         };
@@ -624,7 +747,10 @@ impl Engine {
     }
 
     fn render_exact(&mut self, lut: &Lut, stats: &mut FrameStats) -> Result<Image> {
-        let p = self.pieces.as_ref().ok_or_else(|| Error::Invalid("no pieces".into()))?;
+        let p = self
+            .pieces
+            .as_ref()
+            .ok_or_else(|| Error::Invalid("no pieces".into()))?;
         let ert = self.runs.options.settings.ert;
         let (w, h) = (self.runs.width, self.runs.height);
         let dlen = p.dlen as usize;
@@ -632,7 +758,10 @@ impl Engine {
         let mut state = match self.exact.take() {
             Some(s) if s.coefficients.is_none() => s,
             _ => ExactState {
-                lut: Lut { domain: lut.domain, entries: vec![[f32::NAN; 4]; dlen] },
+                lut: Lut {
+                    domain: lut.domain,
+                    entries: vec![[f32::NAN; 4]; dlen],
+                },
                 entries: vec![[0.0; 4]; dlen + p.polys.len()],
                 image: Image::new(w, h),
                 coefficients: None,
@@ -644,38 +773,49 @@ impl Engine {
             self.exact = Some(state);
             return Ok(img);
         };
-        let (lo, hi) = if fresh { (lut.domain.min, lut.domain.max) } else { (lo, hi) };
+        let (lo, hi) = if fresh {
+            (lut.domain.min, lut.domain.max)
+        } else {
+            (lo, hi)
+        };
         // Entries: single samples are the LUT; POLYs whose value interval meets the change.
         state.entries[..dlen].copy_from_slice(&lut.entries);
         let tail = &mut state.entries[dlen..];
         let recomputed = std::sync::atomic::AtomicUsize::new(0);
-        tail.par_chunks_mut(4096).zip(p.polys.par_chunks(4096)).for_each(|(out, keys)| {
-            let mut n = 0;
-            for (o, &(s, e, l)) in out.iter_mut().zip(keys) {
-                if s.min(e) <= hi && s.max(e) >= lo {
-                    *o = composite_poly(lut, s, e, l as i32);
-                    n += 1;
+        tail.par_chunks_mut(4096)
+            .zip(p.polys.par_chunks(4096))
+            .for_each(|(out, keys)| {
+                let mut n = 0;
+                for (o, &(s, e, l)) in out.iter_mut().zip(keys) {
+                    if s.min(e) <= hi && s.max(e) >= lo {
+                        *o = composite_poly(lut, s, e, l as i32);
+                        n += 1;
+                    }
                 }
-            }
-            recomputed.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
-        });
+                recomputed.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
+            });
         stats.entries_recomputed = recomputed.into_inner();
         let changed = bin_mask(dmin, dlen as u32, lo, hi);
         let entries = &state.entries;
         let count = std::sync::atomic::AtomicUsize::new(0);
         let wu = w as usize;
-        state.image.pixels.par_chunks_mut(wu).enumerate().for_each(|(y, row)| {
-            let mut n = 0;
-            for (x, px) in row.iter_mut().enumerate() {
-                let i = y * wu + x;
-                if !fresh && p.masks[i] & changed == 0 {
-                    continue;
+        state
+            .image
+            .pixels
+            .par_chunks_mut(wu)
+            .enumerate()
+            .for_each(|(y, row)| {
+                let mut n = 0;
+                for (x, px) in row.iter_mut().enumerate() {
+                    let i = y * wu + x;
+                    if !fresh && p.masks[i] & changed == 0 {
+                        continue;
+                    }
+                    n += 1;
+                    *px = exact_pixel(p, i, entries, lut, ert);
                 }
-                n += 1;
-                *px = exact_pixel(p, i, entries, lut, ert);
-            }
-            count.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
-        });
+                count.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
+            });
         stats.pixels_recomposited = count.into_inner();
         state.lut = lut.clone();
         let img = state.image.clone();
@@ -687,11 +827,14 @@ impl Engine {
 fn per_pixel(w: u32, h: u32, f: impl Fn(usize) -> [f32; 4] + Sync) -> Image {
     let mut img = Image::new(w, h);
     let wu = w as usize;
-    img.pixels.par_chunks_mut(wu).enumerate().for_each(|(y, row)| {
-        for (x, px) in row.iter_mut().enumerate() {
-            *px = f(y * wu + x);
-        }
-    });
+    img.pixels
+        .par_chunks_mut(wu)
+        .enumerate()
+        .for_each(|(y, row)| {
+            for (x, px) in row.iter_mut().enumerate() {
+                *px = f(y * wu + x);
+            }
+        });
     img
 }
 
@@ -808,7 +951,13 @@ fn table_pixel(b: &[u8], w: Width, lut: &Lut, table: &Table, ert: f32) -> [f32; 
 }
 
 #[inline]
-fn samples_pixel(s: &SampleImage, lut: &Lut, i: usize, ert: f32, c: Option<Coefficients>) -> [f32; 4] {
+fn samples_pixel(
+    s: &SampleImage,
+    lut: &Lut,
+    i: usize,
+    ert: f32,
+    c: Option<Coefficients>,
+) -> [f32; 4] {
     let mut acc = Accum::default();
     let (a, b) = (s.offsets[i] as usize, s.offsets[i + 1] as usize);
     for (k, &v) in s.values[a..b].iter().enumerate() {
@@ -817,7 +966,14 @@ fn samples_pixel(s: &SampleImage, lut: &Lut, i: usize, ert: f32, c: Option<Coeff
             continue;
         }
         if let (Some(c), Some((d, sp))) = (c, &s.shades) {
-            e = shade(e, c.ambient, c.diffuse, c.specular, d[a + k] as f32 / 255.0, sp[a + k] as f32 / 255.0);
+            e = shade(
+                e,
+                c.ambient,
+                c.diffuse,
+                c.specular,
+                d[a + k] as f32 / 255.0,
+                sp[a + k] as f32 / 255.0,
+            );
         }
         acc.add(e);
         if acc.alpha() >= ert {
@@ -828,7 +984,15 @@ fn samples_pixel(s: &SampleImage, lut: &Lut, i: usize, ert: f32, c: Option<Coeff
 }
 
 #[inline]
-fn shaded_pixel(r: &RunImage, i: usize, lut: &Lut, vis: &[u32], ert: f32, c: Coefficients, skip: bool) -> [f32; 4] {
+fn shaded_pixel(
+    r: &RunImage,
+    i: usize,
+    lut: &Lut,
+    vis: &[u32],
+    ert: f32,
+    c: Coefficients,
+    skip: bool,
+) -> [f32; 4] {
     let Some(sh) = &r.shade else { return [0.0; 4] };
     let mut acc = Accum::default();
     let b = r.density.get(i);
@@ -850,7 +1014,14 @@ fn shaded_pixel(r: &RunImage, i: usize, lut: &Lut, vis: &[u32], ert: f32, c: Coe
             sc.skip(*pending);
             *pending = 0;
             let (d, s) = (dc.next(), sc.next());
-            acc.add(shade(e, c.ambient, c.diffuse, c.specular, d as f32 / 255.0, s as f32 / 255.0));
+            acc.add(shade(
+                e,
+                c.ambient,
+                c.diffuse,
+                c.specular,
+                d as f32 / 255.0,
+                s as f32 / 255.0,
+            ));
         } else {
             *pending += 1;
         }
@@ -899,6 +1070,7 @@ fn shaded_pixel(r: &RunImage, i: usize, lut: &Lut, vis: &[u32], ert: f32, c: Coe
 
 #[cfg(test)]
 mod tests {
+    use super::Strategy;
     use super::*;
     use crate::camera::Camera;
     use crate::codec::Encoder;
@@ -907,20 +1079,29 @@ mod tests {
     use crate::transfer::{LutContext, TransferFunction, Units};
     use crate::volume::Volume;
     use proptest::prelude::{ProptestConfig, prop_assert, proptest};
-    use super::Strategy;
 
     fn vol() -> Volume {
         crate::phantom::from_spec("shepp-logan:48", 1 << 24).unwrap()
     }
     fn cam() -> Camera {
-        Camera { width: 40, height: 36, azimuth: 25.0, elevation: 15.0, ..Default::default() }
+        Camera {
+            width: 40,
+            height: 36,
+            azimuth: 25.0,
+            elevation: 15.0,
+            ..Default::default()
+        }
     }
     fn tf(points: &[(f64, f64)]) -> TransferFunction {
         TransferFunction {
             name: String::new(),
             units: Units::Data,
             opacity: points.iter().map(|&(x, a)| [x, a]).collect(),
-            color: vec![[0.0, 1.0, 0.2, 0.1], [128.0, 0.2, 1.0, 0.3], [255.0, 0.3, 0.4, 1.0]],
+            color: vec![
+                [0.0, 1.0, 0.2, 0.1],
+                [128.0, 0.2, 1.0, 0.3],
+                [255.0, 0.3, 0.4, 1.0],
+            ],
             shading: None,
         }
     }
@@ -929,7 +1110,12 @@ mod tests {
         if shading {
             settings.shading = Some(Default::default());
         }
-        let opts = BuildOptions { threshold, settings, shade_threshold: if threshold == 0 { 0.0 } else { 0.1 }, ..Default::default() };
+        let opts = BuildOptions {
+            threshold,
+            settings,
+            shade_threshold: if threshold == 0 { 0.0 } else { 0.1 },
+            ..Default::default()
+        };
         Engine::new(RunImage::build(v, &cam(), &opts, &no_progress).unwrap())
     }
 
@@ -939,16 +1125,33 @@ mod tests {
         for shading in [false, true] {
             let mut e0 = engine(&v, 0, shading);
             let ctx = LutContext::new(&v, e0.runs().step_ratio);
-            let lut = Lut::new(&tf(&[(0.0, 0.0), (40.0, 0.0), (60.0, 0.2), (255.0, 0.9)]), &ctx);
+            let lut = Lut::new(
+                &tf(&[(0.0, 0.0), (40.0, 0.0), (60.0, 0.2), (255.0, 0.9)]),
+                &ctx,
+            );
             let (dec, _) = e0.render(&lut, Strategy::Decode, None).unwrap();
             e0.attach_samples(&v).unwrap();
             let (smp, _) = e0.render(&lut, Strategy::Samples, None).unwrap();
             let (ex, _) = e0.render(&lut, Strategy::Exact, None).unwrap();
-            assert!(dec.max_diff(&smp) < 1e-6, "samples vs decode {}", dec.max_diff(&smp));
-            assert!(dec.max_diff(&ex) <= 1.0 / 255.0, "exact vs decode {}", dec.max_diff(&ex));
+            assert!(
+                dec.max_diff(&smp) < 1e-6,
+                "samples vs decode {}",
+                dec.max_diff(&smp)
+            );
+            assert!(
+                dec.max_diff(&ex) <= 1.0 / 255.0,
+                "exact vs decode {}",
+                dec.max_diff(&ex)
+            );
             let settings = e0.runs().options.settings.clone();
-            let direct = DirectRenderer::new(&v, &cam(), &settings).unwrap().render(&lut);
-            assert!(direct.max_diff(&smp) < 1e-5, "direct vs samples {} (shaded {shading})", direct.max_diff(&smp));
+            let direct = DirectRenderer::new(&v, &cam(), &settings)
+                .unwrap()
+                .render(&lut);
+            assert!(
+                direct.max_diff(&smp) < 1e-5,
+                "direct vs samples {} (shaded {shading})",
+                direct.max_diff(&smp)
+            );
             let (tab, _) = e0.render(&lut, Strategy::Table, None).unwrap();
             assert!(tab.psnr(&dec) > 20.0, "table psnr {}", tab.psnr(&dec));
         }
@@ -979,7 +1182,10 @@ mod tests {
         let mut e5 = engine(&v, 5, false);
         assert!(e5.runs().stats.density_bytes < e0.runs().stats.density_bytes);
         let ctx = LutContext::new(&v, e0.runs().step_ratio);
-        let lut = Lut::new(&tf(&[(0.0, 0.0), (40.0, 0.0), (60.0, 0.2), (255.0, 0.9)]), &ctx);
+        let lut = Lut::new(
+            &tf(&[(0.0, 0.0), (40.0, 0.0), (60.0, 0.2), (255.0, 0.9)]),
+            &ctx,
+        );
         let (a, _) = e0.render(&lut, Strategy::Exact, None).unwrap();
         let (b, _) = e5.render(&lut, Strategy::Exact, None).unwrap();
         assert!(a.psnr(&b) > 25.0, "{}", a.psnr(&b));
@@ -990,8 +1196,17 @@ mod tests {
     #[test]
     fn knots_and_smoothing_build() {
         let v = vol();
-        for (enc, sm) in [(Encoder::Knots, Smoothing::None), (Encoder::Greedy, Smoothing::Median3), (Encoder::Knots, Smoothing::Box3)] {
-            let opts = BuildOptions { threshold: 3, encoder: enc, smooth: sm, ..Default::default() };
+        for (enc, sm) in [
+            (Encoder::Knots, Smoothing::None),
+            (Encoder::Greedy, Smoothing::Median3),
+            (Encoder::Knots, Smoothing::Box3),
+        ] {
+            let opts = BuildOptions {
+                threshold: 3,
+                encoder: enc,
+                smooth: sm,
+                ..Default::default()
+            };
             let r = RunImage::build(&v, &cam(), &opts, &no_progress).unwrap();
             r.validate().unwrap();
         }

@@ -17,7 +17,9 @@ pub enum Error {
     Format(String),
     #[error("unsupported: {0}")]
     Unsupported(String),
-    #[error("volume too large: {voxels} voxels exceeds the limit of {limit} (raise it with --max-voxels)")]
+    #[error(
+        "volume too large: {voxels} voxels exceeds the limit of {limit} (raise it with --max-voxels)"
+    )]
     TooLarge { voxels: u128, limit: u64 },
     #[error("invalid transfer function: {0}")]
     TransferFunction(String),
@@ -33,7 +35,10 @@ pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 impl Error {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        Error::Io { path: path.into(), source }
+        Error::Io {
+            path: path.into(),
+            source,
+        }
     }
     pub(crate) fn format(msg: impl Into<String>) -> Self {
         Error::Format(msg.into())

@@ -13,7 +13,11 @@ pub struct Image {
 
 impl Image {
     pub fn new(width: u32, height: u32) -> Self {
-        Image { width, height, pixels: vec![[0.0; 4]; width as usize * height as usize] }
+        Image {
+            width,
+            height,
+            pixels: vec![[0.0; 4]; width as usize * height as usize],
+        }
     }
 
     /// 8-bit RGBA composited over an opaque background colour.
@@ -80,19 +84,36 @@ pub fn encode_png_rgba8(rgba: &[u8], width: u32, height: u32, fast: bool) -> Res
     let mut enc = png::Encoder::new(&mut out, width, height);
     enc.set_color(png::ColorType::Rgba);
     enc.set_depth(png::BitDepth::Eight);
-    enc.set_compression(if fast { png::Compression::Fastest } else { png::Compression::Balanced });
-    let mut w = enc.write_header().map_err(|e| Error::Invalid(format!("PNG: {e}")))?;
-    w.write_image_data(rgba).map_err(|e| Error::Invalid(format!("PNG: {e}")))?;
-    w.finish().map_err(|e| Error::Invalid(format!("PNG: {e}")))?;
+    enc.set_compression(if fast {
+        png::Compression::Fastest
+    } else {
+        png::Compression::Balanced
+    });
+    let mut w = enc
+        .write_header()
+        .map_err(|e| Error::Invalid(format!("PNG: {e}")))?;
+    w.write_image_data(rgba)
+        .map_err(|e| Error::Invalid(format!("PNG: {e}")))?;
+    w.finish()
+        .map_err(|e| Error::Invalid(format!("PNG: {e}")))?;
     Ok(out)
 }
 
 /// Writes `bytes` to a temporary file beside `path`, syncs it and renames it over `path`.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     use std::io::Write;
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let name = path.file_name().ok_or_else(|| Error::Invalid(format!("{} is not a file name", path.display())))?;
-    let tmp = dir.join(format!(".{}.{}.tmp", name.to_string_lossy(), std::process::id()));
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let name = path
+        .file_name()
+        .ok_or_else(|| Error::Invalid(format!("{} is not a file name", path.display())))?;
+    let tmp = dir.join(format!(
+        ".{}.{}.tmp",
+        name.to_string_lossy(),
+        std::process::id()
+    ));
     let res = (|| {
         let mut f = std::fs::File::create(&tmp)?;
         f.write_all(bytes)?;

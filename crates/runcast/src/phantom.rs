@@ -10,13 +10,18 @@ pub fn from_spec(spec: &str, max_voxels: u64) -> Result<Volume> {
     let (name, n) = match spec.split_once(':') {
         Some((name, n)) => (
             name,
-            Some(n.parse::<usize>().map_err(|_| Error::Invalid(format!("phantom size '{n}' is not a number")))?),
+            Some(
+                n.parse::<usize>()
+                    .map_err(|_| Error::Invalid(format!("phantom size '{n}' is not a number")))?,
+            ),
         ),
         None => (spec, None),
     };
     let check = |n: usize| -> Result<usize> {
         if !(2..=4096).contains(&n) {
-            return Err(Error::Invalid(format!("phantom size {n} must be within 2..=4096")));
+            return Err(Error::Invalid(format!(
+                "phantom size {n} must be within 2..=4096"
+            )));
         }
         check_voxels([n as u64; 3], max_voxels)?;
         Ok(n)
@@ -51,7 +56,14 @@ pub fn shepp_logan(n: usize) -> Result<Volume> {
         .iter()
         .map(|e| {
             let (phi, theta, psi) = (e[7].to_radians(), e[8].to_radians(), e[9].to_radians());
-            let (cp, sp, ct, st, cs, ss) = (phi.cos(), phi.sin(), theta.cos(), theta.sin(), psi.cos(), psi.sin());
+            let (cp, sp, ct, st, cs, ss) = (
+                phi.cos(),
+                phi.sin(),
+                theta.cos(),
+                theta.sin(),
+                psi.cos(),
+                psi.sin(),
+            );
             let r = [
                 [cp * cs - ct * sp * ss, sp * cs + ct * cp * ss, ss * st],
                 [-cp * ss - ct * sp * cs, -sp * ss + ct * cp * cs, cs * st],
@@ -65,29 +77,31 @@ pub fn shepp_logan(n: usize) -> Result<Volume> {
         .collect();
     let coord = |i: usize| (2.0 * i as f64 + 1.0) / n as f64 - 1.0;
     let mut data = vec![0u8; n * n * n];
-    data.par_chunks_mut(n * n).enumerate().for_each(|(z, slab)| {
-        let pz = coord(z);
-        for y in 0..n {
-            let py = coord(y);
-            for x in 0..n {
-                let px = coord(x);
-                let mut v = 0.0;
-                for (m, c, a, w) in &ells {
-                    let d = [px - c[0], py - c[1], pz - c[2]];
-                    let s: f64 = (0..3)
-                        .map(|i| {
-                            let t = m[i][0] * d[0] + m[i][1] * d[1] + m[i][2] * d[2];
-                            t * t
-                        })
-                        .sum();
-                    // Edges ramp over about one voxel, so rays see no staircase.
-                    let cover = ((1.0 - s.sqrt()) / w + 0.5).clamp(0.0, 1.0);
-                    v += a * cover;
+    data.par_chunks_mut(n * n)
+        .enumerate()
+        .for_each(|(z, slab)| {
+            let pz = coord(z);
+            for y in 0..n {
+                let py = coord(y);
+                for x in 0..n {
+                    let px = coord(x);
+                    let mut v = 0.0;
+                    for (m, c, a, w) in &ells {
+                        let d = [px - c[0], py - c[1], pz - c[2]];
+                        let s: f64 = (0..3)
+                            .map(|i| {
+                                let t = m[i][0] * d[0] + m[i][1] * d[1] + m[i][2] * d[2];
+                                t * t
+                            })
+                            .sum();
+                        // Edges ramp over about one voxel, so rays see no staircase.
+                        let cover = ((1.0 - s.sqrt()) / w + 0.5).clamp(0.0, 1.0);
+                        v += a * cover;
+                    }
+                    slab[y * n + x] = (v * 255.0).round().clamp(0.0, 255.0) as u8;
                 }
-                slab[y * n + x] = (v * 255.0).round().clamp(0.0, 255.0) as u8;
             }
-        }
-    });
+        });
     Ok(Volume::new([n; 3], [1.0; 3], Scalars::U8(data))?
         .with_metadata("phantom", format!("3D Shepp-Logan (modified), {n}^3")))
 }
@@ -99,20 +113,27 @@ pub fn marschner_lobb(n: usize) -> Result<Volume> {
     const ALPHA: f64 = 0.25;
     let coord = |i: usize| 2.0 * i as f64 / (n - 1) as f64 - 1.0;
     let mut data = vec![0f32; n * n * n];
-    data.par_chunks_mut(n * n).enumerate().for_each(|(z, slab)| {
-        let pz = coord(z);
-        for y in 0..n {
-            for x in 0..n {
-                let (px, py) = (coord(x), coord(y));
-                let r = (px * px + py * py).sqrt();
-                let rho_r = (2.0 * PI * FM * (PI * r / 2.0).cos()).cos();
-                let v = (1.0 - (PI * pz / 2.0).sin() + ALPHA * (1.0 + rho_r)) / (2.0 * (1.0 + ALPHA));
-                slab[y * n + x] = v as f32;
+    data.par_chunks_mut(n * n)
+        .enumerate()
+        .for_each(|(z, slab)| {
+            let pz = coord(z);
+            for y in 0..n {
+                for x in 0..n {
+                    let (px, py) = (coord(x), coord(y));
+                    let r = (px * px + py * py).sqrt();
+                    let rho_r = (2.0 * PI * FM * (PI * r / 2.0).cos()).cos();
+                    let v = (1.0 - (PI * pz / 2.0).sin() + ALPHA * (1.0 + rho_r))
+                        / (2.0 * (1.0 + ALPHA));
+                    slab[y * n + x] = v as f32;
+                }
             }
-        }
-    });
-    Ok(Volume::new([n; 3], [1.0; 3], Scalars::F32(data))?
-        .with_metadata("phantom", format!("Marschner-Lobb (fM = 6, alpha = 0.25), {n}^3")))
+        });
+    Ok(
+        Volume::new([n; 3], [1.0; 3], Scalars::F32(data))?.with_metadata(
+            "phantom",
+            format!("Marschner-Lobb (fM = 6, alpha = 0.25), {n}^3"),
+        ),
+    )
 }
 
 #[cfg(test)]
@@ -122,7 +143,9 @@ mod tests {
     #[test]
     fn shepp_logan_has_skull_and_brain() {
         let v = from_spec("shepp-logan:64", 1 << 20).unwrap();
-        let Scalars::U8(d) = v.scalars() else { panic!() };
+        let Scalars::U8(d) = v.scalars() else {
+            panic!()
+        };
         let at = |x: usize, y: usize, z: usize| d[(z * 64 + y) * 64 + x];
         assert_eq!(at(0, 0, 0), 0); // outside
         let skull = (0..16).map(|y| at(32, y, 32)).max().unwrap();

@@ -194,7 +194,8 @@ pub(crate) fn sample_rows<R: Send>(
                     dif.clear();
                     spec.clear();
                     for k in 0..span.count as i64 {
-                        let (d, s) = sh.factors(sampler.gradient(sampler.position(&ray, span.first + k)));
+                        let (d, s) =
+                            sh.factors(sampler.gradient(sampler.position(&ray, span.first + k)));
                         dif.push(unit_to_u8(d));
                         spec.push(unit_to_u8(s));
                     }
@@ -203,7 +204,10 @@ pub(crate) fn sample_rows<R: Send>(
                     (&dif[..], &spec[..])
                 });
                 f(&mut row, span, &q, shades);
-                segs.push(RaySegment { first: span.first, count: span.count });
+                segs.push(RaySegment {
+                    first: span.first,
+                    count: span.count,
+                });
             }
             let d = done.fetch_add(1, Ordering::Relaxed) + 1;
             progress(d, h);
@@ -248,13 +252,18 @@ impl RunImage {
     ) -> Result<Self> {
         let start = std::time::Instant::now();
         if !(opts.shade_threshold.is_finite() && (0.0..=1.0).contains(&opts.shade_threshold)) {
-            return Err(Error::Invalid(format!("shade threshold {} must be within 0..1", opts.shade_threshold)));
+            return Err(Error::Invalid(format!(
+                "shade threshold {} must be within 0..1",
+                opts.shade_threshold
+            )));
         }
         let domain = vol.domain();
         let w = Width::for_range(domain.min, domain.max);
         let st = (opts.shade_threshold * 255.0 + 1e-4).floor() as u32;
         // A rough bound before any work: refuse images whose raw samples alone would not fit.
-        let est = camera.width as u64 * camera.height as u64 * (vol.extent().iter().map(|e| e * e).sum::<f32>().sqrt() as u64 + 2);
+        let est = camera.width as u64
+            * camera.height as u64
+            * (vol.extent().iter().map(|e| e * e).sum::<f32>().sqrt() as u64 + 2);
         if est * w.bytes() as u64 > opts.max_bytes.saturating_mul(4) {
             return Err(Error::Invalid(format!(
                 "a {}x{} run image of this volume could need about {} MiB, over the {} MiB limit",
@@ -288,15 +297,21 @@ impl RunImage {
             spec.push(r.specular);
         }
         let density = Streams::from_rows(dens, n);
-        let shade = shaded.then(|| ShadeRuns { diffuse: Streams::from_rows(dif, n), specular: Streams::from_rows(spec, n) });
+        let shade = shaded.then(|| ShadeRuns {
+            diffuse: Streams::from_rows(dif, n),
+            specular: Streams::from_rows(spec, n),
+        });
         let samples: u64 = segments.iter().map(|s| s.count as u64).sum();
-        let shade_bytes = shade.as_ref().map_or(0, |s| (s.diffuse.bytes.len() + s.specular.bytes.len()) as u64);
+        let shade_bytes = shade.as_ref().map_or(0, |s| {
+            (s.diffuse.bytes.len() + s.specular.bytes.len()) as u64
+        });
         let stats = RunStats {
             samples,
             raw_bytes: samples * (w.bytes() as u64 + if shaded { 2 } else { 0 }),
             density_bytes: density.bytes.len() as u64,
             shade_bytes,
-            index_bytes: (n * (std::mem::size_of::<RaySegment>() + 8 * if shaded { 3 } else { 1 })) as u64,
+            index_bytes: (n * (std::mem::size_of::<RaySegment>() + 8 * if shaded { 3 } else { 1 }))
+                as u64,
             build_seconds: start.elapsed().as_secs_f64(),
         };
         if stats.total_bytes() > opts.max_bytes {
@@ -328,9 +343,18 @@ impl RunImage {
     /// Decodes one ray's densities (validating the stream).
     pub fn decode_ray(&self, i: usize) -> Result<Vec<i32>> {
         let seg = self.segments[i];
-        let v = codec::decode(self.density.get(i), self.value_width, (self.domain.min, self.domain.max), seg.count as usize)?;
+        let v = codec::decode(
+            self.density.get(i),
+            self.value_width,
+            (self.domain.min, self.domain.max),
+            seg.count as usize,
+        )?;
         if v.len() != seg.count as usize {
-            return Err(Error::Codec(format!("ray {i} decodes to {} samples, expected {}", v.len(), seg.count)));
+            return Err(Error::Codec(format!(
+                "ray {i} decodes to {} samples, expected {}",
+                v.len(),
+                seg.count
+            )));
         }
         Ok(v)
     }
@@ -341,9 +365,17 @@ impl RunImage {
             self.decode_ray(i)?;
             if let Some(sh) = &self.shade {
                 for s in [&sh.diffuse, &sh.specular] {
-                    let v = codec::decode(s.get(i), Width::U8, (0, 255), self.segments[i].count as usize)?;
+                    let v = codec::decode(
+                        s.get(i),
+                        Width::U8,
+                        (0, 255),
+                        self.segments[i].count as usize,
+                    )?;
                     if v.len() != self.segments[i].count as usize {
-                        return Err(Error::Codec(format!("ray {i}: shade stream has {} samples", v.len())));
+                        return Err(Error::Codec(format!(
+                            "ray {i}: shade stream has {} samples",
+                            v.len()
+                        )));
                     }
                 }
             }

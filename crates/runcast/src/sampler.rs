@@ -98,7 +98,10 @@ impl<'a> Sampler<'a> {
         if last < first {
             return Span::default();
         }
-        Span { first, count: (last - first + 1).min(u32::MAX as i64) as u32 }
+        Span {
+            first,
+            count: (last - first + 1).min(u32::MAX as i64) as u32,
+        }
     }
 
     /// Index-space position of sample `k` of the lattice (absolute lattice index).
@@ -127,7 +130,14 @@ impl<'a> Sampler<'a> {
     }
 
     #[inline(always)]
-    fn fill<T: Copy + Into<f32>>(&self, d: &[T], ray: &Ray, span: Span, out: &mut Vec<f32>, map: impl Fn(f32) -> f32) {
+    fn fill<T: Copy + Into<f32>>(
+        &self,
+        d: &[T],
+        ray: &Ray,
+        span: Span,
+        out: &mut Vec<f32>,
+        map: impl Fn(f32) -> f32,
+    ) {
         for k in 0..span.count as i64 {
             let p = self.position(ray, span.first + k);
             out.push(map(self.trilinear(d, p)));
@@ -213,10 +223,16 @@ mod tests {
     fn spans_follow_the_lattice() {
         let v = ramp(); // extent 3 x 3 x 6
         let s = Sampler::new(&v, Some(1.0)).unwrap();
-        let r = Ray { origin: Vec3::new(1.0, -2.5, 1.0), dir: Vec3::Y };
+        let r = Ray {
+            origin: Vec3::new(1.0, -2.5, 1.0),
+            dir: Vec3::Y,
+        };
         let sp = s.span(&r);
         assert_eq!(sp, Span { first: 3, count: 3 }); // t = 3, 4, 5 → y = 0.5, 1.5, 2.5
-        let miss = Ray { origin: Vec3::new(10.0, -2.5, 1.0), dir: Vec3::Y };
+        let miss = Ray {
+            origin: Vec3::new(10.0, -2.5, 1.0),
+            dir: Vec3::Y,
+        };
         assert_eq!(s.span(&miss).count, 0);
         let mut out = Vec::new();
         s.samples(&r, sp, &mut out);

@@ -18,14 +18,24 @@ pub struct Lighting {
 
 impl Default for Lighting {
     fn default() -> Self {
-        Lighting { ambient: 0.25, diffuse: 0.7, specular: 0.35, shininess: 24.0, light: None }
+        Lighting {
+            ambient: 0.25,
+            diffuse: 0.7,
+            specular: 0.35,
+            shininess: 24.0,
+            light: None,
+        }
     }
 }
 
 impl Lighting {
     pub fn validate(&self) -> crate::Result<()> {
         let ok = |x: f32, hi: f32| x.is_finite() && (0.0..=hi).contains(&x);
-        if !(ok(self.ambient, 4.0) && ok(self.diffuse, 4.0) && ok(self.specular, 4.0) && ok(self.shininess, 1000.0)) {
+        if !(ok(self.ambient, 4.0)
+            && ok(self.diffuse, 4.0)
+            && ok(self.specular, 4.0)
+            && ok(self.shininess, 1000.0))
+        {
             return Err(crate::Error::Invalid(
                 "shading coefficients must be within 0..4 (shininess 0..1000)".into(),
             ));
@@ -33,7 +43,9 @@ impl Lighting {
         if let Some(l) = self.light {
             let l = Vec3::from(l);
             if !l.is_finite() || l.length() < 1e-6 {
-                return Err(crate::Error::Invalid("light direction must be a non-zero vector".into()));
+                return Err(crate::Error::Invalid(
+                    "light direction must be a non-zero vector".into(),
+                ));
             }
         }
         Ok(())
@@ -56,7 +68,12 @@ impl Shader {
             None => to_eye,
             Some(l) => view.camera_to_world(Vec3::from(l)).normalize(),
         };
-        Shader { light, half: (light + to_eye).normalize(), to_eye, shininess: lighting.shininess }
+        Shader {
+            light,
+            half: (light + to_eye).normalize(),
+            to_eye,
+            shininess: lighting.shininess,
+        }
     }
 
     /// Diffuse and specular factors in 0..1 for a density gradient. Surfaces are lit two-sided
@@ -73,7 +90,11 @@ impl Shader {
             n = -n;
         }
         let d = n.dot(self.light).max(0.0);
-        let s = if d > 0.0 { n.dot(self.half).max(0.0).powf(self.shininess) } else { 0.0 };
+        let s = if d > 0.0 {
+            n.dot(self.half).max(0.0).powf(self.shininess)
+        } else {
+            0.0
+        };
         (d, s)
     }
 }

@@ -62,16 +62,21 @@ impl TransferFunction {
         }
         for p in &self.opacity {
             if !p[0].is_finite() || !(0.0..=1.0).contains(&p[1]) {
-                return bad(format!("opacity point {p:?} needs a finite value and an opacity in 0..1"));
+                return bad(format!(
+                    "opacity point {p:?} needs a finite value and an opacity in 0..1"
+                ));
             }
         }
         for p in &self.color {
             if !p[0].is_finite() || p[1..].iter().any(|c| !(0.0..=1.0).contains(c)) {
-                return bad(format!("colour point {p:?} needs a finite value and components in 0..1"));
+                return bad(format!(
+                    "colour point {p:?} needs a finite value and components in 0..1"
+                ));
             }
         }
         if let Some(l) = &self.shading {
-            l.validate().map_err(|e| Error::TransferFunction(e.to_string()))?;
+            l.validate()
+                .map_err(|e| Error::TransferFunction(e.to_string()))?;
         }
         Ok(())
     }
@@ -96,7 +101,11 @@ impl TransferFunction {
     }
 
     /// Moves every x into the volume's data units.
-    fn to_data_units(&self, vol_range: (f64, f64), hu_offset: f64) -> (Vec<[f64; 2]>, Vec<[f64; 4]>) {
+    fn to_data_units(
+        &self,
+        vol_range: (f64, f64),
+        hu_offset: f64,
+    ) -> (Vec<[f64; 2]>, Vec<[f64; 4]>) {
         let (mut o, mut c) = self.sorted();
         let map = |x: f64| match self.units {
             Units::Data => x,
@@ -121,7 +130,11 @@ where
         return val(&pts[pts.len() - 1]);
     }
     let (a, b) = (&pts[i - 1], &pts[i]);
-    let w = if b[0] > a[0] { (x - a[0]) / (b[0] - a[0]) } else { 1.0 };
+    let w = if b[0] > a[0] {
+        (x - a[0]) / (b[0] - a[0])
+    } else {
+        1.0
+    };
     let (va, vb) = (val(a), val(b));
     std::array::from_fn(|k| va[k] + (vb[k] - va[k]) * w)
 }
@@ -147,7 +160,12 @@ pub struct LutContext {
 
 impl LutContext {
     pub fn new(vol: &Volume, step_ratio: f32) -> Self {
-        LutContext { domain: vol.domain(), value_range: vol.value_range(), hu_offset: vol.hu_offset(), step_ratio }
+        LutContext {
+            domain: vol.domain(),
+            value_range: vol.value_range(),
+            hu_offset: vol.hu_offset(),
+            step_ratio,
+        }
     }
 }
 
@@ -161,8 +179,17 @@ impl Lut {
                 let x = d.to_data(q as f64);
                 let a = interp(&o, x, |p| [p[1]])[0].clamp(0.0, 1.0);
                 let rgb = interp(&c, x, |p| [p[1], p[2], p[3]]);
-                let a = if exp == 1.0 { a } else { 1.0 - (1.0 - a).powf(exp) };
-                [(rgb[0] * a) as f32, (rgb[1] * a) as f32, (rgb[2] * a) as f32, a as f32]
+                let a = if exp == 1.0 {
+                    a
+                } else {
+                    1.0 - (1.0 - a).powf(exp)
+                };
+                [
+                    (rgb[0] * a) as f32,
+                    (rgb[1] * a) as f32,
+                    (rgb[2] * a) as f32,
+                    a as f32,
+                ]
             })
             .collect();
         Lut { domain: d, entries }
@@ -178,9 +205,20 @@ impl Lut {
         if self.domain != other.domain {
             return Some((self.domain.min, self.domain.max));
         }
-        let first = self.entries.iter().zip(&other.entries).position(|(a, b)| a != b)?;
-        let last = self.entries.iter().zip(&other.entries).rposition(|(a, b)| a != b)?;
-        Some((self.domain.min + first as i32, self.domain.min + last as i32))
+        let first = self
+            .entries
+            .iter()
+            .zip(&other.entries)
+            .position(|(a, b)| a != b)?;
+        let last = self
+            .entries
+            .iter()
+            .zip(&other.entries)
+            .rposition(|(a, b)| a != b)?;
+        Some((
+            self.domain.min + first as i32,
+            self.domain.min + last as i32,
+        ))
     }
 
     /// Prefix counts of non-transparent entries: a value interval is empty in O(1).
@@ -197,59 +235,146 @@ impl Lut {
 }
 
 /// Names of the built-in presets.
-pub const PRESETS: &[&str] = &["grey", "ct-bone", "ct-skin-bone", "ct-soft", "mr-default", "neghip", "bonsai"];
+pub const PRESETS: &[&str] = &[
+    "grey",
+    "ct-bone",
+    "ct-skin-bone",
+    "ct-soft",
+    "mr-default",
+    "neghip",
+    "bonsai",
+];
 
 /// A built-in transfer function by name.
 pub fn preset(name: &str) -> Result<TransferFunction> {
-    let tf = |units, opacity: &[[f64; 2]], color: &[[f64; 4]], shading: Option<Lighting>| TransferFunction {
-        name: name.to_string(),
-        units,
-        opacity: opacity.to_vec(),
-        color: color.to_vec(),
-        shading,
+    let tf = |units, opacity: &[[f64; 2]], color: &[[f64; 4]], shading: Option<Lighting>| {
+        TransferFunction {
+            name: name.to_string(),
+            units,
+            opacity: opacity.to_vec(),
+            color: color.to_vec(),
+            shading,
+        }
     };
     Ok(match name {
-        "grey" => tf(Units::Relative, &[[0.0, 0.0], [1.0, 0.6]], &[[0.0, 0.0, 0.0, 0.0], [1.0, 1.0, 1.0, 1.0]], None),
+        "grey" => tf(
+            Units::Relative,
+            &[[0.0, 0.0], [1.0, 0.6]],
+            &[[0.0, 0.0, 0.0, 0.0], [1.0, 1.0, 1.0, 1.0]],
+            None,
+        ),
         "ct-bone" => tf(
             Units::Hu,
-            &[[-1024.0, 0.0], [150.0, 0.0], [350.0, 0.35], [800.0, 0.9], [3071.0, 0.95]],
-            &[[-1024.0, 0.3, 0.1, 0.1], [150.0, 0.73, 0.25, 0.3], [350.0, 0.9, 0.82, 0.56], [1500.0, 1.0, 1.0, 0.95]],
-            Some(Lighting { ambient: 0.2, diffuse: 0.8, specular: 0.3, shininess: 20.0, light: None }),
+            &[
+                [-1024.0, 0.0],
+                [150.0, 0.0],
+                [350.0, 0.35],
+                [800.0, 0.9],
+                [3071.0, 0.95],
+            ],
+            &[
+                [-1024.0, 0.3, 0.1, 0.1],
+                [150.0, 0.73, 0.25, 0.3],
+                [350.0, 0.9, 0.82, 0.56],
+                [1500.0, 1.0, 1.0, 0.95],
+            ],
+            Some(Lighting {
+                ambient: 0.2,
+                diffuse: 0.8,
+                specular: 0.3,
+                shininess: 20.0,
+                light: None,
+            }),
         ),
         "ct-skin-bone" => tf(
             Units::Hu,
             &[
-                [-1024.0, 0.0], [-600.0, 0.0], [-450.0, 0.12], [-150.0, 0.12], [0.0, 0.0],
-                [200.0, 0.0], [400.0, 0.8], [3071.0, 0.9],
+                [-1024.0, 0.0],
+                [-600.0, 0.0],
+                [-450.0, 0.12],
+                [-150.0, 0.12],
+                [0.0, 0.0],
+                [200.0, 0.0],
+                [400.0, 0.8],
+                [3071.0, 0.9],
             ],
             &[
-                [-1024.0, 0.0, 0.0, 0.0], [-600.0, 0.85, 0.55, 0.42], [-150.0, 0.95, 0.7, 0.58],
-                [200.0, 0.95, 0.9, 0.8], [3071.0, 1.0, 1.0, 1.0],
+                [-1024.0, 0.0, 0.0, 0.0],
+                [-600.0, 0.85, 0.55, 0.42],
+                [-150.0, 0.95, 0.7, 0.58],
+                [200.0, 0.95, 0.9, 0.8],
+                [3071.0, 1.0, 1.0, 1.0],
             ],
-            Some(Lighting { ambient: 0.2, diffuse: 0.8, specular: 0.2, shininess: 16.0, light: None }),
+            Some(Lighting {
+                ambient: 0.2,
+                diffuse: 0.8,
+                specular: 0.2,
+                shininess: 16.0,
+                light: None,
+            }),
         ),
         "ct-soft" => tf(
             Units::Hu,
-            &[[-1024.0, 0.0], [-200.0, 0.0], [0.0, 0.03], [100.0, 0.05], [300.0, 0.3], [3071.0, 0.5]],
-            &[[-200.0, 0.6, 0.3, 0.2], [40.0, 0.9, 0.55, 0.45], [300.0, 1.0, 0.95, 0.85]],
+            &[
+                [-1024.0, 0.0],
+                [-200.0, 0.0],
+                [0.0, 0.03],
+                [100.0, 0.05],
+                [300.0, 0.3],
+                [3071.0, 0.5],
+            ],
+            &[
+                [-200.0, 0.6, 0.3, 0.2],
+                [40.0, 0.9, 0.55, 0.45],
+                [300.0, 1.0, 0.95, 0.85],
+            ],
             None,
         ),
         "mr-default" => tf(
             Units::Relative,
             &[[0.0, 0.0], [0.12, 0.0], [0.3, 0.08], [0.6, 0.3], [1.0, 0.6]],
-            &[[0.0, 0.0, 0.0, 0.0], [0.2, 0.55, 0.35, 0.3], [0.5, 0.9, 0.75, 0.65], [1.0, 1.0, 1.0, 1.0]],
+            &[
+                [0.0, 0.0, 0.0, 0.0],
+                [0.2, 0.55, 0.35, 0.3],
+                [0.5, 0.9, 0.75, 0.65],
+                [1.0, 1.0, 1.0, 1.0],
+            ],
             None,
         ),
         "neghip" => tf(
             Units::Data,
-            &[[0.0, 0.0], [20.0, 0.0], [40.0, 0.05], [90.0, 0.1], [140.0, 0.6], [255.0, 0.9]],
-            &[[0.0, 0.1, 0.2, 0.9], [60.0, 0.2, 0.8, 0.4], [140.0, 1.0, 0.8, 0.1], [255.0, 1.0, 0.2, 0.1]],
+            &[
+                [0.0, 0.0],
+                [20.0, 0.0],
+                [40.0, 0.05],
+                [90.0, 0.1],
+                [140.0, 0.6],
+                [255.0, 0.9],
+            ],
+            &[
+                [0.0, 0.1, 0.2, 0.9],
+                [60.0, 0.2, 0.8, 0.4],
+                [140.0, 1.0, 0.8, 0.1],
+                [255.0, 1.0, 0.2, 0.1],
+            ],
             None,
         ),
         "bonsai" => tf(
             Units::Data,
-            &[[0.0, 0.0], [45.0, 0.0], [55.0, 0.1], [90.0, 0.2], [110.0, 0.8], [255.0, 0.9]],
-            &[[30.0, 0.2, 0.6, 0.15], [70.0, 0.35, 0.8, 0.2], [110.0, 0.55, 0.35, 0.15], [255.0, 0.9, 0.8, 0.6]],
+            &[
+                [0.0, 0.0],
+                [45.0, 0.0],
+                [55.0, 0.1],
+                [90.0, 0.2],
+                [110.0, 0.8],
+                [255.0, 0.9],
+            ],
+            &[
+                [30.0, 0.2, 0.6, 0.15],
+                [70.0, 0.35, 0.8, 0.2],
+                [110.0, 0.55, 0.35, 0.15],
+                [255.0, 0.9, 0.8, 0.6],
+            ],
             None,
         ),
         other => {
@@ -268,13 +393,19 @@ pub fn load(name_or_path: &str) -> Result<TransferFunction> {
     }
     let path = std::path::Path::new(name_or_path);
     let meta = std::fs::metadata(path).map_err(|e| {
-        Error::TransferFunction(format!("'{name_or_path}' is neither a preset ({}) nor a readable file: {e}", PRESETS.join(", ")))
+        Error::TransferFunction(format!(
+            "'{name_or_path}' is neither a preset ({}) nor a readable file: {e}",
+            PRESETS.join(", ")
+        ))
     })?;
     if meta.len() > 16 << 20 {
-        return Err(Error::TransferFunction(format!("{name_or_path}: file is larger than 16 MiB")));
+        return Err(Error::TransferFunction(format!(
+            "{name_or_path}: file is larger than 16 MiB"
+        )));
     }
     let s = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    TransferFunction::from_json(&s).map_err(|e| Error::TransferFunction(format!("{name_or_path}: {e}")))
+    TransferFunction::from_json(&s)
+        .map_err(|e| Error::TransferFunction(format!("{name_or_path}: {e}")))
 }
 
 #[cfg(test)]
@@ -282,7 +413,12 @@ mod tests {
     use super::*;
 
     fn ctx(min: i32, max: i32, ratio: f32) -> LutContext {
-        LutContext { domain: Domain::identity(min, max), value_range: (min as f64, max as f64), hu_offset: 0.0, step_ratio: ratio }
+        LutContext {
+            domain: Domain::identity(min, max),
+            value_range: (min as f64, max as f64),
+            hu_offset: 0.0,
+            step_ratio: ratio,
+        }
     }
 
     #[test]
@@ -318,7 +454,10 @@ mod tests {
         assert!(TransferFunction::from_json(r#"{"opacity": []}"#).is_err());
         assert!(TransferFunction::from_json(r#"{"opacity": [[0, 2]]}"#).is_err());
         assert!(TransferFunction::from_json(r#"{"opacity": [[0, 1]], "colour": []}"#).is_err());
-        assert!(TransferFunction::from_json(r#"{"opacity": [[0, 1]], "color": [[0, 1, 1, 7]]}"#).is_err());
+        assert!(
+            TransferFunction::from_json(r#"{"opacity": [[0, 1]], "color": [[0, 1, 1, 7]]}"#)
+                .is_err()
+        );
         assert!(TransferFunction::from_json("[").is_err());
         assert!(preset("nope").is_err());
     }

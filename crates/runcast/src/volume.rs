@@ -92,7 +92,11 @@ impl Scalars {
                     .chunks_exact(2)
                     .map(|c| {
                         let b = [c[0], c[1]];
-                        if big_endian { u16::from_be_bytes(b) } else { u16::from_le_bytes(b) }
+                        if big_endian {
+                            u16::from_be_bytes(b)
+                        } else {
+                            u16::from_le_bytes(b)
+                        }
                     })
                     .collect(),
             ),
@@ -101,7 +105,11 @@ impl Scalars {
                     .chunks_exact(2)
                     .map(|c| {
                         let b = [c[0], c[1]];
-                        if big_endian { i16::from_be_bytes(b) } else { i16::from_le_bytes(b) }
+                        if big_endian {
+                            i16::from_be_bytes(b)
+                        } else {
+                            i16::from_le_bytes(b)
+                        }
                     })
                     .collect(),
             ),
@@ -110,7 +118,11 @@ impl Scalars {
                     .chunks_exact(4)
                     .map(|c| {
                         let b = [c[0], c[1], c[2], c[3]];
-                        if big_endian { f32::from_be_bytes(b) } else { f32::from_le_bytes(b) }
+                        if big_endian {
+                            f32::from_be_bytes(b)
+                        } else {
+                            f32::from_le_bytes(b)
+                        }
                     })
                     .collect(),
             ),
@@ -135,7 +147,12 @@ impl Domain {
     pub const FLOAT_LEVELS: i32 = 4096;
 
     pub fn identity(min: i32, max: i32) -> Self {
-        Domain { min, max: max.max(min), scale: 1.0, offset: 0.0 }
+        Domain {
+            min,
+            max: max.max(min),
+            scale: 1.0,
+            offset: 0.0,
+        }
     }
     /// Number of distinct integer values.
     pub fn len(&self) -> usize {
@@ -145,7 +162,11 @@ impl Domain {
         false
     }
     pub fn to_data(&self, q: f64) -> f64 {
-        if self.scale == 0.0 { -self.offset } else { (q - self.offset) / self.scale }
+        if self.scale == 0.0 {
+            -self.offset
+        } else {
+            (q - self.offset) / self.scale
+        }
     }
     pub fn from_data(&self, v: f64) -> f64 {
         v * self.scale + self.offset
@@ -207,12 +228,29 @@ impl Volume {
         let domain = match scalars {
             Scalars::F32(_) => {
                 let (lo, hi) = range;
-                let scale = if hi > lo { (Domain::FLOAT_LEVELS - 1) as f64 / (hi - lo) } else { 0.0 };
-                Domain { min: 0, max: Domain::FLOAT_LEVELS - 1, scale, offset: -lo * scale }
+                let scale = if hi > lo {
+                    (Domain::FLOAT_LEVELS - 1) as f64 / (hi - lo)
+                } else {
+                    0.0
+                };
+                Domain {
+                    min: 0,
+                    max: Domain::FLOAT_LEVELS - 1,
+                    scale,
+                    offset: -lo * scale,
+                }
             }
             _ => Domain::identity(range.0 as i32, range.1 as i32),
         };
-        Ok(Volume { dims, spacing, scalars, range, domain, metadata: Vec::new(), hounsfield: false })
+        Ok(Volume {
+            dims,
+            spacing,
+            scalars,
+            range,
+            domain,
+            metadata: Vec::new(),
+            hounsfield: false,
+        })
     }
 
     pub fn dims(&self) -> [usize; 3] {

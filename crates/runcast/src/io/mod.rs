@@ -9,9 +9,9 @@ mod orient;
 mod raw;
 mod vti;
 
+pub use self::nifti::read_nifti;
 pub use dicom::read_dicom;
 pub use metaimage::read_metaimage;
-pub use self::nifti::read_nifti;
 pub use nrrd::read_nrrd;
 pub use raw::{RawSpec, parse_raw_name, read_raw};
 pub use vti::read_vti;
@@ -36,7 +36,11 @@ pub struct ReadOptions {
 
 impl Default for ReadOptions {
     fn default() -> Self {
-        ReadOptions { raw: None, max_voxels: DEFAULT_MAX_VOXELS, dicom_series: None }
+        ReadOptions {
+            raw: None,
+            max_voxels: DEFAULT_MAX_VOXELS,
+            dicom_series: None,
+        }
     }
 }
 
@@ -112,10 +116,17 @@ fn sniff(head: &[u8]) -> Option<Format> {
     if head.get(128..132) == Some(b"DICM".as_slice()) {
         return Some(Format::Dicom);
     }
-    if head.get(344..348).is_some_and(|m| m == b"n+1\0" || m == b"ni1\0") {
+    if head
+        .get(344..348)
+        .is_some_and(|m| m == b"n+1\0" || m == b"ni1\0")
+    {
         return Some(Format::Nifti);
     }
-    if head.starts_with(&[0x1f, 0x8b]) && gunzipped_head(head).get(344..348).is_some_and(|m| m == b"n+1\0") {
+    if head.starts_with(&[0x1f, 0x8b])
+        && gunzipped_head(head)
+            .get(344..348)
+            .is_some_and(|m| m == b"n+1\0")
+    {
         return Some(Format::Nifti);
     }
     let text = String::from_utf8_lossy(head);
@@ -123,8 +134,16 @@ fn sniff(head: &[u8]) -> Option<Format> {
         return Some(Format::Vti);
     }
     // MetaImage has no magic; its headers start with one of these keys.
-    let first = text.trim_start().split(['=', '\n']).next().unwrap_or("").trim();
-    if ["ObjectType", "NDims"].iter().any(|k| first.eq_ignore_ascii_case(k)) {
+    let first = text
+        .trim_start()
+        .split(['=', '\n'])
+        .next()
+        .unwrap_or("")
+        .trim();
+    if ["ObjectType", "NDims"]
+        .iter()
+        .any(|k| first.eq_ignore_ascii_case(k))
+    {
         return Some(Format::MetaImage);
     }
     None
@@ -133,7 +152,9 @@ fn sniff(head: &[u8]) -> Option<Format> {
 /// The first bytes a gzip stream holds (as many as `head` yields), for sniffing.
 fn gunzipped_head(head: &[u8]) -> Vec<u8> {
     let mut out = Vec::new();
-    let _ = flate2::read::GzDecoder::new(head).take(512).read_to_end(&mut out);
+    let _ = flate2::read::GzDecoder::new(head)
+        .take(512)
+        .read_to_end(&mut out);
     out
 }
 
@@ -149,7 +170,9 @@ pub(crate) fn read_file_limited(path: &Path, max_bytes: u64) -> Result<Vec<u8>> 
         )));
     }
     let mut buf = Vec::with_capacity(len as usize);
-    f.take(max_bytes).read_to_end(&mut buf).map_err(|e| Error::io(path, e))?;
+    f.take(max_bytes)
+        .read_to_end(&mut buf)
+        .map_err(|e| Error::io(path, e))?;
     Ok(buf)
 }
 
@@ -160,7 +183,9 @@ pub(crate) fn inflate_exact(data: &[u8], expected: usize, what: &str) -> Result<
     let mut out = Vec::with_capacity(expected);
     let limit = expected as u64 + 1;
     let res = if data.starts_with(&[0x1f, 0x8b]) {
-        flate2::read::MultiGzDecoder::new(data).take(limit).read_to_end(&mut out)
+        flate2::read::MultiGzDecoder::new(data)
+            .take(limit)
+            .read_to_end(&mut out)
     } else if data.len() >= 2 && (u16::from(data[0]) << 8 | u16::from(data[1])) % 31 == 0 {
         ZlibDecoder::new(data).take(limit).read_to_end(&mut out)
     } else {
@@ -170,7 +195,11 @@ pub(crate) fn inflate_exact(data: &[u8], expected: usize, what: &str) -> Result<
     if out.len() != expected {
         return Err(Error::format(format!(
             "{what}: compressed data holds {} bytes, expected {expected}",
-            if out.len() > expected { format!("more than {expected}") } else { out.len().to_string() }
+            if out.len() > expected {
+                format!("more than {expected}")
+            } else {
+                out.len().to_string()
+            }
         )));
     }
     Ok(out)
@@ -224,7 +253,9 @@ mod tests {
         std::io::Write::write_all(&mut gz, &nii).unwrap();
         let gz = gz.finish().unwrap();
         let v = open_bytes("b.nii.gz", &gz).unwrap();
-        let Scalars::U8(d) = v.scalars() else { panic!() };
+        let Scalars::U8(d) = v.scalars() else {
+            panic!()
+        };
         assert_eq!(d, &[4, 5]);
         assert_eq!(open_bytes("b-gz", &gz).unwrap().dims(), [2, 1, 1]);
 
@@ -242,11 +273,27 @@ mod tests {
         dicom::tests::write_slice(&dir.join("IM0002"), &dicom::tests::spec("1.2.3", 1.0, 2, 0));
         let o = ReadOptions::default();
         assert_eq!(open(dir.to_str().unwrap(), &o).unwrap().dims(), [3, 2, 2]);
-        assert_eq!(open(dir.join("x.dcm").to_str().unwrap(), &o).unwrap().dims(), [3, 2, 2]);
-        assert_eq!(open(dir.join("IM0002").to_str().unwrap(), &o).unwrap().dims(), [3, 2, 2]);
+        assert_eq!(
+            open(dir.join("x.dcm").to_str().unwrap(), &o)
+                .unwrap()
+                .dims(),
+            [3, 2, 2]
+        );
+        assert_eq!(
+            open(dir.join("IM0002").to_str().unwrap(), &o)
+                .unwrap()
+                .dims(),
+            [3, 2, 2]
+        );
 
         let e = open_bytes("d.unknown", b"hello").unwrap_err().to_string();
-        assert!(e.contains(".mha") && e.contains(".nii.gz") && e.contains(".vti") && e.contains("DICOM"), "{e}");
+        assert!(
+            e.contains(".mha")
+                && e.contains(".nii.gz")
+                && e.contains(".vti")
+                && e.contains("DICOM"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -22,7 +22,8 @@ struct Header {
 
 /// Reads an NRRD volume: types uint8/uint16/int16/float, encodings raw and gzip.
 pub fn read_nrrd(path: &Path, max_voxels: u64) -> Result<Volume> {
-    let bytes = super::read_file_limited(path, max_voxels.saturating_mul(4).saturating_add(1 << 20))?;
+    let bytes =
+        super::read_file_limited(path, max_voxels.saturating_mul(4).saturating_add(1 << 20))?;
     read_nrrd_bytes(&bytes, path, max_voxels).map_err(|e| prefix(path, e))
 }
 
@@ -55,7 +56,8 @@ fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume>
         }
     }
     let h = parse_header(&lines[1..])?;
-    let ty = h.ty.ok_or_else(|| Error::format("header has no 'type' field"))?;
+    let ty =
+        h.ty.ok_or_else(|| Error::format("header has no 'type' field"))?;
     if h.dimension != Some(3) {
         return Err(Error::Unsupported(format!(
             "NRRD dimension {} (only 3D volumes are rendered)",
@@ -63,7 +65,10 @@ fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume>
         )));
     }
     if h.sizes.len() != 3 {
-        return Err(Error::format(format!("'sizes' has {} entries, dimension is 3", h.sizes.len())));
+        return Err(Error::format(format!(
+            "'sizes' has {} entries, dimension is 3",
+            h.sizes.len()
+        )));
     }
     let dims = [h.sizes[0], h.sizes[1], h.sizes[2]];
     let n = check_voxels(dims, max_voxels)?;
@@ -74,17 +79,22 @@ fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume>
         Some(f) => {
             let f = f.trim();
             if f.starts_with("LIST") || f.contains(' ') && f.contains('%') {
-                return Err(Error::Unsupported("NRRD multi-file data (LIST or pattern)".into()));
+                return Err(Error::Unsupported(
+                    "NRRD multi-file data (LIST or pattern)".into(),
+                ));
             }
             let dp = data_path(path, f);
-            detached = super::read_file_limited(&dp, (need as u64).saturating_mul(2).saturating_add(1 << 20))
-                .map_err(|e| match e {
-                    Error::Io { source, .. } => Error::format(format!(
-                        "data file {} cannot be read: {source}",
-                        dp.display()
-                    )),
-                    e => e,
-                })?;
+            detached = super::read_file_limited(
+                &dp,
+                (need as u64).saturating_mul(2).saturating_add(1 << 20),
+            )
+            .map_err(|e| match e {
+                Error::Io { source, .. } => Error::format(format!(
+                    "data file {} cannot be read: {source}",
+                    dp.display()
+                )),
+                e => e,
+            })?;
             &detached
         }
         None => &bytes[pos..],
@@ -118,7 +128,9 @@ fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume>
         }
         "gzip" | "gz" => {
             let skip = h.byte_skip.max(0) as usize;
-            let data = payload.get(skip..).ok_or_else(|| truncated(payload.len(), need))?;
+            let data = payload
+                .get(skip..)
+                .ok_or_else(|| truncated(payload.len(), need))?;
             super::inflate_exact(data, need, "gzip data")?
         }
         other => return Err(Error::Unsupported(format!("NRRD encoding '{other}'"))),
@@ -127,9 +139,11 @@ fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume>
     let spacing = spacing_of(&h)?;
     let mut vol = Volume::new(dims.map(|d| d as usize), spacing, scalars)?;
     if let Some(dirs) = &h.directions {
-        let axis_aligned = dirs.iter().flatten().enumerate().all(|(i, d)| {
-            (0..3).all(|j| j == i || d[j].abs() < 1e-6 * d[i].abs().max(1e-12))
-        });
+        let axis_aligned = dirs
+            .iter()
+            .flatten()
+            .enumerate()
+            .all(|(i, d)| (0..3).all(|j| j == i || d[j].abs() < 1e-6 * d[i].abs().max(1e-12)));
         if !axis_aligned {
             vol = vol.with_metadata(
                 "orientation",
@@ -145,7 +159,9 @@ fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume>
 }
 
 fn truncated(have: usize, need: usize) -> Error {
-    Error::format(format!("data is truncated: {have} bytes, the header describes {need}"))
+    Error::format(format!(
+        "data is truncated: {have} bytes, the header describes {need}"
+    ))
 }
 
 fn skip_lines(mut data: &[u8], n: usize) -> Result<&[u8]> {
@@ -161,11 +177,18 @@ fn skip_lines(mut data: &[u8], n: usize) -> Result<&[u8]> {
 
 fn data_path(header: &Path, file: &str) -> PathBuf {
     let p = Path::new(file);
-    if p.is_absolute() { p.to_path_buf() } else { header.parent().unwrap_or(Path::new(".")).join(p) }
+    if p.is_absolute() {
+        p.to_path_buf()
+    } else {
+        header.parent().unwrap_or(Path::new(".")).join(p)
+    }
 }
 
 fn parse_header(lines: &[String]) -> Result<Header> {
-    let mut h = Header { encoding: "raw".into(), ..Default::default() };
+    let mut h = Header {
+        encoding: "raw".into(),
+        ..Default::default()
+    };
     let mut endian_given = false;
     for line in lines {
         if line.starts_with('#') {
@@ -187,20 +210,26 @@ fn parse_header(lines: &[String]) -> Result<Header> {
                     "ushort" | "unsigned short" | "unsigned short int" | "uint16" | "uint16_t" => {
                         ScalarType::U16
                     }
-                    "short" | "short int" | "signed short" | "signed short int" | "int16" | "int16_t" => {
-                        ScalarType::I16
-                    }
+                    "short" | "short int" | "signed short" | "signed short int" | "int16"
+                    | "int16_t" => ScalarType::I16,
                     "float" => ScalarType::F32,
                     other => return Err(Error::Unsupported(format!("NRRD type '{other}'"))),
                 })
             }
             "dimension" => {
-                h.dimension = Some(value.parse().map_err(|_| Error::format(format!("bad dimension '{value}'")))?)
+                h.dimension = Some(
+                    value
+                        .parse()
+                        .map_err(|_| Error::format(format!("bad dimension '{value}'")))?,
+                )
             }
             "sizes" => {
                 h.sizes = value
                     .split_whitespace()
-                    .map(|s| s.parse::<u64>().map_err(|_| Error::format(format!("bad size '{s}' in 'sizes'"))))
+                    .map(|s| {
+                        s.parse::<u64>()
+                            .map_err(|_| Error::format(format!("bad size '{s}' in 'sizes'")))
+                    })
                     .collect::<Result<_>>()?
             }
             "spacings" => {
@@ -208,7 +237,8 @@ fn parse_header(lines: &[String]) -> Result<Header> {
                     value
                         .split_whitespace()
                         .map(|s| {
-                            s.parse::<f32>().map_err(|_| Error::format(format!("bad spacing '{s}'")))
+                            s.parse::<f32>()
+                                .map_err(|_| Error::format(format!("bad spacing '{s}'")))
                         })
                         .collect::<Result<_>>()?,
                 )
@@ -226,13 +256,17 @@ fn parse_header(lines: &[String]) -> Result<Header> {
             "encoding" => h.encoding = value.to_ascii_lowercase(),
             "data file" | "datafile" => h.data_file = Some(value.to_string()),
             "byte skip" | "byteskip" => {
-                h.byte_skip = value.parse().map_err(|_| Error::format(format!("bad byte skip '{value}'")))?;
+                h.byte_skip = value
+                    .parse()
+                    .map_err(|_| Error::format(format!("bad byte skip '{value}'")))?;
                 if h.byte_skip < -1 {
                     return Err(Error::format(format!("bad byte skip '{value}'")));
                 }
             }
             "line skip" | "lineskip" => {
-                h.line_skip = value.parse().map_err(|_| Error::format(format!("bad line skip '{value}'")))?
+                h.line_skip = value
+                    .parse()
+                    .map_err(|_| Error::format(format!("bad line skip '{value}'")))?
             }
             _ => {}
         }
@@ -256,7 +290,11 @@ fn parse_directions(value: &str) -> Result<Vec<Option<[f64; 3]>>> {
             .ok_or_else(|| Error::format(format!("bad space direction '{tok}'")))?;
         let v: Vec<f64> = inner
             .split(',')
-            .map(|s| s.trim().parse::<f64>().map_err(|_| Error::format(format!("bad space direction '{tok}'"))))
+            .map(|s| {
+                s.trim()
+                    .parse::<f64>()
+                    .map_err(|_| Error::format(format!("bad space direction '{tok}'")))
+            })
             .collect::<Result<_>>()?;
         let v: [f64; 3] = v
             .try_into()
@@ -277,7 +315,10 @@ fn spacing_of(h: &Header) -> Result<[f32; 3]> {
     }
     if let Some(s) = &h.spacings {
         if s.len() != 3 {
-            return Err(Error::format(format!("'spacings' has {} entries, dimension is 3", s.len())));
+            return Err(Error::format(format!(
+                "'spacings' has {} entries, dimension is 3",
+                s.len()
+            )));
         }
         return Ok([s[0], s[1], s[2]].map(|x| if x.is_nan() { 1.0 } else { x }));
     }
@@ -298,9 +339,16 @@ mod tests {
     fn attached_raw_and_directions() {
         let h = "NRRD0004\ntype: short\ndimension: 3\nsizes: 2 1 1\nendian: big\n\
                  space directions: (0.5,0,0) (0,0.5,0) (0,0,2)\nencoding: raw\n\n";
-        let v = read_nrrd_bytes(&nrrd(h, &[0xff, 0x00, 0x00, 0x07]), Path::new("x.nrrd"), 1000).unwrap();
+        let v = read_nrrd_bytes(
+            &nrrd(h, &[0xff, 0x00, 0x00, 0x07]),
+            Path::new("x.nrrd"),
+            1000,
+        )
+        .unwrap();
         assert_eq!(v.spacing(), [0.5, 0.5, 2.0]);
-        let Scalars::I16(d) = v.scalars() else { panic!() };
+        let Scalars::I16(d) = v.scalars() else {
+            panic!()
+        };
         assert_eq!(d, &[-256, 7]);
     }
 
@@ -323,15 +371,32 @@ mod tests {
     fn errors() {
         let base = "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 2 2 2\nencoding: raw\n\n";
         let p = Path::new("x.nrrd");
-        assert!(read_nrrd_bytes(&nrrd(base, &[0; 7]), p, 1000).unwrap_err().to_string().contains("truncated"));
+        assert!(
+            read_nrrd_bytes(&nrrd(base, &[0; 7]), p, 1000)
+                .unwrap_err()
+                .to_string()
+                .contains("truncated")
+        );
         assert!(read_nrrd_bytes(&nrrd(base, &[0; 9]), p, 1000).is_err());
-        assert!(read_nrrd_bytes(&nrrd(&base.replace("uchar", "complex"), &[0; 8]), p, 1000).is_err());
+        assert!(
+            read_nrrd_bytes(&nrrd(&base.replace("uchar", "complex"), &[0; 8]), p, 1000).is_err()
+        );
         assert!(read_nrrd_bytes(&nrrd(&base.replace("2 2 2", "0 2 2"), &[]), p, 1000).is_err());
         let huge = base.replace("2 2 2", "100000 100000 100000");
-        assert!(matches!(read_nrrd_bytes(&nrrd(&huge, &[]), p, 1000), Err(Error::TooLarge { .. })));
-        assert!(read_nrrd_bytes(&nrrd(&base.replace("2 2 2", "2 -2 2"), &[0; 8]), p, 1000).is_err());
+        assert!(matches!(
+            read_nrrd_bytes(&nrrd(&huge, &[]), p, 1000),
+            Err(Error::TooLarge { .. })
+        ));
+        assert!(
+            read_nrrd_bytes(&nrrd(&base.replace("2 2 2", "2 -2 2"), &[0; 8]), p, 1000).is_err()
+        );
         let short = base.replace("uchar", "ushort");
-        assert!(read_nrrd_bytes(&nrrd(&short, &[0; 16]), p, 1000).unwrap_err().to_string().contains("endian"));
+        assert!(
+            read_nrrd_bytes(&nrrd(&short, &[0; 16]), p, 1000)
+                .unwrap_err()
+                .to_string()
+                .contains("endian")
+        );
         assert!(read_nrrd_bytes(b"NRRD0004", p, 1000).is_err());
         assert!(read_nrrd_bytes(b"P6 nope", p, 1000).is_err());
     }

@@ -18,9 +18,19 @@ pub fn parse_raw_name(path: &Path) -> Option<RawSpec> {
     let stem = path.file_stem()?.to_str()?;
     let mut parts = stem.rsplit('_');
     let ty = ScalarType::parse(parts.next()?)?;
-    let dims: Vec<u64> = parts.next()?.split('x').map(|d| d.parse().ok()).collect::<Option<_>>()?;
+    let dims: Vec<u64> = parts
+        .next()?
+        .split('x')
+        .map(|d| d.parse().ok())
+        .collect::<Option<_>>()?;
     let dims: [u64; 3] = dims.try_into().ok()?;
-    Some(RawSpec { dims, scalar_type: ty, spacing: [1.0; 3], big_endian: false, header_bytes: 0 })
+    Some(RawSpec {
+        dims,
+        scalar_type: ty,
+        spacing: [1.0; 3],
+        big_endian: false,
+        header_bytes: 0,
+    })
 }
 
 /// Reads a raw volume with the given layout, or the layout in its file name.
@@ -36,7 +46,9 @@ pub fn read_raw(path: &Path, spec: Option<&RawSpec>, max_voxels: u64) -> Result<
     };
     let n = check_voxels(spec.dims, max_voxels)?;
     let need = n as u64 * spec.scalar_type.size() as u64;
-    let len = std::fs::metadata(path).map_err(|e| Error::io(path, e))?.len();
+    let len = std::fs::metadata(path)
+        .map_err(|e| Error::io(path, e))?
+        .len();
     if len != need + spec.header_bytes {
         return Err(Error::format(format!(
             "{}: {}x{}x{} {} needs {} bytes{}, the file has {len}",
@@ -46,12 +58,19 @@ pub fn read_raw(path: &Path, spec: Option<&RawSpec>, max_voxels: u64) -> Result<
             spec.dims[2],
             spec.scalar_type.name(),
             need,
-            if spec.header_bytes > 0 { format!(" after {} header bytes", spec.header_bytes) } else { String::new() },
+            if spec.header_bytes > 0 {
+                format!(" after {} header bytes", spec.header_bytes)
+            } else {
+                String::new()
+            },
         )));
     }
     let bytes = super::read_file_limited(path, len)?;
-    let scalars =
-        Scalars::from_bytes(spec.scalar_type, &bytes[spec.header_bytes as usize..], spec.big_endian)?;
+    let scalars = Scalars::from_bytes(
+        spec.scalar_type,
+        &bytes[spec.header_bytes as usize..],
+        spec.big_endian,
+    )?;
     let dims = spec.dims.map(|d| d as usize);
     Volume::new(dims, spec.spacing, scalars).map_err(|e| prefix(path, e))
 }
