@@ -11,14 +11,22 @@ fn main() {
 }
 
 fn profile() -> Vec<i32> {
-    (0..4096).map(|i| (128.0 + 100.0 * (i as f64 / 40.0).sin() + ((i * 7919) % 5) as f64) as i32).collect()
+    (0..4096)
+        .map(|i| (128.0 + 100.0 * (i as f64 / 40.0).sin() + ((i * 7919) % 5) as f64) as i32)
+        .collect()
 }
 
 #[divan::bench(args = [0, 5])]
 fn encode_greedy(t: u32) -> Vec<u8> {
     let d = profile();
     let mut out = Vec::new();
-    encode(divan::black_box(&d), t, Width::U8, Encoder::Greedy, &mut out);
+    encode(
+        divan::black_box(&d),
+        t,
+        Width::U8,
+        Encoder::Greedy,
+        &mut out,
+    );
     out
 }
 
@@ -40,8 +48,21 @@ fn decode_stream(b: divan::Bencher) {
 #[divan::bench(args = ["decode", "table", "exact"], sample_count = 20)]
 fn tf_change(b: divan::Bencher, strategy: &str) {
     let vol = runcast::phantom::from_spec("shepp-logan:96", 1 << 24).unwrap();
-    let cam = Camera { width: 192, height: 192, ..Default::default() };
-    let runs = RunImage::build(&vol, &cam, &BuildOptions { threshold: 5, ..Default::default() }, &no_progress).unwrap();
+    let cam = Camera {
+        width: 192,
+        height: 192,
+        ..Default::default()
+    };
+    let runs = RunImage::build(
+        &vol,
+        &cam,
+        &BuildOptions {
+            threshold: 5,
+            ..Default::default()
+        },
+        &no_progress,
+    )
+    .unwrap();
     let ctx = LutContext::new(&vol, runs.step_ratio);
     let mut e = Engine::new(runs);
     let s = Strategy::parse(strategy).unwrap();
