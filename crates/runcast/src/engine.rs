@@ -712,7 +712,7 @@ impl Engine {
                 stats.pixels_recomposited = (w * h) as usize;
                 let r = &self.runs;
                 per_pixel(w, h, |i| {
-                    decode_pixel(r.density.get(i), r.value_width, lut, ert)
+                    walk(r.density.get(i), r.value_width, ert, &mut Decode(lut))
                 })
             }
             (Strategy::Decode | Strategy::Exact | Strategy::Table, Some(c)) => {
@@ -737,7 +737,12 @@ impl Engine {
                 let r = &self.runs;
                 stats.pixels_recomposited = (w * h) as usize;
                 per_pixel(w, h, |i| {
-                    table_pixel(r.density.get(i), r.value_width, lut, table, ert)
+                    walk(
+                        r.density.get(i),
+                        r.value_width,
+                        ert,
+                        &mut Tabled(lut, table),
+                    )
                 })
             }
             (Strategy::Exact, None) => self.render_exact(lut, &mut stats)?,
@@ -867,15 +872,29 @@ fn exact_pixel(p: &Pieces, i: usize, entries: &[[f32; 4]], lut: &Lut, ert: f32) 
     acc.0
 }
 
-#[inline]
-fn decode_pixel(b: &[u8], w: Width, lut: &Lut, ert: f32) -> [f32; 4] {
+/// What a walk over one ray's density runs does with them.
+trait RunVisitor {
+    /// Composites one sample.
+    fn sample(&mut self, acc: &mut Accum, v: i32);
+    /// May composite a whole POLY at once and return true; otherwise its samples go through
+    /// [`RunVisitor::sample`].
+    #[inline(always)]
+    fn poly(&mut self, _acc: &mut Accum, _s: i32, _e: i32, _len: i32) -> bool {
+        false
+    }
+}
+
+/// Walks a density stream front to back until the ray is opaque. Streams are validated when
+/// built; a short one just ends the ray.
+#[inline(always)]
+fn walk(b: &[u8], w: Width, ert: f32, v: &mut impl RunVisitor) -> [f32; 4] {
     let mut acc = Accum::default();
     let wb = w.bytes();
     if b.len() < wb {
         return acc.0;
     }
     let mut prev = w.get(b, 0);
-    acc.add(lut.get(prev));
+    v.sample(&mut acc, prev);
     let mut pos = wb;
     while pos < b.len() && acc.alpha() < ert {
         let h = b[pos];
@@ -887,10 +906,12 @@ fn decode_pixel(b: &[u8], w: Width, lut: &Lut, ert: f32) -> [f32; 4] {
             }
             let e = w.get(b, pos);
             pos += wb;
-            for k in 1..=len {
-                acc.add(lut.get(poly_value(prev, e, k, len)));
-                if acc.alpha() >= ert {
-                    break;
+            if !v.poly(&mut acc, prev, e, len) {
+                for k in 1..=len {
+                    v.sample(&mut acc, poly_value(prev, e, k, len));
+                    if acc.alpha() >= ert {
+                        break;
+                    }
                 }
             }
             prev = e;
@@ -901,7 +922,7 @@ fn decode_pixel(b: &[u8], w: Width, lut: &Lut, ert: f32) -> [f32; 4] {
                 }
                 prev = w.get(b, pos);
                 pos += wb;
-                acc.add(lut.get(prev));
+                v.sample(&mut acc, prev);
                 if acc.alpha() >= ert {
                     break;
                 }
@@ -911,43 +932,29 @@ fn decode_pixel(b: &[u8], w: Width, lut: &Lut, ert: f32) -> [f32; 4] {
     acc.0
 }
 
-#[inline]
-fn table_pixel(b: &[u8], w: Width, lut: &Lut, table: &Table, ert: f32) -> [f32; 4] {
-    let mut acc = Accum::default();
-    let wb = w.bytes();
-    if b.len() < wb {
-        return acc.0;
+/// Every sample classified through the LUT.
+struct Decode<'a>(&'a Lut);
+
+impl RunVisitor for Decode<'_> {
+    #[inline(always)]
+    fn sample(&mut self, acc: &mut Accum, v: i32) {
+        acc.add(self.0.get(v));
     }
-    let mut prev = w.get(b, 0);
-    acc.add(lut.get(prev));
-    let mut pos = wb;
-    while pos < b.len() && acc.alpha() < ert {
-        let h = b[pos];
-        pos += 1;
-        let len = (h & 0x7f) as i32 + 1;
-        if h & POLY != 0 {
-            if pos + wb > b.len() {
-                break;
-            }
-            let e = w.get(b, pos);
-            pos += wb;
-            table.poly(lut, &mut acc, prev, e, len, 0);
-            prev = e;
-        } else {
-            for _ in 0..len {
-                if pos + wb > b.len() {
-                    break;
-                }
-                prev = w.get(b, pos);
-                pos += wb;
-                acc.add(lut.get(prev));
-                if acc.alpha() >= ert {
-                    break;
-                }
-            }
-        }
+}
+
+/// POLYs through the paper's table.
+struct Tabled<'a>(&'a Lut, &'a Table);
+
+impl RunVisitor for Tabled<'_> {
+    #[inline(always)]
+    fn sample(&mut self, acc: &mut Accum, v: i32) {
+        acc.add(self.0.get(v));
     }
-    acc.0
+    #[inline(always)]
+    fn poly(&mut self, acc: &mut Accum, s: i32, e: i32, len: i32) -> bool {
+        self.1.poly(self.0, acc, s, e, len, 0);
+        true
+    }
 }
 
 #[inline]
@@ -983,6 +990,53 @@ fn samples_pixel(
     acc.0
 }
 
+/// Shaded samples: the shade streams are walked in step with the densities. Transparent
+/// samples only advance them, in bulk when the next visible sample comes (`pending`), and with
+/// `skip` a POLY whose whole value interval is transparent is passed over at once.
+struct Shaded<'a> {
+    lut: &'a Lut,
+    vis: &'a [u32],
+    c: Coefficients,
+    skip: bool,
+    diffuse: Cursor<'a>,
+    specular: Cursor<'a>,
+    pending: u32,
+}
+
+impl RunVisitor for Shaded<'_> {
+    #[inline(always)]
+    fn sample(&mut self, acc: &mut Accum, v: i32) {
+        let e = self.lut.get(v);
+        if e[3] > 0.0 {
+            self.diffuse.skip(self.pending);
+            self.specular.skip(self.pending);
+            self.pending = 0;
+            let (d, s) = (self.diffuse.next(), self.specular.next());
+            let c = self.c;
+            acc.add(shade(
+                e,
+                c.ambient,
+                c.diffuse,
+                c.specular,
+                d as f32 / 255.0,
+                s as f32 / 255.0,
+            ));
+        } else {
+            self.pending += 1;
+        }
+    }
+    #[inline(always)]
+    fn poly(&mut self, _acc: &mut Accum, s: i32, e: i32, len: i32) -> bool {
+        let dmin = self.lut.domain.min;
+        let (lo, hi) = ((s.min(e) - dmin) as usize, (s.max(e) - dmin) as usize);
+        let transparent = self.skip && self.vis[hi + 1] == self.vis[lo];
+        if transparent {
+            self.pending += len as u32;
+        }
+        transparent
+    }
+}
+
 #[inline]
 fn shaded_pixel(
     r: &RunImage,
@@ -994,78 +1048,16 @@ fn shaded_pixel(
     skip: bool,
 ) -> [f32; 4] {
     let Some(sh) = &r.shade else { return [0.0; 4] };
-    let mut acc = Accum::default();
-    let b = r.density.get(i);
-    let w = r.value_width;
-    let wb = w.bytes();
-    if b.len() < wb {
-        return acc.0;
-    }
-    let mut dc = Cursor::new(sh.diffuse.get(i), Width::U8);
-    let mut sc = Cursor::new(sh.specular.get(i), Width::U8);
-    let dmin = lut.domain.min;
-    // Transparent samples only advance the shade streams, in bulk when the next visible one
-    // comes; `pending` counts them.
-    let mut pending = 0u32;
-    let mut sample = |acc: &mut Accum, v: i32, pending: &mut u32| {
-        let e = lut.get(v);
-        if e[3] > 0.0 {
-            dc.skip(*pending);
-            sc.skip(*pending);
-            *pending = 0;
-            let (d, s) = (dc.next(), sc.next());
-            acc.add(shade(
-                e,
-                c.ambient,
-                c.diffuse,
-                c.specular,
-                d as f32 / 255.0,
-                s as f32 / 255.0,
-            ));
-        } else {
-            *pending += 1;
-        }
+    let mut v = Shaded {
+        lut,
+        vis,
+        c,
+        skip,
+        diffuse: Cursor::new(sh.diffuse.get(i), Width::U8),
+        specular: Cursor::new(sh.specular.get(i), Width::U8),
+        pending: 0,
     };
-    let mut prev = w.get(b, 0);
-    sample(&mut acc, prev, &mut pending);
-    let mut pos = wb;
-    while pos < b.len() && acc.alpha() < ert {
-        let h = b[pos];
-        pos += 1;
-        let len = (h & 0x7f) as i32 + 1;
-        if h & POLY != 0 {
-            if pos + wb > b.len() {
-                break;
-            }
-            let e = w.get(b, pos);
-            pos += wb;
-            let (lo, hi) = ((prev.min(e) - dmin) as usize, (prev.max(e) - dmin) as usize);
-            if skip && vis[hi + 1] == vis[lo] {
-                pending += len as u32;
-            } else {
-                for k in 1..=len {
-                    sample(&mut acc, poly_value(prev, e, k, len), &mut pending);
-                    if acc.alpha() >= ert {
-                        break;
-                    }
-                }
-            }
-            prev = e;
-        } else {
-            for _ in 0..len {
-                if pos + wb > b.len() {
-                    break;
-                }
-                prev = w.get(b, pos);
-                pos += wb;
-                sample(&mut acc, prev, &mut pending);
-                if acc.alpha() >= ert {
-                    break;
-                }
-            }
-        }
-    }
-    acc.0
+    walk(r.density.get(i), r.value_width, ert, &mut v)
 }
 
 #[cfg(test)]
