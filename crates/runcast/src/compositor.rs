@@ -102,6 +102,21 @@ pub fn render_tiles(width: u32, height: u32, f: impl Fn(u32, u32) -> [f32; 4] + 
     img
 }
 
+/// Calls `f(pixel index)` for every pixel, rows in parallel.
+pub(crate) fn per_pixel(w: u32, h: u32, f: impl Fn(usize) -> [f32; 4] + Sync) -> Image {
+    let mut img = Image::new(w, h);
+    let wu = (w as usize).max(1);
+    img.pixels
+        .par_chunks_mut(wu)
+        .enumerate()
+        .for_each(|(y, row)| {
+            for (x, px) in row.iter_mut().enumerate() {
+                *px = f(y * wu + x);
+            }
+        });
+    img
+}
+
 /// Samples, classifies and composites from the volume for every frame.
 pub struct DirectRenderer<'a> {
     sampler: Sampler<'a>,

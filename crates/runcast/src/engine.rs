@@ -14,7 +14,7 @@
 //!   recomputed, and pixels whose rays have no sample in it keep their colour.
 
 use crate::codec::{POLY, Width, poly_value};
-use crate::compositor::Accum;
+use crate::compositor::{Accum, per_pixel};
 use crate::error::{Error, Result};
 use crate::image::Image;
 use crate::runimage::{RunImage, Streams};
@@ -827,20 +827,6 @@ impl Engine {
         self.exact = Some(state);
         Ok(img)
     }
-}
-
-fn per_pixel(w: u32, h: u32, f: impl Fn(usize) -> [f32; 4] + Sync) -> Image {
-    let mut img = Image::new(w, h);
-    let wu = w as usize;
-    img.pixels
-        .par_chunks_mut(wu)
-        .enumerate()
-        .for_each(|(y, row)| {
-            for (x, px) in row.iter_mut().enumerate() {
-                *px = f(y * wu + x);
-            }
-        });
-    img
 }
 
 #[inline]

@@ -33,7 +33,7 @@
 //! used by DVR, merge and intermix (through the engine) and ignored by the other modes.
 
 use crate::codec::{POLY, Run, Runs, Width, poly_value};
-use crate::compositor::Accum;
+use crate::compositor::{Accum, per_pixel};
 use crate::engine::{Engine, Strategy};
 use crate::error::{Error, Result};
 use crate::image::Image;
@@ -639,20 +639,6 @@ impl Stretch {
         self.n = 0;
         self.x = [0.0; 4];
     }
-}
-
-fn per_pixel(w: u32, h: u32, f: impl Fn(usize) -> [f32; 4] + Sync) -> Image {
-    let mut img = Image::new(w, h);
-    let wu = (w as usize).max(1);
-    img.pixels
-        .par_chunks_mut(wu)
-        .enumerate()
-        .for_each(|(y, row)| {
-            for (x, px) in row.iter_mut().enumerate() {
-                *px = f(y * wu + x);
-            }
-        });
-    img
 }
 
 /// A view's engine plus what the modes keep between TF changes: the ray statistics and a
