@@ -39,6 +39,18 @@ pub struct BenchArgs {
     /// Write the numbers as JSON too.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Also time every compositing mode on a lossless run image (first frame, TF change).
+    #[arg(long)]
+    pub modes: bool,
+}
+
+#[derive(Serialize, Clone)]
+struct ModeRow {
+    dataset: String,
+    tf: String,
+    mode: String,
+    first_ms: f64,
+    change_ms: f64,
 }
 
 #[derive(Serialize, Default, Clone)]
@@ -207,6 +219,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
         a.reps
     );
     let mut all = Vec::new();
+    let mut all_modes = Vec::new();
     for name in &a.volumes {
         let vol = runcast::io::open(name, &ReadOptions::default())
             .with_context(|| format!("opening {name}"))?;
@@ -218,9 +231,14 @@ pub fn run(a: BenchArgs) -> Result<()> {
             print_table(&short, tf, &vol, &rows);
             all.extend(rows);
         }
+        if a.modes {
+            let rows = bench_modes(&vol, &short, &camera, &tfs, a.reps)?;
+            print_modes(&short, &rows);
+            all_modes.extend(rows);
+        }
     }
     if let Some(p) = &a.json {
-        let doc = serde_json::json!({ "machine": machine, "width": w, "height": h, "reps": a.reps, "rows": all });
+        let doc = serde_json::json!({ "machine": machine, "width": w, "height": h, "reps": a.reps, "rows": all, "modes": all_modes });
         runcast::image::write_atomic(p, serde_json::to_string_pretty(&doc)?.as_bytes())?;
         eprintln!("wrote {}", p.display());
     }
@@ -392,6 +410,94 @@ fn bench_dataset(
         }
     }
     Ok(rows)
+}
+
+/// Every compositing mode on the lossless unshaded run image: the first frame (which builds
+/// the mode's caches, e.g. the ray statistics) and the median global TF change after it.
+fn bench_modes(
+    vol: &Volume,
+    name: &str,
+    camera: &Camera,
+    tfs: &[TransferFunction],
+    reps: usize,
+) -> Result<Vec<ModeRow>> {
+    use runcast::modes::{Level, LocalMode, Mode, ModeRenderer};
+    let runs = RunImage::build(vol, camera, &BuildOptions::default(), &no_progress)?;
+    let ctx = LutContext::new(vol, runs.step_ratio);
+    let (lo, hi) = vol.value_range();
+    let at = |f: f64| lo + f * (hi - lo);
+    let level = |a: f64, b: f64, mode| Level {
+        min: at(a),
+        max: at(b),
+        mode,
+    };
+    let modes = [
+        ("dvr", Mode::Dvr),
+        ("mip", Mode::Mip { attenuated: false }),
+        ("mip attenuated", Mode::Mip { attenuated: true }),
+        ("minip", Mode::MinIp { attenuated: false }),
+        ("average", Mode::Average { window: None }),
+        ("xray", Mode::Xray),
+        ("merge", Mode::Merge { weight: None }),
+        ("intermix", Mode::Intermix),
+        (
+            "two-level",
+            Mode::TwoLevel {
+                levels: vec![
+                    level(0.0, 0.3, LocalMode::Xray),
+                    level(0.6, 1.0, LocalMode::Mip),
+                ],
+            },
+        ),
+    ];
+    let mut rows = Vec::new();
+    for tf in tfs {
+        // TF B of merge and intermix: the other generated TF (or the same one, shifted).
+        let tf2 = generated_tfs()
+            .into_iter()
+            .find(|t| t.name != tf.name)
+            .unwrap_or_else(|| global_change(tf, 50));
+        for (label, mode) in &modes {
+            let mut r = ModeRenderer::new(runs.clone());
+            let frame = |r: &mut ModeRenderer, i: usize| -> Result<()> {
+                let b = mode
+                    .needs_two()
+                    .then(|| Lut::new(&global_change(&tf2, i), &ctx));
+                r.render(mode, &Lut::new(&global_change(tf, i), &ctx), b.as_ref())?;
+                Ok(())
+            };
+            let s = Instant::now();
+            frame(&mut r, 0)?;
+            let first_ms = s.elapsed().as_secs_f64() * 1e3;
+            let change_ms = time_changes(reps, |i| frame(&mut r, i))?;
+            eprintln!(
+                "  {name} {} {label}: first {first_ms:.1} ms, change {change_ms:.1} ms",
+                tf.name
+            );
+            rows.push(ModeRow {
+                dataset: name.into(),
+                tf: tf.name.clone(),
+                mode: label.to_string(),
+                first_ms,
+                change_ms,
+            });
+        }
+    }
+    Ok(rows)
+}
+
+fn print_modes(name: &str, rows: &[ModeRow]) {
+    println!();
+    println!("## {name}: compositing modes (lossless run image, unshaded)");
+    println!();
+    println!("| TF | mode | first frame ms | TF change ms |");
+    println!("|---|---|---|---|");
+    for r in rows {
+        println!(
+            "| {} | {} | {:.1} | {:.1} |",
+            r.tf, r.mode, r.first_ms, r.change_ms
+        );
+    }
 }
 
 fn print_table(name: &str, tf: &TransferFunction, vol: &Volume, rows: &[Row]) {
