@@ -81,6 +81,54 @@ pub fn poly_value(s: i32, e: i32, k: i32, len: i32) -> i32 {
     s + num.div_euclid(2 * len as i64) as i32
 }
 
+/// Samples 1..=len of a POLY from `s` to `e`: the values of [`poly_value`], stepped exactly
+/// with one division per run instead of one per sample (this is the hot loop of decoding).
+#[derive(Clone, Copy, Debug)]
+pub struct PolyIter {
+    q: i32,
+    r: i32,
+    a: i32,
+    b: i32,
+    d: i32,
+    left: i32,
+}
+
+impl PolyIter {
+    #[inline(always)]
+    pub fn new(s: i32, e: i32, len: i32) -> Self {
+        // value_k = s + floor((2(e − s)k + len) / 2len): keep quotient and remainder of the
+        // numerator, which grows by 2(e − s) = a·2len + b per sample.
+        let d = 2 * len;
+        let step = 2 * (e - s);
+        PolyIter {
+            q: s,
+            r: len,
+            a: step.div_euclid(d),
+            b: step.rem_euclid(d),
+            d,
+            left: len,
+        }
+    }
+}
+
+impl Iterator for PolyIter {
+    type Item = i32;
+    #[inline(always)]
+    fn next(&mut self) -> Option<i32> {
+        if self.left == 0 {
+            return None;
+        }
+        self.left -= 1;
+        self.q += self.a;
+        self.r += self.b;
+        if self.r >= self.d {
+            self.r -= self.d;
+            self.q += 1;
+        }
+        Some(self.q)
+    }
+}
+
 /// A rational bound num/den with den > 0.
 #[derive(Clone, Copy)]
 struct Frac {
@@ -340,7 +388,7 @@ pub fn decode(
         }
         match run {
             Run::Poly { start, end, len } => {
-                out.extend((1..=len as i32).map(|k| poly_value(start, end, k, len as i32)));
+                out.extend(PolyIter::new(start, end, len as i32));
             }
             Run::List { bytes, len } => {
                 let w = width.bytes();
@@ -400,6 +448,28 @@ mod tests {
         ); // 7.5 → 8
         assert_eq!(poly_value(-3, -4, 1, 2), -3); // -3.5 → -3
         assert_eq!(poly_value(0, 1, 1, 2), 1); // 0.5 → 1
+    }
+
+    #[test]
+    fn poly_iter_matches_poly_value() {
+        for (s, e) in [
+            (0, 0),
+            (10, 5),
+            (-3, -4),
+            (0, 1),
+            (-32768, 32767),
+            (32767, -32768),
+            (100, 37),
+        ] {
+            for len in 1..=128 {
+                let want: Vec<i32> = (1..=len).map(|k| poly_value(s, e, k, len)).collect();
+                assert_eq!(
+                    PolyIter::new(s, e, len).collect::<Vec<_>>(),
+                    want,
+                    "{s} {e} {len}"
+                );
+            }
+        }
     }
 
     #[test]

@@ -13,7 +13,7 @@
 //!   After a TF change only entries whose value interval meets the changed range are
 //!   recomputed, and pixels whose rays have no sample in it keep their colour.
 
-use crate::codec::{POLY, Width, poly_value};
+use crate::codec::{POLY, PolyIter, Width, poly_value};
 use crate::compositor::{Accum, per_pixel};
 use crate::error::{Error, Result};
 use crate::image::Image;
@@ -75,6 +75,8 @@ pub struct FrameStats {
     pub entries_recomputed: usize,
     /// Pixels composited again (the rest kept their colour).
     pub pixels_recomposited: usize,
+    /// Time spent recomputing cache or table entries.
+    pub entries_seconds: f64,
 }
 
 /// Density values of all rays, uncompressed (u8 or u16 per sample as the codec width).
@@ -434,8 +436,8 @@ impl Pieces {
 #[inline(always)]
 fn composite_poly(lut: &Lut, s: i32, e: i32, len: i32) -> [f32; 4] {
     let mut a = Accum::default();
-    for k in 1..=len {
-        a.add(lut.get(poly_value(s, e, k, len)));
+    for v in PolyIter::new(s, e, len) {
+        a.add(lut.get(v));
     }
     a.0
 }
@@ -556,8 +558,8 @@ impl Table {
         let k = (self.key(dmin, s) * self.bins + self.key(dmin, e)) as usize;
         let l = self.lavg[k];
         if l == 0.0 || len <= 2 {
-            for j in 1..=len {
-                acc.add(lut.get(poly_value(s, e, j, len)));
+            for v in PolyIter::new(s, e, len) {
+                acc.add(lut.get(v));
             }
             return;
         }
@@ -756,6 +758,7 @@ impl Engine {
             .pieces
             .as_ref()
             .ok_or_else(|| Error::Invalid("no pieces".into()))?;
+        let start = std::time::Instant::now();
         let ert = self.runs.options.settings.ert;
         let (w, h) = (self.runs.width, self.runs.height);
         let dlen = p.dlen as usize;
@@ -800,6 +803,7 @@ impl Engine {
                 recomputed.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
             });
         stats.entries_recomputed = recomputed.into_inner();
+        stats.entries_seconds = start.elapsed().as_secs_f64();
         let changed = bin_mask(dmin, dlen as u32, lo, hi);
         let entries = &state.entries;
         let count = std::sync::atomic::AtomicUsize::new(0);
@@ -842,8 +846,8 @@ fn exact_pixel(p: &Pieces, i: usize, entries: &[[f32; 4]], lut: &Lut, ert: f32) 
             // This piece ends the ray: expand it so the ray stops at the same sample.
             if id >= p.dlen {
                 let (s, en, l) = p.polys[(id - p.dlen) as usize];
-                for k in 1..=l as i32 {
-                    acc.add(lut.get(poly_value(s, en, k, l as i32)));
+                for v in PolyIter::new(s, en, l as i32) {
+                    acc.add(lut.get(v));
                     if acc.alpha() >= ert {
                         break;
                     }
@@ -893,8 +897,8 @@ fn walk(b: &[u8], w: Width, ert: f32, v: &mut impl RunVisitor) -> [f32; 4] {
             let e = w.get(b, pos);
             pos += wb;
             if !v.poly(&mut acc, prev, e, len) {
-                for k in 1..=len {
-                    v.sample(&mut acc, poly_value(prev, e, k, len));
+                for x in PolyIter::new(prev, e, len) {
+                    v.sample(&mut acc, x);
                     if acc.alpha() >= ert {
                         break;
                     }
