@@ -9,9 +9,11 @@ import { chromium } from 'playwright-core';
 
 const here = path.dirname(fileURLToPath(import.meta.url));
 const out = process.argv[2] || path.join(here, 'artifacts', 'readme.png');
-const bin = process.env.RUNCAST_BIN || path.join(here, '..', 'target', 'release', 'runcast');
-const ct = path.resolve(here, '../../shared/data/cthead.nhdr');
-const proc = spawn(bin, ['view', ct, '--port', '0'], { stdio: ['ignore', 'pipe', 'inherit'] });
+const bin = path.resolve(process.env.RUNCAST_BIN || path.join(here, '..', 'target', 'release', 'runcast'));
+// A relative path from the repository root, so the page header shows no machine path.
+const root = path.resolve(here, '..');
+const ct = '../shared/data/cthead.nhdr';
+const proc = spawn(bin, ['view', ct, '--port', '0'], { cwd: root, stdio: ['ignore', 'pipe', 'inherit'] });
 const url = await new Promise((resolve) => {
   let s = '';
   proc.stdout.on('data', (d) => { s += d; const m = s.match(/http:\S+/); if (m) resolve(m[0]); });

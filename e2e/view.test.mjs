@@ -195,6 +195,21 @@ test('imports a 3D Slicer preset through the server', async () => {
   await page.screenshot({ path: path.join(artifacts, 'imported.png') });
 });
 
+test('switching to MIP changes the image', async () => {
+  await settled(page);
+  const before = await frameDigest(page);
+  await page.selectOption('select[name=mode]', 'mip');
+  await settled(page);
+  const after = await frameDigest(page);
+  assert.notEqual(after.hash, before.hash, 'MIP looks like DVR');
+  assert.ok(after.lit > 1000, `MIP frame is (nearly) empty: ${after.lit} lit pixels`);
+  assert.deepEqual(await page.evaluate(() => window.runcast.errors), []);
+  await page.screenshot({ path: path.join(artifacts, 'mip.png') });
+  await page.selectOption('select[name=mode]', 'dvr');
+  await settled(page);
+  assert.equal((await frameDigest(page)).hash, before.hash, 'back to DVR is the first image');
+});
+
 test('median input-to-frame latency over 50 edits at 512x512 on the CT head', async (t) => {
   const ct = path.resolve(root, '../shared/data/cthead.nhdr');
   if (!fs.existsSync(ct)) { t.skip(`${ct} not found`); return; }

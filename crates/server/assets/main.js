@@ -9,7 +9,7 @@ const token = new URLSearchParams(location.search).get('token') || '';
 
 // Everything a test or a curious user may want to read.
 const state = window.runcast = {
-  version: 0, hello: null, tf: null, camera: null, settings: null,
+  version: 0, hello: null, tf: null, tf2: null, camera: null, settings: null,
   frames: 0, fullFrames: 0, previews: 0, lastFrame: null, latencies: [], errors: [],
   presets: [], imported: [],
 };
@@ -18,7 +18,9 @@ let ws = null;
 let storeKey = 'runcast.tf';
 
 const editor = new TFEditor($('tf'), $('colors'), $('picker'), (t) => { sendTF(t); persist(); });
+const editor2 = new TFEditor($('tf2'), $('colors2'), $('picker2'), (t) => { sendTF2(t); persist(); });
 state.editor = editor;
+state.editor2 = editor2;
 state.forWire = () => forWire(state.tf);
 
 function log(msg, err = false) {
@@ -37,12 +39,41 @@ function send(msg, t = performance.now()) {
 
 function next() { return ++state.version; }
 
-function sendTF(t) {
-  send({ type: 'tf', version: next(), tf: forWire(state.tf) }, t);
+// TF edits keep at most one message in flight: while the server has not answered the last
+// one, newer edits only mark their TF dirty (keeping the earliest input time for the latency),
+// and the latest state goes out when the answer (a frame or an error) arrives.
+let inflight = 0; // version of the unanswered TF message, 0 when none
+let inflightTimer = 0;
+const dirty = new Map(); // 'tf' | 'tf2' -> earliest input time
+function sendEdit(type, t = performance.now()) {
+  if (inflight) {
+    if (!dirty.has(type)) dirty.set(type, t);
+    return;
+  }
+  const version = next();
+  send({ type, version, tf: forWire(type === 'tf' ? state.tf : state.tf2) }, t);
+  inflight = version;
+  clearTimeout(inflightTimer);
+  inflightTimer = setTimeout(() => answered(version), 500); // never wait forever
 }
+function answered(version) {
+  if (!inflight || version < inflight) return;
+  inflight = 0;
+  clearTimeout(inflightTimer);
+  const pending = [...dirty];
+  dirty.clear();
+  for (const [type, t] of pending) {
+    if (inflight) dirty.set(type, t);
+    else sendEdit(type, t);
+  }
+}
+function sendTF(t) { sendEdit('tf', t); }
+function sendTF2(t) { sendEdit('tf2', t); }
 
+let persistTimer = 0;
 function persist() {
-  store(storeKey, { tf: state.tf, settings: state.settings });
+  clearTimeout(persistTimer);
+  persistTimer = setTimeout(() => store(storeKey, { tf: state.tf, tf2: state.tf2, settings: state.settings }), 200);
 }
 
 // Settings --------------------------------------------------------------------------------------
@@ -64,7 +95,68 @@ function readSettings() {
     ambient: num('ambient', d.ambient), diffuse: num('diffuse', d.diffuse),
     specular: num('specular', d.specular), shininess: num('shininess', d.shininess),
     light, png: f.png.checked, background: hexToRgb(f.background.value),
+    attenuated: f.attenuated.checked,
+    merge_weight: optNum(f.merge_weight.value, (w) => w >= 0 && w <= 1),
+    window: readWindow(f),
+    levels: readLevels(),
   };
+}
+
+// Mode parameters -----------------------------------------------------------------------------
+// Blank or invalid fields fall back to the mode's default, so the page never sends NaN.
+function optNum(text, ok = () => true) {
+  if (String(text).trim() === '') return null;
+  const v = Number(text);
+  return Number.isFinite(v) && ok(v) ? v : null;
+}
+function readWindow(f) {
+  const c = optNum(f.win_center.value), w = optNum(f.win_width.value, (x) => x > 0);
+  return c === null || w === null ? null : { center: c, width: w };
+}
+const LOCAL_MODES = ['dvr', 'mip', 'xray', 'average'];
+function readLevels() {
+  const max = state.hello ? state.hello.limits.max_levels || 64 : 64;
+  const out = [];
+  for (const row of $('levels').querySelectorAll('.level')) {
+    const a = optNum(row.querySelector('.lmin').value), b = optNum(row.querySelector('.lmax').value);
+    if (a === null || b === null) continue;
+    out.push({ min: Math.min(a, b), max: Math.max(a, b), mode: row.querySelector('.lmode').value });
+  }
+  return out.slice(0, max);
+}
+function addLevelRow(l) {
+  const row = document.createElement('div');
+  row.className = 'level';
+  const num = (cls, v, title) => {
+    const i = document.createElement('input');
+    i.type = 'number'; i.step = 'any'; i.className = cls; i.title = title; i.value = +Number(v).toPrecision(6);
+    return i;
+  };
+  const sel = document.createElement('select');
+  sel.className = 'lmode';
+  for (const m of LOCAL_MODES) sel.add(new Option(m, m));
+  sel.value = LOCAL_MODES.includes(l.mode) ? l.mode : 'dvr';
+  const del = document.createElement('button');
+  del.type = 'button'; del.textContent = '×'; del.title = 'Remove this range';
+  del.addEventListener('click', () => { row.remove(); sendSettings(); });
+  row.append(num('lmin', l.min, 'from (inclusive)'), num('lmax', l.max, 'to (inclusive)'), sel, del);
+  $('levels').append(row);
+}
+function writeLevels(levels) {
+  $('levels').replaceChildren();
+  for (const l of levels || []) addLevelRow(l);
+}
+$('addlevel').addEventListener('click', () => {
+  const [lo, hi] = state.hello.volume.value_range;
+  const prev = readLevels();
+  const from = prev.length ? prev[prev.length - 1].max : lo + 0.3 * (hi - lo);
+  addLevelRow({ min: from, max: hi, mode: prev.length ? 'mip' : 'xray' });
+  sendSettings();
+});
+function showModeOptions() {
+  const m = $('settings').elements.mode.value;
+  for (const el of document.querySelectorAll('.mode-opt')) el.classList.toggle('hidden', !el.dataset.modes.split(' ').includes(m));
+  if (m === 'merge' || m === 'intermix') $('tf2box').open = true;
 }
 
 function writeSettings(s) {
@@ -80,9 +172,23 @@ function writeSettings(s) {
   if (s.light) f.light.value = s.light.join(',');
   f.png.checked = !!s.png;
   f.background.value = rgbToHex(s.background || [0, 0, 0]);
+  f.attenuated.checked = !!s.attenuated;
+  f.merge_weight.value = s.merge_weight == null ? '' : s.merge_weight;
+  f.win_center.value = s.window ? s.window.center : '';
+  f.win_width.value = s.window ? s.window.width : '';
+  writeLevels(s.levels);
+  showModeOptions();
 }
 
 function sendSettings(t) {
+  const f = $('settings').elements;
+  // Two-level without ranges is plain DVR: start from a useful pair (low values X-ray, high MIP).
+  if (f.mode.value === 'two-level' && !$('levels').querySelector('.level')) {
+    const [lo, hi] = state.hello.volume.value_range, r = hi - lo;
+    addLevelRow({ min: lo + 0.2 * r, max: lo + 0.4 * r, mode: 'xray' });
+    addLevelRow({ min: lo + 0.4 * r, max: hi, mode: 'mip' });
+  }
+  showModeOptions();
   state.settings = readSettings();
   const c = $('frame');
   if (c.width !== state.settings.width) { c.width = state.settings.width; c.height = state.settings.height; }
@@ -106,7 +212,25 @@ function fillPresets() {
   };
   group('Built-in', state.presets, 'b');
   group('Imported', state.imported, 'i');
+  // TF B picks from the same lists.
+  $('presets2').replaceChildren(...[...sel.childNodes].map((n) => n.cloneNode(true)));
+  $('presets2').options[0].text = 'Presets for B…';
 }
+
+function applyTF2(tf, t) {
+  state.tf2 = toDataUnits(tf, state.hello.volume);
+  editor2.setTF(state.tf2);
+  sendTF2(t);
+  persist();
+}
+$('presets2').addEventListener('change', (e) => {
+  const v = e.target.value;
+  if (!v) return;
+  const tf = (v[0] === 'b' ? state.presets : state.imported)[parseInt(v.slice(1), 10)];
+  if (tf) applyTF2(clone(tf), e.timeStamp);
+  e.target.value = '';
+});
+$('copyab').addEventListener('click', (e) => applyTF2(clone(state.tf), e.timeStamp));
 
 function applyTF(tf, t) {
   state.tf = toDataUnits(tf, state.hello.volume);
@@ -233,6 +357,8 @@ async function paint(buf) {
   if (buf.byteLength < 16) return;
   const version = dv.getUint32(0, true), w = dv.getUint32(4, true), h = dv.getUint32(8, true);
   const kind = dv.getUint8(12), preview = (dv.getUint8(13) & 1) === 1;
+  // Before lastFrame moves: a flushed edit bumps the version, so the page is not "settled".
+  answered(version);
   const ctx = frame.getContext('2d');
   const full = [state.settings ? state.settings.width : w, state.settings ? state.settings.height : h];
   if (frame.width !== full[0] || frame.height !== full[1]) { frame.width = full[0]; frame.height = full[1]; }
@@ -283,7 +409,7 @@ function onText(m) {
     case 'hello': return onHello(m);
     case 'frame':
       if (!m.preview) {
-        $('st-render').textContent = `render ${m.render_ms.toFixed(1)} ms (${m.strategy || '?'})`;
+        $('st-render').textContent = `render ${m.render_ms.toFixed(1)} ms (${m.strategy || (state.settings && state.settings.mode) || '?'})`;
         if (m.cache_bytes != null) $('st-mem').textContent = `memory ${mib(m.cache_bytes)}`;
       } else {
         $('st-render').textContent = `preview ${m.render_ms.toFixed(1)} ms`;
@@ -319,6 +445,7 @@ function onText(m) {
       return;
     }
     case 'error':
+      if (m.version != null) answered(m.version);
       $('progress').classList.add('hidden');
       log(m.message, true);
       if (pendingImport && m.message.startsWith('import')) pendingImport = null;
@@ -336,6 +463,7 @@ function onHello(h) {
   storeKey = `runcast.v1:${v.name}:${v.dims.join('x')}`;
   $('volinfo').textContent = `${v.name} · ${v.dims.join('×')} ${v.scalar_type} · values ${v.value_range[0]} … ${v.value_range[1]}`;
   editor.setVolume(v, h.histogram);
+  editor2.setVolume(v, h.histogram);
   syncWindow();
   fillPresets();
   const saved = load(storeKey);
@@ -344,9 +472,14 @@ function onHello(h) {
   const tf = saved && saved.tf && Array.isArray(saved.tf.opacity) ? saved.tf : toDataUnits(h.tf, v);
   state.tf = toDataUnits(tf, v);
   editor.setTF(state.tf);
+  const tf2 = saved && saved.tf2 && Array.isArray(saved.tf2.opacity) ? saved.tf2 : h.tf2;
+  state.tf2 = toDataUnits(tf2 || h.tf, v);
+  editor2.setTF(state.tf2);
   // The server starts from its defaults; bring it to what this page shows.
+  inflight = 0; dirty.clear();
   sendSettings();
   sendTF();
+  sendTF2();
   log(saved ? 'restored the transfer function from the last session' : `started with ${h.tf.name || 'the default TF'}`);
 }
 

@@ -390,8 +390,9 @@ export class TFEditor {
   }
 
   changed(e) {
-    this.draw();
+    // Send first: the redraw then overlaps the server's render.
     this.onChange(e ? e.timeStamp : performance.now());
+    this.draw();
   }
 }
 

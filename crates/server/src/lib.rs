@@ -164,6 +164,7 @@ struct App {
     source: SourceFactory,
     hello: serde_json::Value,
     initial_tf: TransferFunction,
+    initial_tf2: TransferFunction,
     settings: ViewSettings,
     sessions: AtomicUsize,
 }
@@ -197,10 +198,12 @@ pub async fn start(config: ServerConfig) -> Result<Server> {
         .settings
         .validate(config.limits.max_side)
         .map_err(|e| anyhow::anyhow!("initial settings: {e}"))?;
+    let initial_tf2 = default_tf2(&config.volume);
     let hello = hello(
         &config.volume,
         &config.volume_name,
         &initial_tf,
+        &initial_tf2,
         &config.settings,
         &config.limits,
     );
@@ -213,6 +216,7 @@ pub async fn start(config: ServerConfig) -> Result<Server> {
         source: config.source,
         hello,
         initial_tf,
+        initial_tf2,
         settings: config.settings,
         sessions: AtomicUsize::new(0),
     });
@@ -250,10 +254,27 @@ fn default_tf(vol: &Volume) -> TransferFunction {
     })
 }
 
+/// TF B of the two-TF modes: bone for CT-like volumes, else a warm ramp over the upper half.
+fn default_tf2(vol: &Volume) -> TransferFunction {
+    if default_tf(vol).name == "ct-skin-bone" {
+        if let Ok(tf) = runcast::transfer::preset("ct-bone") {
+            return tf;
+        }
+    }
+    TransferFunction {
+        name: "upper-half".into(),
+        units: runcast::transfer::Units::Relative,
+        opacity: vec![[0.0, 0.0], [0.5, 0.0], [1.0, 0.6]],
+        color: vec![[0.5, 1.0, 0.4, 0.1], [1.0, 1.0, 0.9, 0.5]],
+        shading: None,
+    }
+}
+
 fn hello(
     vol: &Volume,
     name: &str,
     tf: &TransferFunction,
+    tf2: &TransferFunction,
     settings: &ViewSettings,
     limits: &Limits,
 ) -> serde_json::Value {
@@ -279,6 +300,8 @@ fn hello(
         "histogram": hist,
         "presets": presets,
         "tf": tf,
+        "tf2": tf2,
+        "modes": ["dvr", "shaded", "mip", "minip", "average", "xray", "merge", "intermix", "two-level"],
         "settings": settings,
         "camera": Camera::default(),
         "limits": {
@@ -286,6 +309,7 @@ fn hello(
             "max_points": runcast::transfer::MAX_POINTS,
             "max_message": MAX_MESSAGE,
             "preview_side": session::PREVIEW_SIDE,
+            "max_levels": protocol::MAX_LEVELS,
         },
     })
 }
@@ -492,6 +516,7 @@ async fn page(app: Arc<App>, socket: WebSocket) {
         vol: app.vol.clone(),
         source: (app.source)(app.vol.clone()),
         tf: app.initial_tf.clone(),
+        tf2: app.initial_tf2.clone(),
         settings: app.settings.clone(),
         camera: Camera::default(),
         max_cache_bytes: {
@@ -558,6 +583,7 @@ async fn page(app: Arc<App>, socket: WebSocket) {
                 let _ = tx.try_send(error_msg(e.message, e.version));
             }
             Ok(ClientMsg::Tf { version, tf }) => mb.tf(version, tf),
+            Ok(ClientMsg::Tf2 { version, tf }) => mb.tf2(version, tf),
             Ok(ClientMsg::Settings { version, settings }) => mb.settings(version, settings),
             Ok(ClientMsg::Camera {
                 version,

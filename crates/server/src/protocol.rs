@@ -4,6 +4,7 @@
 //!
 //! Client → server (each carries a `version`, one counter per page that every change increments):
 //! - `{"type":"tf", "version":N, "tf":{...runcast TF JSON...}}`
+//! - `{"type":"tf2", "version":N, "tf":{...}}`: TF B of the merge and intermix modes
 //! - `{"type":"settings", "version":N, ...ViewSettings fields}`
 //! - `{"type":"camera", "version":N, "camera":{...runcast Camera JSON...}, "interactive":bool}`
 //!   (`interactive` while dragging: preview only; false on release: rebuild). The camera's
@@ -15,6 +16,7 @@
 //! `imported`, `pong`, `error`; binary frames with [`FrameHeader`] then pixels.
 
 use crate::source::{BuildSettings, Encoder, FrameSettings, Smoothing, Strategy};
+pub use runcast::modes::{Level, LocalMode, MAX_LEVELS, Window};
 use runcast::{Camera, Lighting, TransferFunction};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
@@ -22,12 +24,22 @@ use serde_json::Value;
 /// Largest client message accepted (larger ones get an error reply).
 pub const MAX_MESSAGE: usize = 1 << 20;
 
+/// The page's rendering mode: DVR (with or without shading) or a compositing mode of
+/// [`runcast::modes`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Mode {
     #[default]
     Dvr,
     Shaded,
+    Mip,
+    Minip,
+    Average,
+    Xray,
+    Merge,
+    Intermix,
+    #[serde(rename = "two-level")]
+    TwoLevel,
 }
 
 /// The page's settings, sent whole on every change.
@@ -51,6 +63,14 @@ pub struct ViewSettings {
     pub png: bool,
     /// Background colour the frame is composited over, 0..1.
     pub background: [f32; 3],
+    /// MIP and MinIP: weight the colour by the TF's opacity ("attenuated MIP").
+    pub attenuated: bool,
+    /// Average: grey window in data units; `null` is the whole data range.
+    pub window: Option<Window>,
+    /// Merge: `null` adds the two images with clamp, `w` blends `(1 − w)·A + w·B`.
+    pub merge_weight: Option<f32>,
+    /// Two-level: value ranges (data units, inclusive) and the local mode of each.
+    pub levels: Vec<Level>,
 }
 
 impl Default for ViewSettings {
@@ -71,6 +91,10 @@ impl Default for ViewSettings {
             strategy: Strategy::Exact,
             png: false,
             background: [0.0, 0.0, 0.0],
+            attenuated: false,
+            window: None,
+            merge_weight: None,
+            levels: Vec::new(),
         }
     }
 }
@@ -91,6 +115,17 @@ impl ViewSettings {
         }
         if self.background.iter().any(|c| !(0.0..=1.0).contains(c)) {
             return Err("background components must be within 0..1".into());
+        }
+        if self.levels.len() > MAX_LEVELS {
+            return Err(format!("at most {MAX_LEVELS} two-level ranges"));
+        }
+        // Parameters are checked whatever the mode, so a bad one never waits for a mode switch.
+        for m in [
+            self.composite_for(Mode::Average),
+            self.composite_for(Mode::Merge),
+            self.composite_for(Mode::TwoLevel),
+        ] {
+            m.validate().map_err(|e| e.to_string())?;
         }
         self.lighting().validate().map_err(|e| e.to_string())
     }
@@ -120,10 +155,43 @@ impl ViewSettings {
         }
     }
 
-    pub fn frame(&self) -> FrameSettings {
+    /// The compositing mode and its parameters (DVR for both DVR and shaded).
+    pub fn composite(&self) -> runcast::modes::Mode {
+        self.composite_for(self.mode)
+    }
+
+    fn composite_for(&self, mode: Mode) -> runcast::modes::Mode {
+        use runcast::modes::Mode as M;
+        match mode {
+            Mode::Dvr | Mode::Shaded => M::Dvr,
+            Mode::Mip => M::Mip {
+                attenuated: self.attenuated,
+            },
+            Mode::Minip => M::MinIp {
+                attenuated: self.attenuated,
+            },
+            Mode::Average => M::Average {
+                window: self.window,
+            },
+            Mode::Xray => M::Xray,
+            Mode::Merge => M::Merge {
+                weight: self.merge_weight,
+            },
+            Mode::Intermix => M::Intermix,
+            Mode::TwoLevel => M::TwoLevel {
+                levels: self.levels.clone(),
+            },
+        }
+    }
+
+    /// `tf2` is TF B, used by the merge and intermix modes only.
+    pub fn frame(&self, tf2: Option<&TransferFunction>) -> FrameSettings {
+        let mode = self.composite();
         FrameSettings {
             shading: (self.mode == Mode::Shaded).then(|| self.lighting()),
             strategy: self.strategy,
+            tf2: tf2.filter(|_| mode.needs_two()).cloned(),
+            mode,
         }
     }
 }
@@ -140,6 +208,11 @@ pub enum ImportFormat {
 #[derive(Debug)]
 pub enum ClientMsg {
     Tf {
+        version: u32,
+        tf: TransferFunction,
+    },
+    /// TF B of merge and intermix.
+    Tf2 {
         version: u32,
         tf: TransferFunction,
     },
@@ -219,12 +292,19 @@ pub fn parse(text: &str, max_side: u32) -> Result<ClientMsg, ParseError> {
     };
     let body = |what: &str, e: serde_json::Error| perr(format!("bad {what} message: {e}"), version);
     match ty.as_str() {
-        "tf" => {
-            let b: TfBody = serde_json::from_value(v).map_err(|e| body("tf", e))?;
+        "tf" | "tf2" => {
+            let b: TfBody = serde_json::from_value(v).map_err(|e| body(&ty, e))?;
             b.tf.validate().map_err(|e| perr(e.to_string(), version))?;
-            Ok(ClientMsg::Tf {
-                version: b.version,
-                tf: b.tf,
+            Ok(if ty == "tf" {
+                ClientMsg::Tf {
+                    version: b.version,
+                    tf: b.tf,
+                }
+            } else {
+                ClientMsg::Tf2 {
+                    version: b.version,
+                    tf: b.tf,
+                }
             })
         }
         "settings" => {
@@ -319,6 +399,7 @@ impl FrameHeader {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use serde_json::json;
 
     #[test]
     fn parses_and_rejects() {
@@ -351,6 +432,37 @@ mod tests {
         assert!(matches!(
             parse(r#"{"type":"settings","version":1,"mode":"shaded"}"#, 2048),
             Ok(ClientMsg::Settings { .. })
+        ));
+        for bad in [
+            r#"{"type":"settings","version":1,"mode":"nope"}"#,
+            r#"{"type":"settings","version":1,"mode":"merge","merge_weight":1.5}"#,
+            r#"{"type":"settings","version":1,"merge_weight":-0.1}"#,
+            r#"{"type":"settings","version":1,"window":{"center":0,"width":0}}"#,
+            r#"{"type":"settings","version":1,"window":{"center":1e999,"width":1}}"#,
+            r#"{"type":"settings","version":1,"levels":[{"min":5,"max":1,"mode":"mip"}]}"#,
+            r#"{"type":"settings","version":1,"levels":[{"min":0,"max":1,"mode":"bogus"}]}"#,
+            r#"{"type":"settings","version":1,"levels":[{"min":0,"max":1,"mode":"mip","x":1}]}"#,
+            r#"{"type":"settings","version":1,"levels":[{"min":null,"max":1,"mode":"mip"}]}"#,
+            r#"{"type":"tf2","version":2,"tf":{"opacity":[[0,2]]}}"#,
+        ] {
+            assert!(parse(bad, 2048).is_err(), "{bad}");
+        }
+        let many: Vec<_> = (0..=MAX_LEVELS)
+            .map(|i| json!({"min": i, "max": i, "mode": "xray"}))
+            .collect();
+        let m = json!({"type": "settings", "version": 1, "levels": many}).to_string();
+        assert!(parse(&m, 2048).is_err());
+        let ok = r#"{"type":"settings","version":1,"mode":"two-level","levels":[{"min":0,"max":80,"mode":"xray"}],"merge_weight":0.5,"window":{"center":50,"width":100},"attenuated":true}"#;
+        let Ok(ClientMsg::Settings { settings, .. }) = parse(ok, 2048) else {
+            panic!("{ok}")
+        };
+        assert_eq!(settings.composite().name(), "two-level");
+        assert!(matches!(
+            parse(
+                r#"{"type":"tf2","version":2,"tf":{"opacity":[[0,0],[1,1]]}}"#,
+                2048
+            ),
+            Ok(ClientMsg::Tf2 { version: 2, .. })
         ));
         assert!(parse(r#"{"type":"camera","version":1,"camera":{"zoom":0}}"#, 2048).is_err());
         assert!(

@@ -3,7 +3,7 @@
 //! the work queued per page is bounded by one TF, one settings and one camera whatever the
 //! client sends, and frames are only ever made for the newest state.
 
-use crate::protocol::{FLAG_PREVIEW, FrameHeader, KIND_PNG, KIND_RGBA, ViewSettings};
+use crate::protocol::{FLAG_PREVIEW, FrameHeader, HEADER_LEN, KIND_PNG, KIND_RGBA, ViewSettings};
 use crate::source::{BuildSettings, BuildStats, FrameSource, preview};
 use axum::extract::ws::Message;
 use runcast::{Camera, Image, TransferFunction, Volume};
@@ -18,6 +18,7 @@ pub const PREVIEW_SIDE: u32 = 256;
 #[derive(Default)]
 struct Inbox {
     tf: Option<(u32, TransferFunction)>,
+    tf2: Option<(u32, TransferFunction)>,
     settings: Option<(u32, ViewSettings)>,
     camera: Option<(u32, Camera, bool)>,
     build_done: Option<(Box<dyn FrameSource>, anyhow::Result<BuildStats>)>,
@@ -27,6 +28,7 @@ struct Inbox {
 impl Inbox {
     fn is_empty(&self) -> bool {
         self.tf.is_none()
+            && self.tf2.is_none()
             && self.settings.is_none()
             && self.camera.is_none()
             && self.build_done.is_none()
@@ -49,6 +51,9 @@ impl Mailbox {
     pub fn tf(&self, version: u32, tf: TransferFunction) {
         self.with(|i| i.tf = Some((version, tf)));
     }
+    pub fn tf2(&self, version: u32, tf: TransferFunction) {
+        self.with(|i| i.tf2 = Some((version, tf)));
+    }
     pub fn settings(&self, version: u32, s: ViewSettings) {
         self.with(|i| i.settings = Some((version, s)));
     }
@@ -64,6 +69,8 @@ pub struct SessionInit {
     pub vol: Arc<Volume>,
     pub source: Box<dyn FrameSource>,
     pub tf: TransferFunction,
+    /// TF B of merge and intermix.
+    pub tf2: TransferFunction,
     pub settings: ViewSettings,
     pub camera: Camera,
     /// Cache memory this page may use now (shrinks as other pages connect).
@@ -97,6 +104,7 @@ struct Worker {
     out: mpsc::Sender<Message>,
     max_cache_bytes: Arc<dyn Fn() -> usize + Send + Sync>,
     tf: TransferFunction,
+    tf2: TransferFunction,
     settings: ViewSettings,
     camera: Camera,
     interactive: bool,
@@ -119,6 +127,7 @@ impl Worker {
             out: i.out,
             max_cache_bytes: i.max_cache_bytes,
             tf: i.tf,
+            tf2: i.tf2,
             settings: i.settings,
             camera: i.camera,
             interactive: false,
@@ -164,6 +173,11 @@ impl Worker {
             };
             if let Some((v, tf)) = taken.tf {
                 self.tf = tf;
+                self.version = self.version.max(v);
+            }
+            if let Some((v, tf)) = taken.tf2 {
+                // Every version gets a frame, even where TF B does not show.
+                self.tf2 = tf;
                 self.version = self.version.max(v);
             }
             if let Some((v, s)) = taken.settings {
@@ -279,7 +293,7 @@ impl Worker {
         cam.width = self.settings.width;
         cam.height = self.settings.height;
         let t = Instant::now();
-        let shading = self.settings.frame().shading;
+        let shading = self.settings.frame(None).shading;
         match preview(&self.vol, &cam, &self.tf, shading.as_ref(), PREVIEW_SIDE) {
             Ok(img) => {
                 let ms = t.elapsed().as_secs_f64() * 1e3;
@@ -297,7 +311,7 @@ impl Worker {
         let Some(src) = self.source.as_mut() else {
             return Ok(());
         };
-        let fs = self.settings.frame();
+        let fs = self.settings.frame(Some(&self.tf2));
         let res =
             std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| src.render(&self.tf, &fs)));
         match res {
@@ -329,22 +343,26 @@ impl Worker {
     ) -> Result<(), ()> {
         let t = Instant::now();
         let bg = self.settings.background;
-        let (kind, payload) = if self.settings.png {
-            match img.encode_png(bg, true) {
-                Ok(p) => (KIND_PNG, p),
-                Err(_) => (KIND_RGBA, img.to_rgba8(bg)),
-            }
-        } else {
-            (KIND_RGBA, img.to_rgba8(bg))
-        };
-        let header = FrameHeader {
+        let mut header = FrameHeader {
             version: self.version,
             width: img.width,
             height: img.height,
-            kind,
+            kind: KIND_RGBA,
             flags: if is_preview { FLAG_PREVIEW } else { 0 },
         };
-        let bytes = header.encode(&payload);
+        let png = if self.settings.png {
+            img.encode_png(bg, true).ok()
+        } else {
+            None
+        };
+        let bytes = match png {
+            Some(p) => {
+                header.kind = KIND_PNG;
+                header.encode(&p)
+            }
+            // Raw RGBA straight behind the header: one buffer, converted in parallel.
+            None => rgba_frame(&header, img, bg),
+        };
         let n_bytes = bytes.len();
         let encode_ms = t.elapsed().as_secs_f64() * 1e3;
         self.shown = Some((self.version, !is_preview));
@@ -367,5 +385,50 @@ impl Worker {
 
     fn send_json(&self, v: serde_json::Value) {
         let _ = self.out.blocking_send(Message::Text(v.to_string().into()));
+    }
+}
+
+/// The header, then the image as 8-bit RGBA over `bg` (the same bytes as
+/// [`Image::to_rgba8`]), written in place in one allocation.
+fn rgba_frame(header: &FrameHeader, img: &Image, bg: [f32; 3]) -> Vec<u8> {
+    use rayon::prelude::*;
+    let mut out = header.encode(&[]);
+    out.resize(HEADER_LEN + img.pixels.len() * 4, 0);
+    const CHUNK: usize = 8192;
+    out[HEADER_LEN..]
+        .par_chunks_mut(CHUNK * 4)
+        .zip(img.pixels.par_chunks(CHUNK))
+        .for_each(|(dst, src)| {
+            for (d, p) in dst.chunks_exact_mut(4).zip(src) {
+                let t = 1.0 - p[3];
+                d[0] = runcast::image::to_u8(p[0] + t * bg[0]);
+                d[1] = runcast::image::to_u8(p[1] + t * bg[1]);
+                d[2] = runcast::image::to_u8(p[2] + t * bg[2]);
+                d[3] = 255;
+            }
+        });
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rgba_frame_matches_to_rgba8() {
+        let mut img = Image::new(37, 300);
+        for (i, p) in img.pixels.iter_mut().enumerate() {
+            let a = (i % 7) as f32 / 6.0;
+            *p = [a * 0.3, a * 0.9, a * (i % 3) as f32 / 2.0, a];
+        }
+        let h = FrameHeader {
+            version: 3,
+            width: 37,
+            height: 300,
+            kind: KIND_RGBA,
+            flags: 0,
+        };
+        let bg = [0.1, 0.5, 1.0];
+        assert_eq!(rgba_frame(&h, &img, bg), h.encode(&img.to_rgba8(bg)));
     }
 }

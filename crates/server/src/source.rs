@@ -7,7 +7,8 @@
 //! Previews do not go through the source: they must run while a rebuild holds it.
 
 use anyhow::{Result, bail};
-use runcast::engine::{Coefficients, Engine};
+use runcast::engine::Coefficients;
+use runcast::modes::{Mode, ModeRenderer};
 use runcast::runimage::{BuildOptions, RunImage};
 use runcast::{
     Camera, DirectRenderer, Image, Lighting, Lut, LutContext, RenderSettings, TransferFunction,
@@ -45,7 +46,12 @@ pub struct FrameSettings {
     /// Shading coefficients (ambient, diffuse, specular applied at frame time), or `None` for DVR.
     /// `light` and `shininess` here equal the build's and may be ignored by a cache that baked them.
     pub shading: Option<Lighting>,
+    /// The strategy of DVR frames (the other modes have their own evaluation).
     pub strategy: Strategy,
+    /// The compositing mode; [`runcast::modes::Mode::Dvr`] for DVR and shaded.
+    pub mode: Mode,
+    /// TF B of merge and intermix (`None` for the other modes).
+    pub tf2: Option<TransferFunction>,
 }
 
 /// Reported to the page after a build.
@@ -110,10 +116,11 @@ pub fn direct_factory() -> SourceFactory {
     Arc::new(|vol| Box::new(DirectSource::new(vol)))
 }
 
-/// The run engine: [`RunImage`] per view, [`Engine`] strategies per TF change.
+/// The run engine: [`RunImage`] per view, [`runcast::engine::Engine`] strategies per TF change for DVR, the
+/// [`ModeRenderer`] (which wraps the same engine) for the other compositing modes.
 pub struct EngineSource {
     vol: Arc<Volume>,
-    engine: Option<Engine>,
+    engine: Option<ModeRenderer>,
     max_bytes: usize,
 }
 
@@ -169,7 +176,7 @@ impl FrameSource for EngineSource {
             samples: runs.stats.samples,
         };
         self.max_bytes = opts.max_bytes;
-        self.engine = Some(Engine::new(runs));
+        self.engine = Some(ModeRenderer::new(runs));
         Ok(stats)
     }
 
@@ -178,12 +185,33 @@ impl FrameSource for EngineSource {
         tf: &TransferFunction,
         settings: &FrameSettings,
     ) -> Result<(Image, FrameStats)> {
-        let Some(engine) = self.engine.as_mut() else {
+        let Some(mr) = self.engine.as_mut() else {
             bail!("render before rebuild")
         };
         let t = Instant::now();
+        let ctx = LutContext::new(&self.vol, mr.runs().step_ratio);
+        let lut = Lut::new(tf, &ctx);
+        if settings.mode != Mode::Dvr {
+            let lut2 = settings.tf2.as_ref().map(|b| Lut::new(b, &ctx));
+            let img = mr.render(&settings.mode, &lut, lut2.as_ref())?;
+            let cache = mr.runs().stats.total_bytes() as usize
+                + mr.engine().cache_bytes()
+                + mr.cache_bytes();
+            let note = (settings.strategy != Strategy::Exact)
+                .then(|| format!("{}: the strategy applies to DVR only", settings.mode.name()));
+            return Ok((
+                img,
+                FrameStats {
+                    render_ms: t.elapsed().as_secs_f64() * 1e3,
+                    strategy: None,
+                    cache_bytes: Some(cache),
+                    note,
+                    ..Default::default()
+                },
+            ));
+        }
+        let engine = mr.engine_mut();
         let runs = engine.runs();
-        let lut = Lut::new(tf, &LutContext::new(&self.vol, runs.step_ratio));
         let lossy = runs.options.threshold != 0 || runs.shade.is_some();
         if settings.strategy == Strategy::Samples && lossy {
             // Raw samples cost about as much as the uncompressed cache: check the cap first.
@@ -262,6 +290,12 @@ impl FrameSource for DirectSource {
         let (Some(cam), Some(_)) = (&self.cam, &self.build) else {
             bail!("render before rebuild")
         };
+        if settings.mode != Mode::Dvr {
+            bail!(
+                "mode {} needs the run engine (the direct renderer does DVR only)",
+                settings.mode.name()
+            );
+        }
         let t = Instant::now();
         let img = direct(&self.vol, cam, tf, settings.shading.as_ref())?;
         let note = (settings.strategy != Strategy::Exact)

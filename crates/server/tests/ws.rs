@@ -184,6 +184,85 @@ async fn hello_first_frame_and_versions() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_mode_returns_a_frame() {
+    let s = server().await;
+    let mut ws = connect(&s).await;
+    hello_and_first(&mut ws).await;
+    send(&mut ws, tf(1, 0.5)).await;
+    let (_, dvr, _) = full_frame(&mut ws, 1).await;
+    // TF B: a different peak, so merge and intermix differ from DVR with TF A.
+    let mut b = tf(2, 0.9);
+    b["type"] = "tf2".into();
+    b["tf"]["opacity"] = json!([[0, 0], [30, 0.3], [80, 0], [255, 0]]);
+    send(&mut ws, b).await;
+    full_frame(&mut ws, 2).await;
+    let mut v = 2;
+    for (mode, extra) in [
+        ("mip", json!({})),
+        ("mip", json!({"attenuated": true})),
+        ("minip", json!({})),
+        ("average", json!({"window": {"center": 100, "width": 200}})),
+        ("xray", json!({})),
+        ("merge", json!({})),
+        ("merge", json!({"merge_weight": 0.5})),
+        ("intermix", json!({})),
+        (
+            "two-level",
+            json!({"levels": [{"min": 0, "max": 90, "mode": "xray"}, {"min": 91, "max": 255, "mode": "mip"}]}),
+        ),
+        ("shaded", json!({})),
+        ("dvr", json!({})),
+    ] {
+        v += 1;
+        let mut m = serde_json::to_value(ViewSettings {
+            width: SIDE,
+            height: SIDE,
+            ..Default::default()
+        })
+        .unwrap();
+        m["type"] = "settings".into();
+        m["version"] = v.into();
+        m["mode"] = mode.into();
+        for (k, x) in extra.as_object().unwrap() {
+            m[k] = x.clone();
+        }
+        send(&mut ws, m).await;
+        let (h, p, _) = full_frame(&mut ws, v).await;
+        assert_eq!((h.width, h.height), (SIDE, SIDE), "{mode}");
+        assert_eq!(p.len(), (SIDE * SIDE * 4) as usize, "{mode}");
+        if mode == "dvr" {
+            assert_eq!(p, dvr, "back to DVR gives the first image");
+        } else {
+            assert_ne!(p, dvr, "{mode} {extra} looks like DVR");
+            // MinIP finds the air around the phantom on most rays: it may well be black.
+            assert!(
+                mode == "minip" || p.chunks_exact(4).any(|px| px[..3] != [0, 0, 0]),
+                "{mode}: black"
+            );
+        }
+    }
+    // Bad mode parameters get an error tagged with their version; the socket stays usable.
+    for (k, bad) in [
+        ("merge_weight", json!(2.0)),
+        ("window", json!({"center": 0, "width": -1})),
+        ("levels", json!([{"min": 9, "max": 1, "mode": "mip"}])),
+        ("levels", json!([{"min": 0, "max": 1, "mode": "nope"}])),
+        ("mode", json!("bogus")),
+    ] {
+        v += 1;
+        let mut m = json!({"type": "settings", "version": v});
+        m[k] = bad;
+        send(&mut ws, m).await;
+        let e = next_error(&mut ws).await;
+        assert_eq!(e["version"], v, "{e}");
+    }
+    v += 1;
+    send(&mut ws, tf(v, 0.5)).await;
+    full_frame(&mut ws, v).await;
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn burst_is_coalesced_and_latest_wins() {
     let s = server().await;
     let mut ws = connect(&s).await;
