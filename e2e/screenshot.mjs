@@ -34,10 +34,12 @@ await settled();
 await page.selectOption('#presets', { label: 'ct-skin-bone' });
 await page.selectOption('select[name=mode]', 'shaded');
 await settled();
+// The UNC head's first slice is the top of the head: upright with up = -z (as in the README).
+await page.evaluate(() => { Object.assign(window.runcast.camera, { up: [0, 0, -1], azimuth: 30, elevation: 0, zoom: 1.25 }); });
 const box = await page.locator('#frame').boundingBox();
 await page.mouse.move(box.x + box.width / 2, box.y + box.height / 2);
 await page.mouse.down();
-for (let k = 1; k <= 10; k++) await page.mouse.move(box.x + box.width / 2 - 6 * k, box.y + box.height / 2 - 4 * k);
+for (let k = 1; k <= 10; k++) await page.mouse.move(box.x + box.width / 2 - 4 * k, box.y + box.height / 2 - 2 * k);
 await page.mouse.up();
 await settled();
 await page.screenshot({ path: out });
