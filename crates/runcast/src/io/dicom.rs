@@ -80,23 +80,29 @@ fn read_series(
     names.sort();
 
     let (mut not_dicom, mut no_image) = (0usize, 0usize);
+    // Why the first DICOM file that could not be read was refused, for the error message.
+    let mut first_problem: Option<String> = None;
     let mut slices = Vec::new();
     for p in &names {
         if !has_dicom_magic(p) {
             not_dicom += 1;
             continue;
         }
-        match read_header(p) {
-            Some(s) if s.rows > 0 && s.cols > 0 => slices.push(s),
-            Some(_) => no_image += 1,
-            None => not_dicom += 1,
+        match read_header(p, max_voxels) {
+            Ok(s) if s.rows > 0 && s.cols > 0 => slices.push(s),
+            Ok(_) => no_image += 1,
+            Err(e) => {
+                not_dicom += 1;
+                first_problem.get_or_insert_with(|| format!("{}: {e}", name(p)));
+            }
         }
     }
     if slices.is_empty() {
         return Err(Error::format(format!(
             "no DICOM images in the folder ({} files: {not_dicom} not DICOM or unreadable, \
-             {no_image} DICOM without an image)",
-            names.len()
+             {no_image} DICOM without an image){}",
+            names.len(),
+            first_problem.map_or_else(String::new, |e| format!("; {e}"))
         )));
     }
 
@@ -127,16 +133,17 @@ fn read_series(
                 let list: Vec<String> = groups
                     .iter()
                     .enumerate()
-                    .map(|(i, g)| format!("  {}: {}", i + 1, describe_series(g)))
+                    .map(|(i, g)| format!("{}: {}", i + 1, describe_series(g)))
                     .collect();
                 let ask = match c {
                     Some(k) => format!("series {k} does not exist; choose 1..={n}"),
                     None => "choose one with the series option (--series N)".to_string(),
                 };
+                // One line, like every other error: "1: ...; 2: ...".
                 return Err(Error::Invalid(format!(
-                    "{} holds {n} DICOM series; {ask}:\n{}",
+                    "{} holds {n} DICOM series; {ask}: {}",
                     dir.display(),
-                    list.join("\n")
+                    list.join("; ")
                 )));
             }
         }
@@ -174,16 +181,30 @@ fn has_dicom_magic(p: &Path) -> bool {
         && &head[128..132] == b"DICM"
 }
 
-/// The header of a DICOM file, or `None` if dicom-rs cannot parse it. The parser is third-party
-/// code fed untrusted bytes, so a panic in it is caught and taken as "not readable".
-fn read_header(p: &Path) -> Option<Slice> {
+/// Checks a file's size and element lengths before dicom-rs parses it.
+fn precheck(p: &Path, max_voxels: u64) -> std::result::Result<(), String> {
+    let f = std::fs::File::open(p).map_err(|e| e.to_string())?;
+    let len = f.metadata().map_err(|e| e.to_string())?.len();
+    let max = max_file_bytes(max_voxels);
+    if len > max {
+        return Err(format!(
+            "file is {len} bytes, more than the {max} a slice within the voxel limit can need"
+        ));
+    }
+    check_element_lengths(std::io::BufReader::new(f), len)
+}
+
+/// The header of a DICOM file, or why it cannot be read. The parser is third-party code fed
+/// untrusted bytes, so a panic in it is caught and taken as "not readable".
+fn read_header(p: &Path, max_voxels: u64) -> std::result::Result<Slice, String> {
+    precheck(p, max_voxels)?;
     let obj = std::panic::catch_unwind(|| {
         OpenFileOptions::new()
             .read_until(tags::PIXEL_DATA)
             .open_file(p)
     })
-    .ok()?
-    .ok()?;
+    .map_err(|_| "the DICOM parser failed".to_string())?
+    .map_err(|e| e.to_string())?;
     let text = |t: Tag| -> Option<String> {
         let s = obj.get(t)?.to_str().ok()?;
         let s = s.trim_matches(|c: char| c.is_whitespace() || c == '\0');
@@ -196,7 +217,7 @@ fn read_header(p: &Path) -> Option<Slice> {
             .filter(|v| v.iter().all(|x| x.is_finite()))
     };
     let int = |t: Tag| -> Option<i64> { obj.get(t)?.to_int::<i64>().ok() };
-    Some(Slice {
+    Ok(Slice {
         path: p.to_path_buf(),
         series_uid: text(tags::SERIES_INSTANCE_UID).unwrap_or_default(),
         series_description: text(tags::SERIES_DESCRIPTION),
@@ -227,6 +248,346 @@ fn read_header(p: &Path) -> Option<Slice> {
             .filter(|&t| t > 0.0),
         instance: int(tags::INSTANCE_NUMBER),
     })
+}
+
+/// Deepest nesting of sequences and items accepted. dicom-rs builds nested objects recursively,
+/// so a file of thousands of nested sequences could overflow the stack; real files nest a few
+/// levels.
+const MAX_DEPTH: usize = 64;
+
+/// The largest single DICOM file read for a series within `max_voxels`: one slice of 8-byte
+/// samples plus generous room for headers, private tags and icons.
+fn max_file_bytes(max_voxels: u64) -> u64 {
+    max_voxels.saturating_mul(8).saturating_add(64 << 20)
+}
+
+/// Walks the element headers of a DICOM file (preamble, `DICM`, the file meta group, then the
+/// data set in the transfer syntax the meta group names) up to the top-level Pixel Data and its
+/// fragments, and refuses any defined length larger than the bytes left in the file.
+///
+/// dicom-rs allocates a buffer of the declared length before reading a value, so a 500-byte
+/// file declaring a 4 GB element would otherwise exhaust memory. With every length bounded by
+/// the file, dicom-rs never allocates more than the file size.
+fn check_element_lengths<R: Read + std::io::Seek>(
+    r: R,
+    file_len: u64,
+) -> std::result::Result<(), String> {
+    let mut s = Scan {
+        r,
+        pos: 0,
+        len: file_len,
+    };
+    s.skip(128)?;
+    if s.bytes::<4>() != Some(*b"DICM") {
+        return Err("no DICM magic at byte 128".into());
+    }
+
+    // File meta group: always explicit VR little endian. dicom-rs reads it as (0002,0000), the
+    // group length, then whole elements (whatever their group) until that many bytes are read,
+    // so the data set starts where that loop stops, not at the first non-0002 group.
+    let g = s.need::<2>()?;
+    let h = s.header(Encoding::EXPLICIT_LE, u16::from_le_bytes(g))?;
+    if h.tag != (0x0002, 0x0000) || h.len != Some(4) {
+        return Err(format!(
+            "the file meta group starts with {}, not its group length (0002,0000)",
+            h.tag_str()
+        ));
+    }
+    let group_len = u64::from(u32::from_le_bytes(s.need()?));
+    let meta_start = s.pos;
+    let mut ts = String::new();
+    while s.pos - meta_start < group_len {
+        let Some(g) = s.bytes::<2>() else {
+            break; // only a meta group: the data set is empty
+        };
+        let h = s.header(Encoding::EXPLICIT_LE, u16::from_le_bytes(g))?;
+        let Some(len) = h.len else {
+            return Err(format!(
+                "{} in the file meta group has no length",
+                h.tag_str()
+            ));
+        };
+        s.fits(&h, len)?;
+        if h.tag == (0x0002, 0x0010) && len <= 256 {
+            let mut v = vec![0u8; len as usize];
+            s.read_exact(&mut v)?;
+            ts = String::from_utf8_lossy(&v)
+                .trim_matches(|c: char| c == '\0' || c.is_whitespace())
+                .to_string();
+        } else {
+            s.skip(len)?;
+        }
+    }
+    let enc = match ts.as_str() {
+        "1.2.840.10008.1.2" => Encoding::IMPLICIT_LE,
+        "1.2.840.10008.1.2.2" => Encoding::EXPLICIT_BE,
+        // Inflated lengths cannot be checked against the file size: refused outright.
+        "1.2.840.10008.1.2.1.99" => {
+            return Err(
+                "deflated transfer syntax (1.2.840.10008.1.2.1.99) is not supported".into(),
+            );
+        }
+        // Every other syntax (including the compressed pixel ones) is explicit VR LE.
+        _ => Encoding::EXPLICIT_LE,
+    };
+
+    let mut stack: Vec<Frame> = Vec::new();
+    loop {
+        // Leave the defined-length containers that end here.
+        while stack
+            .last()
+            .is_some_and(|f| f.end.is_some_and(|e| s.pos >= e))
+        {
+            stack.pop();
+        }
+        // dicom-rs takes the end of the file at a tag as the end of the data set.
+        let Some(g) = s.bytes::<2>() else {
+            return Ok(());
+        };
+        let group = enc.u16(g);
+        if stack.last().is_some_and(|f| f.kind == Kind::Fragments) {
+            let h = s.item_header(enc, group)?;
+            match (h.tag, h.len) {
+                ((0xFFFE, 0xE000), Some(len)) => {
+                    s.fits(&h, len)?;
+                    s.skip(len)?;
+                }
+                ((0xFFFE, 0xE0DD), _) => {
+                    stack.pop();
+                    if stack.is_empty() {
+                        return Ok(()); // the end of the top-level Pixel Data
+                    }
+                }
+                _ => return Err(format!("{} inside encapsulated pixel data", h.tag_str())),
+            }
+            continue;
+        }
+        if group == 0xFFFE {
+            let h = s.item_header(enc, group)?;
+            match h.tag.1 {
+                0xE000 => {
+                    if let Some(len) = h.len {
+                        s.fits(&h, len)?;
+                    }
+                    push(&mut stack, Kind::Item, h.len.map(|l| s.pos + l))?;
+                }
+                0xE00D => {
+                    if stack.last().is_some_and(|f| f.kind == Kind::Item) {
+                        stack.pop();
+                    }
+                }
+                0xE0DD => {
+                    while let Some(f) = stack.pop() {
+                        if f.kind == Kind::Sequence {
+                            break;
+                        }
+                    }
+                }
+                _ => {
+                    if let Some(len) = h.len {
+                        s.fits(&h, len)?;
+                        s.skip(len)?;
+                    }
+                }
+            }
+            continue;
+        }
+        let h = s.header(enc, group)?;
+        let pixel_data = h.tag == (0x7FE0, 0x0010);
+        match h.len {
+            // Encapsulated pixel data: a sequence of fragments.
+            None if pixel_data => push(&mut stack, Kind::Fragments, None)?,
+            // dicom-rs reads any other undefined length as a sequence.
+            None => push(&mut stack, Kind::Sequence, None)?,
+            Some(len) => {
+                s.fits(&h, len)?;
+                if h.sequence {
+                    push(&mut stack, Kind::Sequence, Some(s.pos + len))?;
+                } else if pixel_data && stack.is_empty() {
+                    return Ok(());
+                } else {
+                    s.skip(len)?;
+                }
+            }
+        }
+    }
+}
+
+#[derive(Clone, Copy, PartialEq, Debug)]
+enum Kind {
+    Sequence,
+    Item,
+    Fragments,
+}
+
+struct Frame {
+    kind: Kind,
+    end: Option<u64>,
+}
+
+fn push(stack: &mut Vec<Frame>, kind: Kind, end: Option<u64>) -> std::result::Result<(), String> {
+    if stack.len() >= MAX_DEPTH {
+        return Err(format!("sequences nested more than {MAX_DEPTH} deep"));
+    }
+    stack.push(Frame { kind, end });
+    Ok(())
+}
+
+#[derive(Clone, Copy)]
+struct Encoding {
+    explicit: bool,
+    big: bool,
+}
+
+impl Encoding {
+    const EXPLICIT_LE: Encoding = Encoding {
+        explicit: true,
+        big: false,
+    };
+    const IMPLICIT_LE: Encoding = Encoding {
+        explicit: false,
+        big: false,
+    };
+    const EXPLICIT_BE: Encoding = Encoding {
+        explicit: true,
+        big: true,
+    };
+    fn u16(self, b: [u8; 2]) -> u16 {
+        if self.big {
+            u16::from_be_bytes(b)
+        } else {
+            u16::from_le_bytes(b)
+        }
+    }
+    fn u32(self, b: [u8; 4]) -> u32 {
+        if self.big {
+            u32::from_be_bytes(b)
+        } else {
+            u32::from_le_bytes(b)
+        }
+    }
+}
+
+struct Header {
+    tag: (u16, u16),
+    /// `None` for the undefined length 0xFFFFFFFF.
+    len: Option<u64>,
+    sequence: bool,
+}
+
+impl Header {
+    fn tag_str(&self) -> String {
+        format!("element ({:04X},{:04X})", self.tag.0, self.tag.1)
+    }
+}
+
+struct Scan<R> {
+    r: R,
+    pos: u64,
+    len: u64,
+}
+
+impl<R: Read + std::io::Seek> Scan<R> {
+    fn bytes<const N: usize>(&mut self) -> Option<[u8; N]> {
+        let mut b = [0u8; N];
+        self.r.read_exact(&mut b).ok()?;
+        self.pos += N as u64;
+        Some(b)
+    }
+
+    fn need<const N: usize>(&mut self) -> std::result::Result<[u8; N], String> {
+        self.bytes().ok_or_else(|| {
+            format!(
+                "the file ends inside an element header at byte {}",
+                self.pos
+            )
+        })
+    }
+
+    fn read_exact(&mut self, buf: &mut [u8]) -> std::result::Result<(), String> {
+        self.r.read_exact(buf).map_err(|e| e.to_string())?;
+        self.pos += buf.len() as u64;
+        Ok(())
+    }
+
+    fn seek(&mut self, to: u64) -> std::result::Result<(), String> {
+        self.r
+            .seek(std::io::SeekFrom::Start(to))
+            .map_err(|e| e.to_string())?;
+        self.pos = to;
+        Ok(())
+    }
+
+    fn skip(&mut self, n: u64) -> std::result::Result<(), String> {
+        if n > self.len.saturating_sub(self.pos) {
+            return Err("the file is too short".into());
+        }
+        self.seek(self.pos + n)
+    }
+
+    /// Refuses a value longer than what is left of the file after its header.
+    fn fits(&self, h: &Header, len: u64) -> std::result::Result<(), String> {
+        let left = self.len.saturating_sub(self.pos);
+        if len > left {
+            return Err(format!(
+                "{} declares {len} bytes at byte {}, but only {left} are left in the file",
+                h.tag_str(),
+                self.pos
+            ));
+        }
+        Ok(())
+    }
+
+    fn length(&mut self, enc: Encoding) -> std::result::Result<Option<u64>, String> {
+        let l = enc.u32(self.need()?);
+        Ok((l != u32::MAX).then_some(u64::from(l)))
+    }
+
+    /// An item or delimiter header (group FFFE): tag and a 4-byte length, no VR.
+    fn item_header(&mut self, enc: Encoding, group: u16) -> std::result::Result<Header, String> {
+        let element = enc.u16(self.need()?);
+        Ok(Header {
+            tag: (group, element),
+            len: self.length(enc)?,
+            sequence: false,
+        })
+    }
+
+    /// An element header after its group number, as dicom-rs decodes it.
+    fn header(&mut self, enc: Encoding, group: u16) -> std::result::Result<Header, String> {
+        use dicom_core::dictionary::{DataDictionary, DataDictionaryEntry};
+        let element = enc.u16(self.need()?);
+        let tag = (group, element);
+        if !enc.explicit {
+            let len = self.length(enc)?;
+            // Implicit VR: the dictionary says which tags are sequences (Pixel Data and
+            // overlays are OW whatever it says).
+            let sequence = tag != (0x7FE0, 0x0010)
+                && !(group >> 8 == 0x60 && element == 0x3000)
+                && dicom_dictionary_std::StandardDataDictionary
+                    .by_tag(Tag(group, element))
+                    .is_some_and(|e| e.vr().relaxed() == dicom_core::VR::SQ);
+            return Ok(Header { tag, len, sequence });
+        }
+        let vr: [u8; 2] = self.need()?;
+        // The VRs with a 2-byte length (PS3.5 7.1.2); anything else, unknown VRs included (read
+        // as UN), has 2 reserved bytes and a 4-byte length.
+        const SHORT: &[&[u8; 2]] = &[
+            b"AE", b"AS", b"AT", b"CS", b"DA", b"DS", b"DT", b"FL", b"FD", b"IS", b"LO", b"LT",
+            b"PN", b"SH", b"SL", b"SS", b"ST", b"TM", b"UI", b"UL", b"US",
+        ];
+        let len = if SHORT.contains(&&vr) {
+            Some(u64::from(enc.u16(self.need()?)))
+        } else {
+            let _reserved: [u8; 2] = self.need()?;
+            self.length(enc)?
+        };
+        Ok(Header {
+            tag,
+            len,
+            sequence: &vr == b"SQ",
+        })
+    }
 }
 
 fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
@@ -922,6 +1283,241 @@ pub(crate) mod tests {
             panic!()
         };
         assert_eq!(s[0], 10 - 1024);
+    }
+
+    // ---- the element-length scanner, on handcrafted files ----
+
+    fn tag_le(g: u16, e: u16) -> Vec<u8> {
+        [g.to_le_bytes(), e.to_le_bytes()].concat()
+    }
+
+    /// An explicit VR LE element: 2-byte length for short VRs, else reserved + 4-byte length.
+    fn ex(g: u16, e: u16, vr: &[u8; 2], len: u32, value: &[u8]) -> Vec<u8> {
+        let mut b = tag_le(g, e);
+        b.extend(vr);
+        if [b"UI", b"US", b"CS", b"DS", b"IS", b"UL", b"PN"].contains(&vr) {
+            b.extend((len as u16).to_le_bytes());
+        } else {
+            b.extend([0, 0]);
+            b.extend(len.to_le_bytes());
+        }
+        b.extend(value);
+        b
+    }
+
+    /// An implicit VR LE element (also items and delimiters, which look the same in any VR).
+    fn im(g: u16, e: u16, len: u32, value: &[u8]) -> Vec<u8> {
+        let mut b = tag_le(g, e);
+        b.extend(len.to_le_bytes());
+        b.extend(value);
+        b
+    }
+
+    fn dcm(ts: &str, body: &[u8]) -> Vec<u8> {
+        let mut uid = ts.as_bytes().to_vec();
+        if uid.len() % 2 == 1 {
+            uid.push(0);
+        }
+        let meta = [
+            ex(2, 0x0001, b"OB", 2, &[0, 1]),
+            ex(2, 0x0010, b"UI", uid.len() as u32, &uid),
+        ]
+        .concat();
+        let mut b = vec![0u8; 128];
+        b.extend(b"DICM");
+        b.extend(ex(2, 0x0000, b"UL", 4, &(meta.len() as u32).to_le_bytes()));
+        b.extend(meta);
+        b.extend(body);
+        b
+    }
+
+    fn scan(b: &[u8]) -> std::result::Result<(), String> {
+        check_element_lengths(std::io::Cursor::new(b), b.len() as u64)
+    }
+
+    const EX_LE: &str = "1.2.840.10008.1.2.1";
+    const IM_LE: &str = "1.2.840.10008.1.2";
+    const UNDEF: u32 = u32::MAX;
+
+    #[test]
+    fn scanner_accepts_well_formed_headers() {
+        let body = [
+            ex(0x0008, 0x0060, b"CS", 2, b"CT"),
+            ex(0x0028, 0x0010, b"US", 2, &[2, 0]),
+            ex(0x7FE0, 0x0010, b"OW", 4, &[1, 2, 3, 4]),
+            // Bytes after the top-level Pixel Data are not looked at.
+            vec![0xff; 20],
+        ]
+        .concat();
+        assert_eq!(scan(&dcm(EX_LE, &body)), Ok(()));
+        // The end of the file at a tag ends the data set, as in dicom-rs.
+        assert_eq!(scan(&dcm(EX_LE, &body[..10])), Ok(()));
+        // Files written by dicom-rs pass.
+        let d = dir("scan-ok");
+        write_slice(&d.join("a.dcm"), &spec("1.9.1", 0.0, 1, 0));
+        let f = std::fs::read(d.join("a.dcm")).unwrap();
+        assert_eq!(scan(&f), Ok(()));
+    }
+
+    #[test]
+    fn scanner_refuses_lengths_past_the_end() {
+        let huge = ex(0x0009, 0x1010, b"UN", 0xFFFF_FFF0, &[0; 16]);
+        let e = scan(&dcm(EX_LE, &huge)).unwrap_err();
+        assert!(e.contains("(0009,1010) declares 4294967280 bytes"), "{e}");
+        // A 2-byte length one past the end.
+        let e = scan(&dcm(EX_LE, &ex(0x0008, 0x0060, b"CS", 4, b"CT"))).unwrap_err();
+        assert!(e.contains("only 2 are left"), "{e}");
+        // Top-level Pixel Data is checked too.
+        let e = scan(&dcm(EX_LE, &ex(0x7FE0, 0x0010, b"OW", 1 << 30, &[0; 8]))).unwrap_err();
+        assert!(e.contains("(7FE0,0010)"), "{e}");
+        // In the file meta group.
+        let mut b = vec![0u8; 128];
+        b.extend(b"DICM");
+        b.extend(ex(2, 0x0000, b"UL", 4, &14u32.to_le_bytes()));
+        b.extend(ex(2, 0x0001, b"OB", 1 << 31, &[0, 1]));
+        assert!(scan(&b).unwrap_err().contains("(0002,0001)"));
+        // Not DICOM, deflated.
+        assert!(scan(&[0u8; 200]).unwrap_err().contains("DICM"));
+        assert!(
+            scan(&dcm("1.2.840.10008.1.2.1.99", &[]))
+                .unwrap_err()
+                .contains("deflated")
+        );
+    }
+
+    #[test]
+    fn scanner_walks_into_undefined_length_sequences() {
+        // Explicit VR: SQ (undefined) > item (undefined) > huge element.
+        let inner = |len: u32| {
+            [
+                ex(0x0008, 0x1140, b"SQ", UNDEF, &[]),
+                im(0xFFFE, 0xE000, UNDEF, &[]),
+                ex(0x0008, 0x1155, b"UI", 4, b"1.2\0"),
+                ex(0x0009, 0x0010, b"OB", len, &[0; 4]),
+                im(0xFFFE, 0xE00D, 0, &[]),
+                im(0xFFFE, 0xE0DD, 0, &[]),
+                ex(0x0020, 0x000D, b"UI", 4, b"1.2\0"),
+            ]
+            .concat()
+        };
+        assert_eq!(scan(&dcm(EX_LE, &inner(4))), Ok(()));
+        assert!(scan(&dcm(EX_LE, &inner(0x7000_0000))).is_err());
+        // After the sequence ends, elements are read again: a bad one there is found.
+        let after = [inner(4), ex(0x0010, 0x0010, b"PN", 0xFFFF, &[])].concat();
+        assert!(
+            scan(&dcm(EX_LE, &after))
+                .unwrap_err()
+                .contains("(0010,0010)")
+        );
+        // A defined-length item whose declared length is past the end.
+        let item = [
+            ex(0x0008, 0x1140, b"SQ", UNDEF, &[]),
+            im(0xFFFE, 0xE000, 1 << 20, &[]),
+        ]
+        .concat();
+        assert!(
+            scan(&dcm(EX_LE, &item))
+                .unwrap_err()
+                .contains("(FFFE,E000)")
+        );
+    }
+
+    #[test]
+    fn scanner_implicit_vr_uses_the_dictionary_for_sequences() {
+        // Referenced Image Sequence (0008,1140) with a defined length: its items are walked.
+        let item = [
+            im(0x0008, 0x1155, 4, b"1.2\0"),
+            im(0x0009, 0x1001, 0x1000_0000, &[]),
+        ]
+        .concat();
+        let seq = |item: &[u8]| {
+            let it = [im(0xFFFE, 0xE000, item.len() as u32, &[]), item.to_vec()].concat();
+            [im(0x0008, 0x1140, it.len() as u32, &[]), it].concat()
+        };
+        let e = scan(&dcm(IM_LE, &seq(&item))).unwrap_err();
+        assert!(e.contains("(0009,1001)"), "{e}");
+        let good = im(0x0008, 0x1155, 4, b"1.2\0");
+        let body = [seq(&good), im(0x7FE0, 0x0010, 2, &[0, 0])].concat();
+        assert_eq!(scan(&dcm(IM_LE, &body)), Ok(()));
+        // An undefined-length non-sequence element is read as a sequence, like dicom-rs does.
+        let body = [
+            im(0x0009, 0x1002, UNDEF, &[]),
+            im(0xFFFE, 0xE000, UNDEF, &[]),
+            im(0x0009, 0x1003, 0x2000_0000, &[]),
+        ]
+        .concat();
+        assert!(scan(&dcm(IM_LE, &body)).is_err());
+    }
+
+    #[test]
+    fn scanner_big_endian_lengths() {
+        let be = |len: u32| {
+            let mut b = Vec::new();
+            b.extend(0x0009u16.to_be_bytes());
+            b.extend(0x1010u16.to_be_bytes());
+            b.extend(b"OB\0\0");
+            b.extend(len.to_be_bytes());
+            b.extend([0u8; 16]);
+            b
+        };
+        // 16 big-endian is 0x10000000 little-endian: fine only when read big-endian.
+        assert_eq!(scan(&dcm("1.2.840.10008.1.2.2", &be(16))), Ok(()));
+        assert!(scan(&dcm("1.2.840.10008.1.2.2", &be(1 << 28))).is_err());
+    }
+
+    #[test]
+    fn scanner_encapsulated_pixel_data_and_nesting() {
+        let px = |frag: u32| {
+            [
+                ex(0x7FE0, 0x0010, b"OB", UNDEF, &[]),
+                im(0xFFFE, 0xE000, 0, &[]),
+                im(0xFFFE, 0xE000, frag, &[7; 8]),
+                im(0xFFFE, 0xE0DD, 0, &[]),
+                vec![0xAB; 30], // trailing bytes: not read
+            ]
+            .concat()
+        };
+        assert_eq!(scan(&dcm("1.2.840.10008.1.2.5", &px(8))), Ok(()));
+        let e = scan(&dcm("1.2.840.10008.1.2.5", &px(0x8000_0000))).unwrap_err();
+        assert!(e.contains("(FFFE,E000)"), "{e}");
+        // Fragments are bytes, not elements: a fragment that looks like a huge header is fine.
+        let fake = ex(0x0009, 0x1010, b"OB", 0xFFFF_0000, &[]);
+        let body = [
+            ex(0x7FE0, 0x0010, b"OB", UNDEF, &[]),
+            im(0xFFFE, 0xE000, fake.len() as u32, &fake),
+            im(0xFFFE, 0xE0DD, 0, &[]),
+        ]
+        .concat();
+        assert_eq!(scan(&dcm("1.2.840.10008.1.2.5", &body)), Ok(()));
+
+        let deep: Vec<u8> = (0..100)
+            .flat_map(|_| {
+                [
+                    ex(0x0008, 0x1140, b"SQ", UNDEF, &[]),
+                    im(0xFFFE, 0xE000, UNDEF, &[]),
+                ]
+                .concat()
+            })
+            .collect();
+        assert!(scan(&dcm(EX_LE, &deep)).unwrap_err().contains("nested"));
+    }
+
+    #[test]
+    fn oom_regression_is_refused_with_a_message() {
+        let d = dir("oom");
+        std::fs::write(
+            d.join("x.dcm"),
+            include_bytes!("../../../../fuzz/regressions/dicom/oom-huge-element-length.dcm"),
+        )
+        .unwrap();
+        let e = read_dicom(&d, None, 1 << 20).unwrap_err().to_string();
+        assert!(e.contains("x.dcm") && e.contains("declares"), "{e}");
+        // The data set starts where the meta group length says (dicom-rs reads it so), not at
+        // the first non-0002 group: found by the fuzzer as a 3 GB allocation.
+        let b = include_bytes!("../../../../fuzz/regressions/dicom/oom-implicit-vr.dcm");
+        assert!(scan(b).is_err());
+        // Files above the size a slice can need are refused before parsing.
+        assert!(max_file_bytes(1 << 20) < 100 << 20);
     }
 
     #[test]
