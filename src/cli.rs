@@ -306,6 +306,9 @@ pub struct RunArgs {
     /// Error threshold of the pre-shaded factors (0..1).
     #[arg(long, default_value_t = 0.1)]
     pub shade_threshold: f32,
+    /// Shade samples when rays first reach them, instead of all of them up front.
+    #[arg(long)]
+    pub lazy_shading: bool,
 }
 
 impl RunArgs {
@@ -329,6 +332,7 @@ impl RunArgs {
             smooth,
             settings,
             shade_threshold: self.shade_threshold,
+            lazy_shading: self.lazy_shading,
             ..Default::default()
         })
     }
@@ -516,11 +520,14 @@ pub fn render(a: RenderArgs) -> Result<()> {
         let runs = build_runs(&vol, &cam, &a.runs.options(settings.clone())?)?;
         let lut = Lut::new(&tf, &LutContext::new(&vol, runs.step_ratio));
         let mut engine = runcast::engine::Engine::new(runs);
+        if engine.runs().lazy.is_some() {
+            engine.attach_volume(std::sync::Arc::new(vol.clone()));
+        }
         if strategy == runcast::engine::Strategy::Samples {
             engine.attach_samples(&vol)?;
         }
         let (img, stats) = engine.render(&lut, strategy, None)?;
-        eprintln!("{} frame: {:.1} ms", strategy.name(), stats.seconds * 1e3);
+        eprintln!("{} first frame: {:.1} ms", strategy.name(), stats.seconds * 1e3);
         img
     };
     log_slow(start, "render");

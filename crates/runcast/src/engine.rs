@@ -592,6 +592,7 @@ pub struct Engine {
     pieces: Option<Pieces>,
     exact: Option<ExactState>,
     table: Option<(Table, Lut)>,
+    volume: Option<std::sync::Arc<crate::volume::Volume>>,
 }
 
 impl Engine {
@@ -602,7 +603,12 @@ impl Engine {
             pieces: None,
             exact: None,
             table: None,
+            volume: None,
         }
+    }
+    /// The volume the run image was built from: lazily shaded run images shade from it.
+    pub fn attach_volume(&mut self, vol: std::sync::Arc<crate::volume::Volume>) {
+        self.volume = Some(vol);
     }
     pub fn runs(&self) -> &RunImage {
         &self.runs
@@ -678,7 +684,7 @@ impl Engine {
                 "transfer function was rasterised for another volume".into(),
             ));
         }
-        let shaded = self.runs.shade.is_some();
+        let shaded = self.runs.shade.is_some() || self.runs.lazy.is_some();
         let coef = match (shaded, coefficients) {
             (true, Some(c)) => Some(c),
             (true, None) => {
@@ -697,7 +703,10 @@ impl Engine {
             }
             (false, _) => None,
         };
-        self.prepare(strategy)?;
+        // Shaded frames use no cached composites (see below): only the samples cache is needed.
+        if coef.is_none() || strategy == Strategy::Samples {
+            self.prepare(strategy)?;
+        }
         let ert = self.runs.options.settings.ert;
         let (w, h) = (self.runs.width, self.runs.height);
         let mut stats = FrameStats::default();
@@ -724,7 +733,35 @@ impl Engine {
                 let skip = strategy != Strategy::Decode;
                 let vis = lut.visible_prefix();
                 let r = &self.runs;
-                per_pixel(w, h, |i| shaded_pixel(r, i, lut, &vis, ert, c, skip))
+                match &r.lazy {
+                    None => per_pixel(w, h, |i| shaded_pixel(r, i, lut, &vis, ert, c, skip)),
+                    Some(lazy) => {
+                        let vol = self.volume.as_deref().ok_or_else(|| {
+                            Error::Invalid("lazy shading needs the volume (attach_volume)".into())
+                        })?;
+                        let sampler = crate::sampler::Sampler::new(vol, r.options.settings.step)?;
+                        let view = r.camera.view(vol.extent())?;
+                        let lighting = r.options.settings.shading.clone().unwrap_or_default();
+                        let shader = crate::shading::Shader::new(&lighting, &view);
+                        per_pixel(w, h, |i| {
+                            let ray = view.ray(i as u32 % w, i as u32 / w);
+                            let off = lazy.offsets[i] as usize..lazy.offsets[i + 1] as usize;
+                            let mut v = LazyShaded {
+                                lut,
+                                vis: &vis,
+                                c,
+                                skip,
+                                sampler: &sampler,
+                                shader: &shader,
+                                ray,
+                                first: r.segments[i].first,
+                                slots: &lazy.slots[off],
+                                idx: 0,
+                            };
+                            walk(r.density.get(i), r.value_width, ert, &mut v)
+                        })
+                    }
+                }
             }
             (Strategy::Table, None) => {
                 let (table, prev) = self
@@ -1027,6 +1064,67 @@ impl RunVisitor for Shaded<'_> {
     }
 }
 
+/// Shaded samples whose factors are computed the first time a ray reaches them visibly, then
+/// kept in the run image's slots.
+struct LazyShaded<'a> {
+    lut: &'a Lut,
+    vis: &'a [u32],
+    c: Coefficients,
+    skip: bool,
+    sampler: &'a crate::sampler::Sampler<'a>,
+    shader: &'a crate::shading::Shader,
+    ray: crate::camera::Ray,
+    first: i64,
+    slots: &'a [std::sync::atomic::AtomicU16],
+    idx: usize,
+}
+
+impl RunVisitor for LazyShaded<'_> {
+    #[inline(always)]
+    fn sample(&mut self, acc: &mut Accum, v: i32) {
+        use std::sync::atomic::Ordering::Relaxed;
+        let e = self.lut.get(v);
+        let k = self.idx;
+        self.idx += 1;
+        if e[3] <= 0.0 {
+            return;
+        }
+        let Some(slot) = self.slots.get(k) else {
+            return;
+        };
+        let mut f = slot.load(Relaxed);
+        if f == crate::runimage::LazyShades::EMPTY {
+            let p = self.sampler.position(&self.ray, self.first + k as i64);
+            let (d, s) = self.shader.factors(self.sampler.gradient(p));
+            let (d, s) = (
+                crate::runimage::unit_to_u8(d),
+                crate::runimage::unit_to_u8(s),
+            );
+            f = ((d as u16) << 8) | s as u16;
+            slot.store(f, Relaxed);
+        }
+        let c = self.c;
+        acc.add(shade(
+            e,
+            c.ambient,
+            c.diffuse,
+            c.specular,
+            (f >> 8) as f32 / 255.0,
+            (f & 0xff) as f32 / 255.0,
+        ));
+    }
+    #[inline(always)]
+    fn poly(&mut self, _acc: &mut Accum, s: i32, e: i32, len: i32) -> bool {
+        let dmin = self.lut.domain.min;
+        let (lo, hi) = ((s.min(e) - dmin) as usize, (s.max(e) - dmin) as usize);
+        let transparent = self.skip && self.vis[hi + 1] == self.vis[lo];
+        if transparent {
+            self.idx += len as usize;
+        }
+        transparent
+    }
+}
+
 #[inline]
 fn shaded_pixel(
     r: &RunImage,
@@ -1154,6 +1252,47 @@ mod tests {
                 assert_eq!(c.next(), dec[at], "step {step} at {at}");
                 at += 1;
             }
+        }
+    }
+
+    #[test]
+    fn lazy_shading_matches_eager() {
+        let v = vol();
+        let settings = RenderSettings {
+            shading: Some(Default::default()),
+            ..Default::default()
+        };
+        let eager = BuildOptions {
+            threshold: 2,
+            settings: settings.clone(),
+            shade_threshold: 0.0,
+            ..Default::default()
+        };
+        let lazy = BuildOptions {
+            lazy_shading: true,
+            ..eager.clone()
+        };
+        let mut a = Engine::new(RunImage::build(&v, &cam(), &eager, &no_progress).unwrap());
+        let runs = RunImage::build(&v, &cam(), &lazy, &no_progress).unwrap();
+        assert!(runs.shade.is_none() && runs.lazy.is_some());
+        let mut b = Engine::new(runs);
+        let ctx = LutContext::new(&v, a.runs().step_ratio);
+        for pts in [
+            [(0.0, 0.0), (40.0, 0.0), (60.0, 0.2), (255.0, 0.9)],
+            [(0.0, 0.0), (100.0, 0.0), (200.0, 0.5), (255.0, 0.5)],
+        ] {
+            let lut = Lut::new(&tf(&pts), &ctx);
+            let (x, _) = a.render(&lut, Strategy::Exact, None).unwrap();
+            assert!(
+                b.render(&lut, Strategy::Exact, None).is_err(),
+                "needs the volume"
+            );
+            b.attach_volume(std::sync::Arc::new(v.clone()));
+            for _ in 0..2 {
+                let (y, _) = b.render(&lut, Strategy::Exact, None).unwrap();
+                assert!(x.max_diff(&y) < 1e-6, "{}", x.max_diff(&y));
+            }
+            b = Engine::new(b.runs().clone());
         }
     }
 

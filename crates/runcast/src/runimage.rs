@@ -52,6 +52,10 @@ pub struct BuildOptions {
     pub shade_threshold: f32,
     /// Most bytes the run buffers may take.
     pub max_bytes: u64,
+    /// Shade a sample only when a ray first reaches it under some TF (paper §3.2), caching the
+    /// factors uncompressed; the build then does no gradient work. Needs the volume at render
+    /// time ([`crate::engine::Engine::attach_volume`]).
+    pub lazy_shading: bool,
 }
 
 impl Default for BuildOptions {
@@ -63,6 +67,7 @@ impl Default for BuildOptions {
             settings: RenderSettings::default(),
             shade_threshold: 0.1,
             max_bytes: 4 << 30,
+            lazy_shading: false,
         }
     }
 }
@@ -113,6 +118,32 @@ pub struct ShadeRuns {
     pub specular: Streams,
 }
 
+/// Shading factors filled in on first use: `diffuse << 8 | specular` per sample, `u16::MAX`
+/// while not yet computed. Each pixel's slots are written only by the thread rendering it.
+#[derive(Debug)]
+pub struct LazyShades {
+    /// `offsets[i]` is pixel i's first slot.
+    pub offsets: Vec<u64>,
+    pub slots: Vec<std::sync::atomic::AtomicU16>,
+}
+
+impl LazyShades {
+    pub const EMPTY: u16 = u16::MAX;
+}
+
+impl Clone for LazyShades {
+    fn clone(&self) -> Self {
+        LazyShades {
+            offsets: self.offsets.clone(),
+            slots: self
+                .slots
+                .iter()
+                .map(|s| std::sync::atomic::AtomicU16::new(s.load(Ordering::Relaxed)))
+                .collect(),
+        }
+    }
+}
+
 /// Sizes and times of a build.
 #[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct RunStats {
@@ -148,6 +179,8 @@ pub struct RunImage {
     pub segments: Vec<RaySegment>,
     pub density: Streams,
     pub shade: Option<ShadeRuns>,
+    /// Lazily computed shades (instead of `shade`) with [`BuildOptions::lazy_shading`].
+    pub lazy: Option<LazyShades>,
     pub options: BuildOptions,
     pub camera: Camera,
     /// Opacity-correction exponent of the step.
@@ -224,7 +257,7 @@ pub(crate) fn sample_rows<R: Send>(
 }
 
 #[inline(always)]
-fn unit_to_u8(x: f32) -> i32 {
+pub(crate) fn unit_to_u8(x: f32) -> i32 {
     (x.clamp(0.0, 1.0) * 255.0 + 0.5) as i32
 }
 
@@ -273,10 +306,15 @@ impl RunImage {
                 opts.max_bytes >> 20
             )));
         }
+        let lazy = opts.lazy_shading && opts.settings.shading.is_some();
+        let mut sample_settings = opts.settings.clone();
+        if lazy {
+            sample_settings.shading = None;
+        }
         let (rows, segments, _view, step_ratio) = sample_rows(
             vol,
             camera,
-            &opts.settings,
+            &sample_settings,
             opts.smooth,
             progress,
             |row: &mut RowStreams, _span, q, shades| {
@@ -289,7 +327,7 @@ impl RunImage {
             RowStreams::default,
         )?;
         let n = segments.len();
-        let shaded = opts.settings.shading.is_some();
+        let shaded = opts.settings.shading.is_some() && !lazy;
         let (mut dens, mut dif, mut spec) = (Vec::new(), Vec::new(), Vec::new());
         for r in rows {
             dens.push(r.density);
@@ -302,12 +340,25 @@ impl RunImage {
             specular: Streams::from_rows(spec, n),
         });
         let samples: u64 = segments.iter().map(|s| s.count as u64).sum();
+        let lazy = lazy.then(|| {
+            let mut offsets = Vec::with_capacity(n + 1);
+            let mut at = 0u64;
+            offsets.push(0);
+            for s in &segments {
+                at += s.count as u64;
+                offsets.push(at);
+            }
+            let slots = (0..samples)
+                .map(|_| std::sync::atomic::AtomicU16::new(LazyShades::EMPTY))
+                .collect();
+            LazyShades { offsets, slots }
+        });
         let shade_bytes = shade.as_ref().map_or(0, |s| {
             (s.diffuse.bytes.len() + s.specular.bytes.len()) as u64
-        });
+        }) + if lazy.is_some() { samples * 2 } else { 0 };
         let stats = RunStats {
             samples,
-            raw_bytes: samples * (w.bytes() as u64 + if shaded { 2 } else { 0 }),
+            raw_bytes: samples * (w.bytes() as u64 + if shaded || lazy.is_some() { 2 } else { 0 }),
             density_bytes: density.bytes.len() as u64,
             shade_bytes,
             index_bytes: (n * (std::mem::size_of::<RaySegment>() + 8 * if shaded { 3 } else { 1 }))
@@ -329,6 +380,7 @@ impl RunImage {
             segments,
             density,
             shade,
+            lazy,
             options: opts.clone(),
             camera: camera.clone(),
             step_ratio,
