@@ -473,11 +473,23 @@ struct Header {
     /// `None` for the undefined length 0xFFFFFFFF.
     len: Option<u64>,
     sequence: bool,
+    /// Bytes per value of a binary numeric VR (US, UL, FD, OW, ...), else 1.
+    unit: u64,
 }
 
 impl Header {
     fn tag_str(&self) -> String {
         format!("element ({:04X},{:04X})", self.tag.0, self.tag.1)
+    }
+}
+
+/// Bytes per value of the binary numeric VRs, whose lengths must be multiples of it.
+fn value_unit(vr: &[u8; 2]) -> u64 {
+    match vr {
+        b"US" | b"SS" | b"OW" => 2,
+        b"UL" | b"SL" | b"OL" | b"FL" | b"OF" | b"AT" => 4,
+        b"FD" | b"OD" | b"SV" | b"UV" | b"OV" => 8,
+        _ => 1,
     }
 }
 
@@ -525,8 +537,18 @@ impl<R: Read + std::io::Seek> Scan<R> {
         self.seek(self.pos + n)
     }
 
-    /// Refuses a value longer than what is left of the file after its header.
+    /// Refuses a value longer than what is left of the file after its header, or a binary
+    /// numeric value whose length is not a whole number of values.
     fn fits(&self, h: &Header, len: u64) -> std::result::Result<(), String> {
+        // dicom-rs reads only the whole values of such an element and carries on from there,
+        // out of step with the headers: the fuzzer turned that into 1.5 GB "lengths".
+        if len % h.unit != 0 {
+            return Err(format!(
+                "{} has {len} bytes, not a multiple of its {}-byte values",
+                h.tag_str(),
+                h.unit
+            ));
+        }
         let left = self.len.saturating_sub(self.pos);
         if len > left {
             return Err(format!(
@@ -550,6 +572,7 @@ impl<R: Read + std::io::Seek> Scan<R> {
             tag: (group, element),
             len: self.length(enc)?,
             sequence: false,
+            unit: 1,
         })
     }
 
@@ -562,12 +585,19 @@ impl<R: Read + std::io::Seek> Scan<R> {
             let len = self.length(enc)?;
             // Implicit VR: the dictionary says which tags are sequences (Pixel Data and
             // overlays are OW whatever it says).
-            let sequence = tag != (0x7FE0, 0x0010)
-                && !(group >> 8 == 0x60 && element == 0x3000)
-                && dicom_dictionary_std::StandardDataDictionary
+            let vr = if tag == (0x7FE0, 0x0010) || (group >> 8 == 0x60 && element == 0x3000) {
+                *b"OW"
+            } else {
+                dicom_dictionary_std::StandardDataDictionary
                     .by_tag(Tag(group, element))
-                    .is_some_and(|e| e.vr().relaxed() == dicom_core::VR::SQ);
-            return Ok(Header { tag, len, sequence });
+                    .map_or(*b"UN", |e| e.vr().relaxed().to_bytes())
+            };
+            return Ok(Header {
+                tag,
+                len,
+                sequence: &vr == b"SQ",
+                unit: value_unit(&vr),
+            });
         }
         let vr: [u8; 2] = self.need()?;
         // The VRs with a 2-byte length (PS3.5 7.1.2); anything else, unknown VRs included (read
@@ -586,6 +616,7 @@ impl<R: Read + std::io::Seek> Scan<R> {
             tag,
             len,
             sequence: &vr == b"SQ",
+            unit: value_unit(&vr),
         })
     }
 }
@@ -1367,6 +1398,11 @@ pub(crate) mod tests {
         // A 2-byte length one past the end.
         let e = scan(&dcm(EX_LE, &ex(0x0008, 0x0060, b"CS", 4, b"CT"))).unwrap_err();
         assert!(e.contains("only 2 are left"), "{e}");
+        // A UL of 2 bytes: dicom-rs would read no value and lose step with the headers.
+        let e = scan(&dcm(EX_LE, &ex(0x0028, 0x0011, b"UL", 2, &[2, 0]))).unwrap_err();
+        assert!(e.contains("not a multiple of its 4-byte"), "{e}");
+        let e = scan(&dcm(IM_LE, &im(0x0028, 0x0010, 3, &[2, 0, 0]))).unwrap_err();
+        assert!(e.contains("(0028,0010) has 3 bytes"), "{e}");
         // Top-level Pixel Data is checked too.
         let e = scan(&dcm(EX_LE, &ex(0x7FE0, 0x0010, b"OW", 1 << 30, &[0; 8]))).unwrap_err();
         assert!(e.contains("(7FE0,0010)"), "{e}");
