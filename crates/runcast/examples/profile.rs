@@ -53,6 +53,20 @@ fn main() -> runcast::Result<()> {
             );
         }
     }
+    // Local edits: one control point moves a little (soft tissue, then bone range).
+    for k in [2usize, 3] {
+        for i in 0..6 {
+            let mut t = tf(1.0);
+            t.opacity[k][0] += 0.005 * (i as f64 - 2.5);
+            let (_, st) = e.render(&Lut::new(&t, &ctx), Strategy::Exact, None)?;
+            println!(
+                "local edit of point {k}: {:.2} ms entries {} pixels {}",
+                st.seconds * 1e3,
+                st.entries_recomputed,
+                st.pixels_recomposited
+            );
+        }
+    }
     println!("distinct polys {:?}", e.distinct_polys());
     Ok(())
 }

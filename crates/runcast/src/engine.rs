@@ -311,8 +311,16 @@ struct Pieces {
     polys: Vec<(i32, i32, u8)>,
     /// Per pixel: which of 64 value bins its samples touch.
     masks: Vec<u64>,
+    /// Each ray's pieces in chunks of [`CHUNK`]: pixel i's chunks are
+    /// `chunk_off[i]..chunk_off[i + 1]`, each with the value bins its pieces touch. A chunk's
+    /// composite survives a TF edit that misses its bins.
+    chunk_off: Vec<u64>,
+    chunk_masks: Vec<u64>,
     dlen: u32,
 }
+
+/// Pieces per cached chunk of a ray.
+const CHUNK: usize = 16;
 
 const BINS: u32 = 64;
 
@@ -419,17 +427,47 @@ impl Pieces {
                 "too many distinct runs for the exact cache".into(),
             ));
         }
+        let mut chunk_off = Vec::with_capacity(n + 1);
+        chunk_off.push(0u64);
+        for i in 0..n {
+            let len = (offsets[i + 1] - offsets[i]) as usize;
+            chunk_off.push(chunk_off[i] + len.div_ceil(CHUNK) as u64);
+        }
+        let piece_mask = |id: u32| -> u64 {
+            if id < dlen {
+                let v = dmin + id as i32;
+                bin_mask(dmin, dlen, v, v)
+            } else {
+                let (s, e, _) = polys[(id - dlen) as usize];
+                bin_mask(dmin, dlen, s.min(e), s.max(e))
+            }
+        };
+        let chunk_masks = (0..n)
+            .into_par_iter()
+            .flat_map_iter(|i| {
+                let ids = &ids[offsets[i] as usize..offsets[i + 1] as usize];
+                ids.chunks(CHUNK)
+                    .map(|c| c.iter().fold(0u64, |m, &id| m | piece_mask(id)))
+            })
+            .collect();
         Ok(Pieces {
             ids,
             offsets,
             polys,
             masks,
+            chunk_off,
+            chunk_masks,
             dlen,
         })
     }
 
     fn bytes(&self) -> usize {
-        self.ids.len() * 4 + self.offsets.len() * 8 + self.polys.len() * 12 + self.masks.len() * 8
+        self.ids.len() * 4
+            + self.offsets.len() * 8
+            + self.polys.len() * 12
+            + self.masks.len() * 8
+            + self.chunk_off.len() * 8
+            + self.chunk_masks.len() * 24
     }
 }
 
@@ -581,6 +619,8 @@ impl Table {
 struct ExactState {
     lut: Lut,
     entries: Vec<[f32; 4]>,
+    /// Composite of each ray chunk under `lut`; NaN opacity = to be computed.
+    chunks: Vec<[f32; 4]>,
     image: Image,
     coefficients: Option<Coefficients>,
 }
@@ -808,6 +848,7 @@ impl Engine {
                     entries: vec![[f32::NAN; 4]; dlen],
                 },
                 entries: vec![[0.0; 4]; dlen + p.polys.len()],
+                chunks: vec![[f32::NAN; 4]; p.chunk_masks.len()],
                 image: Image::new(w, h),
                 coefficients: None,
             },
@@ -841,24 +882,48 @@ impl Engine {
             });
         stats.entries_recomputed = recomputed.into_inner();
         stats.entries_seconds = start.elapsed().as_secs_f64();
-        let changed = bin_mask(dmin, dlen as u32, lo, hi);
+        let changed = if fresh {
+            u64::MAX
+        } else {
+            bin_mask(dmin, dlen as u32, lo, hi)
+        };
         let entries = &state.entries;
         let count = std::sync::atomic::AtomicUsize::new(0);
         let wu = w as usize;
+        // Each row's chunk cache as its own slice, so rows can run in parallel.
+        let mut chunk_rows = Vec::with_capacity(h as usize);
+        let mut rest = &mut state.chunks[..];
+        for y in 0..h as usize {
+            let len = (p.chunk_off[(y + 1) * wu] - p.chunk_off[y * wu]) as usize;
+            let (row, tail) = rest.split_at_mut(len);
+            chunk_rows.push(row);
+            rest = tail;
+        }
         state
             .image
             .pixels
             .par_chunks_mut(wu)
+            .zip(chunk_rows.into_par_iter())
             .enumerate()
-            .for_each(|(y, row)| {
+            .for_each(|(y, (row, crow))| {
                 let mut n = 0;
+                let base = p.chunk_off[y * wu] as usize;
                 for (x, px) in row.iter_mut().enumerate() {
                     let i = y * wu + x;
-                    if !fresh && p.masks[i] & changed == 0 {
+                    if p.masks[i] & changed == 0 {
                         continue;
                     }
                     n += 1;
-                    *px = exact_pixel(p, i, entries, lut, ert);
+                    let (c0, c1) = (p.chunk_off[i] as usize, p.chunk_off[i + 1] as usize);
+                    *px = exact_pixel(
+                        p,
+                        i,
+                        entries,
+                        lut,
+                        ert,
+                        &mut crow[c0 - base..c1 - base],
+                        changed,
+                    );
                 }
                 count.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
             });
@@ -870,17 +935,65 @@ impl Engine {
     }
 }
 
+/// One ray from cached pieces, combining cached chunk composites; chunks whose bins meet
+/// `changed` are recomputed when the ray reaches them.
 #[inline]
-fn exact_pixel(p: &Pieces, i: usize, entries: &[[f32; 4]], lut: &Lut, ert: f32) -> [f32; 4] {
-    let mut acc = Accum::default();
+fn exact_pixel(
+    p: &Pieces,
+    i: usize,
+    entries: &[[f32; 4]],
+    lut: &Lut,
+    ert: f32,
+    chunks: &mut [[f32; 4]],
+    changed: u64,
+) -> [f32; 4] {
+    let masks = &p.chunk_masks[p.chunk_off[i] as usize..p.chunk_off[i + 1] as usize];
+    // Invalidate first, also past where this frame's ray stops: a later TF may reach them.
+    for (c, m) in chunks.iter_mut().zip(masks) {
+        if m & changed != 0 {
+            c[3] = f32::NAN;
+        }
+    }
     let ids = &p.ids[p.offsets[i] as usize..p.offsets[i + 1] as usize];
+    let mut acc = Accum::default();
+    for (c, piece) in chunks.iter_mut().zip(ids.chunks(CHUNK)) {
+        if c[3].is_nan() {
+            let mut a = Accum::default();
+            piece.iter().for_each(|&id| a.add(entries[id as usize]));
+            *c = a.0;
+        }
+        if c[3] <= 0.0 {
+            continue;
+        }
+        if acc.0[3] + (1.0 - acc.0[3]) * c[3] >= ert {
+            // Rounding may leave the ray just short; then it goes on with the next chunk.
+            if add_pieces(p, piece, entries, lut, ert, &mut acc) {
+                break;
+            }
+            continue;
+        }
+        acc.add(*c);
+    }
+    acc.0
+}
+
+/// Composites pieces until the ray is opaque; the piece that ends it is expanded so the ray
+/// stops at the same sample as when every sample is decoded.
+#[inline]
+fn add_pieces(
+    p: &Pieces,
+    ids: &[u32],
+    entries: &[[f32; 4]],
+    lut: &Lut,
+    ert: f32,
+    acc: &mut Accum,
+) -> bool {
     for &id in ids {
         let e = entries[id as usize];
         if e[3] <= 0.0 {
             continue;
         }
         if acc.0[3] + (1.0 - acc.0[3]) * e[3] >= ert {
-            // This piece ends the ray: expand it so the ray stops at the same sample.
             if id >= p.dlen {
                 let (s, en, l) = p.polys[(id - p.dlen) as usize];
                 for v in PolyIter::new(s, en, l as i32) {
@@ -892,11 +1005,11 @@ fn exact_pixel(p: &Pieces, i: usize, entries: &[[f32; 4]], lut: &Lut, ert: f32) 
             } else {
                 acc.add(e);
             }
-            break;
+            return true;
         }
         acc.add(e);
     }
-    acc.0
+    false
 }
 
 /// What a walk over one ray's density runs does with them.
