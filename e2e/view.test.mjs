@@ -235,9 +235,14 @@ test('median input-to-frame latency over 50 edits at 512x512 on the CT head', as
       await p2.waitForFunction((v) => window.runcast.latencies.some((l) => l.version >= v), v0 + 1, { timeout: 10000, polling: 5 });
     }
     await p2.mouse.up();
-    const lat = (await p2.evaluate((f) => window.runcast.latencies.slice(f), from)).filter((l) => !l.preview).map((l) => l.ms);
-    lat.sort((a, b) => a - b);
+    const all = (await p2.evaluate((f) => window.runcast.latencies.slice(f), from)).filter((l) => !l.preview);
+    const med = (k) => {
+      const v = all.map((l) => l[k]).filter(Number.isFinite).sort((a, b) => a - b);
+      return v.length ? v[Math.floor(v.length / 2)] : NaN;
+    };
+    const lat = all.map((l) => l.ms).sort((a, b) => a - b);
     const median = lat[Math.floor(lat.length / 2)];
+    console.log(`# latency parts (medians): server render ${med('render_ms').toFixed(1)} ms (${med('server_ms').toFixed(1)} ms from mailbox to socket), frame received ${med('received').toFixed(1)} ms, drawn ${med('drawn').toFixed(1)} ms, painted ${median.toFixed(1)} ms after the input`);
     const status = await p2.locator('#status').innerText();
     console.log(`# latency: median input-to-painted-frame ${median.toFixed(1)} ms over ${lat.length} edits (512x512, cthead; min ${lat[0].toFixed(1)}, max ${lat[lat.length - 1].toFixed(1)})`);
     console.log(`# status: ${status.replace(/\s+/g, ' ')}`);

@@ -39,9 +39,11 @@ function send(msg, t = performance.now()) {
 
 function next() { return ++state.version; }
 
-// TF edits keep at most one message in flight: while the server has not answered the last
-// one, newer edits only mark their TF dirty (keeping the earliest input time for the latency),
-// and the latest state goes out when the answer (a frame or an error) arrives.
+// TF edits keep at most one message in flight: until the server has taken the last one from
+// its mailbox (a "taken" message, sent when it starts rendering it) or answered it (a frame or
+// an error), newer edits only mark their TF dirty (keeping the earliest input time for the
+// latency), and the latest state goes out then. So the server always has the next edit waiting
+// while it renders, and never more than one.
 let inflight = 0; // version of the unanswered TF message, 0 when none
 let inflightTimer = 0;
 const dirty = new Map(); // 'tf' | 'tf2' -> earliest input time
@@ -353,6 +355,7 @@ frame.addEventListener('wheel', (e) => {
 // Frames --------------------------------------------------------------------------------------
 const scratch = document.createElement('canvas');
 async function paint(buf) {
+  const received = performance.now();
   const dv = new DataView(buf);
   if (buf.byteLength < 16) return;
   const version = dv.getUint32(0, true), w = dv.getUint32(4, true), h = dv.getUint32(8, true);
@@ -391,9 +394,11 @@ async function paint(buf) {
   const t0 = sentAt.get(version);
   for (const v of sentAt.keys()) if (v <= version) sentAt.delete(v);
   if (t0 !== undefined) {
+    const drawn = performance.now();
     requestAnimationFrame(() => {
       const ms = performance.now() - t0;
-      state.latencies.push({ version, ms, preview });
+      // Where the time went: until the frame arrived, until it was drawn, until painted.
+      state.latencies.push({ version, ms, preview, received: received - t0, drawn: drawn - t0 });
       if (state.latencies.length > 1000) state.latencies.shift();
       $('st-latency').textContent = `latency ${ms.toFixed(0)} ms${preview ? ' (preview)' : ''}`;
     });
@@ -407,7 +412,11 @@ const mib = (b) => `${(b / 1048576).toFixed(b < 10485760 ? 1 : 0)} MiB`;
 function onText(m) {
   switch (m.type) {
     case 'hello': return onHello(m);
+    case 'taken': answered(m.version); return;
     case 'frame':
+      if (state.latencies.length && state.latencies[state.latencies.length - 1].version === m.version) {
+        Object.assign(state.latencies[state.latencies.length - 1], { render_ms: m.render_ms, server_ms: m.server_ms });
+      }
       if (!m.preview) {
         $('st-render').textContent = `render ${m.render_ms.toFixed(1)} ms (${m.strategy || (state.settings && state.settings.mode) || '?'})`;
         if (m.cache_bytes != null) $('st-mem').textContent = `memory ${mib(m.cache_bytes)}`;

@@ -88,6 +88,28 @@ export class TFEditor {
   drawOpacity() {
     const { ctx, w, h } = this.size(this.cv);
     ctx.clearRect(0, 0, w, h);
+    // The histogram layer changes only with the size, window, scale and colours: an opacity
+    // drag redraws the curve over a cached copy.
+    const dpr = window.devicePixelRatio || 1;
+    const key = `${w}x${h}@${dpr}|${this.view}|${this.logHist}|${JSON.stringify(this.tf.color)}`;
+    if (this.histKey !== key || this.histOf !== this.hist) {
+      const oc = this.histCanvas || (this.histCanvas = document.createElement('canvas'));
+      oc.width = this.cv.width;
+      oc.height = this.cv.height;
+      const hc = oc.getContext('2d');
+      hc.setTransform(dpr, 0, 0, dpr, 0, 0);
+      this.drawHistogram(hc, w, h);
+      this.histKey = key;
+      this.histOf = this.hist;
+    }
+    ctx.save();
+    ctx.setTransform(1, 0, 0, 1, 0, 0);
+    ctx.drawImage(this.histCanvas, 0, 0);
+    ctx.restore();
+    this.drawCurve(ctx, w, h);
+  }
+
+  drawHistogram(ctx, w, h) {
     ctx.fillStyle = '#15181d';
     ctx.fillRect(PAD.l, PAD.t, w - PAD.l - PAD.r, h - PAD.t - PAD.b);
     // Histogram, coloured by the TF colour at each bin.
@@ -106,6 +128,10 @@ export class TFEditor {
       const l = Math.max(PAD.l, x0), r = Math.min(w - PAD.r, Math.max(x1, x0 + 1));
       ctx.fillRect(l, PAD.t + ph * (1 - v), r - l, ph * v);
     }
+  }
+
+  drawCurve(ctx, w, h) {
+    const ph = h - PAD.t - PAD.b;
     // Grid and axes.
     ctx.strokeStyle = '#2c313a';
     ctx.lineWidth = 1;
@@ -259,6 +285,23 @@ export class TFEditor {
         this.changed(e);
       }
     });
+    const dragTo = (e) => {
+      const [px, py, w, h] = this.pos(e, cv);
+      const d = this.drag, o = this.tf.opacity;
+      // Points keep their order: a point moves between its neighbours.
+      const lo = d.i > 0 ? o[d.i - 1][0] : this.range[0];
+      const hi = d.i < o.length - 1 ? o[d.i + 1][0] : this.range[1];
+      const p = [Math.min(hi, Math.max(lo, this.pxToX(px, w))), this.yToA(py, h)];
+      if (p[0] === o[d.i][0] && p[1] === o[d.i][1]) return; // a raw update already sent it
+      o[d.i] = p;
+      d.moved = true;
+      this.changed(e);
+    };
+    // Raw pointer updates are not held back to the next animation frame like pointermove:
+    // an opacity drag goes to the server as soon as the pointer moves.
+    cv.addEventListener('pointerrawupdate', (e) => {
+      if (this.tf && this.drag && this.drag.kind === 'o') dragTo(e);
+    });
     cv.addEventListener('pointermove', (e) => {
       if (!this.tf) return;
       const [px, py, w, h] = this.pos(e, cv);
@@ -270,13 +313,7 @@ export class TFEditor {
         return;
       }
       if (d && d.kind === 'o') {
-        const o = this.tf.opacity;
-        // Points keep their order: a point moves between its neighbours.
-        const lo = d.i > 0 ? o[d.i - 1][0] : this.range[0];
-        const hi = d.i < o.length - 1 ? o[d.i + 1][0] : this.range[1];
-        o[d.i] = [Math.min(hi, Math.max(lo, this.pxToX(px, w))), this.yToA(py, h)];
-        d.moved = true;
-        this.changed(e);
+        dragTo(e);
         return;
       }
       const hv = this.hitOpacity(px, py, w, h);

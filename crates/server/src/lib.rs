@@ -226,6 +226,11 @@ pub async fn start(config: ServerConfig) -> Result<Server> {
         .route("/{file}", get(asset))
         .with_state(app);
     let task = tokio::spawn(async move {
+        use axum::serve::ListenerExt;
+        // Frames are written as soon as they are ready: no Nagle delay behind the last segment.
+        let listener = listener.tap_io(|tcp| {
+            let _ = tcp.set_nodelay(true);
+        });
         if let Err(e) = axum::serve(listener, router).await {
             eprintln!("runcast view: server stopped: {e}");
         }

@@ -12,7 +12,8 @@
 //! - `{"type":"import", "format":"slicer"|"paraview"|"runcast", "text":"..."}`
 //! - `{"type":"ping", "id":N}`
 //!
-//! Server → client: text `hello`, `progress`, `built`, `frame` (stats of the frame just sent),
+//! Server → client: text `hello`, `taken` (the worker has taken the changes up to `version`
+//! and renders them), `progress`, `built`, `frame` (stats of the frame just sent),
 //! `imported`, `pong`, `error`; binary frames with [`FrameHeader`] then pixels.
 
 use crate::source::{BuildSettings, Encoder, FrameSettings, Smoothing, Strategy};

@@ -117,6 +117,8 @@ struct Worker {
     shown: Option<(u32, bool)>,
     /// A build failed for this key; don't retry until something changes.
     failed: Option<BuildKey>,
+    /// When the worker took the changes the next frame answers.
+    taken_at: Instant,
 }
 
 impl Worker {
@@ -137,6 +139,7 @@ impl Worker {
             building: None,
             shown: None,
             failed: None,
+            taken_at: Instant::now(),
         }
     }
 
@@ -171,6 +174,11 @@ impl Worker {
                 }
                 std::mem::take(&mut *g)
             };
+            self.taken_at = Instant::now();
+            let had_change = taken.tf.is_some()
+                || taken.tf2.is_some()
+                || taken.settings.is_some()
+                || taken.camera.is_some();
             if let Some((v, tf)) = taken.tf {
                 self.tf = tf;
                 self.version = self.version.max(v);
@@ -188,6 +196,11 @@ impl Worker {
                 self.camera = c;
                 self.interactive = interactive;
                 self.version = self.version.max(v);
+            }
+            if had_change {
+                // The page may send its next edit now: it waits here, not behind this frame.
+                let msg = json!({"type": "taken", "version": self.version});
+                let _ = self.out.try_send(Message::Text(msg.to_string().into()));
             }
             if let Some((src, res)) = taken.build_done {
                 self.source = Some(src);
@@ -369,6 +382,7 @@ impl Worker {
         self.out
             .blocking_send(Message::Binary(bytes.into()))
             .map_err(|_| ())?;
+        let server_ms = self.taken_at.elapsed().as_secs_f64() * 1e3;
         if let Some(o) = stats.as_object_mut() {
             o.insert("type".into(), "frame".into());
             o.insert("version".into(), self.version.into());
@@ -376,6 +390,8 @@ impl Worker {
             o.insert("width".into(), img.width.into());
             o.insert("height".into(), img.height.into());
             o.insert("encode_ms".into(), encode_ms.into());
+            // From taking the change out of the mailbox to the frame queued for the socket.
+            o.insert("server_ms".into(), server_ms.into());
             o.insert("bytes".into(), n_bytes.into());
         }
         self.out
@@ -389,24 +405,21 @@ impl Worker {
 }
 
 /// The header, then the image as 8-bit RGBA over `bg` (the same bytes as
-/// [`Image::to_rgba8`]), written in place in one allocation.
+/// [`Image::to_rgba8`]) in the same allocation, so the frame is never copied. One thread:
+/// about a millisecond at 512×512, and on a loaded machine no waiting for a pool thread.
 fn rgba_frame(header: &FrameHeader, img: &Image, bg: [f32; 3]) -> Vec<u8> {
-    use rayon::prelude::*;
-    let mut out = header.encode(&[]);
-    out.resize(HEADER_LEN + img.pixels.len() * 4, 0);
-    const CHUNK: usize = 8192;
-    out[HEADER_LEN..]
-        .par_chunks_mut(CHUNK * 4)
-        .zip(img.pixels.par_chunks(CHUNK))
-        .for_each(|(dst, src)| {
-            for (d, p) in dst.chunks_exact_mut(4).zip(src) {
-                let t = 1.0 - p[3];
-                d[0] = runcast::image::to_u8(p[0] + t * bg[0]);
-                d[1] = runcast::image::to_u8(p[1] + t * bg[1]);
-                d[2] = runcast::image::to_u8(p[2] + t * bg[2]);
-                d[3] = 255;
-            }
-        });
+    let mut out = Vec::with_capacity(HEADER_LEN + img.pixels.len() * 4);
+    out.extend_from_slice(&header.encode(&[]));
+    let u = runcast::image::to_u8;
+    out.extend(img.pixels.iter().flat_map(|p| {
+        let t = 1.0 - p[3];
+        [
+            u(p[0] + t * bg[0]),
+            u(p[1] + t * bg[1]),
+            u(p[2] + t * bg[2]),
+            255,
+        ]
+    }));
     out
 }
 
