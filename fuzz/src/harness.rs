@@ -214,12 +214,11 @@ fn exercise_tf(tf: &TransferFunction) {
     );
 }
 
-/// How far (relative) a number may move through `to_json`/`from_json`. serde_json without its
-/// `float_roundtrip` feature parses some shortest-form f64s to a nearby float a few ULPs off
-/// (found by `slicer_presets` and `paraview_json`: 4.888888888888089e46 comes back as
-/// ...088e46, 1.9369565217391306e-90 as ...302e-90). With that feature enabled in the workspace
-/// this can be 0.
-pub const ROUNDTRIP_REL_TOL: f64 = 1e-12;
+/// How far (relative) a number may move through `to_json`/`from_json`: not at all. serde_json
+/// without its `float_roundtrip` feature parses some shortest-form f64s a few ULPs off (found by
+/// `slicer_presets` and `paraview_json`: 4.888888888888089e46 came back as ...088e46); the
+/// workspace enables that feature, so the round trip is exact.
+pub const ROUNDTRIP_REL_TOL: f64 = 0.0;
 
 fn close(a: f64, b: f64) -> bool {
     a == b || (a - b).abs() <= ROUNDTRIP_REL_TOL * a.abs().max(b.abs())

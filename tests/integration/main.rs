@@ -4,6 +4,7 @@
 mod cli;
 mod fuzz_regressions;
 mod golden;
+mod malformed;
 mod real_data;
 
 use std::path::PathBuf;
