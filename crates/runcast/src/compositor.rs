@@ -144,13 +144,30 @@ impl<'a> DirectRenderer<'a> {
     }
 
     pub fn render(&self, lut: &Lut) -> Image {
+        let empty = self.empty_blocks(lut);
         render_tiles(self.view.width, self.view.height, |x, y| {
-            self.pixel(lut, x, y)
+            self.pixel(lut, &empty, x, y)
         })
     }
 
+    /// Which blocks of the volume are fully transparent under `lut`: their samples need no
+    /// interpolation (empty-space skipping; the image is unchanged).
+    pub fn empty_blocks(&self, lut: &Lut) -> Vec<bool> {
+        let vis = lut.visible_prefix();
+        let dmin = lut.domain.min;
+        self.sampler
+            .volume()
+            .blocks()
+            .ranges
+            .iter()
+            .map(|&(lo, hi)| vis[(hi - dmin) as usize + 1] == vis[(lo - dmin) as usize])
+            .collect()
+    }
+
     /// One ray, as every strategy sees it: same span, same samples, same quantisation.
-    pub fn pixel(&self, lut: &Lut, x: u32, y: u32) -> [f32; 4] {
+    /// `empty` comes from [`DirectRenderer::empty_blocks`] for the same `lut`.
+    pub fn pixel(&self, lut: &Lut, empty: &[bool], x: u32, y: u32) -> [f32; 4] {
+        let blocks = self.sampler.volume().blocks();
         let s = &self.sampler;
         let ray = self.view.ray(x, y);
         let span = s.span(&ray);
@@ -161,6 +178,9 @@ impl<'a> DirectRenderer<'a> {
         let l = self.settings.shading.as_ref();
         for k in 0..span.count as i64 {
             let p = s.position(&ray, span.first + k);
+            if empty[blocks.index(p.into())] {
+                continue;
+            }
             let q = dom.quantise(s.value_at(p) * scale + offset);
             let mut e = lut.get(q);
             if e[3] <= 0.0 {

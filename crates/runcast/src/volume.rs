@@ -195,6 +195,70 @@ pub struct Volume {
     pub metadata: Vec<(String, String)>,
     /// True where the reader knows the values are Hounsfield units.
     pub hounsfield: bool,
+    /// Value range per block, built on first use (empty-space skipping).
+    blocks: std::sync::OnceLock<Blocks>,
+}
+
+/// Domain-value range of every block of `Blocks::SIZE`³ cells: block (i, j, k) covers voxels
+/// `SIZE·i ..= SIZE·(i + 1)` on each axis, every voxel a trilinear sample inside it can touch.
+#[derive(Clone, Debug)]
+pub struct Blocks {
+    pub counts: [usize; 3],
+    /// (min, max) in domain units, x fastest.
+    pub ranges: Vec<(i32, i32)>,
+}
+
+impl Blocks {
+    pub const SIZE: usize = 8;
+
+    fn build(vol: &Volume) -> Self {
+        use rayon::prelude::*;
+        let d = vol.dims;
+        let counts: [usize; 3] =
+            std::array::from_fn(|a| d[a].saturating_sub(1).div_ceil(Self::SIZE).max(1));
+        let dom = vol.domain;
+        let ranges = (0..counts[0] * counts[1] * counts[2])
+            .into_par_iter()
+            .map(|b| {
+                let bi = [
+                    b % counts[0],
+                    (b / counts[0]) % counts[1],
+                    b / (counts[0] * counts[1]),
+                ];
+                let lo: [usize; 3] = std::array::from_fn(|a| bi[a] * Self::SIZE);
+                let hi: [usize; 3] = std::array::from_fn(|a| (lo[a] + Self::SIZE).min(d[a] - 1));
+                let (mut mn, mut mx) = (f64::INFINITY, f64::NEG_INFINITY);
+                for z in lo[2]..=hi[2] {
+                    for y in lo[1]..=hi[1] {
+                        let row = (z * d[1] + y) * d[0];
+                        for x in lo[0]..=hi[0] {
+                            let v = match &vol.scalars {
+                                Scalars::U8(v) => v[row + x] as f64,
+                                Scalars::U16(v) => v[row + x] as f64,
+                                Scalars::I16(v) => v[row + x] as f64,
+                                Scalars::F32(v) => dom.from_data(v[row + x] as f64),
+                            };
+                            mn = mn.min(v);
+                            mx = mx.max(v);
+                        }
+                    }
+                }
+                // Quantisation rounds; widen by one so no sample can fall outside.
+                (
+                    (mn.floor() as i32 - 1).max(dom.min),
+                    (mx.ceil() as i32 + 1).min(dom.max),
+                )
+            })
+            .collect();
+        Blocks { counts, ranges }
+    }
+
+    /// Block index of an index-space position (clamped into the grid).
+    #[inline(always)]
+    pub fn index(&self, p: [f32; 3]) -> usize {
+        let c = |a: usize| ((p[a].max(0.0) as usize) / Self::SIZE).min(self.counts[a] - 1);
+        c(0) + self.counts[0] * (c(1) + self.counts[1] * c(2))
+    }
 }
 
 impl Volume {
@@ -250,7 +314,13 @@ impl Volume {
             domain,
             metadata: Vec::new(),
             hounsfield: false,
+            blocks: std::sync::OnceLock::new(),
         })
+    }
+
+    /// Per-block value ranges, computed once per volume.
+    pub fn blocks(&self) -> &Blocks {
+        self.blocks.get_or_init(|| Blocks::build(self))
     }
 
     pub fn dims(&self) -> [usize; 3] {
