@@ -29,6 +29,7 @@ struct Slice {
     cols: u32,
     frames: u32,
     samples: u16,
+    bits_allocated: Option<i64>,
     pixel_spacing: Option<[f64; 2]>,
     position: Option<[f64; 3]>,
     orientation: Option<[f64; 6]>,
@@ -232,6 +233,7 @@ fn read_header(p: &Path, max_voxels: u64) -> std::result::Result<Slice, String> 
         frames: int(tags::NUMBER_OF_FRAMES)
             .and_then(|v| u32::try_from(v).ok())
             .unwrap_or(1),
+        bits_allocated: int(tags::BITS_ALLOCATED),
         samples: int(tags::SAMPLES_PER_PIXEL)
             .and_then(|v| u16::try_from(v).ok())
             .unwrap_or(1),
@@ -647,6 +649,19 @@ fn build(mut slices: Vec<Slice>, skipped: usize, max_voxels: u64) -> Result<Volu
             name(&s.path),
             s.cols,
             s.rows
+        )));
+    }
+    // The pixel decoders size their output from BitsAllocated: an absurd value (RLE with
+    // 1024 bits a sample) would make them allocate gigabytes for a small image.
+    if let Some(s) = slices
+        .iter()
+        .find(|s| !matches!(s.bits_allocated, Some(8 | 16 | 32 | 64)))
+    {
+        return Err(Error::Unsupported(format!(
+            "DICOM BitsAllocated {} in {} (8, 16, 32 or 64 only)",
+            s.bits_allocated
+                .map_or("missing".to_string(), |b| b.to_string()),
+            name(&s.path)
         )));
     }
     if slices.iter().any(|s| s.samples != 1) {
