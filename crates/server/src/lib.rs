@@ -261,10 +261,10 @@ fn default_tf(vol: &Volume) -> TransferFunction {
 
 /// TF B of the two-TF modes: bone for CT-like volumes, else a warm ramp over the upper half.
 fn default_tf2(vol: &Volume) -> TransferFunction {
-    if default_tf(vol).name == "ct-skin-bone" {
-        if let Ok(tf) = runcast::transfer::preset("ct-bone") {
-            return tf;
-        }
+    if default_tf(vol).name == "ct-skin-bone"
+        && let Ok(tf) = runcast::transfer::preset("ct-bone")
+    {
+        return tf;
     }
     TransferFunction {
         name: "upper-half".into(),
