@@ -220,6 +220,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
     );
     let mut all = Vec::new();
     let mut all_modes = Vec::new();
+    let mut all_lazy = Vec::new();
     for name in &a.volumes {
         let vol = runcast::io::open(name, &ReadOptions::default())
             .with_context(|| format!("opening {name}"))?;
@@ -236,13 +237,100 @@ pub fn run(a: BenchArgs) -> Result<()> {
             print_modes(&short, &rows);
             all_modes.extend(rows);
         }
+        if !a.unshaded_only {
+            let rows = bench_lazy(&vol, &short, &camera, &tfs)?;
+            all_lazy.extend(rows);
+        }
     }
     if let Some(p) = &a.json {
-        let doc = serde_json::json!({ "machine": machine, "width": w, "height": h, "reps": a.reps, "rows": all, "modes": all_modes });
+        let doc = serde_json::json!({ "machine": machine, "width": w, "height": h, "reps": a.reps, "rows": all, "modes": all_modes, "lazy_shading": all_lazy });
         runcast::image::write_atomic(p, serde_json::to_string_pretty(&doc)?.as_bytes())?;
         eprintln!("wrote {}", p.display());
     }
     Ok(())
+}
+
+#[derive(Serialize)]
+struct LazyRow {
+    dataset: String,
+    tf: String,
+    lazy: bool,
+    build_s: f64,
+    first_frame_ms: f64,
+    second_frame_ms: f64,
+}
+
+/// Start-up of shaded rendering with and without lazy shading (paper §3.2): build plus the
+/// first frame, and a second frame of another TF, at density error 5 and shade error 0.1.
+fn bench_lazy(
+    vol: &Volume,
+    name: &str,
+    camera: &Camera,
+    tfs: &[TransferFunction],
+) -> Result<Vec<LazyRow>> {
+    let settings = RenderSettings {
+        shading: Some(Lighting::default()),
+        ..Default::default()
+    };
+    let vol_arc = std::sync::Arc::new(vol.clone());
+    let mut rows = Vec::new();
+    for tf in tfs {
+        for lazy in [false, true] {
+            let opts = BuildOptions {
+                threshold: 5,
+                shade_threshold: 0.1,
+                settings: settings.clone(),
+                lazy_shading: lazy,
+                ..Default::default()
+            };
+            let runs = RunImage::build(vol, camera, &opts, &no_progress)?;
+            let build_s = runs.stats.build_seconds;
+            let ctx = LutContext::new(vol, runs.step_ratio);
+            let mut e = Engine::new(runs);
+            e.attach_volume(vol_arc.clone());
+            let first = e
+                .render(&Lut::new(tf, &ctx), Strategy::Exact, None)?
+                .1
+                .seconds
+                * 1e3;
+            let second = e
+                .render(
+                    &Lut::new(&global_change(tf, 3), &ctx),
+                    Strategy::Exact,
+                    None,
+                )?
+                .1
+                .seconds
+                * 1e3;
+            rows.push(LazyRow {
+                dataset: name.into(),
+                tf: tf.name.clone(),
+                lazy,
+                build_s,
+                first_frame_ms: first,
+                second_frame_ms: second,
+            });
+        }
+    }
+    println!();
+    println!(
+        "### {name}: shaded start-up, eager vs lazy shading (density error 5, shade error 0.1)"
+    );
+    println!();
+    println!("| TF | shading | build s | first frame ms | start-up s | next TF ms |");
+    println!("|---|---|---|---|---|---|");
+    for r in &rows {
+        println!(
+            "| {} | {} | {:.2} | {:.1} | {:.2} | {:.1} |",
+            r.tf,
+            if r.lazy { "lazy" } else { "eager" },
+            r.build_s,
+            r.first_frame_ms,
+            r.build_s + r.first_frame_ms / 1e3,
+            r.second_frame_ms
+        );
+    }
+    Ok(rows)
 }
 
 fn bench_dataset(
