@@ -239,22 +239,32 @@ impl<'a> Cursor<'a> {
                 }
                 continue;
             }
-            let Some(&h) = self.b.get(self.pos) else {
+            if !self.open_run() {
                 return;
-            };
-            self.pos += 1;
-            let len = (h & 0x7f) as i32 + 1;
-            if h & POLY != 0 {
-                if self.pos + wb > self.b.len() {
-                    return;
-                }
-                let e = self.w.get(self.b, self.pos);
-                self.pos += wb;
-                self.poly = (self.prev, e, len, 1);
-            } else {
-                self.list_left = len as u32;
             }
         }
+    }
+
+    /// Reads the next run header; false at the end of the stream.
+    #[inline(always)]
+    fn open_run(&mut self) -> bool {
+        let wb = self.w.bytes();
+        let Some(&h) = self.b.get(self.pos) else {
+            return false;
+        };
+        self.pos += 1;
+        let len = (h & 0x7f) as i32 + 1;
+        if h & POLY != 0 {
+            if self.pos + wb > self.b.len() {
+                return false;
+            }
+            let e = self.w.get(self.b, self.pos);
+            self.pos += wb;
+            self.poly = (self.prev, e, len, 1);
+        } else {
+            self.list_left = len as u32;
+        }
+        true
     }
 
     #[inline(always)]
@@ -283,20 +293,8 @@ impl<'a> Cursor<'a> {
                 }
                 return self.prev;
             }
-            let Some(&h) = self.b.get(self.pos) else {
+            if !self.open_run() {
                 return self.prev;
-            };
-            self.pos += 1;
-            let len = (h & 0x7f) as i32 + 1;
-            if h & POLY != 0 {
-                if self.pos + wb > self.b.len() {
-                    return self.prev;
-                }
-                let e = self.w.get(self.b, self.pos);
-                self.pos += wb;
-                self.poly = (self.prev, e, len, 1);
-            } else {
-                self.list_left = len as u32;
             }
         }
     }
