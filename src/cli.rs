@@ -527,7 +527,11 @@ pub fn render(a: RenderArgs) -> Result<()> {
             engine.attach_samples(&vol)?;
         }
         let (img, stats) = engine.render(&lut, strategy, None)?;
-        eprintln!("{} first frame: {:.1} ms", strategy.name(), stats.seconds * 1e3);
+        eprintln!(
+            "{} first frame: {:.1} ms",
+            strategy.name(),
+            stats.seconds * 1e3
+        );
         img
     };
     log_slow(start, "render");

@@ -302,7 +302,7 @@ impl RunImage {
                 "a {}x{} run image of this volume could need about {} MiB, over the {} MiB limit",
                 camera.width,
                 camera.height,
-                est * w.bytes() as u64 >> 20,
+                (est * w.bytes() as u64) >> 20,
                 opts.max_bytes >> 20
             )));
         }

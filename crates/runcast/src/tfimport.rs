@@ -139,7 +139,7 @@ fn counted_list(s: &str, group: usize, what: &str) -> Result<Vec<f64>> {
                 MAX_POINTS * group
             ))
         })?;
-    if count == 0 || count % group != 0 {
+    if count == 0 || !count.is_multiple_of(group) {
         return Err(err(format!(
             "{what}: count {count} is not a positive multiple of {group}"
         )));

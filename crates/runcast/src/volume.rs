@@ -78,7 +78,7 @@ impl Scalars {
     /// Decodes little- or big-endian bytes of the given type. `bytes` must hold exactly `n`
     /// values; callers check sizes first so that the message can name the file.
     pub fn from_bytes(ty: ScalarType, bytes: &[u8], big_endian: bool) -> Result<Self> {
-        if bytes.len() % ty.size() != 0 {
+        if !bytes.len().is_multiple_of(ty.size()) {
             return Err(Error::format(format!(
                 "{} bytes is not a whole number of {} values",
                 bytes.len(),

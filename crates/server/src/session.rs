@@ -237,10 +237,11 @@ impl Worker {
             }
             return self.send_full();
         }
-        if self.building.is_none() && self.failed.as_ref() != Some(&key) {
-            if let Some(src) = self.source.take() {
-                self.spawn_build(src, key);
-            }
+        if self.building.is_none()
+            && self.failed.as_ref() != Some(&key)
+            && let Some(src) = self.source.take()
+        {
+            self.spawn_build(src, key);
         }
         // Until the cache matches, TF edits are answered by previews.
         if self.shown.map(|(v, _)| v) != Some(self.version) {
@@ -265,18 +266,17 @@ impl Worker {
             .spawn(move || {
                 let progress = |f: f32| {
                     // At most ~20 progress messages a second; dropped when the page is behind.
-                    if let Ok(mut l) = last.lock() {
-                        if l.elapsed() >= Duration::from_millis(50) || f >= 1.0 {
-                            *l = Instant::now();
-                            let f = if f.is_finite() {
-                                f.clamp(0.0, 1.0)
-                            } else {
-                                0.0
-                            };
-                            let msg =
-                                json!({"type": "progress", "fraction": f, "version": version});
-                            let _ = out.try_send(Message::Text(msg.to_string().into()));
-                        }
+                    if let Ok(mut l) = last.lock()
+                        && (l.elapsed() >= Duration::from_millis(50) || f >= 1.0)
+                    {
+                        *l = Instant::now();
+                        let f = if f.is_finite() {
+                            f.clamp(0.0, 1.0)
+                        } else {
+                            0.0
+                        };
+                        let msg = json!({"type": "progress", "fraction": f, "version": version});
+                        let _ = out.try_send(Message::Text(msg.to_string().into()));
                     }
                 };
                 let t = Instant::now();

@@ -544,7 +544,7 @@ impl<R: Read + std::io::Seek> Scan<R> {
     fn fits(&self, h: &Header, len: u64) -> std::result::Result<(), String> {
         // dicom-rs reads only the whole values of such an element and carries on from there,
         // out of step with the headers: the fuzzer turned that into 1.5 GB "lengths".
-        if len % h.unit != 0 {
+        if !len.is_multiple_of(h.unit) {
             return Err(format!(
                 "{} has {len} bytes, not a multiple of its {}-byte values",
                 h.tag_str(),
