@@ -26,6 +26,12 @@ fn main() -> runcast::Result<()> {
     );
     let ctx = LutContext::new(&vol, runs.step_ratio);
     let mut e = Engine::new(runs);
+    if let Some(b) = std::env::var("PROFILE_BUDGET")
+        .ok()
+        .and_then(|s| s.parse().ok())
+    {
+        e.set_dictionary_budget(b);
+    }
     let tf = |f: f64| TransferFunction {
         name: String::new(),
         units: Units::Relative,
@@ -39,34 +45,60 @@ fn main() -> runcast::Result<()> {
         color: vec![[0.0, 0.9, 0.4, 0.2], [1.0, 1.0, 1.0, 1.0]],
         shading: None,
     };
+    let med = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        (v[v.len() / 2], v[0])
+    };
+    let only_exact = std::env::var_os("PROFILE_EXACT_ONLY").is_some();
     for s in [Strategy::Decode, Strategy::Exact] {
-        for i in 0..8 {
-            let lut = Lut::new(&tf(0.8 + 0.05 * i as f64), &ctx);
-            let (_, st) = e.render(&lut, s, None)?;
-            println!(
-                "{} {:.2} ms entries {} ({:.2} ms) pixels {}",
-                s.name(),
-                st.seconds * 1e3,
-                st.entries_recomputed,
-                st.entries_seconds * 1e3,
-                st.pixels_recomposited
-            );
+        if only_exact && s != Strategy::Exact {
+            continue;
         }
+        let (mut total, mut entries) = (Vec::new(), Vec::new());
+        let mut last = Default::default();
+        for i in 0..21 {
+            let lut = Lut::new(&tf(0.8 + 0.02 * i as f64), &ctx);
+            let (_, st) = e.render(&lut, s, None)?;
+            if i > 0 {
+                total.push(st.seconds * 1e3);
+                entries.push(st.entries_seconds * 1e3);
+            } else {
+                println!("{}: first frame {:.1} ms", s.name(), st.seconds * 1e3);
+            }
+            last = st;
+        }
+        let ((tm, tmin), (em, _)) = (med(total), med(entries));
+        println!(
+            "{}: median {tm:.2} ms (min {tmin:.2}), entries {em:.2} ms; {} entries, {} pixels",
+            s.name(),
+            last.entries_recomputed,
+            last.pixels_recomposited
+        );
     }
     // Local edits: one control point moves a little (soft tissue, then bone range).
     for k in [2usize, 3] {
-        for i in 0..6 {
+        let mut total = Vec::new();
+        let mut last = Default::default();
+        for i in 0..21 {
             let mut t = tf(1.0);
-            t.opacity[k][0] += 0.005 * (i as f64 - 2.5);
+            t.opacity[k][0] += 0.005 * ((i % 6) as f64 - 2.5);
             let (_, st) = e.render(&Lut::new(&t, &ctx), Strategy::Exact, None)?;
-            println!(
-                "local edit of point {k}: {:.2} ms entries {} pixels {}",
-                st.seconds * 1e3,
-                st.entries_recomputed,
-                st.pixels_recomposited
-            );
+            if i > 0 {
+                total.push(st.seconds * 1e3);
+            }
+            last = st;
         }
+        let (tm, tmin) = med(total);
+        println!(
+            "local edit of point {k}: median {tm:.2} ms (min {tmin:.2}); {} entries, {} pixels",
+            last.entries_recomputed, last.pixels_recomposited
+        );
     }
-    println!("distinct polys {:?}", e.distinct_polys());
+    println!(
+        "dictionary {:?} entries, POLYs of {:?}+ samples, cache {:.1} MB",
+        e.distinct_polys(),
+        e.dictionary_min_len(),
+        e.cache_bytes() as f64 / 1e6
+    );
     Ok(())
 }

@@ -21,7 +21,9 @@ use crate::runimage::{RunImage, Streams};
 use crate::shading::shade;
 use crate::transfer::Lut;
 use rayon::prelude::*;
-use rustc_hash::FxHashMap;
+
+use crate::exact::ExactCache;
+pub use crate::exact::{CHUNK, DICTIONARY_BUDGET};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -300,182 +302,13 @@ impl<'a> Cursor<'a> {
     }
 }
 
-/// Flattened runs for the exact strategy: each ray a list of piece ids, where ids below the
-/// domain length are single samples and the rest index distinct POLYs.
-struct Pieces {
-    ids: Vec<u32>,
-    offsets: Vec<u64>,
-    /// (start, end, len) of each distinct POLY.
-    polys: Vec<(i32, i32, u8)>,
-    /// Per pixel: which of 64 value bins its samples touch.
-    masks: Vec<u64>,
-    /// Each ray's pieces in chunks of [`CHUNK`]: pixel i's chunks are
-    /// `chunk_off[i]..chunk_off[i + 1]`, each with the value bins its pieces touch. A chunk's
-    /// composite survives a TF edit that misses its bins.
-    chunk_off: Vec<u64>,
-    chunk_masks: Vec<u64>,
-    dlen: u32,
-}
-
-/// Pieces per cached chunk of a ray.
-const CHUNK: usize = 16;
-
-const BINS: u32 = 64;
-
-#[inline(always)]
-fn bin_mask(dmin: i32, dlen: u32, lo: i32, hi: i32) -> u64 {
-    let b = |v: i32| (((v - dmin) as u64 * BINS as u64) / dlen as u64).min(BINS as u64 - 1);
-    let (a, z) = (b(lo), b(hi));
-    let upto = if z == 63 {
-        u64::MAX
-    } else {
-        (1u64 << (z + 1)) - 1
-    };
-    upto & !((1u64 << a) - 1)
-}
-
-impl Pieces {
-    fn build(runs: &RunImage) -> Result<Self> {
-        let dmin = runs.domain.min;
-        let dlen = runs.domain.len() as u32;
-        let n = runs.pixel_count();
-        // Rows in parallel with local dictionaries, merged after.
-        let w = runs.width as usize;
-        let rows: Vec<(Vec<u32>, Vec<u64>, Vec<u64>, Vec<(i32, i32, u8)>)> = (0..runs.height
-            as usize)
-            .into_par_iter()
-            .map(|y| -> Result<_> {
-                let mut map: FxHashMap<(i32, i32, u8), u32> = FxHashMap::default();
-                let mut polys = Vec::new();
-                let mut ids = Vec::new();
-                let mut lens = Vec::with_capacity(w);
-                let mut masks = Vec::with_capacity(w);
-                for i in y * w..(y + 1) * w {
-                    let before = ids.len();
-                    let mut mask = 0u64;
-                    let (first, mut it) = crate::codec::Runs::new(
-                        runs.density.get(i),
-                        runs.value_width,
-                        (runs.domain.min, runs.domain.max),
-                    )?;
-                    if let Some(f) = first {
-                        ids.push((f - dmin) as u32);
-                        mask |= bin_mask(dmin, dlen, f, f);
-                    }
-                    while let Some(r) = it.next_run()? {
-                        match r {
-                            crate::codec::Run::Poly { start, end, len } => {
-                                let key = (start, end, len as u8);
-                                let next = polys.len() as u32;
-                                let id = *map.entry(key).or_insert_with(|| {
-                                    polys.push(key);
-                                    next
-                                });
-                                ids.push(dlen + id);
-                                mask |= bin_mask(dmin, dlen, start.min(end), start.max(end));
-                            }
-                            crate::codec::Run::List { bytes, len } => {
-                                let wb = runs.value_width.bytes();
-                                for k in 0..len as usize {
-                                    let v = runs.value_width.get(bytes, k * wb);
-                                    ids.push((v - dmin) as u32);
-                                    mask |= bin_mask(dmin, dlen, v, v);
-                                }
-                            }
-                        }
-                    }
-                    lens.push((ids.len() - before) as u64);
-                    masks.push(mask);
-                }
-                Ok((ids, lens, masks, polys))
-            })
-            .collect::<Result<_>>()?;
-        let mut map: FxHashMap<(i32, i32, u8), u32> = FxHashMap::default();
-        let mut polys = Vec::new();
-        let mut ids = Vec::new();
-        let mut offsets = Vec::with_capacity(n + 1);
-        let mut masks = Vec::with_capacity(n);
-        offsets.push(0u64);
-        for (rids, lens, rmasks, rpolys) in rows {
-            let remap: Vec<u32> = rpolys
-                .iter()
-                .map(|k| {
-                    let next = polys.len() as u32;
-                    *map.entry(*k).or_insert_with(|| {
-                        polys.push(*k);
-                        next
-                    })
-                })
-                .collect();
-            ids.extend(rids.iter().map(|&id| {
-                if id >= dlen {
-                    dlen + remap[(id - dlen) as usize]
-                } else {
-                    id
-                }
-            }));
-            for l in lens {
-                let last = *offsets.last().unwrap_or(&0);
-                offsets.push(last + l);
-            }
-            masks.extend(rmasks);
-        }
-        if polys.len() as u64 + dlen as u64 > u32::MAX as u64 {
-            return Err(Error::Invalid(
-                "too many distinct runs for the exact cache".into(),
-            ));
-        }
-        let mut chunk_off = Vec::with_capacity(n + 1);
-        chunk_off.push(0u64);
-        for i in 0..n {
-            let len = (offsets[i + 1] - offsets[i]) as usize;
-            chunk_off.push(chunk_off[i] + len.div_ceil(CHUNK) as u64);
-        }
-        let piece_mask = |id: u32| -> u64 {
-            if id < dlen {
-                let v = dmin + id as i32;
-                bin_mask(dmin, dlen, v, v)
-            } else {
-                let (s, e, _) = polys[(id - dlen) as usize];
-                bin_mask(dmin, dlen, s.min(e), s.max(e))
-            }
-        };
-        let chunk_masks = (0..n)
-            .into_par_iter()
-            .flat_map_iter(|i| {
-                let ids = &ids[offsets[i] as usize..offsets[i + 1] as usize];
-                ids.chunks(CHUNK)
-                    .map(|c| c.iter().fold(0u64, |m, &id| m | piece_mask(id)))
-            })
-            .collect();
-        Ok(Pieces {
-            ids,
-            offsets,
-            polys,
-            masks,
-            chunk_off,
-            chunk_masks,
-            dlen,
-        })
-    }
-
-    fn bytes(&self) -> usize {
-        self.ids.len() * 4
-            + self.offsets.len() * 8
-            + self.polys.len() * 12
-            + self.masks.len() * 8
-            + self.chunk_off.len() * 8
-            + self.chunk_masks.len() * 24
-    }
-}
-
 #[inline(always)]
 fn composite_poly(lut: &Lut, s: i32, e: i32, len: i32) -> [f32; 4] {
     let mut a = Accum::default();
     for v in PolyIter::new(s, e, len) {
         a.add(lut.get(v));
     }
-    a.0
+    a.rgba()
 }
 
 /// The paper's 2D table.
@@ -614,21 +447,12 @@ impl Table {
     }
 }
 
-struct ExactState {
-    lut: Lut,
-    entries: Vec<[f32; 4]>,
-    /// Composite of each ray chunk under `lut`; NaN opacity = to be computed.
-    chunks: Vec<[f32; 4]>,
-    image: Image,
-    coefficients: Option<Coefficients>,
-}
-
 /// A view's run cache plus whatever each strategy keeps between TF changes.
 pub struct Engine {
     runs: RunImage,
     samples: Option<SampleImage>,
-    pieces: Option<Pieces>,
-    exact: Option<ExactState>,
+    exact: Option<ExactCache>,
+    dictionary_budget: usize,
     table: Option<(Table, Lut)>,
     volume: Option<std::sync::Arc<crate::volume::Volume>>,
 }
@@ -638,8 +462,8 @@ impl Engine {
         Engine {
             runs,
             samples: None,
-            pieces: None,
             exact: None,
+            dictionary_budget: DICTIONARY_BUDGET,
             table: None,
             volume: None,
         }
@@ -653,21 +477,35 @@ impl Engine {
     }
     /// Bytes of the acceleration structures built so far (on top of the run image).
     pub fn cache_bytes(&self) -> usize {
-        self.pieces.as_ref().map_or(0, |p| p.bytes())
-            + self.exact.as_ref().map_or(0, |e| e.entries.len() * 16)
+        self.exact.as_ref().map_or(0, |e| e.bytes())
             + self.table.as_ref().map_or(0, |t| t.0.entries.len() * 20)
             + self
                 .samples
                 .as_ref()
                 .map_or(0, |s| s.values.len() * self.runs.value_width.bytes())
     }
-    /// Number of distinct POLY runs (after the exact strategy has run once).
+    /// Entries of the exact strategy's POLY dictionary (after it has run once).
     pub fn distinct_polys(&self) -> Option<usize> {
-        self.pieces.as_ref().map(|p| p.polys.len())
+        self.exact.as_ref().map(|e| e.pieces().dictionary_len())
+    }
+    /// Shortest POLY with an entry in the exact strategy's dictionary (shorter ones are
+    /// composited sample by sample), after it has run once.
+    pub fn dictionary_min_len(&self) -> Option<u32> {
+        self.exact.as_ref().map(|e| e.pieces().min_len())
+    }
+    /// How many POLY composites the exact strategy may cache ([`DICTIONARY_BUDGET`] by
+    /// default); takes effect when its cache is next built.
+    pub fn set_dictionary_budget(&mut self, entries: usize) {
+        if entries != self.dictionary_budget {
+            self.dictionary_budget = entries;
+            self.exact = None;
+        }
     }
     /// Forgets cached frames, so the next render starts from scratch.
     pub fn invalidate(&mut self) {
-        self.exact = None;
+        if let Some(e) = &mut self.exact {
+            e.invalidate();
+        }
         self.table = None;
     }
 
@@ -693,8 +531,8 @@ impl Engine {
                 }
                 self.samples = Some(SampleImage::from_runs(&self.runs)?)
             }
-            Strategy::Exact if self.pieces.is_none() => {
-                self.pieces = Some(Pieces::build(&self.runs)?)
+            Strategy::Exact if self.exact.is_none() => {
+                self.exact = Some(ExactCache::build(&self.runs, self.dictionary_budget)?)
             }
             Strategy::Table if self.table.is_none() => {
                 let t = Table::build(&self.runs)?;
@@ -822,192 +660,15 @@ impl Engine {
                     )
                 })
             }
-            (Strategy::Exact, None) => self.render_exact(lut, &mut stats)?,
+            (Strategy::Exact, None) => self
+                .exact
+                .as_mut()
+                .ok_or_else(|| Error::Invalid("no exact cache".into()))?
+                .render(lut, (w, h), ert, &mut stats)?,
         };
         stats.seconds = start.elapsed().as_secs_f64();
         Ok((image, stats))
     }
-
-    fn render_exact(&mut self, lut: &Lut, stats: &mut FrameStats) -> Result<Image> {
-        let p = self
-            .pieces
-            .as_ref()
-            .ok_or_else(|| Error::Invalid("no pieces".into()))?;
-        let start = std::time::Instant::now();
-        let ert = self.runs.options.settings.ert;
-        let (w, h) = (self.runs.width, self.runs.height);
-        let dlen = p.dlen as usize;
-        let dmin = lut.domain.min;
-        let mut state = match self.exact.take() {
-            Some(s) if s.coefficients.is_none() => s,
-            _ => ExactState {
-                lut: Lut {
-                    domain: lut.domain,
-                    entries: vec![[f32::NAN; 4]; dlen],
-                },
-                entries: vec![[0.0; 4]; dlen + p.polys.len()],
-                chunks: vec![[f32::NAN; 4]; p.chunk_masks.len()],
-                image: Image::new(w, h),
-                coefficients: None,
-            },
-        };
-        let fresh = state.lut.entries[0][0].is_nan();
-        let Some((lo, hi)) = state.lut.changed_range(lut) else {
-            let img = state.image.clone();
-            self.exact = Some(state);
-            return Ok(img);
-        };
-        let (lo, hi) = if fresh {
-            (lut.domain.min, lut.domain.max)
-        } else {
-            (lo, hi)
-        };
-        // Entries: single samples are the LUT; POLYs whose value interval meets the change.
-        state.entries[..dlen].copy_from_slice(&lut.entries);
-        let tail = &mut state.entries[dlen..];
-        let recomputed = std::sync::atomic::AtomicUsize::new(0);
-        tail.par_chunks_mut(4096)
-            .zip(p.polys.par_chunks(4096))
-            .for_each(|(out, keys)| {
-                let mut n = 0;
-                for (o, &(s, e, l)) in out.iter_mut().zip(keys) {
-                    if s.min(e) <= hi && s.max(e) >= lo {
-                        *o = composite_poly(lut, s, e, l as i32);
-                        n += 1;
-                    }
-                }
-                recomputed.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
-            });
-        stats.entries_recomputed = recomputed.into_inner();
-        stats.entries_seconds = start.elapsed().as_secs_f64();
-        let changed = if fresh {
-            u64::MAX
-        } else {
-            bin_mask(dmin, dlen as u32, lo, hi)
-        };
-        let entries = &state.entries;
-        let count = std::sync::atomic::AtomicUsize::new(0);
-        let wu = w as usize;
-        // Each row's chunk cache as its own slice, so rows can run in parallel.
-        let mut chunk_rows = Vec::with_capacity(h as usize);
-        let mut rest = &mut state.chunks[..];
-        for y in 0..h as usize {
-            let len = (p.chunk_off[(y + 1) * wu] - p.chunk_off[y * wu]) as usize;
-            let (row, tail) = rest.split_at_mut(len);
-            chunk_rows.push(row);
-            rest = tail;
-        }
-        state
-            .image
-            .pixels
-            .par_chunks_mut(wu)
-            .zip(chunk_rows.into_par_iter())
-            .enumerate()
-            .for_each(|(y, (row, crow))| {
-                let mut n = 0;
-                let base = p.chunk_off[y * wu] as usize;
-                for (x, px) in row.iter_mut().enumerate() {
-                    let i = y * wu + x;
-                    if p.masks[i] & changed == 0 {
-                        continue;
-                    }
-                    n += 1;
-                    let (c0, c1) = (p.chunk_off[i] as usize, p.chunk_off[i + 1] as usize);
-                    *px = exact_pixel(
-                        p,
-                        i,
-                        entries,
-                        lut,
-                        ert,
-                        &mut crow[c0 - base..c1 - base],
-                        changed,
-                    );
-                }
-                count.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
-            });
-        stats.pixels_recomposited = count.into_inner();
-        state.lut = lut.clone();
-        let img = state.image.clone();
-        self.exact = Some(state);
-        Ok(img)
-    }
-}
-
-/// One ray from cached pieces, combining cached chunk composites; chunks whose bins meet
-/// `changed` are recomputed when the ray reaches them.
-#[inline]
-fn exact_pixel(
-    p: &Pieces,
-    i: usize,
-    entries: &[[f32; 4]],
-    lut: &Lut,
-    ert: f32,
-    chunks: &mut [[f32; 4]],
-    changed: u64,
-) -> [f32; 4] {
-    let masks = &p.chunk_masks[p.chunk_off[i] as usize..p.chunk_off[i + 1] as usize];
-    // Invalidate first, also past where this frame's ray stops: a later TF may reach them.
-    for (c, m) in chunks.iter_mut().zip(masks) {
-        if m & changed != 0 {
-            c[3] = f32::NAN;
-        }
-    }
-    let ids = &p.ids[p.offsets[i] as usize..p.offsets[i + 1] as usize];
-    let mut acc = Accum::default();
-    for (c, piece) in chunks.iter_mut().zip(ids.chunks(CHUNK)) {
-        if c[3].is_nan() {
-            let mut a = Accum::default();
-            piece.iter().for_each(|&id| a.add(entries[id as usize]));
-            *c = a.0;
-        }
-        if c[3] <= 0.0 {
-            continue;
-        }
-        if acc.0[3] + (1.0 - acc.0[3]) * c[3] >= ert {
-            // Rounding may leave the ray just short; then it goes on with the next chunk.
-            if add_pieces(p, piece, entries, lut, ert, &mut acc) {
-                break;
-            }
-            continue;
-        }
-        acc.add(*c);
-    }
-    acc.0
-}
-
-/// Composites pieces until the ray is opaque; the piece that ends it is expanded so the ray
-/// stops at the same sample as when every sample is decoded.
-#[inline]
-fn add_pieces(
-    p: &Pieces,
-    ids: &[u32],
-    entries: &[[f32; 4]],
-    lut: &Lut,
-    ert: f32,
-    acc: &mut Accum,
-) -> bool {
-    for &id in ids {
-        let e = entries[id as usize];
-        if e[3] <= 0.0 {
-            continue;
-        }
-        if acc.0[3] + (1.0 - acc.0[3]) * e[3] >= ert {
-            if id >= p.dlen {
-                let (s, en, l) = p.polys[(id - p.dlen) as usize];
-                for v in PolyIter::new(s, en, l as i32) {
-                    acc.add(lut.get(v));
-                    if acc.alpha() >= ert {
-                        break;
-                    }
-                }
-            } else {
-                acc.add(e);
-            }
-            return true;
-        }
-        acc.add(e);
-    }
-    false
 }
 
 /// What a walk over one ray's density runs does with them.
@@ -1029,7 +690,7 @@ fn walk(b: &[u8], w: Width, ert: f32, v: &mut impl RunVisitor) -> [f32; 4] {
     let mut acc = Accum::default();
     let wb = w.bytes();
     if b.len() < wb {
-        return acc.0;
+        return acc.rgba();
     }
     let mut prev = w.get(b, 0);
     v.sample(&mut acc, prev);
@@ -1067,7 +728,7 @@ fn walk(b: &[u8], w: Width, ert: f32, v: &mut impl RunVisitor) -> [f32; 4] {
             }
         }
     }
-    acc.0
+    acc.rgba()
 }
 
 /// Every sample classified through the LUT.
@@ -1125,7 +786,7 @@ fn samples_pixel(
             break;
         }
     }
-    acc.0
+    acc.rgba()
 }
 
 /// Shaded samples: the shade streams are walked in step with the densities. Transparent
@@ -1405,6 +1066,34 @@ mod tests {
             }
             b = Engine::new(b.runs().clone());
         }
+    }
+
+    #[test]
+    fn every_dictionary_budget_matches_decode() {
+        let v = vol();
+        let mut e = engine(&v, 3, false);
+        let ctx = LutContext::new(&v, e.runs().step_ratio);
+        let tfs = [
+            tf(&[(0.0, 0.0), (40.0, 0.0), (60.0, 0.2), (255.0, 0.9)]),
+            tf(&[(0.0, 0.0), (30.0, 0.01), (90.0, 0.05), (255.0, 0.2)]),
+            tf(&[(0.0, 0.0), (30.0, 0.01), (100.0, 0.5), (255.0, 1.0)]),
+        ];
+        let mut lens = Vec::new();
+        for budget in [0, 1, 16, 256, usize::MAX] {
+            e.set_dictionary_budget(budget);
+            for t in &tfs {
+                let lut = Lut::new(t, &ctx);
+                let (want, _) = e.render(&lut, Strategy::Decode, None).unwrap();
+                let (got, _) = e.render(&lut, Strategy::Exact, None).unwrap();
+                assert!(got.max_diff(&want) <= 1.0 / 255.0, "budget {budget}");
+            }
+            assert!(e.distinct_polys().unwrap() <= budget);
+            lens.push(e.dictionary_min_len().unwrap());
+        }
+        // A larger budget admits shorter POLYs; an unlimited one every POLY.
+        assert!(lens.windows(2).all(|w| w[0] >= w[1]), "{lens:?}");
+        assert_eq!(lens[0], 129);
+        assert_eq!(*lens.last().unwrap(), 2);
     }
 
     #[test]

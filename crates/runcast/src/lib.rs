@@ -21,6 +21,7 @@ pub mod codec;
 pub mod compositor;
 pub mod engine;
 mod error;
+mod exact;
 pub mod image;
 pub mod io;
 pub mod modes;

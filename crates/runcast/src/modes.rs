@@ -587,7 +587,7 @@ pub fn render_two_level(runs: &RunImage, lut: &Lut, levels: &[Level]) -> Result<
         if acc.alpha() < ert {
             st.flush(&mut acc, lut);
         }
-        acc.0
+        acc.rgba()
     }))
 }
 
@@ -816,7 +816,7 @@ mod tests {
                 break;
             }
         }
-        acc.0
+        acc.rgba()
     }
 
     #[test]
@@ -1053,7 +1053,7 @@ mod tests {
             }
             k = end;
         }
-        acc.0
+        acc.rgba()
     }
 
     #[test]

@@ -1,0 +1,655 @@
+//! The `exact` strategy's cache: every ray flattened into pieces whose composites are
+//! looked up, and per-ray chunk composites that survive TF edits that miss them.
+//!
+//! A piece is either one sample (its id is the value's LUT index) or a POLY from the
+//! dictionary of distinct (start, end, length) runs (ids from the domain length on). The
+//! dictionary's composites are recomputed for each TF; the LUT is the TF itself.
+//!
+//! What makes this fast is memory, not arithmetic: a gather from a dictionary larger than a
+//! core's L2 cache costs more than compositing a few samples straight from the LUT. So only
+//! POLYs of at least [`Pieces::min_len`] samples get a dictionary entry, the shortest length
+//! for which the distinct runs fit [`DICTIONARY_BUDGET`]; shorter POLYs are expanded into
+//! their samples when the cache is built. With a small dictionary the ids fit in 16 bits,
+//! which halves the stream a frame reads.
+//!
+//! Each ray's pieces are grouped in chunks of [`CHUNK`], each with a 64-bin mask of the values
+//! its pieces cover. A TF edit recomputes only the chunks whose masks meet the changed value
+//! range, and pixels whose whole ray misses it keep their colour.
+
+use crate::codec::{PolyIter, Run, Runs};
+use crate::compositor::Accum;
+use crate::engine::FrameStats;
+use crate::error::{Error, Result};
+use crate::image::Image;
+use crate::runimage::RunImage;
+use crate::transfer::Lut;
+use rayon::prelude::*;
+use rustc_hash::FxHashMap;
+
+/// Pieces per cached chunk of a ray.
+pub const CHUNK: usize = 16;
+
+/// Dictionary entries kept by default: 32768 composites of 16 bytes stay in a core's L2
+/// cache next to the LUT, and with a domain of up to 32768 values the ids fit in 16 bits.
+pub const DICTIONARY_BUDGET: usize = 1 << 15;
+
+const BINS: u32 = 64;
+
+/// The value bins `lo..=hi` touches, as a mask.
+#[inline(always)]
+fn bin_mask(dmin: i32, dlen: u32, lo: i32, hi: i32) -> u64 {
+    let b = |v: i32| (((v - dmin) as u64 * BINS as u64) / dlen as u64).min(BINS as u64 - 1);
+    let (a, z) = (b(lo), b(hi));
+    let upto = if z == 63 {
+        u64::MAX
+    } else {
+        (1u64 << (z + 1)) - 1
+    };
+    upto & !((1u64 << a) - 1)
+}
+
+/// A piece id as stored: 16 bits when the LUT and dictionary fit, else 32.
+trait PieceId: Copy + Send + Sync + 'static {
+    fn from_u32(v: u32) -> Self;
+    fn idx(self) -> usize;
+}
+
+impl PieceId for u16 {
+    #[inline(always)]
+    fn from_u32(v: u32) -> Self {
+        v as u16
+    }
+    #[inline(always)]
+    fn idx(self) -> usize {
+        self as usize
+    }
+}
+
+impl PieceId for u32 {
+    #[inline(always)]
+    fn from_u32(v: u32) -> Self {
+        v
+    }
+    #[inline(always)]
+    fn idx(self) -> usize {
+        self as usize
+    }
+}
+
+enum Ids {
+    U16(Vec<u16>),
+    U32(Vec<u32>),
+}
+
+/// One distinct POLY of the dictionary.
+#[derive(Clone, Copy)]
+struct Poly {
+    start: i32,
+    end: i32,
+    len: u8,
+}
+
+/// Flattened runs: each ray a list of piece ids, grouped in chunks.
+pub(crate) struct Pieces {
+    ids: Ids,
+    /// Pixel i's pieces are `offsets[i]..offsets[i + 1]`.
+    offsets: Vec<u64>,
+    polys: Vec<Poly>,
+    /// Per pixel: which of 64 value bins its samples touch.
+    masks: Vec<u64>,
+    /// Pixel i's chunks are `chunk_off[i]..chunk_off[i + 1]`, each with the bins its pieces
+    /// touch.
+    chunk_off: Vec<u64>,
+    chunk_masks: Vec<u64>,
+    dmin: i32,
+    dlen: u32,
+    /// Shortest POLY with a dictionary entry; shorter ones are expanded into samples.
+    min_len: u32,
+}
+
+/// One row of rays after the first pass: samples as LUT ids, POLYs as `dlen + k` for the
+/// row's k-th distinct POLY.
+struct RowTokens {
+    tokens: Vec<u32>,
+    lens: Vec<u32>,
+    polys: Vec<(i32, i32, u8)>,
+}
+
+/// One row of rays in its final form.
+struct RowPieces<T> {
+    ids: Vec<T>,
+    lens: Vec<u64>,
+    masks: Vec<u64>,
+    chunks: Vec<u64>,
+    chunk_masks: Vec<u64>,
+}
+
+impl Pieces {
+    pub(crate) fn build(runs: &RunImage, budget: usize) -> Result<Self> {
+        let dmin = runs.domain.min;
+        let dlen = runs.domain.len() as u32;
+        let w = runs.width as usize;
+        let wb = runs.value_width.bytes();
+        let range = (runs.domain.min, runs.domain.max);
+        // Pass 1: rows in parallel, each with its own map of distinct POLYs.
+        let rows: Vec<RowTokens> = (0..runs.height as usize)
+            .into_par_iter()
+            .map(|y| -> Result<RowTokens> {
+                let mut map: FxHashMap<(i32, i32, u8), u32> = FxHashMap::default();
+                let mut row = RowTokens {
+                    tokens: Vec::new(),
+                    lens: Vec::with_capacity(w),
+                    polys: Vec::new(),
+                };
+                for i in y * w..(y + 1) * w {
+                    let before = row.tokens.len();
+                    let (first, mut it) = Runs::new(runs.density.get(i), runs.value_width, range)?;
+                    if let Some(f) = first {
+                        row.tokens.push((f - dmin) as u32);
+                    }
+                    while let Some(r) = it.next_run()? {
+                        match r {
+                            Run::Poly { start, end, len } => {
+                                let key = (start, end, len as u8);
+                                let next = row.polys.len() as u32;
+                                let k = *map.entry(key).or_insert_with(|| {
+                                    row.polys.push(key);
+                                    next
+                                });
+                                row.tokens.push(dlen + k);
+                            }
+                            Run::List { bytes, len } => {
+                                for k in 0..len as usize {
+                                    let v = runs.value_width.get(bytes, k * wb);
+                                    row.tokens.push((v - dmin) as u32);
+                                }
+                            }
+                        }
+                    }
+                    row.lens.push((row.tokens.len() - before) as u32);
+                }
+                Ok(row)
+            })
+            .collect::<Result<_>>()?;
+        // The global dictionary and each row's map into it.
+        let mut map: FxHashMap<(i32, i32, u8), u32> = FxHashMap::default();
+        let mut all = Vec::new();
+        let remaps: Vec<Vec<u32>> = rows
+            .iter()
+            .map(|r| {
+                r.polys
+                    .iter()
+                    .map(|k| {
+                        let next = all.len() as u32;
+                        *map.entry(*k).or_insert_with(|| {
+                            all.push(*k);
+                            next
+                        })
+                    })
+                    .collect()
+            })
+            .collect();
+        drop(map);
+        // The longest POLYs save the most samples per entry: keep lengths from 128 down
+        // while the dictionary fits the budget.
+        let mut by_len = [0usize; 129];
+        for p in &all {
+            by_len[p.2 as usize] += 1;
+        }
+        let (mut min_len, mut kept) = (129u32, 0usize);
+        for l in (2..=128).rev() {
+            if kept + by_len[l] > budget {
+                break;
+            }
+            kept += by_len[l];
+            if kept > 0 {
+                min_len = l as u32;
+            }
+        }
+        let mut polys = Vec::with_capacity(kept);
+        let dict: Vec<u32> = all
+            .iter()
+            .map(|&(start, end, len)| {
+                if len as u32 >= min_len {
+                    polys.push(Poly { start, end, len });
+                    dlen + polys.len() as u32 - 1
+                } else {
+                    u32::MAX
+                }
+            })
+            .collect();
+        drop(all);
+        let total = dlen as u64 + polys.len() as u64;
+        if total > u32::MAX as u64 {
+            return Err(Error::Invalid(
+                "too many distinct runs for the exact cache".into(),
+            ));
+        }
+        let env = Assemble {
+            dict: &dict,
+            polys: &polys,
+            dmin,
+            dlen,
+        };
+        let (ids, rest) = if total <= 1 << 16 {
+            let (ids, rest) = env.run::<u16>(&rows, &remaps);
+            (Ids::U16(ids), rest)
+        } else {
+            let (ids, rest) = env.run::<u32>(&rows, &remaps);
+            (Ids::U32(ids), rest)
+        };
+        let (offsets, masks, chunk_off, chunk_masks) = rest;
+        Ok(Pieces {
+            ids,
+            offsets,
+            polys,
+            masks,
+            chunk_off,
+            chunk_masks,
+            dmin,
+            dlen,
+            min_len,
+        })
+    }
+
+    pub(crate) fn bytes(&self) -> usize {
+        let ids = match &self.ids {
+            Ids::U16(v) => v.len() * 2,
+            Ids::U32(v) => v.len() * 4,
+        };
+        ids + (self.offsets.len() + self.masks.len() + self.chunk_off.len()) * 8
+            + self.polys.len() * std::mem::size_of::<Poly>()
+            + self.chunk_masks.len() * 8
+    }
+
+    fn chunk_count(&self) -> usize {
+        self.chunk_masks.len()
+    }
+
+    pub(crate) fn dictionary_len(&self) -> usize {
+        self.polys.len()
+    }
+
+    /// Shortest POLY with a dictionary entry.
+    pub(crate) fn min_len(&self) -> u32 {
+        self.min_len
+    }
+}
+
+#[inline(always)]
+fn piece_mask(polys: &[Poly], dmin: i32, dlen: u32, id: u32) -> u64 {
+    if id < dlen {
+        let v = dmin + id as i32;
+        bin_mask(dmin, dlen, v, v)
+    } else {
+        let p = polys[(id - dlen) as usize];
+        bin_mask(dmin, dlen, p.start.min(p.end), p.start.max(p.end))
+    }
+}
+
+type Index = (Vec<u64>, Vec<u64>, Vec<u64>, Vec<u64>);
+
+/// Pass 2 of [`Pieces::build`]: final ids, expanding POLYs without a dictionary entry.
+struct Assemble<'a> {
+    dict: &'a [u32],
+    polys: &'a [Poly],
+    dmin: i32,
+    dlen: u32,
+}
+
+impl Assemble<'_> {
+    fn run<T: PieceId>(&self, rows: &[RowTokens], remaps: &[Vec<u32>]) -> (Vec<T>, Index) {
+        let parts: Vec<RowPieces<T>> = rows
+            .par_iter()
+            .zip(remaps)
+            .map(|(row, remap)| self.row(row, remap))
+            .collect();
+        let n: usize = parts.iter().map(|p| p.lens.len()).sum();
+        let mut ids = Vec::with_capacity(parts.iter().map(|p| p.ids.len()).sum());
+        let mut offsets = Vec::with_capacity(n + 1);
+        let mut chunk_off = Vec::with_capacity(n + 1);
+        let mut masks = Vec::with_capacity(n);
+        let mut chunk_masks = Vec::new();
+        offsets.push(0u64);
+        chunk_off.push(0u64);
+        for p in parts {
+            ids.extend_from_slice(&p.ids);
+            for (&l, &c) in p.lens.iter().zip(&p.chunks) {
+                offsets.push(offsets[offsets.len() - 1] + l);
+                chunk_off.push(chunk_off[chunk_off.len() - 1] + c);
+            }
+            masks.extend_from_slice(&p.masks);
+            chunk_masks.extend_from_slice(&p.chunk_masks);
+        }
+        (ids, (offsets, masks, chunk_off, chunk_masks))
+    }
+
+    fn row<T: PieceId>(&self, row: &RowTokens, remap: &[u32]) -> RowPieces<T> {
+        let (dmin, dlen) = (self.dmin, self.dlen);
+        let mut out = RowPieces {
+            ids: Vec::with_capacity(row.tokens.len()),
+            lens: Vec::with_capacity(row.lens.len()),
+            masks: Vec::with_capacity(row.lens.len()),
+            chunks: Vec::with_capacity(row.lens.len()),
+            chunk_masks: Vec::new(),
+        };
+        let mut at = 0usize;
+        for &len in &row.lens {
+            let tokens = &row.tokens[at..at + len as usize];
+            at += len as usize;
+            let before = out.ids.len();
+            let chunks_before = out.chunk_masks.len();
+            let (mut mask, mut cmask, mut in_chunk) = (0u64, 0u64, 0usize);
+            let mut push = |out: &mut RowPieces<T>, id: u32| {
+                let m = piece_mask(self.polys, dmin, dlen, id);
+                out.ids.push(T::from_u32(id));
+                mask |= m;
+                cmask |= m;
+                in_chunk += 1;
+                if in_chunk == CHUNK {
+                    out.chunk_masks.push(cmask);
+                    (cmask, in_chunk) = (0, 0);
+                }
+            };
+            for &t in tokens {
+                if t < dlen {
+                    push(&mut out, t);
+                    continue;
+                }
+                let g = remap[(t - dlen) as usize] as usize;
+                match self.dict[g] {
+                    u32::MAX => {
+                        let (s, e, l) = row.polys[(t - dlen) as usize];
+                        for v in PolyIter::new(s, e, l as i32) {
+                            push(&mut out, (v - dmin) as u32);
+                        }
+                    }
+                    id => push(&mut out, id),
+                }
+            }
+            if in_chunk > 0 {
+                out.chunk_masks.push(cmask);
+            }
+            out.lens.push((out.ids.len() - before) as u64);
+            out.masks.push(mask);
+            out.chunks
+                .push((out.chunk_masks.len() - chunks_before) as u64);
+        }
+        out
+    }
+}
+
+/// What the cache keeps between frames.
+struct State {
+    lut: Lut,
+    /// The LUT, then the composite of each dictionary POLY under it.
+    entries: Vec<[f32; 4]>,
+    /// Composite of each ray chunk under `lut`; NaN opacity = to be computed.
+    chunks: Vec<[f32; 4]>,
+    image: Image,
+}
+
+/// The exact strategy's cache for one run image.
+pub(crate) struct ExactCache {
+    pieces: Pieces,
+    state: Option<State>,
+}
+
+impl ExactCache {
+    pub(crate) fn build(runs: &RunImage, budget: usize) -> Result<Self> {
+        Ok(ExactCache {
+            pieces: Pieces::build(runs, budget)?,
+            state: None,
+        })
+    }
+
+    pub(crate) fn pieces(&self) -> &Pieces {
+        &self.pieces
+    }
+
+    /// Forgets the cached frame and composites.
+    pub(crate) fn invalidate(&mut self) {
+        self.state = None;
+    }
+
+    pub(crate) fn bytes(&self) -> usize {
+        self.pieces.bytes()
+            + self.state.as_ref().map_or(0, |s| {
+                (s.entries.len() + s.chunks.len()) * 16 + s.image.pixels.len() * 16
+            })
+    }
+
+    pub(crate) fn render(
+        &mut self,
+        lut: &Lut,
+        (w, h): (u32, u32),
+        ert: f32,
+        stats: &mut FrameStats,
+    ) -> Result<Image> {
+        let p = &self.pieces;
+        let start = std::time::Instant::now();
+        let dlen = p.dlen as usize;
+        if lut.entries.len() != dlen || w as usize * h as usize + 1 != p.offsets.len() {
+            return Err(Error::Invalid(
+                "transfer function or image size does not match the exact cache".into(),
+            ));
+        }
+        let mut state = self.state.take().unwrap_or_else(|| State {
+            lut: Lut {
+                domain: lut.domain,
+                entries: vec![[f32::NAN; 4]; dlen],
+            },
+            entries: vec![[0.0; 4]; dlen + p.polys.len()],
+            chunks: vec![[f32::NAN; 4]; p.chunk_count()],
+            image: Image::new(w, h),
+        });
+        let fresh = state.lut.entries.first().is_some_and(|e| e[0].is_nan());
+        let Some((lo, hi)) = state.lut.changed_range(lut) else {
+            let img = state.image.clone();
+            self.state = Some(state);
+            return Ok(img);
+        };
+        let (lo, hi) = if fresh {
+            (lut.domain.min, lut.domain.max)
+        } else {
+            (lo, hi)
+        };
+        // Entries: single samples are the LUT; POLYs whose value interval meets the change.
+        state.entries[..dlen].copy_from_slice(&lut.entries);
+        let recomputed = std::sync::atomic::AtomicUsize::new(0);
+        state.entries[dlen..]
+            .par_chunks_mut(1024)
+            .zip(p.polys.par_chunks(1024))
+            .for_each(|(out, polys)| {
+                let mut n = 0;
+                for (o, q) in out.iter_mut().zip(polys) {
+                    if q.start.min(q.end) <= hi && q.start.max(q.end) >= lo {
+                        let mut a = Accum::default();
+                        for v in PolyIter::new(q.start, q.end, q.len as i32) {
+                            a.add(lut.get(v));
+                        }
+                        *o = a.rgba();
+                        n += 1;
+                    }
+                }
+                recomputed.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
+            });
+        stats.entries_recomputed = recomputed.into_inner();
+        stats.entries_seconds = start.elapsed().as_secs_f64();
+        let changed = if fresh {
+            u64::MAX
+        } else {
+            bin_mask(p.dmin, p.dlen, lo, hi)
+        };
+        let count = match &p.ids {
+            Ids::U16(ids) => composite_rows(p, ids, &mut state, lut, ert, changed),
+            Ids::U32(ids) => composite_rows(p, ids, &mut state, lut, ert, changed),
+        };
+        stats.pixels_recomposited = count;
+        state.lut = lut.clone();
+        let img = state.image.clone();
+        self.state = Some(state);
+        Ok(img)
+    }
+}
+
+/// Recomposites every pixel whose ray meets `changed`, rows in parallel; returns how many.
+fn composite_rows<T: PieceId>(
+    p: &Pieces,
+    ids: &[T],
+    state: &mut State,
+    lut: &Lut,
+    ert: f32,
+    changed: u64,
+) -> usize {
+    let wu = state.image.width as usize;
+    let h = state.image.height as usize;
+    let entries = &state.entries;
+    // Each row's chunk cache as its own slice, so rows can run in parallel.
+    let mut chunk_rows = Vec::with_capacity(h);
+    let mut rest = &mut state.chunks[..];
+    for y in 0..h {
+        let len = (p.chunk_off[(y + 1) * wu] - p.chunk_off[y * wu]) as usize;
+        let (row, tail) = rest.split_at_mut(len);
+        chunk_rows.push(row);
+        rest = tail;
+    }
+    let count = std::sync::atomic::AtomicUsize::new(0);
+    state
+        .image
+        .pixels
+        .par_chunks_mut(wu)
+        .zip(chunk_rows.into_par_iter())
+        .enumerate()
+        .for_each(|(y, (row, crow))| {
+            let mut n = 0;
+            let base = p.chunk_off[y * wu] as usize;
+            for (x, px) in row.iter_mut().enumerate() {
+                let i = y * wu + x;
+                if p.masks[i] & changed == 0 {
+                    continue;
+                }
+                n += 1;
+                let (c0, c1) = (p.chunk_off[i] as usize, p.chunk_off[i + 1] as usize);
+                let ray = &ids[p.offsets[i] as usize..p.offsets[i + 1] as usize];
+                let masks = &p.chunk_masks[c0..c1];
+                let chunks = &mut crow[c0 - base..c1 - base];
+                *px = exact_pixel(p, ray, masks, chunks, entries, lut, ert, changed);
+            }
+            count.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
+        });
+    count.into_inner()
+}
+
+/// One ray from cached pieces, combining cached chunk composites; chunks whose bins meet
+/// `changed` are recomputed when the ray reaches them.
+#[inline]
+#[allow(clippy::too_many_arguments)]
+fn exact_pixel<T: PieceId>(
+    p: &Pieces,
+    ids: &[T],
+    masks: &[u64],
+    chunks: &mut [[f32; 4]],
+    entries: &[[f32; 4]],
+    lut: &Lut,
+    ert: f32,
+    changed: u64,
+) -> [f32; 4] {
+    // Invalidate first, also past where this frame's ray stops: a later TF may reach them.
+    for (c, m) in chunks.iter_mut().zip(masks) {
+        if m & changed != 0 {
+            c[3] = f32::NAN;
+        }
+    }
+    let mut acc = Accum::default();
+    for (c, piece) in chunks.iter_mut().zip(ids.chunks(CHUNK)) {
+        if c[3].is_nan() {
+            *c = chunk_composite(entries, piece);
+        }
+        if c[3] <= 0.0 {
+            continue;
+        }
+        if acc.alpha_with(*c) >= ert {
+            // Rounding may leave the ray just short; then it goes on with the next chunk.
+            if add_pieces(p, piece, entries, lut, ert, &mut acc) {
+                break;
+            }
+            continue;
+        }
+        acc.add(*c);
+    }
+    acc.rgba()
+}
+
+/// The composite of one chunk of pieces. A full chunk is accumulated as four independent
+/// quarters joined at the end, so four multiply chains run at once instead of one.
+#[inline(always)]
+fn chunk_composite<T: PieceId>(entries: &[[f32; 4]], piece: &[T]) -> [f32; 4] {
+    const Q: usize = CHUNK / 4;
+    if let Ok(p) = <&[T; CHUNK]>::try_from(piece) {
+        let mut a = [Accum::default(); 4];
+        for k in 0..Q {
+            for (j, aj) in a.iter_mut().enumerate() {
+                aj.add(entries[p[j * Q + k].idx()]);
+            }
+        }
+        let [mut a0, a1, a2, a3] = a;
+        a0.then(&a1);
+        a0.then(&a2);
+        a0.then(&a3);
+        return a0.rgba();
+    }
+    let mut a = Accum::default();
+    for &id in piece {
+        a.add(entries[id.idx()]);
+    }
+    a.rgba()
+}
+
+/// Composites pieces until the ray is opaque; the piece that ends it is expanded so the ray
+/// stops at the same sample as when every sample is decoded.
+#[inline]
+fn add_pieces<T: PieceId>(
+    p: &Pieces,
+    ids: &[T],
+    entries: &[[f32; 4]],
+    lut: &Lut,
+    ert: f32,
+    acc: &mut Accum,
+) -> bool {
+    for &id in ids {
+        let e = entries[id.idx()];
+        if e[3] <= 0.0 {
+            continue;
+        }
+        if acc.alpha_with(e) >= ert {
+            if id.idx() >= p.dlen as usize {
+                let q = p.polys[id.idx() - p.dlen as usize];
+                for v in PolyIter::new(q.start, q.end, q.len as i32) {
+                    acc.add(lut.get(v));
+                    if acc.alpha() >= ert {
+                        break;
+                    }
+                }
+            } else {
+                acc.add(e);
+            }
+            return true;
+        }
+        acc.add(e);
+    }
+    false
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bin_masks_cover_their_interval() {
+        assert_eq!(bin_mask(0, 256, 0, 0), 1);
+        assert_eq!(bin_mask(0, 256, 0, 255), u64::MAX);
+        assert_eq!(bin_mask(0, 256, 8, 15), 0b1100);
+        assert_eq!(bin_mask(-1024, 4096, -1024, -961), 1);
+    }
+}
