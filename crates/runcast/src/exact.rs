@@ -48,6 +48,19 @@ fn bin_mask(dmin: i32, dlen: u32, lo: i32, hi: i32) -> u64 {
     upto & !((1u64 << a) - 1)
 }
 
+/// The bins holding a value with some opacity under `lut`: a chunk whose mask misses them is
+/// transparent and need not even be looked at.
+fn visible_bins(lut: &Lut, dmin: i32, dlen: u32) -> u64 {
+    let mut m = 0u64;
+    for (k, e) in lut.entries.iter().enumerate() {
+        if e[3] > 0.0 {
+            let v = dmin + k as i32;
+            m |= bin_mask(dmin, dlen, v, v);
+        }
+    }
+    m
+}
+
 /// A piece id as stored: 16 bits when the LUT and dictionary fit, else 32.
 trait PieceId: Copy + Send + Sync + 'static {
     fn from_u32(v: u32) -> Self;
@@ -481,9 +494,13 @@ impl ExactCache {
         } else {
             bin_mask(p.dmin, p.dlen, lo, hi)
         };
+        let bins = Bins {
+            changed,
+            visible: visible_bins(lut, p.dmin, p.dlen),
+        };
         let count = match &p.ids {
-            Ids::U16(ids) => composite_rows(p, ids, &mut state, lut, ert, changed),
-            Ids::U32(ids) => composite_rows(p, ids, &mut state, lut, ert, changed),
+            Ids::U16(ids) => composite_rows(p, ids, &mut state, lut, ert, bins),
+            Ids::U32(ids) => composite_rows(p, ids, &mut state, lut, ert, bins),
         };
         stats.pixels_recomposited = count;
         state.lut = lut.clone();
@@ -493,14 +510,23 @@ impl ExactCache {
     }
 }
 
-/// Recomposites every pixel whose ray meets `changed`, rows in parallel; returns how many.
+/// Value bins of a frame: where the TF changed since the last frame, and where it is not
+/// transparent.
+#[derive(Clone, Copy)]
+struct Bins {
+    changed: u64,
+    visible: u64,
+}
+
+/// Recomposites every pixel whose ray meets the changed bins, rows in parallel; returns how
+/// many.
 fn composite_rows<T: PieceId>(
     p: &Pieces,
     ids: &[T],
     state: &mut State,
     lut: &Lut,
     ert: f32,
-    changed: u64,
+    bins: Bins,
 ) -> usize {
     let wu = state.image.width as usize;
     let h = state.image.height as usize;
@@ -526,7 +552,7 @@ fn composite_rows<T: PieceId>(
             let base = p.chunk_off[y * wu] as usize;
             for (x, px) in row.iter_mut().enumerate() {
                 let i = y * wu + x;
-                if p.masks[i] & changed == 0 {
+                if p.masks[i] & bins.changed == 0 {
                     continue;
                 }
                 n += 1;
@@ -534,15 +560,20 @@ fn composite_rows<T: PieceId>(
                 let ray = &ids[p.offsets[i] as usize..p.offsets[i + 1] as usize];
                 let masks = &p.chunk_masks[c0..c1];
                 let chunks = &mut crow[c0 - base..c1 - base];
-                *px = exact_pixel(p, ray, masks, chunks, entries, lut, ert, changed);
+                *px = exact_pixel(p, ray, masks, chunks, entries, lut, ert, bins);
             }
             count.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
         });
     count.into_inner()
 }
 
-/// One ray from cached pieces, combining cached chunk composites; chunks whose bins meet
-/// `changed` are recomputed when the ray reaches them.
+/// One ray from cached pieces, combining cached chunk composites.
+///
+/// A chunk's cached composite is valid while the TF keeps its values on the chunk's bins:
+/// chunks meeting the changed bins are recomputed when the ray reaches them, and marked
+/// stale when it stops before them. A chunk outside the visible bins is transparent and is
+/// skipped without a look at its cache; it cannot become visible again without its bins
+/// changing, so its cached value is never used stale.
 #[inline]
 #[allow(clippy::too_many_arguments)]
 fn exact_pixel<T: PieceId>(
@@ -553,17 +584,22 @@ fn exact_pixel<T: PieceId>(
     entries: &[[f32; 4]],
     lut: &Lut,
     ert: f32,
-    changed: u64,
+    bins: Bins,
 ) -> [f32; 4] {
-    // Invalidate first, also past where this frame's ray stops: a later TF may reach them.
-    for (c, m) in chunks.iter_mut().zip(masks) {
-        if m & changed != 0 {
-            c[3] = f32::NAN;
-        }
-    }
     let mut acc = Accum::default();
-    for (c, piece) in chunks.iter_mut().zip(ids.chunks(CHUNK)) {
-        if c[3].is_nan() {
+    let mut done = false;
+    for ((c, &m), piece) in chunks.iter_mut().zip(masks).zip(ids.chunks(CHUNK)) {
+        if m & bins.visible == 0 {
+            continue;
+        }
+        let stale = m & bins.changed != 0;
+        if done {
+            if stale {
+                c[3] = f32::NAN;
+            }
+            continue;
+        }
+        if stale || c[3].is_nan() {
             *c = chunk_composite(entries, piece);
         }
         if c[3] <= 0.0 {
@@ -571,9 +607,7 @@ fn exact_pixel<T: PieceId>(
         }
         if acc.alpha_with(*c) >= ert {
             // Rounding may leave the ray just short; then it goes on with the next chunk.
-            if add_pieces(p, piece, entries, lut, ert, &mut acc) {
-                break;
-            }
+            done = add_pieces(p, piece, entries, lut, ert, &mut acc);
             continue;
         }
         acc.add(*c);
