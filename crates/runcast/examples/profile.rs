@@ -1,4 +1,6 @@
 //! Times the phases of a TF change: `cargo run --release --example profile -- VOLUME [THRESHOLD]`.
+//! `PROFILE_SHADED=0.1` shades (with that shade error), `PROFILE_BUDGET=N` sets the exact
+//! strategy's dictionary budget, `PROFILE_EXACT_ONLY=1` skips `decode`.
 use runcast::engine::{Engine, Strategy};
 use runcast::runimage::{BuildOptions, RunImage, no_progress};
 use runcast::transfer::{TransferFunction, Units};
@@ -10,11 +12,25 @@ fn main() -> runcast::Result<()> {
     let t: u32 = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(5);
     let vol = runcast::io::open(name, &Default::default())?;
     let cam = Camera::default();
+    let shaded: Option<f32> = std::env::var("PROFILE_SHADED")
+        .ok()
+        .and_then(|s| s.parse().ok());
+    let lighting = shaded.map(|_| runcast::Lighting::default());
+    let coef = lighting.as_ref().map(|l| runcast::engine::Coefficients {
+        ambient: l.ambient,
+        diffuse: l.diffuse,
+        specular: l.specular,
+    });
     let runs = RunImage::build(
         &vol,
         &cam,
         &BuildOptions {
             threshold: t,
+            shade_threshold: shaded.unwrap_or(0.0),
+            settings: runcast::RenderSettings {
+                shading: lighting,
+                ..Default::default()
+            },
             ..Default::default()
         },
         &no_progress,
@@ -58,7 +74,7 @@ fn main() -> runcast::Result<()> {
         let mut last = Default::default();
         for i in 0..21 {
             let lut = Lut::new(&tf(0.8 + 0.02 * i as f64), &ctx);
-            let (_, st) = e.render(&lut, s, None)?;
+            let (_, st) = e.render(&lut, s, coef)?;
             if i > 0 {
                 total.push(st.seconds * 1e3);
                 entries.push(st.entries_seconds * 1e3);
@@ -82,7 +98,7 @@ fn main() -> runcast::Result<()> {
         for i in 0..21 {
             let mut t = tf(1.0);
             t.opacity[k][0] += 0.005 * ((i % 6) as f64 - 2.5);
-            let (_, st) = e.render(&Lut::new(&t, &ctx), Strategy::Exact, None)?;
+            let (_, st) = e.render(&Lut::new(&t, &ctx), Strategy::Exact, coef)?;
             if i > 0 {
                 total.push(st.seconds * 1e3);
             }

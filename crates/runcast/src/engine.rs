@@ -579,8 +579,13 @@ impl Engine {
             }
             (false, _) => None,
         };
-        // Shaded frames use no cached composites (see below): only the samples cache is needed.
-        if coef.is_none() || strategy == Strategy::Samples {
+        // Eagerly shaded run images have an exact cache of lit samples; other shaded frames
+        // walk the runs (see below) and only the samples strategy needs a cache.
+        let eager_shades = self.runs.shade.is_some() && self.runs.lazy.is_none();
+        if coef.is_none()
+            || strategy == Strategy::Samples
+            || (strategy == Strategy::Exact && eager_shades)
+        {
             self.prepare(strategy)?;
         }
         let ert = self.runs.options.settings.ert;
@@ -602,6 +607,11 @@ impl Engine {
                     walk(r.density.get(i), r.value_width, ert, &mut Decode(lut))
                 })
             }
+            (Strategy::Exact, Some(c)) if eager_shades => self
+                .exact
+                .as_mut()
+                .ok_or_else(|| Error::Invalid("no exact cache".into()))?
+                .render(lut, Some(c), (w, h), ert, &mut stats)?,
             (Strategy::Decode | Strategy::Exact | Strategy::Table, Some(c)) => {
                 // Two unsynchronised run streams make cached composites ambiguous (paper §4);
                 // shaded frames walk the streams in step, skipping transparent POLYs whole.
@@ -664,7 +674,7 @@ impl Engine {
                 .exact
                 .as_mut()
                 .ok_or_else(|| Error::Invalid("no exact cache".into()))?
-                .render(lut, (w, h), ert, &mut stats)?,
+                .render(lut, None, (w, h), ert, &mut stats)?,
         };
         stats.seconds = start.elapsed().as_secs_f64();
         Ok((image, stats))
@@ -1130,6 +1140,43 @@ mod tests {
             };
             let r = RunImage::build(&v, &cam(), &opts, &no_progress).unwrap();
             r.validate().unwrap();
+        }
+    }
+
+    #[test]
+    fn shaded_exact_follows_edits_and_coefficients() {
+        let v = vol();
+        let mut live = engine(&v, 2, true);
+        let ctx = LutContext::new(&v, live.runs().step_ratio);
+        let mut rng = 7u64;
+        let mut next = move || {
+            rng = rng
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (rng >> 33) as f64 / (1u64 << 31) as f64
+        };
+        let mut pts = vec![(0.0, 0.0), (50.0, 0.05), (120.0, 0.3), (255.0, 0.8)];
+        for step in 0..24 {
+            let i = (next() * 4.0) as usize % 4;
+            let lo = if i == 0 { 0.0 } else { pts[i - 1].0 };
+            let hi = if i == 3 { 255.0 } else { pts[i + 1].0 };
+            pts[i] = (
+                lo + (hi - lo) * next(),
+                if step % 5 == 0 { 0.0 } else { next() },
+            );
+            let c = Coefficients {
+                ambient: 0.2 + 0.2 * (step / 8) as f32,
+                diffuse: 0.7,
+                specular: 0.3,
+            };
+            let lut = Lut::new(&tf(&pts), &ctx);
+            let (got, _) = live.render(&lut, Strategy::Exact, Some(c)).unwrap();
+            let (want, _) = live.render(&lut, Strategy::Decode, Some(c)).unwrap();
+            assert!(
+                got.max_diff(&want) <= 1.0 / 255.0,
+                "step {step}: {}",
+                got.max_diff(&want)
+            );
         }
     }
 

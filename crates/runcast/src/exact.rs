@@ -18,7 +18,7 @@
 
 use crate::codec::{PolyIter, Run, Runs};
 use crate::compositor::Accum;
-use crate::engine::FrameStats;
+use crate::engine::{Coefficients, FrameStats};
 use crate::error::{Error, Result};
 use crate::image::Image;
 use crate::runimage::RunImage;
@@ -27,7 +27,7 @@ use rayon::prelude::*;
 use rustc_hash::FxHashMap;
 
 /// Pieces per cached chunk of a ray.
-pub const CHUNK: usize = 16;
+pub const CHUNK: usize = 32;
 
 /// Dictionary entries kept by default: 32768 composites of 16 bytes stay in a core's L2
 /// cache next to the LUT, and with a domain of up to 32768 values the ids fit in 16 bits.
@@ -105,6 +105,8 @@ struct Poly {
 /// Flattened runs: each ray a list of piece ids, grouped in chunks.
 pub(crate) struct Pieces {
     ids: Ids,
+    /// Shaded run images: each piece's (diffuse, specular) shade, all pieces being samples.
+    shades: Option<Vec<[u8; 2]>>,
     /// Pixel i's pieces are `offsets[i]..offsets[i + 1]`.
     offsets: Vec<u64>,
     polys: Vec<Poly>,
@@ -131,6 +133,7 @@ struct RowTokens {
 /// One row of rays in its final form.
 struct RowPieces<T> {
     ids: Vec<T>,
+    shades: Vec<[u8; 2]>,
     lens: Vec<u64>,
     masks: Vec<u64>,
     chunks: Vec<u64>,
@@ -138,7 +141,10 @@ struct RowPieces<T> {
 }
 
 impl Pieces {
+    /// Flattens `runs`. Shaded run images keep every sample as its own piece, with its shade:
+    /// a POLY's shade varies along it, so it has no single composite.
     pub(crate) fn build(runs: &RunImage, budget: usize) -> Result<Self> {
+        let budget = if runs.shade.is_some() { 0 } else { budget };
         let dmin = runs.domain.min;
         let dlen = runs.domain.len() as u32;
         let w = runs.width as usize;
@@ -162,6 +168,11 @@ impl Pieces {
                     }
                     while let Some(r) = it.next_run()? {
                         match r {
+                            Run::Poly { start, end, len } if budget == 0 => {
+                                for v in PolyIter::new(start, end, len as i32) {
+                                    row.tokens.push((v - dmin) as u32);
+                                }
+                            }
                             Run::Poly { start, end, len } => {
                                 let key = (start, end, len as u8);
                                 let next = row.polys.len() as u32;
@@ -243,6 +254,7 @@ impl Pieces {
             polys: &polys,
             dmin,
             dlen,
+            runs,
         };
         let (ids, rest) = if total <= 1 << 16 {
             let (ids, rest) = env.run::<u16>(&rows, &remaps);
@@ -251,9 +263,10 @@ impl Pieces {
             let (ids, rest) = env.run::<u32>(&rows, &remaps);
             (Ids::U32(ids), rest)
         };
-        let (offsets, masks, chunk_off, chunk_masks) = rest;
+        let (offsets, masks, chunk_off, chunk_masks, shades) = rest?;
         Ok(Pieces {
             ids,
+            shades: runs.shade.as_ref().map(|_| shades),
             offsets,
             polys,
             masks,
@@ -270,7 +283,8 @@ impl Pieces {
             Ids::U16(v) => v.len() * 2,
             Ids::U32(v) => v.len() * 4,
         };
-        ids + (self.offsets.len() + self.masks.len() + self.chunk_off.len()) * 8
+        ids + self.shades.as_ref().map_or(0, |s| s.len() * 2)
+            + (self.offsets.len() + self.masks.len() + self.chunk_off.len()) * 8
             + self.polys.len() * std::mem::size_of::<Poly>()
             + self.chunk_masks.len() * 8
     }
@@ -300,7 +314,7 @@ fn piece_mask(polys: &[Poly], dmin: i32, dlen: u32, id: u32) -> u64 {
     }
 }
 
-type Index = (Vec<u64>, Vec<u64>, Vec<u64>, Vec<u64>);
+type Index = Result<(Vec<u64>, Vec<u64>, Vec<u64>, Vec<u64>, Vec<[u8; 2]>)>;
 
 /// Pass 2 of [`Pieces::build`]: final ids, expanding POLYs without a dictionary entry.
 struct Assemble<'a> {
@@ -308,21 +322,28 @@ struct Assemble<'a> {
     polys: &'a [Poly],
     dmin: i32,
     dlen: u32,
+    runs: &'a RunImage,
 }
 
 impl Assemble<'_> {
     fn run<T: PieceId>(&self, rows: &[RowTokens], remaps: &[Vec<u32>]) -> (Vec<T>, Index) {
-        let parts: Vec<RowPieces<T>> = rows
+        let parts: Vec<RowPieces<T>> = match rows
             .par_iter()
             .zip(remaps)
-            .map(|(row, remap)| self.row(row, remap))
-            .collect();
+            .enumerate()
+            .map(|(y, (row, remap))| self.row(y, row, remap))
+            .collect::<Result<_>>()
+        {
+            Ok(p) => p,
+            Err(e) => return (Vec::new(), Err(e)),
+        };
         let n: usize = parts.iter().map(|p| p.lens.len()).sum();
         let mut ids = Vec::with_capacity(parts.iter().map(|p| p.ids.len()).sum());
         let mut offsets = Vec::with_capacity(n + 1);
         let mut chunk_off = Vec::with_capacity(n + 1);
         let mut masks = Vec::with_capacity(n);
         let mut chunk_masks = Vec::new();
+        let mut shades = Vec::new();
         offsets.push(0u64);
         chunk_off.push(0u64);
         for p in parts {
@@ -333,21 +354,24 @@ impl Assemble<'_> {
             }
             masks.extend_from_slice(&p.masks);
             chunk_masks.extend_from_slice(&p.chunk_masks);
+            shades.extend_from_slice(&p.shades);
         }
-        (ids, (offsets, masks, chunk_off, chunk_masks))
+        (ids, Ok((offsets, masks, chunk_off, chunk_masks, shades)))
     }
 
-    fn row<T: PieceId>(&self, row: &RowTokens, remap: &[u32]) -> RowPieces<T> {
+    fn row<T: PieceId>(&self, y: usize, row: &RowTokens, remap: &[u32]) -> Result<RowPieces<T>> {
         let (dmin, dlen) = (self.dmin, self.dlen);
+        let shade = self.runs.shade.as_ref();
         let mut out = RowPieces {
             ids: Vec::with_capacity(row.tokens.len()),
+            shades: Vec::with_capacity(if shade.is_some() { row.tokens.len() } else { 0 }),
             lens: Vec::with_capacity(row.lens.len()),
             masks: Vec::with_capacity(row.lens.len()),
             chunks: Vec::with_capacity(row.lens.len()),
             chunk_masks: Vec::new(),
         };
         let mut at = 0usize;
-        for &len in &row.lens {
+        for (x, &len) in row.lens.iter().enumerate() {
             let tokens = &row.tokens[at..at + len as usize];
             at += len as usize;
             let before = out.ids.len();
@@ -383,18 +407,34 @@ impl Assemble<'_> {
             if in_chunk > 0 {
                 out.chunk_masks.push(cmask);
             }
-            out.lens.push((out.ids.len() - before) as u64);
+            let n = out.ids.len() - before;
+            if let Some(sh) = shade {
+                let i = y * self.runs.width as usize + x;
+                let dec = |st: &crate::runimage::Streams| {
+                    crate::codec::decode(st.get(i), crate::codec::Width::U8, (0, 255), n)
+                };
+                let (d, sp) = (dec(&sh.diffuse)?, dec(&sh.specular)?);
+                if d.len() != n || sp.len() != n {
+                    return Err(Error::Invalid(
+                        "shade runs do not match the density runs".into(),
+                    ));
+                }
+                out.shades
+                    .extend(d.iter().zip(&sp).map(|(&a, &b)| [a as u8, b as u8]));
+            }
+            out.lens.push(n as u64);
             out.masks.push(mask);
             out.chunks
                 .push((out.chunk_masks.len() - chunks_before) as u64);
         }
-        out
+        Ok(out)
     }
 }
 
 /// What the cache keeps between frames.
 struct State {
     lut: Lut,
+    coefficients: Option<Coefficients>,
     /// The LUT, then the composite of each dictionary POLY under it.
     entries: Vec<[f32; 4]>,
     /// Composite of each ray chunk under `lut`; NaN opacity = to be computed.
@@ -432,9 +472,11 @@ impl ExactCache {
             })
     }
 
+    /// Renders under `lut`; shaded caches need the shading coefficients.
     pub(crate) fn render(
         &mut self,
         lut: &Lut,
+        coefficients: Option<Coefficients>,
         (w, h): (u32, u32),
         ert: f32,
         stats: &mut FrameStats,
@@ -447,7 +489,21 @@ impl ExactCache {
                 "transfer function or image size does not match the exact cache".into(),
             ));
         }
+        let coef = match (&p.shades, coefficients) {
+            (Some(_), None) => {
+                return Err(Error::Invalid(
+                    "a shaded run image needs shading coefficients".into(),
+                ));
+            }
+            (Some(_), Some(c)) => Some(c),
+            (None, _) => None,
+        };
+        // New coefficients change every shaded composite: start afresh.
+        if self.state.as_ref().is_some_and(|s| s.coefficients != coef) {
+            self.state = None;
+        }
         let mut state = self.state.take().unwrap_or_else(|| State {
+            coefficients: coef,
             lut: Lut {
                 domain: lut.domain,
                 entries: vec![[f32::NAN; 4]; dlen],
@@ -498,10 +554,24 @@ impl ExactCache {
             changed,
             visible: visible_bins(lut, p.dmin, p.dlen),
         };
-        let count = match &p.ids {
-            Ids::U16(ids) => composite_rows(p, ids, &mut state, lut, ert, bins),
-            Ids::U32(ids) => composite_rows(p, ids, &mut state, lut, ert, bins),
+        let entries = std::mem::take(&mut state.entries);
+        let count = match (&p.ids, &p.shades, coef) {
+            (Ids::U16(ids), None, _) => {
+                composite_rows(p, ids, &mut state, &Plain(&entries), lut, ert, bins)
+            }
+            (Ids::U32(ids), None, _) => {
+                composite_rows(p, ids, &mut state, &Plain(&entries), lut, ert, bins)
+            }
+            (ids, Some(shades), Some(c)) => {
+                let lit = Lit::new(&entries, shades, c);
+                match ids {
+                    Ids::U16(ids) => composite_rows(p, ids, &mut state, &lit, lut, ert, bins),
+                    Ids::U32(ids) => composite_rows(p, ids, &mut state, &lit, lut, ert, bins),
+                }
+            }
+            (_, Some(_), None) => 0,
         };
+        state.entries = entries;
         stats.pixels_recomposited = count;
         state.lut = lut.clone();
         let img = state.image.clone();
@@ -524,13 +594,13 @@ fn composite_rows<T: PieceId>(
     p: &Pieces,
     ids: &[T],
     state: &mut State,
+    cls: &impl Classify,
     lut: &Lut,
     ert: f32,
     bins: Bins,
 ) -> usize {
     let wu = state.image.width as usize;
     let h = state.image.height as usize;
-    let entries = &state.entries;
     // Each row's chunk cache as its own slice, so rows can run in parallel.
     let mut chunk_rows = Vec::with_capacity(h);
     let mut rest = &mut state.chunks[..];
@@ -557,14 +627,79 @@ fn composite_rows<T: PieceId>(
                 }
                 n += 1;
                 let (c0, c1) = (p.chunk_off[i] as usize, p.chunk_off[i + 1] as usize);
-                let ray = &ids[p.offsets[i] as usize..p.offsets[i + 1] as usize];
+                let first = p.offsets[i] as usize;
+                let ray = &ids[first..p.offsets[i + 1] as usize];
                 let masks = &p.chunk_masks[c0..c1];
                 let chunks = &mut crow[c0 - base..c1 - base];
-                *px = exact_pixel(p, ray, masks, chunks, entries, lut, ert, bins);
+                let ray = Ray { ids: ray, first };
+                *px = exact_pixel(p, ray, masks, chunks, cls, lut, ert, bins);
             }
             count.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
         });
     count.into_inner()
+}
+
+/// How a piece is classified: unshaded pieces are entries (the LUT and the dictionary);
+/// shaded ones are LUT samples lit by their stored shade.
+trait Classify: Sync {
+    /// Colour and opacity of the piece at index `k` of the id array, whose id is `id`.
+    fn get(&self, k: usize, id: usize) -> [f32; 4];
+}
+
+struct Plain<'a>(&'a [[f32; 4]]);
+
+impl Classify for Plain<'_> {
+    #[inline(always)]
+    fn get(&self, _k: usize, id: usize) -> [f32; 4] {
+        self.0[id]
+    }
+}
+
+/// Shaded pieces: `rgb·(ka + kd·diffuse) + ks·specular·α`, clamped to α (as
+/// [`shade`]), with the two shade factors looked up per byte rather than converted.
+struct Lit<'a> {
+    lut: &'a [[f32; 4]],
+    shades: &'a [[u8; 2]],
+    /// Per diffuse byte: (ka + kd·d) in the colour lanes, 1 in the opacity lane.
+    diffuse: [glam::Vec4; 256],
+    /// Per specular byte: ks·s in the colour lanes, 0 in the opacity lane.
+    specular: [glam::Vec4; 256],
+}
+
+impl<'a> Lit<'a> {
+    fn new(lut: &'a [[f32; 4]], shades: &'a [[u8; 2]], c: Coefficients) -> Self {
+        let f = |k: usize| k as f32 / 255.0;
+        Lit {
+            lut,
+            shades,
+            diffuse: std::array::from_fn(|k| {
+                let m = c.ambient + c.diffuse * f(k);
+                glam::Vec4::new(m, m, m, 1.0)
+            }),
+            specular: std::array::from_fn(|k| {
+                let s = c.specular * f(k);
+                glam::Vec4::new(s, s, s, 0.0)
+            }),
+        }
+    }
+}
+
+impl Classify for Lit<'_> {
+    #[inline(always)]
+    fn get(&self, k: usize, id: usize) -> [f32; 4] {
+        let [d, s] = self.shades[k];
+        let e = glam::Vec4::from_array(self.lut[id]);
+        let a = glam::Vec4::splat(e.w);
+        let v = e * self.diffuse[d as usize] + a * self.specular[s as usize];
+        v.min(a).to_array()
+    }
+}
+
+/// One ray's piece ids and where they start in the whole id array.
+#[derive(Clone, Copy)]
+struct Ray<'a, T> {
+    ids: &'a [T],
+    first: usize,
 }
 
 /// One ray from cached pieces, combining cached chunk composites.
@@ -578,17 +713,22 @@ fn composite_rows<T: PieceId>(
 #[allow(clippy::too_many_arguments)]
 fn exact_pixel<T: PieceId>(
     p: &Pieces,
-    ids: &[T],
+    ray: Ray<'_, T>,
     masks: &[u64],
     chunks: &mut [[f32; 4]],
-    entries: &[[f32; 4]],
+    cls: &impl Classify,
     lut: &Lut,
     ert: f32,
     bins: Bins,
 ) -> [f32; 4] {
     let mut acc = Accum::default();
     let mut done = false;
-    for ((c, &m), piece) in chunks.iter_mut().zip(masks).zip(ids.chunks(CHUNK)) {
+    for (k, ((c, &m), piece)) in chunks
+        .iter_mut()
+        .zip(masks)
+        .zip(ray.ids.chunks(CHUNK))
+        .enumerate()
+    {
         if m & bins.visible == 0 {
             continue;
         }
@@ -599,15 +739,16 @@ fn exact_pixel<T: PieceId>(
             }
             continue;
         }
+        let base = ray.first + k * CHUNK;
         if stale || c[3].is_nan() {
-            *c = chunk_composite(entries, piece);
+            *c = chunk_composite(cls, base, piece);
         }
         if c[3] <= 0.0 {
             continue;
         }
         if acc.alpha_with(*c) >= ert {
             // Rounding may leave the ray just short; then it goes on with the next chunk.
-            done = add_pieces(p, piece, entries, lut, ert, &mut acc);
+            done = add_pieces(p, cls, base, piece, lut, ert, &mut acc);
             continue;
         }
         acc.add(*c);
@@ -615,16 +756,17 @@ fn exact_pixel<T: PieceId>(
     acc.rgba()
 }
 
-/// The composite of one chunk of pieces. A full chunk is accumulated as four independent
-/// quarters joined at the end, so four multiply chains run at once instead of one.
+/// The composite of one chunk of pieces starting at index `base`. A full chunk is accumulated
+/// as four independent quarters joined at the end, so four multiply chains run at once.
 #[inline(always)]
-fn chunk_composite<T: PieceId>(entries: &[[f32; 4]], piece: &[T]) -> [f32; 4] {
+fn chunk_composite<T: PieceId>(cls: &impl Classify, base: usize, piece: &[T]) -> [f32; 4] {
     const Q: usize = CHUNK / 4;
     if let Ok(p) = <&[T; CHUNK]>::try_from(piece) {
         let mut a = [Accum::default(); 4];
         for k in 0..Q {
             for (j, aj) in a.iter_mut().enumerate() {
-                aj.add(entries[p[j * Q + k].idx()]);
+                let at = j * Q + k;
+                aj.add(cls.get(base + at, p[at].idx()));
             }
         }
         let [mut a0, a1, a2, a3] = a;
@@ -634,8 +776,8 @@ fn chunk_composite<T: PieceId>(entries: &[[f32; 4]], piece: &[T]) -> [f32; 4] {
         return a0.rgba();
     }
     let mut a = Accum::default();
-    for &id in piece {
-        a.add(entries[id.idx()]);
+    for (k, &id) in piece.iter().enumerate() {
+        a.add(cls.get(base + k, id.idx()));
     }
     a.rgba()
 }
@@ -645,18 +787,20 @@ fn chunk_composite<T: PieceId>(entries: &[[f32; 4]], piece: &[T]) -> [f32; 4] {
 #[inline]
 fn add_pieces<T: PieceId>(
     p: &Pieces,
+    cls: &impl Classify,
+    base: usize,
     ids: &[T],
-    entries: &[[f32; 4]],
     lut: &Lut,
     ert: f32,
     acc: &mut Accum,
 ) -> bool {
-    for &id in ids {
-        let e = entries[id.idx()];
+    for (k, &id) in ids.iter().enumerate() {
+        let e = cls.get(base + k, id.idx());
         if e[3] <= 0.0 {
             continue;
         }
         if acc.alpha_with(e) >= ert {
+            // Only unshaded caches have dictionary POLYs.
             if id.idx() >= p.dlen as usize {
                 let q = p.polys[id.idx() - p.dlen as usize];
                 for v in PolyIter::new(q.start, q.end, q.len as i32) {
