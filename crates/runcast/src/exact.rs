@@ -123,8 +123,10 @@ pub(crate) struct Pieces {
 }
 
 /// One row of rays after the first pass: samples as LUT ids, POLYs as `dlen + k` for the
-/// row's k-th distinct POLY.
+/// row's k-th POLY.
 struct RowTokens {
+    /// Samples in the row's rays: a bound on its pieces.
+    samples: usize,
     tokens: Vec<u32>,
     lens: Vec<u32>,
     polys: Vec<(i32, i32, u8)>,
@@ -150,13 +152,18 @@ impl Pieces {
         let w = runs.width as usize;
         let wb = runs.value_width.bytes();
         let range = (runs.domain.min, runs.domain.max);
-        // Pass 1: rows in parallel, each with its own map of distinct POLYs.
+        // Pass 1: rows in parallel, each POLY occurrence numbered within its row.
         let rows: Vec<RowTokens> = (0..runs.height as usize)
             .into_par_iter()
             .map(|y| -> Result<RowTokens> {
-                let mut map: FxHashMap<(i32, i32, u8), u32> = FxHashMap::default();
+                let samples: usize = runs.segments[y * w..(y + 1) * w]
+                    .iter()
+                    .map(|s| s.count as usize)
+                    .sum();
                 let mut row = RowTokens {
-                    tokens: Vec::new(),
+                    samples,
+                    // Most runs hold two or more samples; the vector grows if not.
+                    tokens: Vec::with_capacity(samples / 2),
                     lens: Vec::with_capacity(w),
                     polys: Vec::new(),
                 };
@@ -174,13 +181,8 @@ impl Pieces {
                                 }
                             }
                             Run::Poly { start, end, len } => {
-                                let key = (start, end, len as u8);
-                                let next = row.polys.len() as u32;
-                                let k = *map.entry(key).or_insert_with(|| {
-                                    row.polys.push(key);
-                                    next
-                                });
-                                row.tokens.push(dlen + k);
+                                row.tokens.push(dlen + row.polys.len() as u32);
+                                row.polys.push((start, end, len as u8));
                             }
                             Run::List { bytes, len } => {
                                 for k in 0..len as usize {
@@ -195,63 +197,25 @@ impl Pieces {
                 Ok(row)
             })
             .collect::<Result<_>>()?;
-        // The global dictionary and each row's map into it.
-        let mut map: FxHashMap<(i32, i32, u8), u32> = FxHashMap::default();
-        let mut all = Vec::new();
-        let remaps: Vec<Vec<u32>> = rows
-            .iter()
-            .map(|r| {
-                r.polys
-                    .iter()
-                    .map(|k| {
-                        let next = all.len() as u32;
-                        *map.entry(*k).or_insert_with(|| {
-                            all.push(*k);
-                            next
-                        })
-                    })
-                    .collect()
-            })
-            .collect();
-        drop(map);
-        // The longest POLYs save the most samples per entry: keep lengths from 128 down
-        // while the dictionary fits the budget.
-        let mut by_len = [0usize; 129];
-        for p in &all {
-            by_len[p.2 as usize] += 1;
-        }
-        let (mut min_len, mut kept) = (129u32, 0usize);
-        for l in (2..=128).rev() {
-            if kept + by_len[l] > budget {
-                break;
-            }
-            kept += by_len[l];
-            if kept > 0 {
-                min_len = l as u32;
-            }
-        }
-        let mut polys = Vec::with_capacity(kept);
-        let dict: Vec<u32> = all
-            .iter()
-            .map(|&(start, end, len)| {
-                if len as u32 >= min_len {
-                    polys.push(Poly { start, end, len });
-                    dlen + polys.len() as u32 - 1
-                } else {
-                    u32::MAX
-                }
-            })
-            .collect();
-        drop(all);
+        let (polys, remaps) = dictionary(&rows, budget);
+        let min_len = polys.iter().map(|p| p.len as u32).min().unwrap_or(129);
         let total = dlen as u64 + polys.len() as u64;
         if total > u32::MAX as u64 {
             return Err(Error::Invalid(
                 "too many distinct runs for the exact cache".into(),
             ));
         }
+        // Each piece's bin mask, from a table rather than a division per piece.
+        let value_masks: Vec<u64> = (0..dlen as i32)
+            .map(|k| bin_mask(dmin, dlen, dmin + k, dmin + k))
+            .chain(
+                polys
+                    .iter()
+                    .map(|p| bin_mask(dmin, dlen, p.start.min(p.end), p.start.max(p.end))),
+            )
+            .collect();
         let env = Assemble {
-            dict: &dict,
-            polys: &polys,
+            masks: &value_masks,
             dmin,
             dlen,
             runs,
@@ -303,23 +267,66 @@ impl Pieces {
     }
 }
 
-#[inline(always)]
-fn piece_mask(polys: &[Poly], dmin: i32, dlen: u32, id: u32) -> u64 {
-    if id < dlen {
-        let v = dmin + id as i32;
-        bin_mask(dmin, dlen, v, v)
-    } else {
-        let p = polys[(id - dlen) as usize];
-        bin_mask(dmin, dlen, p.start.min(p.end), p.start.max(p.end))
+/// The POLY dictionary: the longest distinct POLYs of all rows, whole lengths at a time from
+/// 128 down, while they fit `budget`; and each row's map from its own POLYs to dictionary ids
+/// (`u32::MAX`: not in the dictionary, to be expanded). Rows are merged a length at a time so
+/// the POLYs left out, most of them short, are never hashed globally.
+fn dictionary(rows: &[RowTokens], budget: usize) -> (Vec<Poly>, Vec<Vec<u32>>) {
+    // Each row's POLYs, longest first.
+    let orders: Vec<Vec<u32>> = rows
+        .par_iter()
+        .map(|r| {
+            let mut o: Vec<u32> = (0..r.polys.len() as u32).collect();
+            o.sort_unstable_by_key(|&k| std::cmp::Reverse(r.polys[k as usize].2));
+            o
+        })
+        .collect();
+    let mut remaps: Vec<Vec<u32>> = rows.iter().map(|r| vec![u32::MAX; r.polys.len()]).collect();
+    let mut at = vec![0usize; rows.len()];
+    let mut map: FxHashMap<(i32, i32, u8), u32> = FxHashMap::default();
+    let mut polys: Vec<Poly> = Vec::new();
+    'levels: for l in (2..=128u8).rev() {
+        let before = polys.len();
+        let mut assigned: Vec<(usize, u32)> = Vec::new();
+        for (r, row) in rows.iter().enumerate() {
+            let order = &orders[r];
+            while let Some(&k) = order.get(at[r]) {
+                let key = row.polys[k as usize];
+                if key.2 != l {
+                    break;
+                }
+                let next = polys.len() as u32;
+                let id = *map.entry(key).or_insert_with(|| {
+                    polys.push(Poly {
+                        start: key.0,
+                        end: key.1,
+                        len: key.2,
+                    });
+                    next
+                });
+                if polys.len() > budget {
+                    // This length does not fit: none of it goes in.
+                    polys.truncate(before);
+                    for (r, k) in assigned {
+                        remaps[r][k as usize] = u32::MAX;
+                    }
+                    break 'levels;
+                }
+                remaps[r][k as usize] = id;
+                assigned.push((r, k));
+                at[r] += 1;
+            }
+        }
     }
+    (polys, remaps)
 }
 
 type Index = Result<(Vec<u64>, Vec<u64>, Vec<u64>, Vec<u64>, Vec<[u8; 2]>)>;
 
 /// Pass 2 of [`Pieces::build`]: final ids, expanding POLYs without a dictionary entry.
 struct Assemble<'a> {
-    dict: &'a [u32],
-    polys: &'a [Poly],
+    /// Bin mask of each piece id.
+    masks: &'a [u64],
     dmin: i32,
     dlen: u32,
     runs: &'a RunImage,
@@ -363,8 +370,8 @@ impl Assemble<'_> {
         let (dmin, dlen) = (self.dmin, self.dlen);
         let shade = self.runs.shade.as_ref();
         let mut out = RowPieces {
-            ids: Vec::with_capacity(row.tokens.len()),
-            shades: Vec::with_capacity(if shade.is_some() { row.tokens.len() } else { 0 }),
+            ids: Vec::with_capacity(row.samples),
+            shades: Vec::with_capacity(if shade.is_some() { row.samples } else { 0 }),
             lens: Vec::with_capacity(row.lens.len()),
             masks: Vec::with_capacity(row.lens.len()),
             chunks: Vec::with_capacity(row.lens.len()),
@@ -378,7 +385,7 @@ impl Assemble<'_> {
             let chunks_before = out.chunk_masks.len();
             let (mut mask, mut cmask, mut in_chunk) = (0u64, 0u64, 0usize);
             let mut push = |out: &mut RowPieces<T>, id: u32| {
-                let m = piece_mask(self.polys, dmin, dlen, id);
+                let m = self.masks[id as usize];
                 out.ids.push(T::from_u32(id));
                 mask |= m;
                 cmask |= m;
@@ -393,15 +400,14 @@ impl Assemble<'_> {
                     push(&mut out, t);
                     continue;
                 }
-                let g = remap[(t - dlen) as usize] as usize;
-                match self.dict[g] {
+                match remap[(t - dlen) as usize] {
                     u32::MAX => {
                         let (s, e, l) = row.polys[(t - dlen) as usize];
                         for v in PolyIter::new(s, e, l as i32) {
                             push(&mut out, (v - dmin) as u32);
                         }
                     }
-                    id => push(&mut out, id),
+                    k => push(&mut out, dlen + k),
                 }
             }
             if in_chunk > 0 {
