@@ -48,16 +48,28 @@ fn main() -> runcast::Result<()> {
     {
         e.set_dictionary_budget(b);
     }
+    // The bench's two TFs: semi-transparent (default) or mostly opaque (PROFILE_TF=opaque).
+    let opaque = std::env::var("PROFILE_TF").is_ok_and(|s| s == "opaque");
     let tf = |f: f64| TransferFunction {
         name: String::new(),
         units: Units::Relative,
-        opacity: vec![
-            [0.0, 0.0],
-            [0.08, 0.0],
-            [0.3, 0.02 * f],
-            [0.6, 0.06 * f],
-            [1.0, 0.12 * f],
-        ],
+        opacity: if opaque {
+            vec![
+                [0.0, 0.0],
+                [0.15, 0.0],
+                [0.3, 0.7 * f],
+                [0.6, (0.9 * f).min(1.0)],
+                [1.0, 1.0],
+            ]
+        } else {
+            vec![
+                [0.0, 0.0],
+                [0.08, 0.0],
+                [0.3, 0.02 * f],
+                [0.6, 0.06 * f],
+                [1.0, 0.12 * f],
+            ]
+        },
         color: vec![[0.0, 0.9, 0.4, 0.2], [1.0, 1.0, 1.0, 1.0]],
         shading: None,
     };
@@ -85,10 +97,11 @@ fn main() -> runcast::Result<()> {
         }
         let ((tm, tmin), (em, _)) = (med(total), med(entries));
         println!(
-            "{}: median {tm:.2} ms (min {tmin:.2}), entries {em:.2} ms; {} entries, {} pixels",
+            "{}: median {tm:.2} ms (min {tmin:.2}), entries {em:.2} ms; {} entries, {} pixels, {} pieces",
             s.name(),
             last.entries_recomputed,
-            last.pixels_recomposited
+            last.pixels_recomposited,
+            last.pieces_composited
         );
     }
     // Local edits: one control point moves a little (soft tissue, then bone range).

@@ -77,6 +77,8 @@ pub struct FrameStats {
     pub entries_recomputed: usize,
     /// Pixels composited again (the rest kept their colour).
     pub pixels_recomposited: usize,
+    /// Pieces (samples or cached POLY composites) composited again by `exact`.
+    pub pieces_composited: usize,
     /// Time spent recomputing cache or table entries.
     pub entries_seconds: f64,
 }

@@ -23,6 +23,7 @@ use crate::error::{Error, Result};
 use crate::image::Image;
 use crate::runimage::RunImage;
 use crate::transfer::Lut;
+use glam::Vec4;
 use rayon::prelude::*;
 use rustc_hash::FxHashMap;
 
@@ -110,6 +111,9 @@ pub(crate) struct Pieces {
     /// Pixel i's pieces are `offsets[i]..offsets[i + 1]`.
     offsets: Vec<u64>,
     polys: Vec<Poly>,
+    /// The LUT index of every sample of every dictionary POLY, POLY after POLY (dictionary
+    /// entries are recomputed from these, with no division per POLY).
+    poly_values: Vec<u32>,
     /// Per pixel: which of 64 value bins its samples touch.
     masks: Vec<u64>,
     /// Pixel i's chunks are `chunk_off[i]..chunk_off[i + 1]`, each with the bins its pieces
@@ -198,6 +202,10 @@ impl Pieces {
             })
             .collect::<Result<_>>()?;
         let (polys, remaps) = dictionary(&rows, budget);
+        let poly_values: Vec<u32> = polys
+            .iter()
+            .flat_map(|p| PolyIter::new(p.start, p.end, p.len as i32).map(|v| (v - dmin) as u32))
+            .collect();
         let min_len = polys.iter().map(|p| p.len as u32).min().unwrap_or(129);
         let total = dlen as u64 + polys.len() as u64;
         if total > u32::MAX as u64 {
@@ -233,6 +241,7 @@ impl Pieces {
             shades: runs.shade.as_ref().map(|_| shades),
             offsets,
             polys,
+            poly_values,
             masks,
             chunk_off,
             chunk_masks,
@@ -250,6 +259,7 @@ impl Pieces {
         ids + self.shades.as_ref().map_or(0, |s| s.len() * 2)
             + (self.offsets.len() + self.masks.len() + self.chunk_off.len()) * 8
             + self.polys.len() * std::mem::size_of::<Poly>()
+            + self.poly_values.len() * 4
             + self.chunk_masks.len() * 8
     }
 
@@ -437,12 +447,61 @@ impl Assemble<'_> {
     }
 }
 
+/// Entries a cache needs: with 16-bit ids, all 65536 (see [`State::entries`]).
+fn entry_slots(p: &Pieces) -> usize {
+    match p.ids {
+        Ids::U16(_) => 1 << 16,
+        Ids::U32(_) => p.dlen as usize + p.polys.len(),
+    }
+}
+
+/// `[r, g, b, α]` as `[r, g, b, 1 − α]`.
+#[inline(always)]
+fn transmittance_form(e: [f32; 4]) -> Vec4 {
+    Vec4::new(e[0], e[1], e[2], 1.0 - e[3])
+}
+
+/// Front-to-back compositing of pieces in transmittance form: one multiply carries the
+/// loop, and the colour lanes are summed beside it.
+#[derive(Clone, Copy)]
+struct TAccum {
+    c: Vec4,
+    t: f32,
+}
+
+impl TAccum {
+    #[inline(always)]
+    fn new() -> Self {
+        TAccum {
+            c: Vec4::ZERO,
+            t: 1.0,
+        }
+    }
+    #[inline(always)]
+    fn add(&mut self, e: Vec4) {
+        self.c += self.t * e;
+        self.t *= e.w;
+    }
+    #[inline(always)]
+    fn then(&mut self, b: &TAccum) {
+        self.c += self.t * b.c;
+        self.t *= b.t;
+    }
+    /// Premultiplied colour and opacity.
+    #[inline(always)]
+    fn rgba(&self) -> [f32; 4] {
+        [self.c.x, self.c.y, self.c.z, 1.0 - self.t]
+    }
+}
+
 /// What the cache keeps between frames.
 struct State {
     lut: Lut,
     coefficients: Option<Coefficients>,
-    /// The LUT, then the composite of each dictionary POLY under it.
-    entries: Vec<[f32; 4]>,
+    /// The LUT, then the composite of each dictionary POLY under it, as premultiplied
+    /// colour and transmittance (`1 − α`), so compositing a piece needs no subtraction. With
+    /// 16-bit ids it is 65536 long, and indexing it by an id needs no bounds check.
+    entries: Vec<Vec4>,
     /// Composite of each ray chunk under `lut`; NaN opacity = to be computed.
     chunks: Vec<[f32; 4]>,
     image: Image,
@@ -514,7 +573,7 @@ impl ExactCache {
                 domain: lut.domain,
                 entries: vec![[f32::NAN; 4]; dlen],
             },
-            entries: vec![[0.0; 4]; dlen + p.polys.len()],
+            entries: vec![Vec4::W; entry_slots(p)],
             chunks: vec![[f32::NAN; 4]; p.chunk_count()],
             image: Image::new(w, h),
         });
@@ -530,20 +589,33 @@ impl ExactCache {
             (lo, hi)
         };
         // Entries: single samples are the LUT; POLYs whose value interval meets the change.
-        state.entries[..dlen].copy_from_slice(&lut.entries);
+        for (o, e) in state.entries.iter_mut().zip(&lut.entries) {
+            *o = transmittance_form(*e);
+        }
         let recomputed = std::sync::atomic::AtomicUsize::new(0);
+        // Blocks of the dictionary in parallel, each with where its samples start.
+        const BLOCK: usize = 1024;
+        let mut starts = Vec::with_capacity(p.polys.len() / BLOCK + 1);
+        let mut at = 0usize;
+        for b in p.polys.chunks(BLOCK) {
+            starts.push(at);
+            at += b.iter().map(|q| q.len as usize).sum::<usize>();
+        }
         state.entries[dlen..]
-            .par_chunks_mut(1024)
-            .zip(p.polys.par_chunks(1024))
-            .for_each(|(out, polys)| {
+            .par_chunks_mut(BLOCK)
+            .zip(p.polys.par_chunks(BLOCK))
+            .zip(starts.into_par_iter())
+            .for_each(|((out, polys), mut at)| {
                 let mut n = 0;
                 for (o, q) in out.iter_mut().zip(polys) {
+                    let vals = p.poly_values.get(at..at + q.len as usize).unwrap_or(&[]);
+                    at += q.len as usize;
                     if q.start.min(q.end) <= hi && q.start.max(q.end) >= lo {
                         let mut a = Accum::default();
-                        for v in PolyIter::new(q.start, q.end, q.len as i32) {
-                            a.add(lut.get(v));
+                        for &v in vals {
+                            a.add(lut.entries[v as usize]);
                         }
-                        *o = a.rgba();
+                        *o = transmittance_form(a.rgba());
                         n += 1;
                     }
                 }
@@ -563,22 +635,27 @@ impl ExactCache {
         let entries = std::mem::take(&mut state.entries);
         let count = match (&p.ids, &p.shades, coef) {
             (Ids::U16(ids), None, _) => {
-                composite_rows(p, ids, &mut state, &Plain(&entries), lut, ert, bins)
+                let Ok(table) = <&[Vec4; 1 << 16]>::try_from(&entries[..]) else {
+                    return Err(Error::Invalid(
+                        "exact cache entries are misallocated".into(),
+                    ));
+                };
+                composite_rows(p, ids, &mut state, &Plain16(table), lut, ert, bins)
             }
             (Ids::U32(ids), None, _) => {
-                composite_rows(p, ids, &mut state, &Plain(&entries), lut, ert, bins)
+                composite_rows(p, ids, &mut state, &Plain32(&entries), lut, ert, bins)
             }
             (ids, Some(shades), Some(c)) => {
-                let lit = Lit::new(&entries, shades, c);
+                let lit = Lit::new(&lut.entries, shades, c);
                 match ids {
                     Ids::U16(ids) => composite_rows(p, ids, &mut state, &lit, lut, ert, bins),
                     Ids::U32(ids) => composite_rows(p, ids, &mut state, &lit, lut, ert, bins),
                 }
             }
-            (_, Some(_), None) => 0,
+            (_, Some(_), None) => (0, 0),
         };
         state.entries = entries;
-        stats.pixels_recomposited = count;
+        (stats.pixels_recomposited, stats.pieces_composited) = count;
         state.lut = lut.clone();
         let img = state.image.clone();
         self.state = Some(state);
@@ -595,16 +672,16 @@ struct Bins {
 }
 
 /// Recomposites every pixel whose ray meets the changed bins, rows in parallel; returns how
-/// many.
+/// many, and how many pieces were composited.
 fn composite_rows<T: PieceId>(
     p: &Pieces,
     ids: &[T],
     state: &mut State,
-    cls: &impl Classify,
+    cls: &impl Classify<T>,
     lut: &Lut,
     ert: f32,
     bins: Bins,
-) -> usize {
+) -> (usize, usize) {
     let wu = state.image.width as usize;
     let h = state.image.height as usize;
     // Each row's chunk cache as its own slice, so rows can run in parallel.
@@ -617,6 +694,7 @@ fn composite_rows<T: PieceId>(
         rest = tail;
     }
     let count = std::sync::atomic::AtomicUsize::new(0);
+    let walked = std::sync::atomic::AtomicUsize::new(0);
     state
         .image
         .pixels
@@ -624,7 +702,7 @@ fn composite_rows<T: PieceId>(
         .zip(chunk_rows.into_par_iter())
         .enumerate()
         .for_each(|(y, (row, crow))| {
-            let mut n = 0;
+            let (mut n, mut pieces) = (0, 0);
             let base = p.chunk_off[y * wu] as usize;
             for (x, px) in row.iter_mut().enumerate() {
                 let i = y * wu + x;
@@ -638,38 +716,49 @@ fn composite_rows<T: PieceId>(
                 let masks = &p.chunk_masks[c0..c1];
                 let chunks = &mut crow[c0 - base..c1 - base];
                 let ray = Ray { ids: ray, first };
-                *px = exact_pixel(p, ray, masks, chunks, cls, lut, ert, bins);
+                *px = exact_pixel(p, ray, masks, chunks, cls, lut, ert, bins, &mut pieces);
             }
             count.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
+            walked.fetch_add(pieces, std::sync::atomic::Ordering::Relaxed);
         });
-    count.into_inner()
+    (count.into_inner(), walked.into_inner())
 }
 
-/// How a piece is classified: unshaded pieces are entries (the LUT and the dictionary);
-/// shaded ones are LUT samples lit by their stored shade.
-trait Classify: Sync {
-    /// Colour and opacity of the piece at index `k` of the id array, whose id is `id`.
-    fn get(&self, k: usize, id: usize) -> [f32; 4];
+/// How a piece is classified, in transmittance form: unshaded pieces are entries (the LUT
+/// and the dictionary); shaded ones are LUT samples lit by their stored shade.
+trait Classify<T>: Sync {
+    /// Colour and transmittance of the piece at index `k` of the id array, whose id is `id`.
+    fn get(&self, k: usize, id: T) -> Vec4;
 }
 
-struct Plain<'a>(&'a [[f32; 4]]);
+/// Entries for 16-bit ids: every id is in range, so no bounds check.
+struct Plain16<'a>(&'a [Vec4; 1 << 16]);
 
-impl Classify for Plain<'_> {
+impl Classify<u16> for Plain16<'_> {
     #[inline(always)]
-    fn get(&self, _k: usize, id: usize) -> [f32; 4] {
-        self.0[id]
+    fn get(&self, _k: usize, id: u16) -> Vec4 {
+        self.0[id as usize]
+    }
+}
+
+struct Plain32<'a>(&'a [Vec4]);
+
+impl Classify<u32> for Plain32<'_> {
+    #[inline(always)]
+    fn get(&self, _k: usize, id: u32) -> Vec4 {
+        self.0[id as usize]
     }
 }
 
 /// Shaded pieces: `rgb·(ka + kd·diffuse) + ks·specular·α`, clamped to α (as
-/// [`shade`]), with the two shade factors looked up per byte rather than converted.
+/// [`crate::shading::shade`]), with the two shade factors looked up per byte.
 struct Lit<'a> {
     lut: &'a [[f32; 4]],
     shades: &'a [[u8; 2]],
-    /// Per diffuse byte: (ka + kd·d) in the colour lanes, 1 in the opacity lane.
-    diffuse: [glam::Vec4; 256],
+    /// Per diffuse byte: (ka + kd·d) in the colour lanes, −1 in the opacity lane.
+    diffuse: [Vec4; 256],
     /// Per specular byte: ks·s in the colour lanes, 0 in the opacity lane.
-    specular: [glam::Vec4; 256],
+    specular: [Vec4; 256],
 }
 
 impl<'a> Lit<'a> {
@@ -680,24 +769,24 @@ impl<'a> Lit<'a> {
             shades,
             diffuse: std::array::from_fn(|k| {
                 let m = c.ambient + c.diffuse * f(k);
-                glam::Vec4::new(m, m, m, 1.0)
+                Vec4::new(m, m, m, -1.0)
             }),
             specular: std::array::from_fn(|k| {
                 let s = c.specular * f(k);
-                glam::Vec4::new(s, s, s, 0.0)
+                Vec4::new(s, s, s, 0.0)
             }),
         }
     }
 }
 
-impl Classify for Lit<'_> {
+impl<T: PieceId> Classify<T> for Lit<'_> {
     #[inline(always)]
-    fn get(&self, k: usize, id: usize) -> [f32; 4] {
+    fn get(&self, k: usize, id: T) -> Vec4 {
         let [d, s] = self.shades[k];
-        let e = glam::Vec4::from_array(self.lut[id]);
-        let a = glam::Vec4::splat(e.w);
-        let v = e * self.diffuse[d as usize] + a * self.specular[s as usize];
-        v.min(a).to_array()
+        let e = Vec4::from_array(self.lut[id.idx()]);
+        let a = Vec4::splat(e.w);
+        // The opacity lane comes out as −α, clamps to itself and becomes 1 − α.
+        (e * self.diffuse[d as usize] + a * self.specular[s as usize]).min(a) + Vec4::W
     }
 }
 
@@ -722,10 +811,11 @@ fn exact_pixel<T: PieceId>(
     ray: Ray<'_, T>,
     masks: &[u64],
     chunks: &mut [[f32; 4]],
-    cls: &impl Classify,
+    cls: &impl Classify<T>,
     lut: &Lut,
     ert: f32,
     bins: Bins,
+    pieces: &mut usize,
 ) -> [f32; 4] {
     let mut acc = Accum::default();
     let mut done = false;
@@ -748,6 +838,7 @@ fn exact_pixel<T: PieceId>(
         let base = ray.first + k * CHUNK;
         if stale || c[3].is_nan() {
             *c = chunk_composite(cls, base, piece);
+            *pieces += piece.len();
         }
         if c[3] <= 0.0 {
             continue;
@@ -765,14 +856,14 @@ fn exact_pixel<T: PieceId>(
 /// The composite of one chunk of pieces starting at index `base`. A full chunk is accumulated
 /// as four independent quarters joined at the end, so four multiply chains run at once.
 #[inline(always)]
-fn chunk_composite<T: PieceId>(cls: &impl Classify, base: usize, piece: &[T]) -> [f32; 4] {
+fn chunk_composite<T: PieceId>(cls: &impl Classify<T>, base: usize, piece: &[T]) -> [f32; 4] {
     const Q: usize = CHUNK / 4;
     if let Ok(p) = <&[T; CHUNK]>::try_from(piece) {
-        let mut a = [Accum::default(); 4];
+        let mut a = [TAccum::new(); 4];
         for k in 0..Q {
             for (j, aj) in a.iter_mut().enumerate() {
                 let at = j * Q + k;
-                aj.add(cls.get(base + at, p[at].idx()));
+                aj.add(cls.get(base + at, p[at]));
             }
         }
         let [mut a0, a1, a2, a3] = a;
@@ -781,9 +872,9 @@ fn chunk_composite<T: PieceId>(cls: &impl Classify, base: usize, piece: &[T]) ->
         a0.then(&a3);
         return a0.rgba();
     }
-    let mut a = Accum::default();
+    let mut a = TAccum::new();
     for (k, &id) in piece.iter().enumerate() {
-        a.add(cls.get(base + k, id.idx()));
+        a.add(cls.get(base + k, id));
     }
     a.rgba()
 }
@@ -793,7 +884,7 @@ fn chunk_composite<T: PieceId>(cls: &impl Classify, base: usize, piece: &[T]) ->
 #[inline]
 fn add_pieces<T: PieceId>(
     p: &Pieces,
-    cls: &impl Classify,
+    cls: &impl Classify<T>,
     base: usize,
     ids: &[T],
     lut: &Lut,
@@ -801,10 +892,11 @@ fn add_pieces<T: PieceId>(
     acc: &mut Accum,
 ) -> bool {
     for (k, &id) in ids.iter().enumerate() {
-        let e = cls.get(base + k, id.idx());
-        if e[3] <= 0.0 {
+        let t = cls.get(base + k, id);
+        if t.w >= 1.0 {
             continue;
         }
+        let e = [t.x, t.y, t.z, 1.0 - t.w];
         if acc.alpha_with(e) >= ert {
             // Only unshaded caches have dictionary POLYs.
             if id.idx() >= p.dlen as usize {
