@@ -405,21 +405,30 @@ impl Worker {
 }
 
 /// The header, then the image as 8-bit RGBA over `bg` (the same bytes as
-/// [`Image::to_rgba8`]) in the same allocation, so the frame is never copied. One thread:
-/// about a millisecond at 512×512, and on a loaded machine no waiting for a pool thread.
+/// [`Image::to_rgba8`]) in the same allocation, so the frame is never copied. Rows are
+/// converted in parallel: the render has just finished, so the pool is free.
 fn rgba_frame(header: &FrameHeader, img: &Image, bg: [f32; 3]) -> Vec<u8> {
+    use rayon::prelude::*;
     let mut out = Vec::with_capacity(HEADER_LEN + img.pixels.len() * 4);
     out.extend_from_slice(&header.encode(&[]));
+    let at = out.len();
+    out.resize(at + img.pixels.len() * 4, 0);
     let u = runcast::image::to_u8;
-    out.extend(img.pixels.iter().flat_map(|p| {
-        let t = 1.0 - p[3];
-        [
-            u(p[0] + t * bg[0]),
-            u(p[1] + t * bg[1]),
-            u(p[2] + t * bg[2]),
-            255,
-        ]
-    }));
+    let w = img.width.max(1) as usize;
+    out[at..]
+        .par_chunks_mut(w * 4)
+        .zip(img.pixels.par_chunks(w))
+        .for_each(|(row, px)| {
+            for (o, p) in row.chunks_exact_mut(4).zip(px) {
+                let t = 1.0 - p[3];
+                o.copy_from_slice(&[
+                    u(p[0] + t * bg[0]),
+                    u(p[1] + t * bg[1]),
+                    u(p[2] + t * bg[2]),
+                    255,
+                ]);
+            }
+        });
     out
 }
 
