@@ -430,7 +430,7 @@ fn bench_dataset(
                 if samples_ms.is_nan() {
                     e.attach_samples(vol)?;
                     samples_ms = time_changes(a.reps, |i| {
-                        e.render(
+                        e.render_frame(
                             &Lut::new(&global_change(tf, i), &ctx),
                             Strategy::Samples,
                             coef,
@@ -442,7 +442,7 @@ fn bench_dataset(
                 let (decode_img, _) = e.render(&base_lut, Strategy::Decode, coef)?;
                 row.psnr_db = decode_img.psnr(&reference);
                 row.decode_ms = time_changes(a.reps, |i| {
-                    e.render(
+                    e.render_frame(
                         &Lut::new(&global_change(tf, i), &ctx),
                         Strategy::Decode,
                         coef,
@@ -455,7 +455,7 @@ fn bench_dataset(
                     row.table_psnr_db = Some(timg.psnr(&decode_img));
                     row.table_max_err = Some(timg.max_diff(&decode_img));
                     row.table_ms = Some(time_changes(a.reps, |i| {
-                        e.render(
+                        e.render_frame(
                             &Lut::new(&global_change(tf, i), &ctx),
                             Strategy::Table,
                             coef,
@@ -467,7 +467,7 @@ fn bench_dataset(
                 let (ximg, _) = e.render(&base_lut, Strategy::Exact, coef)?;
                 row.exact_max_err = ximg.max_diff(&decode_img);
                 row.exact_ms = time_changes(a.reps, |i| {
-                    e.render(
+                    e.render_frame(
                         &Lut::new(&global_change(tf, i), &ctx),
                         Strategy::Exact,
                         coef,
@@ -477,7 +477,7 @@ fn bench_dataset(
                 // Local edits start from a rendered base TF so only the edit is new.
                 e.render(&base_lut, Strategy::Exact, coef)?;
                 row.exact_local_ms = time_changes(a.reps, |i| {
-                    e.render(&Lut::new(&local_edit(tf, i), &ctx), Strategy::Exact, coef)?;
+                    e.render_frame(&Lut::new(&local_edit(tf, i), &ctx), Strategy::Exact, coef)?;
                     Ok(())
                 })?;
                 row.distinct_polys = e.distinct_polys().unwrap_or(0);

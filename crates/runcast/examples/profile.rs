@@ -86,7 +86,7 @@ fn main() -> runcast::Result<()> {
         let mut last = Default::default();
         for i in 0..21 {
             let lut = Lut::new(&tf(0.8 + 0.02 * i as f64), &ctx);
-            let (_, st) = e.render(&lut, s, coef)?;
+            let (_, st) = e.render_frame(&lut, s, coef)?;
             if i > 0 {
                 total.push(st.seconds * 1e3);
                 entries.push(st.entries_seconds * 1e3);
@@ -111,7 +111,7 @@ fn main() -> runcast::Result<()> {
         for i in 0..21 {
             let mut t = tf(1.0);
             t.opacity[k][0] += 0.005 * ((i % 6) as f64 - 2.5);
-            let (_, st) = e.render(&Lut::new(&t, &ctx), Strategy::Exact, coef)?;
+            let (_, st) = e.render_frame(&Lut::new(&t, &ctx), Strategy::Exact, coef)?;
             if i > 0 {
                 total.push(st.seconds * 1e3);
             }

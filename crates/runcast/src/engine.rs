@@ -79,6 +79,8 @@ pub struct FrameStats {
     pub pixels_recomposited: usize,
     /// Pieces (samples or cached POLY composites) composited again by `exact`.
     pub pieces_composited: usize,
+    /// Bytes of the engine's caches after the frame ([`Engine::cache_bytes`]).
+    pub cache_bytes: usize,
     /// Time spent recomputing cache or table entries.
     pub entries_seconds: f64,
 }
@@ -455,6 +457,8 @@ pub struct Engine {
     samples: Option<SampleImage>,
     exact: Option<ExactCache>,
     dictionary_budget: usize,
+    /// The last frame of a strategy that renders afresh each time.
+    frame: Option<Image>,
     table: Option<(Table, Lut)>,
     volume: Option<std::sync::Arc<crate::volume::Volume>>,
 }
@@ -466,6 +470,7 @@ impl Engine {
             samples: None,
             exact: None,
             dictionary_budget: DICTIONARY_BUDGET,
+            frame: None,
             table: None,
             volume: None,
         }
@@ -556,6 +561,18 @@ impl Engine {
         strategy: Strategy,
         coefficients: Option<Coefficients>,
     ) -> Result<(Image, FrameStats)> {
+        let (img, stats) = self.render_frame(lut, strategy, coefficients)?;
+        Ok((img.clone(), stats))
+    }
+
+    /// As [`Engine::render`], but the image is borrowed: `exact` updates its image in place,
+    /// and a caller that only reads the frame (to encode or compare it) need not copy it.
+    pub fn render_frame(
+        &mut self,
+        lut: &Lut,
+        strategy: Strategy,
+        coefficients: Option<Coefficients>,
+    ) -> Result<(&Image, FrameStats)> {
         let start = std::time::Instant::now();
         if lut.domain != self.runs.domain {
             return Err(Error::Invalid(
@@ -609,11 +626,16 @@ impl Engine {
                     walk(r.density.get(i), r.value_width, ert, &mut Decode(lut))
                 })
             }
-            (Strategy::Exact, Some(c)) if eager_shades => self
-                .exact
-                .as_mut()
-                .ok_or_else(|| Error::Invalid("no exact cache".into()))?
-                .render(lut, Some(c), (w, h), ert, &mut stats)?,
+            (Strategy::Exact, Some(c)) if eager_shades => {
+                self.exact
+                    .as_mut()
+                    .ok_or_else(|| Error::Invalid("no exact cache".into()))?
+                    .render(lut, Some(c), (w, h), ert, &mut stats)?;
+                stats.seconds = start.elapsed().as_secs_f64();
+                stats.cache_bytes = self.cache_bytes();
+                let img = self.exact.as_ref().and_then(|e| e.image());
+                return Ok((img.ok_or_else(|| Error::Invalid("no frame".into()))?, stats));
+            }
             (Strategy::Decode | Strategy::Exact | Strategy::Table, Some(c)) => {
                 // Two unsynchronised run streams make cached composites ambiguous (paper §4);
                 // shaded frames walk the streams in step, skipping transparent POLYs whole.
@@ -672,14 +694,20 @@ impl Engine {
                     )
                 })
             }
-            (Strategy::Exact, None) => self
-                .exact
-                .as_mut()
-                .ok_or_else(|| Error::Invalid("no exact cache".into()))?
-                .render(lut, None, (w, h), ert, &mut stats)?,
+            (Strategy::Exact, None) => {
+                self.exact
+                    .as_mut()
+                    .ok_or_else(|| Error::Invalid("no exact cache".into()))?
+                    .render(lut, None, (w, h), ert, &mut stats)?;
+                stats.seconds = start.elapsed().as_secs_f64();
+                stats.cache_bytes = self.cache_bytes();
+                let img = self.exact.as_ref().and_then(|e| e.image());
+                return Ok((img.ok_or_else(|| Error::Invalid("no frame".into()))?, stats));
+            }
         };
         stats.seconds = start.elapsed().as_secs_f64();
-        Ok((image, stats))
+        stats.cache_bytes = self.cache_bytes();
+        Ok((&*self.frame.insert(image), stats))
     }
 }
 

@@ -525,6 +525,11 @@ impl ExactCache {
         &self.pieces
     }
 
+    /// The last frame rendered.
+    pub(crate) fn image(&self) -> Option<&Image> {
+        self.state.as_ref().map(|s| &s.image)
+    }
+
     /// Forgets the cached frame and composites.
     pub(crate) fn invalidate(&mut self) {
         self.state = None;
@@ -537,7 +542,8 @@ impl ExactCache {
             })
     }
 
-    /// Renders under `lut`; shaded caches need the shading coefficients.
+    /// Renders under `lut`; shaded caches need the shading coefficients. The image is the
+    /// cache's own, updated in place.
     pub(crate) fn render(
         &mut self,
         lut: &Lut,
@@ -545,7 +551,7 @@ impl ExactCache {
         (w, h): (u32, u32),
         ert: f32,
         stats: &mut FrameStats,
-    ) -> Result<Image> {
+    ) -> Result<&Image> {
         let p = &self.pieces;
         let start = std::time::Instant::now();
         let dlen = p.dlen as usize;
@@ -579,9 +585,7 @@ impl ExactCache {
         });
         let fresh = state.lut.entries.first().is_some_and(|e| e[0].is_nan());
         let Some((lo, hi)) = state.lut.changed_range(lut) else {
-            let img = state.image.clone();
-            self.state = Some(state);
-            return Ok(img);
+            return Ok(&self.state.insert(state).image);
         };
         let (lo, hi) = if fresh {
             (lut.domain.min, lut.domain.max)
@@ -657,9 +661,7 @@ impl ExactCache {
         state.entries = entries;
         (stats.pixels_recomposited, stats.pieces_composited) = count;
         state.lut = lut.clone();
-        let img = state.image.clone();
-        self.state = Some(state);
-        Ok(img)
+        Ok(&self.state.insert(state).image)
     }
 }
 

@@ -321,16 +321,21 @@ impl Worker {
     }
 
     fn send_full(&mut self) -> Result<(), ()> {
-        let Some(src) = self.source.as_mut() else {
+        // The source is taken out while it renders so its frame can be encoded straight from
+        // its own buffer, without a copy.
+        let Some(mut src) = self.source.take() else {
             return Ok(());
         };
         let fs = self.settings.frame(Some(&self.tf2));
-        let res =
-            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| src.render(&self.tf, &fs)));
+        let res = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            src.render(&self.tf, &fs)
+                .map(|(img, stats)| (self.encode_frame(img, false), stats))
+        }));
+        self.source = Some(src);
         match res {
-            Ok(Ok((img, stats))) => {
+            Ok(Ok((encoded, stats))) => {
                 let extra = serde_json::to_value(&stats).unwrap_or_default();
-                self.send_frame(&img, false, extra)
+                self.send_encoded(encoded, false, extra)
             }
             Ok(Err(e)) => {
                 self.shown = Some((self.version, true));
@@ -338,7 +343,8 @@ impl Worker {
                 Ok(())
             }
             Err(_) => {
-                // A panicking source may be inconsistent: drop it and fall back to previews.
+                // A panicking source may be inconsistent: drop its cache and fall back to
+                // previews.
                 self.shown = Some((self.version, true));
                 self.built = None;
                 self.failed = Some(self.key());
@@ -348,12 +354,8 @@ impl Worker {
         }
     }
 
-    fn send_frame(
-        &mut self,
-        img: &Image,
-        is_preview: bool,
-        mut stats: serde_json::Value,
-    ) -> Result<(), ()> {
+    /// The frame message for `img`: header and RGBA or PNG bytes.
+    fn encode_frame(&self, img: &Image, is_preview: bool) -> Encoded {
         let t = Instant::now();
         let bg = self.settings.background;
         let mut header = FrameHeader {
@@ -376,20 +378,42 @@ impl Worker {
             // Raw RGBA straight behind the header: one buffer, converted in parallel.
             None => rgba_frame(&header, img, bg),
         };
-        let n_bytes = bytes.len();
-        let encode_ms = t.elapsed().as_secs_f64() * 1e3;
+        Encoded {
+            bytes,
+            size: (img.width, img.height),
+            encode_ms: t.elapsed().as_secs_f64() * 1e3,
+        }
+    }
+
+    fn send_frame(
+        &mut self,
+        img: &Image,
+        is_preview: bool,
+        stats: serde_json::Value,
+    ) -> Result<(), ()> {
+        let e = self.encode_frame(img, is_preview);
+        self.send_encoded(e, is_preview, stats)
+    }
+
+    fn send_encoded(
+        &mut self,
+        e: Encoded,
+        is_preview: bool,
+        mut stats: serde_json::Value,
+    ) -> Result<(), ()> {
+        let n_bytes = e.bytes.len();
         self.shown = Some((self.version, !is_preview));
         self.out
-            .blocking_send(Message::Binary(bytes.into()))
+            .blocking_send(Message::Binary(e.bytes.into()))
             .map_err(|_| ())?;
         let server_ms = self.taken_at.elapsed().as_secs_f64() * 1e3;
         if let Some(o) = stats.as_object_mut() {
             o.insert("type".into(), "frame".into());
             o.insert("version".into(), self.version.into());
             o.insert("preview".into(), is_preview.into());
-            o.insert("width".into(), img.width.into());
-            o.insert("height".into(), img.height.into());
-            o.insert("encode_ms".into(), encode_ms.into());
+            o.insert("width".into(), e.size.0.into());
+            o.insert("height".into(), e.size.1.into());
+            o.insert("encode_ms".into(), e.encode_ms.into());
             // From taking the change out of the mailbox to the frame queued for the socket.
             o.insert("server_ms".into(), server_ms.into());
             o.insert("bytes".into(), n_bytes.into());
@@ -402,6 +426,13 @@ impl Worker {
     fn send_json(&self, v: serde_json::Value) {
         let _ = self.out.blocking_send(Message::Text(v.to_string().into()));
     }
+}
+
+/// An encoded frame message.
+struct Encoded {
+    bytes: Vec<u8>,
+    size: (u32, u32),
+    encode_ms: f64,
 }
 
 /// The header, then the image as 8-bit RGBA over `bg` (the same bytes as

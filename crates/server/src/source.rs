@@ -100,7 +100,7 @@ pub trait FrameSource: Send {
         &mut self,
         tf: &TransferFunction,
         settings: &FrameSettings,
-    ) -> Result<(Image, FrameStats)>;
+    ) -> Result<(&Image, FrameStats)>;
 }
 
 /// Makes a page's source for the server's volume.
@@ -122,6 +122,8 @@ pub struct EngineSource {
     vol: Arc<Volume>,
     engine: Option<ModeRenderer>,
     max_bytes: usize,
+    /// The last frame of a mode other than DVR.
+    frame: Option<Image>,
 }
 
 impl EngineSource {
@@ -130,6 +132,7 @@ impl EngineSource {
             vol,
             engine: None,
             max_bytes: usize::MAX,
+            frame: None,
         }
     }
 }
@@ -184,7 +187,7 @@ impl FrameSource for EngineSource {
         &mut self,
         tf: &TransferFunction,
         settings: &FrameSettings,
-    ) -> Result<(Image, FrameStats)> {
+    ) -> Result<(&Image, FrameStats)> {
         let Some(mr) = self.engine.as_mut() else {
             bail!("render before rebuild")
         };
@@ -194,6 +197,7 @@ impl FrameSource for EngineSource {
         if settings.mode != Mode::Dvr {
             let lut2 = settings.tf2.as_ref().map(|b| Lut::new(b, &ctx));
             let img = mr.render(&settings.mode, &lut, lut2.as_ref())?;
+            let img = &*self.frame.insert(img);
             let cache = mr.runs().stats.total_bytes() as usize
                 + mr.engine().cache_bytes()
                 + mr.cache_bytes();
@@ -229,8 +233,8 @@ impl FrameSource for EngineSource {
             diffuse: l.diffuse,
             specular: l.specular,
         });
-        let (img, st) = engine.render(&lut, settings.strategy, coef)?;
-        let cache = engine.runs().stats.total_bytes() as usize + engine.cache_bytes();
+        let cache = engine.runs().stats.total_bytes() as usize;
+        let (img, st) = engine.render_frame(&lut, settings.strategy, coef)?;
         Ok((
             img,
             FrameStats {
@@ -238,7 +242,7 @@ impl FrameSource for EngineSource {
                 strategy: Some(settings.strategy),
                 entries_recomputed: Some(st.entries_recomputed),
                 pixels_recomposited: Some(st.pixels_recomposited),
-                cache_bytes: Some(cache),
+                cache_bytes: Some(cache + st.cache_bytes),
                 note: None,
             },
         ))
@@ -251,6 +255,7 @@ pub struct DirectSource {
     vol: Arc<Volume>,
     cam: Option<Camera>,
     build: Option<BuildSettings>,
+    frame: Option<Image>,
 }
 
 impl DirectSource {
@@ -259,6 +264,7 @@ impl DirectSource {
             vol,
             cam: None,
             build: None,
+            frame: None,
         }
     }
 }
@@ -286,7 +292,7 @@ impl FrameSource for DirectSource {
         &mut self,
         tf: &TransferFunction,
         settings: &FrameSettings,
-    ) -> Result<(Image, FrameStats)> {
+    ) -> Result<(&Image, FrameStats)> {
         let (Some(cam), Some(_)) = (&self.cam, &self.build) else {
             bail!("render before rebuild")
         };
@@ -297,7 +303,9 @@ impl FrameSource for DirectSource {
             );
         }
         let t = Instant::now();
-        let img = direct(&self.vol, cam, tf, settings.shading.as_ref())?;
+        let img = &*self
+            .frame
+            .insert(direct(&self.vol, cam, tf, settings.shading.as_ref())?);
         let note = (settings.strategy != Strategy::Exact)
             .then(|| "direct renderer: strategy ignored".to_string());
         Ok((
