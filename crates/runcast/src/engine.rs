@@ -1174,6 +1174,22 @@ mod tests {
     }
 
     #[test]
+    fn exact_cache_respects_the_memory_limit() {
+        let v = vol();
+        let mut runs = RunImage::build(&v, &cam(), &BuildOptions::default(), &no_progress).unwrap();
+        runs.options.max_bytes = runs.stats.total_bytes() + 1000;
+        let ctx = LutContext::new(&v, runs.step_ratio);
+        let lut = Lut::new(&tf(&[(0.0, 0.0), (60.0, 0.2), (255.0, 0.9)]), &ctx);
+        let mut e = Engine::new(runs);
+        let err = e
+            .render(&lut, Strategy::Exact, None)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("memory limit"), "{err}");
+        assert!(e.render(&lut, Strategy::Decode, None).is_ok());
+    }
+
+    #[test]
     fn shaded_exact_follows_edits_and_coefficients() {
         let v = vol();
         let mut live = engine(&v, 2, true);

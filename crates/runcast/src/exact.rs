@@ -515,10 +515,37 @@ pub(crate) struct ExactCache {
 
 impl ExactCache {
     pub(crate) fn build(runs: &RunImage, budget: usize) -> Result<Self> {
+        // The cache, like the run image, stays within the build's memory limit.
+        let (need, free) = (
+            Self::bound(runs),
+            runs.options
+                .max_bytes
+                .saturating_sub(runs.stats.total_bytes()),
+        );
+        if need > free {
+            return Err(Error::Invalid(format!(
+                "the exact cache could need {} MiB, over the {} MiB left by the memory limit \
+                 (the decode strategy needs none)",
+                need >> 20,
+                free >> 20
+            )));
+        }
         Ok(ExactCache {
             pieces: Pieces::build(runs, budget)?,
             state: None,
         })
+    }
+
+    /// An upper bound of the bytes the cache takes while it is built and after.
+    fn bound(runs: &RunImage) -> u64 {
+        let samples = runs.stats.samples;
+        let pixels = runs.pixel_count() as u64;
+        let id = if runs.domain.len() <= 1 << 15 { 2 } else { 4 };
+        let shade = if runs.shade.is_some() { 2 } else { 0 };
+        let chunks = samples / CHUNK as u64 + pixels;
+        // Tokens of the first pass, ids, shades; chunk masks and composites; per-pixel
+        // offsets, masks and image; the entry table.
+        samples * (4 + id + shade) + chunks * 24 + pixels * 40 + (1 << 16) * 16
     }
 
     pub(crate) fn pieces(&self) -> &Pieces {
@@ -847,7 +874,7 @@ fn exact_pixel<T: PieceId>(
         }
         if acc.alpha_with(*c) >= ert {
             // Rounding may leave the ray just short; then it goes on with the next chunk.
-            done = add_pieces(p, cls, base, piece, lut, ert, &mut acc);
+            done = finish_chunk(p, cls, base, piece, lut, ert, &mut acc);
             continue;
         }
         acc.add(*c);
@@ -879,6 +906,35 @@ fn chunk_composite<T: PieceId>(cls: &impl Classify<T>, base: usize, piece: &[T])
         a.add(cls.get(base + k, id));
     }
     a.rgba()
+}
+
+/// Composites a chunk in which the ray becomes opaque: whole parts of it while they leave the
+/// ray short of `ert`, then the part that ends it piece by piece.
+#[inline]
+fn finish_chunk<T: PieceId>(
+    p: &Pieces,
+    cls: &impl Classify<T>,
+    base: usize,
+    ids: &[T],
+    lut: &Lut,
+    ert: f32,
+    acc: &mut Accum,
+) -> bool {
+    const PART: usize = CHUNK / 4;
+    for (j, part) in ids.chunks(PART).enumerate() {
+        let at = base + j * PART;
+        let mut a = TAccum::new();
+        for (k, &id) in part.iter().enumerate() {
+            a.add(cls.get(at + k, id));
+        }
+        let c = a.rgba();
+        if acc.alpha_with(c) < ert {
+            acc.add(c);
+        } else if add_pieces(p, cls, at, part, lut, ert, acc) {
+            return true;
+        }
+    }
+    false
 }
 
 /// Composites pieces until the ray is opaque; the piece that ends it is expanded so the ray

@@ -14,7 +14,10 @@
 //! 6. [`Image`] — premultiplied RGBA, written as PNG.
 //!
 //! The paper's engine (the run codec and the per-view run cache) sits between 3 and 5: see the
-//! [`codec`] and [`runimage`] modules.
+//! [`codec`] and [`runimage`] modules. [`engine::Engine`] re-renders a
+//! [`runimage::RunImage`] for each new [`Lut`] with one of four strategies; the default,
+//! `exact`, flattens the runs once into cached pieces and per-ray chunk composites (a private
+//! module), and [`modes`] builds the other compositing modes on the same engine.
 
 pub mod camera;
 pub mod codec;
