@@ -1,6 +1,7 @@
 //! Times the phases of a TF change: `cargo run --release --example profile -- VOLUME [THRESHOLD]`.
 //! `PROFILE_SHADED=0.1` shades (with that shade error), `PROFILE_BUDGET=N` sets the exact
-//! strategy's dictionary budget, `PROFILE_EXACT_ONLY=1` skips `decode`.
+//! strategy's dictionary budget, `PROFILE_EXACT_ONLY=1` skips `decode`, `PROFILE_TF=opaque`
+//! uses the mostly opaque TF and `PROFILE_ENCODER=knots` the knots encoder.
 use runcast::engine::{Engine, Strategy};
 use runcast::runimage::{BuildOptions, RunImage, no_progress};
 use runcast::transfer::{TransferFunction, Units};
@@ -26,6 +27,11 @@ fn main() -> runcast::Result<()> {
         &cam,
         &BuildOptions {
             threshold: t,
+            encoder: if std::env::var("PROFILE_ENCODER").is_ok_and(|s| s == "knots") {
+                runcast::codec::Encoder::Knots
+            } else {
+                runcast::codec::Encoder::Greedy
+            },
             shade_threshold: shaded.unwrap_or(0.0),
             settings: runcast::RenderSettings {
                 shading: lighting,

@@ -209,11 +209,12 @@ pub fn encode(samples: &[i32], threshold: u32, width: Width, encoder: Encoder, o
     width.put(out, first);
     let t = threshold as i64;
     let n = samples.len();
-    let (vmin, vmax) = match width {
-        Width::U8 => (0, 255),
-        Width::U16 => (0, 65535),
-        Width::I16 => (-32768, 32767),
-    };
+    // Knots stay within the samples' own range: then every decoded value is inside the
+    // volume's domain, which decoders check.
+    let (vmin, vmax) = samples
+        .iter()
+        .fold((i32::MAX, i32::MIN), |(a, b), &v| (a.min(v), b.max(v)));
+    let (vmin, vmax) = (vmin as i64, vmax as i64);
     let mut list_start = usize::MAX; // position of the open LIST header in `out`
     let mut list_len = 0usize;
     let mut i = 0usize; // index of the last decoded sample
@@ -526,10 +527,11 @@ mod tests {
     ) -> std::result::Result<(), TestCaseError> {
         let mut out = Vec::new();
         encode(d, t, w, enc, &mut out);
-        let range = match w {
-            Width::U8 => (0, 255),
-            Width::U16 => (0, 65535),
-            Width::I16 => (-32768, 32767),
+        // Decoded values must stay within the input's own range (the volume's domain is
+        // at least that), which the decoder checks.
+        let range = match (d.iter().min(), d.iter().max()) {
+            (Some(&a), Some(&b)) => (a, b),
+            _ => (0, 0),
         };
         let back =
             decode(&out, w, range, d.len()).map_err(|e| TestCaseError::fail(e.to_string()))?;
