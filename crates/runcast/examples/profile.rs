@@ -1,7 +1,8 @@
 //! Times the phases of a TF change: `cargo run --release --example profile -- VOLUME [THRESHOLD]`.
 //! `PROFILE_SHADED=0.1` shades (with that shade error), `PROFILE_BUDGET=N` sets the exact
 //! strategy's dictionary budget, `PROFILE_EXACT_ONLY=1` skips `decode`, `PROFILE_TF=opaque`
-//! uses the mostly opaque TF and `PROFILE_ENCODER=knots` the knots encoder.
+//! uses the mostly opaque TF, `PROFILE_ENCODER=knots` the knots encoder and
+//! `PROFILE_LAZY=1` lazy shading.
 use runcast::engine::{Engine, Strategy};
 use runcast::runimage::{BuildOptions, RunImage, no_progress};
 use runcast::transfer::{TransferFunction, Units};
@@ -33,6 +34,7 @@ fn main() -> runcast::Result<()> {
                 runcast::codec::Encoder::Greedy
             },
             shade_threshold: shaded.unwrap_or(0.0),
+            lazy_shading: std::env::var("PROFILE_LAZY").is_ok_and(|s| s == "1"),
             settings: runcast::RenderSettings {
                 shading: lighting,
                 ..Default::default()
@@ -48,6 +50,7 @@ fn main() -> runcast::Result<()> {
     );
     let ctx = LutContext::new(&vol, runs.step_ratio);
     let mut e = Engine::new(runs);
+    e.attach_volume(std::sync::Arc::new(vol.clone()));
     if let Some(b) = std::env::var("PROFILE_BUDGET")
         .ok()
         .and_then(|s| s.parse().ok())

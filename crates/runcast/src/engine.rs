@@ -630,7 +630,34 @@ impl Engine {
                 self.exact
                     .as_mut()
                     .ok_or_else(|| Error::Invalid("no exact cache".into()))?
-                    .render(lut, Some(c), (w, h), ert, &mut stats)?;
+                    .render(lut, Some(c), None, (w, h), ert, &mut stats)?;
+                stats.seconds = start.elapsed().as_secs_f64();
+                stats.cache_bytes = self.cache_bytes();
+                let img = self.exact.as_ref().and_then(|e| e.image());
+                return Ok((img.ok_or_else(|| Error::Invalid("no frame".into()))?, stats));
+            }
+            (Strategy::Exact, Some(c)) if self.runs.lazy.is_some() => {
+                let r = &self.runs;
+                let vol = self.volume.as_deref().ok_or_else(|| {
+                    Error::Invalid("lazy shading needs the volume (attach_volume)".into())
+                })?;
+                let sampler = crate::sampler::Sampler::new(vol, r.options.settings.step)?;
+                let view = r.camera.view(vol.extent())?;
+                let lighting = r.options.settings.shading.clone().unwrap_or_default();
+                let shader = crate::shading::Shader::new(&lighting, &view);
+                let lazy = crate::exact::LazyShading {
+                    sampler: &sampler,
+                    view: &view,
+                    shader: &shader,
+                    runs: r,
+                };
+                if self.exact.is_none() {
+                    self.exact = Some(ExactCache::build(r, self.dictionary_budget)?);
+                }
+                self.exact
+                    .as_mut()
+                    .ok_or_else(|| Error::Invalid("no exact cache".into()))?
+                    .render(lut, Some(c), Some(&lazy), (w, h), ert, &mut stats)?;
                 stats.seconds = start.elapsed().as_secs_f64();
                 stats.cache_bytes = self.cache_bytes();
                 let img = self.exact.as_ref().and_then(|e| e.image());
@@ -698,7 +725,7 @@ impl Engine {
                 self.exact
                     .as_mut()
                     .ok_or_else(|| Error::Invalid("no exact cache".into()))?
-                    .render(lut, None, (w, h), ert, &mut stats)?;
+                    .render(lut, None, None, (w, h), ert, &mut stats)?;
                 stats.seconds = start.elapsed().as_secs_f64();
                 stats.cache_bytes = self.cache_bytes();
                 let img = self.exact.as_ref().and_then(|e| e.image());
@@ -1192,8 +1219,22 @@ mod tests {
     #[test]
     fn shaded_exact_follows_edits_and_coefficients() {
         let v = vol();
-        let mut live = engine(&v, 2, true);
-        let ctx = LutContext::new(&v, live.runs().step_ratio);
+        for lazy in [false, true] {
+            let mut live = engine(&v, 2, true);
+            if lazy {
+                let opts = BuildOptions {
+                    lazy_shading: true,
+                    ..live.runs().options.clone()
+                };
+                live = Engine::new(RunImage::build(&v, &cam(), &opts, &no_progress).unwrap());
+                live.attach_volume(std::sync::Arc::new(v.clone()));
+            }
+            shaded_edits(&v, &mut live);
+        }
+    }
+
+    fn shaded_edits(v: &Volume, live: &mut Engine) {
+        let ctx = LutContext::new(v, live.runs().step_ratio);
         let mut rng = 7u64;
         let mut next = move || {
             rng = rng

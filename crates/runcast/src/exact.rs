@@ -124,6 +124,8 @@ pub(crate) struct Pieces {
     dlen: u32,
     /// Shortest POLY with a dictionary entry; shorter ones are expanded into samples.
     min_len: u32,
+    /// Lazily shaded: every piece is a sample whose shade is in the run image's lazy slots.
+    lazy: bool,
 }
 
 /// One row of rays after the first pass: samples as LUT ids, POLYs as `dlen + k` for the
@@ -150,7 +152,11 @@ impl Pieces {
     /// Flattens `runs`. Shaded run images keep every sample as its own piece, with its shade:
     /// a POLY's shade varies along it, so it has no single composite.
     pub(crate) fn build(runs: &RunImage, budget: usize) -> Result<Self> {
-        let budget = if runs.shade.is_some() { 0 } else { budget };
+        let budget = if runs.shade.is_some() || runs.lazy.is_some() {
+            0
+        } else {
+            budget
+        };
         let dmin = runs.domain.min;
         let dlen = runs.domain.len() as u32;
         let w = runs.width as usize;
@@ -248,6 +254,7 @@ impl Pieces {
             dmin,
             dlen,
             min_len,
+            lazy: runs.lazy.is_some(),
         })
     }
 
@@ -494,6 +501,14 @@ impl TAccum {
     }
 }
 
+/// What lazily shaded run images need to shade a sample when a ray first reaches it.
+pub(crate) struct LazyShading<'a> {
+    pub sampler: &'a crate::sampler::Sampler<'a>,
+    pub view: &'a crate::camera::View,
+    pub shader: &'a crate::shading::Shader,
+    pub runs: &'a RunImage,
+}
+
 /// What the cache keeps between frames.
 struct State {
     lut: Lut,
@@ -511,6 +526,8 @@ struct State {
 pub(crate) struct ExactCache {
     pieces: Pieces,
     state: Option<State>,
+    /// Lazily shaded caches: per chunk, whether its samples' shades are in the slots.
+    lazy_done: Option<Vec<std::sync::atomic::AtomicBool>>,
 }
 
 impl ExactCache {
@@ -533,6 +550,7 @@ impl ExactCache {
         Ok(ExactCache {
             pieces: Pieces::build(runs, budget)?,
             state: None,
+            lazy_done: None,
         })
     }
 
@@ -569,12 +587,14 @@ impl ExactCache {
             })
     }
 
-    /// Renders under `lut`; shaded caches need the shading coefficients. The image is the
-    /// cache's own, updated in place.
+    /// Renders under `lut`; shaded caches need the shading coefficients, lazily shaded ones
+    /// also `lazy`. The image is the cache's own, updated in place.
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn render(
         &mut self,
         lut: &Lut,
         coefficients: Option<Coefficients>,
+        lazy: Option<&LazyShading<'_>>,
         (w, h): (u32, u32),
         ert: f32,
         stats: &mut FrameStats,
@@ -587,14 +607,31 @@ impl ExactCache {
                 "transfer function or image size does not match the exact cache".into(),
             ));
         }
-        let coef = match (&p.shades, coefficients) {
-            (Some(_), None) => {
+        let shaded = p.shades.is_some() || p.lazy;
+        let coef = match (shaded, coefficients) {
+            (true, None) => {
                 return Err(Error::Invalid(
                     "a shaded run image needs shading coefficients".into(),
                 ));
             }
-            (Some(_), Some(c)) => Some(c),
-            (None, _) => None,
+            (true, Some(c)) => Some(c),
+            (false, _) => None,
+        };
+        let lazy = match (p.lazy, lazy) {
+            (true, None) => {
+                return Err(Error::Invalid(
+                    "lazy shading needs the volume (attach_volume)".into(),
+                ));
+            }
+            (true, Some(l)) => match &l.runs.lazy {
+                Some(slots) if slots.offsets == p.offsets => Some((l, slots)),
+                _ => {
+                    return Err(Error::Invalid(
+                        "lazy shades do not match the exact cache".into(),
+                    ));
+                }
+            },
+            (false, _) => None,
         };
         // New coefficients change every shaded composite: start afresh.
         if self.state.as_ref().is_some_and(|s| s.coefficients != coef) {
@@ -665,6 +702,26 @@ impl ExactCache {
         };
         let entries = std::mem::take(&mut state.entries);
         let count = match (&p.ids, &p.shades, coef) {
+            (ids, None, Some(c)) if lazy.is_some() => {
+                let Some((l, slots)) = lazy else {
+                    return Err(Error::Invalid("no lazy shades".into()));
+                };
+                let done = self.lazy_done.get_or_insert_with(|| {
+                    (0..p.chunk_count())
+                        .map(|_| std::sync::atomic::AtomicBool::new(false))
+                        .collect()
+                });
+                let lit = LazyLit {
+                    lit: Lit::new(&lut.entries, &[], c),
+                    slots: &slots.slots,
+                    ctx: l,
+                    done,
+                };
+                match ids {
+                    Ids::U16(ids) => composite_rows(p, ids, &mut state, &lit, lut, ert, bins),
+                    Ids::U32(ids) => composite_rows(p, ids, &mut state, &lit, lut, ert, bins),
+                }
+            }
             (Ids::U16(ids), None, _) => {
                 let Ok(table) = <&[Vec4; 1 << 16]>::try_from(&entries[..]) else {
                     return Err(Error::Invalid(
@@ -744,7 +801,12 @@ fn composite_rows<T: PieceId>(
                 let ray = &ids[first..p.offsets[i + 1] as usize];
                 let masks = &p.chunk_masks[c0..c1];
                 let chunks = &mut crow[c0 - base..c1 - base];
-                let ray = Ray { ids: ray, first };
+                let ray = Ray {
+                    ids: ray,
+                    first,
+                    pixel: i,
+                    chunk0: c0,
+                };
                 *px = exact_pixel(p, ray, masks, chunks, cls, lut, ert, bins, &mut pieces);
             }
             count.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
@@ -758,6 +820,10 @@ fn composite_rows<T: PieceId>(
 trait Classify<T>: Sync {
     /// Colour and transmittance of the piece at index `k` of the id array, whose id is `id`.
     fn get(&self, k: usize, id: T) -> Vec4;
+    /// Makes chunk `chunk`, pieces `base..base + len` of pixel `pixel` (whose pieces start
+    /// at `first`), ready to be classified: lazily shaded samples are shaded here.
+    #[inline(always)]
+    fn ensure(&self, _chunk: usize, _pixel: usize, _first: usize, _base: usize, _len: usize) {}
 }
 
 /// Entries for 16-bit ids: every id is in range, so no bounds check.
@@ -808,14 +874,75 @@ impl<'a> Lit<'a> {
     }
 }
 
+impl Lit<'_> {
+    #[inline(always)]
+    fn lit(&self, id: usize, d: u8, s: u8) -> Vec4 {
+        let e = Vec4::from_array(self.lut[id]);
+        let a = Vec4::splat(e.w);
+        // The opacity lane comes out as −α, clamps to itself and becomes 1 − α.
+        (e * self.diffuse[d as usize] + a * self.specular[s as usize]).min(a) + Vec4::W
+    }
+}
+
 impl<T: PieceId> Classify<T> for Lit<'_> {
     #[inline(always)]
     fn get(&self, k: usize, id: T) -> Vec4 {
         let [d, s] = self.shades[k];
-        let e = Vec4::from_array(self.lut[id.idx()]);
-        let a = Vec4::splat(e.w);
-        // The opacity lane comes out as −α, clamps to itself and becomes 1 − α.
-        (e * self.diffuse[d as usize] + a * self.specular[s as usize]).min(a) + Vec4::W
+        self.lit(id.idx(), d, s)
+    }
+}
+
+/// Lazily shaded samples: the shade of a sample is computed from the volume the first time
+/// a chunk holding it is composited, and kept in the run image's slots. Whole chunks are
+/// shaded at once, so one flag per chunk says they are done; chunks that stay transparent
+/// are never shaded.
+struct LazyLit<'a> {
+    lit: Lit<'a>,
+    slots: &'a [std::sync::atomic::AtomicU16],
+    ctx: &'a LazyShading<'a>,
+    /// Per chunk: all its samples are shaded.
+    done: &'a [std::sync::atomic::AtomicBool],
+}
+
+impl<T: PieceId> Classify<T> for LazyLit<'_> {
+    #[inline(always)]
+    fn get(&self, k: usize, id: T) -> Vec4 {
+        let f = self
+            .slots
+            .get(k)
+            .map_or(0, |s| s.load(std::sync::atomic::Ordering::Relaxed));
+        self.lit.lit(id.idx(), (f >> 8) as u8, f as u8)
+    }
+
+    fn ensure(&self, chunk: usize, pixel: usize, first: usize, base: usize, len: usize) {
+        use crate::runimage::{LazyShades, unit_to_u8};
+        use std::sync::atomic::Ordering::Relaxed;
+        let Some(done) = self.done.get(chunk) else {
+            return;
+        };
+        if done.load(Relaxed) {
+            return;
+        }
+        done.store(true, Relaxed);
+        let Some(slots) = self.slots.get(base..base + len) else {
+            return;
+        };
+        let (c, w) = (self.ctx, self.ctx.runs.width.max(1));
+        let Some(seg) = c.runs.segments.get(pixel) else {
+            return;
+        };
+        let ray = c.view.ray(pixel as u32 % w, pixel as u32 / w);
+        for (j, slot) in slots.iter().enumerate() {
+            if slot.load(Relaxed) == LazyShades::EMPTY {
+                let at = seg.first + (base + j - first) as i64;
+                let g = c.sampler.gradient(c.sampler.position(&ray, at));
+                let (d, s) = c.shader.factors(g);
+                slot.store(
+                    ((unit_to_u8(d) as u16) << 8) | unit_to_u8(s) as u16,
+                    Relaxed,
+                );
+            }
+        }
     }
 }
 
@@ -824,6 +951,9 @@ impl<T: PieceId> Classify<T> for Lit<'_> {
 struct Ray<'a, T> {
     ids: &'a [T],
     first: usize,
+    pixel: usize,
+    /// Index of the ray's first chunk among all chunks.
+    chunk0: usize,
 }
 
 /// One ray from cached pieces, combining cached chunk composites.
@@ -866,6 +996,7 @@ fn exact_pixel<T: PieceId>(
         }
         let base = ray.first + k * CHUNK;
         if stale || c[3].is_nan() {
+            cls.ensure(ray.chunk0 + k, ray.pixel, ray.first, base, piece.len());
             *c = chunk_composite(cls, base, piece);
             *pieces += piece.len();
         }

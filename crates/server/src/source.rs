@@ -160,6 +160,9 @@ impl FrameSource for EngineSource {
                 ..Default::default()
             },
             max_bytes: opts.max_bytes as u64,
+            // Shades are computed as rays first reach them: the rebuild after an orbit skips
+            // the gradients of everything the TF hides, and the exact cache keeps them.
+            lazy_shading: true,
             ..Default::default()
         };
         let t = Instant::now();
@@ -179,7 +182,9 @@ impl FrameSource for EngineSource {
             samples: runs.stats.samples,
         };
         self.max_bytes = opts.max_bytes;
-        self.engine = Some(ModeRenderer::new(runs));
+        let mut mr = ModeRenderer::new(runs);
+        mr.engine_mut().attach_volume(self.vol.clone());
+        self.engine = Some(mr);
         Ok(stats)
     }
 
