@@ -565,6 +565,18 @@ impl Engine {
         Ok((img.clone(), stats))
     }
 
+    /// The exact cache's frame, with the time since `start` and the cache size.
+    fn exact_frame(
+        &self,
+        start: std::time::Instant,
+        mut stats: FrameStats,
+    ) -> Result<(&Image, FrameStats)> {
+        stats.seconds = start.elapsed().as_secs_f64();
+        stats.cache_bytes = self.cache_bytes();
+        let img = self.exact.as_ref().and_then(|e| e.image());
+        Ok((img.ok_or_else(|| Error::Invalid("no frame".into()))?, stats))
+    }
+
     /// As [`Engine::render`], but the image is borrowed: `exact` updates its image in place,
     /// and a caller that only reads the frame (to encode or compare it) need not copy it.
     pub fn render_frame(
@@ -631,20 +643,11 @@ impl Engine {
                     .as_mut()
                     .ok_or_else(|| Error::Invalid("no exact cache".into()))?
                     .render(lut, Some(c), None, (w, h), ert, &mut stats)?;
-                stats.seconds = start.elapsed().as_secs_f64();
-                stats.cache_bytes = self.cache_bytes();
-                let img = self.exact.as_ref().and_then(|e| e.image());
-                return Ok((img.ok_or_else(|| Error::Invalid("no frame".into()))?, stats));
+                return self.exact_frame(start, stats);
             }
             (Strategy::Exact, Some(c)) if self.runs.lazy.is_some() => {
                 let r = &self.runs;
-                let vol = self.volume.as_deref().ok_or_else(|| {
-                    Error::Invalid("lazy shading needs the volume (attach_volume)".into())
-                })?;
-                let sampler = crate::sampler::Sampler::new(vol, r.options.settings.step)?;
-                let view = r.camera.view(vol.extent())?;
-                let lighting = r.options.settings.shading.clone().unwrap_or_default();
-                let shader = crate::shading::Shader::new(&lighting, &view);
+                let (sampler, view, shader) = lazy_shader(self.volume.as_deref(), r)?;
                 let lazy = crate::exact::LazyShading {
                     sampler: &sampler,
                     view: &view,
@@ -658,10 +661,7 @@ impl Engine {
                     .as_mut()
                     .ok_or_else(|| Error::Invalid("no exact cache".into()))?
                     .render(lut, Some(c), Some(&lazy), (w, h), ert, &mut stats)?;
-                stats.seconds = start.elapsed().as_secs_f64();
-                stats.cache_bytes = self.cache_bytes();
-                let img = self.exact.as_ref().and_then(|e| e.image());
-                return Ok((img.ok_or_else(|| Error::Invalid("no frame".into()))?, stats));
+                return self.exact_frame(start, stats);
             }
             (Strategy::Decode | Strategy::Exact | Strategy::Table, Some(c)) => {
                 // Two unsynchronised run streams make cached composites ambiguous (paper §4);
@@ -673,13 +673,7 @@ impl Engine {
                 match &r.lazy {
                     None => per_pixel(w, h, |i| shaded_pixel(r, i, lut, &vis, ert, c, skip)),
                     Some(lazy) => {
-                        let vol = self.volume.as_deref().ok_or_else(|| {
-                            Error::Invalid("lazy shading needs the volume (attach_volume)".into())
-                        })?;
-                        let sampler = crate::sampler::Sampler::new(vol, r.options.settings.step)?;
-                        let view = r.camera.view(vol.extent())?;
-                        let lighting = r.options.settings.shading.clone().unwrap_or_default();
-                        let shader = crate::shading::Shader::new(&lighting, &view);
+                        let (sampler, view, shader) = lazy_shader(self.volume.as_deref(), r)?;
                         per_pixel(w, h, |i| {
                             let ray = view.ray(i as u32 % w, i as u32 / w);
                             let off = lazy.offsets[i] as usize..lazy.offsets[i + 1] as usize;
@@ -726,16 +720,31 @@ impl Engine {
                     .as_mut()
                     .ok_or_else(|| Error::Invalid("no exact cache".into()))?
                     .render(lut, None, None, (w, h), ert, &mut stats)?;
-                stats.seconds = start.elapsed().as_secs_f64();
-                stats.cache_bytes = self.cache_bytes();
-                let img = self.exact.as_ref().and_then(|e| e.image());
-                return Ok((img.ok_or_else(|| Error::Invalid("no frame".into()))?, stats));
+                return self.exact_frame(start, stats);
             }
         };
         stats.seconds = start.elapsed().as_secs_f64();
         stats.cache_bytes = self.cache_bytes();
         Ok((&*self.frame.insert(image), stats))
     }
+}
+
+/// The sampler, view and shader that shade samples of `runs` lazily, from `vol`.
+fn lazy_shader<'v>(
+    vol: Option<&'v crate::volume::Volume>,
+    runs: &RunImage,
+) -> Result<(
+    crate::sampler::Sampler<'v>,
+    crate::camera::View,
+    crate::shading::Shader,
+)> {
+    let vol =
+        vol.ok_or_else(|| Error::Invalid("lazy shading needs the volume (attach_volume)".into()))?;
+    let sampler = crate::sampler::Sampler::new(vol, runs.options.settings.step)?;
+    let view = runs.camera.view(vol.extent())?;
+    let lighting = runs.options.settings.shading.clone().unwrap_or_default();
+    let shader = crate::shading::Shader::new(&lighting, &view);
+    Ok((sampler, view, shader))
 }
 
 /// What a walk over one ray's density runs does with them.

@@ -1032,8 +1032,14 @@ fn chunk_composite<T: PieceId>(cls: &impl Classify<T>, base: usize, piece: &[T])
         a0.then(&a3);
         return a0.rgba();
     }
+    chain(cls, base, piece)
+}
+
+/// The composite of `ids` (starting at index `base`) in one multiply chain.
+#[inline(always)]
+fn chain<T: PieceId>(cls: &impl Classify<T>, base: usize, ids: &[T]) -> [f32; 4] {
     let mut a = TAccum::new();
-    for (k, &id) in piece.iter().enumerate() {
+    for (k, &id) in ids.iter().enumerate() {
         a.add(cls.get(base + k, id));
     }
     a.rgba()
@@ -1054,11 +1060,7 @@ fn finish_chunk<T: PieceId>(
     const PART: usize = CHUNK / 4;
     for (j, part) in ids.chunks(PART).enumerate() {
         let at = base + j * PART;
-        let mut a = TAccum::new();
-        for (k, &id) in part.iter().enumerate() {
-            a.add(cls.get(at + k, id));
-        }
-        let c = a.rgba();
+        let c = chain(cls, at, part);
         if acc.alpha_with(c) < ert {
             acc.add(c);
         } else if add_pieces(p, cls, at, part, lut, ert, acc) {
