@@ -14,7 +14,13 @@
 //!
 //! Each ray's pieces are grouped in chunks of [`CHUNK`], each with a 64-bin mask of the values
 //! its pieces cover. A TF edit recomputes only the chunks whose masks meet the changed value
-//! range, and pixels whose whole ray misses it keep their colour.
+//! range, chunks outside the TF's visible bins are skipped unread, and pixels whose whole ray
+//! misses the change keep their colour. Pieces are composited in transmittance form
+//! (`[r, g, b, 1 − α]`), so the loop-carried work per piece is one multiply.
+//!
+//! Shaded run images keep every sample as a piece (a POLY's shade varies along it), lit from
+//! its stored (diffuse, specular) bytes; lazily shaded ones shade a chunk's samples from the
+//! volume the first time the chunk is composited. The chunk cache then works as unshaded.
 
 use crate::codec::{PolyIter, Run, Runs};
 use crate::compositor::Accum;
