@@ -401,6 +401,8 @@ impl Assemble<'_> {
             chunk_masks: Vec::new(),
         };
         let mut at = 0usize;
+        // One ray's shade factors, decoded into buffers reused along the row.
+        let (mut diffuse, mut specular) = (Vec::new(), Vec::new());
         for (x, &len) in row.lens.iter().enumerate() {
             let tokens = &row.tokens[at..at + len as usize];
             at += len as usize;
@@ -439,17 +441,15 @@ impl Assemble<'_> {
             let n = out.ids.len() - before;
             if let Some(sh) = shade {
                 let i = y * self.runs.width as usize + x;
-                let dec = |st: &crate::runimage::Streams| {
-                    crate::codec::decode(st.get(i), crate::codec::Width::U8, (0, 255), n)
-                };
-                let (d, sp) = (dec(&sh.diffuse)?, dec(&sh.specular)?);
-                if d.len() != n || sp.len() != n {
+                decode_shades(sh.diffuse.get(i), &mut diffuse)?;
+                decode_shades(sh.specular.get(i), &mut specular)?;
+                if diffuse.len() != n || specular.len() != n {
                     return Err(Error::Invalid(
                         "shade runs do not match the density runs".into(),
                     ));
                 }
                 out.shades
-                    .extend(d.iter().zip(&sp).map(|(&a, &b)| [a as u8, b as u8]));
+                    .extend(diffuse.iter().zip(&specular).map(|(&a, &b)| [a, b]));
             }
             out.lens.push(n as u64);
             out.masks.push(mask);
@@ -458,6 +458,22 @@ impl Assemble<'_> {
         }
         Ok(out)
     }
+}
+
+/// Decodes one ray's stream of 8-bit shade factors into `out`.
+fn decode_shades(bytes: &[u8], out: &mut Vec<u8>) -> Result<()> {
+    out.clear();
+    let (first, mut it) = Runs::new(bytes, crate::codec::Width::U8, (0, 255))?;
+    out.extend(first.map(|f| f as u8));
+    while let Some(r) = it.next_run()? {
+        match r {
+            Run::Poly { start, end, len } => {
+                out.extend(PolyIter::new(start, end, len as i32).map(|v| v as u8))
+            }
+            Run::List { bytes, .. } => out.extend_from_slice(bytes),
+        }
+    }
+    Ok(())
 }
 
 /// Entries a cache needs: with 16-bit ids, all 65536 (see [`State::entries`]).
