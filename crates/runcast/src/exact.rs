@@ -1133,6 +1133,68 @@ fn add_pieces<T: PieceId>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::camera::Camera;
+    use crate::codec::Encoder;
+    use crate::engine::{Engine, Strategy};
+    use crate::runimage::{BuildOptions, no_progress};
+    use crate::transfer::{LutContext, TransferFunction, Units};
+    use crate::volume::{Scalars, Volume};
+    use proptest::prelude::*;
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(24))]
+        /// Random 16-bit volumes, codec settings, dictionary budgets and TF sequences: `exact`
+        /// stays within 1/255 of decoding every sample.
+        #[test]
+        fn exact_matches_decode_on_random_volumes(
+            seed in any::<u64>(),
+            range in 1u16..4096,
+            smooth_field in any::<bool>(),
+            threshold in 0u32..12,
+            knots in any::<bool>(),
+            budget in prop_oneof![Just(0usize), Just(3), Just(64), Just(usize::MAX)],
+            tfs in proptest::collection::vec(proptest::collection::vec((0.0f64..1.0, 0.0f64..1.0), 2..5), 1..5),
+        ) {
+            let n = 10usize;
+            let mut x = seed | 1;
+            let data: Vec<u16> = (0..n * n * n)
+                .map(|i| {
+                    x ^= x << 13;
+                    x ^= x >> 7;
+                    x ^= x << 17;
+                    let noise = (x % (range as u64 + 1)) as u16;
+                    // A smooth field plus noise gives long POLYs as well as LISTs.
+                    if smooth_field { ((i % n) as u16 * range / n as u16).saturating_add(noise / 8) } else { noise }
+                })
+                .collect();
+            let vol = Volume::new([n, n, n], [1.0; 3], Scalars::U16(data)).unwrap();
+            let cam = Camera { width: 14, height: 12, azimuth: 30.0, elevation: 20.0, ..Default::default() };
+            let opts = BuildOptions {
+                threshold,
+                encoder: if knots { Encoder::Knots } else { Encoder::Greedy },
+                ..Default::default()
+            };
+            let runs = RunImage::build(&vol, &cam, &opts, &no_progress).unwrap();
+            let ctx = LutContext::new(&vol, runs.step_ratio);
+            let mut e = Engine::new(runs);
+            e.set_dictionary_budget(budget);
+            for pts in tfs {
+                let mut opacity: Vec<[f64; 2]> = pts.iter().map(|&(x, a)| [x, a]).collect();
+                opacity.sort_by(|a, b| a[0].total_cmp(&b[0]));
+                let tf = TransferFunction {
+                    name: String::new(),
+                    units: Units::Relative,
+                    opacity,
+                    color: vec![[0.0, 1.0, 0.3, 0.1], [1.0, 0.2, 0.5, 1.0]],
+                    shading: None,
+                };
+                let lut = Lut::new(&tf, &ctx);
+                let (got, _) = e.render(&lut, Strategy::Exact, None).unwrap();
+                let (want, _) = e.render(&lut, Strategy::Decode, None).unwrap();
+                prop_assert!(got.max_diff(&want) <= 1.0 / 255.0, "{}", got.max_diff(&want));
+            }
+        }
+    }
 
     #[test]
     fn bin_masks_cover_their_interval() {
