@@ -865,6 +865,15 @@ fn samples_pixel(
     acc.rgba()
 }
 
+/// Whether every value of a POLY from `s` to `e` is transparent under `lut`, from its
+/// visible-value prefix counts `vis` ([`Lut::visible_prefix`]).
+#[inline(always)]
+fn transparent_poly(lut: &Lut, vis: &[u32], s: i32, e: i32) -> bool {
+    let dmin = lut.domain.min;
+    let (lo, hi) = ((s.min(e) - dmin) as usize, (s.max(e) - dmin) as usize);
+    vis[hi + 1] == vis[lo]
+}
+
 /// Shaded samples: the shade streams are walked in step with the densities. Transparent
 /// samples only advance them, in bulk when the next visible sample comes (`pending`), and with
 /// `skip` a POLY whose whole value interval is transparent is passed over at once.
@@ -902,9 +911,7 @@ impl RunVisitor for Shaded<'_> {
     }
     #[inline(always)]
     fn poly(&mut self, _acc: &mut Accum, s: i32, e: i32, len: i32) -> bool {
-        let dmin = self.lut.domain.min;
-        let (lo, hi) = ((s.min(e) - dmin) as usize, (s.max(e) - dmin) as usize);
-        let transparent = self.skip && self.vis[hi + 1] == self.vis[lo];
+        let transparent = self.skip && transparent_poly(self.lut, self.vis, s, e);
         if transparent {
             self.pending += len as u32;
         }
@@ -963,9 +970,7 @@ impl RunVisitor for LazyShaded<'_> {
     }
     #[inline(always)]
     fn poly(&mut self, _acc: &mut Accum, s: i32, e: i32, len: i32) -> bool {
-        let dmin = self.lut.domain.min;
-        let (lo, hi) = ((s.min(e) - dmin) as usize, (s.max(e) - dmin) as usize);
-        let transparent = self.skip && self.vis[hi + 1] == self.vis[lo];
+        let transparent = self.skip && transparent_poly(self.lut, self.vis, s, e);
         if transparent {
             self.idx += len as usize;
         }
