@@ -96,7 +96,7 @@ function readSettings() {
     encoder: f.encoder.value, smoothing: f.smoothing.value,
     ambient: num('ambient', d.ambient), diffuse: num('diffuse', d.diffuse),
     specular: num('specular', d.specular), shininess: num('shininess', d.shininess),
-    light, png: f.png.checked, background: hexToRgb(f.background.value),
+    light, png: f.png.checked, partial_frames: true, background: hexToRgb(f.background.value),
     attenuated: f.attenuated.checked,
     merge_weight: optNum(f.merge_weight.value, (w) => w >= 0 && w <= 1),
     window: readWindow(f),
@@ -368,6 +368,11 @@ async function paint(buf) {
   let src;
   if (kind === 1) {
     src = await createImageBitmap(new Blob([new Uint8Array(buf, 16)], { type: 'image/png' }));
+  } else if (kind === 2) {
+    // Only the rectangle that changed, over the full frame shown before it.
+    if (buf.byteLength !== 20 + w * h * 4) return;
+    const x0 = dv.getUint16(16, true), y0 = dv.getUint16(18, true);
+    if (w > 0 && h > 0) ctx.putImageData(new ImageData(new Uint8ClampedArray(buf, 20), w, h), x0, y0);
   } else {
     if (buf.byteLength !== 16 + w * h * 4) return;
     const img = new ImageData(new Uint8ClampedArray(buf, 16), w, h);
@@ -386,7 +391,9 @@ async function paint(buf) {
   }
   state.frames++;
   if (preview) state.previews++; else state.fullFrames++;
-  state.lastFrame = { version, width: w, height: h, preview };
+  // A rectangle updates the full frame: the frame shown keeps the canvas size.
+  const [fw, fh] = kind === 2 ? [frame.width, frame.height] : [w, h];
+  state.lastFrame = { version, width: fw, height: fh, preview };
   frame.dataset.version = String(version);
   frame.dataset.kind = preview ? 'preview' : 'full';
   $('badge').classList.toggle('hidden', !preview);
@@ -403,7 +410,7 @@ async function paint(buf) {
       $('st-latency').textContent = `latency ${ms.toFixed(0)} ms${preview ? ' (preview)' : ''}`;
     });
   }
-  $('st-frame').textContent = `${w}×${h}${preview ? ' preview' : ''} · v${version}`;
+  $('st-frame').textContent = `${fw}×${fh}${preview ? ' preview' : ''} · v${version}`;
 }
 
 const r3 = (x) => +Number(x).toFixed(3);

@@ -62,6 +62,9 @@ pub struct ViewSettings {
     pub strategy: Strategy,
     /// Send frames as PNG instead of raw RGBA (for remote use).
     pub png: bool,
+    /// The page can apply [`KIND_RGBA_RECT`] frames: after a full raw frame of the same size,
+    /// only the rectangle of pixels that changed is sent.
+    pub partial_frames: bool,
     /// Background colour the frame is composited over, 0..1.
     pub background: [f32; 3],
     /// MIP and MinIP: weight the colour by the TF's opacity ("attenuated MIP").
@@ -93,6 +96,7 @@ impl Default for ViewSettings {
             height: 512,
             strategy: Strategy::Exact,
             png: false,
+            partial_frames: false,
             background: [0.0, 0.0, 0.0],
             attenuated: false,
             window: None,
@@ -361,6 +365,9 @@ pub fn parse(text: &str, max_side: u32) -> Result<ClientMsg, ParseError> {
 /// Pixel encoding of a binary frame.
 pub const KIND_RGBA: u8 = 0;
 pub const KIND_PNG: u8 = 1;
+/// Raw RGBA of a rectangle of the previous frame: the payload starts with its left and top
+/// (u16 LE each); the header's width and height are the rectangle's.
+pub const KIND_RGBA_RECT: u8 = 2;
 /// Flag: a reduced-resolution preview, not the full frame.
 pub const FLAG_PREVIEW: u8 = 1;
 pub const HEADER_LEN: usize = 16;

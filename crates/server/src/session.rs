@@ -3,7 +3,9 @@
 //! the work queued per page is bounded by one TF, one settings and one camera whatever the
 //! client sends, and frames are only ever made for the newest state.
 
-use crate::protocol::{FLAG_PREVIEW, FrameHeader, HEADER_LEN, KIND_PNG, KIND_RGBA, ViewSettings};
+use crate::protocol::{
+    FLAG_PREVIEW, FrameHeader, HEADER_LEN, KIND_PNG, KIND_RGBA, KIND_RGBA_RECT, ViewSettings,
+};
 use crate::source::{BuildSettings, BuildStats, FrameSource, preview};
 use axum::extract::ws::Message;
 use runcast::{Camera, Image, TransferFunction, Volume};
@@ -119,6 +121,9 @@ struct Worker {
     failed: Option<BuildKey>,
     /// When the worker took the changes the next frame answers.
     taken_at: Instant,
+    /// The last full-resolution raw frame the page shows (width, height, RGBA), which a
+    /// rectangle frame updates; `None` after a preview or a PNG.
+    shown_rgba: Option<(u32, u32, Vec<u8>)>,
 }
 
 impl Worker {
@@ -140,6 +145,7 @@ impl Worker {
             shown: None,
             failed: None,
             taken_at: Instant::now(),
+            shown_rgba: None,
         }
     }
 
@@ -354,7 +360,8 @@ impl Worker {
         }
     }
 
-    /// The frame message for `img`: header and RGBA or PNG bytes.
+    /// The frame message for `img`: header and RGBA or PNG bytes, or only the rectangle that
+    /// changed since the frame the page shows, when it takes those.
     fn encode_frame(&self, img: &Image, is_preview: bool) -> Encoded {
         let t = Instant::now();
         let bg = self.settings.background;
@@ -370,18 +377,33 @@ impl Worker {
         } else {
             None
         };
-        let bytes = match png {
+        let (bytes, keep) = match png {
             Some(p) => {
                 header.kind = KIND_PNG;
-                header.encode(&p)
+                (header.encode(&p), None)
             }
-            // Raw RGBA straight behind the header: one buffer, converted in parallel.
-            None => rgba_frame(&header, img, bg),
+            None if is_preview || !self.settings.partial_frames => {
+                // Raw RGBA straight behind the header: one buffer, converted in parallel.
+                (rgba_frame(&header, img, bg), None)
+            }
+            None => {
+                let mut rgba = vec![0; img.pixels.len() * 4];
+                rgba_into(&mut rgba, img, bg);
+                let fits = img.width <= u16::MAX as u32 && img.height <= u16::MAX as u32;
+                let bytes = match &self.shown_rgba {
+                    Some((w, h, old)) if (*w, *h) == (img.width, img.height) && fits => {
+                        rect_frame(header, old, &rgba)
+                    }
+                    _ => header.encode(&rgba),
+                };
+                (bytes, Some((img.width, img.height, rgba)))
+            }
         };
         Encoded {
             bytes,
             size: (img.width, img.height),
             encode_ms: t.elapsed().as_secs_f64() * 1e3,
+            keep,
         }
     }
 
@@ -403,6 +425,7 @@ impl Worker {
     ) -> Result<(), ()> {
         let n_bytes = e.bytes.len();
         self.shown = Some((self.version, !is_preview));
+        self.shown_rgba = e.keep;
         self.out
             .blocking_send(Message::Binary(e.bytes.into()))
             .map_err(|_| ())?;
@@ -433,21 +456,67 @@ struct Encoded {
     bytes: Vec<u8>,
     size: (u32, u32),
     encode_ms: f64,
+    /// The full RGBA frame the page shows once this message is applied.
+    keep: Option<(u32, u32, Vec<u8>)>,
+}
+
+/// A [`KIND_RGBA_RECT`] message: the smallest rectangle of `new` that differs from `old`
+/// (both full RGBA frames of `header`'s size), empty when nothing changed.
+fn rect_frame(mut header: FrameHeader, old: &[u8], new: &[u8]) -> Vec<u8> {
+    let (w, h) = (header.width as usize, header.height as usize);
+    let row = w * 4;
+    let differs = |y: usize| old[y * row..(y + 1) * row] != new[y * row..(y + 1) * row];
+    let (mut y0, mut y1) = (0, h);
+    while y0 < h && !differs(y0) {
+        y0 += 1;
+    }
+    while y1 > y0 && !differs(y1 - 1) {
+        y1 -= 1;
+    }
+    let (mut x0, mut x1) = (w, 0);
+    for y in y0..y1 {
+        let (a, b) = (&old[y * row..(y + 1) * row], &new[y * row..(y + 1) * row]);
+        let px = |x: usize| a[x * 4..x * 4 + 4] != b[x * 4..x * 4 + 4];
+        if let Some(first) = (0..x0.min(w)).find(|&x| px(x)) {
+            x0 = first;
+        }
+        if let Some(last) = (x1..w).rev().find(|&x| px(x)) {
+            x1 = last + 1;
+        }
+    }
+    if y0 >= y1 || x0 >= x1 {
+        (x0, x1, y0, y1) = (0, 0, 0, 0);
+    }
+    header.kind = KIND_RGBA_RECT;
+    header.width = (x1 - x0) as u32;
+    header.height = (y1 - y0) as u32;
+    let mut payload = Vec::with_capacity(4 + (x1 - x0) * (y1 - y0) * 4);
+    payload.extend_from_slice(&(x0 as u16).to_le_bytes());
+    payload.extend_from_slice(&(y0 as u16).to_le_bytes());
+    for y in y0..y1 {
+        payload.extend_from_slice(&new[y * row + x0 * 4..y * row + x1 * 4]);
+    }
+    header.encode(&payload)
 }
 
 /// The header, then the image as 8-bit RGBA over `bg` (the same bytes as
 /// [`Image::to_rgba8`]) in the same allocation, so the frame is never copied. Rows are
 /// converted in parallel: the render has just finished, so the pool is free.
 fn rgba_frame(header: &FrameHeader, img: &Image, bg: [f32; 3]) -> Vec<u8> {
-    use rayon::prelude::*;
     let mut out = Vec::with_capacity(HEADER_LEN + img.pixels.len() * 4);
     out.extend_from_slice(&header.encode(&[]));
     let at = out.len();
     out.resize(at + img.pixels.len() * 4, 0);
+    rgba_into(&mut out[at..], img, bg);
+    out
+}
+
+/// `img` as 8-bit RGBA over `bg` into `out`, rows in parallel.
+fn rgba_into(out: &mut [u8], img: &Image, bg: [f32; 3]) {
+    use rayon::prelude::*;
     let u = runcast::image::to_u8;
     let w = img.width.max(1) as usize;
-    out[at..]
-        .par_chunks_mut(w * 4)
+    out.par_chunks_mut(w * 4)
         .zip(img.pixels.par_chunks(w))
         .for_each(|(row, px)| {
             for (o, p) in row.chunks_exact_mut(4).zip(px) {
@@ -460,12 +529,47 @@ fn rgba_frame(header: &FrameHeader, img: &Image, bg: [f32; 3]) -> Vec<u8> {
                 ]);
             }
         });
-    out
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn rect_frames_carry_the_changed_rectangle() {
+        let (w, h) = (20u32, 10u32);
+        let old: Vec<u8> = (0..w * h * 4).map(|i| (i % 251) as u8).collect();
+        let mut new = old.clone();
+        for (x, y) in [(3usize, 2usize), (15, 6), (7, 4)] {
+            new[(y * w as usize + x) * 4 + 1] ^= 0xff;
+        }
+        let header = FrameHeader {
+            version: 9,
+            width: w,
+            height: h,
+            kind: KIND_RGBA,
+            flags: 0,
+        };
+        let m = rect_frame(header, &old, &new);
+        let get = |at: usize| u32::from_le_bytes(m[at..at + 4].try_into().unwrap());
+        assert_eq!((get(0), get(4), get(8), m[12]), (9, 13, 5, KIND_RGBA_RECT));
+        let (x0, y0) = (
+            u16::from_le_bytes([m[16], m[17]]) as usize,
+            u16::from_le_bytes([m[18], m[19]]) as usize,
+        );
+        assert_eq!((x0, y0), (3, 2));
+        // Applying the rectangle to the old frame gives the new one.
+        let mut applied = old.clone();
+        let rw = 13 * 4;
+        for (r, row) in m[20..].chunks(rw).enumerate() {
+            let at = ((y0 + r) * w as usize + x0) * 4;
+            applied[at..at + rw].copy_from_slice(row);
+        }
+        assert_eq!(applied, new);
+        // Nothing changed: an empty rectangle.
+        let e = rect_frame(header, &old, &old);
+        assert_eq!((e.len(), e[4..12].to_vec()), (20, vec![0; 8]));
+    }
 
     #[test]
     fn rgba_frame_matches_to_rgba8() {
