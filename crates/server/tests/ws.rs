@@ -2,7 +2,7 @@
 
 use futures_util::{SinkExt, StreamExt};
 use runcast_server::protocol::{
-    FLAG_PREVIEW, FrameHeader, HEADER_LEN, KIND_PNG, KIND_RGBA, ViewSettings,
+    FLAG_PREVIEW, FrameHeader, HEADER_LEN, KIND_PNG, KIND_RGBA, KIND_RGBA_RECT, ViewSettings,
 };
 use runcast_server::{Server, ServerConfig};
 use serde_json::{Value, json};
@@ -180,6 +180,57 @@ async fn hello_first_frame_and_versions() {
     send(&mut ws, m).await;
     let (_, p, _) = full_frame(&mut ws, 5).await;
     assert_ne!(p, last);
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn rectangle_frames_rebuild_the_full_frames() {
+    let s = server().await;
+    let (mut a, mut b) = (connect(&s).await, connect(&s).await);
+    hello_and_first(&mut a).await;
+    hello_and_first(&mut b).await;
+    let mut m = serde_json::to_value(ViewSettings {
+        width: SIDE,
+        height: SIDE,
+        partial_frames: true,
+        ..Default::default()
+    })
+    .unwrap();
+    m["type"] = "settings".into();
+    m["version"] = 1.into();
+    send(&mut a, m).await;
+    let (h, mut canvas, _) = full_frame(&mut a, 1).await;
+    assert_eq!(h.kind, KIND_RGBA, "the first frame is whole");
+    let mut rects = 0;
+    // Small and large edits, and one that changes nothing.
+    for (v, peak) in [(2u32, 0.3), (3, 0.31), (4, 0.31), (5, 0.9), (6, 0.05)] {
+        send(&mut a, tf(v, peak)).await;
+        send(&mut b, tf(v, peak)).await;
+        let (h, p, _) = full_frame(&mut a, v).await;
+        let (_, want, _) = full_frame(&mut b, v).await;
+        if h.kind == KIND_RGBA {
+            canvas = p;
+        } else {
+            assert_eq!(h.kind, KIND_RGBA_RECT);
+            rects += 1;
+            let (x0, y0) = (
+                u16::from_le_bytes([p[0], p[1]]) as usize,
+                u16::from_le_bytes([p[2], p[3]]) as usize,
+            );
+            let (w, hh) = (h.width as usize, h.height as usize);
+            assert_eq!(p.len(), 4 + w * hh * 4);
+            assert!(x0 + w <= SIDE as usize && y0 + hh <= SIDE as usize);
+            for r in 0..hh {
+                let at = ((y0 + r) * SIDE as usize + x0) * 4;
+                canvas[at..at + w * 4].copy_from_slice(&p[4 + r * w * 4..4 + (r + 1) * w * 4]);
+            }
+            if v == 4 {
+                assert_eq!((w, hh), (0, 0), "an unchanged frame sends no pixels");
+            }
+        }
+        assert_eq!(canvas, want, "version {v}");
+    }
+    assert!(rects >= 4, "{rects} rectangle frames");
     s.stop();
 }
 
