@@ -1068,7 +1068,8 @@ fn chain<T: PieceId>(cls: &impl Classify<T>, base: usize, ids: &[T]) -> [f32; 4]
 }
 
 /// Composites a chunk in which the ray becomes opaque: whole parts of it while they leave the
-/// ray short of `ert`, then the part that ends it piece by piece.
+/// ray short of `ert`, then the part that ends it piece by piece. The piece that ends the ray
+/// is expanded so the ray stops at the same sample as when every sample is decoded.
 #[inline]
 fn finish_chunk<T: PieceId>(
     p: &Pieces,
@@ -1085,47 +1086,32 @@ fn finish_chunk<T: PieceId>(
         let c = chain(cls, at, part);
         if acc.alpha_with(c) < ert {
             acc.add(c);
-        } else if add_pieces(p, cls, at, part, lut, ert, acc) {
-            return true;
-        }
-    }
-    false
-}
-
-/// Composites pieces until the ray is opaque; the piece that ends it is expanded so the ray
-/// stops at the same sample as when every sample is decoded.
-#[inline]
-fn add_pieces<T: PieceId>(
-    p: &Pieces,
-    cls: &impl Classify<T>,
-    base: usize,
-    ids: &[T],
-    lut: &Lut,
-    ert: f32,
-    acc: &mut Accum,
-) -> bool {
-    for (k, &id) in ids.iter().enumerate() {
-        let t = cls.get(base + k, id);
-        if t.w >= 1.0 {
             continue;
         }
-        let e = [t.x, t.y, t.z, 1.0 - t.w];
-        if acc.alpha_with(e) >= ert {
-            // Only unshaded caches have dictionary POLYs.
-            if id.idx() >= p.dlen as usize {
-                let q = p.polys[id.idx() - p.dlen as usize];
-                for v in PolyIter::new(q.start, q.end, q.len as i32) {
-                    acc.add(lut.get(v));
-                    if acc.alpha() >= ert {
-                        break;
-                    }
-                }
-            } else {
-                acc.add(e);
+        for (k, &id) in part.iter().enumerate() {
+            let t = cls.get(at + k, id);
+            if t.w >= 1.0 {
+                continue;
             }
-            return true;
+            let e = [t.x, t.y, t.z, 1.0 - t.w];
+            if acc.alpha_with(e) >= ert {
+                // Only unshaded caches have dictionary POLYs.
+                if id.idx() >= p.dlen as usize {
+                    let q = p.polys[id.idx() - p.dlen as usize];
+                    for v in PolyIter::new(q.start, q.end, q.len as i32) {
+                        acc.add(lut.get(v));
+                        if acc.alpha() >= ert {
+                            break;
+                        }
+                    }
+                } else {
+                    acc.add(e);
+                }
+                return true;
+            }
+            acc.add(e);
         }
-        acc.add(e);
+        // Rounding left the ray just short: on with the next part.
     }
     false
 }

@@ -799,6 +799,19 @@ mod tests {
             pixels: rays(r).iter().map(|s| f(s)).collect(),
         }
     }
+    /// Two images combined channel by channel.
+    fn zip_images(a: &Image, b: &Image, f: impl Fn(f32, f32) -> f32) -> Image {
+        Image {
+            width: a.width,
+            height: a.height,
+            pixels: a
+                .pixels
+                .iter()
+                .zip(&b.pixels)
+                .map(|(p, q)| std::array::from_fn(|c| f(p[c], q[c])))
+                .collect(),
+        }
+    }
     fn close(a: &Image, b: &Image, what: &str) {
         assert!(
             b.pixels.iter().any(|p| p[3] > 0.05),
@@ -938,30 +951,12 @@ mod tests {
             let add = mr
                 .render(&Mode::Merge { weight: None }, &a, Some(&b))
                 .unwrap();
-            let want = Image {
-                width: r.width,
-                height: r.height,
-                pixels: img_a
-                    .pixels
-                    .iter()
-                    .zip(&img_b.pixels)
-                    .map(|(p, q)| std::array::from_fn(|c| (p[c] + q[c]).min(1.0)))
-                    .collect(),
-            };
+            let want = zip_images(&img_a, &img_b, |p, q| (p + q).min(1.0));
             close(&add, &want, "merge add");
             let bl = mr
                 .render(&Mode::Merge { weight: Some(0.25) }, &a, Some(&b))
                 .unwrap();
-            let want = Image {
-                width: r.width,
-                height: r.height,
-                pixels: img_a
-                    .pixels
-                    .iter()
-                    .zip(&img_b.pixels)
-                    .map(|(p, q)| std::array::from_fn(|c| 0.75 * p[c] + 0.25 * q[c]))
-                    .collect(),
-            };
+            let want = zip_images(&img_a, &img_b, |p, q| 0.75 * p + 0.25 * q);
             close(&bl, &want, "merge blend");
         }
         let mixed = mr.render(&Mode::Intermix, &a, Some(&b)).unwrap();
