@@ -2,7 +2,7 @@
 //! `PROFILE_SHADED=0.1` shades (with that shade error), `PROFILE_BUDGET=N` sets the exact
 //! strategy's dictionary budget, `PROFILE_EXACT_ONLY=1` skips `decode`, `PROFILE_TF=opaque`
 //! uses the mostly opaque TF, `PROFILE_ENCODER=knots` the knots encoder and
-//! `PROFILE_LAZY=1` lazy shading.
+//! `PROFILE_LAZY=1` lazy shading; `PROFILE_EACH=1` prints every frame's time.
 use runcast::engine::{Engine, Strategy};
 use runcast::runimage::{BuildOptions, RunImage, no_progress};
 use runcast::transfer::{TransferFunction, Units};
@@ -97,6 +97,9 @@ fn main() -> runcast::Result<()> {
             let lut = Lut::new(&tf(0.8 + 0.02 * i as f64), &ctx);
             let (_, st) = e.render_frame(&lut, s, coef)?;
             if i > 0 {
+                if std::env::var_os("PROFILE_EACH").is_some() {
+                    eprintln!("frame {:.3} ms", st.seconds * 1e3);
+                }
                 total.push(st.seconds * 1e3);
                 entries.push(st.entries_seconds * 1e3);
             } else {

@@ -132,6 +132,11 @@ pub(crate) struct Pieces {
     min_len: u32,
     /// Lazily shaded: every piece is a sample whose shade is in the run image's lazy slots.
     lazy: bool,
+    /// Unshaded caches pad every ray's last chunk to [`CHUNK`] pieces with this id, whose
+    /// entry stays transparent: every chunk then takes the full chunk's four-chain path, which
+    /// costs less than a short chunk's own. Shaded pieces are samples at fixed places in their
+    /// shade arrays, so shaded caches are not padded.
+    pad: Option<u32>,
 }
 
 /// One row of rays after the first pass: samples as LUT ids, POLYs as `dlen + k` for the
@@ -234,13 +239,17 @@ impl Pieces {
                     .map(|p| bin_mask(dmin, dlen, p.start.min(p.end), p.start.max(p.end))),
             )
             .collect();
+        let shaded = runs.shade.is_some() || runs.lazy.is_some();
+        let pad = (!shaded).then_some(total as u32);
+        let slots = total + pad.map_or(0, |_| 1);
         let env = Assemble {
             masks: &value_masks,
             dmin,
             dlen,
             runs,
+            pad,
         };
-        let (ids, rest) = if total <= 1 << 16 {
+        let (ids, rest) = if slots <= 1 << 16 {
             let (ids, rest) = env.run::<u16>(&rows, &remaps);
             (Ids::U16(ids), rest)
         } else {
@@ -261,6 +270,7 @@ impl Pieces {
             dlen,
             min_len,
             lazy: runs.lazy.is_some(),
+            pad,
         })
     }
 
@@ -353,6 +363,7 @@ struct Assemble<'a> {
     dmin: i32,
     dlen: u32,
     runs: &'a RunImage,
+    pad: Option<u32>,
 }
 
 impl Assemble<'_> {
@@ -368,13 +379,24 @@ impl Assemble<'_> {
             Err(e) => return (Vec::new(), Err(e)),
         };
         let n: usize = parts.iter().map(|p| p.lens.len()).sum();
-        let mut ids = Vec::with_capacity(parts.iter().map(|p| p.ids.len()).sum());
+        let mut ids: Vec<T> =
+            Vec::with_capacity(parts.iter().map(|p| p.ids.len()).sum::<usize>() + 64);
+        // Padded rays are whole chunks: started on a cache line, every chunk is on its own.
+        // The buffer is never reallocated, so the alignment holds.
+        let lead = match self.pad {
+            Some(pad) => {
+                let lead = ids.as_ptr().align_offset(64).min(63);
+                ids.resize(lead, T::from_u32(pad));
+                lead
+            }
+            None => 0,
+        };
         let mut offsets = Vec::with_capacity(n + 1);
         let mut chunk_off = Vec::with_capacity(n + 1);
         let mut masks = Vec::with_capacity(n);
         let mut chunk_masks = Vec::new();
         let mut shades = Vec::new();
-        offsets.push(0u64);
+        offsets.push(lead as u64);
         chunk_off.push(0u64);
         for p in parts {
             ids.extend_from_slice(&p.ids);
@@ -436,6 +458,10 @@ impl Assemble<'_> {
                 }
             }
             if in_chunk > 0 {
+                if let Some(pad) = self.pad {
+                    out.ids
+                        .extend(std::iter::repeat_n(T::from_u32(pad), CHUNK - in_chunk));
+                }
                 out.chunk_masks.push(cmask);
             }
             let n = out.ids.len() - before;
@@ -480,7 +506,7 @@ fn decode_shades(bytes: &[u8], out: &mut Vec<u8>) -> Result<()> {
 fn entry_slots(p: &Pieces) -> usize {
     match p.ids {
         Ids::U16(_) => 1 << 16,
-        Ids::U32(_) => p.dlen as usize + p.polys.len(),
+        Ids::U32(_) => p.dlen as usize + p.polys.len() + p.pad.map_or(0, |_| 1),
     }
 }
 
@@ -490,12 +516,14 @@ fn transmittance_form(e: [f32; 4]) -> Vec4 {
     Vec4::new(e[0], e[1], e[2], 1.0 - e[3])
 }
 
-/// Front-to-back compositing of pieces in transmittance form: one multiply carries the
-/// loop, and the colour lanes are summed beside it.
+/// Front-to-back compositing of pieces in transmittance form. The transmittance is kept in
+/// every lane, so one vector multiply gives both the colour to add and, in its last lane, the
+/// next transmittance: the loop carries one multiply and one shuffle. The accumulated colour's
+/// last lane is unused.
 #[derive(Clone, Copy)]
 struct TAccum {
     c: Vec4,
-    t: f32,
+    t: Vec4,
 }
 
 impl TAccum {
@@ -503,23 +531,39 @@ impl TAccum {
     fn new() -> Self {
         TAccum {
             c: Vec4::ZERO,
-            t: 1.0,
+            t: Vec4::ONE,
         }
     }
     #[inline(always)]
     fn add(&mut self, e: Vec4) {
-        self.c += self.t * e;
-        self.t *= e.w;
+        let p = self.t * e;
+        self.c += p;
+        self.t = Vec4::splat(p.w);
     }
     #[inline(always)]
     fn then(&mut self, b: &TAccum) {
         self.c += self.t * b.c;
         self.t *= b.t;
     }
+    /// Accumulated opacity.
+    #[inline(always)]
+    fn alpha(&self) -> f32 {
+        1.0 - self.t.w
+    }
+    /// The opacity after a piece (in transmittance form) would be added.
+    #[inline(always)]
+    fn alpha_with(&self, e: Vec4) -> f32 {
+        1.0 - self.t.w * e.w
+    }
+    /// Everything accumulated as one piece in transmittance form.
+    #[inline(always)]
+    fn piece(&self) -> Vec4 {
+        self.c.truncate().extend(self.t.w)
+    }
     /// Premultiplied colour and opacity.
     #[inline(always)]
     fn rgba(&self) -> [f32; 4] {
-        [self.c.x, self.c.y, self.c.z, 1.0 - self.t]
+        [self.c.x, self.c.y, self.c.z, 1.0 - self.t.w]
     }
 }
 
@@ -539,8 +583,9 @@ struct State {
     /// colour and transmittance (`1 − α`), so compositing a piece needs no subtraction. With
     /// 16-bit ids it is 65536 long, and indexing it by an id needs no bounds check.
     entries: Vec<Vec4>,
-    /// Composite of each ray chunk under `lut`; NaN opacity = to be computed.
-    chunks: Vec<[f32; 4]>,
+    /// Composite of each ray chunk under `lut` in transmittance form; NaN transmittance =
+    /// to be computed.
+    chunks: Vec<Vec4>,
     image: Image,
 }
 
@@ -583,9 +628,15 @@ impl ExactCache {
         let id = if runs.domain.len() <= 1 << 15 { 2 } else { 4 };
         let shade = if runs.shade.is_some() { 2 } else { 0 };
         let chunks = samples / CHUNK as u64 + pixels;
+        // Unshaded rays pad their last chunk.
+        let pads = if shade == 0 && runs.lazy.is_none() {
+            pixels * (CHUNK as u64 - 1) * id
+        } else {
+            0
+        };
         // Tokens of the first pass, ids, shades; chunk masks and composites; per-pixel
         // offsets, masks and image; the entry table.
-        samples * (4 + id + shade) + chunks * 24 + pixels * 40 + (1 << 16) * 16
+        samples * (4 + id + shade) + pads + chunks * 24 + pixels * 40 + (1 << 16) * 16
     }
 
     pub(crate) fn pieces(&self) -> &Pieces {
@@ -666,7 +717,7 @@ impl ExactCache {
                 entries: vec![[f32::NAN; 4]; dlen],
             },
             entries: vec![Vec4::W; entry_slots(p)],
-            chunks: vec![[f32::NAN; 4]; p.chunk_count()],
+            chunks: vec![Vec4::splat(f32::NAN); p.chunk_count()],
             image: Image::new(w, h),
         });
         let fresh = state.lut.entries.first().is_some_and(|e| e[0].is_nan());
@@ -825,6 +876,7 @@ fn composite_rows<T: PieceId>(
                 let chunks = &mut crow[c0 - base..c1 - base];
                 let ray = Ray {
                     ids: ray,
+                    all: ids,
                     first,
                     pixel: i,
                     chunk0: c0,
@@ -972,6 +1024,8 @@ impl<T: PieceId> Classify<T> for LazyLit<'_> {
 #[derive(Clone, Copy)]
 struct Ray<'a, T> {
     ids: &'a [T],
+    /// Every ray's ids, to prefetch from.
+    all: &'a [T],
     first: usize,
     pixel: usize,
     /// Index of the ray's first chunk among all chunks.
@@ -991,14 +1045,14 @@ fn exact_pixel<T: PieceId>(
     p: &Pieces,
     ray: Ray<'_, T>,
     masks: &[u64],
-    chunks: &mut [[f32; 4]],
+    chunks: &mut [Vec4],
     cls: &impl Classify<T>,
     lut: &Lut,
     ert: f32,
     bins: Bins,
     pieces: &mut usize,
 ) -> [f32; 4] {
-    let mut acc = Accum::default();
+    let mut acc = TAccum::new();
     let mut done = false;
     for (k, ((c, &m), piece)) in chunks
         .iter_mut()
@@ -1012,59 +1066,98 @@ fn exact_pixel<T: PieceId>(
         let stale = m & bins.changed != 0;
         if done {
             if stale {
-                c[3] = f32::NAN;
+                c.w = f32::NAN;
             }
             continue;
         }
         let base = ray.first + k * CHUNK;
-        if stale || c[3].is_nan() {
+        prefetch(ray.all.get(base + PREFETCH * CHUNK..).unwrap_or(&[]));
+        // The composite stays in a register: reading it back from the cache right after
+        // storing it would stall on store forwarding.
+        let v = if stale || c.w.is_nan() {
             cls.ensure(ray.chunk0 + k, ray.pixel, ray.first, base, piece.len());
-            *c = chunk_composite(cls, base, piece);
             *pieces += piece.len();
-        }
-        if c[3] <= 0.0 {
+            let v = chunk_composite(cls, base, piece);
+            *c = v;
+            v
+        } else {
+            *c
+        };
+        if v.w >= 1.0 {
             continue;
         }
-        if acc.alpha_with(*c) >= ert {
+        if acc.alpha_with(v) >= ert {
             // Rounding may leave the ray just short; then it goes on with the next chunk.
             done = finish_chunk(p, cls, base, piece, lut, ert, &mut acc);
             continue;
         }
-        acc.add(*c);
+        acc.add(v);
     }
     acc.rgba()
 }
 
-/// The composite of one chunk of pieces starting at index `base`. A full chunk is accumulated
-/// as four independent quarters joined at the end, so four multiply chains run at once.
+/// How many chunks ahead of the one being composited its ids are prefetched.
+const PREFETCH: usize = 16;
+
+/// Asks for the cache line at the start of `ids`, which a ray reaches soon: rays skip their
+/// transparent chunks, and the gaps defeat the hardware's stream prefetcher.
 #[inline(always)]
-fn chunk_composite<T: PieceId>(cls: &impl Classify<T>, base: usize, piece: &[T]) -> [f32; 4] {
+fn prefetch<T>(ids: &[T]) {
+    #[cfg(target_arch = "x86_64")]
+    if !ids.is_empty() {
+        // SAFETY: a prefetch is only a hint; it never faults, and the address is in bounds.
+        unsafe {
+            std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
+                ids.as_ptr().cast(),
+            )
+        };
+    }
+}
+
+/// The composite of one chunk of pieces starting at index `base`, in transmittance form. The
+/// chunk is accumulated as four independent quarters joined at the end, so four multiply
+/// chains run at once. A ray's short last chunk runs the same four chains, with the missing
+/// pieces transparent: a serial chain would cost more than the pieces it saves.
+#[inline(always)]
+fn chunk_composite<T: PieceId>(cls: &impl Classify<T>, base: usize, piece: &[T]) -> Vec4 {
     const Q: usize = CHUNK / 4;
+    let mut a = [TAccum::new(); 4];
     if let Ok(p) = <&[T; CHUNK]>::try_from(piece) {
-        let mut a = [TAccum::new(); 4];
         for k in 0..Q {
             for (j, aj) in a.iter_mut().enumerate() {
                 let at = j * Q + k;
                 aj.add(cls.get(base + at, p[at]));
             }
         }
-        let [mut a0, a1, a2, a3] = a;
-        a0.then(&a1);
-        a0.then(&a2);
-        a0.then(&a3);
-        return a0.rgba();
+    } else {
+        let Some(last) = piece.len().checked_sub(1) else {
+            return Vec4::W;
+        };
+        for k in 0..Q {
+            for (j, aj) in a.iter_mut().enumerate() {
+                let at = j * Q + k;
+                let i = at.min(last);
+                let e = cls.get(base + i, piece[i]);
+                aj.add(if at <= last { e } else { Vec4::W });
+            }
+        }
     }
-    chain(cls, base, piece)
+    let [mut a0, a1, a2, a3] = a;
+    a0.then(&a1);
+    a0.then(&a2);
+    a0.then(&a3);
+    a0.piece()
 }
 
-/// The composite of `ids` (starting at index `base`) in one multiply chain.
+/// The composite of `ids` (starting at index `base`) in one multiply chain, in transmittance
+/// form.
 #[inline(always)]
-fn chain<T: PieceId>(cls: &impl Classify<T>, base: usize, ids: &[T]) -> [f32; 4] {
+fn chain<T: PieceId>(cls: &impl Classify<T>, base: usize, ids: &[T]) -> Vec4 {
     let mut a = TAccum::new();
     for (k, &id) in ids.iter().enumerate() {
         a.add(cls.get(base + k, id));
     }
-    a.rgba()
+    a.piece()
 }
 
 /// Composites a chunk in which the ray becomes opaque: whole parts of it while they leave the
@@ -1078,7 +1171,7 @@ fn finish_chunk<T: PieceId>(
     ids: &[T],
     lut: &Lut,
     ert: f32,
-    acc: &mut Accum,
+    acc: &mut TAccum,
 ) -> bool {
     const PART: usize = CHUNK / 4;
     for (j, part) in ids.chunks(PART).enumerate() {
@@ -1093,23 +1186,25 @@ fn finish_chunk<T: PieceId>(
             if t.w >= 1.0 {
                 continue;
             }
-            let e = [t.x, t.y, t.z, 1.0 - t.w];
-            if acc.alpha_with(e) >= ert {
+            if acc.alpha_with(t) >= ert {
                 // Only unshaded caches have dictionary POLYs.
-                if id.idx() >= p.dlen as usize {
-                    let q = p.polys[id.idx() - p.dlen as usize];
+                if let Some(q) = id
+                    .idx()
+                    .checked_sub(p.dlen as usize)
+                    .and_then(|k| p.polys.get(k))
+                {
                     for v in PolyIter::new(q.start, q.end, q.len as i32) {
-                        acc.add(lut.get(v));
+                        acc.add(transmittance_form(lut.get(v)));
                         if acc.alpha() >= ert {
                             break;
                         }
                     }
                 } else {
-                    acc.add(e);
+                    acc.add(t);
                 }
                 return true;
             }
-            acc.add(e);
+            acc.add(t);
         }
         // Rounding left the ray just short: on with the next part.
     }
