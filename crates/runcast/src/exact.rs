@@ -1142,10 +1142,11 @@ fn chunk_composite<T: PieceId>(cls: &impl Classify<T>, base: usize, piece: &[T])
             }
         }
     }
-    let [mut a0, a1, a2, a3] = a;
+    // Joined as a tree: two levels of the chain instead of three.
+    let [mut a0, a1, mut a2, a3] = a;
     a0.then(&a1);
+    a2.then(&a3);
     a0.then(&a2);
-    a0.then(&a3);
     a0.piece()
 }
 
