@@ -565,6 +565,25 @@ impl Engine {
         Ok((img.clone(), stats))
     }
 
+    /// As [`Engine::render`], for a second TF rendered in turn with the first (the merge
+    /// mode): the exact strategy keeps each TF's composites apart, over one set of pieces, so
+    /// neither TF recomputes what the other changed.
+    pub fn render_second(
+        &mut self,
+        lut: &Lut,
+        strategy: Strategy,
+        coefficients: Option<Coefficients>,
+    ) -> Result<(Image, FrameStats)> {
+        if let Some(e) = &mut self.exact {
+            e.swap_states();
+        }
+        let r = self.render(lut, strategy, coefficients);
+        if let Some(e) = &mut self.exact {
+            e.swap_states();
+        }
+        r
+    }
+
     /// The exact cache's frame, with the time since `start` and the cache size.
     fn exact_frame(
         &self,
@@ -1175,6 +1194,40 @@ mod tests {
         assert!(lens.windows(2).all(|w| w[0] >= w[1]), "{lens:?}");
         assert_eq!(lens[0], 129);
         assert_eq!(*lens.last().unwrap(), 2);
+    }
+
+    #[test]
+    fn a_second_tf_keeps_its_own_composites() {
+        let v = vol();
+        let mut e = engine(&v, 3, false);
+        let ctx = LutContext::new(&v, e.runs().step_ratio);
+        let a = Lut::new(
+            &tf(&[(0.0, 0.0), (40.0, 0.0), (60.0, 0.2), (255.0, 0.9)]),
+            &ctx,
+        );
+        let b = Lut::new(
+            &tf(&[(0.0, 0.0), (30.0, 0.01), (90.0, 0.05), (255.0, 0.2)]),
+            &ctx,
+        );
+        let (want_a, _) = e.render(&a, Strategy::Decode, None).unwrap();
+        let (want_b, _) = e.render(&b, Strategy::Decode, None).unwrap();
+        let bytes = |e: &Engine| e.cache_bytes();
+        e.render(&a, Strategy::Exact, None).unwrap();
+        let one = bytes(&e);
+        for round in 0..3 {
+            let (ga, sa) = e.render(&a, Strategy::Exact, None).unwrap();
+            let (gb, sb) = e.render_second(&b, Strategy::Exact, None).unwrap();
+            assert!(ga.max_diff(&want_a) <= 1.0 / 255.0);
+            assert!(gb.max_diff(&want_b) <= 1.0 / 255.0);
+            if round > 0 {
+                // Neither TF changed since its own last frame: nothing is recomposited.
+                assert_eq!((sa.pixels_recomposited, sb.pixels_recomposited), (0, 0));
+            }
+        }
+        // The second TF adds its composites, not a second copy of the pieces.
+        let two = bytes(&e);
+        let pieces = e.exact.as_ref().unwrap().pieces().bytes();
+        assert_eq!(two - one, one - pieces, "{one} {two} {pieces}");
     }
 
     #[test]

@@ -593,6 +593,9 @@ struct State {
 pub(crate) struct ExactCache {
     pieces: Pieces,
     state: Option<State>,
+    /// A second TF's composites, kept while the first's are in use (see
+    /// [`ExactCache::swap_states`]).
+    spare: Option<State>,
     /// Lazily shaded caches: per chunk, whether its samples' shades are in the slots.
     lazy_done: Option<Vec<std::sync::atomic::AtomicBool>>,
 }
@@ -617,6 +620,7 @@ impl ExactCache {
         Ok(ExactCache {
             pieces: Pieces::build(runs, budget)?,
             state: None,
+            spare: None,
             lazy_done: None,
         })
     }
@@ -648,16 +652,25 @@ impl ExactCache {
         self.state.as_ref().map(|s| &s.image)
     }
 
-    /// Forgets the cached frame and composites.
+    /// Forgets the cached frames and composites.
     pub(crate) fn invalidate(&mut self) {
         self.state = None;
+        self.spare = None;
+    }
+
+    /// Puts the composites of the other of two TFs in use: two TFs rendered in turn (the merge
+    /// mode) each keep their own composites over the one set of pieces.
+    pub(crate) fn swap_states(&mut self) {
+        std::mem::swap(&mut self.state, &mut self.spare);
     }
 
     pub(crate) fn bytes(&self) -> usize {
-        self.pieces.bytes()
-            + self.state.as_ref().map_or(0, |s| {
+        let state = |s: &Option<State>| {
+            s.as_ref().map_or(0, |s| {
                 (s.entries.len() + s.chunks.len()) * 16 + s.image.pixels.len() * 16
             })
+        };
+        self.pieces.bytes() + state(&self.state) + state(&self.spare)
     }
 
     /// Renders under `lut`; shaded caches need the shading coefficients, lazily shaded ones

@@ -15,8 +15,9 @@
 //!   TF's opacity α. The Lut's opacity is already corrected for the step,
 //!   `α_s = 1 − (1 − α)^step`, so `τ(d)·step = −ln(1 − α_s(d))` exactly. The pixel is white at
 //!   opacity `I`, a radiograph over a black background.
-//! - **Merge**: two images (TF A, TF B) rendered with the exact strategy, each in its own engine
-//!   so both exact caches survive alternating frames, then added with clamp or blended.
+//! - **Merge**: two images (TF A, TF B) rendered with the exact strategy, then added with clamp
+//!   or blended. The engine keeps each TF's composites apart over one set of cached pieces, so
+//!   alternating frames recompute neither.
 //! - **Intermix**: both TFs classify each sample, `α = 1 − (1 − α₁)(1 − α₂)` and
 //!   `c = (α₁c₁ + α₂c₂)/(α₁ + α₂)`. That is a function of the value only, so it is a new Lut
 //!   ([`intermix`]) rendered with the exact strategy and its cache. The α's are the Lut's
@@ -641,11 +642,10 @@ impl Stretch {
     }
 }
 
-/// A view's engine plus what the modes keep between TF changes: the ray statistics and a
-/// second engine for the second TF of a merge, so each TF keeps its own exact cache.
+/// A view's engine plus what the modes keep between TF changes: the ray statistics. (The
+/// engine keeps the composites of a merge's two TFs apart itself.)
 pub struct ModeRenderer {
     engine: Engine,
-    second: Option<Engine>,
     stats: Option<RayStats>,
 }
 
@@ -656,7 +656,6 @@ impl ModeRenderer {
     pub fn from_engine(engine: Engine) -> Self {
         ModeRenderer {
             engine,
-            second: None,
             stats: None,
         }
     }
@@ -681,7 +680,6 @@ impl ModeRenderer {
     /// Bytes kept on top of the engine's own caches.
     pub fn cache_bytes(&self) -> usize {
         self.stats.as_ref().map_or(0, |s| s.bytes())
-            + self.second.as_ref().map_or(0, |e| e.cache_bytes())
     }
 
     /// Renders the view in `mode`. `second` is the second TF of merge and intermix.
@@ -709,9 +707,7 @@ impl ModeRenderer {
             Mode::Merge { weight } => {
                 let b = need_second()?;
                 let a = self.engine.render(lut, Strategy::Exact, None)?.0;
-                let runs = self.engine.runs();
-                let e2 = self.second.get_or_insert_with(|| Engine::new(runs.clone()));
-                let bimg = e2.render(b, Strategy::Exact, None)?.0;
+                let bimg = self.engine.render_second(b, Strategy::Exact, None)?.0;
                 merge(&a, &bimg, *weight)
             }
             Mode::Intermix => {
