@@ -19,6 +19,8 @@ pub struct Args {
     pub command: Command,
 }
 
+// Parsed once per run: the size of the largest variant does not matter.
+#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand, Debug)]
 pub enum Command {
     /// Print a volume's dimensions, type, spacing, value range and histogram.

@@ -15,8 +15,11 @@ pub const MAX_VOXELS: u64 = 1 << 20;
 /// The sample limit of the decoder target.
 pub const MAX_SAMPLES: usize = 100_000;
 
+/// A fuzz target: its name and its entry point.
+pub type Target = (&'static str, fn(&[u8]));
+
 /// Every target by name, as used for `fuzz/regressions/TARGET/` and `fuzz/corpus-seeds/TARGET/`.
-pub const TARGETS: &[(&str, fn(&[u8]))] = &[
+pub const TARGETS: &[Target] = &[
     ("run_decoder", run_decoder),
     ("tf_json", tf_json),
     ("slicer_presets", slicer_presets),
@@ -302,7 +305,10 @@ fn open_and_check(path: &Path) {
     assert_eq!(n, vol.dims().iter().product::<usize>());
     assert_eq!(vol.scalars().len(), n);
     let (lo, hi) = vol.value_range();
-    assert!(!(lo > hi), "value range {lo}..{hi}");
+    // Negated so that a NaN bound fails too.
+    #[allow(clippy::neg_cmp_op_on_partial_ord)]
+    let ordered = !(lo > hi);
+    assert!(ordered, "value range {lo}..{hi}");
     let d = vol.domain();
     assert!(d.min <= d.max);
     // A LUT over the domain: bounded in size (at most 65536 entries) and must not panic.

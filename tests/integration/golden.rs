@@ -57,7 +57,7 @@ fn closed_form_compositing() {
             let span = r.sampler().span(&ray);
             let z = ray.origin.z;
             // Stay away from the step at z = 9.5 where trilinear blends the two values.
-            if span.count == 0 || (z - 9.5).abs() < 1.5 || z < 0.0 || z > 20.0 {
+            if span.count == 0 || (z - 9.5).abs() < 1.5 || !(0.0..=20.0).contains(&z) {
                 continue;
             }
             let a = 1.0 - 0.95f32.powi(span.count as i32);

@@ -491,12 +491,11 @@ mod tests {
     #[test]
     fn wide_values() {
         let d = [-1024, -1000, -976, -952, 3000, 2999];
-        for w in [Width::I16] {
-            let mut out = Vec::new();
-            encode(&d, 0, w, Encoder::Greedy, &mut out);
-            assert_eq!(decode(&out, w, (-1024, 3071), 100).unwrap(), d);
-            assert_eq!(&out[..2], &(-1024i16).to_le_bytes());
-        }
+        let w = Width::I16;
+        let mut out = Vec::new();
+        encode(&d, 0, w, Encoder::Greedy, &mut out);
+        assert_eq!(decode(&out, w, (-1024, 3071), 100).unwrap(), d);
+        assert_eq!(&out[..2], &(-1024i16).to_le_bytes());
     }
 
     #[test]
@@ -511,7 +510,7 @@ mod tests {
     #[test]
     fn knots_beat_greedy_on_noise() {
         let d: Vec<i32> = (0..1000)
-            .map(|i| 100 + ((i * 7919) % 11) as i32 - 5 + i / 10)
+            .map(|i| 100 + ((i * 7919) % 11) - 5 + i / 10)
             .collect();
         let (mut g, mut k) = (Vec::new(), Vec::new());
         encode(&d, 5, Width::U8, Encoder::Greedy, &mut g);

@@ -1111,7 +1111,7 @@ mod tests {
 
     #[test]
     fn cursor_skip_matches_next() {
-        let d: Vec<i32> = (0..300).map(|i| ((i * 37) % 17 + i / 3) as i32).collect();
+        let d: Vec<i32> = (0..300).map(|i| (i * 37) % 17 + i / 3).collect();
         let mut bytes = Vec::new();
         crate::codec::encode(&d, 2, Width::U8, Encoder::Greedy, &mut bytes);
         let dec = crate::codec::decode(&bytes, Width::U8, (0, 255), 300).unwrap();

@@ -52,7 +52,9 @@ const SHEPP_LOGAN: [[f64; 10]; 10] = [
 
 pub fn shepp_logan(n: usize) -> Result<Volume> {
     // Precompute each ellipsoid's rotation (z-x-z Euler angles) scaled by its inverse axes.
-    let ells: Vec<([[f64; 3]; 3], [f64; 3], f64, f64)> = SHEPP_LOGAN
+    // Per ellipsoid: rotation scaled by inverse axes, centre, density, and edge ramp width.
+    type Ellipsoid = ([[f64; 3]; 3], [f64; 3], f64, f64);
+    let ells: Vec<Ellipsoid> = SHEPP_LOGAN
         .iter()
         .map(|e| {
             let (phi, theta, psi) = (e[7].to_radians(), e[8].to_radians(), e[9].to_radians());

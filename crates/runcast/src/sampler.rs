@@ -90,6 +90,8 @@ impl<'a> Sampler<'a> {
                 t1 = t1.min(a1);
             }
         }
+        // Negated so that NaN bounds (a ray parallel to a slab) count as a miss too.
+        #[allow(clippy::neg_cmp_op_on_partial_ord)]
         if !(t1 >= t0) || !t1.is_finite() {
             return Span::default();
         }

@@ -82,6 +82,8 @@ impl Shader {
     #[inline]
     pub fn factors(&self, gradient: Vec3) -> (f32, f32) {
         let len = gradient.length();
+        // Negated so that a NaN gradient is unlit too.
+        #[allow(clippy::neg_cmp_op_on_partial_ord)]
         if !(len > 1e-6) {
             return (1.0, 0.0);
         }

@@ -70,10 +70,10 @@ fn tf(version: u32, peak: f64) -> Message {
 async fn first_frame(ws: &mut Ws) -> Duration {
     let t = Instant::now();
     loop {
-        if let In::Frame(h, _) = next(ws).await {
-            if h.flags & FLAG_PREVIEW == 0 {
-                return t.elapsed();
-            }
+        if let In::Frame(h, _) = next(ws).await
+            && h.flags & FLAG_PREVIEW == 0
+        {
+            return t.elapsed();
         }
     }
 }
@@ -203,10 +203,11 @@ async fn storm() {
             .await
             .unwrap();
         loop {
-            if let In::Json(v) = next(&mut probe).await {
-                if v["type"] == "pong" && v["id"] == id {
-                    break;
-                }
+            if let In::Json(v) = next(&mut probe).await
+                && v["type"] == "pong"
+                && v["id"] == id
+            {
+                break;
             }
         }
         max_ping = max_ping.max(t.elapsed());

@@ -101,10 +101,10 @@ async fn full_frame(ws: &mut Ws, version: u32) -> (FrameHeader, Vec<u8>, usize) 
 
 async fn next_error(ws: &mut Ws) -> Value {
     loop {
-        if let In::Json(v) = next(ws).await {
-            if v["type"] == "error" {
-                return v;
-            }
+        if let In::Json(v) = next(ws).await
+            && v["type"] == "error"
+        {
+            return v;
         }
     }
 }
@@ -402,12 +402,12 @@ async fn camera_drag_previews_then_rebuilds() {
     send(&mut ws, json!({"type":"camera","version":1,"camera":{"azimuth":30,"elevation":10},"interactive":true})).await;
     let mut got_preview = false;
     while !got_preview {
-        if let In::Frame(h, p) = next(&mut ws).await {
-            if h.version == 1 {
-                assert!(h.flags & FLAG_PREVIEW != 0);
-                assert_eq!(p.len(), (h.width * h.height * 4) as usize);
-                got_preview = true;
-            }
+        if let In::Frame(h, p) = next(&mut ws).await
+            && h.version == 1
+        {
+            assert!(h.flags & FLAG_PREVIEW != 0);
+            assert_eq!(p.len(), (h.width * h.height * 4) as usize);
+            got_preview = true;
         }
     }
     send(&mut ws, json!({"type":"camera","version":2,"camera":{"azimuth":35,"elevation":10},"interactive":false})).await;
@@ -596,11 +596,11 @@ async fn cache_memory_is_capped_and_previews_still_answer() {
     );
     send(&mut ws, tf(1, 0.5)).await;
     loop {
-        if let In::Frame(h, _) = next(&mut ws).await {
-            if h.version == 1 {
-                assert!(h.flags & FLAG_PREVIEW != 0);
-                break;
-            }
+        if let In::Frame(h, _) = next(&mut ws).await
+            && h.version == 1
+        {
+            assert!(h.flags & FLAG_PREVIEW != 0);
+            break;
         }
     }
     s.stop();
@@ -645,10 +645,11 @@ async fn rate_limit_drops_excess_without_blocking() {
     tokio::time::sleep(Duration::from_millis(500)).await;
     send(&mut ws, json!({"type": "ping", "id": "again"})).await;
     loop {
-        if let In::Json(v) = next(&mut ws).await {
-            if v["type"] == "pong" && v["id"] == "again" {
-                break;
-            }
+        if let In::Json(v) = next(&mut ws).await
+            && v["type"] == "pong"
+            && v["id"] == "again"
+        {
+            break;
         }
     }
     s.stop();

@@ -261,7 +261,9 @@ fn rescale(s: Scalars, slope: f32, inter: f32) -> (Scalars, Option<String>) {
 }
 
 /// Index-axis directions (RAS), which transform they came from, and the origin.
-fn axes(h: &NiftiHeader) -> Option<([[f64; 3]; 3], &'static str, [f64; 3])> {
+type Axes = ([[f64; 3]; 3], &'static str, [f64; 3]);
+
+fn axes(h: &NiftiHeader) -> Option<Axes> {
     if h.sform_code > 0 {
         let m = [h.srow_x, h.srow_y, h.srow_z].map(|r| r.map(f64::from));
         let axes = std::array::from_fn(|i| [m[0][i], m[1][i], m[2][i]]);

@@ -132,13 +132,12 @@ fn rearrange<T: Copy>(v: &[T], d: [usize; 3], plan: &Plan) -> Vec<T> {
     let od = plan.src_of.map(|a| d[a]);
     let mut start = 0usize;
     let mut step = [0isize; 3];
-    for o in 0..3 {
-        let a = plan.src_of[o];
+    for (s, &a) in step.iter_mut().zip(&plan.src_of) {
         if plan.flip[a] {
             start += (d[a] - 1) * stride[a];
-            step[o] = -(stride[a] as isize);
+            *s = -(stride[a] as isize);
         } else {
-            step[o] = stride[a] as isize;
+            *s = stride[a] as isize;
         }
     }
     let mut out = Vec::with_capacity(v.len());
