@@ -3,16 +3,15 @@
 //! last TF), the server must keep answering pings and new connections during the storm, and
 //! the process's peak memory is reported (the server runs in this process).
 
+mod common;
+
+use common::{In, Ws, connect, next};
 use futures_util::{SinkExt, StreamExt};
-use runcast_server::protocol::{FLAG_PREVIEW, FrameHeader, HEADER_LEN, ViewSettings};
-use runcast_server::{Server, ServerConfig};
-use serde_json::{Value, json};
+use runcast_server::ServerConfig;
+use runcast_server::protocol::{FLAG_PREVIEW, FrameHeader, ViewSettings};
+use serde_json::json;
 use std::time::{Duration, Instant};
 use tokio_tungstenite::tungstenite::Message;
-use tokio_tungstenite::tungstenite::client::IntoClientRequest;
-
-type Ws =
-    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
 
 const SIDE: u32 = 128;
 const CLIENTS: u32 = 20;
@@ -22,40 +21,6 @@ const STORM: Duration = Duration::from_secs(10);
 /// Upper bounds: a ping answered, and a new page's first frame.
 const MAX_PING: Duration = Duration::from_secs(2);
 const MAX_FIRST_FRAME: Duration = Duration::from_secs(10);
-
-async fn connect(s: &Server) -> Ws {
-    let url = format!("ws://127.0.0.1:{}/ws?token={}", s.addr.port(), s.token);
-    let mut req = url.into_client_request().unwrap();
-    let origin = format!("http://127.0.0.1:{}", s.addr.port());
-    req.headers_mut().insert("origin", origin.parse().unwrap());
-    tokio_tungstenite::connect_async(req).await.unwrap().0
-}
-
-enum In {
-    Json(Value),
-    Frame(FrameHeader, Vec<u8>),
-}
-
-async fn next<S>(rx: &mut S) -> In
-where
-    S: StreamExt<Item = Result<Message, tokio_tungstenite::tungstenite::Error>> + Unpin,
-{
-    loop {
-        let m = tokio::time::timeout(Duration::from_secs(30), rx.next())
-            .await
-            .expect("timed out waiting for the server")
-            .expect("socket closed")
-            .expect("socket error");
-        match m {
-            Message::Text(t) => return In::Json(serde_json::from_str(t.as_str()).unwrap()),
-            Message::Binary(b) => {
-                let h = FrameHeader::decode(&b).expect("frame header");
-                return In::Frame(h, b[HEADER_LEN..].to_vec());
-            }
-            _ => continue,
-        }
-    }
-}
 
 fn tf(version: u32, peak: f64) -> Message {
     let v = json!({"type": "tf", "version": version, "tf": {

@@ -1,18 +1,17 @@
 //! The editor's server against a real WebSocket client on an ephemeral port.
 
+mod common;
+
+use common::{In, Ws, connect, connect_with, next};
 use futures_util::{SinkExt, StreamExt};
 use runcast_server::protocol::{
-    FLAG_PREVIEW, FrameHeader, HEADER_LEN, KIND_PNG, KIND_RGBA, KIND_RGBA_RECT, ViewSettings,
+    FLAG_PREVIEW, FrameHeader, KIND_PNG, KIND_RGBA, KIND_RGBA_RECT, ViewSettings,
 };
 use runcast_server::{Server, ServerConfig};
 use serde_json::{Value, json};
 use std::time::Duration;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio_tungstenite::tungstenite::Message;
-use tokio_tungstenite::tungstenite::client::IntoClientRequest;
-
-type Ws =
-    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
 
 const SIDE: u32 = 128;
 
@@ -27,58 +26,6 @@ async fn server() -> Server {
     runcast_server::start(c).await.unwrap()
 }
 
-async fn connect_with(
-    s: &Server,
-    token: &str,
-    origin: Option<&str>,
-    host: Option<&str>,
-) -> Result<Ws, u16> {
-    let url = format!("ws://127.0.0.1:{}/ws?token={token}", s.addr.port());
-    let mut req = url.into_client_request().unwrap();
-    if let Some(o) = origin {
-        req.headers_mut().insert("origin", o.parse().unwrap());
-    }
-    if let Some(h) = host {
-        req.headers_mut().insert("host", h.parse().unwrap());
-    }
-    match tokio_tungstenite::connect_async(req).await {
-        Ok((ws, _)) => Ok(ws),
-        Err(tokio_tungstenite::tungstenite::Error::Http(r)) => Err(r.status().as_u16()),
-        Err(e) => panic!("unexpected connection error: {e}"),
-    }
-}
-
-async fn connect(s: &Server) -> Ws {
-    let origin = format!("http://127.0.0.1:{}", s.addr.port());
-    connect_with(s, &s.token, Some(&origin), None)
-        .await
-        .unwrap()
-}
-
-enum In {
-    Json(Value),
-    Frame(FrameHeader, Vec<u8>),
-}
-
-async fn next(ws: &mut Ws) -> In {
-    loop {
-        let m = tokio::time::timeout(Duration::from_secs(60), ws.next())
-            .await
-            .expect("timed out waiting for the server")
-            .expect("socket closed")
-            .expect("socket error");
-        match m {
-            Message::Text(t) => return In::Json(serde_json::from_str(t.as_str()).unwrap()),
-            Message::Binary(b) => {
-                let h = FrameHeader::decode(&b).expect("frame header");
-                return In::Frame(h, b[HEADER_LEN..].to_vec());
-            }
-            _ => continue,
-        }
-    }
-}
-
-/// Reads until a full (non-preview) frame of `version`; returns it and how many frames came.
 async fn full_frame(ws: &mut Ws, version: u32) -> (FrameHeader, Vec<u8>, usize) {
     let mut frames = 0;
     loop {

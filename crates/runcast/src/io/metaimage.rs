@@ -601,6 +601,17 @@ mod tests {
         v
     }
 
+    /// The 8-bit voxels `p` reads as.
+    fn bytes_of(p: &Path) -> Vec<u8> {
+        match read_metaimage(p, 1000).unwrap().scalars() {
+            Scalars::U8(s) => s.clone(),
+            other => panic!("not 8-bit: {other:?}"),
+        }
+    }
+    /// The error reading `p` gives.
+    fn error_of(p: &Path) -> String {
+        read_metaimage(p, 1000).unwrap_err().to_string()
+    }
     fn zlib(data: &[u8]) -> Vec<u8> {
         let mut e = flate2::write::ZlibEncoder::new(Vec::new(), flate2::Compression::default());
         e.write_all(data).unwrap();
@@ -680,12 +691,12 @@ mod tests {
             &format!("= {}\n", z.len() + 10),
         );
         write(&p, &mha(&h2, &z));
-        let e = read_metaimage(&p, 1000).unwrap_err().to_string();
+        let e = error_of(&p);
         assert!(e.contains("CompressedDataSize"), "{e}");
         // Declared size too small: the zlib stream is cut.
         let h3 = h.replace(&format!("= {}\n", z.len()), "= 5\n");
         write(&p, &mha(&h3, &z));
-        let e = read_metaimage(&p, 1000).unwrap_err().to_string();
+        let e = error_of(&p);
         assert!(e.contains("compressed data"), "{e}");
         // Stream holds fewer bytes than the dimensions need.
         let h4 = format!(
@@ -693,7 +704,7 @@ mod tests {
             BASE.replace("2 2 2", "3 2 2")
         );
         write(&p, &mha(&h4, &z));
-        let e = read_metaimage(&p, 1000).unwrap_err().to_string();
+        let e = error_of(&p);
         assert!(e.contains("expected 12"), "{e}");
         // Not zlib at all.
         let h5 = format!("{BASE}CompressedData = True\nElementDataFile = LOCAL\n");
@@ -781,26 +792,20 @@ mod tests {
             &hp,
             format!("{BASE}HeaderSize = 3\nElementDataFile = a.raw\n").as_bytes(),
         );
-        let Scalars::U8(s) = read_metaimage(&hp, 1000).unwrap().scalars().clone() else {
-            panic!()
-        };
-        assert_eq!(s, data);
+        assert_eq!(bytes_of(&hp), data);
         write(
             &hp,
             format!("{BASE}HeaderSize = -1\nElementDataFile = a.raw\n").as_bytes(),
         );
-        let Scalars::U8(s) = read_metaimage(&hp, 1000).unwrap().scalars().clone() else {
-            panic!()
-        };
-        assert_eq!(s, data);
+        assert_eq!(bytes_of(&hp), data);
         write(&hp, format!("{BASE}ElementDataFile = a.raw\n").as_bytes());
-        let e = read_metaimage(&hp, 1000).unwrap_err().to_string();
+        let e = error_of(&hp);
         assert!(e.contains("11 bytes") && e.contains("describes 8"), "{e}");
         write(
             &hp,
             format!("{BASE}ElementDataFile = missing.raw\n").as_bytes(),
         );
-        let e = read_metaimage(&hp, 1000).unwrap_err().to_string();
+        let e = error_of(&hp);
         assert!(e.contains("missing.raw"), "{e}");
 
         // LIST: one file per slice.
@@ -810,15 +815,12 @@ mod tests {
             &hp,
             format!("{BASE}ElementDataFile = LIST\ns0.raw\ns1.raw\n").as_bytes(),
         );
-        let Scalars::U8(s) = read_metaimage(&hp, 1000).unwrap().scalars().clone() else {
-            panic!()
-        };
-        assert_eq!(s, data);
+        assert_eq!(bytes_of(&hp), data);
         write(
             &hp,
             format!("{BASE}ElementDataFile = LIST 2D\ns0.raw\n").as_bytes(),
         );
-        let e = read_metaimage(&hp, 1000).unwrap_err().to_string();
+        let e = error_of(&hp);
         assert!(e.contains("lists 1 files for 2 slices"), "{e}");
 
         // Pattern, zlib per slice.
@@ -828,10 +830,7 @@ mod tests {
             &hp,
             format!("{BASE}CompressedData = True\nElementDataFile = img%03d.z 1 2 1\n").as_bytes(),
         );
-        let Scalars::U8(s) = read_metaimage(&hp, 1000).unwrap().scalars().clone() else {
-            panic!()
-        };
-        assert_eq!(s, data);
+        assert_eq!(bytes_of(&hp), data);
         write(
             &hp,
             format!("{BASE}ElementDataFile = img%03s.z 1 2\n").as_bytes(),
