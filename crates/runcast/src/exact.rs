@@ -16,7 +16,13 @@
 //! its pieces cover. A TF edit recomputes only the chunks whose masks meet the changed value
 //! range, chunks outside the TF's visible bins are skipped unread, and pixels whose whole ray
 //! misses the change keep their colour. Pieces are composited in transmittance form
-//! (`[r, g, b, 1 − α]`), so the loop-carried work per piece is one multiply.
+//! (`[r, g, b, 1 − α]`), so the loop-carried work per piece is one multiply and a shuffle,
+//! and a chunk runs as four independent chains. Unshaded rays are padded to whole chunks
+//! with a transparent piece and start on cache lines, so every chunk takes the same path and
+//! reads one line, which is prefetched well ahead of the chunk being composited.
+//!
+//! A second TF rendered in turn with the first (the merge mode) keeps its own entries and
+//! chunk composites over the same pieces.
 //!
 //! Shaded run images keep every sample as a piece (a POLY's shade varies along it), lit from
 //! its stored (diffuse, specular) bytes; lazily shaded ones shade a chunk's samples from the

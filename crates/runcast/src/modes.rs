@@ -942,7 +942,7 @@ mod tests {
             "dvr",
         );
         let img_b = reference(&r, |s| dvr(s.iter().map(|&q| b.get(q)), ert));
-        // Alternate frames: each TF keeps its own engine.
+        // Alternate frames: each TF keeps its own composites.
         for _ in 0..2 {
             let add = mr
                 .render(&Mode::Merge { weight: None }, &a, Some(&b))
