@@ -183,13 +183,48 @@ impl<'a> Sampler<'a> {
 
     /// World-space gradient by central differences of the interpolated field, one voxel apart.
     pub fn gradient(&self, p: Vec3) -> Vec3 {
-        let dx = Vec3::X;
-        let dy = Vec3::Y;
-        let dz = Vec3::Z;
-        let gx = self.value_at(p + dx) - self.value_at(p - dx);
-        let gy = self.value_at(p + dy) - self.value_at(p - dy);
-        let gz = self.value_at(p + dz) - self.value_at(p - dz);
-        Vec3::new(gx, gy, gz) / (2.0 * self.spacing)
+        let g = match self.vol.scalars() {
+            Scalars::U8(d) => self.differences(d, p),
+            Scalars::U16(d) => self.differences(d, p),
+            Scalars::I16(d) => self.differences(d, p),
+            Scalars::F32(d) => self.differences(d, p),
+        };
+        g / (2.0 * self.spacing)
+    }
+
+    /// `f(p + e) − f(p − e)` along each axis. Away from the border the six lookups are one
+    /// voxel from `p` and share its cell's fractions and index, so they are computed once.
+    #[inline(always)]
+    fn differences<T: Copy + Into<f32>>(&self, d: &[T], p: Vec3) -> Vec3 {
+        let inside = (0..3).all(|a| p[a] >= 1.0 && p[a] + 2.0 <= self.hi[a]);
+        if !inside {
+            let at = |q: Vec3| self.trilinear(d, q);
+            return Vec3::new(
+                at(p + Vec3::X) - at(p - Vec3::X),
+                at(p + Vec3::Y) - at(p - Vec3::Y),
+                at(p + Vec3::Z) - at(p - Vec3::Z),
+            );
+        }
+        let i = [p.x as usize, p.y as usize, p.z as usize];
+        let f = [p.x - i[0] as f32, p.y - i[1] as f32, p.z - i[2] as f32];
+        let [sx, sy, sz] = self.stride;
+        let base = i[0] + i[1] * sy + i[2] * sz;
+        let g = |k: usize| -> f32 { d.get(k).copied().map_or(0.0, Into::into) };
+        // Trilinear interpolation in the cell whose first corner is `b`.
+        let cell = |b: usize| {
+            let c00 = g(b) + (g(b + sx) - g(b)) * f[0];
+            let c10 = g(b + sy) + (g(b + sy + sx) - g(b + sy)) * f[0];
+            let c01 = g(b + sz) + (g(b + sz + sx) - g(b + sz)) * f[0];
+            let c11 = g(b + sz + sy) + (g(b + sz + sy + sx) - g(b + sz + sy)) * f[0];
+            let c0 = c00 + (c10 - c00) * f[1];
+            let c1 = c01 + (c11 - c01) * f[1];
+            c0 + (c1 - c0) * f[2]
+        };
+        Vec3::new(
+            cell(base + sx) - cell(base - sx),
+            cell(base + sy) - cell(base - sy),
+            cell(base + sz) - cell(base - sz),
+        )
     }
 }
 
@@ -219,6 +254,35 @@ mod tests {
         assert_eq!(s.value_at(Vec3::new(3.0, 3.0, 3.0)), 333.0);
         let g = s.gradient(Vec3::new(1.5, 1.5, 1.5));
         assert!((g - Vec3::new(1.0, 10.0, 50.0)).length() < 1e-3, "{g}");
+    }
+
+    #[test]
+    fn gradient_inside_equals_six_lookups() {
+        // Pseudo-random 9x8x7 volume: the shared-cell gradient agrees with six lookups, on the
+        // border and inside.
+        let (nx, ny, nz) = (9usize, 8usize, 7usize);
+        let d: Vec<u16> = (0..nx * ny * nz)
+            .map(|i| ((i * 7919) % 1009) as u16)
+            .collect();
+        let v = Volume::new([nx, ny, nz], [1.0, 0.5, 2.0], Scalars::U16(d)).unwrap();
+        let s = Sampler::new(&v, None).unwrap();
+        let mut inside = 0;
+        for k in 0..2000 {
+            let t = |m: usize, n: usize| ((k * m) % 1000) as f32 / 1000.0 * n as f32 - 0.5;
+            let p = Vec3::new(t(37, nx), t(61, ny), t(89, nz));
+            let six = Vec3::new(
+                s.value_at(p + Vec3::X) - s.value_at(p - Vec3::X),
+                s.value_at(p + Vec3::Y) - s.value_at(p - Vec3::Y),
+                s.value_at(p + Vec3::Z) - s.value_at(p - Vec3::Z),
+            ) / (2.0 * s.spacing);
+            let g = s.gradient(p);
+            assert!(
+                (g - six).length() <= 1e-3 * (1.0 + six.length()),
+                "{p}: {g} vs {six}"
+            );
+            inside += (0..3).all(|a| p[a] >= 1.0 && p[a] + 2.0 <= s.hi[a]) as usize;
+        }
+        assert!(inside > 100, "{inside}");
     }
 
     #[test]
