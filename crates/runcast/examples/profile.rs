@@ -2,7 +2,7 @@
 //! `PROFILE_SHADED=0.1` shades (with that shade error), `PROFILE_BUDGET=N` sets the exact
 //! strategy's dictionary budget, `PROFILE_EXACT_ONLY=1` skips `decode`, `PROFILE_TF=opaque`
 //! uses the mostly opaque TF, `PROFILE_ENCODER=knots` the knots encoder and
-//! `PROFILE_LAZY=1` lazy shading; `PROFILE_EACH=1` prints every frame's time.
+//! `PROFILE_LAZY=1` lazy shading; `PROFILE_EACH=1` prints every frame's time, `PROFILE_FIRST_ONLY=1` stops after the first frame.
 use runcast::engine::{Engine, Strategy};
 use runcast::runimage::{BuildOptions, RunImage, no_progress};
 use runcast::transfer::{TransferFunction, Units};
@@ -104,6 +104,9 @@ fn main() -> runcast::Result<()> {
                 entries.push(st.entries_seconds * 1e3);
             } else {
                 println!("{}: first frame {:.1} ms", s.name(), st.seconds * 1e3);
+                if std::env::var_os("PROFILE_FIRST_ONLY").is_some() {
+                    return Ok(());
+                }
             }
             last = st;
         }

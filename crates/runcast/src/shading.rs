@@ -59,6 +59,9 @@ pub struct Shader {
     half: Vec3,
     to_eye: Vec3,
     shininess: f32,
+    /// The shininess when it is a whole number: `powi` (repeated squaring) is several times
+    /// cheaper than `powf` and agrees with it to a few ulps.
+    whole: Option<i32>,
 }
 
 impl Shader {
@@ -73,6 +76,8 @@ impl Shader {
             half: (light + to_eye).normalize(),
             to_eye,
             shininess: lighting.shininess,
+            whole: (lighting.shininess.fract() == 0.0 && lighting.shininess <= 1000.0)
+                .then_some(lighting.shininess as i32),
         }
     }
 
@@ -93,7 +98,11 @@ impl Shader {
         }
         let d = n.dot(self.light).max(0.0);
         let s = if d > 0.0 {
-            n.dot(self.half).max(0.0).powf(self.shininess)
+            let c = n.dot(self.half).max(0.0);
+            match self.whole {
+                Some(k) => c.powi(k),
+                None => c.powf(self.shininess),
+            }
         } else {
             0.0
         };
@@ -112,4 +121,45 @@ pub fn shade(premul: [f32; 4], ka: f32, kd: f32, ks: f32, diffuse: f32, specular
         (premul[2] * m + s).min(premul[3]),
         premul[3],
     ]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::camera::Camera;
+
+    #[test]
+    fn whole_shininess_agrees_with_powf() {
+        let view = Camera {
+            azimuth: 30.0,
+            elevation: 20.0,
+            ..Default::default()
+        }
+        .view([10.0, 10.0, 10.0])
+        .unwrap();
+        for shininess in [1.0, 7.0, 24.0, 100.0, 24.5] {
+            let l = Lighting {
+                shininess,
+                light: Some([0.3, 0.5, 1.0]),
+                ..Default::default()
+            };
+            let sh = Shader::new(&l, &view);
+            assert_eq!(sh.whole.is_some(), shininess.fract() == 0.0);
+            for k in 0..500 {
+                let t = k as f32 * 0.37;
+                let g = Vec3::new(t.sin(), (1.3 * t).cos(), (0.7 * t).sin() + 0.2);
+                let (d, s) = sh.factors(g);
+                let n = {
+                    let n = -g / g.length();
+                    if n.dot(sh.to_eye) < 0.0 { -n } else { n }
+                };
+                let want = if d > 0.0 {
+                    n.dot(sh.half).max(0.0).powf(shininess)
+                } else {
+                    0.0
+                };
+                assert!((s - want).abs() <= 1e-5, "{shininess} {g}: {s} vs {want}");
+            }
+        }
+    }
 }
