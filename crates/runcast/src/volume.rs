@@ -174,7 +174,15 @@ impl Domain {
     /// Quantises an interpolated domain-space value to the nearest domain integer.
     #[inline(always)]
     pub fn quantise(&self, v: f32) -> i32 {
-        let q = (v + 0.5).floor() as i32;
+        // floor(v + 0.5) by a truncating cast: without SSE4.1, `f32::floor` is a libm call
+        // per sample. The cast saturates (NaN gives 0) as `floor() as i32` does.
+        let t = v + 0.5;
+        let i = t as i32;
+        let q = if (i as f32) > t {
+            i.saturating_sub(1)
+        } else {
+            i
+        };
         q.clamp(self.min, self.max)
     }
     /// Values are 16-bit in the run codec when the domain does not fit in 0..=255.
@@ -457,6 +465,24 @@ pub fn check_voxels(dims: [u64; 3], limit: u64) -> Result<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn quantise_rounds_like_floor() {
+        let d = Domain::identity(i32::MIN, i32::MAX);
+        let mut vals = vec![
+            f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            3e9,
+            -3e9,
+            -0.5,
+            0.5,
+        ];
+        vals.extend((-4000..4000).map(|k| k as f32 * 0.25 + 0.001 * (k % 7) as f32));
+        for v in vals {
+            assert_eq!(d.quantise(v), ((v + 0.5).floor() as i32), "{v}");
+        }
+    }
 
     #[test]
     fn domain_of_types() {
