@@ -134,8 +134,8 @@ fn main() -> runcast::Result<()> {
         }
         let (tm, tmin) = med(total);
         println!(
-            "local edit of point {k}: median {tm:.2} ms (min {tmin:.2}); {} entries, {} pixels",
-            last.entries_recomputed, last.pixels_recomposited
+            "local edit of point {k}: median {tm:.2} ms (min {tmin:.2}); {} entries, {} pixels, {} pieces",
+            last.entries_recomputed, last.pixels_recomposited, last.pieces_composited
         );
     }
     println!(
