@@ -77,7 +77,8 @@ pub struct FrameStats {
     pub entries_recomputed: usize,
     /// Pixels composited again (the rest kept their colour).
     pub pixels_recomposited: usize,
-    /// Pieces (samples or cached POLY composites) composited again by `exact`.
+    /// Pieces (samples or cached POLY composites, and the transparent pieces that pad rays to
+    /// whole chunks) composited again by `exact`.
     pub pieces_composited: usize,
     /// Bytes of the engine's caches after the frame ([`Engine::cache_bytes`]).
     pub cache_bytes: usize,
@@ -1228,6 +1229,46 @@ mod tests {
         let two = bytes(&e);
         let pieces = e.exact.as_ref().unwrap().pieces().bytes();
         assert_eq!(two - one, one - pieces, "{one} {two} {pieces}");
+    }
+
+    #[test]
+    fn a_second_tf_needs_room_under_the_memory_limit() {
+        let v = vol();
+        let runs = RunImage::build(&v, &cam(), &BuildOptions::default(), &no_progress).unwrap();
+        let ctx = LutContext::new(&v, runs.step_ratio);
+        let a = Lut::new(
+            &tf(&[(0.0, 0.0), (40.0, 0.0), (60.0, 0.2), (255.0, 0.9)]),
+            &ctx,
+        );
+        let b = Lut::new(
+            &tf(&[(0.0, 0.0), (30.0, 0.01), (90.0, 0.05), (255.0, 0.2)]),
+            &ctx,
+        );
+        let engine = |limit: u64| {
+            let mut r = runs.clone();
+            r.options.max_bytes = limit;
+            Engine::new(r)
+        };
+        // The smallest limit the exact cache accepts leaves no room for a second state.
+        let (mut lo, mut hi) = (0u64, 1 << 40);
+        while lo + 1 < hi {
+            let mid = lo + (hi - lo) / 2;
+            if engine(mid).prepare(Strategy::Exact).is_ok() {
+                hi = mid;
+            } else {
+                lo = mid;
+            }
+        }
+        let mut e = engine(hi);
+        e.render(&a, Strategy::Exact, None).unwrap();
+        let err = e.render_second(&b, Strategy::Exact, None).unwrap_err();
+        assert!(err.to_string().contains("memory limit"), "{err}");
+        // The first TF's frames go on.
+        e.render(&b, Strategy::Exact, None).unwrap();
+        // With room for it, the second TF renders.
+        let mut e = engine(hi + (8 << 20));
+        e.render(&a, Strategy::Exact, None).unwrap();
+        e.render_second(&b, Strategy::Exact, None).unwrap();
     }
 
     #[test]

@@ -42,9 +42,10 @@ use rustc_hash::FxHashMap;
 /// Pieces per cached chunk of a ray.
 pub const CHUNK: usize = 32;
 
-/// Dictionary entries kept by default: 32768 composites of 16 bytes stay in a core's L2
-/// cache next to the LUT, and with a domain of up to 32768 values the ids fit in 16 bits.
-pub const DICTIONARY_BUDGET: usize = 1 << 15;
+/// Dictionary entries kept by default: 32767 composites of 16 bytes stay in a core's L2
+/// cache next to the LUT, and with a domain of up to 32768 values the ids (the LUT, the
+/// dictionary and the pad) fit in 16 bits.
+pub const DICTIONARY_BUDGET: usize = (1 << 15) - 1;
 
 const BINS: u32 = 64;
 
@@ -187,10 +188,18 @@ impl Pieces {
                     .iter()
                     .map(|s| s.count as usize)
                     .sum();
+                // A token is a sample, or a POLY kept whole, which takes at least one byte
+                // of the stream: the vector never grows.
+                let bytes: usize = (y * w..(y + 1) * w)
+                    .map(|i| runs.density.get(i).len())
+                    .sum();
                 let mut row = RowTokens {
                     samples,
-                    // Most runs hold two or more samples; the vector grows if not.
-                    tokens: Vec::with_capacity(samples / 2),
+                    tokens: Vec::with_capacity(if budget == 0 {
+                        samples
+                    } else {
+                        samples.min(bytes)
+                    }),
                     lens: Vec::with_capacity(w),
                     polys: Vec::new(),
                 };
@@ -326,7 +335,8 @@ fn dictionary(rows: &[RowTokens], budget: usize) -> (Vec<Poly>, Vec<Vec<u32>>) {
     let mut polys: Vec<Poly> = Vec::new();
     'levels: for l in (2..=128u8).rev() {
         let before = polys.len();
-        let mut assigned: Vec<(usize, u32)> = Vec::new();
+        // Where each row's POLYs of this length start in its order, to undo the level.
+        let level = at.clone();
         for (r, row) in rows.iter().enumerate() {
             let order = &orders[r];
             while let Some(&k) = order.get(at[r]) {
@@ -346,13 +356,14 @@ fn dictionary(rows: &[RowTokens], budget: usize) -> (Vec<Poly>, Vec<Vec<u32>>) {
                 if polys.len() > budget {
                     // This length does not fit: none of it goes in.
                     polys.truncate(before);
-                    for (r, k) in assigned {
-                        remaps[r][k as usize] = u32::MAX;
+                    for (r, (&from, &to)) in level.iter().zip(&at).enumerate() {
+                        for &k in &orders[r][from..to] {
+                            remaps[r][k as usize] = u32::MAX;
+                        }
                     }
                     break 'levels;
                 }
                 remaps[r][k as usize] = id;
-                assigned.push((r, k));
                 at[r] += 1;
             }
         }
@@ -421,7 +432,9 @@ impl Assemble<'_> {
         let (dmin, dlen) = (self.dmin, self.dlen);
         let shade = self.runs.shade.as_ref();
         let mut out = RowPieces {
-            ids: Vec::with_capacity(row.samples),
+            ids: Vec::with_capacity(
+                row.samples + self.pad.map_or(0, |_| (CHUNK - 1) * row.lens.len()),
+            ),
             shades: Vec::with_capacity(if shade.is_some() { row.samples } else { 0 }),
             lens: Vec::with_capacity(row.lens.len()),
             masks: Vec::with_capacity(row.lens.len()),
@@ -604,13 +617,15 @@ pub(crate) struct ExactCache {
     spare: Option<State>,
     /// Lazily shaded caches: per chunk, whether its samples' shades are in the slots.
     lazy_done: Option<Vec<std::sync::atomic::AtomicBool>>,
+    /// Bytes the memory limit leaves once the cache is built: a second TF's state must fit.
+    room: u64,
 }
 
 impl ExactCache {
     pub(crate) fn build(runs: &RunImage, budget: usize) -> Result<Self> {
         // The cache, like the run image, stays within the build's memory limit.
         let (need, free) = (
-            Self::bound(runs),
+            Self::bound(runs, budget),
             runs.options
                 .max_bytes
                 .saturating_sub(runs.stats.total_bytes()),
@@ -628,25 +643,58 @@ impl ExactCache {
             state: None,
             spare: None,
             lazy_done: None,
+            room: free - need,
         })
     }
 
-    /// An upper bound of the bytes the cache takes while it is built and after.
-    fn bound(runs: &RunImage) -> u64 {
+    /// An upper bound of the bytes the cache takes while it is built and after, with one
+    /// TF's state. Both encoders' POLYs hold at least two samples and take at least two bytes
+    /// of the stream, and a ray has no more pieces than samples.
+    fn bound(runs: &RunImage, budget: usize) -> u64 {
         let samples = runs.stats.samples;
+        let stream = runs.stats.density_bytes;
         let pixels = runs.pixel_count() as u64;
-        let id = if runs.domain.len() <= 1 << 15 { 2 } else { 4 };
+        let polys = samples.min(stream) / 2;
+        let dictionary = (budget as u64).min(polys);
+        let shaded = runs.shade.is_some() || runs.lazy.is_some();
+        let slots = runs.domain.len() as u64 + dictionary + u64::from(!shaded);
+        let id = if slots <= 1 << 16 { 2 } else { 4 };
         let shade = if runs.shade.is_some() { 2 } else { 0 };
-        let chunks = samples / CHUNK as u64 + pixels;
-        // Unshaded rays pad their last chunk.
-        let pads = if shade == 0 && runs.lazy.is_none() {
-            pixels * (CHUNK as u64 - 1) * id
+        // Unshaded rays pad their last chunk; the ids start on a cache line.
+        let pieces = samples
+            + if shaded {
+                0
+            } else {
+                pixels * (CHUNK as u64 - 1) + 64
+            };
+        let chunks = pieces / CHUNK as u64 + pixels;
+        // First pass, kept until the pieces are assembled: the tokens (see `Pieces::build`),
+        // each POLY's key.
+        let tokens = if budget == 0 {
+            samples
         } else {
-            0
-        };
-        // Tokens of the first pass, ids, shades; chunk masks and composites; per-pixel
-        // offsets, masks and image; the entry table.
-        samples * (4 + id + shade) + pads + chunks * 24 + pixels * 40 + (1 << 16) * 16
+            samples.min(stream)
+        } * 4
+            + polys * 12;
+        // The dictionary's merge: each POLY's place in its row's order and its remap, and
+        // the distinct POLYs, hashed.
+        let merge = polys * 8 + dictionary * 48;
+        // What is kept: ids, shades, chunk masks, per-pixel offsets and masks; the
+        // dictionary and its samples; one TF's state; lazily shaded chunks' flags.
+        let pieces_bytes = pieces * id + samples * shade + chunks * 8 + pixels * 24;
+        let kept = pieces_bytes
+            + dictionary * 12
+            + samples.min(dictionary * 128) * 4
+            + Self::state_bytes(slots, chunks, pixels)
+            + chunks;
+        // Assembly holds the remaps and every row's copy of the pieces beside the final ones.
+        let assembly = polys * 4 + pieces_bytes;
+        tokens + merge.max(assembly) + kept
+    }
+
+    /// Bytes of one TF's state.
+    fn state_bytes(slots: u64, chunks: u64, pixels: u64) -> u64 {
+        (slots.max(1 << 16) + chunks + pixels) * 16
     }
 
     pub(crate) fn pieces(&self) -> &Pieces {
@@ -728,6 +776,22 @@ impl ExactCache {
         // New coefficients change every shaded composite: start afresh.
         if self.state.as_ref().is_some_and(|s| s.coefficients != coef) {
             self.state = None;
+        }
+        if self.state.is_none() && self.spare.is_some() {
+            // A second TF's state (the merge mode) must fit in what the limit left.
+            let need = Self::state_bytes(
+                entry_slots(p) as u64,
+                p.chunk_count() as u64,
+                (w * h) as u64,
+            );
+            if need > self.room {
+                return Err(Error::Invalid(format!(
+                    "a second transfer function's composites need {} MiB, over the {} MiB \
+                     the memory limit leaves",
+                    need >> 20,
+                    self.room >> 20
+                )));
+            }
         }
         let mut state = self.state.take().unwrap_or_else(|| State {
             coefficients: coef,

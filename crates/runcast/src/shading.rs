@@ -60,7 +60,8 @@ pub struct Shader {
     to_eye: Vec3,
     shininess: f32,
     /// The shininess when it is a whole number: `powi` (repeated squaring) is several times
-    /// cheaper than `powf` and agrees with it to a few ulps.
+    /// cheaper than `powf`, and within 2e-5 of it up to shininess 1000, far below the 8-bit
+    /// resolution the factors are stored at.
     whole: Option<i32>,
 }
 
@@ -137,7 +138,7 @@ mod tests {
         }
         .view([10.0, 10.0, 10.0])
         .unwrap();
-        for shininess in [1.0, 7.0, 24.0, 100.0, 24.5] {
+        for shininess in [1.0, 7.0, 24.0, 100.0, 1000.0, 24.5] {
             let l = Lighting {
                 shininess,
                 light: Some([0.3, 0.5, 1.0]),
@@ -158,7 +159,7 @@ mod tests {
                 } else {
                     0.0
                 };
-                assert!((s - want).abs() <= 1e-5, "{shininess} {g}: {s} vs {want}");
+                assert!((s - want).abs() <= 2e-5, "{shininess} {g}: {s} vs {want}");
             }
         }
     }

@@ -1,0 +1,121 @@
+//! The exact cache checks its size against the build's memory limit before it is built. This
+//! test finds the smallest limit the check accepts and counts every allocation while the
+//! cache is built and renders: the peak must stay within that limit. It is a test binary of
+//! its own because it replaces the process's allocator and needs no other test running.
+
+use runcast::engine::{Engine, Strategy};
+use runcast::runimage::{BuildOptions, RunImage, no_progress};
+use runcast::transfer::{TransferFunction, Units};
+use runcast::volume::{Scalars, Volume};
+use runcast::{Camera, Lut, LutContext, RenderSettings};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering::SeqCst};
+
+struct Counting;
+
+static CURRENT: AtomicUsize = AtomicUsize::new(0);
+static PEAK: AtomicUsize = AtomicUsize::new(0);
+
+// SAFETY: every call is forwarded to the system allocator unchanged; only sizes are counted.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        let now = CURRENT.fetch_add(l.size(), SeqCst) + l.size();
+        PEAK.fetch_max(now, SeqCst);
+        // SAFETY: the caller's layout is passed on as it is.
+        unsafe { System.alloc(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        CURRENT.fetch_sub(l.size(), SeqCst);
+        // SAFETY: `p` came from `System.alloc` with this layout.
+        unsafe { System.dealloc(p, l) }
+    }
+}
+
+#[global_allocator]
+static ALLOCATOR: Counting = Counting;
+
+fn noise(dims: [usize; 3]) -> Volume {
+    let mut x = 12345u64;
+    let data = (0..dims.iter().product::<usize>())
+        .map(|_| {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x % 251) as u8
+        })
+        .collect();
+    Volume::new(dims, [1.0; 3], Scalars::U8(data)).unwrap()
+}
+
+fn engine(runs: &RunImage, limit: u64) -> Engine {
+    let mut r = runs.clone();
+    r.options.max_bytes = limit;
+    Engine::new(r)
+}
+
+/// Peak bytes allocated by building the exact cache under the smallest limit it accepts and
+/// rendering one frame, and that limit's room for the cache.
+fn peak_at_the_limit(vol: &Volume, side: u32, zoom: f32, shaded: bool) -> (u64, u64) {
+    let cam = Camera {
+        width: side,
+        height: side,
+        zoom,
+        azimuth: 20.0,
+        elevation: 10.0,
+        ..Default::default()
+    };
+    let opts = BuildOptions {
+        settings: RenderSettings {
+            shading: shaded.then(Default::default),
+            ..Default::default()
+        },
+        shade_threshold: 0.1,
+        ..Default::default()
+    };
+    let runs = RunImage::build(vol, &cam, &opts, &no_progress).unwrap();
+    let total = runs.stats.total_bytes();
+    // The smallest limit under which the cache may be built.
+    let (mut lo, mut hi) = (total, total + (8 << 30));
+    while lo + 1 < hi {
+        let mid = lo + (hi - lo) / 2;
+        match engine(&runs, mid).prepare(Strategy::Exact) {
+            Ok(()) => hi = mid,
+            Err(e) => {
+                assert!(e.to_string().contains("memory limit"), "{e}");
+                lo = mid;
+            }
+        }
+    }
+    let tf = TransferFunction {
+        name: String::new(),
+        units: Units::Relative,
+        opacity: vec![[0.0, 0.0], [0.2, 0.05], [1.0, 0.6]],
+        color: vec![[0.0, 1.0, 0.6, 0.3], [1.0, 1.0, 1.0, 1.0]],
+        shading: None,
+    };
+    let lut = Lut::new(&tf, &LutContext::new(vol, runs.step_ratio));
+    let mut e = engine(&runs, hi);
+    let base = CURRENT.load(SeqCst);
+    PEAK.store(base, SeqCst);
+    e.render_frame(&lut, Strategy::Exact, None).unwrap();
+    (PEAK.load(SeqCst).saturating_sub(base) as u64, hi - total)
+}
+
+#[test]
+fn exact_cache_peak_stays_within_its_limit() {
+    let phantom = runcast::phantom::from_spec("shepp-logan:96", 1 << 24).unwrap();
+    let cases = [
+        ("smooth phantom", &phantom, 256, 1.0, false),
+        ("shaded phantom", &phantom, 160, 1.0, true),
+        ("noise, long rays", &noise([96, 96, 96]), 256, 1.2, false),
+        ("noise, short rays", &noise([256, 3, 256]), 384, 1.4, false),
+    ];
+    for (name, vol, side, zoom, shaded) in cases {
+        let (peak, room) = peak_at_the_limit(vol, side, zoom, shaded);
+        eprintln!("{name}: peak {peak} B, limit leaves {room} B");
+        assert!(
+            peak <= room,
+            "{name}: peak {peak} over the {room} bytes allowed"
+        );
+    }
+}
