@@ -12,6 +12,8 @@
 //!   opacity is expanded sample by sample so rays stop at the same sample as in `decode`.
 //!   After a TF change only entries whose value interval meets the changed range are
 //!   recomputed, and pixels whose rays have no sample in it keep their colour.
+//!   [`Engine::render_second`] renders a second TF beside the first (the merge mode), each
+//!   keeping its own composites over the one set of pieces.
 
 use crate::codec::{POLY, PolyIter, Width, poly_value};
 use crate::compositor::{Accum, per_pixel};

@@ -763,8 +763,15 @@ impl ExactCache {
                     "lazy shading needs the volume (attach_volume)".into(),
                 ));
             }
+            // The slots must be laid out as the pieces: checked in full on a state's first
+            // frame, by length after that (a 2 MB comparison per frame at 512²).
             (true, Some(l)) => match &l.runs.lazy {
-                Some(slots) if slots.offsets == p.offsets => Some((l, slots)),
+                Some(slots)
+                    if slots.offsets.len() == p.offsets.len()
+                        && (self.state.is_some() || slots.offsets == p.offsets) =>
+                {
+                    Some((l, slots))
+                }
                 _ => {
                     return Err(Error::Invalid(
                         "lazy shades do not match the exact cache".into(),
