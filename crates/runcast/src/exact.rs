@@ -655,8 +655,10 @@ impl ExactCache {
         let stream = runs.stats.density_bytes;
         let pixels = runs.pixel_count() as u64;
         let polys = samples.min(stream) / 2;
-        let dictionary = (budget as u64).min(polys);
         let shaded = runs.shade.is_some() || runs.lazy.is_some();
+        // Shaded caches have no dictionary (as in `Pieces::build`).
+        let budget = if shaded { 0 } else { budget };
+        let dictionary = (budget as u64).min(polys);
         let slots = runs.domain.len() as u64 + dictionary + u64::from(!shaded);
         let id = if slots <= 1 << 16 { 2 } else { 4 };
         let shade = if runs.shade.is_some() { 2 } else { 0 };

@@ -55,7 +55,7 @@ fn engine(runs: &RunImage, limit: u64) -> Engine {
 
 /// Peak bytes allocated by building the exact cache under the smallest limit it accepts and
 /// rendering one frame, and that limit's room for the cache.
-fn peak_at_the_limit(vol: &Volume, side: u32, zoom: f32, shaded: bool) -> (u64, u64) {
+fn peak_at_the_limit(vol: &Volume, side: u32, zoom: f32, shading: Shading) -> (u64, u64) {
     let cam = Camera {
         width: side,
         height: side,
@@ -66,10 +66,11 @@ fn peak_at_the_limit(vol: &Volume, side: u32, zoom: f32, shaded: bool) -> (u64, 
     };
     let opts = BuildOptions {
         settings: RenderSettings {
-            shading: shaded.then(Default::default),
+            shading: (shading != Shading::None).then(Default::default),
             ..Default::default()
         },
         shade_threshold: 0.1,
+        lazy_shading: shading == Shading::Lazy,
         ..Default::default()
     };
     let runs = RunImage::build(vol, &cam, &opts, &no_progress).unwrap();
@@ -95,23 +96,32 @@ fn peak_at_the_limit(vol: &Volume, side: u32, zoom: f32, shaded: bool) -> (u64, 
     };
     let lut = Lut::new(&tf, &LutContext::new(vol, runs.step_ratio));
     let mut e = engine(&runs, hi);
+    e.attach_volume(std::sync::Arc::new(vol.clone()));
     let base = CURRENT.load(SeqCst);
     PEAK.store(base, SeqCst);
     e.render_frame(&lut, Strategy::Exact, None).unwrap();
     (PEAK.load(SeqCst).saturating_sub(base) as u64, hi - total)
 }
 
+#[derive(Clone, Copy, PartialEq)]
+enum Shading {
+    None,
+    Eager,
+    Lazy,
+}
+
 #[test]
 fn exact_cache_peak_stays_within_its_limit() {
     let phantom = runcast::phantom::from_spec("shepp-logan:96", 1 << 24).unwrap();
     let cases = [
-        ("smooth phantom", &phantom, 256, 1.0, false),
-        ("shaded phantom", &phantom, 160, 1.0, true),
-        ("noise, long rays", &noise([96, 96, 96]), 256, 1.2, false),
-        ("noise, short rays", &noise([256, 3, 256]), 384, 1.4, false),
+        ("smooth phantom", &phantom, 256, 1.0, Shading::None),
+        ("shaded phantom", &phantom, 160, 1.0, Shading::Eager),
+        ("lazily shaded phantom", &phantom, 160, 1.0, Shading::Lazy),
+        ("noise, long rays", &noise([96, 96, 96]), 256, 1.2, Shading::None),
+        ("noise, short rays", &noise([256, 3, 256]), 384, 1.4, Shading::None),
     ];
-    for (name, vol, side, zoom, shaded) in cases {
-        let (peak, room) = peak_at_the_limit(vol, side, zoom, shaded);
+    for (name, vol, side, zoom, shading) in cases {
+        let (peak, room) = peak_at_the_limit(vol, side, zoom, shading);
         eprintln!("{name}: peak {peak} B, limit leaves {room} B");
         assert!(
             peak <= room,
