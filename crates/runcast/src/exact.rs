@@ -1166,21 +1166,21 @@ fn exact_pixel<T: PieceId>(
         prefetch(ray.all.get(base + PREFETCH * CHUNK..).unwrap_or(&[]));
         // The composite stays in a register: reading it back from the cache right after
         // storing it would stall on store forwarding.
-        let v = if stale || c.w.is_nan() {
+        let (v, parts) = if stale || c.w.is_nan() {
             cls.ensure(ray.chunk0 + k, ray.pixel, ray.first, base, piece.len());
             *pieces += piece.len();
-            let v = chunk_composite(cls, base, piece);
+            let (v, parts) = chunk_composite(cls, base, piece);
             *c = v;
-            v
+            (v, Some(parts))
         } else {
-            *c
+            (*c, None)
         };
         if v.w >= 1.0 {
             continue;
         }
         if acc.alpha_with(v) >= ert {
             // Rounding may leave the ray just short; then it goes on with the next chunk.
-            done = finish_chunk(p, cls, base, piece, lut, ert, &mut acc);
+            done = finish_chunk(p, cls, (base, piece, parts), lut, ert, &mut acc);
             continue;
         }
         acc.add(v);
@@ -1206,12 +1206,17 @@ fn prefetch<T>(ids: &[T]) {
     }
 }
 
-/// The composite of one chunk of pieces starting at index `base`, in transmittance form. The
-/// chunk is accumulated as four independent quarters joined at the end, so four multiply
-/// chains run at once. A ray's short last chunk runs the same four chains, with the missing
-/// pieces transparent: a serial chain would cost more than the pieces it saves.
+/// The composite of one chunk of pieces starting at index `base`, and of each of its quarters,
+/// in transmittance form. The quarters are four independent multiply chains, joined at the
+/// end; a ray that ends in the chunk starts from them. A ray's short last chunk runs the same
+/// four chains, with the missing pieces transparent: a serial chain would cost more than the
+/// pieces it saves.
 #[inline(always)]
-fn chunk_composite<T: PieceId>(cls: &impl Classify<T>, base: usize, piece: &[T]) -> Vec4 {
+fn chunk_composite<T: PieceId>(
+    cls: &impl Classify<T>,
+    base: usize,
+    piece: &[T],
+) -> (Vec4, [Vec4; 4]) {
     const Q: usize = CHUNK / 4;
     let mut a = [TAccum::new(); 4];
     if let Ok(p) = <&[T; CHUNK]>::try_from(piece) {
@@ -1223,7 +1228,7 @@ fn chunk_composite<T: PieceId>(cls: &impl Classify<T>, base: usize, piece: &[T])
         }
     } else {
         let Some(last) = piece.len().checked_sub(1) else {
-            return Vec4::W;
+            return (Vec4::W, [Vec4::W; 4]);
         };
         for k in 0..Q {
             for (j, aj) in a.iter_mut().enumerate() {
@@ -1234,12 +1239,13 @@ fn chunk_composite<T: PieceId>(cls: &impl Classify<T>, base: usize, piece: &[T])
             }
         }
     }
+    let parts = a.map(|q| q.piece());
     // Joined as a tree: two levels of the chain instead of three.
     let [mut a0, a1, mut a2, a3] = a;
     a0.then(&a1);
     a2.then(&a3);
     a0.then(&a2);
-    a0.piece()
+    (a0.piece(), parts)
 }
 
 /// The composite of `ids` (starting at index `base`) in one multiply chain, in transmittance
@@ -1260,8 +1266,7 @@ fn chain<T: PieceId>(cls: &impl Classify<T>, base: usize, ids: &[T]) -> Vec4 {
 fn finish_chunk<T: PieceId>(
     p: &Pieces,
     cls: &impl Classify<T>,
-    base: usize,
-    ids: &[T],
+    (base, ids, parts): (usize, &[T], Option<[Vec4; 4]>),
     lut: &Lut,
     ert: f32,
     acc: &mut TAccum,
@@ -1269,7 +1274,10 @@ fn finish_chunk<T: PieceId>(
     const PART: usize = CHUNK / 4;
     for (j, part) in ids.chunks(PART).enumerate() {
         let at = base + j * PART;
-        let c = chain(cls, at, part);
+        // The quarters' composites when the chunk was just composited, else anew.
+        let c = parts
+            .and_then(|q| q.get(j).copied())
+            .unwrap_or_else(|| chain(cls, at, part));
         if acc.alpha_with(c) < ert {
             acc.add(c);
             continue;

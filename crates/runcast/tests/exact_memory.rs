@@ -117,8 +117,20 @@ fn exact_cache_peak_stays_within_its_limit() {
         ("smooth phantom", &phantom, 256, 1.0, Shading::None),
         ("shaded phantom", &phantom, 160, 1.0, Shading::Eager),
         ("lazily shaded phantom", &phantom, 160, 1.0, Shading::Lazy),
-        ("noise, long rays", &noise([96, 96, 96]), 256, 1.2, Shading::None),
-        ("noise, short rays", &noise([256, 3, 256]), 384, 1.4, Shading::None),
+        (
+            "noise, long rays",
+            &noise([96, 96, 96]),
+            256,
+            1.2,
+            Shading::None,
+        ),
+        (
+            "noise, short rays",
+            &noise([256, 3, 256]),
+            384,
+            1.4,
+            Shading::None,
+        ),
     ];
     for (name, vol, side, zoom, shading) in cases {
         let (peak, room) = peak_at_the_limit(vol, side, zoom, shading);
