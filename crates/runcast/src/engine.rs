@@ -1199,19 +1199,26 @@ mod tests {
         assert_eq!(*lens.last().unwrap(), 2);
     }
 
+    /// An opaque TF and a semi-transparent one, as a merge's A and B.
+    fn two_luts(ctx: &LutContext) -> (Lut, Lut) {
+        (
+            Lut::new(
+                &tf(&[(0.0, 0.0), (40.0, 0.0), (60.0, 0.2), (255.0, 0.9)]),
+                ctx,
+            ),
+            Lut::new(
+                &tf(&[(0.0, 0.0), (30.0, 0.01), (90.0, 0.05), (255.0, 0.2)]),
+                ctx,
+            ),
+        )
+    }
+
     #[test]
     fn a_second_tf_keeps_its_own_composites() {
         let v = vol();
         let mut e = engine(&v, 3, false);
         let ctx = LutContext::new(&v, e.runs().step_ratio);
-        let a = Lut::new(
-            &tf(&[(0.0, 0.0), (40.0, 0.0), (60.0, 0.2), (255.0, 0.9)]),
-            &ctx,
-        );
-        let b = Lut::new(
-            &tf(&[(0.0, 0.0), (30.0, 0.01), (90.0, 0.05), (255.0, 0.2)]),
-            &ctx,
-        );
+        let (a, b) = two_luts(&ctx);
         let (want_a, _) = e.render(&a, Strategy::Decode, None).unwrap();
         let (want_b, _) = e.render(&b, Strategy::Decode, None).unwrap();
         let bytes = |e: &Engine| e.cache_bytes();
@@ -1238,14 +1245,7 @@ mod tests {
         let v = vol();
         let runs = RunImage::build(&v, &cam(), &BuildOptions::default(), &no_progress).unwrap();
         let ctx = LutContext::new(&v, runs.step_ratio);
-        let a = Lut::new(
-            &tf(&[(0.0, 0.0), (40.0, 0.0), (60.0, 0.2), (255.0, 0.9)]),
-            &ctx,
-        );
-        let b = Lut::new(
-            &tf(&[(0.0, 0.0), (30.0, 0.01), (90.0, 0.05), (255.0, 0.2)]),
-            &ctx,
-        );
+        let (a, b) = two_luts(&ctx);
         let engine = |limit: u64| {
             let mut r = runs.clone();
             r.options.max_bytes = limit;
