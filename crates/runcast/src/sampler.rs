@@ -170,15 +170,7 @@ impl<'a> Sampler<'a> {
             base += i0 * self.stride[a];
             off[a] = if self.hi[a] >= 1.0 { self.stride[a] } else { 0 };
         }
-        let g = |i: usize| -> f32 { d[i].into() };
-        let (ox, oy, oz) = (off[0], off[1], off[2]);
-        let c00 = g(base) + (g(base + ox) - g(base)) * f[0];
-        let c10 = g(base + oy) + (g(base + oy + ox) - g(base + oy)) * f[0];
-        let c01 = g(base + oz) + (g(base + oz + ox) - g(base + oz)) * f[0];
-        let c11 = g(base + oz + oy) + (g(base + oz + oy + ox) - g(base + oz + oy)) * f[0];
-        let c0 = c00 + (c10 - c00) * f[1];
-        let c1 = c01 + (c11 - c01) * f[1];
-        c0 + (c1 - c0) * f[2]
+        cell(d, base, off, f)
     }
 
     /// World-space gradient by central differences of the interpolated field, one voxel apart.
@@ -209,23 +201,29 @@ impl<'a> Sampler<'a> {
         let f = [p.x - i[0] as f32, p.y - i[1] as f32, p.z - i[2] as f32];
         let [sx, sy, sz] = self.stride;
         let base = i[0] + i[1] * sy + i[2] * sz;
-        let g = |k: usize| -> f32 { d.get(k).copied().map_or(0.0, Into::into) };
-        // Trilinear interpolation in the cell whose first corner is `b`.
-        let cell = |b: usize| {
-            let c00 = g(b) + (g(b + sx) - g(b)) * f[0];
-            let c10 = g(b + sy) + (g(b + sy + sx) - g(b + sy)) * f[0];
-            let c01 = g(b + sz) + (g(b + sz + sx) - g(b + sz)) * f[0];
-            let c11 = g(b + sz + sy) + (g(b + sz + sy + sx) - g(b + sz + sy)) * f[0];
-            let c0 = c00 + (c10 - c00) * f[1];
-            let c1 = c01 + (c11 - c01) * f[1];
-            c0 + (c1 - c0) * f[2]
-        };
+        let cell = |b: usize| cell(d, b, self.stride, f);
         Vec3::new(
             cell(base + sx) - cell(base - sx),
             cell(base + sy) - cell(base - sy),
             cell(base + sz) - cell(base - sz),
         )
     }
+}
+
+/// Trilinear interpolation at fractions `f` in the cell whose first corner is voxel `b`, its
+/// other corners `off` further along each axis. Callers keep the cell inside the volume
+/// (`trilinear` clamps, `differences` checks first).
+#[inline(always)]
+fn cell<T: Copy + Into<f32>>(d: &[T], b: usize, off: [usize; 3], f: [f32; 3]) -> f32 {
+    let g = |k: usize| -> f32 { d[k].into() };
+    let [ox, oy, oz] = off;
+    let c00 = g(b) + (g(b + ox) - g(b)) * f[0];
+    let c10 = g(b + oy) + (g(b + oy + ox) - g(b + oy)) * f[0];
+    let c01 = g(b + oz) + (g(b + oz + ox) - g(b + oz)) * f[0];
+    let c11 = g(b + oz + oy) + (g(b + oz + oy + ox) - g(b + oz + oy)) * f[0];
+    let c0 = c00 + (c10 - c00) * f[1];
+    let c1 = c01 + (c11 - c01) * f[1];
+    c0 + (c1 - c0) * f[2]
 }
 
 #[cfg(test)]
