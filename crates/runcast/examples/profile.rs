@@ -139,8 +139,9 @@ fn main() -> runcast::Result<()> {
         );
     }
     println!(
-        "dictionary {:?} entries, POLYs of {:?}+ samples, cache {:.1} MB",
+        "dictionary {:?} entries and {:?} pairs, POLYs of {:?}+ samples, cache {:.1} MB",
         e.distinct_polys(),
+        e.dictionary_pairs(),
         e.dictionary_min_len(),
         e.cache_bytes() as f64 / 1e6
     );

@@ -498,6 +498,11 @@ impl Engine {
     pub fn distinct_polys(&self) -> Option<usize> {
         self.exact.as_ref().map(|e| e.pieces().dictionary_len())
     }
+    /// Pair entries of the exact strategy (frequent adjacent pieces composited as one), after
+    /// it has run once.
+    pub fn dictionary_pairs(&self) -> Option<usize> {
+        self.exact.as_ref().map(|e| e.pieces().pair_count())
+    }
     /// Shortest POLY with an entry in the exact strategy's dictionary (shorter ones are
     /// composited sample by sample), after it has run once.
     pub fn dictionary_min_len(&self) -> Option<u32> {

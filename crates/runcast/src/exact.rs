@@ -12,6 +12,12 @@
 //! their samples when the cache is built. With a small dictionary the ids fit in 16 bits,
 //! which halves the stream a frame reads.
 //!
+//! Noisy data leaves most of a ray as single samples. Adjacent pieces that recur across the
+//! image become pairs (the `pairs` module), composited from their two children when the
+//! entries are recomputed, so a frame walks fewer pieces: on the CT head about 8% fewer, on
+//! the bonsai about 20%. Only a few thousand are kept, so the entries a frame reads most stay
+//! in a core's L1 cache.
+//!
 //! Each ray's pieces are grouped in chunks of [`CHUNK`], each with a 64-bin mask of the values
 //! its pieces cover. A TF edit recomputes only the chunks whose masks meet the changed value
 //! range, chunks outside the TF's visible bins are skipped unread, and pixels whose whole ray
@@ -38,6 +44,9 @@ use crate::transfer::Lut;
 use glam::Vec4;
 use rayon::prelude::*;
 use rustc_hash::FxHashMap;
+
+mod pairs;
+use pairs::{Lookup, Pairs};
 
 /// Pieces per cached chunk of a ray.
 pub const CHUNK: usize = 32;
@@ -144,6 +153,8 @@ pub(crate) struct Pieces {
     /// costs less than a short chunk's own. Shaded pieces are samples at fixed places in their
     /// shade arrays, so shaded caches are not padded.
     pad: Option<u32>,
+    /// Frequent adjacent pieces merged into one (unshaded 16-bit caches): ids after the pad.
+    pairs: Pairs,
 }
 
 /// One row of rays after the first pass: samples as LUT ids, POLYs as `dlen + k` for the
@@ -246,7 +257,7 @@ impl Pieces {
             ));
         }
         // Each piece's bin mask, from a table rather than a division per piece.
-        let value_masks: Vec<u64> = (0..dlen as i32)
+        let mut value_masks: Vec<u64> = (0..dlen as i32)
             .map(|k| bin_mask(dmin, dlen, dmin + k, dmin + k))
             .chain(
                 polys
@@ -256,14 +267,57 @@ impl Pieces {
             .collect();
         let shaded = runs.shade.is_some() || runs.lazy.is_some();
         let pad = (!shaded).then_some(total as u32);
-        let slots = total + pad.map_or(0, |_| 1);
-        let env = Assemble {
-            masks: &value_masks,
+        let mut slots = total + pad.map_or(0, |_| 1);
+        let mut env = Assemble {
+            masks: &[],
             dmin,
             dlen,
             runs,
             pad,
+            lookup: None,
         };
+        // Pairs take the 16-bit ids left after the LUT, the dictionary and the pad.
+        let (pairs, lookup) = if pairs_possible(shaded, budget, runs.domain.len() as u64)
+            && slots < 1 << 16
+        {
+            let sampled: Vec<(Vec<u32>, Vec<u32>)> = pairs::sampled_rows(rows.len())
+                .collect::<Vec<_>>()
+                .into_par_iter()
+                .map(|y| {
+                    let row = &rows[y];
+                    let mut ids = Vec::with_capacity(row.samples);
+                    let mut lens = Vec::with_capacity(row.lens.len());
+                    let mut at = 0usize;
+                    for &len in &row.lens {
+                        let before = ids.len();
+                        env.ray_ids(row, &row.tokens[at..at + len as usize], &remaps[y], &mut ids);
+                        at += len as usize;
+                        lens.push((ids.len() - before) as u32);
+                    }
+                    (ids, lens)
+                })
+                .collect();
+            // Value intervals of the ids below the pairs; the pad has none.
+            let spans: Vec<(i32, i32)> = (0..dlen as i32)
+                .map(|k| (dmin + k, dmin + k))
+                .chain(polys.iter().map(|p| (p.start.min(p.end), p.start.max(p.end))))
+                .chain([(i32::MAX, i32::MIN)])
+                .collect();
+            let (pairs, lookup) = pairs::find(sampled, slots as u32, &spans);
+            (pairs, Some(lookup))
+        } else {
+            (Pairs::default(), None)
+        };
+        if !pairs.children.is_empty() {
+            value_masks.push(0);
+            for c in &pairs.children {
+                let m = value_masks[c[0] as usize] | value_masks[c[1] as usize];
+                value_masks.push(m);
+            }
+            slots += pairs.len() as u64;
+        }
+        env.masks = &value_masks;
+        env.lookup = lookup.as_ref();
         let (ids, rest) = if slots <= 1 << 16 {
             let (ids, rest) = env.run::<u16>(&rows, &remaps);
             (Ids::U16(ids), rest)
@@ -286,6 +340,7 @@ impl Pieces {
             min_len,
             lazy: runs.lazy.is_some(),
             pad,
+            pairs,
         })
     }
 
@@ -299,6 +354,7 @@ impl Pieces {
             + self.polys.len() * std::mem::size_of::<Poly>()
             + self.poly_values.len() * 4
             + self.chunk_masks.len() * 8
+            + self.pairs.bytes()
     }
 
     fn chunk_count(&self) -> usize {
@@ -307,6 +363,11 @@ impl Pieces {
 
     pub(crate) fn dictionary_len(&self) -> usize {
         self.polys.len()
+    }
+
+    /// Pair entries (see the `pairs` module).
+    pub(crate) fn pair_count(&self) -> usize {
+        self.pairs.len()
     }
 
     /// Shortest POLY with a dictionary entry.
@@ -381,9 +442,29 @@ struct Assemble<'a> {
     dlen: u32,
     runs: &'a RunImage,
     pad: Option<u32>,
+    /// The pairs, if any, to replace in each ray.
+    lookup: Option<&'a Lookup>,
 }
 
 impl Assemble<'_> {
+    /// One ray's ids before pairing: samples, and POLYs by dictionary id or expanded.
+    fn ray_ids(&self, row: &RowTokens, tokens: &[u32], remap: &[u32], out: &mut Vec<u32>) {
+        let (dmin, dlen) = (self.dmin, self.dlen);
+        for &t in tokens {
+            if t < dlen {
+                out.push(t);
+                continue;
+            }
+            match remap[(t - dlen) as usize] {
+                u32::MAX => {
+                    let (s, e, l) = row.polys[(t - dlen) as usize];
+                    out.extend(PolyIter::new(s, e, l as i32).map(|v| (v - dmin) as u32));
+                }
+                k => out.push(dlen + k),
+            }
+        }
+    }
+
     fn run<T: PieceId>(&self, rows: &[RowTokens], remaps: &[Vec<u32>]) -> (Vec<T>, Index) {
         let parts: Vec<RowPieces<T>> = match rows
             .par_iter()
@@ -429,7 +510,6 @@ impl Assemble<'_> {
     }
 
     fn row<T: PieceId>(&self, y: usize, row: &RowTokens, remap: &[u32]) -> Result<RowPieces<T>> {
-        let (dmin, dlen) = (self.dmin, self.dlen);
         let shade = self.runs.shade.as_ref();
         let mut out = RowPieces {
             ids: Vec::with_capacity(
@@ -444,6 +524,7 @@ impl Assemble<'_> {
         let mut at = 0usize;
         // One ray's shade factors, decoded into buffers reused along the row.
         let (mut diffuse, mut specular) = (Vec::new(), Vec::new());
+        let mut ray = Vec::new();
         for (x, &len) in row.lens.iter().enumerate() {
             let tokens = &row.tokens[at..at + len as usize];
             at += len as usize;
@@ -461,20 +542,14 @@ impl Assemble<'_> {
                     (cmask, in_chunk) = (0, 0);
                 }
             };
-            for &t in tokens {
-                if t < dlen {
-                    push(&mut out, t);
-                    continue;
-                }
-                match remap[(t - dlen) as usize] {
-                    u32::MAX => {
-                        let (s, e, l) = row.polys[(t - dlen) as usize];
-                        for v in PolyIter::new(s, e, l as i32) {
-                            push(&mut out, (v - dmin) as u32);
-                        }
-                    }
-                    k => push(&mut out, dlen + k),
-                }
+            ray.clear();
+            self.ray_ids(row, tokens, remap, &mut ray);
+            let n = match self.lookup {
+                Some(l) => l.replace(&mut ray),
+                None => ray.len(),
+            };
+            for &id in &ray[..n] {
+                push(&mut out, id);
             }
             if in_chunk > 0 {
                 if let Some(pad) = self.pad {
@@ -519,6 +594,12 @@ fn decode_shades(bytes: &[u8], out: &mut Vec<u8>) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// Whether a cache may have pair entries: unshaded, with a dictionary, and with 16-bit ids
+/// left after the LUT.
+fn pairs_possible(shaded: bool, budget: usize, domain: u64) -> bool {
+    !shaded && budget > 0 && domain + 1 < 1 << 16
 }
 
 /// Entries a cache needs: with 16-bit ids, all 65536 (see [`State::entries`]).
@@ -691,7 +772,25 @@ impl ExactCache {
             + chunks;
         // Assembly holds the remaps and every row's copy of the pieces beside the final ones.
         let assembly = polys * 4 + pieces_bytes;
-        tokens + merge.max(assembly) + kept
+        // Pairing: the sampled rows' ids and their rays' lengths, the counted pairs and
+        // the lookups, each thread's copy of the ray it assembles.
+        let pairing = if pairs_possible(shaded, budget, runs.domain.len() as u64) {
+            let w = runs.width as usize;
+            let rows = pairs::sampled_rows(runs.height as usize);
+            let sampled: u64 = rows
+                .map(|y| {
+                    runs.segments[y * w..(y + 1) * w]
+                        .iter()
+                        .map(|s| s.count as u64 + 1)
+                        .sum::<u64>()
+                })
+                .sum();
+            let longest = runs.segments.iter().map(|s| s.count as u64).max().unwrap_or(0);
+            sampled * 4 + pairs::bound(sampled) + longest * 4 * rayon::current_num_threads() as u64
+        } else {
+            0
+        };
+        tokens + merge.max(assembly) + kept + pairing
     }
 
     /// Bytes of one TF's state.
@@ -854,7 +953,24 @@ impl ExactCache {
                 }
                 recomputed.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
             });
-        stats.entries_recomputed = recomputed.into_inner();
+        // Pairs in id order, after their children: a few thousand, too few to share out.
+        let pairs = &p.pairs;
+        let mut n = recomputed.into_inner();
+        for (k, (c, &(a, b))) in pairs.children.iter().zip(&pairs.spans).enumerate() {
+            if a <= hi && b >= lo {
+                let (x, y) = (c[0] as usize, c[1] as usize);
+                if let (Some(&e0), Some(&e1)) = (state.entries.get(x), state.entries.get(y)) {
+                    let mut t = TAccum::new();
+                    t.add(e0);
+                    t.add(e1);
+                    if let Some(o) = state.entries.get_mut(pairs.first as usize + k) {
+                        *o = t.piece();
+                    }
+                    n += 1;
+                }
+            }
+        }
+        stats.entries_recomputed = n;
         stats.entries_seconds = start.elapsed().as_secs_f64();
         let changed = if fresh {
             u64::MAX
@@ -1288,21 +1404,7 @@ fn finish_chunk<T: PieceId>(
                 continue;
             }
             if acc.alpha_with(t) >= ert {
-                // Only unshaded caches have dictionary POLYs.
-                if let Some(q) = id
-                    .idx()
-                    .checked_sub(p.dlen as usize)
-                    .and_then(|k| p.polys.get(k))
-                {
-                    for v in PolyIter::new(q.start, q.end, q.len as i32) {
-                        acc.add(transmittance_form(lut.get(v)));
-                        if acc.alpha() >= ert {
-                            break;
-                        }
-                    }
-                } else {
-                    acc.add(t);
-                }
+                expand(p, cls, id.idx(), t, lut, ert, acc);
                 return true;
             }
             acc.add(t);
@@ -1310,6 +1412,39 @@ fn finish_chunk<T: PieceId>(
         // Rounding left the ray just short: on with the next part.
     }
     false
+}
+
+/// Adds the piece `id` (whose composite `t` ends the ray) sample by sample up to the sample
+/// that ends it: a pair through its children, a POLY through its samples.
+fn expand<T: PieceId>(
+    p: &Pieces,
+    cls: &impl Classify<T>,
+    id: usize,
+    t: Vec4,
+    lut: &Lut,
+    ert: f32,
+    acc: &mut TAccum,
+) {
+    // Only unshaded caches have pairs and dictionary POLYs, and their classification does not
+    // depend on the piece's place.
+    if let Some(children) = p.pairs.children_of(id) {
+        for c in children {
+            let e = cls.get(0, T::from_u32(c));
+            if acc.alpha_with(e) >= ert {
+                return expand(p, cls, c as usize, e, lut, ert, acc);
+            }
+            acc.add(e);
+        }
+    } else if let Some(q) = id.checked_sub(p.dlen as usize).and_then(|k| p.polys.get(k)) {
+        for v in PolyIter::new(q.start, q.end, q.len as i32) {
+            acc.add(transmittance_form(lut.get(v)));
+            if acc.alpha() >= ert {
+                break;
+            }
+        }
+    } else {
+        acc.add(t);
+    }
 }
 
 #[cfg(test)]
@@ -1376,6 +1511,48 @@ mod tests {
                 prop_assert!(got.max_diff(&want) <= 1.0 / 255.0, "{}", got.max_diff(&want));
             }
         }
+    }
+
+    /// A volume whose rays repeat a few values: pairs form, and rays end inside them.
+    #[test]
+    fn pairs_composite_as_their_samples() {
+        let n = 24usize;
+        let pattern = [40u8, 200, 90, 160, 40, 120];
+        let data: Vec<u8> = (0..n * n * n)
+            .map(|i| pattern[(i % n + i / (n * n)) % pattern.len()])
+            .collect();
+        let vol = Volume::new([n, n, n], [1.0; 3], Scalars::U8(data)).unwrap();
+        let cam = Camera {
+            width: 40,
+            height: 32,
+            azimuth: 0.0,
+            elevation: 0.0,
+            ..Default::default()
+        };
+        let runs = RunImage::build(&vol, &cam, &BuildOptions::default(), &no_progress).unwrap();
+        let ctx = LutContext::new(&vol, runs.step_ratio);
+        let mut e = Engine::new(runs);
+        let tf = |opacity: Vec<[f64; 2]>| TransferFunction {
+            name: String::new(),
+            units: Units::Relative,
+            opacity,
+            color: vec![[0.0, 1.0, 0.3, 0.1], [1.0, 0.2, 0.5, 1.0]],
+            shading: None,
+        };
+        let tfs = [
+            tf(vec![[0.0, 0.0], [0.3, 0.02], [1.0, 0.1]]),
+            // Opaque above 0.7: rays end at their first bright sample, inside a pair.
+            tf(vec![[0.0, 0.05], [0.7, 0.05], [0.75, 1.0], [1.0, 1.0]]),
+            tf(vec![[0.0, 0.05], [0.5, 0.3], [1.0, 0.6]]),
+            tf(vec![[0.0, 0.0], [0.3, 0.02], [1.0, 0.1]]),
+        ];
+        for t in &tfs {
+            let lut = Lut::new(t, &ctx);
+            let (got, _) = e.render(&lut, Strategy::Exact, None).unwrap();
+            let (want, _) = e.render(&lut, Strategy::Decode, None).unwrap();
+            assert!(got.max_diff(&want) <= 1.0 / 255.0, "{}", got.max_diff(&want));
+        }
+        assert!(e.dictionary_pairs().unwrap() > 0, "no pairs formed");
     }
 
     #[test]

@@ -1,0 +1,310 @@
+//! Pair entries: frequent adjacent pieces merged into one, so a frame composites fewer.
+//!
+//! Noisy data (a 16-bit CT at a small error threshold) leaves most of a ray as single
+//! samples, each its own piece. Compositing is associative, so a pair of adjacent pieces
+//! that recurs across the image can have its own entry, the composite of its two children,
+//! recomputed with the dictionary on a TF change. The pairs are found as in Re-Pair: count
+//! every adjacent pair, give the most frequent ones ids, replace them left to right, and
+//! repeat on the result for a few rounds, so later rounds merge pairs of pairs. Counting uses
+//! a sample of the rows; replacing, all of them in one pass per ray (see [`Lookup::replace`]). Pairs take the 16-bit ids the LUT and
+//! the POLY dictionary leave free, so the id stream stays 16 bits wide.
+
+use rayon::prelude::*;
+
+/// Rounds of pairing: each round may pair the last one's pairs.
+const ROUNDS: usize = 3;
+
+/// Rows counted: the frequent pairs show in a sample of rows.
+const SAMPLE_ROWS: usize = 32;
+
+/// Pairs kept at most. A frame reads the entries of its most frequent pieces from a core's L1
+/// cache; many more pairs would composite fewer pieces, each read from L2, for no gain.
+const MAX_PAIRS: usize = 2048;
+
+/// A pair must recur this often in the sample to take an id.
+const MIN_USES: u32 = 2;
+
+/// The pair entries of an exact cache. A pair's children have lower ids than it, so entries
+/// computed in id order find their children's up to date.
+#[derive(Default)]
+pub(super) struct Pairs {
+    /// Pair `k` has id `first + k`.
+    pub first: u32,
+    /// Each pair's two pieces, in compositing order.
+    pub children: Vec<[u32; 2]>,
+    /// The value interval each pair's samples span.
+    pub spans: Vec<(i32, i32)>,
+}
+
+impl Pairs {
+    pub fn len(&self) -> usize {
+        self.children.len()
+    }
+
+    /// The children of `id` if it is a pair.
+    #[inline]
+    pub fn children_of(&self, id: usize) -> Option<[u32; 2]> {
+        id.checked_sub(self.first as usize)
+            .and_then(|k| self.children.get(k))
+            .copied()
+    }
+
+    pub fn bytes(&self) -> usize {
+        self.children.len() * 8 + self.spans.len() * 8
+    }
+}
+
+/// Every pair by its children, to replace them in rays: each first child's partners in a short
+/// sorted list, behind a one-hash Bloom filter.
+pub(super) struct Lookup {
+    /// A bit per hash of a pair's children: most ids pair with nothing, and one L1 read
+    /// says so.
+    filter: Vec<u64>,
+    /// The partners of first child `a` are `seconds[starts[a]..starts[a + 1]]`, sorted, with
+    /// the pairs' ids in `ids`.
+    starts: Vec<u32>,
+    seconds: Vec<u16>,
+    ids: Vec<u16>,
+}
+
+impl Lookup {
+    fn new(children: &[[u32; 2]], first: u32) -> Self {
+        let space = 1usize << 16;
+        let mut filter = vec![0u64; FILTER_BITS / 64];
+        let mut starts = vec![0u32; space + 1];
+        for c in children {
+            let h = filter_bit(c[0], c[1]);
+            filter[h / 64] |= 1 << (h % 64);
+            starts[c[0] as usize + 1] += 1;
+        }
+        for k in 0..space {
+            starts[k + 1] += starts[k];
+        }
+        let mut order: Vec<(u32, u32, u32)> = children
+            .iter()
+            .enumerate()
+            .map(|(k, c)| (c[0], c[1], first + k as u32))
+            .collect();
+        order.sort_unstable();
+        Lookup {
+            filter,
+            starts,
+            seconds: order.iter().map(|o| o.1 as u16).collect(),
+            ids: order.iter().map(|o| o.2 as u16).collect(),
+        }
+    }
+
+    #[inline]
+    fn find(&self, a: u32, b: u32) -> Option<u32> {
+        let h = filter_bit(a, b);
+        if self.filter.get(h / 64)? & (1 << (h % 64)) == 0 {
+            return None;
+        }
+        let s = *self.starts.get(a as usize)? as usize;
+        let e = *self.starts.get(a as usize + 1)? as usize;
+        let list = self.seconds.get(s..e)?;
+        let b = b as u16;
+        let k = if list.len() <= 16 {
+            list.iter().position(|&x| x == b)?
+        } else {
+            list.binary_search(&b).ok()?
+        };
+        self.ids.get(s + k).map(|&id| id as u32)
+    }
+
+    /// Replaces pairs in one ray, in place, in one pass: each id is pushed on the ray so far,
+    /// and merged with the id before it while the two are a pair, so pairs of pairs form as
+    /// their parts do. Returns the ray's new length.
+    pub fn replace(&self, ids: &mut [u32]) -> usize {
+        let mut w = 0usize;
+        for r in 0..ids.len() {
+            // w <= r: the read comes before any write that could reach it.
+            let mut x = ids[r];
+            while let Some(id) = w.checked_sub(1).and_then(|t| self.find(ids[t], x)) {
+                w -= 1;
+                x = id;
+            }
+            ids[w] = x;
+            w += 1;
+        }
+        w
+    }
+
+    /// Replaces pairs in every ray of a row (`lens` the rays' lengths).
+    fn replace_row(&self, ids: &mut Vec<u32>, lens: &mut [u32]) {
+        let (mut w, mut at) = (0, 0);
+        for l in lens.iter_mut() {
+            let n = self.replace(&mut ids[at..at + *l as usize]);
+            ids.copy_within(at..at + n, w);
+            at += *l as usize;
+            w += n;
+            *l = n as u32;
+        }
+        ids.truncate(w);
+    }
+}
+
+/// Bits of [`Lookup`]'s filter: 8 KiB, with few false hits for [`MAX_PAIRS`].
+const FILTER_BITS: usize = 1 << 16;
+
+#[inline(always)]
+fn filter_bit(a: u32, b: u32) -> usize {
+    (((a << 16) | b).wrapping_mul(0x9e37_79b1) >> 16) as usize
+}
+
+/// Sorts `keys` in two passes of 16 bits.
+fn radix_sort(keys: &mut Vec<u32>) {
+    let mut tmp = vec![0u32; keys.len()];
+    for shift in [0, 16] {
+        let mut at = vec![0usize; 1 << 16];
+        for &k in keys.iter() {
+            at[((k >> shift) & 0xffff) as usize] += 1;
+        }
+        let mut sum = 0;
+        for a in at.iter_mut() {
+            (*a, sum) = (sum, sum + *a);
+        }
+        for &k in keys.iter() {
+            let b = &mut at[((k >> shift) & 0xffff) as usize];
+            tmp[*b] = k;
+            *b += 1;
+        }
+        std::mem::swap(keys, &mut tmp);
+    }
+}
+
+/// Which rows are counted, of `h`.
+pub(super) fn sampled_rows(h: usize) -> impl Iterator<Item = usize> {
+    (0..h).step_by(h.div_ceil(SAMPLE_ROWS).max(1))
+}
+
+/// An upper bound of the bytes [`find`] and its lookup take, beyond the sampled rows' ids.
+pub(super) fn bound(sampled_pieces: u64) -> u64 {
+    let space = 1u64 << 16;
+    // Pairs, their spans and masks; the lookup and its sort; the keys, their sort and the
+    // counts.
+    let pairs = MAX_PAIRS as u64;
+    pairs * 24 + space * 4 + pairs * 28 + FILTER_BITS as u64 / 8 + sampled_pieces * 16 + space * 8
+}
+
+/// Finds pairs in `sampled` (per sampled row: its rays' ids, flat, and their lengths), giving
+/// them ids from `first` while they fit in 16 bits. `spans` holds the value interval of every
+/// id below `first`. Returns the pairs and the lookup that replaces them.
+pub(super) fn find(
+    mut sampled: Vec<(Vec<u32>, Vec<u32>)>,
+    first: u32,
+    spans: &[(i32, i32)],
+) -> (Pairs, Lookup) {
+    let space = 1usize << 16;
+    let mut pairs = Pairs {
+        first,
+        ..Default::default()
+    };
+    let span = |pairs: &Pairs, id: u32| match id.checked_sub(first) {
+        Some(k) => pairs.spans[k as usize],
+        None => spans[id as usize],
+    };
+    for round in 0..ROUNDS {
+        let left = space
+            .saturating_sub(first as usize + pairs.len())
+            .min(MAX_PAIRS - pairs.len());
+        if left == 0 {
+            break;
+        }
+        // Every adjacent pair in a ray, as one key; ids are below 2^16.
+        let mut keys: Vec<u32> = sampled
+            .par_iter()
+            .flat_map_iter(|(ids, lens)| {
+                let mut keys = Vec::with_capacity(ids.len());
+                let mut at = 0;
+                for &l in lens {
+                    let ray = &ids[at..at + l as usize];
+                    at += l as usize;
+                    keys.extend(ray.windows(2).map(|w| (w[0] << 16) | w[1]));
+                }
+                keys
+            })
+            .collect();
+        radix_sort(&mut keys);
+        let mut counted: Vec<(u32, u32)> = Vec::new();
+        for run in keys.chunk_by(|a, b| a == b) {
+            if run.len() as u32 >= MIN_USES {
+                counted.push((run.len() as u32, run[0]));
+            }
+        }
+        drop(keys);
+        let take = if round + 1 == ROUNDS { left } else { left / 2 }.max(1);
+        // The most frequent first, ties by key: only the ones taken are sorted.
+        let order = |&(n, key): &(u32, u32)| (std::cmp::Reverse(n), key);
+        if counted.len() > take {
+            counted.select_nth_unstable_by_key(take, order);
+            counted.truncate(take);
+        }
+        counted.sort_unstable_by_key(order);
+        if counted.is_empty() {
+            break;
+        }
+        for &(_, key) in &counted {
+            let c = [key >> 16, key & 0xffff];
+            let (a, b) = (span(&pairs, c[0]), span(&pairs, c[1]));
+            pairs.children.push(c);
+            pairs.spans.push((a.0.min(b.0), a.1.max(b.1)));
+        }
+        if round + 1 < ROUNDS {
+            let lookup = Lookup::new(&pairs.children, first);
+            sampled
+                .par_iter_mut()
+                .for_each(|(ids, lens)| lookup.replace_row(ids, lens));
+        }
+    }
+    let lookup = Lookup::new(&pairs.children, first);
+    (pairs, lookup)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frequent_pairs_get_ids_and_pairs_of_pairs_follow() {
+        // Ids 0..4 are samples of values 0..4; the ray repeats 1 2 1 2.
+        let spans: Vec<(i32, i32)> = (0..4).map(|v| (v, v)).collect();
+        let ray = vec![1u32, 2, 1, 2, 1, 2, 1, 2, 3];
+        let sampled = vec![(ray.clone(), vec![ray.len() as u32])];
+        let (pairs, lookup) = find(sampled, 4, &spans);
+        // (1, 2) is pair 4, then (4, 4) pairs it with itself.
+        assert_eq!(pairs.children[0], [1, 2]);
+        assert_eq!(pairs.spans[0], (1, 2));
+        assert_eq!(pairs.children_of(4), Some([1, 2]));
+        assert_eq!(pairs.children_of(3), None);
+        let mut ids = ray;
+        let n = lookup.replace(&mut ids);
+        assert_eq!(pairs.children[2], [4, 4]);
+        assert!(n <= 3, "{:?}", &ids[..n]);
+        // Expanding the replaced ray gives the ray back.
+        fn expand(p: &Pairs, id: u32, out: &mut Vec<u32>) {
+            match p.children_of(id as usize) {
+                Some([a, b]) => {
+                    expand(p, a, out);
+                    expand(p, b, out);
+                }
+                None => out.push(id),
+            }
+        }
+        let mut back = Vec::new();
+        for &id in &ids[..n] {
+            expand(&pairs, id, &mut back);
+        }
+        assert_eq!(back, vec![1, 2, 1, 2, 1, 2, 1, 2, 3]);
+    }
+
+    #[test]
+    fn pairs_never_cross_rays_and_stay_in_16_bits() {
+        let spans: Vec<(i32, i32)> = (0..65534).map(|v| (v, v)).collect();
+        // Four rays: (5, 6) occurs only across their boundaries.
+        let sampled = vec![(vec![1, 5, 6, 2, 1, 5, 6, 2], vec![2, 2, 2, 2])];
+        let (pairs, _) = find(sampled, 65534, &spans);
+        assert!(pairs.children.iter().all(|c| *c != [5, 6]));
+        assert!(pairs.first as usize + pairs.len() <= 1 << 16);
+    }
+}
