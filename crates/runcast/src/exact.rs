@@ -5,12 +5,13 @@
 //! dictionary of distinct (start, end, length) runs (ids from the domain length on). The
 //! dictionary's composites are recomputed for each TF; the LUT is the TF itself.
 //!
-//! What makes this fast is memory, not arithmetic: a gather from a dictionary larger than a
-//! core's L2 cache costs more than compositing a few samples straight from the LUT. So only
-//! POLYs of at least [`Pieces::min_len`] samples get a dictionary entry, the shortest length
-//! for which the distinct runs fit [`DICTIONARY_BUDGET`]; shorter POLYs are expanded into
-//! their samples when the cache is built. With a small dictionary the ids fit in 16 bits,
-//! which halves the stream a frame reads.
+//! What makes this fast is memory, not arithmetic: a piece whose entry is not in a core's L1
+//! cache costs more than compositing a few samples whose entries are, and every entry is also
+//! recomputed, sample by sample, when the TF changes over its values. So only POLYs of at
+//! least [`Pieces::min_len`] samples get a dictionary entry, the shortest length for which the
+//! distinct runs fit the small [`DICTIONARY_BUDGET`]; shorter POLYs are expanded into their
+//! samples when the cache is built. With a small dictionary the ids fit in 16 bits, which
+//! halves the stream a frame reads.
 //!
 //! Noisy data leaves most of a ray as single samples. Adjacent pieces that recur across the
 //! image become pairs (the `pairs` module), composited from their two children when the
@@ -51,10 +52,12 @@ use pairs::{Lookup, Pairs};
 /// Pieces per cached chunk of a ray.
 pub const CHUNK: usize = 32;
 
-/// Dictionary entries kept by default: 32767 composites of 16 bytes stay in a core's L2
-/// cache next to the LUT, and with a domain of up to 32768 values the ids (the LUT, the
-/// dictionary and the pad) fit in 16 bits.
-pub const DICTIONARY_BUDGET: usize = (1 << 15) - 1;
+/// Dictionary entries kept by default. Measured on the CT head, the bonsai and neghip, any
+/// budget from 1024 to 8192 renders TF changes 10–25% faster than 32768: the few thousand
+/// longest POLYs save most of the pieces, and the entries stay near the LUT in a core's
+/// caches and are cheap to recompute. With a domain of up to 61439 values the ids (the LUT,
+/// the dictionary and the pad) fit in 16 bits.
+pub const DICTIONARY_BUDGET: usize = 4096;
 
 const BINS: u32 = 64;
 
