@@ -280,37 +280,45 @@ impl Pieces {
             lookup: None,
         };
         // Pairs take the 16-bit ids left after the LUT, the dictionary and the pad.
-        let (pairs, lookup) = if pairs_possible(shaded, budget, runs.domain.len() as u64)
-            && slots < 1 << 16
-        {
-            let sampled: Vec<(Vec<u32>, Vec<u32>)> = pairs::sampled_rows(rows.len())
-                .collect::<Vec<_>>()
-                .into_par_iter()
-                .map(|y| {
-                    let row = &rows[y];
-                    let mut ids = Vec::with_capacity(row.samples);
-                    let mut lens = Vec::with_capacity(row.lens.len());
-                    let mut at = 0usize;
-                    for &len in &row.lens {
-                        let before = ids.len();
-                        env.ray_ids(row, &row.tokens[at..at + len as usize], &remaps[y], &mut ids);
-                        at += len as usize;
-                        lens.push((ids.len() - before) as u32);
-                    }
-                    (ids, lens)
-                })
-                .collect();
-            // Value intervals of the ids below the pairs; the pad has none.
-            let spans: Vec<(i32, i32)> = (0..dlen as i32)
-                .map(|k| (dmin + k, dmin + k))
-                .chain(polys.iter().map(|p| (p.start.min(p.end), p.start.max(p.end))))
-                .chain([(i32::MAX, i32::MIN)])
-                .collect();
-            let (pairs, lookup) = pairs::find(sampled, slots as u32, &spans);
-            (pairs, Some(lookup))
-        } else {
-            (Pairs::default(), None)
-        };
+        let (pairs, lookup) =
+            if pairs_possible(shaded, budget, runs.domain.len() as u64) && slots < 1 << 16 {
+                let sampled: Vec<(Vec<u32>, Vec<u32>)> = pairs::sampled_rows(rows.len())
+                    .collect::<Vec<_>>()
+                    .into_par_iter()
+                    .map(|y| {
+                        let row = &rows[y];
+                        let mut ids = Vec::with_capacity(row.samples);
+                        let mut lens = Vec::with_capacity(row.lens.len());
+                        let mut at = 0usize;
+                        for &len in &row.lens {
+                            let before = ids.len();
+                            env.ray_ids(
+                                row,
+                                &row.tokens[at..at + len as usize],
+                                &remaps[y],
+                                &mut ids,
+                            );
+                            at += len as usize;
+                            lens.push((ids.len() - before) as u32);
+                        }
+                        (ids, lens)
+                    })
+                    .collect();
+                // Value intervals of the ids below the pairs; the pad has none.
+                let spans: Vec<(i32, i32)> = (0..dlen as i32)
+                    .map(|k| (dmin + k, dmin + k))
+                    .chain(
+                        polys
+                            .iter()
+                            .map(|p| (p.start.min(p.end), p.start.max(p.end))),
+                    )
+                    .chain([(i32::MAX, i32::MIN)])
+                    .collect();
+                let (pairs, lookup) = pairs::find(sampled, slots as u32, &spans);
+                (pairs, Some(lookup))
+            } else {
+                (Pairs::default(), None)
+            };
         if !pairs.children.is_empty() {
             value_masks.push(0);
             for c in &pairs.children {
@@ -788,7 +796,12 @@ impl ExactCache {
                         .sum::<u64>()
                 })
                 .sum();
-            let longest = runs.segments.iter().map(|s| s.count as u64).max().unwrap_or(0);
+            let longest = runs
+                .segments
+                .iter()
+                .map(|s| s.count as u64)
+                .max()
+                .unwrap_or(0);
             sampled * 4 + pairs::bound(sampled) + longest * 4 * rayon::current_num_threads() as u64
         } else {
             0
@@ -1553,7 +1566,11 @@ mod tests {
             let lut = Lut::new(t, &ctx);
             let (got, _) = e.render(&lut, Strategy::Exact, None).unwrap();
             let (want, _) = e.render(&lut, Strategy::Decode, None).unwrap();
-            assert!(got.max_diff(&want) <= 1.0 / 255.0, "{}", got.max_diff(&want));
+            assert!(
+                got.max_diff(&want) <= 1.0 / 255.0,
+                "{}",
+                got.max_diff(&want)
+            );
         }
         assert!(e.dictionary_pairs().unwrap() > 0, "no pairs formed");
     }

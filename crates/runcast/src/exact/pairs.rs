@@ -264,6 +264,48 @@ pub(super) fn find(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use proptest::prelude::*;
+
+    fn expand(p: &Pairs, id: u32, out: &mut Vec<u32>) {
+        match p.children_of(id as usize) {
+            Some([a, b]) => {
+                expand(p, a, out);
+                expand(p, b, out);
+            }
+            None => out.push(id),
+        }
+    }
+
+    proptest! {
+        /// Replacing pairs in any ray, with pairs found on any rays, gives a ray that expands
+        /// back to the original, and pairs' spans cover their samples.
+        #[test]
+        fn replaced_rays_expand_back(
+            rays in proptest::collection::vec(proptest::collection::vec(0u32..6, 0..40), 1..12),
+            probe in proptest::collection::vec(0u32..6, 0..60),
+        ) {
+            let spans: Vec<(i32, i32)> = (0..6).map(|v| (v, v)).collect();
+            let lens = rays.iter().map(|r| r.len() as u32).collect();
+            let sampled = vec![(rays.concat(), lens)];
+            let (pairs, lookup) = find(sampled, 6, &spans);
+            prop_assert!(pairs.len() <= MAX_PAIRS);
+            for ray in rays.iter().chain([&probe]) {
+                let mut ids = ray.clone();
+                let n = lookup.replace(&mut ids);
+                let mut back = Vec::new();
+                for &id in &ids[..n] {
+                    let before = back.len();
+                    expand(&pairs, id, &mut back);
+                    let (lo, hi) = match id.checked_sub(6) {
+                        Some(k) => pairs.spans[k as usize],
+                        None => spans[id as usize],
+                    };
+                    prop_assert!(back[before..].iter().all(|&v| lo <= v as i32 && v as i32 <= hi));
+                }
+                prop_assert_eq!(&back, ray);
+            }
+        }
+    }
 
     #[test]
     fn frequent_pairs_get_ids_and_pairs_of_pairs_follow() {
@@ -282,15 +324,6 @@ mod tests {
         assert_eq!(pairs.children[2], [4, 4]);
         assert!(n <= 3, "{:?}", &ids[..n]);
         // Expanding the replaced ray gives the ray back.
-        fn expand(p: &Pairs, id: u32, out: &mut Vec<u32>) {
-            match p.children_of(id as usize) {
-                Some([a, b]) => {
-                    expand(p, a, out);
-                    expand(p, b, out);
-                }
-                None => out.push(id),
-            }
-        }
         let mut back = Vec::new();
         for &id in &ids[..n] {
             expand(&pairs, id, &mut back);
