@@ -62,7 +62,14 @@ fn main() -> runcast::Result<()> {
     let tf = |f: f64| TransferFunction {
         name: String::new(),
         units: Units::Relative,
-        opacity: if opaque {
+        opacity: if std::env::var("PROFILE_TF").is_ok_and(|s| s == "dense") {
+            vec![
+                [0.0, 0.0],
+                [0.15, 0.0],
+                [0.3, 0.97 * f.min(1.0)],
+                [1.0, 0.97 * f.min(1.0)],
+            ]
+        } else if opaque {
             vec![
                 [0.0, 0.0],
                 [0.15, 0.0],

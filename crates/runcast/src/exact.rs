@@ -627,6 +627,31 @@ fn transmittance_form(e: [f32; 4]) -> Vec4 {
     Vec4::new(e[0], e[1], e[2], 1.0 - e[3])
 }
 
+// Subnormal floats cost a microcode assist per operation that makes or reads one. A TF that
+// makes a value nearly opaque gives its entry a transmittance like 1e-6, and a few of them
+// in a chunk multiply to a subnormal: the bonsai's opaque TF ran 20% slower for it. So an
+// entry's transmittance below 2^-12 is flushed to zero, and its colour lanes below 2^-30: a
+// product of zeros is fast, and a chunk's quarter of eight entries stays normal. Joining
+// quarters can still underflow in the chunk where a ray ends, but raising every quarter to a
+// floor cost semi-transparent frames 5% for no measured gain. A flushed transmittance moves
+// a pixel by less than 2^-12, far below 1/255: a piece that lets less than 2^-12 through ends
+// the ray under any early termination threshold below 1 − 2^-12.
+const ENTRY_FLOOR: Vec4 = Vec4::new(TINY, TINY, TINY, 1.0 / 4096.0);
+/// 2^-30.
+const TINY: f32 = 1.0 / 1_073_741_824.0;
+
+/// `e` with its lanes below `floor` set to zero (all lanes are non-negative).
+#[inline(always)]
+fn flush(e: Vec4, floor: Vec4) -> Vec4 {
+    Vec4::select(e.cmpge(floor), e, Vec4::ZERO)
+}
+
+/// An entry: `e` in transmittance form, flushed.
+#[inline(always)]
+fn entry(e: [f32; 4]) -> Vec4 {
+    flush(transmittance_form(e), ENTRY_FLOOR)
+}
+
 /// Front-to-back compositing of pieces in transmittance form. The transmittance is kept in
 /// every lane, so one vector multiply gives both the colour to add and, in its last lane, the
 /// next transmittance: the loop carries one multiply and one shuffle. The accumulated colour's
@@ -938,7 +963,7 @@ impl ExactCache {
         };
         // Entries: single samples are the LUT; POLYs whose value interval meets the change.
         for (o, e) in state.entries.iter_mut().zip(&lut.entries) {
-            *o = transmittance_form(*e);
+            *o = entry(*e);
         }
         let recomputed = std::sync::atomic::AtomicUsize::new(0);
         // Blocks of the dictionary in parallel, each with where its samples start.
@@ -962,8 +987,12 @@ impl ExactCache {
                         let mut a = Accum::default();
                         for &v in vals {
                             a.add(lut.entries[v as usize]);
+                            // What is left lets less than 2^-24 through (see `flush`).
+                            if a.alpha() >= 1.0 {
+                                break;
+                            }
                         }
-                        *o = transmittance_form(a.rgba());
+                        *o = entry(a.rgba());
                         n += 1;
                     }
                 }
@@ -980,7 +1009,7 @@ impl ExactCache {
                     t.add(e0);
                     t.add(e1);
                     if let Some(o) = state.entries.get_mut(pairs.first as usize + k) {
-                        *o = t.piece();
+                        *o = flush(t.piece(), ENTRY_FLOOR);
                     }
                     n += 1;
                 }
@@ -1453,7 +1482,7 @@ fn expand<T: PieceId>(
         }
     } else if let Some(q) = id.checked_sub(p.dlen as usize).and_then(|k| p.polys.get(k)) {
         for v in PolyIter::new(q.start, q.end, q.len as i32) {
-            acc.add(transmittance_form(lut.get(v)));
+            acc.add(entry(lut.get(v)));
             if acc.alpha() >= ert {
                 break;
             }
@@ -1573,6 +1602,57 @@ mod tests {
             );
         }
         assert!(e.dictionary_pairs().unwrap() > 0, "no pairs formed");
+    }
+
+    /// Nearly opaque values get entries flushed to opaque; with and without early ray
+    /// termination the image stays within 1/255 of decoding every sample.
+    #[test]
+    fn nearly_opaque_entries_stay_exact() {
+        let n = 20usize;
+        let mut x = 7u64;
+        let data: Vec<u8> = (0..n * n * n)
+            .map(|_| {
+                x ^= x << 13;
+                x ^= x >> 7;
+                x ^= x << 17;
+                (x % 256) as u8
+            })
+            .collect();
+        let vol = Volume::new([n, n, n], [1.0; 3], Scalars::U8(data)).unwrap();
+        let cam = Camera {
+            width: 24,
+            height: 20,
+            ..Default::default()
+        };
+        for ert in [0.99, 1.0] {
+            let opts = BuildOptions {
+                settings: crate::RenderSettings {
+                    ert,
+                    ..Default::default()
+                },
+                ..Default::default()
+            };
+            let runs = RunImage::build(&vol, &cam, &opts, &no_progress).unwrap();
+            let ctx = LutContext::new(&vol, runs.step_ratio);
+            let mut e = Engine::new(runs);
+            for a in [0.9999, 0.999_999, 1.0, 0.5] {
+                let tf = TransferFunction {
+                    name: String::new(),
+                    units: Units::Relative,
+                    opacity: vec![[0.0, 0.0], [0.5, 0.002], [0.6, a], [1.0, a]],
+                    color: vec![[0.0, 1.0, 0.3, 0.1], [1.0, 0.2, 0.5, 1.0]],
+                    shading: None,
+                };
+                let lut = Lut::new(&tf, &ctx);
+                let (got, _) = e.render(&lut, Strategy::Exact, None).unwrap();
+                let (want, _) = e.render(&lut, Strategy::Decode, None).unwrap();
+                assert!(
+                    got.max_diff(&want) <= 1.0 / 255.0,
+                    "ert {ert}, α {a}: {}",
+                    got.max_diff(&want)
+                );
+            }
+        }
     }
 
     #[test]
