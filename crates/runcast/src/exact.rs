@@ -1503,6 +1503,23 @@ mod tests {
     use crate::volume::{Scalars, Volume};
     use proptest::prelude::*;
 
+    fn tf(opacity: Vec<[f64; 2]>) -> TransferFunction {
+        TransferFunction {
+            name: String::new(),
+            units: Units::Relative,
+            opacity,
+            color: vec![[0.0, 1.0, 0.3, 0.1], [1.0, 0.2, 0.5, 1.0]],
+            shading: None,
+        }
+    }
+
+    /// How far `exact` is from decoding every sample under `lut`.
+    fn exact_error(e: &mut Engine, lut: &Lut) -> f32 {
+        let (got, _) = e.render(lut, Strategy::Exact, None).unwrap();
+        let (want, _) = e.render(lut, Strategy::Decode, None).unwrap();
+        got.max_diff(&want)
+    }
+
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(24))]
         /// Random 16-bit volumes, codec settings, dictionary budgets and TF sequences: `exact`
@@ -1543,17 +1560,8 @@ mod tests {
             for pts in tfs {
                 let mut opacity: Vec<[f64; 2]> = pts.iter().map(|&(x, a)| [x, a]).collect();
                 opacity.sort_by(|a, b| a[0].total_cmp(&b[0]));
-                let tf = TransferFunction {
-                    name: String::new(),
-                    units: Units::Relative,
-                    opacity,
-                    color: vec![[0.0, 1.0, 0.3, 0.1], [1.0, 0.2, 0.5, 1.0]],
-                    shading: None,
-                };
-                let lut = Lut::new(&tf, &ctx);
-                let (got, _) = e.render(&lut, Strategy::Exact, None).unwrap();
-                let (want, _) = e.render(&lut, Strategy::Decode, None).unwrap();
-                prop_assert!(got.max_diff(&want) <= 1.0 / 255.0, "{}", got.max_diff(&want));
+                let d = exact_error(&mut e, &Lut::new(&tf(opacity), &ctx));
+                prop_assert!(d <= 1.0 / 255.0, "{}", d);
             }
         }
     }
@@ -1577,13 +1585,6 @@ mod tests {
         let runs = RunImage::build(&vol, &cam, &BuildOptions::default(), &no_progress).unwrap();
         let ctx = LutContext::new(&vol, runs.step_ratio);
         let mut e = Engine::new(runs);
-        let tf = |opacity: Vec<[f64; 2]>| TransferFunction {
-            name: String::new(),
-            units: Units::Relative,
-            opacity,
-            color: vec![[0.0, 1.0, 0.3, 0.1], [1.0, 0.2, 0.5, 1.0]],
-            shading: None,
-        };
         let tfs = [
             tf(vec![[0.0, 0.0], [0.3, 0.02], [1.0, 0.1]]),
             // Opaque above 0.7: rays end at their first bright sample, inside a pair.
@@ -1592,14 +1593,8 @@ mod tests {
             tf(vec![[0.0, 0.0], [0.3, 0.02], [1.0, 0.1]]),
         ];
         for t in &tfs {
-            let lut = Lut::new(t, &ctx);
-            let (got, _) = e.render(&lut, Strategy::Exact, None).unwrap();
-            let (want, _) = e.render(&lut, Strategy::Decode, None).unwrap();
-            assert!(
-                got.max_diff(&want) <= 1.0 / 255.0,
-                "{}",
-                got.max_diff(&want)
-            );
+            let d = exact_error(&mut e, &Lut::new(t, &ctx));
+            assert!(d <= 1.0 / 255.0, "{d}");
         }
         assert!(e.dictionary_pairs().unwrap() > 0, "no pairs formed");
     }
@@ -1636,21 +1631,9 @@ mod tests {
             let ctx = LutContext::new(&vol, runs.step_ratio);
             let mut e = Engine::new(runs);
             for a in [0.9999, 0.999_999, 1.0, 0.5] {
-                let tf = TransferFunction {
-                    name: String::new(),
-                    units: Units::Relative,
-                    opacity: vec![[0.0, 0.0], [0.5, 0.002], [0.6, a], [1.0, a]],
-                    color: vec![[0.0, 1.0, 0.3, 0.1], [1.0, 0.2, 0.5, 1.0]],
-                    shading: None,
-                };
-                let lut = Lut::new(&tf, &ctx);
-                let (got, _) = e.render(&lut, Strategy::Exact, None).unwrap();
-                let (want, _) = e.render(&lut, Strategy::Decode, None).unwrap();
-                assert!(
-                    got.max_diff(&want) <= 1.0 / 255.0,
-                    "ert {ert}, α {a}: {}",
-                    got.max_diff(&want)
-                );
+                let t = tf(vec![[0.0, 0.0], [0.5, 0.002], [0.6, a], [1.0, a]]);
+                let d = exact_error(&mut e, &Lut::new(&t, &ctx));
+                assert!(d <= 1.0 / 255.0, "ert {ert}, α {a}: {d}");
             }
         }
     }
