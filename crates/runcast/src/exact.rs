@@ -282,39 +282,7 @@ impl Pieces {
         // Pairs take the 16-bit ids left after the LUT, the dictionary and the pad.
         let (pairs, lookup) =
             if pairs_possible(shaded, budget, runs.domain.len() as u64) && slots < 1 << 16 {
-                let sampled: Vec<(Vec<u32>, Vec<u32>)> = pairs::sampled_rows(rows.len())
-                    .collect::<Vec<_>>()
-                    .into_par_iter()
-                    .map(|y| {
-                        let row = &rows[y];
-                        let mut ids = Vec::with_capacity(row.samples);
-                        let mut lens = Vec::with_capacity(row.lens.len());
-                        let mut at = 0usize;
-                        for &len in &row.lens {
-                            let before = ids.len();
-                            env.ray_ids(
-                                row,
-                                &row.tokens[at..at + len as usize],
-                                &remaps[y],
-                                &mut ids,
-                            );
-                            at += len as usize;
-                            lens.push((ids.len() - before) as u32);
-                        }
-                        (ids, lens)
-                    })
-                    .collect();
-                // Value intervals of the ids below the pairs; the pad has none.
-                let spans: Vec<(i32, i32)> = (0..dlen as i32)
-                    .map(|k| (dmin + k, dmin + k))
-                    .chain(
-                        polys
-                            .iter()
-                            .map(|p| (p.start.min(p.end), p.start.max(p.end))),
-                    )
-                    .chain([(i32::MAX, i32::MIN)])
-                    .collect();
-                let (pairs, lookup) = pairs::find(sampled, slots as u32, &spans);
+                let (pairs, lookup) = env.pairs(&rows, &remaps, &polys, slots as u32);
                 (pairs, Some(lookup))
             } else {
                 (Pairs::default(), None)
@@ -474,6 +442,46 @@ impl Assemble<'_> {
                 k => out.push(dlen + k),
             }
         }
+    }
+
+    /// Finds pairs on a sample of the rows, with ids from `first`.
+    fn pairs(
+        &self,
+        rows: &[RowTokens],
+        remaps: &[Vec<u32>],
+        polys: &[Poly],
+        first: u32,
+    ) -> (Pairs, Lookup) {
+        let sampled: Vec<(Vec<u32>, Vec<u32>)> = pairs::sampled_rows(rows.len())
+            .collect::<Vec<_>>()
+            .into_par_iter()
+            .map(|y| {
+                let row = &rows[y];
+                let mut ids = Vec::with_capacity(row.samples);
+                let mut lens = Vec::with_capacity(row.lens.len());
+                let mut at = 0usize;
+                for &len in &row.lens {
+                    let before = ids.len();
+                    let tokens = &row.tokens[at..at + len as usize];
+                    self.ray_ids(row, tokens, &remaps[y], &mut ids);
+                    at += len as usize;
+                    lens.push((ids.len() - before) as u32);
+                }
+                (ids, lens)
+            })
+            .collect();
+        // Value intervals of the ids below the pairs; the pad has none.
+        let (dmin, dlen) = (self.dmin, self.dlen as i32);
+        let spans: Vec<(i32, i32)> = (0..dlen)
+            .map(|k| (dmin + k, dmin + k))
+            .chain(
+                polys
+                    .iter()
+                    .map(|p| (p.start.min(p.end), p.start.max(p.end))),
+            )
+            .chain([(i32::MAX, i32::MIN)])
+            .collect();
+        pairs::find(sampled, first, &spans)
     }
 
     fn run<T: PieceId>(&self, rows: &[RowTokens], remaps: &[Vec<u32>]) -> (Vec<T>, Index) {
