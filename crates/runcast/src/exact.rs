@@ -56,7 +56,7 @@ pub const CHUNK: usize = 32;
 /// budget from 1024 to 8192 renders TF changes 10–25% faster than 32768: the few thousand
 /// longest POLYs save most of the pieces, and the entries stay near the LUT in a core's
 /// caches and are cheap to recompute. With a domain of up to 61439 values the ids (the LUT,
-/// the dictionary and the pad) fit in 16 bits.
+/// the dictionary and the pad) fit in 16 bits; pairs take what is left of them, if any.
 pub const DICTIONARY_BUDGET: usize = 4096;
 
 const BINS: u32 = 64;
@@ -259,15 +259,18 @@ impl Pieces {
                 "too many distinct runs for the exact cache".into(),
             ));
         }
-        // Each piece's bin mask, from a table rather than a division per piece.
-        let mut value_masks: Vec<u64> = (0..dlen as i32)
-            .map(|k| bin_mask(dmin, dlen, dmin + k, dmin + k))
-            .chain(
-                polys
-                    .iter()
-                    .map(|p| bin_mask(dmin, dlen, p.start.min(p.end), p.start.max(p.end))),
-            )
-            .collect();
+        // Each piece's bin mask, from a table rather than a division per piece; sized for the
+        // pad and the pairs, so it is never reallocated.
+        let mut value_masks: Vec<u64> = Vec::with_capacity(total as usize + 1 + pairs::MAX_PAIRS);
+        value_masks.extend(
+            (0..dlen as i32)
+                .map(|k| bin_mask(dmin, dlen, dmin + k, dmin + k))
+                .chain(
+                    polys
+                        .iter()
+                        .map(|p| bin_mask(dmin, dlen, p.start.min(p.end), p.start.max(p.end))),
+                ),
+        );
         let shaded = runs.shade.is_some() || runs.lazy.is_some();
         let pad = (!shaded).then_some(total as u32);
         let mut slots = total + pad.map_or(0, |_| 1);
@@ -541,9 +544,18 @@ impl Assemble<'_> {
             chunk_masks: Vec::new(),
         };
         let mut at = 0usize;
-        // One ray's shade factors, decoded into buffers reused along the row.
-        let (mut diffuse, mut specular) = (Vec::new(), Vec::new());
-        let mut ray = Vec::new();
+        // One ray's ids and shade factors, in buffers reused along the row and sized for its
+        // longest ray (see `ExactCache::bound`).
+        let w = self.runs.width as usize;
+        let longest = self.runs.segments[y * w..(y + 1) * w]
+            .iter()
+            .map(|s| s.count as usize)
+            .max()
+            .unwrap_or(0);
+        let shading = if shade.is_some() { longest } else { 0 };
+        let (mut diffuse, mut specular) =
+            (Vec::with_capacity(shading), Vec::with_capacity(shading));
+        let mut ray = Vec::with_capacity(longest);
         for (x, &len) in row.lens.iter().enumerate() {
             let tokens = &row.tokens[at..at + len as usize];
             at += len as usize;
@@ -643,7 +655,9 @@ fn transmittance_form(e: [f32; 4]) -> Vec4 {
 // quarters can still underflow in the chunk where a ray ends, but raising every quarter to a
 // floor cost semi-transparent frames 5% for no measured gain. A flushed transmittance moves
 // a pixel by less than 2^-12, far below 1/255: a piece that lets less than 2^-12 through ends
-// the ray under any early termination threshold below 1 − 2^-12.
+// the ray under any early termination threshold below 1 − 2^-12, and with none, what is
+// behind it is weighted by less than 2^-12. A flushed colour lane loses less than 2^-30 per
+// piece, which stays below 1/255 for rays of up to 4 million pieces.
 const ENTRY_FLOOR: Vec4 = Vec4::new(TINY, TINY, TINY, 1.0 / 4096.0);
 /// 2^-30.
 const TINY: f32 = 1.0 / 1_073_741_824.0;
@@ -812,12 +826,22 @@ impl ExactCache {
         let kept = pieces_bytes
             + dictionary * 12
             + samples.min(dictionary * 128) * 4
-            + Self::state_bytes(slots, chunks, pixels)
+            + Self::state_bytes(runs.domain.len() as u64, slots, chunks, pixels)
             + chunks;
         // Assembly holds the remaps and every row's copy of the pieces beside the final ones.
         let assembly = polys * 4 + pieces_bytes;
-        // Pairing: the sampled rows' ids and their rays' lengths, the counted pairs and
-        // the lookups, each thread's copy of the ray it assembles.
+        // Assembly: each piece id's mask (with room for the pad and the pairs); each thread's
+        // copy of the ray it assembles and of its shades.
+        let longest = runs
+            .segments
+            .iter()
+            .map(|s| s.count as u64)
+            .max()
+            .unwrap_or(0);
+        let threads = rayon::current_num_threads() as u64;
+        let scratch = (slots + 1 + pairs::MAX_PAIRS as u64) * 8 + longest * (4 + shade) * threads;
+        // Pairing: the sampled rows' ids and their rays' lengths, the ids' value intervals, the
+        // counted pairs and the lookup.
         let pairing = if pairs_possible(shaded, budget, runs.domain.len() as u64) {
             let w = runs.width as usize;
             let rows = pairs::sampled_rows(runs.height as usize);
@@ -829,22 +853,16 @@ impl ExactCache {
                         .sum::<u64>()
                 })
                 .sum();
-            let longest = runs
-                .segments
-                .iter()
-                .map(|s| s.count as u64)
-                .max()
-                .unwrap_or(0);
-            sampled * 4 + pairs::bound(sampled) + longest * 4 * rayon::current_num_threads() as u64
+            sampled * 4 + slots * 8 + pairs::bound(sampled)
         } else {
             0
         };
-        tokens + merge.max(assembly) + kept + pairing
+        tokens + merge.max(assembly) + kept + scratch + pairing
     }
 
-    /// Bytes of one TF's state.
-    fn state_bytes(slots: u64, chunks: u64, pixels: u64) -> u64 {
-        (slots.max(1 << 16) + chunks + pixels) * 16
+    /// Bytes of one TF's state: its LUT, entries, chunk composites and image.
+    fn state_bytes(domain: u64, slots: u64, chunks: u64, pixels: u64) -> u64 {
+        (domain + slots.max(1 << 16) + chunks + pixels) * 16
     }
 
     pub(crate) fn pieces(&self) -> &Pieces {
@@ -937,6 +955,7 @@ impl ExactCache {
         if self.state.is_none() && self.spare.is_some() {
             // A second TF's state (the merge mode) must fit in what the limit left.
             let need = Self::state_bytes(
+                p.dlen as u64,
                 entry_slots(p) as u64,
                 p.chunk_count() as u64,
                 (w * h) as u64,
@@ -995,7 +1014,8 @@ impl ExactCache {
                         let mut a = Accum::default();
                         for &v in vals {
                             a.add(lut.entries[v as usize]);
-                            // What is left lets less than 2^-24 through (see `flush`).
+                            // 1 − t rounds to 1: t ≤ 2^-25, and what is left of the
+                            // POLY changes its composite by less than that.
                             if a.alpha() >= 1.0 {
                                 break;
                             }
@@ -1078,7 +1098,9 @@ impl ExactCache {
         };
         state.entries = entries;
         (stats.pixels_recomposited, stats.pieces_composited) = count;
-        state.lut = lut.clone();
+        // In place: a clone would hold two LUTs for a moment.
+        state.lut.domain = lut.domain;
+        state.lut.entries.clone_from(&lut.entries);
         Ok(&self.state.insert(state).image)
     }
 }
@@ -1457,8 +1479,11 @@ fn finish_chunk<T: PieceId>(
                 continue;
             }
             if acc.alpha_with(t) >= ert {
-                expand(p, cls, id.idx(), t, lut, ert, acc);
-                return true;
+                if expand(p, cls, id.idx(), t, lut, ert, acc) {
+                    return true;
+                }
+                // Rounding left the ray just short: the piece is in, on with the next.
+                continue;
             }
             acc.add(t);
         }
@@ -1467,8 +1492,10 @@ fn finish_chunk<T: PieceId>(
     false
 }
 
-/// Adds the piece `id` (whose composite `t` ends the ray) sample by sample up to the sample
-/// that ends it: a pair through its children, a POLY through its samples.
+/// Adds the piece `id` (whose composite `t` would end the ray) sample by sample up to the
+/// sample that ends it: a pair through its children, a POLY through its samples. Returns
+/// whether the ray ended: composited part by part, rounding can leave it just short, and then
+/// the whole piece is in.
 fn expand<T: PieceId>(
     p: &Pieces,
     cls: &impl Classify<T>,
@@ -1477,26 +1504,32 @@ fn expand<T: PieceId>(
     lut: &Lut,
     ert: f32,
     acc: &mut TAccum,
-) {
+) -> bool {
     // Only unshaded caches have pairs and dictionary POLYs, and their classification does not
     // depend on the piece's place.
     if let Some(children) = p.pairs.children_of(id) {
         for c in children {
             let e = cls.get(0, T::from_u32(c));
             if acc.alpha_with(e) >= ert {
-                return expand(p, cls, c as usize, e, lut, ert, acc);
+                if expand(p, cls, c as usize, e, lut, ert, acc) {
+                    return true;
+                }
+            } else {
+                acc.add(e);
             }
-            acc.add(e);
         }
+        false
     } else if let Some(q) = id.checked_sub(p.dlen as usize).and_then(|k| p.polys.get(k)) {
         for v in PolyIter::new(q.start, q.end, q.len as i32) {
             acc.add(entry(lut.get(v)));
             if acc.alpha() >= ert {
-                break;
+                return true;
             }
         }
+        false
     } else {
         acc.add(t);
+        acc.alpha() >= ert
     }
 }
 

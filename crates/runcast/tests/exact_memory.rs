@@ -34,17 +34,22 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static ALLOCATOR: Counting = Counting;
 
-fn noise(dims: [usize; 3]) -> Volume {
+/// Noise of `values` distinct values, 8-bit while they fit.
+fn noise(dims: [usize; 3], values: u64) -> Volume {
     let mut x = 12345u64;
-    let data = (0..dims.iter().product::<usize>())
-        .map(|_| {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            (x % 251) as u8
-        })
-        .collect();
-    Volume::new(dims, [1.0; 3], Scalars::U8(data)).unwrap()
+    let mut next = move || {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        x % values
+    };
+    let n = dims.iter().product::<usize>();
+    let data = if values <= 256 {
+        Scalars::U8((0..n).map(|_| next() as u8).collect())
+    } else {
+        Scalars::U16((0..n).map(|_| next() as u16).collect())
+    };
+    Volume::new(dims, [1.0; 3], data).unwrap()
 }
 
 fn engine(runs: &RunImage, limit: u64) -> Engine {
@@ -113,24 +118,39 @@ enum Shading {
 #[test]
 fn exact_cache_peak_stays_within_its_limit() {
     let phantom = runcast::phantom::from_spec("shepp-logan:96", 1 << 24).unwrap();
+    // 16-bit values that grow along x: long POLYs and pairs of them.
+    let n = 48usize;
+    let ramp = (0..n * n * n)
+        .map(|i| ((i % n) * 600 + (i / n) % 7) as u16)
+        .collect();
+    let phantom16 = Volume::new([n; 3], [1.0; 3], Scalars::U16(ramp)).unwrap();
     let cases = [
         ("smooth phantom", &phantom, 256, 1.0, Shading::None),
         ("shaded phantom", &phantom, 160, 1.0, Shading::Eager),
         ("lazily shaded phantom", &phantom, 160, 1.0, Shading::Lazy),
         (
             "noise, long rays",
-            &noise([96, 96, 96]),
+            &noise([96, 96, 96], 251),
             256,
             1.2,
             Shading::None,
         ),
         (
             "noise, short rays",
-            &noise([256, 3, 256]),
+            &noise([256, 3, 256], 251),
             384,
             1.4,
             Shading::None,
         ),
+        // A small image of a wide domain: the TF's LUT outweighs the pieces.
+        (
+            "16-bit noise, small image",
+            &noise([32, 32, 32], 60000),
+            8,
+            1.0,
+            Shading::None,
+        ),
+        ("16-bit smooth phantom", &phantom16, 48, 1.0, Shading::None),
     ];
     for (name, vol, side, zoom, shading) in cases {
         let (peak, room) = peak_at_the_limit(vol, side, zoom, shading);

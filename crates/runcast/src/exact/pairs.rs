@@ -19,7 +19,7 @@ const SAMPLE_ROWS: usize = 32;
 
 /// Pairs kept at most. A frame reads the entries of its most frequent pieces from a core's L1
 /// cache; many more pairs would composite fewer pieces, each read from L2, for no gain.
-const MAX_PAIRS: usize = 2048;
+pub(super) const MAX_PAIRS: usize = 2048;
 
 /// A pair must recur this often in the sample to take an id.
 const MIN_USES: u32 = 2;
@@ -178,11 +178,11 @@ pub(super) fn sampled_rows(h: usize) -> impl Iterator<Item = usize> {
     (0..h).step_by(h.div_ceil(SAMPLE_ROWS).max(1))
 }
 
-/// An upper bound of the bytes [`find`] and its lookup take, beyond the sampled rows' ids.
+/// An upper bound of the bytes [`find`] and its lookup take, beyond its inputs (the sampled
+/// rows' ids and the value intervals).
 pub(super) fn bound(sampled_pieces: u64) -> u64 {
     let space = 1u64 << 16;
-    // Pairs, their spans and masks; the lookup and its sort; the keys, their sort and the
-    // counts.
+    // Pairs and their spans; the lookup and its sort; the keys, their sort and the counts.
     let pairs = MAX_PAIRS as u64;
     pairs * 24 + space * 4 + pairs * 28 + FILTER_BITS as u64 / 8 + sampled_pieces * 16 + space * 8
 }
