@@ -76,6 +76,8 @@ struct Row {
     run_bytes: u64,
     raw_bytes: u64,
     distinct_polys: usize,
+    /// Pair entries of the exact strategy.
+    dictionary_pairs: usize,
     paper: Option<[f64; 4]>,
 }
 
@@ -481,6 +483,7 @@ fn bench_dataset(
                     Ok(())
                 })?;
                 row.distinct_polys = e.distinct_polys().unwrap_or(0);
+                row.dictionary_pairs = e.dictionary_pairs().unwrap_or(0);
                 eprintln!(
                     "  {name} {} {}{} t={t}: exact {:.1} ms, decode {:.1} ms",
                     tf.name,
