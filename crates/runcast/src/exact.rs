@@ -165,6 +165,8 @@ pub(crate) struct Pieces {
 struct RowTokens {
     /// Samples in the row's rays: a bound on its pieces.
     samples: usize,
+    /// Samples in the row's longest ray: the size of a ray's scratch buffers.
+    longest: usize,
     tokens: Vec<u32>,
     lens: Vec<u32>,
     polys: Vec<(i32, i32, u8)>,
@@ -198,10 +200,11 @@ impl Pieces {
         let rows: Vec<RowTokens> = (0..runs.height as usize)
             .into_par_iter()
             .map(|y| -> Result<RowTokens> {
-                let samples: usize = runs.segments[y * w..(y + 1) * w]
+                let counts = runs.segments[y * w..(y + 1) * w]
                     .iter()
-                    .map(|s| s.count as usize)
-                    .sum();
+                    .map(|s| s.count as usize);
+                let samples: usize = counts.clone().sum();
+                let longest = counts.max().unwrap_or(0);
                 // A token is a sample, or a POLY kept whole, which takes at least one byte
                 // of the stream: the vector never grows.
                 let bytes: usize = (y * w..(y + 1) * w)
@@ -209,6 +212,7 @@ impl Pieces {
                     .sum();
                 let mut row = RowTokens {
                     samples,
+                    longest,
                     tokens: Vec::with_capacity(if budget == 0 {
                         samples
                     } else {
@@ -546,12 +550,7 @@ impl Assemble<'_> {
         let mut at = 0usize;
         // One ray's ids and shade factors, in buffers reused along the row and sized for its
         // longest ray (see `ExactCache::bound`).
-        let w = self.runs.width as usize;
-        let longest = self.runs.segments[y * w..(y + 1) * w]
-            .iter()
-            .map(|s| s.count as usize)
-            .max()
-            .unwrap_or(0);
+        let longest = row.longest;
         let shading = if shade.is_some() { longest } else { 0 };
         let (mut diffuse, mut specular) =
             (Vec::with_capacity(shading), Vec::with_capacity(shading));
