@@ -2,7 +2,7 @@
 //! `PROFILE_SHADED=0.1` shades (with that shade error), `PROFILE_BUDGET=N` sets the exact
 //! strategy's dictionary budget, `PROFILE_EXACT_ONLY=1` skips `decode`, `PROFILE_TF=opaque`
 //! uses the mostly opaque TF, `PROFILE_ENCODER=knots` the knots encoder and
-//! `PROFILE_LAZY=1` lazy shading; `PROFILE_EACH=1` prints every frame's time, `PROFILE_FIRST_ONLY=1` stops after the first frame.
+//! `PROFILE_LAZY=1` lazy shading; `PROFILE_EACH=1` prints every frame's time, `PROFILE_REPS=N` repeats each local edit N times, `PROFILE_FIRST_ONLY=1` stops after the first frame.
 use runcast::engine::{Engine, Strategy};
 use runcast::runimage::{BuildOptions, RunImage, no_progress};
 use runcast::transfer::{TransferFunction, Units};
@@ -127,10 +127,14 @@ fn main() -> runcast::Result<()> {
         );
     }
     // Local edits: one control point moves a little (soft tissue, then bone range).
+    let reps: usize = std::env::var("PROFILE_REPS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(21);
     for k in [2usize, 3] {
         let mut total = Vec::new();
         let mut last = Default::default();
-        for i in 0..21 {
+        for i in 0..reps {
             let mut t = tf(1.0);
             t.opacity[k][0] += 0.005 * ((i % 6) as f64 - 2.5);
             let (_, st) = e.render_frame(&Lut::new(&t, &ctx), Strategy::Exact, coef)?;

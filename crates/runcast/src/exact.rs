@@ -743,7 +743,29 @@ struct State {
     /// Composite of each ray chunk under `lut` in transmittance form; NaN transmittance =
     /// to be computed.
     chunks: Vec<Vec4>,
+    /// Per pixel: how far its chunk composites were kept up to date.
+    reach: Vec<Reach>,
     image: Image,
+}
+
+/// How far a ray's cached chunk composites are current. A ray that ended early left the
+/// chunks behind the one that ended it as they were; rather than walk them to mark the
+/// changed ones stale, the ray remembers where it stopped and which bins have changed since
+/// for the chunks from there on. Only a later frame in which the ray reaches them looks.
+#[derive(Clone, Copy)]
+struct Reach {
+    /// Bins changed since chunks from `from` on were last composited.
+    pending: u64,
+    /// The first chunk not composited by the last frame that reached it.
+    from: u32,
+}
+
+impl Reach {
+    /// Nothing behind: the whole ray is current.
+    const WHOLE: Reach = Reach {
+        pending: 0,
+        from: u32::MAX,
+    };
 }
 
 /// The exact strategy's cache for one run image.
@@ -859,9 +881,10 @@ impl ExactCache {
         tokens + merge.max(assembly) + kept + scratch + pairing
     }
 
-    /// Bytes of one TF's state: its LUT, entries, chunk composites and image.
+    /// Bytes of one TF's state: its LUT, entries, chunk composites, image and reaches.
     fn state_bytes(domain: u64, slots: u64, chunks: u64, pixels: u64) -> u64 {
         (domain + slots.max(1 << 16) + chunks + pixels) * 16
+            + pixels * std::mem::size_of::<Reach>() as u64
     }
 
     pub(crate) fn pieces(&self) -> &Pieces {
@@ -888,7 +911,9 @@ impl ExactCache {
     pub(crate) fn bytes(&self) -> usize {
         let state = |s: &Option<State>| {
             s.as_ref().map_or(0, |s| {
-                (s.entries.len() + s.chunks.len()) * 16 + s.image.pixels.len() * 16
+                (s.entries.len() + s.chunks.len()) * 16
+                    + s.image.pixels.len() * 16
+                    + s.reach.len() * std::mem::size_of::<Reach>()
             })
         };
         self.pieces.bytes() + state(&self.state) + state(&self.spare)
@@ -976,6 +1001,7 @@ impl ExactCache {
             },
             entries: vec![Vec4::W; entry_slots(p)],
             chunks: vec![Vec4::splat(f32::NAN); p.chunk_count()],
+            reach: vec![Reach::WHOLE; (w * h) as usize],
             image: Image::new(w, h),
         });
         let fresh = state.lut.entries.first().is_some_and(|e| e[0].is_nan());
@@ -1140,13 +1166,17 @@ fn composite_rows<T: PieceId>(
         .image
         .pixels
         .par_chunks_mut(wu)
+        .zip(state.reach.par_chunks_mut(wu))
         .zip(chunk_rows.into_par_iter())
         .enumerate()
-        .for_each(|(y, (row, crow))| {
+        .for_each(|(y, ((row, rrow), crow))| {
             let (mut n, mut pieces) = (0, 0);
             let base = p.chunk_off[y * wu] as usize;
-            for (x, px) in row.iter_mut().enumerate() {
+            for (x, (px, reach)) in row.iter_mut().zip(rrow.iter_mut()).enumerate() {
                 let i = y * wu + x;
+                if x + AHEAD < wu {
+                    prefetch_ray(p, ids, i + AHEAD, bins);
+                }
                 if p.masks[i] & bins.changed == 0 {
                     continue;
                 }
@@ -1163,7 +1193,16 @@ fn composite_rows<T: PieceId>(
                     pixel: i,
                     chunk0: c0,
                 };
-                *px = exact_pixel(p, ray, masks, chunks, cls, lut, ert, bins, &mut pieces);
+                *px = exact_pixel(
+                    p,
+                    ray,
+                    (masks, chunks, reach),
+                    cls,
+                    lut,
+                    ert,
+                    bins,
+                    &mut pieces,
+                );
             }
             count.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
             walked.fetch_add(pieces, std::sync::atomic::Ordering::Relaxed);
@@ -1317,17 +1356,17 @@ struct Ray<'a, T> {
 /// One ray from cached pieces, combining cached chunk composites.
 ///
 /// A chunk's cached composite is valid while the TF keeps its values on the chunk's bins:
-/// chunks meeting the changed bins are recomputed when the ray reaches them, and marked
-/// stale when it stops before them. A chunk outside the visible bins is transparent and is
-/// skipped without a look at its cache; it cannot become visible again without its bins
-/// changing, so its cached value is never used stale.
+/// chunks meeting the changed bins are recomputed when the ray reaches them. Chunks behind
+/// where the ray ended are left as they are, and its [`Reach`] keeps the bins changed since.
+/// A chunk outside the visible bins is transparent and is skipped without a look at its
+/// cache; it cannot become visible again without its bins changing, so its cached value is
+/// never used stale.
 #[inline]
 #[allow(clippy::too_many_arguments)]
 fn exact_pixel<T: PieceId>(
     p: &Pieces,
     ray: Ray<'_, T>,
-    masks: &[u64],
-    chunks: &mut [Vec4],
+    (masks, chunks, reach): (&[u64], &mut [Vec4], &mut Reach),
     cls: &impl Classify<T>,
     lut: &Lut,
     ert: f32,
@@ -1335,7 +1374,8 @@ fn exact_pixel<T: PieceId>(
     pieces: &mut usize,
 ) -> [f32; 4] {
     let mut acc = TAccum::new();
-    let mut done = false;
+    let from = reach.from as usize;
+    let behind = bins.changed | reach.pending;
     for (k, ((c, &m), piece)) in chunks
         .iter_mut()
         .zip(masks)
@@ -1345,13 +1385,7 @@ fn exact_pixel<T: PieceId>(
         if m & bins.visible == 0 {
             continue;
         }
-        let stale = m & bins.changed != 0;
-        if done {
-            if stale {
-                c.w = f32::NAN;
-            }
-            continue;
-        }
+        let stale = m & if k < from { bins.changed } else { behind } != 0;
         let base = ray.first + k * CHUNK;
         prefetch(ray.all.get(base + PREFETCH * CHUNK..).unwrap_or(&[]));
         // The composite stays in a register: reading it back from the cache right after
@@ -1370,16 +1404,52 @@ fn exact_pixel<T: PieceId>(
         }
         if acc.alpha_with(v) >= ert {
             // Rounding may leave the ray just short; then it goes on with the next chunk.
-            done = finish_chunk(p, cls, (base, piece, parts), lut, ert, &mut acc);
+            if finish_chunk(p, cls, (base, piece, parts), lut, ert, &mut acc) {
+                // Chunks from `from` on that this frame reached are current again, those
+                // behind are not. Merging keeps what changed behind the old stop as well as
+                // the new: a superset, which costs a recompute, never a stale composite.
+                *reach = Reach {
+                    pending: behind,
+                    from: (k + 1) as u32,
+                };
+                return acc.rgba();
+            }
             continue;
         }
         acc.add(v);
     }
+    *reach = Reach::WHOLE;
     acc.rgba()
 }
 
 /// How many chunks ahead of the one being composited its ids are prefetched.
 const PREFETCH: usize = 16;
+
+/// How many pixels ahead of the one being composited the start of its ray is prefetched.
+const AHEAD: usize = 2;
+
+/// Asks for the ids at the start of pixel `i`'s ray, from its first visible chunk among the
+/// first few: a ray's first chunks are far from where the last ray stopped reading when
+/// rays end early or skip transparent chunks, and the chunk-ahead prefetch of the ray
+/// before cannot know where they are.
+#[inline(always)]
+fn prefetch_ray<T>(p: &Pieces, ids: &[T], i: usize, bins: Bins) {
+    if p.masks.get(i).is_none_or(|&m| m & bins.changed == 0) {
+        return;
+    }
+    let (Some(&c0), Some(&c1), Some(&first)) =
+        (p.chunk_off.get(i), p.chunk_off.get(i + 1), p.offsets.get(i))
+    else {
+        return;
+    };
+    let (c0, c1) = (c0 as usize, (c1 as usize).min(c0 as usize + 8));
+    let masks = p.chunk_masks.get(c0..c1).unwrap_or(&[]);
+    if let Some(k) = masks.iter().position(|&m| m & bins.visible != 0) {
+        let at = first as usize + k * CHUNK;
+        prefetch(ids.get(at..).unwrap_or(&[]));
+        prefetch(ids.get(at + CHUNK..).unwrap_or(&[]));
+    }
+}
 
 /// Asks for the cache line at the start of `ids`, which a ray reaches soon: rays skip their
 /// transparent chunks, and the gaps defeat the hardware's stream prefetcher.
@@ -1396,9 +1466,9 @@ fn prefetch<T>(ids: &[T]) {
     }
 }
 
-/// The composite of one chunk of pieces starting at index `base`, and of each of its quarters,
-/// in transmittance form. The quarters are four independent multiply chains, joined at the
-/// end; a ray that ends in the chunk starts from them. A ray's short last chunk runs the same
+/// The composite of one chunk of pieces starting at index `base` in transmittance form, and
+/// the accumulators of its quarters. The quarters are four independent multiply chains, joined
+/// at the end; a ray that ends in the chunk starts from them. A ray's short last chunk runs the same
 /// four chains, with the missing pieces transparent: a serial chain would cost more than the
 /// pieces it saves.
 #[inline(always)]
@@ -1406,7 +1476,7 @@ fn chunk_composite<T: PieceId>(
     cls: &impl Classify<T>,
     base: usize,
     piece: &[T],
-) -> (Vec4, [Vec4; 4]) {
+) -> (Vec4, [TAccum; 4]) {
     const Q: usize = CHUNK / 4;
     let mut a = [TAccum::new(); 4];
     if let Ok(p) = <&[T; CHUNK]>::try_from(piece) {
@@ -1418,7 +1488,7 @@ fn chunk_composite<T: PieceId>(
         }
     } else {
         let Some(last) = piece.len().checked_sub(1) else {
-            return (Vec4::W, [Vec4::W; 4]);
+            return (Vec4::W, a);
         };
         for k in 0..Q {
             for (j, aj) in a.iter_mut().enumerate() {
@@ -1429,7 +1499,9 @@ fn chunk_composite<T: PieceId>(
             }
         }
     }
-    let parts = a.map(|q| q.piece());
+    // The quarters are returned as accumulators: only a ray that ends in the chunk uses them,
+    // and converting them to pieces for every chunk would cost more than the join.
+    let parts = a;
     // Joined as a tree: two levels of the chain instead of three.
     let [mut a0, a1, mut a2, a3] = a;
     a0.then(&a1);
@@ -1438,15 +1510,14 @@ fn chunk_composite<T: PieceId>(
     (a0.piece(), parts)
 }
 
-/// The composite of `ids` (starting at index `base`) in one multiply chain, in transmittance
-/// form.
+/// The composite of `ids` (starting at index `base`) in one multiply chain.
 #[inline(always)]
-fn chain<T: PieceId>(cls: &impl Classify<T>, base: usize, ids: &[T]) -> Vec4 {
+fn chain<T: PieceId>(cls: &impl Classify<T>, base: usize, ids: &[T]) -> TAccum {
     let mut a = TAccum::new();
     for (k, &id) in ids.iter().enumerate() {
         a.add(cls.get(base + k, id));
     }
-    a.piece()
+    a
 }
 
 /// Composites a chunk in which the ray becomes opaque: whole parts of it while they leave the
@@ -1456,7 +1527,24 @@ fn chain<T: PieceId>(cls: &impl Classify<T>, base: usize, ids: &[T]) -> Vec4 {
 fn finish_chunk<T: PieceId>(
     p: &Pieces,
     cls: &impl Classify<T>,
-    (base, ids, parts): (usize, &[T], Option<[Vec4; 4]>),
+    (base, ids, parts): (usize, &[T], Option<[TAccum; 4]>),
+    lut: &Lut,
+    ert: f32,
+    acc: &mut TAccum,
+) -> bool {
+    // A local copy stays in registers; `acc` itself would live in memory, and the piece by
+    // piece loop below would wait on a store and a reload for every piece.
+    let mut a = *acc;
+    let ended = finish_parts(p, cls, (base, ids, parts), lut, ert, &mut a);
+    *acc = a;
+    ended
+}
+
+#[inline(always)]
+fn finish_parts<T: PieceId>(
+    p: &Pieces,
+    cls: &impl Classify<T>,
+    (base, ids, parts): (usize, &[T], Option<[TAccum; 4]>),
     lut: &Lut,
     ert: f32,
     acc: &mut TAccum,
@@ -1465,11 +1553,11 @@ fn finish_chunk<T: PieceId>(
     for (j, part) in ids.chunks(PART).enumerate() {
         let at = base + j * PART;
         // The quarters' composites when the chunk was just composited, else anew.
-        let c = parts
+        let q = parts
             .and_then(|q| q.get(j).copied())
             .unwrap_or_else(|| chain(cls, at, part));
-        if acc.alpha_with(c) < ert {
-            acc.add(c);
+        if 1.0 - acc.t.w * q.t.w < ert {
+            acc.then(&q);
             continue;
         }
         for (k, &id) in part.iter().enumerate() {
@@ -1478,7 +1566,9 @@ fn finish_chunk<T: PieceId>(
                 continue;
             }
             if acc.alpha_with(t) >= ert {
-                if expand(p, cls, id.idx(), t, lut, ert, acc) {
+                let ended;
+                (ended, *acc) = expand(p, cls, id.idx(), t, lut, ert, *acc);
+                if ended {
                     return true;
                 }
                 // Rounding left the ray just short: the piece is in, on with the next.
@@ -1491,10 +1581,11 @@ fn finish_chunk<T: PieceId>(
     false
 }
 
-/// Adds the piece `id` (whose composite `t` would end the ray) sample by sample up to the
-/// sample that ends it: a pair through its children, a POLY through its samples. Returns
-/// whether the ray ended: composited part by part, rounding can leave it just short, and then
-/// the whole piece is in.
+/// Adds the piece `id` (whose composite `t` would end the ray) to `acc` sample by sample up
+/// to the sample that ends it: a pair through its children, a POLY through its samples.
+/// Returns whether the ray ended (composited part by part, rounding can leave it just short,
+/// and then the whole piece is in) and the accumulated ray, by value so that it stays in
+/// registers.
 fn expand<T: PieceId>(
     p: &Pieces,
     cls: &impl Classify<T>,
@@ -1502,33 +1593,35 @@ fn expand<T: PieceId>(
     t: Vec4,
     lut: &Lut,
     ert: f32,
-    acc: &mut TAccum,
-) -> bool {
+    mut acc: TAccum,
+) -> (bool, TAccum) {
     // Only unshaded caches have pairs and dictionary POLYs, and their classification does not
     // depend on the piece's place.
     if let Some(children) = p.pairs.children_of(id) {
         for c in children {
             let e = cls.get(0, T::from_u32(c));
             if acc.alpha_with(e) >= ert {
-                if expand(p, cls, c as usize, e, lut, ert, acc) {
-                    return true;
+                let ended;
+                (ended, acc) = expand(p, cls, c as usize, e, lut, ert, acc);
+                if ended {
+                    return (true, acc);
                 }
             } else {
                 acc.add(e);
             }
         }
-        false
+        (false, acc)
     } else if let Some(q) = id.checked_sub(p.dlen as usize).and_then(|k| p.polys.get(k)) {
         for v in PolyIter::new(q.start, q.end, q.len as i32) {
             acc.add(entry(lut.get(v)));
             if acc.alpha() >= ert {
-                return true;
+                return (true, acc);
             }
         }
-        false
+        (false, acc)
     } else {
         acc.add(t);
-        acc.alpha() >= ert
+        (acc.alpha() >= ert, acc)
     }
 }
 
@@ -1674,6 +1767,76 @@ mod tests {
                 let t = tf(vec![[0.0, 0.0], [0.5, 0.002], [0.6, a], [1.0, a]]);
                 let d = exact_error(&mut e, &Lut::new(&t, &ctx));
                 assert!(d <= 1.0 / 255.0, "ert {ert}, α {a}: {d}");
+            }
+        }
+    }
+
+    /// Rays that end early leave the chunks behind their stop unread; an edit of the values
+    /// only those chunks hold must still reach them once the rays get that far. A slab of
+    /// noisy low values in front of noisy high ones (seen from both sides): the low ones turn
+    /// opaque, the high ones change colour while hidden, then the low ones clear.
+    #[test]
+    fn rays_that_ended_early_catch_up_on_edits_behind_them() {
+        let n = 64usize;
+        let mut x = 99u64;
+        let data: Vec<u8> = (0..n * n * n)
+            .map(|i| {
+                x ^= x << 13;
+                x ^= x >> 7;
+                x ^= x << 17;
+                let noise = (x % 40) as u8;
+                if i % n < n / 2 {
+                    20 + noise
+                } else {
+                    180 + noise
+                }
+            })
+            .collect();
+        let vol = Volume::new([n, n, n], [1.0; 3], Scalars::U8(data)).unwrap();
+        let tf = |low: f64, high_red: f64| TransferFunction {
+            name: String::new(),
+            units: Units::Relative,
+            opacity: vec![[0.0, low], [0.3, low], [0.6, 0.05], [1.0, 0.05]],
+            color: vec![
+                [0.0, 0.2, 0.2, 0.2],
+                [0.6, high_red, 0.5, 0.1],
+                [1.0, high_red, 0.5, 0.1],
+            ],
+            shading: None,
+        };
+        for azimuth in [0.0, 90.0, 180.0, 270.0] {
+            let cam = Camera {
+                width: 20,
+                height: 16,
+                azimuth,
+                ..Default::default()
+            };
+            let opts = BuildOptions {
+                threshold: 0,
+                ..Default::default()
+            };
+            let runs = RunImage::build(&vol, &cam, &opts, &no_progress).unwrap();
+            let ctx = LutContext::new(&vol, runs.step_ratio);
+            let mut e = Engine::new(runs);
+            // Every sample its own piece, so the high values fill chunks of their own.
+            e.set_dictionary_budget(0);
+            for (step, (low, red)) in [
+                (0.02, 1.0),
+                (1.0, 1.0),
+                // Hidden: the high values change colour, then only the low ones change.
+                (1.0, 0.0),
+                (0.9, 0.0),
+                (0.02, 0.0),
+                (1.0, 0.0),
+                (1.0, 0.6),
+                (0.5, 0.6),
+                (0.0, 0.9),
+            ]
+            .into_iter()
+            .enumerate()
+            {
+                let d = exact_error(&mut e, &Lut::new(&tf(low, red), &ctx));
+                assert!(d <= 1.0 / 255.0, "azimuth {azimuth}, step {step}: {d}");
             }
         }
     }
