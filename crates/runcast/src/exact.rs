@@ -1561,10 +1561,9 @@ fn finish_parts<T: PieceId>(
             continue;
         }
         for (k, &id) in part.iter().enumerate() {
+            // A transparent piece is added like any other: skipping it would be a branch that
+            // mispredicts wherever transparent and visible values mix.
             let t = cls.get(at + k, id);
-            if t.w >= 1.0 {
-                continue;
-            }
             if acc.alpha_with(t) >= ert {
                 let ended;
                 (ended, *acc) = expand(p, cls, id.idx(), t, lut, ert, *acc);
