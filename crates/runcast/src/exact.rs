@@ -1565,8 +1565,15 @@ fn finish_parts<T: PieceId>(
             // mispredicts wherever transparent and visible values mix.
             let t = cls.get(at + k, id);
             if acc.alpha_with(t) >= ert {
+                // A single sample (most pieces of noisy data) goes in here; only POLYs and
+                // pairs need `expand`, which is not inlined.
                 let ended;
-                (ended, *acc) = expand(p, cls, id.idx(), t, lut, ert, *acc);
+                (ended, *acc) = if id.idx() < p.dlen as usize {
+                    acc.add(t);
+                    (acc.alpha() >= ert, *acc)
+                } else {
+                    expand(p, cls, id.idx(), t, lut, ert, *acc)
+                };
                 if ended {
                     return true;
                 }
