@@ -1652,6 +1652,16 @@ mod tests {
         }
     }
 
+    /// A xorshift generator: test volumes' noise, the same on every run.
+    fn xorshift(mut x: u64) -> impl FnMut() -> u64 {
+        move || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x
+        }
+    }
+
     /// How far `exact` is from decoding every sample under `lut`.
     fn exact_error(e: &mut Engine, lut: &Lut) -> f32 {
         let (got, _) = e.render(lut, Strategy::Exact, None).unwrap();
@@ -1674,13 +1684,10 @@ mod tests {
             tfs in proptest::collection::vec(proptest::collection::vec((0.0f64..1.0, 0.0f64..1.0), 2..5), 1..5),
         ) {
             let n = 10usize;
-            let mut x = seed | 1;
+            let mut next = xorshift(seed | 1);
             let data: Vec<u16> = (0..n * n * n)
                 .map(|i| {
-                    x ^= x << 13;
-                    x ^= x >> 7;
-                    x ^= x << 17;
-                    let noise = (x % (range as u64 + 1)) as u16;
+                    let noise = (next() % (range as u64 + 1)) as u16;
                     // A smooth field plus noise gives long POLYs as well as LISTs.
                     if smooth_field { ((i % n) as u16 * range / n as u16).saturating_add(noise / 8) } else { noise }
                 })
@@ -1743,15 +1750,8 @@ mod tests {
     #[test]
     fn nearly_opaque_entries_stay_exact() {
         let n = 20usize;
-        let mut x = 7u64;
-        let data: Vec<u8> = (0..n * n * n)
-            .map(|_| {
-                x ^= x << 13;
-                x ^= x >> 7;
-                x ^= x << 17;
-                (x % 256) as u8
-            })
-            .collect();
+        let mut next = xorshift(7);
+        let data: Vec<u8> = (0..n * n * n).map(|_| (next() % 256) as u8).collect();
         let vol = Volume::new([n, n, n], [1.0; 3], Scalars::U8(data)).unwrap();
         let cam = Camera {
             width: 24,
@@ -1784,13 +1784,10 @@ mod tests {
     #[test]
     fn rays_that_ended_early_catch_up_on_edits_behind_them() {
         let n = 64usize;
-        let mut x = 99u64;
+        let mut next = xorshift(99);
         let data: Vec<u8> = (0..n * n * n)
             .map(|i| {
-                x ^= x << 13;
-                x ^= x >> 7;
-                x ^= x << 17;
-                let noise = (x % 40) as u8;
+                let noise = (next() % 40) as u8;
                 if i % n < n / 2 {
                     20 + noise
                 } else {
