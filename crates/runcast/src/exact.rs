@@ -754,9 +754,10 @@ struct State {
 /// for the chunks from there on. Only a later frame in which the ray reaches them looks.
 #[derive(Clone, Copy)]
 struct Reach {
-    /// Bins changed since chunks from `from` on were last composited.
+    /// Bins that may have made chunks from `from` on stale, besides a frame's own change.
     pending: u64,
-    /// The first chunk not composited by the last frame that reached it.
+    /// One past the chunk where the ray last ended: chunks before it are stale only where a
+    /// frame's change meets them.
     from: u32,
 }
 
@@ -766,6 +767,30 @@ impl Reach {
         pending: 0,
         from: u32::MAX,
     };
+
+    /// The reach of a ray that ended at chunk `end - 1` in a frame that changed `changed`.
+    /// Chunks from `end` on were not reached and carry the change. When the stop moved back,
+    /// the chunks behind the old stop that meet the old `pending` are marked stale instead of
+    /// carrying it, so that `pending` does not grow with every move of the stop and recompute
+    /// chunks that have not changed since.
+    fn stopped(self, end: usize, changed: u64, (chunks, masks): (&mut [Vec4], &[u64])) -> Reach {
+        let from = self.from as usize;
+        let pending = if end < from && self.pending != 0 {
+            let at = from.min(chunks.len());
+            for (c, &m) in chunks[at..].iter_mut().zip(&masks[at..]) {
+                if m & self.pending != 0 {
+                    c.w = f32::NAN;
+                }
+            }
+            changed
+        } else {
+            changed | self.pending
+        };
+        Reach {
+            pending,
+            from: end as u32,
+        }
+    }
 }
 
 /// The exact strategy's cache for one run image.
@@ -1001,7 +1026,7 @@ impl ExactCache {
             },
             entries: vec![Vec4::W; entry_slots(p)],
             chunks: vec![Vec4::splat(f32::NAN); p.chunk_count()],
-            reach: vec![Reach::WHOLE; (w * h) as usize],
+            reach: vec![Reach::WHOLE; w as usize * h as usize],
             image: Image::new(w, h),
         });
         let fresh = state.lut.entries.first().is_some_and(|e| e[0].is_nan());
@@ -1359,8 +1384,9 @@ struct Ray<'a, T> {
 /// chunks meeting the changed bins are recomputed when the ray reaches them. Chunks behind
 /// where the ray ended are left as they are, and its [`Reach`] keeps the bins changed since.
 /// A chunk outside the visible bins is transparent and is skipped without a look at its
-/// cache; it cannot become visible again without its bins changing, so its cached value is
-/// never used stale.
+/// cache. It cannot become visible again without a change of its bins, and in that frame it
+/// is either reached (and recomputed, as stale) or behind the stop (and in the pending bins),
+/// so its cached value is never used stale.
 #[inline]
 #[allow(clippy::too_many_arguments)]
 fn exact_pixel<T: PieceId>(
@@ -1376,6 +1402,7 @@ fn exact_pixel<T: PieceId>(
     let mut acc = TAccum::new();
     let from = reach.from as usize;
     let behind = bins.changed | reach.pending;
+    let mut end = None;
     for (k, ((c, &m), piece)) in chunks
         .iter_mut()
         .zip(masks)
@@ -1405,20 +1432,17 @@ fn exact_pixel<T: PieceId>(
         if acc.alpha_with(v) >= ert {
             // Rounding may leave the ray just short; then it goes on with the next chunk.
             if finish_chunk(p, cls, (base, piece, parts), lut, ert, &mut acc) {
-                // Chunks from `from` on that this frame reached are current again, those
-                // behind are not. Merging keeps what changed behind the old stop as well as
-                // the new: a superset, which costs a recompute, never a stale composite.
-                *reach = Reach {
-                    pending: behind,
-                    from: (k + 1) as u32,
-                };
-                return acc.rgba();
+                end = Some(k + 1);
+                break;
             }
             continue;
         }
         acc.add(v);
     }
-    *reach = Reach::WHOLE;
+    *reach = match end {
+        Some(end) => reach.stopped(end, bins.changed, (chunks, masks)),
+        None => Reach::WHOLE,
+    };
     acc.rgba()
 }
 
@@ -1431,7 +1455,7 @@ const AHEAD: usize = 2;
 /// Asks for the ids at the start of pixel `i`'s ray, from its first visible chunk among the
 /// first few: a ray's first chunks are far from where the last ray stopped reading when
 /// rays end early or skip transparent chunks, and the chunk-ahead prefetch of the ray
-/// before cannot know where they are.
+/// before cannot know where they are. (The first [`AHEAD`] pixels of a row go without.)
 #[inline(always)]
 fn prefetch_ray<T>(p: &Pieces, ids: &[T], i: usize, bins: Bins) {
     if p.masks.get(i).is_none_or(|&m| m & bins.changed == 0) {
@@ -1442,7 +1466,9 @@ fn prefetch_ray<T>(p: &Pieces, ids: &[T], i: usize, bins: Bins) {
     else {
         return;
     };
-    let (c0, c1) = (c0 as usize, (c1 as usize).min(c0 as usize + 8));
+    // Rays start with a few transparent chunks at most, where they cross empty space.
+    const FIRST: usize = 8;
+    let (c0, c1) = (c0 as usize, (c1 as usize).min(c0 as usize + FIRST));
     let masks = p.chunk_masks.get(c0..c1).unwrap_or(&[]);
     if let Some(k) = masks.iter().position(|&m| m & bins.visible != 0) {
         let at = first as usize + k * CHUNK;
@@ -1467,10 +1493,10 @@ fn prefetch<T>(ids: &[T]) {
 }
 
 /// The composite of one chunk of pieces starting at index `base` in transmittance form, and
-/// the accumulators of its quarters. The quarters are four independent multiply chains, joined
-/// at the end; a ray that ends in the chunk starts from them. A ray's short last chunk runs the same
-/// four chains, with the missing pieces transparent: a serial chain would cost more than the
-/// pieces it saves.
+/// the accumulators of its quarters. The quarters are four independent multiply chains,
+/// joined at the end; a ray that ends in the chunk starts from them. A ray's short last chunk
+/// runs the same four chains, with the missing pieces transparent: a serial chain would cost
+/// more than the pieces it saves.
 #[inline(always)]
 fn chunk_composite<T: PieceId>(
     cls: &impl Classify<T>,
@@ -1499,15 +1525,14 @@ fn chunk_composite<T: PieceId>(
             }
         }
     }
-    // The quarters are returned as accumulators: only a ray that ends in the chunk uses them,
-    // and converting them to pieces for every chunk would cost more than the join.
-    let parts = a;
-    // Joined as a tree: two levels of the chain instead of three.
+    // Joined as a tree: two levels of the chain instead of three. The quarters are returned as
+    // accumulators: only a ray that ends in the chunk uses them, and converting them to
+    // pieces for every chunk would cost more than the join.
     let [mut a0, a1, mut a2, a3] = a;
     a0.then(&a1);
     a2.then(&a3);
     a0.then(&a2);
-    (a0.piece(), parts)
+    (a0.piece(), a)
 }
 
 /// The composite of `ids` (starting at index `base`) in one multiply chain.
@@ -1567,12 +1592,13 @@ fn finish_parts<T: PieceId>(
             if acc.alpha_with(t) >= ert {
                 // A single sample (most pieces of noisy data) goes in here; only POLYs and
                 // pairs need `expand`, which is not inlined.
-                let ended;
-                (ended, *acc) = if id.idx() < p.dlen as usize {
+                let ended = if id.idx() < p.dlen as usize {
                     acc.add(t);
-                    (acc.alpha() >= ert, *acc)
+                    acc.alpha() >= ert
                 } else {
-                    expand(p, cls, id.idx(), t, lut, ert, *acc)
+                    let (ended, a) = expand(p, cls, id.idx(), t, lut, ert, *acc);
+                    *acc = a;
+                    ended
                 };
                 if ended {
                     return true;
@@ -1778,36 +1804,43 @@ mod tests {
     }
 
     /// Rays that end early leave the chunks behind their stop unread; an edit of the values
-    /// only those chunks hold must still reach them once the rays get that far. A slab of
-    /// noisy low values in front of noisy high ones (seen from both sides): the low ones turn
-    /// opaque, the high ones change colour while hidden, then the low ones clear.
+    /// only those chunks hold must still reach them once the rays get that far. Three slabs of
+    /// noisy values along x, low, middle and high, each two chunks deep, seen from both
+    /// sides (at azimuths 90 and 270 the camera looks along x). The high values change colour
+    /// while hidden behind the middle ones, then only the front changes, then the stop moves
+    /// to the front slab, and last the front clears: the high values must show their colour.
     #[test]
     fn rays_that_ended_early_catch_up_on_edits_behind_them() {
-        let n = 64usize;
+        let n = 192usize;
         let mut next = xorshift(99);
         let data: Vec<u8> = (0..n * n * n)
             .map(|i| {
                 let noise = (next() % 40) as u8;
-                if i % n < n / 2 {
-                    20 + noise
-                } else {
-                    180 + noise
-                }
+                [20, 100, 180][(i % n) * 3 / n] + noise
             })
             .collect();
         let vol = Volume::new([n, n, n], [1.0; 3], Scalars::U8(data)).unwrap();
-        let tf = |low: f64, high_red: f64| TransferFunction {
+        // Relative to the values' range, about 20..219: the slabs meet near 0.3 and 0.7.
+        let tf = |low: f64, mid: f64, high_red: f64| TransferFunction {
             name: String::new(),
             units: Units::Relative,
-            opacity: vec![[0.0, low], [0.3, low], [0.6, 0.05], [1.0, 0.05]],
+            opacity: vec![
+                [0.0, low],
+                [0.29, low],
+                [0.31, mid],
+                [0.69, mid],
+                [0.71, 0.05],
+                [1.0, 0.05],
+            ],
             color: vec![
                 [0.0, 0.2, 0.2, 0.2],
-                [0.6, high_red, 0.5, 0.1],
+                [0.69, 0.2, 0.2, 0.2],
+                [0.71, high_red, 0.5, 0.1],
                 [1.0, high_red, 0.5, 0.1],
             ],
             shading: None,
         };
-        for azimuth in [0.0, 90.0, 180.0, 270.0] {
+        for azimuth in [90.0, 270.0] {
             let cam = Camera {
                 width: 20,
                 height: 16,
@@ -1821,27 +1854,166 @@ mod tests {
             let runs = RunImage::build(&vol, &cam, &opts, &no_progress).unwrap();
             let ctx = LutContext::new(&vol, runs.step_ratio);
             let mut e = Engine::new(runs);
-            // Every sample its own piece, so the high values fill chunks of their own.
+            // Every sample its own piece, so each slab fills chunks of its own.
             e.set_dictionary_budget(0);
-            for (step, (low, red)) in [
-                (0.02, 1.0),
-                (1.0, 1.0),
-                // Hidden: the high values change colour, then only the low ones change.
-                (1.0, 0.0),
-                (0.9, 0.0),
-                (0.02, 0.0),
-                (1.0, 0.0),
-                (1.0, 0.6),
-                (0.5, 0.6),
-                (0.0, 0.9),
+            for (step, (low, mid, red)) in [
+                (0.02, 0.02, 1.0),
+                // The rays stop in the middle slab; the high values change colour there.
+                (0.02, 1.0, 0.0),
+                // Only the front changes while the stop stays.
+                (0.01, 1.0, 0.0),
+                // The stop moves to the front slab.
+                (1.0, 1.0, 0.0),
+                // The front clears: the rays reach the high values again.
+                (0.02, 0.02, 0.0),
+                (1.0, 0.02, 0.6),
+                (0.9, 0.02, 0.6),
+                (0.02, 1.0, 0.6),
+                (0.0, 0.0, 0.9),
             ]
             .into_iter()
             .enumerate()
             {
-                let d = exact_error(&mut e, &Lut::new(&tf(low, red), &ctx));
+                let d = exact_error(&mut e, &Lut::new(&tf(low, mid, red), &ctx));
                 assert!(d <= 1.0 / 255.0, "azimuth {azimuth}, step {step}: {d}");
             }
         }
+    }
+
+    /// Rays through bands of values that end at many places, under random edits of one or two
+    /// bands at a time (invisible, faint, opaque, colour only), in two TF states rendered in
+    /// turn (the merge mode), with invalidations and changes of the shading coefficients, for
+    /// several early termination thresholds and every kind of cache (unshaded without and
+    /// with a dictionary, shaded, lazily shaded): every frame of either state stays within
+    /// 1/255 of decoding. It fails if a ray's reach forgets the bins changed behind its stop,
+    /// ignores the stop, or counts the chunk where the ray ended as behind it.
+    #[test]
+    fn edits_behind_moving_stops_stay_exact() {
+        let n = 80usize;
+        let mut next = xorshift(12345);
+        // Four bands of values; band boundaries vary across rays so rays end at many places.
+        let centres = [20u8, 80, 140, 210];
+        let data: Vec<u8> = (0..n * n * n)
+            .map(|i| {
+                let (x, y, z) = (i % n, (i / n) % n, i / (n * n));
+                let band = ((x + y / 3 + z / 5) / 11 + (y * z) % 3) % 4;
+                centres[band] - 12 + (next() % 25) as u8
+            })
+            .collect();
+        let vol = Volume::new([n, n, n], [1.0; 3], Scalars::U8(data)).unwrap();
+        let (vmin, vmax) = (8.0f64, 222.0f64);
+        let rel = |v: f64| ((v - vmin) / (vmax - vmin)).clamp(0.0, 1.0);
+        // Each band: (opacity, red).
+        let make_tf = |bands: &[(f64, f64); 4]| {
+            let mut opacity = vec![[0.0, 0.0]];
+            let mut color = vec![[0.0, 0.5, 0.5, 0.5]];
+            for (k, &(o, r)) in bands.iter().enumerate() {
+                let c = centres[k] as f64;
+                let (lo, hi) = (rel(c - 13.0), rel(c + 13.0));
+                opacity.push([lo, o]);
+                opacity.push([hi, o]);
+                color.push([lo, r, 0.4, 1.0 - r]);
+                color.push([hi, r, 0.4, 1.0 - r]);
+            }
+            opacity.push([1.0, 0.0]);
+            color.push([1.0, 0.5, 0.5, 0.5]);
+            TransferFunction {
+                name: String::new(),
+                units: Units::Relative,
+                opacity,
+                color,
+                shading: None,
+            }
+        };
+        let opacities = [0.0, 0.0, 0.003, 0.05, 0.3, 1.0, 1.0];
+        let reds = [0.0, 0.3, 0.7, 1.0];
+        let mut failures = Vec::new();
+        for (kind, ert, azimuth) in [
+            (0, 0.99f32, 0.0),
+            (0, 0.9, 90.0),
+            (0, 1.0, 180.0),
+            (1, 0.99, 270.0),
+            (1, 0.5, 0.0),
+            (2, 0.99, 0.0),
+            (2, 0.95, 90.0),
+            (3, 0.99, 180.0),
+            (3, 0.9, 270.0),
+        ] {
+            let cam = Camera {
+                width: 20,
+                height: 16,
+                azimuth,
+                elevation: 10.0,
+                ..Default::default()
+            };
+            let mut opts = BuildOptions {
+                threshold: 0,
+                shade_threshold: 0.0,
+                ..Default::default()
+            };
+            opts.settings.ert = ert;
+            if kind >= 2 {
+                opts.settings.shading = Some(Default::default());
+            }
+            opts.lazy_shading = kind == 3;
+            let runs = RunImage::build(&vol, &cam, &opts, &no_progress).unwrap();
+            let ctx = LutContext::new(&vol, runs.step_ratio);
+            let mut e = Engine::new(runs);
+            if kind == 3 {
+                e.attach_volume(std::sync::Arc::new(vol.clone()));
+            }
+            if kind == 0 {
+                e.set_dictionary_budget(0);
+            }
+            let mut states = [[(1.0, 0.5); 4], [(0.0, 0.5); 4]];
+            let mut coef = [None, None];
+            for step in 0..300 {
+                let r = next();
+                let which = usize::from((r >> 3).is_multiple_of(3));
+                let st = &mut states[which];
+                // One or two band edits: opacity or colour.
+                for _ in 0..1 + (r >> 5) % 2 {
+                    let r = next();
+                    let b = (r % 4) as usize;
+                    if (r >> 2).is_multiple_of(2) {
+                        st[b].0 = opacities[((r >> 3) % opacities.len() as u64) as usize];
+                    } else {
+                        st[b].1 = reds[((r >> 3) % reds.len() as u64) as usize];
+                    }
+                }
+                if (r >> 9).is_multiple_of(97) {
+                    e.invalidate();
+                }
+                if kind >= 2 && (r >> 17).is_multiple_of(23) {
+                    coef[which] = Some(crate::engine::Coefficients {
+                        ambient: 0.2 + ((r >> 20) % 3) as f32 * 0.1,
+                        diffuse: 0.7,
+                        specular: 0.2,
+                    });
+                }
+                let lut = Lut::new(&make_tf(st), &ctx);
+                let c = coef[which];
+                let (got, want) = if which == 0 {
+                    (
+                        e.render(&lut, Strategy::Exact, c).unwrap().0,
+                        e.render(&lut, Strategy::Decode, c).unwrap().0,
+                    )
+                } else {
+                    (
+                        e.render_second(&lut, Strategy::Exact, c).unwrap().0,
+                        e.render_second(&lut, Strategy::Decode, c).unwrap().0,
+                    )
+                };
+                let d = got.max_diff(&want);
+                if d > 1.0 / 255.0 {
+                    failures.push(format!(
+                        "kind {kind} ert {ert} az {azimuth} step {step} state {which}: {d}"
+                    ));
+                    break;
+                }
+            }
+        }
+        assert!(failures.is_empty(), "{failures:#?}");
     }
 
     #[test]
