@@ -759,6 +759,8 @@ struct Reach {
     /// One past the chunk where the ray last ended: chunks before it are stale only where a
     /// frame's change meets them.
     from: u32,
+    /// Where in that chunk the ray ended (the piece), at most [`CHUNK`].
+    at: u8,
 }
 
 impl Reach {
@@ -766,6 +768,7 @@ impl Reach {
     const WHOLE: Reach = Reach {
         pending: 0,
         from: u32::MAX,
+        at: 0,
     };
 
     /// The reach of a ray that ended at chunk `end - 1` in a frame that changed `changed`.
@@ -773,7 +776,12 @@ impl Reach {
     /// the chunks behind the old stop that meet the old `pending` are marked stale instead of
     /// carrying it, so that `pending` does not grow with every move of the stop and recompute
     /// chunks that have not changed since.
-    fn stopped(self, end: usize, changed: u64, (chunks, masks): (&mut [Vec4], &[u64])) -> Reach {
+    fn stopped(
+        self,
+        (end, at): (usize, usize),
+        changed: u64,
+        (chunks, masks): (&mut [Vec4], &[u64]),
+    ) -> Reach {
         let from = self.from as usize;
         let pending = if end < from && self.pending != 0 {
             let at = from.min(chunks.len());
@@ -789,6 +797,7 @@ impl Reach {
         Reach {
             pending,
             from: end as u32,
+            at: at.min(CHUNK) as u8,
         }
     }
 }
@@ -1420,6 +1429,20 @@ fn exact_pixel<T: PieceId>(
         let (v, parts) = if stale || c.w.is_nan() {
             cls.ensure(ray.chunk0 + k, ray.pixel, ray.first, base, piece.len());
             *pieces += piece.len();
+            if k + 1 == from && (reach.at as usize) < WALK {
+                // The ray ended early in this chunk last time and likely does again: walking
+                // its pieces up to the end costs less than compositing all of them and then
+                // walking to the end anyway. The chunk's composite stays to be computed.
+                c.w = f32::NAN;
+                let mut a = acc;
+                let ended = walk(p, cls, (base, piece), lut, ert, &mut a);
+                acc = a;
+                if let Some(at) = ended {
+                    end = Some((k + 1, at));
+                    break;
+                }
+                continue;
+            }
             let (v, parts) = chunk_composite(cls, base, piece);
             *c = v;
             (v, Some(parts))
@@ -1431,8 +1454,8 @@ fn exact_pixel<T: PieceId>(
         }
         if acc.alpha_with(v) >= ert {
             // Rounding may leave the ray just short; then it goes on with the next chunk.
-            if finish_chunk(p, cls, (base, piece, parts), lut, ert, &mut acc) {
-                end = Some(k + 1);
+            if let Some(at) = finish_chunk(p, cls, (base, piece, parts), lut, ert, &mut acc) {
+                end = Some((k + 1, at));
                 break;
             }
             continue;
@@ -1445,6 +1468,10 @@ fn exact_pixel<T: PieceId>(
     };
     acc.rgba()
 }
+
+/// A ray that ended before this piece of its last chunk in the frame before walks that chunk
+/// piece by piece instead of compositing it first.
+const WALK: usize = 16;
 
 /// How many chunks ahead of the one being composited its ids are prefetched.
 const PREFETCH: usize = 16;
@@ -1556,7 +1583,7 @@ fn finish_chunk<T: PieceId>(
     lut: &Lut,
     ert: f32,
     acc: &mut TAccum,
-) -> bool {
+) -> Option<usize> {
     // A local copy stays in registers; `acc` itself would live in memory, and the piece by
     // piece loop below would wait on a store and a reload for every piece.
     let mut a = *acc;
@@ -1573,7 +1600,7 @@ fn finish_parts<T: PieceId>(
     lut: &Lut,
     ert: f32,
     acc: &mut TAccum,
-) -> bool {
+) -> Option<usize> {
     const PART: usize = CHUNK / 4;
     for (j, part) in ids.chunks(PART).enumerate() {
         let at = base + j * PART;
@@ -1585,32 +1612,49 @@ fn finish_parts<T: PieceId>(
             acc.then(&q);
             continue;
         }
-        for (k, &id) in part.iter().enumerate() {
-            // A transparent piece is added like any other: skipping it would be a branch that
-            // mispredicts wherever transparent and visible values mix.
-            let t = cls.get(at + k, id);
-            if acc.alpha_with(t) >= ert {
-                // A single sample (most pieces of noisy data) goes in here; only POLYs and
-                // pairs need `expand`, which is not inlined.
-                let ended = if id.idx() < p.dlen as usize {
-                    acc.add(t);
-                    acc.alpha() >= ert
-                } else {
-                    let (ended, a) = expand(p, cls, id.idx(), t, lut, ert, *acc);
-                    *acc = a;
-                    ended
-                };
-                if ended {
-                    return true;
-                }
-                // Rounding left the ray just short: the piece is in, on with the next.
-                continue;
-            }
-            acc.add(t);
+        if let Some(k) = walk(p, cls, (at, part), lut, ert, acc) {
+            return Some(j * PART + k);
         }
         // Rounding left the ray just short: on with the next part.
     }
-    false
+    None
+}
+
+/// Adds `ids` (starting at index `at`) to `acc` piece by piece, up to the sample that ends the
+/// ray; returns the index of the piece that holds it, if one does.
+#[inline(always)]
+fn walk<T: PieceId>(
+    p: &Pieces,
+    cls: &impl Classify<T>,
+    (at, ids): (usize, &[T]),
+    lut: &Lut,
+    ert: f32,
+    acc: &mut TAccum,
+) -> Option<usize> {
+    for (k, &id) in ids.iter().enumerate() {
+        // A transparent piece is added like any other: skipping it would be a branch that
+        // mispredicts wherever transparent and visible values mix.
+        let t = cls.get(at + k, id);
+        if acc.alpha_with(t) >= ert {
+            // A single sample (most pieces of noisy data) goes in here; only POLYs and pairs
+            // need `expand`, which is not inlined.
+            let ended = if id.idx() < p.dlen as usize {
+                acc.add(t);
+                acc.alpha() >= ert
+            } else {
+                let (ended, a) = expand(p, cls, id.idx(), t, lut, ert, *acc);
+                *acc = a;
+                ended
+            };
+            if ended {
+                return Some(k);
+            }
+            // Rounding left the ray just short: the piece is in, on with the next.
+            continue;
+        }
+        acc.add(t);
+    }
+    None
 }
 
 /// Adds the piece `id` (whose composite `t` would end the ray) to `acc` sample by sample up
