@@ -25,7 +25,11 @@ pub struct Sampler<'a> {
     spacing: Vec3,
     box_max: Vec3,
     hi: [f32; 3],
+    /// Per axis: the last cell's first voxel, so that a cell's far corner stays inside.
+    last_cell: [u32; 3],
     stride: [usize; 3],
+    /// Per axis: from a cell's first corner to its far one (0 on an axis one voxel thick).
+    corner: [usize; 3],
     domain: Domain,
 }
 
@@ -41,6 +45,7 @@ impl<'a> Sampler<'a> {
             )));
         }
         let d = vol.dims();
+        let stride = [1, d[0], d[0] * d[1]];
         Ok(Sampler {
             vol,
             step,
@@ -48,7 +53,9 @@ impl<'a> Sampler<'a> {
             spacing: Vec3::from(sp),
             box_max: Vec3::from(vol.extent()),
             hi: std::array::from_fn(|i| (d[i] - 1) as f32),
-            stride: [1, d[0], d[0] * d[1]],
+            last_cell: std::array::from_fn(|i| (d[i].saturating_sub(2)) as u32),
+            stride,
+            corner: std::array::from_fn(|i| if d[i] >= 2 { stride[i] } else { 0 }),
             domain: vol.domain(),
         })
     }
@@ -161,16 +168,14 @@ impl<'a> Sampler<'a> {
     fn trilinear<T: Copy + Into<f32>>(&self, d: &[T], p: Vec3) -> f32 {
         let mut base = 0usize;
         let mut f = [0f32; 3];
-        let mut off = [0usize; 3];
         for a in 0..3 {
             let x = p[a].clamp(0.0, self.hi[a]);
             // The last cell is [hi-1, hi]: clamp the cell index so i0 + 1 stays inside.
-            let i0 = (x as usize).min((self.hi[a] as usize).saturating_sub(1));
+            let i0 = (x as u32).min(self.last_cell[a]);
             f[a] = x - i0 as f32;
-            base += i0 * self.stride[a];
-            off[a] = if self.hi[a] >= 1.0 { self.stride[a] } else { 0 };
+            base += i0 as usize * self.stride[a];
         }
-        cell(d, base, off, f)
+        cell(d, base, self.corner, f)
     }
 
     /// World-space gradient by central differences of the interpolated field, one voxel apart.
@@ -215,12 +220,16 @@ impl<'a> Sampler<'a> {
 /// (`trilinear` clamps, `differences` checks first).
 #[inline(always)]
 fn cell<T: Copy + Into<f32>>(d: &[T], b: usize, off: [usize; 3], f: [f32; 3]) -> f32 {
-    let g = |k: usize| -> f32 { d[k].into() };
     let [ox, oy, oz] = off;
-    let c00 = g(b) + (g(b + ox) - g(b)) * f[0];
-    let c10 = g(b + oy) + (g(b + oy + ox) - g(b + oy)) * f[0];
-    let c01 = g(b + oz) + (g(b + oz + ox) - g(b + oz)) * f[0];
-    let c11 = g(b + oz + oy) + (g(b + oz + oy + ox) - g(b + oz + oy)) * f[0];
+    // One bounds check for the whole cell instead of one per corner.
+    let Some(c) = d.get(b..=b + ox + oy + oz) else {
+        return 0.0;
+    };
+    let g = |k: usize| -> f32 { c.get(k).map_or(0.0, |&v| v.into()) };
+    let c00 = g(0) + (g(ox) - g(0)) * f[0];
+    let c10 = g(oy) + (g(oy + ox) - g(oy)) * f[0];
+    let c01 = g(oz) + (g(oz + ox) - g(oz)) * f[0];
+    let c11 = g(oz + oy) + (g(oz + oy + ox) - g(oz + oy)) * f[0];
     let c0 = c00 + (c10 - c00) * f[1];
     let c1 = c01 + (c11 - c01) * f[1];
     c0 + (c1 - c0) * f[2]
