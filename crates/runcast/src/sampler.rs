@@ -7,7 +7,7 @@
 use crate::camera::Ray;
 use crate::error::{Error, Result};
 use crate::volume::{Domain, Scalars, Volume};
-use glam::Vec3;
+use glam::{UVec4, Vec3, Vec4};
 
 /// The stretch of one ray inside the volume: samples `first .. first + count` of its lattice.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -147,7 +147,13 @@ impl<'a> Sampler<'a> {
         out: &mut Vec<f32>,
         map: impl Fn(f32) -> f32,
     ) {
-        for k in 0..span.count as i64 {
+        let n = span.count as i64;
+        let mut k = 0;
+        while k + 4 <= n {
+            out.extend(self.trilinear4(d, ray, span.first + k).to_array().map(&map));
+            k += 4;
+        }
+        for k in k..n {
             let p = self.position(ray, span.first + k);
             out.push(map(self.trilinear(d, p)));
         }
@@ -176,6 +182,44 @@ impl<'a> Sampler<'a> {
             base += i0 as usize * self.stride[a];
         }
         cell(d, base, self.corner, f)
+    }
+
+    /// Samples `k..k + 4` of the ray's lattice: lane by lane the arithmetic of
+    /// [`Self::position`] and [`Self::trilinear`], so the values are the same to the bit, with
+    /// only the corner loads one lane at a time. Building a run image spends most of its time
+    /// here.
+    #[inline(always)]
+    fn trilinear4<T: Copy + Into<f32>>(&self, d: &[T], ray: &Ray, k: i64) -> Vec4 {
+        let t = Vec4::new(k as f32, (k + 1) as f32, (k + 2) as f32, (k + 3) as f32) * self.step;
+        let mut base = [0usize; 4];
+        let mut f = [Vec4::ZERO; 3];
+        for (a, fa) in f.iter_mut().enumerate() {
+            let p =
+                (Vec4::splat(ray.origin[a]) + Vec4::splat(ray.dir[a]) * t) * self.inv_spacing[a];
+            let x = p.max(Vec4::ZERO).min(Vec4::splat(self.hi[a]));
+            let i0 = x.as_uvec4().min(UVec4::splat(self.last_cell[a]));
+            *fa = x - i0.as_vec4();
+            for (b, i) in base.iter_mut().zip(i0.to_array()) {
+                *b += i as usize * self.stride[a];
+            }
+        }
+        let [ox, oy, oz] = self.corner;
+        let corners = [0, ox, oy, oy + ox, oz, oz + ox, oz + oy, oz + oy + ox];
+        let lane = |b: usize| -> [f32; 8] {
+            match d.get(b..=b + ox + oy + oz) {
+                Some(c) => corners.map(|k| c.get(k).map_or(0.0, |&v| v.into())),
+                None => [0.0; 8],
+            }
+        };
+        let l = base.map(lane);
+        let g = |j: usize| Vec4::new(l[0][j], l[1][j], l[2][j], l[3][j]);
+        let c00 = g(0) + (g(1) - g(0)) * f[0];
+        let c10 = g(2) + (g(3) - g(2)) * f[0];
+        let c01 = g(4) + (g(5) - g(4)) * f[0];
+        let c11 = g(6) + (g(7) - g(6)) * f[0];
+        let c0 = c00 + (c10 - c00) * f[1];
+        let c1 = c01 + (c11 - c01) * f[1];
+        c0 + (c1 - c0) * f[2]
     }
 
     /// World-space gradient by central differences of the interpolated field, one voxel apart.
@@ -311,5 +355,57 @@ mod tests {
         s.samples(&r, sp, &mut out);
         assert_eq!(out.len(), 3);
         assert!((out[0] - (1.0 + 5.0 + 50.0)).abs() < 1e-4);
+    }
+
+    #[test]
+    fn four_at_a_time_equals_one_at_a_time() {
+        // Samples four at a time must be bit-identical to `value_at` at each sample's
+        // position: every strategy and the direct ray caster rely on seeing the same samples.
+        let (nx, ny, nz) = (11usize, 9usize, 7usize);
+        let u: Vec<u16> = (0..nx * ny * nz)
+            .map(|i| ((i * 7919) % 4093) as u16)
+            .collect();
+        let vols = [
+            Volume::new([nx, ny, nz], [1.0, 0.7, 1.9], Scalars::U16(u.clone())).unwrap(),
+            Volume::new(
+                [nx, ny, nz],
+                [1.0, 1.0, 1.0],
+                Scalars::U8(u.iter().map(|&v| v as u8).collect()),
+            )
+            .unwrap(),
+            Volume::new(
+                [nx, ny, 1],
+                [1.0, 1.0, 1.0],
+                Scalars::F32(u[..nx * ny].iter().map(|&v| v as f32 * 0.37).collect()),
+            )
+            .unwrap(),
+        ];
+        for v in &vols {
+            let s = Sampler::new(v, Some(0.61)).unwrap();
+            let mut n = 0;
+            for k in 0..300u32 {
+                let a = k as f32 * 0.731;
+                let b = k as f32 * 0.377;
+                let dir = Vec3::new(a.cos() * b.cos(), a.sin() * b.cos(), b.sin()).normalize();
+                let c = Vec3::from(v.extent()) * 0.5;
+                let origin = c - dir * 20.0 + Vec3::new(a.sin(), b.cos(), 0.3) * 1.5;
+                let ray = Ray { origin, dir };
+                let span = s.span(&ray);
+                let mut out = Vec::new();
+                s.samples(&ray, span, &mut out);
+                assert_eq!(out.len(), span.count as usize);
+                for (j, &got) in out.iter().enumerate() {
+                    let p = s.position(&ray, span.first + j as i64);
+                    let want = s.value_at(p);
+                    let want = match v.scalars() {
+                        Scalars::F32(_) => want * s.domain.scale as f32 + s.domain.offset as f32,
+                        _ => want,
+                    };
+                    assert_eq!(got.to_bits(), want.to_bits(), "ray {k} sample {j}");
+                }
+                n += out.len();
+            }
+            assert!(n > 1000, "{n}");
+        }
     }
 }
