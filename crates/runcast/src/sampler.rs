@@ -203,23 +203,11 @@ impl<'a> Sampler<'a> {
                 *b += i as usize * self.stride[a];
             }
         }
-        let [ox, oy, oz] = self.corner;
-        let corners = [0, ox, oy, oy + ox, oz, oz + ox, oz + oy, oz + oy + ox];
-        let lane = |b: usize| -> [f32; 8] {
-            match d.get(b..=b + ox + oy + oz) {
-                Some(c) => corners.map(|k| c.get(k).map_or(0.0, |&v| v.into())),
-                None => [0.0; 8],
-            }
-        };
-        let l = base.map(lane);
-        let g = |j: usize| Vec4::new(l[0][j], l[1][j], l[2][j], l[3][j]);
-        let c00 = g(0) + (g(1) - g(0)) * f[0];
-        let c10 = g(2) + (g(3) - g(2)) * f[0];
-        let c01 = g(4) + (g(5) - g(4)) * f[0];
-        let c11 = g(6) + (g(7) - g(6)) * f[0];
-        let c0 = c00 + (c10 - c00) * f[1];
-        let c1 = c01 + (c11 - c01) * f[1];
-        c0 + (c1 - c0) * f[2]
+        let l = base.map(|b| corners(d, b, self.corner));
+        interpolate(
+            std::array::from_fn(|j| Vec4::new(l[0][j], l[1][j], l[2][j], l[3][j])),
+            f,
+        )
     }
 
     /// World-space gradient by central differences of the interpolated field, one voxel apart.
@@ -264,16 +252,32 @@ impl<'a> Sampler<'a> {
 /// (`trilinear` clamps, `differences` checks first).
 #[inline(always)]
 fn cell<T: Copy + Into<f32>>(d: &[T], b: usize, off: [usize; 3], f: [f32; 3]) -> f32 {
+    interpolate(corners(d, b, off), f)
+}
+
+/// The values at the corners of the cell whose first corner is voxel `b` (x fastest, then y,
+/// then z), with one bounds check for the whole cell instead of one per corner.
+#[inline(always)]
+fn corners<T: Copy + Into<f32>>(d: &[T], b: usize, off: [usize; 3]) -> [f32; 8] {
     let [ox, oy, oz] = off;
-    // One bounds check for the whole cell instead of one per corner.
-    let Some(c) = d.get(b..=b + ox + oy + oz) else {
-        return 0.0;
-    };
-    let g = |k: usize| -> f32 { c.get(k).map_or(0.0, |&v| v.into()) };
-    let c00 = g(0) + (g(ox) - g(0)) * f[0];
-    let c10 = g(oy) + (g(oy + ox) - g(oy)) * f[0];
-    let c01 = g(oz) + (g(oz + ox) - g(oz)) * f[0];
-    let c11 = g(oz + oy) + (g(oz + oy + ox) - g(oz + oy)) * f[0];
+    match d.get(b..=b + ox + oy + oz) {
+        Some(c) => [0, ox, oy, oy + ox, oz, oz + ox, oz + oy, oz + oy + ox]
+            .map(|k| c.get(k).map_or(0.0, |&v| v.into())),
+        None => [0.0; 8],
+    }
+}
+
+/// The trilinear blend of a cell's corners `g` (x fastest, then y, then z) at fractions `f`:
+/// one formula for a sample (`f32`) and four (`Vec4`), so both round alike.
+#[inline(always)]
+fn interpolate<V>(g: [V; 8], f: [V; 3]) -> V
+where
+    V: Copy + std::ops::Add<Output = V> + std::ops::Sub<Output = V> + std::ops::Mul<Output = V>,
+{
+    let c00 = g[0] + (g[1] - g[0]) * f[0];
+    let c10 = g[2] + (g[3] - g[2]) * f[0];
+    let c01 = g[4] + (g[5] - g[4]) * f[0];
+    let c11 = g[6] + (g[7] - g[6]) * f[0];
     let c0 = c00 + (c10 - c00) * f[1];
     let c1 = c01 + (c11 - c01) * f[1];
     c0 + (c1 - c0) * f[2]
@@ -283,6 +287,11 @@ fn cell<T: Copy + Into<f32>>(d: &[T], b: usize, off: [usize; 3], f: [f32; 3]) ->
 mod tests {
     use super::*;
     use crate::volume::Scalars;
+
+    /// Pseudo-random values below `m`, one per voxel of `n` voxels.
+    fn noise(n: usize, m: usize) -> Vec<u16> {
+        (0..n).map(|i| ((i * 7919) % m) as u16).collect()
+    }
 
     fn ramp() -> Volume {
         // value = x + 10 y + 100 z on a 4x4x4 grid: trilinear reproduces it exactly.
@@ -312,9 +321,7 @@ mod tests {
         // Pseudo-random 9x8x7 volume: the shared-cell gradient agrees with six lookups, on the
         // border and inside.
         let (nx, ny, nz) = (9usize, 8usize, 7usize);
-        let d: Vec<u16> = (0..nx * ny * nz)
-            .map(|i| ((i * 7919) % 1009) as u16)
-            .collect();
+        let d = noise(nx * ny * nz, 1009);
         let v = Volume::new([nx, ny, nz], [1.0, 0.5, 2.0], Scalars::U16(d)).unwrap();
         let s = Sampler::new(&v, None).unwrap();
         let mut inside = 0;
@@ -362,9 +369,7 @@ mod tests {
         // Samples four at a time must be bit-identical to `value_at` at each sample's
         // position: every strategy and the direct ray caster rely on seeing the same samples.
         let (nx, ny, nz) = (11usize, 9usize, 7usize);
-        let u: Vec<u16> = (0..nx * ny * nz)
-            .map(|i| ((i * 7919) % 4093) as u16)
-            .collect();
+        let u = noise(nx * ny * nz, 4093);
         let vols = [
             Volume::new([nx, ny, nz], [1.0, 0.7, 1.9], Scalars::U16(u.clone())).unwrap(),
             Volume::new(
