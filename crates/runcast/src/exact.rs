@@ -35,7 +35,7 @@
 //! its stored (diffuse, specular) bytes; lazily shaded ones shade a chunk's samples from the
 //! volume the first time the chunk is composited. The chunk cache then works as unshaded.
 
-use crate::codec::{PolyIter, Run, Runs};
+use crate::codec::{PolyIter, Run, Runs, Width};
 use crate::compositor::Accum;
 use crate::engine::{Coefficients, FrameStats};
 use crate::error::{Error, Result};
@@ -160,15 +160,15 @@ pub(crate) struct Pieces {
     pairs: Pairs,
 }
 
-/// One row of rays after the first pass: samples as LUT ids, POLYs as `dlen + k` for the
-/// row's k-th POLY.
-struct RowTokens {
+/// One row of rays after the first pass: its POLYs, in stream order. The dictionary is
+/// chosen from every row's, and the second pass decodes the runs again, numbering each row's
+/// POLYs in the same order: keeping every sample between the passes would take four bytes
+/// per sample and cost more time than decoding twice.
+struct RowPolys {
     /// Samples in the row's rays: a bound on its pieces.
     samples: usize,
     /// Samples in the row's longest ray: the size of a ray's scratch buffers.
     longest: usize,
-    tokens: Vec<u32>,
-    lens: Vec<u32>,
     polys: Vec<(i32, i32, u8)>,
 }
 
@@ -194,59 +194,30 @@ impl Pieces {
         let dmin = runs.domain.min;
         let dlen = runs.domain.len() as u32;
         let w = runs.width as usize;
-        let wb = runs.value_width.bytes();
         let range = (runs.domain.min, runs.domain.max);
-        // Pass 1: rows in parallel, each POLY occurrence numbered within its row.
-        let rows: Vec<RowTokens> = (0..runs.height as usize)
+        // Pass 1: rows in parallel, each row's POLYs in stream order. With no dictionary
+        // there is nothing to find: the second pass validates the streams as it decodes them.
+        let rows: Vec<RowPolys> = (0..runs.height as usize)
             .into_par_iter()
-            .map(|y| -> Result<RowTokens> {
+            .map(|y| -> Result<RowPolys> {
                 let counts = runs.segments[y * w..(y + 1) * w]
                     .iter()
                     .map(|s| s.count as usize);
-                let samples: usize = counts.clone().sum();
-                let longest = counts.max().unwrap_or(0);
-                // A token is a sample, or a POLY kept whole, which takes at least one byte
-                // of the stream: the vector never grows.
-                let bytes: usize = (y * w..(y + 1) * w)
-                    .map(|i| runs.density.get(i).len())
-                    .sum();
-                let mut row = RowTokens {
-                    samples,
-                    longest,
-                    tokens: Vec::with_capacity(if budget == 0 {
-                        samples
-                    } else {
-                        samples.min(bytes)
-                    }),
-                    lens: Vec::with_capacity(w),
+                let mut row = RowPolys {
+                    samples: counts.clone().sum(),
+                    longest: counts.max().unwrap_or(0),
                     polys: Vec::new(),
                 };
+                if budget == 0 {
+                    return Ok(row);
+                }
                 for i in y * w..(y + 1) * w {
-                    let before = row.tokens.len();
-                    let (first, mut it) = Runs::new(runs.density.get(i), runs.value_width, range)?;
-                    if let Some(f) = first {
-                        row.tokens.push((f - dmin) as u32);
-                    }
+                    let (_, mut it) = Runs::new(runs.density.get(i), runs.value_width, range)?;
                     while let Some(r) = it.next_run()? {
-                        match r {
-                            Run::Poly { start, end, len } if budget == 0 => {
-                                for v in PolyIter::new(start, end, len as i32) {
-                                    row.tokens.push((v - dmin) as u32);
-                                }
-                            }
-                            Run::Poly { start, end, len } => {
-                                row.tokens.push(dlen + row.polys.len() as u32);
-                                row.polys.push((start, end, len as u8));
-                            }
-                            Run::List { bytes, len } => {
-                                for k in 0..len as usize {
-                                    let v = runs.value_width.get(bytes, k * wb);
-                                    row.tokens.push((v - dmin) as u32);
-                                }
-                            }
+                        if let Run::Poly { start, end, len } = r {
+                            row.polys.push((start, end, len as u8));
                         }
                     }
-                    row.lens.push((row.tokens.len() - before) as u32);
                 }
                 Ok(row)
             })
@@ -289,7 +260,7 @@ impl Pieces {
         // Pairs take the 16-bit ids left after the LUT, the dictionary and the pad.
         let (pairs, lookup) =
             if pairs_possible(shaded, budget, runs.domain.len() as u64) && slots < 1 << 16 {
-                let (pairs, lookup) = env.pairs(&rows, &remaps, &polys, slots as u32);
+                let (pairs, lookup) = env.pairs(&rows, &remaps, &polys, slots as u32)?;
                 (pairs, Some(lookup))
             } else {
                 (Pairs::default(), None)
@@ -366,7 +337,7 @@ impl Pieces {
 /// 128 down, while they fit `budget`; and each row's map from its own POLYs to dictionary ids
 /// (`u32::MAX`: not in the dictionary, to be expanded). Rows are merged a length at a time so
 /// the POLYs left out, most of them short, are never hashed globally.
-fn dictionary(rows: &[RowTokens], budget: usize) -> (Vec<Poly>, Vec<Vec<u32>>) {
+fn dictionary(rows: &[RowPolys], budget: usize) -> (Vec<Poly>, Vec<Vec<u32>>) {
     // Each row's POLYs, longest first.
     let orders: Vec<Vec<u32>> = rows
         .par_iter()
@@ -433,50 +404,71 @@ struct Assemble<'a> {
 }
 
 impl Assemble<'_> {
-    /// One ray's ids before pairing: samples, and POLYs by dictionary id or expanded.
-    fn ray_ids(&self, row: &RowTokens, tokens: &[u32], remap: &[u32], out: &mut Vec<u32>) {
-        let (dmin, dlen) = (self.dmin, self.dlen);
-        for &t in tokens {
-            if t < dlen {
-                out.push(t);
-                continue;
-            }
-            match remap[(t - dlen) as usize] {
-                u32::MAX => {
-                    let (s, e, l) = row.polys[(t - dlen) as usize];
-                    out.extend(PolyIter::new(s, e, l as i32).map(|v| (v - dmin) as u32));
+    /// Pixel `i`'s ids before pairing: samples, and POLYs by dictionary id or expanded.
+    /// `next` numbers the POLYs within the row (see [`RowPolys`]), `remap` maps that number to
+    /// a dictionary id.
+    fn ray_ids(&self, i: usize, remap: &[u32], next: &mut usize, out: &mut Vec<u32>) -> Result<()> {
+        let (dmin, dlen, runs) = (self.dmin, self.dlen, self.runs);
+        let vw = runs.value_width;
+        let (first, mut it) =
+            Runs::new(runs.density.get(i), vw, (runs.domain.min, runs.domain.max))?;
+        if let Some(f) = first {
+            out.push((f - dmin) as u32);
+        }
+        while let Some(r) = it.next_run()? {
+            match r {
+                Run::Poly { start, end, len } => {
+                    match remap.get(*next) {
+                        Some(&k) if k != u32::MAX => out.push(dlen + k),
+                        _ => out.extend(
+                            PolyIter::new(start, end, len as i32).map(|v| (v - dmin) as u32),
+                        ),
+                    }
+                    *next += 1;
                 }
-                k => out.push(dlen + k),
+                // The stream was validated as it was walked: the values are in range.
+                Run::List { bytes, .. } => match vw {
+                    Width::U8 => out.extend(bytes.iter().map(|&b| (b as i32 - dmin) as u32)),
+                    Width::U16 => out.extend(
+                        bytes
+                            .chunks_exact(2)
+                            .map(|b| (u16::from_le_bytes([b[0], b[1]]) as i32 - dmin) as u32),
+                    ),
+                    Width::I16 => out.extend(
+                        bytes
+                            .chunks_exact(2)
+                            .map(|b| (i16::from_le_bytes([b[0], b[1]]) as i32 - dmin) as u32),
+                    ),
+                },
             }
         }
+        Ok(())
     }
 
     /// Finds pairs on a sample of the rows, with ids from `first`.
     fn pairs(
         &self,
-        rows: &[RowTokens],
+        rows: &[RowPolys],
         remaps: &[Vec<u32>],
         polys: &[Poly],
         first: u32,
-    ) -> (Pairs, Lookup) {
+    ) -> Result<(Pairs, Lookup)> {
+        let w = self.runs.width as usize;
         let sampled: Vec<(Vec<u32>, Vec<u32>)> = pairs::sampled_rows(rows.len())
             .collect::<Vec<_>>()
             .into_par_iter()
             .map(|y| {
-                let row = &rows[y];
-                let mut ids = Vec::with_capacity(row.samples);
-                let mut lens = Vec::with_capacity(row.lens.len());
-                let mut at = 0usize;
-                for &len in &row.lens {
+                let mut ids = Vec::with_capacity(rows[y].samples);
+                let mut lens = Vec::with_capacity(w);
+                let mut next = 0;
+                for i in y * w..(y + 1) * w {
                     let before = ids.len();
-                    let tokens = &row.tokens[at..at + len as usize];
-                    self.ray_ids(row, tokens, &remaps[y], &mut ids);
-                    at += len as usize;
+                    self.ray_ids(i, &remaps[y], &mut next, &mut ids)?;
                     lens.push((ids.len() - before) as u32);
                 }
-                (ids, lens)
+                Ok((ids, lens))
             })
-            .collect();
+            .collect::<Result<_>>()?;
         // Value intervals of the ids below the pairs; the pad has none.
         let (dmin, dlen) = (self.dmin, self.dlen as i32);
         let spans: Vec<(i32, i32)> = (0..dlen)
@@ -488,10 +480,10 @@ impl Assemble<'_> {
             )
             .chain([(i32::MAX, i32::MIN)])
             .collect();
-        pairs::find(sampled, first, &spans)
+        Ok(pairs::find(sampled, first, &spans))
     }
 
-    fn run<T: PieceId>(&self, rows: &[RowTokens], remaps: &[Vec<u32>]) -> (Vec<T>, Index) {
+    fn run<T: PieceId>(&self, rows: &[RowPolys], remaps: &[Vec<u32>]) -> (Vec<T>, Index) {
         let parts: Vec<RowPieces<T>> = match rows
             .par_iter()
             .zip(remaps)
@@ -535,19 +527,18 @@ impl Assemble<'_> {
         (ids, Ok((offsets, masks, chunk_off, chunk_masks, shades)))
     }
 
-    fn row<T: PieceId>(&self, y: usize, row: &RowTokens, remap: &[u32]) -> Result<RowPieces<T>> {
+    fn row<T: PieceId>(&self, y: usize, row: &RowPolys, remap: &[u32]) -> Result<RowPieces<T>> {
         let shade = self.runs.shade.as_ref();
+        let w = self.runs.width as usize;
         let mut out = RowPieces {
-            ids: Vec::with_capacity(
-                row.samples + self.pad.map_or(0, |_| (CHUNK - 1) * row.lens.len()),
-            ),
+            ids: Vec::with_capacity(row.samples + self.pad.map_or(0, |_| (CHUNK - 1) * w)),
             shades: Vec::with_capacity(if shade.is_some() { row.samples } else { 0 }),
-            lens: Vec::with_capacity(row.lens.len()),
-            masks: Vec::with_capacity(row.lens.len()),
-            chunks: Vec::with_capacity(row.lens.len()),
+            lens: Vec::with_capacity(w),
+            masks: Vec::with_capacity(w),
+            chunks: Vec::with_capacity(w),
             chunk_masks: Vec::new(),
         };
-        let mut at = 0usize;
+        let mut next = 0;
         // One ray's ids and shade factors, in buffers reused along the row and sized for its
         // longest ray (see `ExactCache::bound`).
         let longest = row.longest;
@@ -555,9 +546,7 @@ impl Assemble<'_> {
         let (mut diffuse, mut specular) =
             (Vec::with_capacity(shading), Vec::with_capacity(shading));
         let mut ray = Vec::with_capacity(longest);
-        for (x, &len) in row.lens.iter().enumerate() {
-            let tokens = &row.tokens[at..at + len as usize];
-            at += len as usize;
+        for i in y * w..(y + 1) * w {
             let before = out.ids.len();
             let chunks_before = out.chunk_masks.len();
             let (mut mask, mut cmask, mut in_chunk) = (0u64, 0u64, 0usize);
@@ -573,7 +562,7 @@ impl Assemble<'_> {
                 }
             };
             ray.clear();
-            self.ray_ids(row, tokens, remap, &mut ray);
+            self.ray_ids(i, remap, &mut next, &mut ray)?;
             let n = match self.lookup {
                 Some(l) => l.replace(&mut ray),
                 None => ray.len(),
@@ -590,7 +579,6 @@ impl Assemble<'_> {
             }
             let n = out.ids.len() - before;
             if let Some(sh) = shade {
-                let i = y * self.runs.width as usize + x;
                 decode_shades(sh.diffuse.get(i), &mut diffuse)?;
                 decode_shades(sh.specular.get(i), &mut specular)?;
                 if diffuse.len() != n || specular.len() != n {
@@ -864,14 +852,9 @@ impl ExactCache {
                 pixels * (CHUNK as u64 - 1) + 64
             };
         let chunks = pieces / CHUNK as u64 + pixels;
-        // First pass, kept until the pieces are assembled: the tokens (see `Pieces::build`),
-        // each POLY's key.
-        let tokens = if budget == 0 {
-            samples
-        } else {
-            samples.min(stream)
-        } * 4
-            + polys * 12;
+        // First pass, kept until the pieces are assembled: each POLY's key (see
+        // `Pieces::build`).
+        let keys = if budget == 0 { 0 } else { polys * 12 };
         // The dictionary's merge: each POLY's place in its row's order and its remap, and
         // the distinct POLYs, hashed.
         let merge = polys * 8 + dictionary * 48;
@@ -912,7 +895,7 @@ impl ExactCache {
         } else {
             0
         };
-        tokens + merge.max(assembly) + kept + scratch + pairing
+        keys + merge.max(assembly) + kept + scratch + pairing
     }
 
     /// Bytes of one TF's state: its LUT, entries, chunk composites, image and reaches.
