@@ -285,8 +285,9 @@ pub enum Run<'a> {
     List { bytes: &'a [u8], len: u32 },
 }
 
-/// Walks a stream run by run, validating as it goes: a truncated stream, or one that decodes
-/// to more than `max_samples` samples or to values outside `min..=max`, is an error.
+/// Walks a stream run by run, validating as it goes: a truncated stream, or one that holds
+/// values outside `min..=max`, is an error. (A cap on the samples a stream decodes to is the
+/// caller's: see [`decode`].)
 pub struct Runs<'a> {
     bytes: &'a [u8],
     pos: usize,

@@ -219,6 +219,9 @@ impl Pieces {
                         }
                     }
                 }
+                // Kept until the pieces are assembled, and counted at its length in
+                // `ExactCache::bound`.
+                row.polys.shrink_to_fit();
                 Ok(row)
             })
             .collect::<Result<_>>()?;
@@ -466,6 +469,7 @@ impl Assemble<'_> {
                     self.ray_ids(i, &remaps[y], &mut next, &mut ids)?;
                     lens.push((ids.len() - before) as u32);
                 }
+                debug_assert!(remaps[y].is_empty() || next == remaps[y].len());
                 Ok((ids, lens))
             })
             .collect::<Result<_>>()?;
@@ -594,6 +598,8 @@ impl Assemble<'_> {
             out.chunks
                 .push((out.chunk_masks.len() - chunks_before) as u64);
         }
+        // Every POLY of the row was numbered as in the first pass.
+        debug_assert!(remap.is_empty() || next == remap.len());
         Ok(out)
     }
 }
