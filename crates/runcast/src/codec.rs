@@ -60,6 +60,11 @@ impl Width {
             Width::I16 => i16::from_le_bytes([b[at], b[at + 1]]) as i32,
         }
     }
+    /// The values held in `b` (a LIST's bytes), in order.
+    #[inline(always)]
+    pub fn values(self, b: &[u8]) -> impl Iterator<Item = i32> + '_ {
+        b.chunks_exact(self.bytes()).map(move |c| self.get(c, 0))
+    }
 }
 
 /// Which fit the encoder makes.
@@ -392,10 +397,7 @@ pub fn decode(
             Run::Poly { start, end, len } => {
                 out.extend(PolyIter::new(start, end, len as i32));
             }
-            Run::List { bytes, len } => {
-                let w = width.bytes();
-                out.extend((0..len as usize).map(|k| width.get(bytes, k * w)));
-            }
+            Run::List { bytes, .. } => out.extend(width.values(bytes)),
         }
     }
     Ok(out)

@@ -35,7 +35,7 @@
 //! its stored (diffuse, specular) bytes; lazily shaded ones shade a chunk's samples from the
 //! volume the first time the chunk is composited. The chunk cache then works as unshaded.
 
-use crate::codec::{PolyIter, Run, Runs, Width};
+use crate::codec::{PolyIter, Run, Runs};
 use crate::compositor::Accum;
 use crate::engine::{Coefficients, FrameStats};
 use crate::error::{Error, Result};
@@ -430,19 +430,9 @@ impl Assemble<'_> {
                     *next += 1;
                 }
                 // The stream was validated as it was walked: the values are in range.
-                Run::List { bytes, .. } => match vw {
-                    Width::U8 => out.extend(bytes.iter().map(|&b| (b as i32 - dmin) as u32)),
-                    Width::U16 => out.extend(
-                        bytes
-                            .chunks_exact(2)
-                            .map(|b| (u16::from_le_bytes([b[0], b[1]]) as i32 - dmin) as u32),
-                    ),
-                    Width::I16 => out.extend(
-                        bytes
-                            .chunks_exact(2)
-                            .map(|b| (i16::from_le_bytes([b[0], b[1]]) as i32 - dmin) as u32),
-                    ),
-                },
+                Run::List { bytes, .. } => {
+                    out.extend(vw.values(bytes).map(|v| (v - dmin) as u32));
+                }
             }
         }
         Ok(())

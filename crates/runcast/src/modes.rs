@@ -218,7 +218,6 @@ impl RayStats {
                     return Ok((0, 0, 0, 0));
                 };
                 let (mut lo, mut hi, mut sum, mut n) = (f, f, f as i64, 1u64);
-                let wb = runs.value_width.bytes();
                 while let Some(r) = it.next_run()? {
                     match r {
                         Run::Poly { start, end, len } => {
@@ -231,8 +230,7 @@ impl RayStats {
                             n += len as u64;
                         }
                         Run::List { bytes, len } => {
-                            for k in 0..len as usize {
-                                let v = runs.value_width.get(bytes, k * wb);
+                            for v in runs.value_width.values(bytes) {
                                 lo = lo.min(v);
                                 hi = hi.max(v);
                                 sum += v as i64;
