@@ -266,6 +266,7 @@ impl Worker {
         let version = self.version;
         let mut opts = key.build.clone();
         opts.max_bytes = (self.max_cache_bytes)();
+        let frame = self.settings.frame(Some(&self.tf2));
         let last = Mutex::new(Instant::now() - Duration::from_secs(1));
         let spawned = std::thread::Builder::new()
             .name("runcast-build".into())
@@ -287,7 +288,9 @@ impl Worker {
                 };
                 let t = Instant::now();
                 let res = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                    src.rebuild(&key.camera, &opts, &progress)
+                    let stats = src.rebuild(&key.camera, &opts, &progress)?;
+                    src.prepare(&frame);
+                    Ok(stats)
                 }));
                 let res = match res {
                     Ok(Ok(mut s)) => {

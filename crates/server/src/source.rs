@@ -101,6 +101,10 @@ pub trait FrameSource: Send {
         tf: &TransferFunction,
         settings: &FrameSettings,
     ) -> Result<(&Image, FrameStats)>;
+    /// Builds, right after `rebuild` and on the same thread, what frames with `settings` need
+    /// before the first one, so that the page keeps its previews meanwhile instead of waiting
+    /// on the first frame. A failure is left for that frame to report.
+    fn prepare(&mut self, _settings: &FrameSettings) {}
 }
 
 /// Makes a page's source for the server's volume.
@@ -138,6 +142,16 @@ impl EngineSource {
 }
 
 impl FrameSource for EngineSource {
+    fn prepare(&mut self, settings: &FrameSettings) {
+        // The exact cache (about as long to build as the run image) is what DVR frames need;
+        // the other modes keep their own summaries, built on their first frame.
+        if settings.mode == Mode::Dvr
+            && let Some(mr) = self.engine.as_mut()
+        {
+            let _ = mr.engine_mut().prepare(settings.strategy);
+        }
+    }
+
     fn rebuild(
         &mut self,
         cam: &Camera,
@@ -355,4 +369,73 @@ pub fn preview(
     c.width = ((cam.width as f32 * scale).round() as u32).max(1);
     c.height = ((cam.height as f32 * scale).round() as u32).max(1);
     direct(vol, &c, tf, shading)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn source() -> EngineSource {
+        let vol = runcast::io::open("phantom:shepp-logan:32", &Default::default())
+            .expect("phantom volume");
+        let mut src = EngineSource::new(Arc::new(vol));
+        let cam = Camera {
+            width: 48,
+            height: 40,
+            ..Default::default()
+        };
+        let opts = BuildSettings {
+            shaded: false,
+            light: None,
+            shininess: 20.0,
+            error_threshold: 2,
+            encoder: Encoder::Greedy,
+            smoothing: Smoothing::None,
+            max_bytes: 1 << 30,
+        };
+        src.rebuild(&cam, &opts, &|_| {}).expect("rebuild");
+        src
+    }
+
+    fn settings(mode: Mode) -> FrameSettings {
+        FrameSettings {
+            shading: None,
+            strategy: Strategy::Exact,
+            mode,
+            tf2: None,
+        }
+    }
+
+    fn cache_bytes(src: &EngineSource) -> usize {
+        src.engine
+            .as_ref()
+            .map_or(0, |mr| mr.engine().cache_bytes())
+    }
+
+    #[test]
+    fn prepare_builds_the_exact_cache_before_the_first_dvr_frame() {
+        let mut src = source();
+        assert_eq!(
+            cache_bytes(&src),
+            0,
+            "a rebuild alone builds no exact cache"
+        );
+        src.prepare(&settings(Mode::Dvr));
+        let prepared = cache_bytes(&src);
+        assert!(prepared > 0, "prepare builds the exact cache");
+        let tf = runcast::transfer::preset("grey").expect("preset");
+        let (_, stats) = src.render(&tf, &settings(Mode::Dvr)).expect("frame");
+        assert_eq!(stats.strategy, Some(Strategy::Exact));
+        assert!(
+            cache_bytes(&src) >= prepared,
+            "the first frame uses the prepared cache"
+        );
+    }
+
+    #[test]
+    fn prepare_leaves_other_modes_alone() {
+        let mut src = source();
+        src.prepare(&settings(Mode::Mip { attenuated: false }));
+        assert_eq!(cache_bytes(&src), 0);
+    }
 }
