@@ -1815,8 +1815,6 @@ mod tests {
         assert!(e.dictionary_pairs().unwrap() > 0, "no pairs formed");
     }
 
-    /// Nearly opaque values get entries flushed to opaque; with and without early ray
-    /// termination the image stays within 1/255 of decoding every sample.
     /// The lit LUT's four operations give the same bits as splatting α from the entry and
     /// adding `1 − α` after, on premultiplied entries and every pair of shade bytes.
     #[test]
@@ -1859,6 +1857,8 @@ mod tests {
         }
     }
 
+    /// Nearly opaque values get entries flushed to opaque; with and without early ray
+    /// termination the image stays within 1/255 of decoding every sample.
     #[test]
     fn nearly_opaque_entries_stay_exact() {
         let n = 20usize;

@@ -144,8 +144,11 @@ impl EngineSource {
 impl FrameSource for EngineSource {
     fn prepare(&mut self, settings: &FrameSettings) {
         // The exact cache (about as long to build as the run image) is what DVR frames need;
-        // the other modes keep their own summaries, built on their first frame.
+        // the other modes keep their own summaries, built on their first frame, and shaded
+        // frames under the table strategy walk the runs instead of a table.
+        let used = settings.shading.is_none() || settings.strategy != Strategy::Table;
         if settings.mode == Mode::Dvr
+            && used
             && let Some(mr) = self.engine.as_mut()
         {
             let _ = mr.engine_mut().prepare(settings.strategy);
