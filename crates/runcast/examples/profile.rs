@@ -2,7 +2,9 @@
 //! `PROFILE_SHADED=0.1` shades (with that shade error), `PROFILE_BUDGET=N` sets the exact
 //! strategy's dictionary budget, `PROFILE_EXACT_ONLY=1` skips `decode`, `PROFILE_TF=opaque`
 //! uses the mostly opaque TF, `PROFILE_ENCODER=knots` the knots encoder and
-//! `PROFILE_LAZY=1` lazy shading; `PROFILE_EACH=1` prints every frame's time, `PROFILE_REPS=N` repeats each local edit N times, `PROFILE_FIRST_ONLY=1` stops after the first frame.
+//! `PROFILE_LAZY=1` lazy shading; `PROFILE_EACH=1` prints every frame's time,
+//! `PROFILE_REPS=N` repeats each local edit N times, `PROFILE_FIRST_ONLY=1` stops after the
+//! first frame, `PROFILE_SIZE=N` renders N×N pixels (512 by default).
 use runcast::engine::{Engine, Strategy};
 use runcast::runimage::{BuildOptions, RunImage, no_progress};
 use runcast::transfer::{TransferFunction, Units};
@@ -13,7 +15,15 @@ fn main() -> runcast::Result<()> {
     let name = args.get(1).map_or("phantom:shepp-logan", |s| s.as_str());
     let t: u32 = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(5);
     let vol = runcast::io::open(name, &Default::default())?;
-    let cam = Camera::default();
+    let side: u32 = std::env::var("PROFILE_SIZE")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(512);
+    let cam = Camera {
+        width: side,
+        height: side,
+        ..Camera::default()
+    };
     let shaded: Option<f32> = std::env::var("PROFILE_SHADED")
         .ok()
         .and_then(|s| s.parse().ok());
