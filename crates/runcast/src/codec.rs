@@ -60,6 +60,27 @@ impl Width {
             Width::I16 => i16::from_le_bytes([b[at], b[at + 1]]) as i32,
         }
     }
+    /// The least and greatest of the values in `b` (`(i32::MAX, i32::MIN)` for none).
+    #[inline]
+    fn extremes(self, b: &[u8]) -> (i32, i32) {
+        fn fold<T: Copy + Ord + Into<i32>>(
+            it: impl Iterator<Item = T>,
+            none: (T, T),
+        ) -> (i32, i32) {
+            let (lo, hi) = it.fold(none, |(lo, hi), v| (lo.min(v), hi.max(v)));
+            if lo > hi {
+                (i32::MAX, i32::MIN)
+            } else {
+                (lo.into(), hi.into())
+            }
+        }
+        let pairs = || b.chunks_exact(2).map(|c| [c[0], c[1]]);
+        match self {
+            Width::U8 => fold(b.iter().copied(), (u8::MAX, u8::MIN)),
+            Width::U16 => fold(pairs().map(u16::from_le_bytes), (u16::MAX, u16::MIN)),
+            Width::I16 => fold(pairs().map(i16::from_le_bytes), (i16::MAX, i16::MIN)),
+        }
+    }
     /// The values held in `b` (a LIST's bytes), in order.
     #[inline(always)]
     pub fn values(self, b: &[u8]) -> impl Iterator<Item = i32> + '_ {
@@ -319,27 +340,24 @@ impl<'a> Runs<'a> {
         Ok((Some(first), r))
     }
 
+    #[inline(always)]
     fn value(&mut self) -> Result<i32> {
         let w = self.width.bytes();
         if self.pos + w > self.bytes.len() {
-            return Err(Error::Codec(format!(
-                "value at byte {} runs past the end ({} bytes)",
-                self.pos,
-                self.bytes.len()
-            )));
+            return Err(past_end(self.pos, self.bytes.len()));
         }
         let v = self.width.get(self.bytes, self.pos);
         self.pos += w;
         if v < self.range.0 || v > self.range.1 {
-            return Err(Error::Codec(format!(
-                "value {v} outside {}..={}",
-                self.range.0, self.range.1
-            )));
+            return Err(out_of_range(v, self.range));
         }
         Ok(v)
     }
 
-    /// The next run, or `None` at the end.
+    /// The next run, or `None` at the end. Inlined, with its errors made out of line: every
+    /// build of the exact cache walks every run twice, and as a call it cost more than the
+    /// work.
+    #[inline]
     pub fn next_run(&mut self) -> Result<Option<Run<'a>>> {
         let Some(&h) = self.bytes.get(self.pos) else {
             return Ok(None);
@@ -355,22 +373,46 @@ impl<'a> Runs<'a> {
             let w = self.width.bytes();
             let n = len as usize * w;
             if self.pos + n > self.bytes.len() {
-                return Err(Error::Codec(format!(
-                    "LIST of {len} at byte {} runs past the end",
-                    self.pos - 1
-                )));
+                return Err(list_past_end(len, self.pos - 1));
             }
             let at = self.pos;
-            for _ in 0..len {
-                self.value()?;
+            let bytes = &self.bytes[at..at + n];
+            self.pos += n;
+            // The values' extremes first, in a loop the compiler vectorizes (decoding every
+            // ray validates every LIST), then the message from the first value out of range.
+            let (lo, hi) = self.width.extremes(bytes);
+            if lo < self.range.0 || hi > self.range.1 {
+                let v = self
+                    .width
+                    .values(bytes)
+                    .find(|&v| v < self.range.0 || v > self.range.1)
+                    .unwrap_or(lo);
+                return Err(out_of_range(v, self.range));
             }
             self.prev = self.width.get(self.bytes, self.pos - w);
-            Ok(Some(Run::List {
-                bytes: &self.bytes[at..at + n],
-                len,
-            }))
+            Ok(Some(Run::List { bytes, len }))
         }
     }
+}
+
+#[cold]
+#[inline(never)]
+fn past_end(pos: usize, len: usize) -> Error {
+    Error::Codec(format!(
+        "value at byte {pos} runs past the end ({len} bytes)"
+    ))
+}
+
+#[cold]
+#[inline(never)]
+fn list_past_end(len: u32, pos: usize) -> Error {
+    Error::Codec(format!("LIST of {len} at byte {pos} runs past the end"))
+}
+
+#[cold]
+#[inline(never)]
+fn out_of_range(v: i32, (lo, hi): (i32, i32)) -> Error {
+    Error::Codec(format!("value {v} outside {lo}..={hi}"))
 }
 
 /// Decodes a whole stream into samples, validating it.
@@ -508,6 +550,19 @@ mod tests {
         assert!(decode(&[5, POLY | 3, 200], Width::U8, (0, 100), 100).is_err());
         assert!(decode(&[5, POLY | 127, 1], Width::U8, (0, 255), 10).is_err());
         assert!(decode(&[1], Width::U16, (0, 255), 10).is_err());
+        // A LIST value out of range is named, in every width, wherever it is in the LIST.
+        let e = decode(&[5, 2, 9, 250, 7], Width::U8, (0, 100), 100).unwrap_err();
+        assert!(e.to_string().contains("value 250 outside 0..=100"), "{e}");
+        let mut b = 5i16.to_le_bytes().to_vec();
+        b.push(2);
+        for v in [7i16, 9, -2000] {
+            b.extend_from_slice(&v.to_le_bytes());
+        }
+        let e = decode(&b, Width::I16, (-1000, 1000), 100).unwrap_err();
+        assert!(e.to_string().contains("value -2000 outside -1000..=1000"), "{e}");
+        assert!(decode(&b, Width::I16, (-2000, 1000), 100).is_ok());
+        let e = decode(&b, Width::U16, (0, 8), 100).unwrap_err();
+        assert!(e.to_string().contains("value 9 outside 0..=8"), "{e}");
     }
 
     #[test]
