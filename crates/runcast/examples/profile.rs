@@ -4,7 +4,8 @@
 //! uses the mostly opaque TF, `PROFILE_ENCODER=knots` the knots encoder and
 //! `PROFILE_LAZY=1` lazy shading; `PROFILE_EACH=1` prints every frame's time,
 //! `PROFILE_REPS=N` repeats each local edit N times, `PROFILE_FIRST_ONLY=1` stops after the
-//! first frame, `PROFILE_SIZE=N` renders N×N pixels (512 by default).
+//! first frame, `PROFILE_SIZE=N` renders N×N pixels (512 by default), `PROFILE_BUILDS=N`
+//! builds the exact cache N times (each with its first frame) and prints the median.
 use runcast::engine::{Engine, Strategy};
 use runcast::runimage::{BuildOptions, RunImage, no_progress};
 use runcast::transfer::{TransferFunction, Units};
@@ -103,6 +104,21 @@ fn main() -> runcast::Result<()> {
         v.sort_by(f64::total_cmp);
         (v[v.len() / 2], v[0])
     };
+    if let Some(n) = std::env::var("PROFILE_BUILDS")
+        .ok()
+        .and_then(|s| s.parse::<usize>().ok())
+    {
+        let lut = Lut::new(&tf(1.0), &ctx);
+        let mut t = Vec::new();
+        for i in 0..n {
+            // A new budget drops the cache, so every frame builds it again.
+            e.set_dictionary_budget(4096 - i % 2);
+            let (_, st) = e.render_frame(&lut, Strategy::Exact, coef)?;
+            t.push(st.seconds * 1e3);
+        }
+        println!("builds: median {:.2} ms", med(t).0);
+        return Ok(());
+    }
     let only_exact = std::env::var_os("PROFILE_EXACT_ONLY").is_some();
     for s in [Strategy::Decode, Strategy::Exact] {
         if only_exact && s != Strategy::Exact {

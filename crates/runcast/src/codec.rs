@@ -559,7 +559,10 @@ mod tests {
             b.extend_from_slice(&v.to_le_bytes());
         }
         let e = decode(&b, Width::I16, (-1000, 1000), 100).unwrap_err();
-        assert!(e.to_string().contains("value -2000 outside -1000..=1000"), "{e}");
+        assert!(
+            e.to_string().contains("value -2000 outside -1000..=1000"),
+            "{e}"
+        );
         assert!(decode(&b, Width::I16, (-2000, 1000), 100).is_ok());
         let e = decode(&b, Width::U16, (0, 8), 100).unwrap_err();
         assert!(e.to_string().contains("value 9 outside 0..=8"), "{e}");

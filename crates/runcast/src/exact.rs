@@ -26,7 +26,8 @@
 //! (`[r, g, b, 1 − α]`), so the loop-carried work per piece is one multiply and a shuffle,
 //! and a chunk runs as four independent chains. Unshaded rays are padded to whole chunks
 //! with a transparent piece and start on cache lines, so every chunk takes the same path and
-//! reads one line, which is prefetched well ahead of the chunk being composited.
+//! reads one line, which is prefetched well ahead of the chunk being composited. Shaded
+//! pieces' shade bytes are a second stream, prefetched the same way.
 //!
 //! A second TF rendered in turn with the first (the merge mode) keeps its own entries and
 //! chunk composites over the same pieces.
