@@ -176,11 +176,13 @@ fn main() -> runcast::Result<()> {
         );
     }
     println!(
-        "dictionary {:?} entries and {:?} pairs, POLYs of {:?}+ samples, cache {:.1} MB",
+        "dictionary {:?} entries and {:?} pairs, POLYs of {:?}+ samples, cache {:.1} MB, last \
+         frame's stream {:?}",
         e.distinct_polys(),
         e.dictionary_pairs(),
         e.dictionary_min_len(),
-        e.cache_bytes() as f64 / 1e6
+        e.cache_bytes() as f64 / 1e6,
+        e.exact_stream()
     );
     Ok(())
 }

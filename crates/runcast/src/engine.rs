@@ -25,7 +25,7 @@ use crate::transfer::Lut;
 use rayon::prelude::*;
 
 use crate::exact::ExactCache;
-pub use crate::exact::{CHUNK, DICTIONARY_BUDGET};
+pub use crate::exact::{CHUNK, DICTIONARY_BUDGET, StreamInfo};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -502,6 +502,11 @@ impl Engine {
     /// it has run once.
     pub fn dictionary_pairs(&self) -> Option<usize> {
         self.exact.as_ref().map(|e| e.pieces().pair_count())
+    }
+    /// The pieces the exact strategy's last frame walked, and whether it left out those
+    /// transparent under the TF.
+    pub fn exact_stream(&self) -> Option<StreamInfo> {
+        self.exact.as_ref().map(|e| e.stream_info())
     }
     /// Shortest POLY with an entry in the exact strategy's dictionary (shorter ones are
     /// composited sample by sample), after it has run once.
@@ -1229,20 +1234,29 @@ mod tests {
         let bytes = |e: &Engine| e.cache_bytes();
         e.render(&a, Strategy::Exact, None).unwrap();
         let one = bytes(&e);
-        for round in 0..3 {
+        assert!(one > 0);
+        for round in 0..4 {
             let (ga, sa) = e.render(&a, Strategy::Exact, None).unwrap();
             let (gb, sb) = e.render_second(&b, Strategy::Exact, None).unwrap();
             assert!(ga.max_diff(&want_a) <= 1.0 / 255.0);
             assert!(gb.max_diff(&want_b) <= 1.0 / 255.0);
-            if round > 0 {
-                // Neither TF changed since its own last frame: nothing is recomposited.
+            // Neither TF changed since its own last frame: nothing is recomposited, once the
+            // two have settled on one stream without the values transparent under both (the
+            // first TF's own filtered stream leaves out values the second shows).
+            if round > 1 {
                 assert_eq!((sa.pixels_recomposited, sb.pixels_recomposited), (0, 0));
             }
         }
+        assert!(e.exact_stream().unwrap().filters_made <= 2);
         // The second TF adds its composites, not a second copy of the pieces.
         let two = bytes(&e);
-        let pieces = e.exact.as_ref().unwrap().pieces().bytes();
-        assert_eq!(two - one, one - pieces, "{one} {two} {pieces}");
+        let cache = e.exact.as_ref().unwrap();
+        let [sa, sb] = cache.states_bytes();
+        assert!(sa > 0 && sa == sb, "{sa} {sb}");
+        assert_eq!(
+            two,
+            cache.pieces().bytes() + cache.filtered_bytes() + sa + sb
+        );
     }
 
     #[test]

@@ -29,6 +29,13 @@
 //! reads one line, which is prefetched well ahead of the chunk being composited. Shaded
 //! pieces' shade bytes are a second stream, prefetched the same way.
 //!
+//! Pieces whose values are all exactly transparent under the TF still fill visible chunks:
+//! air and values just under the TF's first visible one, mixed with visible ones, and in
+//! shaded caches every such sample is a piece of its own. Once a frame's set of transparent
+//! values is the same as the frame before's, the cache makes a second stream without those
+//! pieces ([`Filtered`]) and walks it while they stay transparent: on the CT head 30% fewer
+//! pieces a frame, on the shaded bonsai 60% fewer.
+//!
 //! A second TF rendered in turn with the first (the merge mode) keeps its own entries and
 //! chunk composites over the same pieces.
 //!
@@ -92,6 +99,7 @@ fn visible_bins(lut: &Lut, dmin: i32, dlen: u32) -> u64 {
 trait PieceId: Copy + Send + Sync + 'static {
     fn from_u32(v: u32) -> Self;
     fn idx(self) -> usize;
+    fn wrap(ids: Vec<Self>) -> Ids;
 }
 
 impl PieceId for u16 {
@@ -103,6 +111,9 @@ impl PieceId for u16 {
     fn idx(self) -> usize {
         self as usize
     }
+    fn wrap(ids: Vec<Self>) -> Ids {
+        Ids::U16(ids)
+    }
 }
 
 impl PieceId for u32 {
@@ -113,6 +124,9 @@ impl PieceId for u32 {
     #[inline(always)]
     fn idx(self) -> usize {
         self as usize
+    }
+    fn wrap(ids: Vec<Self>) -> Ids {
+        Ids::U32(ids)
     }
 }
 
@@ -129,23 +143,63 @@ struct Poly {
     len: u8,
 }
 
-/// Flattened runs: each ray a list of piece ids, grouped in chunks.
-pub(crate) struct Pieces {
+/// Every ray's pieces in one id array, grouped in chunks with the value bins they touch: a
+/// cache's full stream, or a copy of it without the pieces that are transparent under the TF
+/// (see [`Filtered`]).
+struct Stream {
     ids: Ids,
     /// Shaded run images: each piece's (diffuse, specular) shade, all pieces being samples.
     shades: Option<Vec<[u8; 2]>>,
     /// Pixel i's pieces are `offsets[i]..offsets[i + 1]`.
     offsets: Vec<u64>,
-    polys: Vec<Poly>,
-    /// The LUT index of every sample of every dictionary POLY, POLY after POLY (dictionary
-    /// entries are recomputed from these, with no division per POLY).
-    poly_values: Vec<u32>,
     /// Per pixel: which of 64 value bins its samples touch.
     masks: Vec<u64>,
     /// Pixel i's chunks are `chunk_off[i]..chunk_off[i + 1]`, each with the bins its pieces
     /// touch.
     chunk_off: Vec<u64>,
     chunk_masks: Vec<u64>,
+}
+
+impl Stream {
+    fn bytes(&self) -> usize {
+        let ids = match &self.ids {
+            Ids::U16(v) => v.len() * 2,
+            Ids::U32(v) => v.len() * 4,
+        };
+        ids + self.shades.as_ref().map_or(0, |s| s.len() * 2)
+            + (self.offsets.len() + self.masks.len() + self.chunk_off.len()) * 8
+            + self.chunk_masks.len() * 8
+    }
+
+    fn chunk_count(&self) -> usize {
+        self.chunk_masks.len()
+    }
+
+    fn len(&self) -> usize {
+        match &self.ids {
+            Ids::U16(v) => v.len(),
+            Ids::U32(v) => v.len(),
+        }
+    }
+
+    /// How many chunks meet the bins `visible`: what a frame composites at most.
+    fn visible_chunks(&self, visible: u64) -> u64 {
+        self.chunk_masks
+            .par_chunks(1 << 16)
+            .map(|c| c.iter().filter(|&&m| m & visible != 0).count() as u64)
+            .sum()
+    }
+}
+
+/// Flattened runs: each ray a list of piece ids, grouped in chunks.
+pub(crate) struct Pieces {
+    stream: Stream,
+    /// The bins each piece id's values touch.
+    id_masks: Vec<u64>,
+    polys: Vec<Poly>,
+    /// The LUT index of every sample of every dictionary POLY, POLY after POLY (dictionary
+    /// entries are recomputed from these, with no division per POLY).
+    poly_values: Vec<u32>,
     dmin: i32,
     dlen: u32,
     /// Shortest POLY with a dictionary entry; shorter ones are expanded into samples.
@@ -181,6 +235,87 @@ struct RowPieces<T> {
     masks: Vec<u64>,
     chunks: Vec<u64>,
     chunk_masks: Vec<u64>,
+}
+
+impl<T: PieceId> RowPieces<T> {
+    /// Room for `pieces` pieces (and their shades if `shaded`) in `w` rays, pads included.
+    fn with_capacity(pieces: usize, shaded: bool, w: usize) -> Self {
+        RowPieces {
+            ids: Vec::with_capacity(pieces),
+            shades: Vec::with_capacity(if shaded { pieces } else { 0 }),
+            lens: Vec::with_capacity(w),
+            masks: Vec::with_capacity(w),
+            chunks: Vec::with_capacity(w),
+            chunk_masks: Vec::new(),
+        }
+    }
+
+    /// Appends a ray of `ids` (and, shaded, their `shades`) in chunks, with the bins
+    /// `id_masks` gives each id; the last chunk is filled up with `pad`, if there is one.
+    fn push_ray(&mut self, ids: &[u32], shades: &[[u8; 2]], id_masks: &[u64], pad: Option<u32>) {
+        let (before, chunks_before) = (self.ids.len(), self.chunk_masks.len());
+        let mut mask = 0u64;
+        for part in ids.chunks(CHUNK) {
+            let mut cmask = 0u64;
+            for &id in part {
+                cmask |= id_masks.get(id as usize).copied().unwrap_or(u64::MAX);
+                self.ids.push(T::from_u32(id));
+            }
+            if let (Some(pad), true) = (pad, part.len() < CHUNK) {
+                self.ids
+                    .extend(std::iter::repeat_n(T::from_u32(pad), CHUNK - part.len()));
+            }
+            self.chunk_masks.push(cmask);
+            mask |= cmask;
+        }
+        self.shades.extend_from_slice(shades);
+        self.lens.push((self.ids.len() - before) as u64);
+        self.masks.push(mask);
+        self.chunks
+            .push((self.chunk_masks.len() - chunks_before) as u64);
+    }
+}
+
+/// Joins rows of rays into one stream. Padded rays start on a cache line, so every chunk is
+/// on its own line; the buffer is never reallocated, so the alignment holds.
+fn concat<T: PieceId>(parts: Vec<RowPieces<T>>, pad: Option<u32>, shaded: bool) -> Stream {
+    let n: usize = parts.iter().map(|p| p.lens.len()).sum();
+    let mut ids: Vec<T> = Vec::with_capacity(parts.iter().map(|p| p.ids.len()).sum::<usize>() + 64);
+    let lead = match pad {
+        Some(pad) => {
+            let lead = ids.as_ptr().align_offset(64).min(63);
+            ids.resize(lead, T::from_u32(pad));
+            lead
+        }
+        None => 0,
+    };
+    let mut offsets = Vec::with_capacity(n + 1);
+    let mut chunk_off = Vec::with_capacity(n + 1);
+    let mut masks = Vec::with_capacity(n);
+    let mut chunk_masks = Vec::with_capacity(parts.iter().map(|p| p.chunk_masks.len()).sum());
+    let mut shades = Vec::with_capacity(parts.iter().map(|p| p.shades.len()).sum());
+    // Shaded rays are not padded (see `Pieces::pad`), so their ids start at 0 like their shades.
+    shades.resize(if shaded { lead } else { 0 }, [0, 0]);
+    offsets.push(lead as u64);
+    chunk_off.push(0u64);
+    for p in parts {
+        ids.extend_from_slice(&p.ids);
+        for (&l, &c) in p.lens.iter().zip(&p.chunks) {
+            offsets.push(offsets[offsets.len() - 1] + l);
+            chunk_off.push(chunk_off[chunk_off.len() - 1] + c);
+        }
+        masks.extend_from_slice(&p.masks);
+        chunk_masks.extend_from_slice(&p.chunk_masks);
+        shades.extend_from_slice(&p.shades);
+    }
+    Stream {
+        ids: T::wrap(ids),
+        shades: shaded.then_some(shades),
+        offsets,
+        masks,
+        chunk_off,
+        chunk_masks,
+    }
 }
 
 impl Pieces {
@@ -279,23 +414,16 @@ impl Pieces {
         }
         env.masks = &value_masks;
         env.lookup = lookup.as_ref();
-        let (ids, rest) = if slots <= 1 << 16 {
-            let (ids, rest) = env.run::<u16>(&rows, &remaps);
-            (Ids::U16(ids), rest)
+        let stream = if slots <= 1 << 16 {
+            env.run::<u16>(&rows, &remaps)?
         } else {
-            let (ids, rest) = env.run::<u32>(&rows, &remaps);
-            (Ids::U32(ids), rest)
+            env.run::<u32>(&rows, &remaps)?
         };
-        let (offsets, masks, chunk_off, chunk_masks, shades) = rest?;
         Ok(Pieces {
-            ids,
-            shades: runs.shade.as_ref().map(|_| shades),
-            offsets,
+            stream,
+            id_masks: value_masks,
             polys,
             poly_values,
-            masks,
-            chunk_off,
-            chunk_masks,
             dmin,
             dlen,
             min_len,
@@ -306,20 +434,11 @@ impl Pieces {
     }
 
     pub(crate) fn bytes(&self) -> usize {
-        let ids = match &self.ids {
-            Ids::U16(v) => v.len() * 2,
-            Ids::U32(v) => v.len() * 4,
-        };
-        ids + self.shades.as_ref().map_or(0, |s| s.len() * 2)
-            + (self.offsets.len() + self.masks.len() + self.chunk_off.len()) * 8
+        self.stream.bytes()
+            + self.id_masks.len() * 8
             + self.polys.len() * std::mem::size_of::<Poly>()
             + self.poly_values.len() * 4
-            + self.chunk_masks.len() * 8
             + self.pairs.bytes()
-    }
-
-    fn chunk_count(&self) -> usize {
-        self.chunk_masks.len()
     }
 
     pub(crate) fn dictionary_len(&self) -> usize {
@@ -334,6 +453,74 @@ impl Pieces {
     /// Shortest POLY with a dictionary entry.
     pub(crate) fn min_len(&self) -> u32 {
         self.min_len
+    }
+
+    /// Per id, whether all its values are in `zero`: samples by their value, POLYs by all
+    /// their samples, pairs by both children. The pad is always left out: filtered rays are
+    /// padded anew.
+    fn transparent_ids(&self, zero: &[u64]) -> Vec<bool> {
+        let z = |v: u32| {
+            zero.get(v as usize / 64)
+                .is_some_and(|w| w >> (v % 64) & 1 == 1)
+        };
+        let mut t: Vec<bool> = (0..self.dlen).map(z).collect();
+        let mut at = 0usize;
+        for q in &self.polys {
+            let vals = self.poly_values.get(at..at + q.len as usize).unwrap_or(&[]);
+            at += q.len as usize;
+            t.push(!vals.is_empty() && vals.iter().all(|&v| z(v)));
+        }
+        if self.pad.is_some() {
+            t.push(true);
+        }
+        if !self.pairs.children.is_empty() {
+            t.resize(self.pairs.first as usize, false);
+            for c in &self.pairs.children {
+                let both = [c[0], c[1]].map(|c| t.get(c as usize).copied().unwrap_or(false));
+                t.push(both[0] && both[1]);
+            }
+        }
+        t
+    }
+
+    /// The full stream without the pieces `drop` marks, in rows of `w` rays.
+    fn filter(&self, drop: &[bool], w: usize) -> Stream {
+        match &self.stream.ids {
+            Ids::U16(ids) => self.filter_ids(ids, drop, w),
+            Ids::U32(ids) => self.filter_ids(ids, drop, w),
+        }
+    }
+
+    fn filter_ids<T: PieceId>(&self, ids: &[T], drop: &[bool], w: usize) -> Stream {
+        let s = &self.stream;
+        let w = w.max(1);
+        let pixels = s.offsets.len().saturating_sub(1);
+        let shaded = s.shades.is_some();
+        let rows: Vec<RowPieces<T>> = (0..pixels.div_ceil(w))
+            .into_par_iter()
+            .map(|y| {
+                let rays = y * w..((y + 1) * w).min(pixels);
+                let span = (s.offsets[rays.end] - s.offsets[rays.start]) as usize;
+                let mut out = RowPieces::with_capacity(span, shaded, rays.len());
+                let (mut ray, mut shades) = (Vec::new(), Vec::new());
+                for i in rays {
+                    let (a, b) = (s.offsets[i] as usize, s.offsets[i + 1] as usize);
+                    ray.clear();
+                    shades.clear();
+                    for (k, &id) in ids[a..b].iter().enumerate() {
+                        if !drop.get(id.idx()).copied().unwrap_or(false) {
+                            ray.push(id.idx() as u32);
+                            if let Some(sh) = &s.shades {
+                                shades.push(sh[a + k]);
+                            }
+                        }
+                    }
+                    out.push_ray(&ray, &shades, &self.id_masks, self.pad);
+                }
+                out
+            })
+            .collect();
+        concat(rows, self.pad, shaded)
     }
 }
 
@@ -392,8 +579,6 @@ fn dictionary(rows: &[RowPolys], budget: usize) -> (Vec<Poly>, Vec<Vec<u32>>) {
     }
     (polys, remaps)
 }
-
-type Index = Result<(Vec<u64>, Vec<u64>, Vec<u64>, Vec<u64>, Vec<[u8; 2]>)>;
 
 /// Pass 2 of [`Pieces::build`]: final ids, expanding POLYs without a dictionary entry.
 struct Assemble<'a> {
@@ -478,61 +663,21 @@ impl Assemble<'_> {
         Ok(pairs::find(sampled, first, &spans))
     }
 
-    fn run<T: PieceId>(&self, rows: &[RowPolys], remaps: &[Vec<u32>]) -> (Vec<T>, Index) {
-        let parts: Vec<RowPieces<T>> = match rows
+    fn run<T: PieceId>(&self, rows: &[RowPolys], remaps: &[Vec<u32>]) -> Result<Stream> {
+        let parts: Vec<RowPieces<T>> = rows
             .par_iter()
             .zip(remaps)
             .enumerate()
             .map(|(y, (row, remap))| self.row(y, row, remap))
-            .collect::<Result<_>>()
-        {
-            Ok(p) => p,
-            Err(e) => return (Vec::new(), Err(e)),
-        };
-        let n: usize = parts.iter().map(|p| p.lens.len()).sum();
-        let mut ids: Vec<T> =
-            Vec::with_capacity(parts.iter().map(|p| p.ids.len()).sum::<usize>() + 64);
-        // Padded rays are whole chunks: started on a cache line, every chunk is on its own.
-        // The buffer is never reallocated, so the alignment holds.
-        let lead = match self.pad {
-            Some(pad) => {
-                let lead = ids.as_ptr().align_offset(64).min(63);
-                ids.resize(lead, T::from_u32(pad));
-                lead
-            }
-            None => 0,
-        };
-        let mut offsets = Vec::with_capacity(n + 1);
-        let mut chunk_off = Vec::with_capacity(n + 1);
-        let mut masks = Vec::with_capacity(n);
-        let mut chunk_masks = Vec::new();
-        let mut shades = Vec::new();
-        offsets.push(lead as u64);
-        chunk_off.push(0u64);
-        for p in parts {
-            ids.extend_from_slice(&p.ids);
-            for (&l, &c) in p.lens.iter().zip(&p.chunks) {
-                offsets.push(offsets[offsets.len() - 1] + l);
-                chunk_off.push(chunk_off[chunk_off.len() - 1] + c);
-            }
-            masks.extend_from_slice(&p.masks);
-            chunk_masks.extend_from_slice(&p.chunk_masks);
-            shades.extend_from_slice(&p.shades);
-        }
-        (ids, Ok((offsets, masks, chunk_off, chunk_masks, shades)))
+            .collect::<Result<_>>()?;
+        Ok(concat(parts, self.pad, self.runs.shade.is_some()))
     }
 
     fn row<T: PieceId>(&self, y: usize, row: &RowPolys, remap: &[u32]) -> Result<RowPieces<T>> {
         let shade = self.runs.shade.as_ref();
         let w = self.runs.width as usize;
-        let mut out = RowPieces {
-            ids: Vec::with_capacity(row.samples + self.pad.map_or(0, |_| (CHUNK - 1) * w)),
-            shades: Vec::with_capacity(if shade.is_some() { row.samples } else { 0 }),
-            lens: Vec::with_capacity(w),
-            masks: Vec::with_capacity(w),
-            chunks: Vec::with_capacity(w),
-            chunk_masks: Vec::new(),
-        };
+        let pads = self.pad.map_or(0, |_| (CHUNK - 1) * w);
+        let mut out = RowPieces::with_capacity(row.samples + pads, shade.is_some(), w);
         let mut next = 0;
         // One ray's ids and shade factors, in buffers reused along the row and sized for its
         // longest ray (see `ExactCache::bound`).
@@ -540,39 +685,16 @@ impl Assemble<'_> {
         let shading = if shade.is_some() { longest } else { 0 };
         let (mut diffuse, mut specular) =
             (Vec::with_capacity(shading), Vec::with_capacity(shading));
+        let mut shades = Vec::with_capacity(shading);
         let mut ray = Vec::with_capacity(longest);
         for i in y * w..(y + 1) * w {
-            let before = out.ids.len();
-            let chunks_before = out.chunk_masks.len();
-            let (mut mask, mut cmask, mut in_chunk) = (0u64, 0u64, 0usize);
-            let mut push = |out: &mut RowPieces<T>, id: u32| {
-                let m = self.masks[id as usize];
-                out.ids.push(T::from_u32(id));
-                mask |= m;
-                cmask |= m;
-                in_chunk += 1;
-                if in_chunk == CHUNK {
-                    out.chunk_masks.push(cmask);
-                    (cmask, in_chunk) = (0, 0);
-                }
-            };
             ray.clear();
             self.ray_ids(i, remap, &mut next, &mut ray)?;
             let n = match self.lookup {
                 Some(l) => l.replace(&mut ray),
                 None => ray.len(),
             };
-            for &id in &ray[..n] {
-                push(&mut out, id);
-            }
-            if in_chunk > 0 {
-                if let Some(pad) = self.pad {
-                    out.ids
-                        .extend(std::iter::repeat_n(T::from_u32(pad), CHUNK - in_chunk));
-                }
-                out.chunk_masks.push(cmask);
-            }
-            let n = out.ids.len() - before;
+            shades.clear();
             if let Some(sh) = shade {
                 decode_shades(sh.diffuse.get(i), &mut diffuse)?;
                 decode_shades(sh.specular.get(i), &mut specular)?;
@@ -581,13 +703,9 @@ impl Assemble<'_> {
                         "shade runs do not match the density runs".into(),
                     ));
                 }
-                out.shades
-                    .extend(diffuse.iter().zip(&specular).map(|(&a, &b)| [a, b]));
+                shades.extend(diffuse.iter().zip(&specular).map(|(&a, &b)| [a, b]));
             }
-            out.lens.push(n as u64);
-            out.masks.push(mask);
-            out.chunks
-                .push((out.chunk_masks.len() - chunks_before) as u64);
+            out.push_ray(&ray[..n], &shades, self.masks, self.pad);
         }
         // Every POLY of the row was numbered as in the first pass.
         debug_assert!(remap.is_empty() || next == remap.len());
@@ -619,7 +737,7 @@ fn pairs_possible(shaded: bool, budget: usize, domain: u64) -> bool {
 
 /// Entries a cache needs: with 16-bit ids, all 65536 (see [`State::entries`]).
 fn entry_slots(p: &Pieces) -> usize {
-    match p.ids {
+    match p.stream.ids {
         Ids::U16(_) => 1 << 16,
         Ids::U32(_) => p.dlen as usize + p.polys.len() + p.pad.map_or(0, |_| 1),
     }
@@ -731,6 +849,48 @@ struct State {
     /// Per pixel: how far its chunk composites were kept up to date.
     reach: Vec<Reach>,
     image: Image,
+    /// The stream the chunks and reaches are of: 0 the full one, else a filtered one's key.
+    stream: u32,
+    /// The values transparent under `lut` (see [`zero_values`]).
+    zero: Vec<u64>,
+}
+
+/// A copy of the stream without the pieces whose values are all transparent under the TFs
+/// since it was made: noisy data leaves single samples of air and of values just under the
+/// TF's first visible one in chunks that are visible, and shaded caches have nothing but
+/// single samples. Leaving them out changes no pixel by more than rounding (a transparent
+/// piece composites as the identity) and is valid while they stay transparent.
+///
+/// A filtered stream is made when a frame's zero set is the same as the frame before's (so
+/// that dragging the TF's first visible point makes none), when it leaves out at least a
+/// tenth of the pieces in visible chunks. It is kept while its values stay transparent, and
+/// made again when the zero set settles on more values that leave out another tenth. In the
+/// merge mode (two TFs in turn), a new one leaves out only values transparent under both.
+/// Lazily shaded caches have none: their shades are found by piece position.
+struct Filtered {
+    /// The values left out.
+    zero: Vec<u64>,
+    stream: Stream,
+    key: u32,
+}
+
+/// The fraction of a frame's visible chunks a new filtered stream must save.
+const FILTER_GAIN: f64 = 0.1;
+
+/// Bit `v` set for each LUT index whose entry is exactly transparent (every lane zero).
+fn zero_values(lut: &Lut) -> Vec<u64> {
+    let mut z = vec![0u64; lut.entries.len().div_ceil(64)];
+    for (v, e) in lut.entries.iter().enumerate() {
+        if e.iter().all(|&x| x == 0.0) {
+            z[v / 64] |= 1 << (v % 64);
+        }
+    }
+    z
+}
+
+/// Whether every value of `a` is in `b`.
+fn subset(a: &[u64], b: &[u64]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x & !y == 0)
 }
 
 /// How far a ray's cached chunk composites are current. A ray that ended early left the
@@ -792,6 +952,30 @@ impl Reach {
     }
 }
 
+/// The stream the exact strategy's last frame walked.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct StreamInfo {
+    /// Its pieces, pads included.
+    pub pieces: usize,
+    /// Whether it leaves out the pieces transparent under the TF (see [`Filtered`]).
+    pub filtered: bool,
+    /// How many such streams the cache has made.
+    pub filters_made: u32,
+}
+
+/// Bounds of one stream's sizes, from a run image's counts.
+struct StreamBound {
+    /// Ids, shades, chunk masks and per-pixel arrays.
+    bytes: u64,
+    polys: u64,
+    dictionary: u64,
+    /// Piece ids before pairs.
+    slots: u64,
+    /// Bytes of a piece's shade.
+    shade: u64,
+    chunks: u64,
+}
+
 /// The exact strategy's cache for one run image.
 pub(crate) struct ExactCache {
     pieces: Pieces,
@@ -803,6 +987,13 @@ pub(crate) struct ExactCache {
     lazy_done: Option<Vec<std::sync::atomic::AtomicBool>>,
     /// Bytes the memory limit leaves once the cache is built: a second TF's state must fit.
     room: u64,
+    filtered: Option<Filtered>,
+    /// Whether filtered streams fit the memory limit.
+    filterable: bool,
+    /// The last zero set a filtered stream was considered for and not made.
+    rejected: Option<Vec<u64>>,
+    /// Filtered streams made so far: the next one's key.
+    filters_made: u32,
 }
 
 impl ExactCache {
@@ -822,23 +1013,27 @@ impl ExactCache {
                 free >> 20
             )));
         }
+        // Filtered streams only if they fit beside everything else.
+        let filter = Self::filter_bound(runs, budget);
+        let filterable = runs.lazy.is_none() && need + filter <= free;
         Ok(ExactCache {
             pieces: Pieces::build(runs, budget)?,
             state: None,
             spare: None,
             lazy_done: None,
-            room: free - need,
+            room: free - need - if filterable { filter } else { 0 },
+            filtered: None,
+            filterable,
+            rejected: None,
+            filters_made: 0,
         })
     }
 
-    /// An upper bound of the bytes the cache takes while it is built and after, with one
-    /// TF's state. Both encoders' POLYs hold at least two samples and take at least two bytes
-    /// of the stream, and a ray has no more pieces than samples.
-    fn bound(runs: &RunImage, budget: usize) -> u64 {
+    /// Bounds of a stream's sizes (see [`ExactCache::bound`]).
+    fn stream_bound(runs: &RunImage, budget: usize) -> StreamBound {
         let samples = runs.stats.samples;
-        let stream = runs.stats.density_bytes;
         let pixels = runs.pixel_count() as u64;
-        let polys = samples.min(stream) / 2;
+        let polys = samples.min(runs.stats.density_bytes) / 2;
         let shaded = runs.shade.is_some() || runs.lazy.is_some();
         // Shaded caches have no dictionary (as in `Pieces::build`).
         let budget = if shaded { 0 } else { budget };
@@ -854,6 +1049,39 @@ impl ExactCache {
                 pixels * (CHUNK as u64 - 1) + 64
             };
         let chunks = pieces / CHUNK as u64 + pixels;
+        StreamBound {
+            bytes: pieces * id + samples * shade + chunks * 8 + pixels * 24,
+            polys,
+            dictionary,
+            slots,
+            shade,
+            chunks,
+        }
+    }
+
+    /// An upper bound of the bytes filtered streams add: one kept while the next is made, in
+    /// rows and then joined; each id's flag; the zero sets.
+    fn filter_bound(runs: &RunImage, budget: usize) -> u64 {
+        let b = Self::stream_bound(runs, budget);
+        3 * b.bytes + b.slots + pairs::MAX_PAIRS as u64 + 3 * (runs.domain.len() as u64 / 8 + 8)
+    }
+
+    /// An upper bound of the bytes the cache takes while it is built and after, with one
+    /// TF's state. Both encoders' POLYs hold at least two samples and take at least two bytes
+    /// of the stream, and a ray has no more pieces than samples.
+    fn bound(runs: &RunImage, budget: usize) -> u64 {
+        let samples = runs.stats.samples;
+        let pixels = runs.pixel_count() as u64;
+        let shaded = runs.shade.is_some() || runs.lazy.is_some();
+        let budget = if shaded { 0 } else { budget };
+        let StreamBound {
+            bytes: pieces_bytes,
+            polys,
+            dictionary,
+            slots,
+            shade,
+            chunks,
+        } = Self::stream_bound(runs, budget);
         // First pass, kept until the pieces are assembled: each POLY's key (see
         // `Pieces::build`).
         let keys = if budget == 0 { 0 } else { polys * 12 };
@@ -863,7 +1091,6 @@ impl ExactCache {
         // What is kept: ids, shades, chunk masks, per-pixel offsets and masks; the
         // dictionary and its samples; one TF's state; lazily shaded chunks' flags; a shaded
         // frame's lit LUT.
-        let pieces_bytes = pieces * id + samples * shade + chunks * 8 + pixels * 24;
         let kept = pieces_bytes
             + dictionary * 12
             + samples.min(dictionary * 128) * 4
@@ -916,6 +1143,69 @@ impl ExactCache {
         &self.pieces
     }
 
+    /// What the last frame walked.
+    pub(crate) fn stream_info(&self) -> StreamInfo {
+        let (pieces, filtered) = match (&self.state, &self.filtered) {
+            (Some(s), Some(f)) if s.stream == f.key => (f.stream.len(), true),
+            _ => (self.pieces.stream.len(), false),
+        };
+        StreamInfo {
+            pieces,
+            filtered,
+            filters_made: self.filters_made,
+        }
+    }
+
+    /// The key of the stream a frame whose zero set is `zero` walks (0 for the full one),
+    /// made first when it is time (see [`Filtered`]). `visible` are the frame's visible bins;
+    /// the rays are rows of `w`.
+    fn choose_stream(&mut self, zero: &[u64], visible: u64, w: usize) -> u32 {
+        if !self.filterable {
+            return 0;
+        }
+        let settled = self.state.as_ref().is_none_or(|s| s.zero == zero);
+        let merge = self.spare.is_some();
+        let current = self
+            .filtered
+            .as_ref()
+            .filter(|f| subset(&f.zero, zero))
+            .map(|f| (f.key, f.zero == zero));
+        let target = match (current, &self.filtered) {
+            (Some((key, same)), _) if merge || !settled || same => return key,
+            _ if !settled => return 0,
+            (None, Some(f)) if merge => f.zero.iter().zip(zero).map(|(a, b)| a & b).collect(),
+            _ => zero.to_vec(),
+        };
+        let keep = current.map_or(0, |c| c.0);
+        if self.rejected.as_deref() == Some(&target[..]) || target.iter().all(|&z| z == 0) {
+            return keep;
+        }
+        // A filtered stream that no longer holds cannot serve this frame: its memory goes
+        // before the next is made.
+        if current.is_none() {
+            self.filtered = None;
+        }
+        // The chunks this frame would composite from the stream that serves it now.
+        let now = match &self.filtered {
+            Some(f) if current.is_some() => f.stream.visible_chunks(visible),
+            _ => self.pieces.stream.visible_chunks(visible),
+        };
+        let drop = self.pieces.transparent_ids(&target);
+        let stream = self.pieces.filter(&drop, w);
+        if (stream.visible_chunks(visible) as f64) > (1.0 - FILTER_GAIN) * now as f64 || now == 0 {
+            self.rejected = Some(target);
+            return keep;
+        }
+        self.filters_made += 1;
+        self.rejected = None;
+        self.filtered = Some(Filtered {
+            zero: target,
+            stream,
+            key: self.filters_made,
+        });
+        self.filters_made
+    }
+
     /// The last frame rendered.
     pub(crate) fn image(&self) -> Option<&Image> {
         self.state.as_ref().map(|s| &s.image)
@@ -934,14 +1224,27 @@ impl ExactCache {
     }
 
     pub(crate) fn bytes(&self) -> usize {
-        let state = |s: &Option<State>| {
+        let [a, b] = self.states_bytes();
+        self.pieces.bytes() + a + b + self.filtered_bytes()
+    }
+
+    /// Bytes of the TF state in use and of the spare one.
+    pub(crate) fn states_bytes(&self) -> [usize; 2] {
+        [&self.state, &self.spare].map(|s| {
             s.as_ref().map_or(0, |s| {
                 (s.entries.len() + s.chunks.len()) * 16
                     + s.image.pixels.len() * 16
                     + s.reach.len() * std::mem::size_of::<Reach>()
+                    + s.zero.len() * 8
             })
-        };
-        self.pieces.bytes() + state(&self.state) + state(&self.spare)
+        })
+    }
+
+    /// Bytes of the filtered stream, if there is one.
+    pub(crate) fn filtered_bytes(&self) -> usize {
+        self.filtered
+            .as_ref()
+            .map_or(0, |f| f.stream.bytes() + f.zero.len() * 8)
     }
 
     /// Renders under `lut`; shaded caches need the shading coefficients, lazily shaded ones
@@ -959,12 +1262,12 @@ impl ExactCache {
         let p = &self.pieces;
         let start = std::time::Instant::now();
         let dlen = p.dlen as usize;
-        if lut.entries.len() != dlen || w as usize * h as usize + 1 != p.offsets.len() {
+        if lut.entries.len() != dlen || w as usize * h as usize + 1 != p.stream.offsets.len() {
             return Err(Error::Invalid(
                 "transfer function or image size does not match the exact cache".into(),
             ));
         }
-        let shaded = p.shades.is_some() || p.lazy;
+        let shaded = p.stream.shades.is_some() || p.lazy;
         let coef = match (shaded, coefficients) {
             (true, None) => {
                 return Err(Error::Invalid(
@@ -984,8 +1287,8 @@ impl ExactCache {
             // frame, by length after that (a 2 MB comparison per frame at 512²).
             (true, Some(l)) => match &l.runs.lazy {
                 Some(slots)
-                    if slots.offsets.len() == p.offsets.len()
-                        && (self.state.is_some() || slots.offsets == p.offsets) =>
+                    if slots.offsets.len() == p.stream.offsets.len()
+                        && (self.state.is_some() || slots.offsets == p.stream.offsets) =>
                 {
                     Some((l, slots))
                 }
@@ -1001,12 +1304,24 @@ impl ExactCache {
         if self.state.as_ref().is_some_and(|s| s.coefficients != coef) {
             self.state = None;
         }
+        let zero = zero_values(lut);
+        let visible = visible_bins(lut, p.dmin, p.dlen);
+        let key = self.choose_stream(&zero, visible, w as usize);
+        // Chunk composites and reaches belong to one stream.
+        if self.state.as_ref().is_some_and(|s| s.stream != key) {
+            self.state = None;
+        }
+        let p = &self.pieces;
+        let st = match &self.filtered {
+            Some(f) if f.key == key => &f.stream,
+            _ => &p.stream,
+        };
         if self.state.is_none() && self.spare.is_some() {
             // A second TF's state (the merge mode) must fit in what the limit left.
             let need = Self::state_bytes(
                 p.dlen as u64,
                 entry_slots(p) as u64,
-                p.chunk_count() as u64,
+                st.chunk_count() as u64,
                 (w * h) as u64,
             );
             if need > self.room {
@@ -1025,10 +1340,14 @@ impl ExactCache {
                 entries: vec![[f32::NAN; 4]; dlen],
             },
             entries: vec![Vec4::W; entry_slots(p)],
-            chunks: vec![Vec4::splat(f32::NAN); p.chunk_count()],
+            chunks: vec![Vec4::splat(f32::NAN); st.chunk_count()],
             reach: vec![Reach::WHOLE; w as usize * h as usize],
             image: Image::new(w, h),
+            stream: key,
+            zero: Vec::new(),
         });
+        // In place: the zero set is compared with the next frame's.
+        state.zero.clone_from(&zero);
         let fresh = state.lut.entries.first().is_some_and(|e| e[0].is_nan());
         let Some((lo, hi)) = state.lut.changed_range(lut) else {
             return Ok(&self.state.insert(state).image);
@@ -1100,18 +1419,15 @@ impl ExactCache {
         } else {
             bin_mask(p.dmin, p.dlen, lo, hi)
         };
-        let bins = Bins {
-            changed,
-            visible: visible_bins(lut, p.dmin, p.dlen),
-        };
+        let bins = Bins { changed, visible };
         let entries = std::mem::take(&mut state.entries);
-        let count = match (&p.ids, &p.shades, coef) {
+        let count = match (&st.ids, &st.shades, coef) {
             (ids, None, Some(c)) if lazy.is_some() => {
                 let Some((l, slots)) = lazy else {
                     return Err(Error::Invalid("no lazy shades".into()));
                 };
                 let done = self.lazy_done.get_or_insert_with(|| {
-                    (0..p.chunk_count())
+                    (0..p.stream.chunk_count())
                         .map(|_| std::sync::atomic::AtomicBool::new(false))
                         .collect()
                 });
@@ -1122,8 +1438,8 @@ impl ExactCache {
                     done,
                 };
                 match ids {
-                    Ids::U16(ids) => composite_rows(p, ids, &mut state, &lit, lut, ert, bins),
-                    Ids::U32(ids) => composite_rows(p, ids, &mut state, &lit, lut, ert, bins),
+                    Ids::U16(ids) => composite_rows(p, st, ids, &mut state, &lit, lut, ert, bins),
+                    Ids::U32(ids) => composite_rows(p, st, ids, &mut state, &lit, lut, ert, bins),
                 }
             }
             (Ids::U16(ids), None, _) => {
@@ -1132,16 +1448,16 @@ impl ExactCache {
                         "exact cache entries are misallocated".into(),
                     ));
                 };
-                composite_rows(p, ids, &mut state, &Plain16(table), lut, ert, bins)
+                composite_rows(p, st, ids, &mut state, &Plain16(table), lut, ert, bins)
             }
             (Ids::U32(ids), None, _) => {
-                composite_rows(p, ids, &mut state, &Plain32(&entries), lut, ert, bins)
+                composite_rows(p, st, ids, &mut state, &Plain32(&entries), lut, ert, bins)
             }
             (ids, Some(shades), Some(c)) => {
                 let lit = Lit::new(&lut.entries, shades, c);
                 match ids {
-                    Ids::U16(ids) => composite_rows(p, ids, &mut state, &lit, lut, ert, bins),
-                    Ids::U32(ids) => composite_rows(p, ids, &mut state, &lit, lut, ert, bins),
+                    Ids::U16(ids) => composite_rows(p, st, ids, &mut state, &lit, lut, ert, bins),
+                    Ids::U32(ids) => composite_rows(p, st, ids, &mut state, &lit, lut, ert, bins),
                 }
             }
             (_, Some(_), None) => (0, 0),
@@ -1165,8 +1481,10 @@ struct Bins {
 
 /// Recomposites every pixel whose ray meets the changed bins, rows in parallel; returns how
 /// many, and how many pieces were composited.
+#[allow(clippy::too_many_arguments)]
 fn composite_rows<T: PieceId>(
     p: &Pieces,
+    s: &Stream,
     ids: &[T],
     state: &mut State,
     cls: &impl Classify<T>,
@@ -1180,7 +1498,7 @@ fn composite_rows<T: PieceId>(
     let mut chunk_rows = Vec::with_capacity(h);
     let mut rest = &mut state.chunks[..];
     for y in 0..h {
-        let len = (p.chunk_off[(y + 1) * wu] - p.chunk_off[y * wu]) as usize;
+        let len = (s.chunk_off[(y + 1) * wu] - s.chunk_off[y * wu]) as usize;
         let (row, tail) = rest.split_at_mut(len);
         chunk_rows.push(row);
         rest = tail;
@@ -1196,23 +1514,23 @@ fn composite_rows<T: PieceId>(
         .enumerate()
         .for_each(|(y, ((row, rrow), crow))| {
             let (mut n, mut pieces) = (0, 0);
-            let base = p.chunk_off[y * wu] as usize;
+            let base = s.chunk_off[y * wu] as usize;
             for (x, px) in row.iter_mut().enumerate() {
                 let i = y * wu + x;
                 if let Some(r) = rrow.get(x + AHEAD) {
-                    prefetch_ray(p, ids, cls, i + AHEAD, r.first, bins);
+                    prefetch_ray(s, ids, cls, i + AHEAD, r.first, bins);
                 }
                 let Some(reach) = rrow.get_mut(x) else {
                     break;
                 };
-                if p.masks[i] & bins.changed == 0 {
+                if s.masks[i] & bins.changed == 0 {
                     continue;
                 }
                 n += 1;
-                let (c0, c1) = (p.chunk_off[i] as usize, p.chunk_off[i + 1] as usize);
-                let first = p.offsets[i] as usize;
-                let ray = &ids[first..p.offsets[i + 1] as usize];
-                let masks = &p.chunk_masks[c0..c1];
+                let (c0, c1) = (s.chunk_off[i] as usize, s.chunk_off[i + 1] as usize);
+                let first = s.offsets[i] as usize;
+                let ray = &ids[first..s.offsets[i + 1] as usize];
+                let masks = &s.chunk_masks[c0..c1];
                 let chunks = &mut crow[c0 - base..c1 - base];
                 let ray = Ray {
                     ids: ray,
@@ -1511,17 +1829,17 @@ const AHEAD: usize = 2;
 /// bonsai and neghip, both TFs. (The first [`AHEAD`] pixels of a row go without.)
 #[inline(always)]
 fn prefetch_ray<T: PieceId>(
-    p: &Pieces,
+    s: &Stream,
     ids: &[T],
     cls: &impl Classify<T>,
     i: usize,
     first: u8,
     bins: Bins,
 ) {
-    if p.masks.get(i).is_none_or(|&m| m & bins.changed == 0) {
+    if s.masks.get(i).is_none_or(|&m| m & bins.changed == 0) {
         return;
     }
-    if let Some(&start) = p.offsets.get(i) {
+    if let Some(&start) = s.offsets.get(i) {
         let at = start as usize + first as usize * CHUNK;
         prefetch(ids.get(at..).unwrap_or(&[]));
         prefetch(ids.get(at + CHUNK..).unwrap_or(&[]));
@@ -1988,6 +2306,81 @@ mod tests {
             {
                 let d = exact_error(&mut e, &Lut::new(&tf(low, mid, red), &ctx));
                 assert!(d <= 1.0 / 255.0, "azimuth {azimuth}, step {step}: {d}");
+            }
+        }
+    }
+
+    /// Values transparent under the TF are left out of a filtered stream once the zero set
+    /// settles: the stream is not used in the frame that shows some of them, is made again
+    /// for the smaller set once that settles, and again when the set settles on more values.
+    /// Every frame, unshaded and shaded, stays within 1/255 of decoding every sample.
+    #[test]
+    fn transparent_pieces_are_left_out_while_they_stay_transparent() {
+        // Rays of several chunks: leaving pieces out of one-chunk rays saves no chunks.
+        let n = 64usize;
+        let mut next = xorshift(4242);
+        let data: Vec<u8> = (0..n * n * n).map(|_| (next() % 256) as u8).collect();
+        let vol = Volume::new([n, n, n], [1.0; 3], Scalars::U8(data)).unwrap();
+        // Transparent below `lo`; `top` changes only visible values.
+        let tf = |lo: f64, top: f64| TransferFunction {
+            name: String::new(),
+            units: Units::Relative,
+            opacity: vec![[0.0, 0.0], [lo, 0.0], [lo + 0.05, 0.08], [1.0, top]],
+            color: vec![[0.0, 1.0, 0.3, 0.1], [1.0, 0.2, 0.5, 1.0]],
+            shading: None,
+        };
+        // (zero below, top opacity, whether the frame walks a filtered stream, filters made).
+        let frames = [
+            (0.7, 0.3, true, 1),
+            (0.7, 0.5, true, 1),
+            // Values 0.6..0.7 show: the full stream, until the zero set settles.
+            (0.6, 0.5, false, 1),
+            (0.6, 0.4, true, 2),
+            // More values transparent: the stream in use still holds...
+            (0.9, 0.4, true, 2),
+            // ...and is made again for them once the set settles.
+            (0.9, 0.3, true, 3),
+            (0.9, 0.2, true, 3),
+            // Everything transparent; then visible again.
+            (1.1, 0.0, true, 3),
+            (0.0, 0.2, false, 3),
+        ];
+        for shaded in [false, true] {
+            let cam = Camera {
+                width: 32,
+                height: 24,
+                azimuth: 20.0,
+                elevation: 15.0,
+                ..Default::default()
+            };
+            let mut opts = BuildOptions {
+                threshold: 2,
+                ..Default::default()
+            };
+            if shaded {
+                opts.settings.shading = Some(Default::default());
+            }
+            let runs = RunImage::build(&vol, &cam, &opts, &no_progress).unwrap();
+            let ctx = LutContext::new(&vol, runs.step_ratio);
+            let coef = shaded.then_some(crate::engine::Coefficients {
+                ambient: 0.3,
+                diffuse: 0.7,
+                specular: 0.3,
+            });
+            let mut e = Engine::new(runs);
+            for (k, &(lo, top, filtered, made)) in frames.iter().enumerate() {
+                let lut = Lut::new(&tf(lo, top), &ctx);
+                let (got, _) = e.render(&lut, Strategy::Exact, coef).unwrap();
+                let got = got.clone();
+                let info = e.exact_stream().unwrap();
+                let (want, _) = e.render(&lut, Strategy::Decode, coef).unwrap();
+                let d = got.max_diff(&want);
+                assert!(d <= 1.0 / 255.0, "shaded {shaded}, frame {k}: {d}");
+                assert_eq!(
+                    (info.filtered, info.filters_made),
+                    (filtered, made),
+                    "shaded {shaded}, frame {k}"
+                );
             }
         }
     }

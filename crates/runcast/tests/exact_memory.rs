@@ -59,8 +59,16 @@ fn engine(runs: &RunImage, limit: u64) -> Engine {
 }
 
 /// Peak bytes allocated by building the exact cache under the smallest limit it accepts and
-/// rendering one frame, and that limit's room for the cache.
-fn peak_at_the_limit(vol: &Volume, side: u32, zoom: f32, shading: Shading) -> (u64, u64) {
+/// rendering one frame, and that limit's room for the cache. With `filtered`, the TF leaves
+/// half the values transparent, and the limit is the smallest under which the frame walks a
+/// stream without them (which that frame makes).
+fn peak_at_the_limit(
+    vol: &Volume,
+    side: u32,
+    zoom: f32,
+    shading: Shading,
+    filtered: bool,
+) -> (u64, u64) {
     let cam = Camera {
         width: side,
         height: side,
@@ -80,31 +88,57 @@ fn peak_at_the_limit(vol: &Volume, side: u32, zoom: f32, shading: Shading) -> (u
     };
     let runs = RunImage::build(vol, &cam, &opts, &no_progress).unwrap();
     let total = runs.stats.total_bytes();
-    // The smallest limit under which the cache may be built.
-    let (mut lo, mut hi) = (total, total + (8 << 30));
-    while lo + 1 < hi {
-        let mid = lo + (hi - lo) / 2;
-        match engine(&runs, mid).prepare(Strategy::Exact) {
-            Ok(()) => hi = mid,
-            Err(e) => {
-                assert!(e.to_string().contains("memory limit"), "{e}");
-                lo = mid;
-            }
-        }
-    }
     let tf = TransferFunction {
         name: String::new(),
         units: Units::Relative,
-        opacity: vec![[0.0, 0.0], [0.2, 0.05], [1.0, 0.6]],
+        opacity: if filtered {
+            vec![[0.0, 0.0], [0.5, 0.0], [0.55, 0.05], [1.0, 0.6]]
+        } else {
+            vec![[0.0, 0.0], [0.2, 0.05], [1.0, 0.6]]
+        },
         color: vec![[0.0, 1.0, 0.6, 0.3], [1.0, 1.0, 1.0, 1.0]],
         shading: None,
     };
     let lut = Lut::new(&tf, &LutContext::new(vol, runs.step_ratio));
+    let coef = (shading != Shading::None).then(|| {
+        let l = runcast::Lighting::default();
+        runcast::engine::Coefficients {
+            ambient: l.ambient,
+            diffuse: l.diffuse,
+            specular: l.specular,
+        }
+    });
+    let accepts = |limit: u64| {
+        if !filtered {
+            return match engine(&runs, limit).prepare(Strategy::Exact) {
+                Ok(()) => true,
+                Err(e) => {
+                    assert!(e.to_string().contains("memory limit"), "{e}");
+                    false
+                }
+            };
+        }
+        let mut e = engine(&runs, limit);
+        e.render_frame(&lut, Strategy::Exact, coef).is_ok()
+            && e.exact_stream().is_some_and(|s| s.filtered)
+    };
+    // The smallest limit under which the cache may be built (and filtered).
+    let (mut lo, mut hi) = (total, total + (8 << 30));
+    assert!(accepts(hi), "never accepted");
+    while lo + 1 < hi {
+        let mid = lo + (hi - lo) / 2;
+        if accepts(mid) {
+            hi = mid;
+        } else {
+            lo = mid;
+        }
+    }
     let mut e = engine(&runs, hi);
     e.attach_volume(std::sync::Arc::new(vol.clone()));
     let base = CURRENT.load(SeqCst);
     PEAK.store(base, SeqCst);
-    e.render_frame(&lut, Strategy::Exact, None).unwrap();
+    e.render_frame(&lut, Strategy::Exact, coef).unwrap();
+    assert_eq!(e.exact_stream().unwrap().filtered, filtered);
     (PEAK.load(SeqCst).saturating_sub(base) as u64, hi - total)
 }
 
@@ -152,8 +186,15 @@ fn exact_cache_peak_stays_within_its_limit() {
         ),
         ("16-bit smooth phantom", &phantom16, 48, 1.0, Shading::None),
     ];
-    for (name, vol, side, zoom, shading) in cases {
-        let (peak, room) = peak_at_the_limit(vol, side, zoom, shading);
+    let noise_rays = noise([96, 96, 96], 251);
+    let filtered = [
+        ("noise, long rays, filtered", &noise_rays, 256, 1.2, Shading::None),
+        ("shaded phantom, filtered", &phantom, 160, 1.0, Shading::Eager),
+    ];
+    let cases = cases.map(|c| (c, false));
+    let filtered = filtered.map(|c| (c, true));
+    for ((name, vol, side, zoom, shading), filter) in cases.into_iter().chain(filtered) {
+        let (peak, room) = peak_at_the_limit(vol, side, zoom, shading, filter);
         eprintln!("{name}: peak {peak} B, limit leaves {room} B");
         assert!(
             peak <= room,
