@@ -957,7 +957,7 @@ impl Reach {
 pub struct StreamInfo {
     /// Its pieces, pads included.
     pub pieces: usize,
-    /// Whether it leaves out the pieces transparent under the TF (see [`Filtered`]).
+    /// Whether it leaves out the pieces whose values are all transparent under the TF.
     pub filtered: bool,
     /// How many such streams the cache has made.
     pub filters_made: u32,
