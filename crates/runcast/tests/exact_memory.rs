@@ -188,8 +188,20 @@ fn exact_cache_peak_stays_within_its_limit() {
     ];
     let noise_rays = noise([96, 96, 96], 251);
     let filtered = [
-        ("noise, long rays, filtered", &noise_rays, 256, 1.2, Shading::None),
-        ("shaded phantom, filtered", &phantom, 160, 1.0, Shading::Eager),
+        (
+            "noise, long rays, filtered",
+            &noise_rays,
+            256,
+            1.2,
+            Shading::None,
+        ),
+        (
+            "shaded phantom, filtered",
+            &phantom,
+            160,
+            1.0,
+            Shading::Eager,
+        ),
     ];
     let cases = cases.map(|c| (c, false));
     let filtered = filtered.map(|c| (c, true));
