@@ -483,19 +483,31 @@ impl Pieces {
         t
     }
 
-    /// The full stream without the pieces `drop` marks, in rows of `w` rays.
-    fn filter(&self, drop: &[bool], w: usize) -> Stream {
+    /// The full stream without the pieces `drop` marks, in rows of `w` rays. A lazily shaded
+    /// cache's copy takes the shades of its pieces with it, shading those not shaded yet: it
+    /// is walked as an eagerly shaded one.
+    fn filter(&self, drop: &[bool], w: usize, lazy: Option<&LazyShading<'_>>) -> Stream {
         match &self.stream.ids {
-            Ids::U16(ids) => self.filter_ids(ids, drop, w),
-            Ids::U32(ids) => self.filter_ids(ids, drop, w),
+            Ids::U16(ids) => self.filter_ids(ids, drop, w, lazy),
+            Ids::U32(ids) => self.filter_ids(ids, drop, w, lazy),
         }
     }
 
-    fn filter_ids<T: PieceId>(&self, ids: &[T], drop: &[bool], w: usize) -> Stream {
+    fn filter_ids<T: PieceId>(
+        &self,
+        ids: &[T],
+        drop: &[bool],
+        w: usize,
+        lazy: Option<&LazyShading<'_>>,
+    ) -> Stream {
         let s = &self.stream;
         let w = w.max(1);
         let pixels = s.offsets.len().saturating_sub(1);
-        let shaded = s.shades.is_some();
+        let lazy = lazy.filter(|_| self.lazy && s.shades.is_none());
+        let slots = lazy
+            .and_then(|l| l.runs.lazy.as_ref())
+            .map(|l| &l.slots[..]);
+        let shaded = s.shades.is_some() || slots.is_some();
         let rows: Vec<RowPieces<T>> = (0..pixels.div_ceil(w))
             .into_par_iter()
             .map(|y| {
@@ -507,13 +519,29 @@ impl Pieces {
                     let (a, b) = (s.offsets[i] as usize, s.offsets[i + 1] as usize);
                     ray.clear();
                     shades.clear();
+                    let mut run = None;
                     for (k, &id) in ids[a..b].iter().enumerate() {
-                        if !drop.get(id.idx()).copied().unwrap_or(false) {
+                        let keep = !drop.get(id.idx()).copied().unwrap_or(false);
+                        if keep {
                             ray.push(id.idx() as u32);
                             if let Some(sh) = &s.shades {
                                 shades.push(sh[a + k]);
                             }
                         }
+                        // Lazily shaded: each stretch of kept samples shaded as a whole.
+                        if let (Some(l), Some(slots)) = (lazy, slots) {
+                            match (keep, run) {
+                                (true, None) => run = Some(k),
+                                (false, Some(k0)) => {
+                                    lazy_shades(l, i, (a, k0, k), slots, &mut shades);
+                                    run = None;
+                                }
+                                _ => {}
+                            }
+                        }
+                    }
+                    if let (Some(l), Some(slots), Some(k0)) = (lazy, slots, run) {
+                        lazy_shades(l, i, (a, k0, b - a), slots, &mut shades);
                     }
                     out.push_ray(&ray, &shades, &self.id_masks, self.pad);
                 }
@@ -713,6 +741,25 @@ impl Assemble<'_> {
     }
 }
 
+/// Appends the shades of pixel `i`'s samples `k0..k1` (its pieces from `a`) to `out`, shading
+/// those not shaded yet into their slots.
+fn lazy_shades(
+    l: &LazyShading<'_>,
+    i: usize,
+    (a, k0, k1): (usize, usize, usize),
+    slots: &[std::sync::atomic::AtomicU16],
+    out: &mut Vec<[u8; 2]>,
+) {
+    let Some(slots) = slots.get(a + k0..a + k1) else {
+        return;
+    };
+    l.fill(i, k0, slots);
+    out.extend(slots.iter().map(|s| {
+        let v = s.load(std::sync::atomic::Ordering::Relaxed);
+        [(v >> 8) as u8, v as u8]
+    }));
+}
+
 /// Decodes one ray's stream of 8-bit shade factors into `out`.
 fn decode_shades(bytes: &[u8], out: &mut Vec<u8>) -> Result<()> {
     out.clear();
@@ -835,6 +882,33 @@ pub(crate) struct LazyShading<'a> {
     pub runs: &'a RunImage,
 }
 
+impl LazyShading<'_> {
+    /// Fills the empty slots of pixel `pixel`'s samples `from..from + slots.len()` (counted
+    /// from the ray's first sample) with their shades, and returns them.
+    fn fill(&self, pixel: usize, from: usize, slots: &[std::sync::atomic::AtomicU16]) {
+        use crate::runimage::{LazyShades, unit_to_u8};
+        use std::sync::atomic::Ordering::Relaxed;
+        let w = self.runs.width.max(1);
+        let Some(seg) = self.runs.segments.get(pixel) else {
+            return;
+        };
+        let mut ray = None;
+        for (j, slot) in slots.iter().enumerate() {
+            if slot.load(Relaxed) == LazyShades::EMPTY {
+                let ray =
+                    ray.get_or_insert_with(|| self.view.ray(pixel as u32 % w, pixel as u32 / w));
+                let at = seg.first + (from + j) as i64;
+                let g = self.sampler.gradient(self.sampler.position(ray, at));
+                let (d, s) = self.shader.factors(g);
+                slot.store(
+                    ((unit_to_u8(d) as u16) << 8) | unit_to_u8(s) as u16,
+                    Relaxed,
+                );
+            }
+        }
+    }
+}
+
 /// What the cache keeps between frames.
 struct State {
     lut: Lut,
@@ -866,7 +940,9 @@ struct State {
 /// tenth of the pieces in visible chunks. It is kept while its values stay transparent, and
 /// made again when the zero set settles on more values that leave out another tenth. In the
 /// merge mode (two TFs in turn), a new one leaves out only values transparent under both.
-/// Lazily shaded caches have none: their shades are found by piece position.
+/// A lazily shaded cache's copy carries the shades of its pieces, shading those not shaded
+/// yet when it is made, and is walked as an eagerly shaded one: its lazy shades are found by
+/// a piece's place in the full stream.
 struct Filtered {
     /// The values left out.
     zero: Vec<u64>,
@@ -1015,7 +1091,7 @@ impl ExactCache {
         }
         // Filtered streams only if they fit beside everything else.
         let filter = Self::filter_bound(runs, budget);
-        let filterable = runs.lazy.is_none() && need + filter <= free;
+        let filterable = need + filter <= free;
         Ok(ExactCache {
             pieces: Pieces::build(runs, budget)?,
             state: None,
@@ -1063,7 +1139,16 @@ impl ExactCache {
     /// rows and then joined; each id's flag; the zero sets.
     fn filter_bound(runs: &RunImage, budget: usize) -> u64 {
         let b = Self::stream_bound(runs, budget);
-        3 * b.bytes + b.slots + pairs::MAX_PAIRS as u64 + 3 * (runs.domain.len() as u64 / 8 + 8)
+        // A lazily shaded cache's filtered copy has its own shades.
+        let lazy = if runs.lazy.is_some() {
+            runs.stats.samples * 2
+        } else {
+            0
+        };
+        3 * (b.bytes + lazy)
+            + b.slots
+            + pairs::MAX_PAIRS as u64
+            + 3 * (runs.domain.len() as u64 / 8 + 8)
     }
 
     /// An upper bound of the bytes the cache takes while it is built and after, with one
@@ -1159,7 +1244,13 @@ impl ExactCache {
     /// The key of the stream a frame whose zero set is `zero` walks (0 for the full one),
     /// made first when it is time (see [`Filtered`]). `visible` are the frame's visible bins;
     /// the rays are rows of `w`.
-    fn choose_stream(&mut self, zero: &[u64], visible: u64, w: usize) -> u32 {
+    fn choose_stream(
+        &mut self,
+        zero: &[u64],
+        visible: u64,
+        w: usize,
+        lazy: Option<&LazyShading<'_>>,
+    ) -> u32 {
         if !self.filterable {
             return 0;
         }
@@ -1191,7 +1282,7 @@ impl ExactCache {
             _ => self.pieces.stream.visible_chunks(visible),
         };
         let drop = self.pieces.transparent_ids(&target);
-        let stream = self.pieces.filter(&drop, w);
+        let stream = self.pieces.filter(&drop, w, lazy);
         if (stream.visible_chunks(visible) as f64) > (1.0 - FILTER_GAIN) * now as f64 || now == 0 {
             self.rejected = Some(target);
             return keep;
@@ -1306,7 +1397,7 @@ impl ExactCache {
         }
         let zero = zero_values(lut);
         let visible = visible_bins(lut, p.dmin, p.dlen);
-        let key = self.choose_stream(&zero, visible, w as usize);
+        let key = self.choose_stream(&zero, visible, w as usize, lazy.map(|l| l.0));
         // Chunk composites and reaches belong to one stream.
         if self.state.as_ref().is_some_and(|s| s.stream != key) {
             self.state = None;
@@ -1681,7 +1772,6 @@ impl<T: PieceId> Classify<T> for LazyLit<'_> {
     }
 
     fn ensure(&self, chunk: usize, pixel: usize, first: usize, base: usize, len: usize) {
-        use crate::runimage::{LazyShades, unit_to_u8};
         use std::sync::atomic::Ordering::Relaxed;
         let Some(done) = self.done.get(chunk) else {
             return;
@@ -1690,24 +1780,8 @@ impl<T: PieceId> Classify<T> for LazyLit<'_> {
             return;
         }
         done.store(true, Relaxed);
-        let Some(slots) = self.slots.get(base..base + len) else {
-            return;
-        };
-        let (c, w) = (self.ctx, self.ctx.runs.width.max(1));
-        let Some(seg) = c.runs.segments.get(pixel) else {
-            return;
-        };
-        let ray = c.view.ray(pixel as u32 % w, pixel as u32 / w);
-        for (j, slot) in slots.iter().enumerate() {
-            if slot.load(Relaxed) == LazyShades::EMPTY {
-                let at = seg.first + (base + j - first) as i64;
-                let g = c.sampler.gradient(c.sampler.position(&ray, at));
-                let (d, s) = c.shader.factors(g);
-                slot.store(
-                    ((unit_to_u8(d) as u16) << 8) | unit_to_u8(s) as u16,
-                    Relaxed,
-                );
-            }
+        if let Some(slots) = self.slots.get(base..base + len) {
+            self.ctx.fill(pixel, base - first, slots);
         }
     }
 }
@@ -2313,7 +2387,8 @@ mod tests {
     /// Values transparent under the TF are left out of a filtered stream once the zero set
     /// settles: the stream is not used in the frame that shows some of them, is made again
     /// for the smaller set once that settles, and again when the set settles on more values.
-    /// Every frame, unshaded and shaded, stays within 1/255 of decoding every sample.
+    /// Every frame, unshaded, shaded and lazily shaded, stays within 1/255 of decoding every
+    /// sample.
     #[test]
     fn transparent_pieces_are_left_out_while_they_stay_transparent() {
         // Rays of several chunks: leaving pieces out of one-chunk rays saves no chunks.
@@ -2345,7 +2420,8 @@ mod tests {
             (1.1, 0.0, true, 3),
             (0.0, 0.2, false, 3),
         ];
-        for shaded in [false, true] {
+        for kind in ["unshaded", "shaded", "lazily shaded"] {
+            let shaded = kind != "unshaded";
             let cam = Camera {
                 width: 32,
                 height: 24,
@@ -2355,6 +2431,7 @@ mod tests {
             };
             let mut opts = BuildOptions {
                 threshold: 2,
+                lazy_shading: kind == "lazily shaded",
                 ..Default::default()
             };
             if shaded {
@@ -2368,6 +2445,7 @@ mod tests {
                 specular: 0.3,
             });
             let mut e = Engine::new(runs);
+            e.attach_volume(std::sync::Arc::new(vol.clone()));
             for (k, &(lo, top, filtered, made)) in frames.iter().enumerate() {
                 let lut = Lut::new(&tf(lo, top), &ctx);
                 let (got, _) = e.render(&lut, Strategy::Exact, coef).unwrap();
@@ -2375,11 +2453,11 @@ mod tests {
                 let info = e.exact_stream().unwrap();
                 let (want, _) = e.render(&lut, Strategy::Decode, coef).unwrap();
                 let d = got.max_diff(&want);
-                assert!(d <= 1.0 / 255.0, "shaded {shaded}, frame {k}: {d}");
+                assert!(d <= 1.0 / 255.0, "{kind}, frame {k}: {d}");
                 assert_eq!(
                     (info.filtered, info.filters_made),
                     (filtered, made),
-                    "shaded {shaded}, frame {k}"
+                    "{kind}, frame {k}"
                 );
             }
         }

@@ -119,6 +119,7 @@ fn peak_at_the_limit(
             };
         }
         let mut e = engine(&runs, limit);
+        e.attach_volume(std::sync::Arc::new(vol.clone()));
         e.render_frame(&lut, Strategy::Exact, coef).is_ok()
             && e.exact_stream().is_some_and(|s| s.filtered)
     };
@@ -201,6 +202,13 @@ fn exact_cache_peak_stays_within_its_limit() {
             160,
             1.0,
             Shading::Eager,
+        ),
+        (
+            "lazily shaded phantom, filtered",
+            &phantom,
+            160,
+            1.0,
+            Shading::Lazy,
         ),
     ];
     let cases = cases.map(|c| (c, false));
