@@ -267,6 +267,7 @@ impl Worker {
         let mut opts = key.build.clone();
         opts.max_bytes = (self.max_cache_bytes)();
         let frame = self.settings.frame(Some(&self.tf2));
+        let tf = self.tf.clone();
         let last = Mutex::new(Instant::now() - Duration::from_secs(1));
         let spawned = std::thread::Builder::new()
             .name("runcast-build".into())
@@ -289,7 +290,7 @@ impl Worker {
                 let t = Instant::now();
                 let res = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
                     let stats = src.rebuild(&key.camera, &opts, &progress)?;
-                    src.prepare(&frame);
+                    src.prepare(&tf, &frame);
                     Ok(stats)
                 }));
                 let res = match res {

@@ -103,8 +103,9 @@ pub trait FrameSource: Send {
     ) -> Result<(&Image, FrameStats)>;
     /// Builds, right after `rebuild` and on the same thread, what frames with `settings` need
     /// before the first one, so that the page keeps its previews meanwhile instead of waiting
-    /// on the first frame. A failure is left for that frame to report.
-    fn prepare(&mut self, _settings: &FrameSettings) {}
+    /// on the first frame; `tf` is the TF when the build started. A failure is left for that
+    /// frame to report.
+    fn prepare(&mut self, _tf: &TransferFunction, _settings: &FrameSettings) {}
 }
 
 /// Makes a page's source for the server's volume.
@@ -142,16 +143,14 @@ impl EngineSource {
 }
 
 impl FrameSource for EngineSource {
-    fn prepare(&mut self, settings: &FrameSettings) {
-        // The exact cache (about as long to build as the run image) is what DVR frames need;
-        // the other modes keep their own summaries, built on their first frame, and shaded
-        // frames under the table strategy walk the runs instead of a table.
-        let used = settings.shading.is_none() || settings.strategy != Strategy::Table;
-        if settings.mode == Mode::Dvr
-            && used
-            && let Some(mr) = self.engine.as_mut()
-        {
-            let _ = mr.engine_mut().prepare(settings.strategy);
+    fn prepare(&mut self, tf: &TransferFunction, settings: &FrameSettings) {
+        // A DVR frame under `tf` builds what the strategy needs (the exact cache takes about as
+        // long as the run image) and, under the exact strategy, the stream without the pieces
+        // `tf` makes transparent and every chunk's composite: the first frame after the build
+        // is then an edit of this one. The other modes keep their own summaries, built on
+        // their first frame.
+        if settings.mode == Mode::Dvr {
+            let _ = self.render(tf, settings);
         }
     }
 
@@ -423,14 +422,20 @@ mod tests {
             0,
             "a rebuild alone builds no exact cache"
         );
-        src.prepare(&settings(Mode::Dvr));
+        let tf = runcast::transfer::preset("grey").expect("preset");
+        src.prepare(&tf, &settings(Mode::Dvr));
         let prepared = cache_bytes(&src);
         assert!(prepared > 0, "prepare builds the exact cache");
-        let tf = runcast::transfer::preset("grey").expect("preset");
         let (_, stats) = src.render(&tf, &settings(Mode::Dvr)).expect("frame");
         assert_eq!(stats.strategy, Some(Strategy::Exact));
-        assert!(
-            cache_bytes(&src) >= prepared,
+        assert_eq!(
+            stats.pixels_recomposited,
+            Some(0),
+            "the first frame under the same TF is the prepared one"
+        );
+        assert_eq!(
+            cache_bytes(&src),
+            prepared,
             "the first frame uses the prepared cache"
         );
     }
@@ -438,7 +443,8 @@ mod tests {
     #[test]
     fn prepare_leaves_other_modes_alone() {
         let mut src = source();
-        src.prepare(&settings(Mode::Mip { attenuated: false }));
+        let tf = runcast::transfer::preset("grey").expect("preset");
+        src.prepare(&tf, &settings(Mode::Mip { attenuated: false }));
         assert_eq!(cache_bytes(&src), 0);
     }
 }
