@@ -473,7 +473,9 @@ impl Pieces {
         if self.pad.is_some() {
             t.push(true);
         }
-        if !self.pairs.children.is_empty() {
+        // Pairs take the ids from `first` on, right after the pad; were it otherwise, they
+        // would have no flags and none would be left out.
+        if !self.pairs.children.is_empty() && t.len() <= self.pairs.first as usize {
             t.resize(self.pairs.first as usize, false);
             for c in &self.pairs.children {
                 let both = [c[0], c[1]].map(|c| t.get(c as usize).copied().unwrap_or(false));
@@ -884,7 +886,7 @@ pub(crate) struct LazyShading<'a> {
 
 impl LazyShading<'_> {
     /// Fills the empty slots of pixel `pixel`'s samples `from..from + slots.len()` (counted
-    /// from the ray's first sample) with their shades, and returns them.
+    /// from the ray's first sample) with their shades.
     fn fill(&self, pixel: usize, from: usize, slots: &[std::sync::atomic::AtomicU16]) {
         use crate::runimage::{LazyShades, unit_to_u8};
         use std::sync::atomic::Ordering::Relaxed;
@@ -936,10 +938,11 @@ struct State {
 /// piece composites as the identity) and is valid while they stay transparent.
 ///
 /// A filtered stream is made when a frame's zero set is the same as the frame before's (so
-/// that dragging the TF's first visible point makes none), when it leaves out at least a
-/// tenth of the pieces in visible chunks. It is kept while its values stay transparent, and
-/// made again when the zero set settles on more values that leave out another tenth. In the
-/// merge mode (two TFs in turn), a new one leaves out only values transparent under both.
+/// that dragging the TF's first visible point makes none), and kept when it has at least a
+/// tenth fewer chunks meeting the frame's visible bins than the stream it would replace
+/// ([`FILTER_GAIN`]). It is walked while its values stay transparent, and made again when the
+/// zero set settles on more values. In the merge mode (two TFs in turn), a new one leaves out
+/// only values transparent under both.
 /// A lazily shaded cache's copy carries the shades of its pieces, shading those not shaded
 /// yet when it is made, and is walked as an eagerly shaded one: its lazy shades are found by
 /// a piece's place in the full stream.
