@@ -5,7 +5,9 @@
 //! `PROFILE_LAZY=1` lazy shading; `PROFILE_EACH=1` prints every frame's time,
 //! `PROFILE_REPS=N` repeats each local edit N times, `PROFILE_FIRST_ONLY=1` stops after the
 //! first frame, `PROFILE_SIZE=N` renders N×N pixels (512 by default), `PROFILE_BUILDS=N`
-//! builds the exact cache N times (each with its first frame) and prints the median.
+//! builds the exact cache N times (each with its first frame) and prints the median;
+//! `PROFILE_ZERO=N` times N bursts of edits that each start with a new set of transparent
+//! values (`PROFILE_DEFER=1`: with filtered streams deferred to idle time).
 use runcast::engine::{Engine, Strategy};
 use runcast::runimage::{BuildOptions, RunImage, no_progress};
 use runcast::transfer::{TransferFunction, Units};
@@ -117,6 +119,38 @@ fn main() -> runcast::Result<()> {
             t.push(st.seconds * 1e3);
         }
         println!("builds: median {:.2} ms", med(t).0);
+        return Ok(());
+    }
+    if let Some(n) = std::env::var("PROFILE_ZERO")
+        .ok()
+        .and_then(|s| s.parse::<usize>().ok())
+    {
+        // Edits in bursts of four: the first moves the TF's first visible value (a new set of
+        // transparent values), the other three change opacity only. Deferred, `idle` runs
+        // between bursts, as the editor does while no edit comes.
+        let defer = std::env::var("PROFILE_DEFER").is_ok_and(|s| s == "1");
+        e.set_deferred_filters(defer);
+        let (mut frames, mut idle) = (Vec::new(), Vec::new());
+        for i in 0..n {
+            let mut t = tf(1.0);
+            t.opacity[1][0] += 0.01 * (i % 5) as f64;
+            for k in 0..4 {
+                t.opacity[2][1] *= 1.0 + 0.01 * k as f64;
+                let (_, st) = e.render_frame(&Lut::new(&t, &ctx), Strategy::Exact, coef)?;
+                if i > 0 {
+                    frames.push(st.seconds * 1e3);
+                }
+            }
+            let s = std::time::Instant::now();
+            e.idle(&|| false)?;
+            idle.push(s.elapsed().as_secs_f64() * 1e3);
+        }
+        let max = frames.iter().copied().fold(0.0, f64::max);
+        println!(
+            "bursts (deferred {defer}): frames median {:.2} ms, max {max:.2} ms; idle median {:.2} ms",
+            med(frames).0,
+            med(idle).0
+        );
         return Ok(());
     }
     let only_exact = std::env::var_os("PROFILE_EXACT_ONLY").is_some();

@@ -464,6 +464,7 @@ pub struct Engine {
     frame: Option<Image>,
     table: Option<(Table, Lut)>,
     volume: Option<std::sync::Arc<crate::volume::Volume>>,
+    defer_filters: bool,
 }
 
 impl Engine {
@@ -476,7 +477,47 @@ impl Engine {
             frame: None,
             table: None,
             volume: None,
+            defer_filters: false,
         }
+    }
+    /// Leaves making the exact strategy's filtered streams (a copy of the pieces without
+    /// those transparent under the TF, made once its transparent values settle) to
+    /// [`Engine::idle`], instead of the frame that finds them settled: an interactive caller
+    /// calls it while no edit waits, so that no edit waits for the tens of milliseconds a
+    /// copy takes. Frames are the same either way; until the copy is made they walk the full
+    /// stream.
+    pub fn set_deferred_filters(&mut self, on: bool) {
+        self.defer_filters = on;
+        if let Some(e) = &mut self.exact {
+            e.defer = on;
+        }
+    }
+    /// Whether [`Engine::idle`] has work to do.
+    pub fn has_idle_work(&self) -> bool {
+        self.exact.as_ref().is_some_and(|e| e.has_idle_work())
+    }
+    /// Does the work deferred frames left (see [`Engine::set_deferred_filters`]), asking
+    /// `stop` every few milliseconds whether to give up (a new edit came). Returns whether
+    /// work is left.
+    pub fn idle(&mut self, stop: &dyn Fn() -> bool) -> Result<bool> {
+        let Some(e) = &mut self.exact else {
+            return Ok(false);
+        };
+        if !e.has_idle_work() {
+            return Ok(false);
+        }
+        let r = &self.runs;
+        if r.lazy.is_some() {
+            let (sampler, view, shader) = lazy_shader(self.volume.as_deref(), r)?;
+            let lazy = crate::exact::LazyShading {
+                sampler: &sampler,
+                view: &view,
+                shader: &shader,
+                runs: r,
+            };
+            return Ok(e.idle(Some(&lazy), stop));
+        }
+        Ok(e.idle(None, stop))
     }
     /// The volume the run image was built from: lazily shaded run images shade from it.
     pub fn attach_volume(&mut self, vol: std::sync::Arc<crate::volume::Volume>) {
@@ -552,7 +593,9 @@ impl Engine {
                 self.samples = Some(SampleImage::from_runs(&self.runs)?)
             }
             Strategy::Exact if self.exact.is_none() => {
-                self.exact = Some(ExactCache::build(&self.runs, self.dictionary_budget)?)
+                let mut e = ExactCache::build(&self.runs, self.dictionary_budget)?;
+                e.defer = self.defer_filters;
+                self.exact = Some(e)
             }
             Strategy::Table if self.table.is_none() => {
                 let t = Table::build(&self.runs)?;
@@ -687,7 +730,9 @@ impl Engine {
                     runs: r,
                 };
                 if self.exact.is_none() {
-                    self.exact = Some(ExactCache::build(r, self.dictionary_budget)?);
+                    let mut e = ExactCache::build(r, self.dictionary_budget)?;
+                    e.defer = self.defer_filters;
+                    self.exact = Some(e);
                 }
                 self.exact
                     .as_mut()

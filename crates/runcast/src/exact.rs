@@ -58,6 +58,9 @@ use rustc_hash::FxHashMap;
 mod pairs;
 use pairs::{Lookup, Pairs};
 
+/// Blocks of rows a filtered stream is made in, so that making it can stop between them.
+const FILTER_BLOCKS: usize = 64;
+
 /// Pieces per cached chunk of a ray.
 pub const CHUNK: usize = 32;
 
@@ -499,10 +502,18 @@ impl Pieces {
     /// The full stream without the pieces `drop` marks, in rows of `w` rays. A lazily shaded
     /// cache's copy takes the shades of its pieces with it, shading those not shaded yet: it
     /// is walked as an eagerly shaded one.
-    fn filter(&self, drop: &[bool], w: usize, lazy: Option<&LazyShading<'_>>) -> Stream {
+    /// Rows are made in blocks; `stop` is asked between them, and `None` returned if it says
+    /// to give up.
+    fn filter(
+        &self,
+        drop: &[bool],
+        w: usize,
+        lazy: Option<&LazyShading<'_>>,
+        stop: &dyn Fn() -> bool,
+    ) -> Option<Stream> {
         match &self.stream.ids {
-            Ids::U16(ids) => self.filter_ids(ids, drop, w, lazy),
-            Ids::U32(ids) => self.filter_ids(ids, drop, w, lazy),
+            Ids::U16(ids) => self.filter_ids(ids, drop, w, lazy, stop),
+            Ids::U32(ids) => self.filter_ids(ids, drop, w, lazy, stop),
         }
     }
 
@@ -512,7 +523,8 @@ impl Pieces {
         drop: &[bool],
         w: usize,
         lazy: Option<&LazyShading<'_>>,
-    ) -> Stream {
+        stop: &dyn Fn() -> bool,
+    ) -> Option<Stream> {
         let s = &self.stream;
         let w = w.max(1);
         let pixels = s.offsets.len().saturating_sub(1);
@@ -521,47 +533,55 @@ impl Pieces {
             .and_then(|l| l.runs.lazy.as_ref())
             .map(|l| &l.slots[..]);
         let shaded = s.shades.is_some() || slots.is_some();
-        let rows: Vec<RowPieces<T>> = (0..pixels.div_ceil(w))
-            .into_par_iter()
-            .map(|y| {
-                let rays = y * w..((y + 1) * w).min(pixels);
-                let span = (s.offsets[rays.end] - s.offsets[rays.start]) as usize;
-                let mut out = RowPieces::with_capacity(span, shaded, rays.len());
-                let (mut ray, mut shades) = (Vec::new(), Vec::new());
-                for i in rays {
-                    let (a, b) = (s.offsets[i] as usize, s.offsets[i + 1] as usize);
-                    ray.clear();
-                    shades.clear();
-                    let mut run = None;
-                    for (k, &id) in ids[a..b].iter().enumerate() {
-                        let keep = !drop.get(id.idx()).copied().unwrap_or(false);
-                        if keep {
-                            ray.push(id.idx() as u32);
-                            if let Some(sh) = &s.shades {
-                                shades.push(sh[a + k]);
-                            }
-                        }
-                        // Lazily shaded: each stretch of kept samples shaded as a whole.
-                        if let (Some(l), Some(slots)) = (lazy, slots) {
-                            match (keep, run) {
-                                (true, None) => run = Some(k),
-                                (false, Some(k0)) => {
-                                    lazy_shades(l, i, (a, k0, k), slots, &mut shades);
-                                    run = None;
-                                }
-                                _ => {}
-                            }
+        let row = |y: usize| {
+            let rays = y * w..((y + 1) * w).min(pixels);
+            let span = (s.offsets[rays.end] - s.offsets[rays.start]) as usize;
+            let mut out = RowPieces::with_capacity(span, shaded, rays.len());
+            let (mut ray, mut shades) = (Vec::new(), Vec::new());
+            for i in rays {
+                let (a, b) = (s.offsets[i] as usize, s.offsets[i + 1] as usize);
+                ray.clear();
+                shades.clear();
+                let mut run = None;
+                for (k, &id) in ids[a..b].iter().enumerate() {
+                    let keep = !drop.get(id.idx()).copied().unwrap_or(false);
+                    if keep {
+                        ray.push(id.idx() as u32);
+                        if let Some(sh) = &s.shades {
+                            shades.push(sh[a + k]);
                         }
                     }
-                    if let (Some(l), Some(slots), Some(k0)) = (lazy, slots, run) {
-                        lazy_shades(l, i, (a, k0, b - a), slots, &mut shades);
+                    // Lazily shaded: each stretch of kept samples shaded as a whole.
+                    if let (Some(l), Some(slots)) = (lazy, slots) {
+                        match (keep, run) {
+                            (true, None) => run = Some(k),
+                            (false, Some(k0)) => {
+                                lazy_shades(l, i, (a, k0, k), slots, &mut shades);
+                                run = None;
+                            }
+                            _ => {}
+                        }
                     }
-                    out.push_ray(&ray, &shades, &self.id_masks, self.pad);
                 }
-                out
-            })
-            .collect();
-        concat(rows, self.pad, shaded)
+                if let (Some(l), Some(slots), Some(k0)) = (lazy, slots, run) {
+                    lazy_shades(l, i, (a, k0, b - a), slots, &mut shades);
+                }
+                out.push_ray(&ray, &shades, &self.id_masks, self.pad);
+            }
+            out
+        };
+        // Blocks of about a hundredth of the stream each: a few milliseconds.
+        let n = pixels.div_ceil(w);
+        let block = n.div_ceil(FILTER_BLOCKS).max(1);
+        let mut rows: Vec<RowPieces<T>> = Vec::with_capacity(n);
+        for start in (0..n).step_by(block) {
+            if stop() {
+                return None;
+            }
+            let end = (start + block).min(n);
+            rows.par_extend((start..end).into_par_iter().map(row));
+        }
+        Some(concat(rows, self.pad, shaded))
     }
 }
 
@@ -1084,6 +1104,19 @@ pub(crate) struct ExactCache {
     rejected: Option<Vec<u64>>,
     /// Filtered streams made so far: the next one's key.
     filters_made: u32,
+    /// Filtered streams are made by [`ExactCache::idle`], not inside frames.
+    pub(crate) defer: bool,
+    /// Deferred: the filtered stream the last frame would have made.
+    wanted: Option<Wanted>,
+}
+
+/// A filtered stream a frame would have made (see [`ExactCache::idle`]).
+struct Wanted {
+    target: Vec<u64>,
+    visible: u64,
+    w: usize,
+    /// The filtered stream that served the frame, if one did.
+    keep: u32,
 }
 
 impl ExactCache {
@@ -1116,6 +1149,8 @@ impl ExactCache {
             filterable,
             rejected: None,
             filters_made: 0,
+            defer: false,
+            wanted: None,
         })
     }
 
@@ -1269,13 +1304,15 @@ impl ExactCache {
         if !self.filterable {
             return 0;
         }
-        let settled = self.state.as_ref().is_none_or(|s| s.zero == zero);
+        // Deferred, the stream is made when frames pause, by when the set has settled.
+        let settled = self.defer || self.state.as_ref().is_none_or(|s| s.zero == zero);
         let merge = self.spare.is_some();
         let current = self
             .filtered
             .as_ref()
             .filter(|f| subset(&f.zero, zero))
             .map(|f| (f.key, f.zero == zero));
+        self.wanted = None;
         let target = match (current, &self.filtered) {
             (Some((key, same)), _) if merge || !settled || same => return key,
             _ if !settled => return 0,
@@ -1291,16 +1328,47 @@ impl ExactCache {
         if current.is_none() {
             self.filtered = None;
         }
-        // The chunks this frame would composite from the stream that serves it now.
+        let want = Wanted {
+            target,
+            visible,
+            w,
+            keep,
+        };
+        if self.defer {
+            self.wanted = Some(want);
+            return keep;
+        }
+        self.make_filter(want, lazy, &|| false).unwrap_or(keep)
+    }
+
+    /// Makes the filtered stream `want` asks for, unless `stop` says to give up (checked
+    /// between blocks of rows); returns the key of the stream to walk, `None` if stopped.
+    fn make_filter(
+        &mut self,
+        want: Wanted,
+        lazy: Option<&LazyShading<'_>>,
+        stop: &dyn Fn() -> bool,
+    ) -> Option<u32> {
+        let Wanted {
+            target,
+            visible,
+            w,
+            keep,
+        } = want;
+        // A lazily shaded copy shades as it goes: not without the volume.
+        if self.pieces.lazy && lazy.is_none() {
+            return Some(keep);
+        }
+        // The chunks a frame would composite from the stream that serves it now.
         let now = match &self.filtered {
-            Some(f) if current.is_some() => f.stream.visible_chunks(visible),
+            Some(f) if keep != 0 => f.stream.visible_chunks(visible),
             _ => self.pieces.stream.visible_chunks(visible),
         };
         let drop = self.pieces.transparent_ids(&target);
-        let stream = self.pieces.filter(&drop, w, lazy);
+        let stream = self.pieces.filter(&drop, w, lazy, stop)?;
         if (stream.visible_chunks(visible) as f64) > (1.0 - FILTER_GAIN) * now as f64 || now == 0 {
             self.rejected = Some(target);
-            return keep;
+            return Some(keep);
         }
         self.filters_made += 1;
         self.rejected = None;
@@ -1309,7 +1377,30 @@ impl ExactCache {
             stream,
             key: self.filters_made,
         });
-        self.filters_made
+        Some(self.filters_made)
+    }
+
+    /// Whether [`ExactCache::idle`] has work: deferred, the last frame asked for a filtered
+    /// stream.
+    pub(crate) fn has_idle_work(&self) -> bool {
+        self.wanted.is_some()
+    }
+
+    /// Makes the filtered stream the last frame asked for (deferred), unless `stop` says to
+    /// give up; the next frame walks it. Returns whether work is left.
+    pub(crate) fn idle(&mut self, lazy: Option<&LazyShading<'_>>, stop: &dyn Fn() -> bool) -> bool {
+        let Some(want) = self.wanted.take() else {
+            return false;
+        };
+        let back = Wanted {
+            target: want.target.clone(),
+            ..want
+        };
+        if self.make_filter(want, lazy, stop).is_none() {
+            self.wanted = Some(back);
+            return true;
+        }
+        false
     }
 
     /// The last frame rendered.
@@ -2436,21 +2527,70 @@ mod tests {
     /// for the smaller set once that settles, and again when the set settles on more values.
     /// Every frame, unshaded, shaded and lazily shaded, stays within 1/255 of decoding every
     /// sample.
-    #[test]
-    fn transparent_pieces_are_left_out_while_they_stay_transparent() {
-        // Rays of several chunks: leaving pieces out of one-chunk rays saves no chunks.
-        let n = 64usize;
-        let mut next = xorshift(4242);
-        let data: Vec<u8> = (0..n * n * n).map(|_| (next() % 256) as u8).collect();
-        let vol = Volume::new([n, n, n], [1.0; 3], Scalars::U8(data)).unwrap();
-        // Transparent below `lo`; `top` changes only visible values.
-        let tf = |lo: f64, top: f64| TransferFunction {
+    /// Transparent below `lo`; `top` changes only visible values.
+    fn banded_tf(lo: f64, top: f64) -> TransferFunction {
+        TransferFunction {
             name: String::new(),
             units: Units::Relative,
             opacity: vec![[0.0, 0.0], [lo, 0.0], [lo + 0.05, 0.08], [1.0, top]],
             color: vec![[0.0, 1.0, 0.3, 0.1], [1.0, 0.2, 0.5, 1.0]],
             shading: None,
+        }
+    }
+
+    /// An engine over random noise, `kind` one of "unshaded", "shaded", "lazily shaded",
+    /// with rays of several chunks: leaving pieces out of one-chunk rays saves no chunks.
+    fn noise_engine(kind: &str) -> (Engine, LutContext, Option<crate::engine::Coefficients>) {
+        let n = 64usize;
+        let mut next = xorshift(4242);
+        let data: Vec<u8> = (0..n * n * n).map(|_| (next() % 256) as u8).collect();
+        let vol = Volume::new([n, n, n], [1.0; 3], Scalars::U8(data)).unwrap();
+        let shaded = kind != "unshaded";
+        let cam = Camera {
+            width: 32,
+            height: 24,
+            azimuth: 20.0,
+            elevation: 15.0,
+            ..Default::default()
         };
+        let mut opts = BuildOptions {
+            threshold: 2,
+            lazy_shading: kind == "lazily shaded",
+            ..Default::default()
+        };
+        if shaded {
+            opts.settings.shading = Some(Default::default());
+        }
+        let runs = RunImage::build(&vol, &cam, &opts, &no_progress).unwrap();
+        let ctx = LutContext::new(&vol, runs.step_ratio);
+        let coef = shaded.then_some(crate::engine::Coefficients {
+            ambient: 0.3,
+            diffuse: 0.7,
+            specular: 0.3,
+        });
+        let mut e = Engine::new(runs);
+        e.attach_volume(std::sync::Arc::new(vol.clone()));
+        (e, ctx, coef)
+    }
+
+    /// Renders `lut` with `exact`, checks it against decoding and returns the stream it
+    /// walked.
+    fn exact_frame(
+        e: &mut Engine,
+        lut: &Lut,
+        coef: Option<crate::engine::Coefficients>,
+        what: &str,
+    ) -> StreamInfo {
+        let (got, _) = e.render(lut, Strategy::Exact, coef).unwrap();
+        let info = e.exact_stream().unwrap();
+        let (want, _) = e.render(lut, Strategy::Decode, coef).unwrap();
+        let d = got.max_diff(&want);
+        assert!(d <= 1.0 / 255.0, "{what}: {d}");
+        info
+    }
+
+    #[test]
+    fn transparent_pieces_are_left_out_while_they_stay_transparent() {
         // (zero below, top opacity, whether the frame walks a filtered stream, filters made).
         let frames = [
             (0.7, 0.3, true, 1),
@@ -2468,45 +2608,51 @@ mod tests {
             (0.0, 0.2, false, 3),
         ];
         for kind in ["unshaded", "shaded", "lazily shaded"] {
-            let shaded = kind != "unshaded";
-            let cam = Camera {
-                width: 32,
-                height: 24,
-                azimuth: 20.0,
-                elevation: 15.0,
-                ..Default::default()
-            };
-            let mut opts = BuildOptions {
-                threshold: 2,
-                lazy_shading: kind == "lazily shaded",
-                ..Default::default()
-            };
-            if shaded {
-                opts.settings.shading = Some(Default::default());
-            }
-            let runs = RunImage::build(&vol, &cam, &opts, &no_progress).unwrap();
-            let ctx = LutContext::new(&vol, runs.step_ratio);
-            let coef = shaded.then_some(crate::engine::Coefficients {
-                ambient: 0.3,
-                diffuse: 0.7,
-                specular: 0.3,
-            });
-            let mut e = Engine::new(runs);
-            e.attach_volume(std::sync::Arc::new(vol.clone()));
+            let (mut e, ctx, coef) = noise_engine(kind);
             for (k, &(lo, top, filtered, made)) in frames.iter().enumerate() {
-                let lut = Lut::new(&tf(lo, top), &ctx);
-                let (got, _) = e.render(&lut, Strategy::Exact, coef).unwrap();
-                let got = got.clone();
-                let info = e.exact_stream().unwrap();
-                let (want, _) = e.render(&lut, Strategy::Decode, coef).unwrap();
-                let d = got.max_diff(&want);
-                assert!(d <= 1.0 / 255.0, "{kind}, frame {k}: {d}");
+                let lut = Lut::new(&banded_tf(lo, top), &ctx);
+                let info = exact_frame(&mut e, &lut, coef, &format!("{kind}, frame {k}"));
                 assert_eq!(
                     (info.filtered, info.filters_made),
                     (filtered, made),
                     "{kind}, frame {k}"
                 );
             }
+        }
+    }
+
+    /// Deferred, frames never make a filtered stream; `idle` makes the one the last frame
+    /// wanted, gives up when told to, and the frames after it walk the copy.
+    #[test]
+    fn deferred_filters_are_made_when_idle() {
+        for kind in ["unshaded", "shaded", "lazily shaded"] {
+            let (mut e, ctx, coef) = noise_engine(kind);
+            e.set_deferred_filters(true);
+            let frame = |e: &mut Engine, lo: f64, top: f64, what: &str| {
+                let lut = Lut::new(&banded_tf(lo, top), &ctx);
+                let info = exact_frame(e, &lut, coef, &format!("{kind}, {what}"));
+                (info.filtered, info.filters_made)
+            };
+            assert!(!e.has_idle_work(), "{kind}: no frame yet");
+            assert_eq!(frame(&mut e, 0.7, 0.3, "first"), (false, 0), "{kind}");
+            assert!(e.has_idle_work(), "{kind}: first frame wants a copy");
+            assert!(e.idle(&|| true).unwrap(), "{kind}: stopped, work is left");
+            assert_eq!(
+                frame(&mut e, 0.7, 0.4, "after the stopped idle"),
+                (false, 0)
+            );
+            assert!(!e.idle(&|| false).unwrap(), "{kind}: idle finishes");
+            assert!(!e.has_idle_work(), "{kind}");
+            assert_eq!(frame(&mut e, 0.7, 0.5, "after idle"), (true, 1), "{kind}");
+            // A new zero set, twice: the full stream, no copy made inside either frame.
+            assert_eq!(
+                frame(&mut e, 0.6, 0.5, "new zero set"),
+                (false, 1),
+                "{kind}"
+            );
+            assert_eq!(frame(&mut e, 0.6, 0.4, "settled"), (false, 1), "{kind}");
+            assert!(!e.idle(&|| false).unwrap(), "{kind}");
+            assert_eq!(frame(&mut e, 0.6, 0.3, "after idle"), (true, 2), "{kind}");
         }
     }
 

@@ -17,6 +17,10 @@ use tokio::sync::mpsc;
 /// Longest side of a preview frame.
 pub const PREVIEW_SIDE: u32 = 256;
 
+/// How long the page must send nothing before the source does its deferred work: longer than
+/// the gaps between the edits of a drag.
+const IDLE_AFTER: Duration = Duration::from_millis(50);
+
 #[derive(Default)]
 struct Inbox {
     tf: Option<(u32, TransferFunction)>,
@@ -124,6 +128,8 @@ struct Worker {
     /// The last full-resolution raw frame the page shows (width, height, RGBA), which a
     /// rectangle frame updates; `None` after a preview or a PNG.
     shown_rgba: Option<(u32, u32, Vec<u8>)>,
+    /// A frame was rendered since the source last said it had no deferred work.
+    idle_work: bool,
 }
 
 impl Worker {
@@ -146,6 +152,7 @@ impl Worker {
             failed: None,
             taken_at: Instant::now(),
             shown_rgba: None,
+            idle_work: false,
         }
     }
 
@@ -165,20 +172,8 @@ impl Worker {
             return;
         }
         loop {
-            let taken = {
-                let Ok(mut g) = self.mb.0.0.lock() else {
-                    return;
-                };
-                while g.is_empty() && !g.closed {
-                    g = match self.mb.0.1.wait(g) {
-                        Ok(g) => g,
-                        Err(_) => return,
-                    };
-                }
-                if g.closed {
-                    return;
-                }
-                std::mem::take(&mut *g)
+            let Some(taken) = self.wait() else {
+                return;
             };
             self.taken_at = Instant::now();
             let had_change = taken.tf.is_some()
@@ -228,6 +223,42 @@ impl Worker {
             if self.step().is_err() {
                 return; // the page has gone
             }
+        }
+    }
+
+    /// Waits for the next changes; `None` once the page has gone. When the source has work
+    /// left for idle time and nothing comes for [`IDLE_AFTER`], it does that work meanwhile,
+    /// giving up as soon as something comes.
+    fn wait(&mut self) -> Option<Inbox> {
+        loop {
+            let idle = self.idle_work && self.source.is_some();
+            {
+                let mut g = self.mb.0.0.lock().ok()?;
+                if idle {
+                    if g.is_empty() && !g.closed {
+                        g = self.mb.0.1.wait_timeout(g, IDLE_AFTER).ok()?.0;
+                    }
+                } else {
+                    while g.is_empty() && !g.closed {
+                        g = self.mb.0.1.wait(g).ok()?;
+                    }
+                }
+                if g.closed {
+                    return None;
+                }
+                if !g.is_empty() {
+                    return Some(std::mem::take(&mut *g));
+                }
+            }
+            let mb = self.mb.clone();
+            let stop = move || mb.0.0.lock().map_or(true, |g| !g.is_empty() || g.closed);
+            self.idle_work = match self.source.as_mut() {
+                Some(src) => {
+                    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| src.idle(&stop)))
+                        .unwrap_or(false)
+                }
+                None => false,
+            };
         }
     }
 
@@ -342,6 +373,7 @@ impl Worker {
                 .map(|(img, stats)| (self.encode_frame(img, false), stats))
         }));
         self.source = Some(src);
+        self.idle_work = true;
         match res {
             Ok(Ok((encoded, stats))) => {
                 let extra = serde_json::to_value(&stats).unwrap_or_default();

@@ -106,6 +106,12 @@ pub trait FrameSource: Send {
     /// on the first frame; `tf` is the TF when the build started. A failure is left for that
     /// frame to report.
     fn prepare(&mut self, _tf: &TransferFunction, _settings: &FrameSettings) {}
+    /// Does work frames left for when the page waits for nothing (the engine's filtered
+    /// streams), asking `stop` every few milliseconds whether an edit has come; returns
+    /// whether work is left. Called on the page's worker thread between frames.
+    fn idle(&mut self, _stop: &dyn Fn() -> bool) -> bool {
+        false
+    }
 }
 
 /// Makes a page's source for the server's volume.
@@ -145,13 +151,22 @@ impl EngineSource {
 impl FrameSource for EngineSource {
     fn prepare(&mut self, tf: &TransferFunction, settings: &FrameSettings) {
         // A DVR frame under `tf` builds what the strategy needs (the exact cache takes about as
-        // long as the run image) and, under the exact strategy, the stream without the pieces
-        // `tf` makes transparent and every chunk's composite: the first frame after the build
-        // is then an edit of this one. The other modes keep their own summaries, built on
-        // their first frame.
+        // long as the run image); under the exact strategy, the idle work then makes the
+        // stream without the pieces `tf` makes transparent, and a second frame every chunk's
+        // composite from it: the first frame after the build is then an edit of this one. The
+        // other modes keep their own summaries, built on their first frame.
         if settings.mode == Mode::Dvr {
             let _ = self.render(tf, settings);
+            self.idle(&|| false);
+            let _ = self.render(tf, settings);
         }
+    }
+
+    fn idle(&mut self, stop: &dyn Fn() -> bool) -> bool {
+        // An error here would be the next frame's to report.
+        self.engine
+            .as_mut()
+            .is_some_and(|mr| mr.engine_mut().idle(stop).unwrap_or(false))
     }
 
     fn rebuild(
@@ -200,6 +215,8 @@ impl FrameSource for EngineSource {
         self.max_bytes = opts.max_bytes;
         let mut mr = ModeRenderer::new(runs);
         mr.engine_mut().attach_volume(self.vol.clone());
+        // A filtered stream takes tens of milliseconds to make: between edits, not in a frame.
+        mr.engine_mut().set_deferred_filters(true);
         self.engine = Some(mr);
         Ok(stats)
     }
@@ -438,6 +455,36 @@ mod tests {
             prepared,
             "the first frame uses the prepared cache"
         );
+    }
+
+    /// Frames leave filtered streams to idle time; prepare does that work, and idle gives up
+    /// when told to.
+    #[test]
+    fn frames_leave_filtered_streams_to_idle_time() {
+        let mut src = source();
+        let tf = |lo: f64| TransferFunction {
+            name: String::new(),
+            units: runcast::transfer::Units::Relative,
+            opacity: vec![[0.0, 0.0], [lo, 0.0], [1.0, 0.5]],
+            color: vec![[0.0, 1.0, 1.0, 1.0], [1.0, 1.0, 1.0, 1.0]],
+            shading: None,
+        };
+        let idle_work = |s: &EngineSource| {
+            s.engine
+                .as_ref()
+                .is_some_and(|mr| mr.engine().has_idle_work())
+        };
+        src.prepare(&tf(0.3), &settings(Mode::Dvr));
+        assert!(!idle_work(&src), "prepare does the idle work");
+        src.render(&tf(0.5), &settings(Mode::Dvr)).expect("frame");
+        assert!(
+            idle_work(&src),
+            "a new set of transparent values is left for idle time"
+        );
+        assert!(src.idle(&|| true), "stopped at once: the work is left");
+        assert!(idle_work(&src));
+        assert!(!src.idle(&|| false), "idle finishes");
+        assert!(!idle_work(&src));
     }
 
     #[test]
