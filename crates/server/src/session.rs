@@ -1,5 +1,6 @@
 //! One page's rendering: a single-slot mailbox the WebSocket reader writes into, and a worker
-//! thread that renders the latest state. Newer changes overwrite older ones in the mailbox, so
+//! thread that renders the latest state and, while the page sends nothing, does the work its
+//! source defers to idle time. Newer changes overwrite older ones in the mailbox, so
 //! the work queued per page is bounded by one TF, one settings and one camera whatever the
 //! client sends, and frames are only ever made for the newest state.
 
@@ -233,16 +234,18 @@ impl Worker {
         loop {
             let idle = self.idle_work && self.source.is_some();
             {
-                let mut g = self.mb.0.0.lock().ok()?;
-                if idle {
-                    if g.is_empty() && !g.closed {
-                        g = self.mb.0.1.wait_timeout(g, IDLE_AFTER).ok()?.0;
-                    }
+                let g = self.mb.0.0.lock().ok()?;
+                let waiting = |i: &mut Inbox| i.is_empty() && !i.closed;
+                let mut g = if idle {
+                    self.mb
+                        .0
+                        .1
+                        .wait_timeout_while(g, IDLE_AFTER, waiting)
+                        .ok()?
+                        .0
                 } else {
-                    while g.is_empty() && !g.closed {
-                        g = self.mb.0.1.wait(g).ok()?;
-                    }
-                }
+                    self.mb.0.1.wait_while(g, waiting).ok()?
+                };
                 if g.closed {
                     return None;
                 }
@@ -570,6 +573,104 @@ fn rgba_into(out: &mut [u8], img: &Image, bg: [f32; 3]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::source::{FrameSettings, FrameStats};
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    /// A source whose idle work lasts until `stop` says an edit came, counting its calls and
+    /// how many of them were stopped.
+    struct Idler {
+        image: Image,
+        calls: Arc<AtomicUsize>,
+        stopped: Arc<AtomicUsize>,
+    }
+
+    impl FrameSource for Idler {
+        fn rebuild(
+            &mut self,
+            _cam: &Camera,
+            _opts: &BuildSettings,
+            _progress: &(dyn Fn(f32) + Sync),
+        ) -> anyhow::Result<BuildStats> {
+            Ok(BuildStats::default())
+        }
+        fn render(
+            &mut self,
+            _tf: &TransferFunction,
+            _settings: &FrameSettings,
+        ) -> anyhow::Result<(&Image, FrameStats)> {
+            Ok((&self.image, FrameStats::default()))
+        }
+        fn idle(&mut self, stop: &dyn Fn() -> bool) -> bool {
+            self.calls.fetch_add(1, Ordering::SeqCst);
+            let t = Instant::now();
+            while t.elapsed() < Duration::from_secs(5) {
+                if stop() {
+                    self.stopped.fetch_add(1, Ordering::SeqCst);
+                    return true;
+                }
+                std::thread::sleep(Duration::from_millis(2));
+            }
+            false
+        }
+    }
+
+    fn until(what: &str, f: impl Fn() -> bool) {
+        let t = Instant::now();
+        while !f() {
+            assert!(
+                t.elapsed() < Duration::from_secs(10),
+                "timed out waiting: {what}"
+            );
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+
+    /// Once a frame is out and the page sends nothing, the worker does the source's idle work;
+    /// an edit stops it, is answered, and the work is taken up again after that frame.
+    #[test]
+    fn idle_work_runs_while_the_page_is_quiet_and_gives_way_to_edits() {
+        let vol = Arc::new(
+            runcast::io::open("phantom:shepp-logan:16", &Default::default()).expect("volume"),
+        );
+        let (calls, stopped) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
+        let settings = ViewSettings::default();
+        let source = Idler {
+            image: Image::new(settings.width, settings.height),
+            calls: calls.clone(),
+            stopped: stopped.clone(),
+        };
+        let (out, mut rx) = mpsc::channel(64);
+        let tf = runcast::transfer::preset("grey").expect("preset");
+        let mb = start(SessionInit {
+            vol,
+            source: Box::new(source),
+            tf: tf.clone(),
+            tf2: tf.clone(),
+            settings,
+            camera: Camera::default(),
+            max_cache_bytes: Arc::new(|| 1 << 30),
+            out,
+        })
+        .expect("worker");
+        until("idle work after the first frame", || {
+            calls.load(Ordering::SeqCst) == 1
+        });
+        assert_eq!(stopped.load(Ordering::SeqCst), 0);
+        mb.tf(1, tf.clone());
+        until("the edit stops the idle work", || {
+            stopped.load(Ordering::SeqCst) == 1
+        });
+        until("idle work again after the edit's frame", || {
+            calls.load(Ordering::SeqCst) == 2
+        });
+        // The edit was answered with a frame in between.
+        let mut frames = 0;
+        while let Ok(m) = rx.try_recv() {
+            frames += matches!(m, Message::Binary(_)) as usize;
+        }
+        assert!(frames >= 2, "{frames} frames");
+        mb.close();
+    }
 
     #[test]
     fn rect_frames_carry_the_changed_rectangle() {
