@@ -508,14 +508,7 @@ impl Engine {
         }
         let r = &self.runs;
         if r.lazy.is_some() {
-            let (sampler, view, shader) = lazy_shader(self.volume.as_deref(), r)?;
-            let lazy = crate::exact::LazyShading {
-                sampler: &sampler,
-                view: &view,
-                shader: &shader,
-                runs: r,
-            };
-            return Ok(e.idle(Some(&lazy), stop));
+            return with_lazy_shading(self.volume.as_deref(), r, |l| e.idle(Some(l), stop));
         }
         Ok(e.idle(None, stop))
     }
@@ -722,22 +715,18 @@ impl Engine {
             }
             (Strategy::Exact, Some(c)) if self.runs.lazy.is_some() => {
                 let r = &self.runs;
-                let (sampler, view, shader) = lazy_shader(self.volume.as_deref(), r)?;
-                let lazy = crate::exact::LazyShading {
-                    sampler: &sampler,
-                    view: &view,
-                    shader: &shader,
-                    runs: r,
-                };
                 if self.exact.is_none() {
                     let mut e = ExactCache::build(r, self.dictionary_budget)?;
                     e.defer = self.defer_filters;
                     self.exact = Some(e);
                 }
-                self.exact
+                let exact = self
+                    .exact
                     .as_mut()
-                    .ok_or_else(|| Error::Invalid("no exact cache".into()))?
-                    .render(lut, Some(c), Some(&lazy), (w, h), ert, &mut stats)?;
+                    .ok_or_else(|| Error::Invalid("no exact cache".into()))?;
+                with_lazy_shading(self.volume.as_deref(), r, |lazy| {
+                    exact.render(lut, Some(c), Some(lazy), (w, h), ert, &mut stats)
+                })??;
                 return self.exact_frame(start, stats);
             }
             (Strategy::Decode | Strategy::Exact | Strategy::Table, Some(c)) => {
@@ -804,6 +793,21 @@ impl Engine {
         stats.cache_bytes = self.cache_bytes();
         Ok((&*self.frame.insert(image), stats))
     }
+}
+
+/// Runs `f` with what shades samples of `runs` lazily, from `vol`.
+fn with_lazy_shading<R>(
+    vol: Option<&crate::volume::Volume>,
+    runs: &RunImage,
+    f: impl FnOnce(&crate::exact::LazyShading<'_>) -> R,
+) -> Result<R> {
+    let (sampler, view, shader) = lazy_shader(vol, runs)?;
+    Ok(f(&crate::exact::LazyShading {
+        sampler: &sampler,
+        view: &view,
+        shader: &shader,
+        runs,
+    }))
 }
 
 /// The sampler, view and shader that shade samples of `runs` lazily, from `vol`.
