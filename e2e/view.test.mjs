@@ -210,6 +210,43 @@ test('switching to MIP changes the image', async () => {
   assert.equal((await frameDigest(page)).hash, before.hash, 'back to DVR is the first image');
 });
 
+// Pixels of the frame shown that differ by more than 2 in a channel from `d0` (RGBA bytes of
+// an earlier frame), or from `d0` turned by 180° about its centre.
+async function pixelsOff(page, d0, turned) {
+  return page.evaluate(([d0, turned]) => {
+    const c = document.getElementById('frame');
+    const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+    let n = 0;
+    for (let i = 0; i < d.length; i += 4) {
+      const j = turned ? d.length - 4 - i : i;
+      if ([0, 1, 2].some((k) => Math.abs(d[i + k] - d0[j + k]) > 2)) n++;
+    }
+    return n;
+  }, [d0, turned]);
+}
+
+test('Flip view turns the image upside down, and back', async () => {
+  await settled(page);
+  const before = await frameDigest(page);
+  const pixels = await page.evaluate(() => {
+    const c = document.getElementById('frame');
+    return Array.from(c.getContext('2d').getImageData(0, 0, c.width, c.height).data);
+  });
+  // A rebuilt cache may round differently from one that has served edits: a few off by one.
+  const few = before.w * before.h / 1000;
+  await page.click('#flipview');
+  await settled(page);
+  assert.notEqual((await frameDigest(page)).hash, before.hash, 'the flipped view is the same image');
+  // Up reversed turns the image by 180° about the view direction.
+  const turned = await pixelsOff(page, pixels, true);
+  assert.ok(turned <= few, `${turned} pixels are not the first view turned over`);
+  await page.click('#flipview');
+  await settled(page);
+  const back = await pixelsOff(page, pixels, false);
+  assert.ok(back <= few, `${back} pixels differ after flipping twice`);
+  assert.deepEqual(await page.evaluate(() => window.runcast.errors), []);
+});
+
 test('median input-to-frame latency over 50 edits at 512x512 on the CT head', async (t) => {
   const ct = path.resolve(root, '../shared/data/cthead.nhdr');
   if (!fs.existsSync(ct)) { t.skip(`${ct} not found`); return; }

@@ -407,6 +407,16 @@ pub struct ViewArgs {
     /// Refuse volumes with more voxels than this.
     #[arg(long, default_value_t = runcast::volume::DEFAULT_MAX_VOXELS)]
     pub max_voxels: u64,
+    /// Degrees around the up axis the view starts at (the page orbits from there).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub azimuth: f32,
+    /// Degrees above the horizontal plane the view starts at.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub elevation: f32,
+    /// Up vector X,Y,Z the view starts with (default 0,0,1; 0,0,-1 for volumes whose first
+    /// slice is the top, such as the UNC CT head). The page's Flip button turns it over.
+    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
+    pub up: Option<Vec<f32>>,
 }
 
 pub fn info(a: InfoArgs) -> Result<()> {
@@ -582,6 +592,17 @@ pub fn view(a: ViewArgs) -> Result<()> {
     if a.direct {
         config.source = runcast_server::direct_factory();
     }
+    three("--up", a.up.as_deref())?;
+    config.camera = Camera {
+        azimuth: a.azimuth,
+        elevation: a.elevation,
+        up: a
+            .up
+            .as_ref()
+            .map_or([0.0, 0.0, 1.0], |u| [u[0], u[1], u[2]]),
+        ..Camera::default()
+    };
+    config.camera.validate()?;
     runcast_server::serve(config)
 }
 

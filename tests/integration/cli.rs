@@ -114,6 +114,8 @@ fn bad_inputs_are_clear_errors() {
     )
     .unwrap();
     fails_cleanly(&["info", &p("o.nrrd")], "too large");
+    fails_cleanly(&["view", "phantom:shepp-logan:8", "--up", "0,0"], "three");
+    fails_cleanly(&["view", "phantom:shepp-logan:8", "--up", "0,0,0"], "up");
     std::fs::write(p("bad.json"), b"{\"opacity\": [[0, 7]]}").unwrap();
     fails_cleanly(
         &[

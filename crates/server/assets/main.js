@@ -342,6 +342,11 @@ const release = (e) => {
   orbit = null;
   if (moved) sendCamera(false, e.timeStamp);
 };
+// Some volumes store their first slice at the top (the UNC CT head): the same view, up reversed.
+$('flipview').addEventListener('click', (e) => {
+  state.camera.up = state.camera.up.map((c) => -c);
+  sendCamera(false, e.timeStamp);
+});
 frame.addEventListener('pointerup', release);
 frame.addEventListener('pointercancel', release);
 frame.addEventListener('wheel', (e) => {

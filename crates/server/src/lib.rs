@@ -84,6 +84,8 @@ pub struct ServerConfig {
     pub open_browser: bool,
     /// Settings a new page starts with (the page may change them at once).
     pub settings: ViewSettings,
+    /// The view a new page starts with (its image size comes from `settings`).
+    pub camera: Camera,
 }
 
 impl ServerConfig {
@@ -99,6 +101,7 @@ impl ServerConfig {
             source: engine_factory(),
             open_browser: false,
             settings: ViewSettings::default(),
+            camera: Camera::default(),
         }
     }
 }
@@ -166,6 +169,7 @@ struct App {
     initial_tf: TransferFunction,
     initial_tf2: TransferFunction,
     settings: ViewSettings,
+    camera: Camera,
     sessions: AtomicUsize,
 }
 
@@ -198,6 +202,10 @@ pub async fn start(config: ServerConfig) -> Result<Server> {
         .settings
         .validate(config.limits.max_side)
         .map_err(|e| anyhow::anyhow!("initial settings: {e}"))?;
+    config
+        .camera
+        .validate()
+        .map_err(|e| anyhow::anyhow!("initial camera: {e}"))?;
     let initial_tf2 = default_tf2(&config.volume);
     let hello = hello(
         &config.volume,
@@ -205,6 +213,7 @@ pub async fn start(config: ServerConfig) -> Result<Server> {
         &initial_tf,
         &initial_tf2,
         &config.settings,
+        &config.camera,
         &config.limits,
     );
     let app = Arc::new(App {
@@ -218,6 +227,7 @@ pub async fn start(config: ServerConfig) -> Result<Server> {
         initial_tf,
         initial_tf2,
         settings: config.settings,
+        camera: config.camera,
         sessions: AtomicUsize::new(0),
     });
     let router = Router::new()
@@ -281,6 +291,7 @@ fn hello(
     tf: &TransferFunction,
     tf2: &TransferFunction,
     settings: &ViewSettings,
+    camera: &Camera,
     limits: &Limits,
 ) -> serde_json::Value {
     let d = vol.domain();
@@ -308,7 +319,7 @@ fn hello(
         "tf2": tf2,
         "modes": ["dvr", "shaded", "mip", "minip", "average", "xray", "merge", "intermix", "two-level"],
         "settings": settings,
-        "camera": Camera::default(),
+        "camera": camera,
         "limits": {
             "max_side": limits.max_side,
             "max_points": runcast::transfer::MAX_POINTS,
@@ -523,7 +534,7 @@ async fn page(app: Arc<App>, socket: WebSocket) {
         tf: app.initial_tf.clone(),
         tf2: app.initial_tf2.clone(),
         settings: app.settings.clone(),
-        camera: Camera::default(),
+        camera: app.camera.clone(),
         max_cache_bytes: {
             let app = app.clone();
             Arc::new(move || {

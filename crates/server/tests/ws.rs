@@ -80,6 +80,33 @@ async fn hello_and_first(ws: &mut Ws) -> Value {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_configured_camera_is_the_first_view() {
+    let vol = runcast::io::open("phantom:shepp-logan:32", &Default::default()).unwrap();
+    let mut c = ServerConfig::new(vol, "p");
+    c.settings = ViewSettings {
+        width: SIDE,
+        height: SIDE,
+        ..Default::default()
+    };
+    c.camera.up = [0.0, 0.0, -1.0];
+    c.camera.azimuth = 30.0;
+    let s = runcast_server::start(c).await.unwrap();
+    let mut ws = connect(&s).await;
+    let hello = hello_and_first(&mut ws).await;
+    assert_eq!(hello["camera"]["up"], json!([0.0, 0.0, -1.0]));
+    assert_eq!(hello["camera"]["azimuth"], json!(30.0));
+    // A camera that cannot make a view is refused up front.
+    let vol = runcast::io::open("phantom:shepp-logan:8", &Default::default()).unwrap();
+    let mut c = ServerConfig::new(vol, "p");
+    c.camera.up = [0.0, 0.0, 0.0];
+    let e = runcast_server::start(c)
+        .await
+        .err()
+        .expect("a zero up vector is refused");
+    assert!(format!("{e:#}").contains("initial camera"), "{e:#}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn hello_first_frame_and_versions() {
     let s = server().await;
     let mut ws = connect(&s).await;
