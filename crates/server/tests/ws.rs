@@ -15,15 +15,22 @@ use tokio_tungstenite::tungstenite::Message;
 
 const SIDE: u32 = 128;
 
-async fn server() -> Server {
-    let vol = runcast::io::open("phantom:shepp-logan:64", &Default::default()).unwrap();
-    let mut c = ServerConfig::new(vol, "phantom:shepp-logan:64");
+/// A server config for `volume` whose pages start at SIDE².
+fn config(volume: &str) -> ServerConfig {
+    let vol = runcast::io::open(volume, &Default::default()).unwrap();
+    let mut c = ServerConfig::new(vol, volume);
     c.settings = ViewSettings {
         width: SIDE,
         height: SIDE,
         ..Default::default()
     };
-    runcast_server::start(c).await.unwrap()
+    c
+}
+
+async fn server() -> Server {
+    runcast_server::start(config("phantom:shepp-logan:64"))
+        .await
+        .unwrap()
 }
 
 async fn full_frame(ws: &mut Ws, version: u32) -> (FrameHeader, Vec<u8>, usize) {
@@ -81,13 +88,7 @@ async fn hello_and_first(ws: &mut Ws) -> Value {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_configured_camera_is_the_first_view() {
-    let vol = runcast::io::open("phantom:shepp-logan:32", &Default::default()).unwrap();
-    let mut c = ServerConfig::new(vol, "p");
-    c.settings = ViewSettings {
-        width: SIDE,
-        height: SIDE,
-        ..Default::default()
-    };
+    let mut c = config("phantom:shepp-logan:32");
     c.camera.up = [0.0, 0.0, -1.0];
     c.camera.azimuth = 30.0;
     let s = runcast_server::start(c).await.unwrap();
@@ -553,13 +554,7 @@ async fn refuses_remote_bind_without_the_flag() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn cache_memory_is_capped_and_previews_still_answer() {
-    let vol = runcast::io::open("phantom:shepp-logan:64", &Default::default()).unwrap();
-    let mut c = ServerConfig::new(vol, "p");
-    c.settings = ViewSettings {
-        width: SIDE,
-        height: SIDE,
-        ..Default::default()
-    };
+    let mut c = config("phantom:shepp-logan:64");
     c.limits.max_cache_bytes = 1000;
     let s = runcast_server::start(c).await.unwrap();
     let mut ws = connect(&s).await;
