@@ -570,7 +570,7 @@ impl Pieces {
             }
             out
         };
-        // Blocks of about a hundredth of the stream each: a few milliseconds.
+        // A sixty-fourth of the rows at a time: about a millisecond on the CT head.
         let n = pixels.div_ceil(w);
         let block = n.div_ceil(FILTER_BLOCKS).max(1);
         let mut rows: Vec<RowPieces<T>> = Vec::with_capacity(n);
@@ -1338,19 +1338,19 @@ impl ExactCache {
             self.wanted = Some(want);
             return keep;
         }
-        self.make_filter(want, lazy, &|| false).unwrap_or(keep)
+        self.make_filter(&want, lazy, &|| false).unwrap_or(keep)
     }
 
     /// Makes the filtered stream `want` asks for, unless `stop` says to give up (checked
     /// between blocks of rows); returns the key of the stream to walk, `None` if stopped.
     fn make_filter(
         &mut self,
-        want: Wanted,
+        want: &Wanted,
         lazy: Option<&LazyShading<'_>>,
         stop: &dyn Fn() -> bool,
     ) -> Option<u32> {
-        let Wanted {
-            target,
+        let &Wanted {
+            ref target,
             visible,
             w,
             keep,
@@ -1364,16 +1364,16 @@ impl ExactCache {
             Some(f) if keep != 0 => f.stream.visible_chunks(visible),
             _ => self.pieces.stream.visible_chunks(visible),
         };
-        let drop = self.pieces.transparent_ids(&target);
+        let drop = self.pieces.transparent_ids(target);
         let stream = self.pieces.filter(&drop, w, lazy, stop)?;
         if (stream.visible_chunks(visible) as f64) > (1.0 - FILTER_GAIN) * now as f64 || now == 0 {
-            self.rejected = Some(target);
+            self.rejected = Some(target.clone());
             return Some(keep);
         }
         self.filters_made += 1;
         self.rejected = None;
         self.filtered = Some(Filtered {
-            zero: target,
+            zero: target.clone(),
             stream,
             key: self.filters_made,
         });
@@ -1392,15 +1392,11 @@ impl ExactCache {
         let Some(want) = self.wanted.take() else {
             return false;
         };
-        let back = Wanted {
-            target: want.target.clone(),
-            ..want
-        };
-        if self.make_filter(want, lazy, stop).is_none() {
-            self.wanted = Some(back);
-            return true;
+        let stopped = self.make_filter(&want, lazy, stop).is_none();
+        if stopped {
+            self.wanted = Some(want);
         }
-        false
+        stopped
     }
 
     /// The last frame rendered.
@@ -1945,6 +1941,8 @@ fn exact_pixel<T: PieceId>(
         }
         first.get_or_insert(k);
         let stale = m & if k < from { bins.changed } else { behind } != 0;
+        // Pieces of the chunk before the pad: all but in a ray's last chunk.
+        let len = if k == last { ray.tail } else { CHUNK };
         let base = ray.first + k * CHUNK;
         prefetch(ray.all.get(base + PREFETCH * CHUNK..).unwrap_or(&[]));
         cls.prefetch(base + PREFETCH * CHUNK);
@@ -1952,7 +1950,6 @@ fn exact_pixel<T: PieceId>(
         // storing it would stall on store forwarding.
         let (v, parts) = if stale || c.w.is_nan() {
             cls.ensure(ray.chunk0 + k, ray.pixel, ray.first, base, piece.len());
-            let len = if k == last { ray.tail } else { CHUNK };
             *pieces += len.min(piece.len());
             if k + 1 == from && (reach.at as usize) < WALK {
                 // The ray ended early in this chunk last time and likely does again: walking
@@ -1979,7 +1976,6 @@ fn exact_pixel<T: PieceId>(
         }
         if acc.alpha_with(v) >= ert {
             // Rounding may leave the ray just short; then it goes on with the next chunk.
-            let len = if k == last { ray.tail } else { CHUNK };
             let piece = &piece[..len.min(piece.len())];
             if let Some(at) = finish_chunk(p, cls, (base, piece, parts), lut, ert, &mut acc) {
                 end = Some((k + 1, at));
