@@ -8,8 +8,10 @@ use runcast::engine::{Coefficients, Engine, Strategy};
 use runcast::io::ReadOptions;
 use runcast::runimage::{BuildOptions, RunImage, Smoothing, no_progress};
 use runcast::transfer::{TransferFunction, Units};
-use runcast::{Camera, DirectRenderer, Image, Lighting, Lut, LutContext, RenderSettings, Volume};
+use runcast::{Camera, DirectRenderer, Lighting, Lut, LutContext, RenderSettings, Volume};
 use serde::Serialize;
+use std::fmt::Write as _;
+use std::io::Write as _;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -216,10 +218,14 @@ pub fn run(a: BenchArgs) -> Result<()> {
         None => generated_tfs(),
     };
     let machine = machine_line();
-    println!(
-        "runcast bench — {machine}; image {w}x{h}; median of {} TF changes per cell",
+    let mut out = Out {
+        keep_going: a.json.is_some(),
+        closed: false,
+    };
+    out.print(&format!(
+        "runcast bench — {machine}; image {w}x{h}; median of {} TF changes per cell\n",
         a.reps
-    );
+    ))?;
     let mut all = Vec::new();
     let mut all_modes = Vec::new();
     let mut all_lazy = Vec::new();
@@ -231,23 +237,23 @@ pub fn run(a: BenchArgs) -> Result<()> {
             .map_or(name.clone(), |s| s.to_string_lossy().into_owned());
         for tf in &tfs {
             let rows = bench_dataset(&vol, &short, &camera, tf, &a)?;
-            print_table(&short, tf, &vol, &rows);
+            print_table(&mut out, &short, tf, &vol, &rows)?;
             all.extend(rows);
         }
         if a.modes {
             let rows = bench_modes(&vol, &short, &camera, &tfs, a.reps)?;
-            print_modes(&short, &rows);
+            print_modes(&mut out, &short, &rows)?;
             all_modes.extend(rows);
         }
         if !a.unshaded_only {
-            let rows = bench_lazy(&vol, &short, &camera, &tfs)?;
+            let rows = bench_lazy(&mut out, &vol, &short, &camera, &tfs)?;
             all_lazy.extend(rows);
         }
     }
     if let Some(p) = &a.json {
         let doc = serde_json::json!({ "machine": machine, "width": w, "height": h, "reps": a.reps, "rows": all, "modes": all_modes, "lazy_shading": all_lazy });
         runcast::image::write_atomic(p, serde_json::to_string_pretty(&doc)?.as_bytes())?;
-        eprintln!("wrote {}", p.display());
+        note!("wrote {}", p.display());
     }
     Ok(())
 }
@@ -265,6 +271,7 @@ struct LazyRow {
 /// Start-up of shaded rendering with and without lazy shading (paper §3.2): build plus the
 /// first frame, and a second frame of another TF, at density error 5 and shade error 0.1.
 fn bench_lazy(
+    out: &mut Out,
     vol: &Volume,
     name: &str,
     camera: &Camera,
@@ -314,15 +321,21 @@ fn bench_lazy(
             });
         }
     }
-    println!();
-    println!(
+    let mut o = String::new();
+    writeln!(o)?;
+    writeln!(
+        o,
         "### {name}: shaded start-up, eager vs lazy shading (density error 5, shade error 0.1)"
-    );
-    println!();
-    println!("| TF | shading | build s | first frame ms | start-up s | next TF ms |");
-    println!("|---|---|---|---|---|---|");
+    )?;
+    writeln!(o)?;
+    writeln!(
+        o,
+        "| TF | shading | build s | first frame ms | start-up s | next TF ms |"
+    )?;
+    writeln!(o, "|---|---|---|---|---|---|")?;
     for r in &rows {
-        println!(
+        writeln!(
+            o,
             "| {} | {} | {:.2} | {:.1} | {:.2} | {:.1} |",
             r.tf,
             if r.lazy { "lazy" } else { "eager" },
@@ -330,8 +343,9 @@ fn bench_lazy(
             r.first_frame_ms,
             r.build_s + r.first_frame_ms / 1e3,
             r.second_frame_ms
-        );
+        )?;
     }
+    out.print(&o)?;
     Ok(rows)
 }
 
@@ -484,7 +498,7 @@ fn bench_dataset(
                 })?;
                 row.distinct_polys = e.distinct_polys().unwrap_or(0);
                 row.dictionary_pairs = e.dictionary_pairs().unwrap_or(0);
-                eprintln!(
+                note!(
                     "  {name} {} {}{} t={t}: exact {:.1} ms, decode {:.1} ms",
                     tf.name,
                     if shading { "shaded " } else { "" },
@@ -561,7 +575,7 @@ fn bench_modes(
             frame(&mut r, 0)?;
             let first_ms = s.elapsed().as_secs_f64() * 1e3;
             let change_ms = time_changes(reps, |i| frame(&mut r, i))?;
-            eprintln!(
+            note!(
                 "  {name} {} {label}: first {first_ms:.1} ms, change {change_ms:.1} ms",
                 tf.name
             );
@@ -577,33 +591,51 @@ fn bench_modes(
     Ok(rows)
 }
 
-fn print_modes(name: &str, rows: &[ModeRow]) {
-    println!();
-    println!("## {name}: compositing modes (lossless run image, unshaded)");
-    println!();
-    println!("| TF | mode | first frame ms | TF change ms |");
-    println!("|---|---|---|---|");
+fn print_modes(out: &mut Out, name: &str, rows: &[ModeRow]) -> Result<()> {
+    let mut o = String::new();
+    writeln!(o)?;
+    writeln!(
+        o,
+        "## {name}: compositing modes (lossless run image, unshaded)"
+    )?;
+    writeln!(o)?;
+    writeln!(o, "| TF | mode | first frame ms | TF change ms |")?;
+    writeln!(o, "|---|---|---|---|")?;
     for r in rows {
-        println!(
+        writeln!(
+            o,
             "| {} | {} | {:.1} | {:.1} |",
             r.tf, r.mode, r.first_ms, r.change_ms
-        );
+        )?;
     }
+    out.print(&o)
 }
 
-fn print_table(name: &str, tf: &TransferFunction, vol: &Volume, rows: &[Row]) {
+fn print_table(
+    out: &mut Out,
+    name: &str,
+    tf: &TransferFunction,
+    vol: &Volume,
+    rows: &[Row],
+) -> Result<()> {
     let [x, y, z] = vol.dims();
-    println!();
-    println!(
+    let mut o = String::new();
+    writeln!(o)?;
+    writeln!(
+        o,
         "## {name} ({x}x{y}x{z} {}), TF '{}'",
         vol.scalar_type().name(),
         tf.name
-    );
-    println!();
-    println!(
+    )?;
+    writeln!(o)?;
+    writeln!(
+        o,
         "| mode | err | direct ms | samples ms | ratio greedy | ratio knots | decode ms | table ms | exact ms | exact local ms | PSNR dB | table PSNR dB | build s | MiB | paper: no compr. ms / ratio / with compr. ms / tables ms |"
-    );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    )?;
+    writeln!(
+        o,
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+    )?;
     for r in rows {
         let mode = format!(
             "{}{}",
@@ -624,7 +656,8 @@ fn print_table(name: &str, tf: &TransferFunction, vol: &Volume, rows: &[Row]) {
                 }
             )
         });
-        println!(
+        writeln!(
+            o,
             "| {mode} | {} | {:.1} | {:.1} | {:.2} | {:.2} | {:.1} | {} | {:.2} | {:.2} | {} | {} | {:.2} | {:.1} | {paper} |",
             r.threshold,
             r.direct_ms,
@@ -647,9 +680,35 @@ fn print_table(name: &str, tf: &TransferFunction, vol: &Volume, rows: &[Row]) {
             ),
             r.build_s,
             r.run_bytes as f64 / (1 << 20) as f64,
-        );
+        )?;
     }
-    let _ = Image::new(1, 1);
+    out.print(&o)
+}
+
+/// Standard output for the tables. A reader that goes away (`runcast bench | head`) ends the
+/// run, quietly (see `main`), unless the numbers also go to a JSON file: then the run goes on
+/// to write it, and only the printing stops.
+struct Out {
+    keep_going: bool,
+    closed: bool,
+}
+
+impl Out {
+    fn print(&mut self, s: &str) -> Result<()> {
+        if self.closed {
+            return Ok(());
+        }
+        let mut o = std::io::stdout().lock();
+        match o.write_all(s.as_bytes()).and_then(|()| o.flush()) {
+            Ok(()) => Ok(()),
+            Err(e) if self.keep_going => {
+                self.closed = true;
+                note!("runcast bench: standard output: {e}; the JSON file is still written");
+                Ok(())
+            }
+            Err(e) => Err(anyhow::Error::new(e).context("writing the tables")),
+        }
+    }
 }
 
 fn machine_line() -> String {

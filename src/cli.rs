@@ -367,7 +367,7 @@ pub fn build_runs(
     let runs = runcast::runimage::RunImage::build(vol, cam, opts, &progress)?;
     bar.finish_and_clear();
     let s = &runs.stats;
-    eprintln!(
+    note!(
         "run image: {:.2} s, {} samples, {:.1} MiB runs ({:.2}x smaller than {:.1} MiB of samples)",
         s.build_seconds,
         s.samples,
@@ -479,8 +479,11 @@ pub fn info(a: InfoArgs) -> Result<()> {
             "#".repeat(bar)
         );
     }
-    let _ = std::io::Write::write_all(&mut std::io::stdout(), o.as_bytes());
-    Ok(())
+    // A reader that went away ends the run quietly (see `main`); a full disk is an error.
+    let mut out = std::io::stdout().lock();
+    std::io::Write::write_all(&mut out, o.as_bytes())
+        .and_then(|()| std::io::Write::flush(&mut out))
+        .context("writing the volume's description")
 }
 
 pub fn render(a: RenderArgs) -> Result<()> {
@@ -539,7 +542,7 @@ pub fn render(a: RenderArgs) -> Result<()> {
             engine.attach_samples(&vol)?;
         }
         let (img, stats) = engine.render(&lut, strategy, None)?;
-        eprintln!(
+        note!(
             "{} first frame: {:.1} ms",
             strategy.name(),
             stats.seconds * 1e3
@@ -550,7 +553,7 @@ pub fn render(a: RenderArgs) -> Result<()> {
     let bg = [a.background[0], a.background[1], a.background[2]];
     img.save_png(&a.output, bg)
         .with_context(|| format!("writing {}", a.output.display()))?;
-    eprintln!(
+    note!(
         "wrote {} ({}x{}, {:.0} ms)",
         a.output.display(),
         cam.width,
@@ -609,6 +612,6 @@ pub fn view(a: ViewArgs) -> Result<()> {
 fn log_slow(start: Instant, what: &str) {
     let t = start.elapsed().as_secs_f64();
     if t > 1.0 {
-        eprintln!("{what}: {t:.1} s");
+        note!("{what}: {t:.1} s");
     }
 }

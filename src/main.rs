@@ -1,6 +1,14 @@
 //! `runcast`: the command-line front end. It only parses arguments and wires the library's
 //! stages together; all rendering lives in the `runcast` crate.
 
+/// `eprintln!` that never panics: a closed standard error (`2>&-`) only loses the note.
+macro_rules! note {
+    ($($t:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stderr(), $($t)*);
+    }};
+}
+
 mod bench;
 mod cli;
 
@@ -10,7 +18,16 @@ use clap::Parser;
 fn main() {
     let args = cli::Args::parse();
     if let Err(e) = run(args) {
-        eprintln!("runcast: error: {e:#}");
+        // A reader of standard output that went away (`runcast bench | head`) is the end of
+        // the output it wanted, not a failure.
+        let gone = e.chain().any(|c| {
+            c.downcast_ref::<std::io::Error>()
+                .is_some_and(|e| e.kind() == std::io::ErrorKind::BrokenPipe)
+        });
+        if gone {
+            std::process::exit(0);
+        }
+        note!("runcast: error: {e:#}");
         std::process::exit(1);
     }
 }

@@ -155,3 +155,74 @@ fn bad_inputs_are_clear_errors() {
         "phantom size",
     );
 }
+
+/// `runcast bench | head`: a reader of the tables that goes away ends the run quietly (exit
+/// 0, no panic); with `--json` the run goes on and writes the file.
+#[test]
+fn bench_stops_quietly_when_its_reader_goes_away() {
+    use std::process::Stdio;
+    let json = tmp("bench-closed-stdout.json");
+    let _ = std::fs::remove_file(&json);
+    let base = [
+        "bench",
+        "phantom:marschner-lobb:16",
+        "--size",
+        "24",
+        "--reps",
+        "1",
+        "--unshaded-only",
+        "--thresholds",
+        "5",
+    ];
+    for with_json in [false, true] {
+        let mut args: Vec<&str> = base.to_vec();
+        if with_json {
+            args.extend(["--json", json.to_str().unwrap()]);
+        }
+        let mut child = Command::new(env!("CARGO_BIN_EXE_runcast"))
+            .args(&args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("run runcast");
+        // Closed before the first line is written, so that write fails, every time.
+        drop(child.stdout.take());
+        let out = child.wait_with_output().expect("wait for runcast");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!err.contains("panicked"), "{args:?} panicked: {err}");
+        assert!(out.status.success(), "{args:?}: {:?} {err}", out.status);
+        assert_eq!(json.exists(), with_json, "{args:?}: {err}");
+    }
+    // A full disk is an error, not the end of a reader.
+    if let Ok(full) = std::fs::OpenOptions::new().write(true).open("/dev/full") {
+        let out = Command::new(env!("CARGO_BIN_EXE_runcast"))
+            .args(base)
+            .stdout(full)
+            .output()
+            .expect("run runcast");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && err.contains("writing the tables"),
+            "{err}"
+        );
+        assert!(!err.contains("panicked"), "{err}");
+    }
+}
+
+#[test]
+fn info_to_a_full_disk_is_an_error() {
+    let Ok(full) = std::fs::OpenOptions::new().write(true).open("/dev/full") else {
+        eprintln!("skipping: no /dev/full");
+        return;
+    };
+    let out = Command::new(env!("CARGO_BIN_EXE_runcast"))
+        .args(["info", "phantom:marschner-lobb:16"])
+        .stdout(full)
+        .output()
+        .expect("run runcast");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("writing the volume"),
+        "{err}"
+    );
+}

@@ -143,9 +143,10 @@ pub fn serve(config: ServerConfig) -> Result<()> {
         let open = config.open_browser;
         let server = start(config).await?;
         let url = server.url();
-        println!("runcast view: {url}");
+        // A closed standard output only loses the line: the server runs on.
         use std::io::Write;
-        let _ = std::io::stdout().flush();
+        let mut o = std::io::stdout();
+        let _ = writeln!(o, "runcast view: {url}").and_then(|()| o.flush());
         if open {
             // Best effort: a missing xdg-open or display is not an error.
             let _ = std::process::Command::new("xdg-open")
@@ -183,11 +184,11 @@ pub async fn start(config: ServerConfig) -> Result<Server> {
         );
     }
     if !loopback {
-        eprintln!(
+        warn(&format!(
             "runcast view: WARNING: listening on {} — anyone who can reach it and has the token can use the \
              editor; the connection is unencrypted",
             config.bind
-        );
+        ));
     }
     let listener = tokio::net::TcpListener::bind((config.bind, config.port))
         .await
@@ -242,7 +243,7 @@ pub async fn start(config: ServerConfig) -> Result<Server> {
             let _ = tcp.set_nodelay(true);
         });
         if let Err(e) = axum::serve(listener, router).await {
-            eprintln!("runcast view: server stopped: {e}");
+            warn(&format!("runcast view: server stopped: {e}"));
         }
     });
     Ok(Server { addr, token, task })
@@ -640,4 +641,10 @@ fn import(format: ImportFormat, text: &str) -> Result<Vec<TransferFunction>> {
         ImportFormat::Paraview => runcast::tfimport::from_paraview_json(text)?,
         ImportFormat::Runcast => vec![TransferFunction::from_json(text)?],
     })
+}
+
+/// A line on standard error; a closed one (`2>&-`) only loses it.
+fn warn(line: &str) {
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr(), "{line}");
 }
