@@ -7,7 +7,7 @@
 use crate::camera::Ray;
 use crate::error::{Error, Result};
 use crate::volume::{Domain, Scalars, Volume};
-use glam::{UVec4, Vec3, Vec4};
+use glam::{Vec3, Vec4};
 
 /// The stretch of one ray inside the volume: samples `first .. first + count` of its lattice.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -31,6 +31,9 @@ pub struct Sampler<'a> {
     /// Per axis: from a cell's first corner to its far one (0 on an axis one voxel thick).
     corner: [usize; 3],
     domain: Domain,
+    /// Whether [`Self::trilinear4`] may be used: its cell indices go through `f32`, exact
+    /// only for axes of up to 2^24 voxels.
+    wide: bool,
 }
 
 impl<'a> Sampler<'a> {
@@ -57,6 +60,7 @@ impl<'a> Sampler<'a> {
             stride,
             corner: std::array::from_fn(|i| if d[i] >= 2 { stride[i] } else { 0 }),
             domain: vol.domain(),
+            wide: d.iter().all(|&n| n <= 1 << 24),
         })
     }
 
@@ -149,7 +153,7 @@ impl<'a> Sampler<'a> {
     ) {
         let n = span.count as i64;
         let mut k = 0;
-        while k + 4 <= n {
+        while self.wide && k + 4 <= n {
             out.extend(self.trilinear4(d, ray, span.first + k).to_array().map(&map));
             k += 4;
         }
@@ -185,9 +189,10 @@ impl<'a> Sampler<'a> {
     }
 
     /// Samples `k..k + 4` of the ray's lattice: lane by lane the arithmetic of
-    /// [`Self::position`] and [`Self::trilinear`], so the values are the same to the bit, with
-    /// only the corner loads one lane at a time. Building a run image spends most of its time
-    /// here.
+    /// [`Self::position`] and [`Self::trilinear`], so the values are the same to the bit.
+    /// Building a run image spends most of its time here. Each corner of the four cells is
+    /// read into one vector, which the compiler builds in an integer register for integer
+    /// voxels and converts at once; the blend is then seven vector steps for four samples.
     #[inline(always)]
     fn trilinear4<T: Copy + Into<f32>>(&self, d: &[T], ray: &Ray, k: i64) -> Vec4 {
         let t = Vec4::new(k as f32, (k + 1) as f32, (k + 2) as f32, (k + 3) as f32) * self.step;
@@ -197,17 +202,42 @@ impl<'a> Sampler<'a> {
             let p =
                 (Vec4::splat(ray.origin[a]) + Vec4::splat(ray.dir[a]) * t) * self.inv_spacing[a];
             let x = p.max(Vec4::ZERO).min(Vec4::splat(self.hi[a]));
-            let i0 = x.as_uvec4().min(UVec4::splat(self.last_cell[a]));
+            // x ≥ 0 and the last cell an integer: truncating x clamped to it is the clamped
+            // truncation, in one vector conversion each way.
+            let i0 = truncate(x.min(Vec4::splat(self.last_cell[a] as f32)));
             *fa = x - i0.as_vec4();
             for (b, i) in base.iter_mut().zip(i0.to_array()) {
                 *b += i as usize * self.stride[a];
             }
         }
-        let l = base.map(|b| corners(d, b, self.corner));
-        interpolate(
-            std::array::from_fn(|j| Vec4::new(l[0][j], l[1][j], l[2][j], l[3][j])),
-            f,
-        )
+        let [ox, oy, oz] = self.corner;
+        let cells = ox
+            .checked_add(oy)
+            .and_then(|s| s.checked_add(oz))
+            .map(|span| base.map(|b| b.checked_add(span).and_then(|e| d.get(b..=e))));
+        let Some([Some(c0), Some(c1), Some(c2), Some(c3)]) = cells else {
+            // Not reached: the cells are clamped inside the volume.
+            let fl = f.map(|v| v.to_array());
+            return Vec4::from_array(std::array::from_fn(|l| {
+                cell(d, base[l], self.corner, [fl[0][l], fl[1][l], fl[2][l]])
+            }));
+        };
+        let corner = |k: usize| -> Vec4 {
+            debug_assert!(k < c0.len());
+            // SAFETY: every `k` below is a sum of some of `ox`, `oy` and `oz`, whose sum
+            // `span` did not overflow, so `k <= span`, and each cell slice holds `span + 1`
+            // values. A bounds check per corner made sampling about a tenth slower.
+            unsafe {
+                Vec4::new(
+                    (*c0.get_unchecked(k)).into(),
+                    (*c1.get_unchecked(k)).into(),
+                    (*c2.get_unchecked(k)).into(),
+                    (*c3.get_unchecked(k)).into(),
+                )
+            }
+        };
+        let (yz, zx, yx) = (oz + oy, oz + ox, oy + ox);
+        interpolate([0, ox, oy, yx, oz, zx, yz, yz + ox].map(corner), f)
     }
 
     /// World-space gradient by central differences of the interpolated field, one voxel apart.
@@ -281,6 +311,23 @@ where
     let c0 = c00 + (c10 - c00) * f[1];
     let c1 = c01 + (c11 - c01) * f[1];
     c0 + (c1 - c0) * f[2]
+}
+
+/// `x` truncated to integers, for lanes in `0 ..= 2^24` (see [`Sampler::wide`]): one
+/// conversion, where glam converts lane by lane with Rust's saturating casts.
+#[inline(always)]
+fn truncate(x: Vec4) -> glam::IVec4 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        // SAFETY: SSE2 is part of x86-64's baseline, and any 128 bits are four valid `i32`.
+        let v: [i32; 4] =
+            unsafe { std::mem::transmute(std::arch::x86_64::_mm_cvttps_epi32(x.into())) };
+        glam::IVec4::from_array(v)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        x.as_ivec4()
+    }
 }
 
 #[cfg(test)]
@@ -384,6 +431,19 @@ mod tests {
                 Scalars::F32(u[..nx * ny].iter().map(|&v| v as f32 * 0.37).collect()),
             )
             .unwrap(),
+            Volume::new(
+                [nx, ny, nz],
+                [0.8, 1.0, 1.3],
+                Scalars::I16(u.iter().map(|&v| v as i16 - 2000).collect()),
+            )
+            .unwrap(),
+            // One voxel thick along x: the cells' x corners are the same voxel.
+            Volume::new(
+                [1, ny, nz],
+                [1.0, 1.0, 1.0],
+                Scalars::U8(u[..ny * nz].iter().map(|&v| v as u8).collect()),
+            )
+            .unwrap(),
         ];
         for v in &vols {
             let s = Sampler::new(v, Some(0.61)).unwrap();
@@ -410,7 +470,7 @@ mod tests {
                 }
                 n += out.len();
             }
-            assert!(n > 1000, "{n}");
+            assert!(n > 500, "{n}");
         }
     }
 }
