@@ -926,18 +926,30 @@ impl LazyShading<'_> {
             return;
         };
         let mut ray = None;
-        for (j, slot) in slots.iter().enumerate() {
-            if slot.load(Relaxed) == LazyShades::EMPTY {
-                let ray =
-                    ray.get_or_insert_with(|| self.view.ray(pixel as u32 % w, pixel as u32 / w));
-                let at = seg.first + (from + j) as i64;
-                let g = self.sampler.gradient(self.sampler.position(ray, at));
+        let mut grads = Vec::new();
+        let mut j = 0;
+        while j < slots.len() {
+            if slots[j].load(Relaxed) != LazyShades::EMPTY {
+                j += 1;
+                continue;
+            }
+            // A run of empty slots, shaded four samples at a time.
+            let end = slots[j..]
+                .iter()
+                .position(|s| s.load(Relaxed) != LazyShades::EMPTY)
+                .map_or(slots.len(), |n| j + n);
+            let ray = ray.get_or_insert_with(|| self.view.ray(pixel as u32 % w, pixel as u32 / w));
+            grads.clear();
+            self.sampler
+                .gradients(ray, seg.first + (from + j) as i64, end - j, &mut grads);
+            for (slot, &g) in slots[j..end].iter().zip(&grads) {
                 let (d, s) = self.shader.factors(g);
                 slot.store(
                     ((unit_to_u8(d) as u16) << 8) | unit_to_u8(s) as u16,
                     Relaxed,
                 );
             }
+            j = end;
         }
     }
 }

@@ -214,6 +214,7 @@ pub(crate) fn sample_rows<R: Send>(
             let mut vals = Vec::new();
             let mut q = Vec::new();
             let (mut dif, mut spec) = (Vec::new(), Vec::new());
+            let mut grads = Vec::new();
             let dom = sampler.domain();
             for x in 0..view.width {
                 let ray = view.ray(x, y);
@@ -226,9 +227,10 @@ pub(crate) fn sample_rows<R: Send>(
                 let shades = shader.as_ref().map(|sh| {
                     dif.clear();
                     spec.clear();
-                    for k in 0..span.count as i64 {
-                        let (d, s) =
-                            sh.factors(sampler.gradient(sampler.position(&ray, span.first + k)));
+                    grads.clear();
+                    sampler.gradients(&ray, span.first, span.count as usize, &mut grads);
+                    for &g in &grads {
+                        let (d, s) = sh.factors(g);
                         dif.push(unit_to_u8(d));
                         spec.push(unit_to_u8(s));
                     }

@@ -240,6 +240,102 @@ impl<'a> Sampler<'a> {
         interpolate([0, ox, oy, yx, oz, zx, yz, yz + ox].map(corner), f)
     }
 
+    /// Appends the gradients ([`Self::gradient`]) at samples `first .. first + count` of the
+    /// ray's lattice to `out`, four at a time where their cells allow, to the bit as one at
+    /// a time. Shading a run image as it is built spends most of its time here.
+    pub fn gradients(&self, ray: &Ray, first: i64, count: usize, out: &mut Vec<Vec3>) {
+        out.reserve(count);
+        let n = count as i64;
+        let mut k = 0;
+        while self.wide && k + 4 <= n {
+            let g = match self.vol.scalars() {
+                Scalars::U8(d) => self.gradient4(d, ray, first + k),
+                Scalars::U16(d) => self.gradient4(d, ray, first + k),
+                Scalars::I16(d) => self.gradient4(d, ray, first + k),
+                Scalars::F32(d) => self.gradient4(d, ray, first + k),
+            };
+            out.extend(g);
+            k += 4;
+        }
+        for k in k..n {
+            out.push(self.gradient(self.position(ray, first + k)));
+        }
+    }
+
+    /// Gradients at samples `k..k + 4`: where all four are inside (see
+    /// [`Self::differences`]), their six cells each are blended four at a time, their
+    /// corners read as in [`Self::trilinear4`].
+    #[inline(always)]
+    fn gradient4<T: Copy + Into<f32>>(&self, d: &[T], ray: &Ray, k: i64) -> [Vec3; 4] {
+        let t = Vec4::new(k as f32, (k + 1) as f32, (k + 2) as f32, (k + 3) as f32) * self.step;
+        let p: [Vec4; 3] = std::array::from_fn(|a| {
+            (Vec4::splat(ray.origin[a]) + Vec4::splat(ray.dir[a]) * t) * self.inv_spacing[a]
+        });
+        let inside = (0..3).all(|a| {
+            p[a].cmpge(Vec4::ONE).all()
+                && (p[a] + Vec4::splat(2.0))
+                    .cmple(Vec4::splat(self.hi[a]))
+                    .all()
+        });
+        let [sx, sy, sz] = self.stride;
+        // One slice per sample holding all six cells: from `sz` before its first corner to
+        // the far corner of the cell `sz` after it.
+        let reach = sz.checked_mul(2).and_then(|r| r.checked_add(sx + sy + sz));
+        let windows = (inside && reach.is_some()).then(|| {
+            let mut base = [0usize; 4];
+            let mut f = [Vec4::ZERO; 3];
+            for (a, fa) in f.iter_mut().enumerate() {
+                // Inside, 1 <= p < 2^24: truncation is `as usize`.
+                let i = truncate(p[a]);
+                *fa = p[a] - i.as_vec4();
+                for (b, i) in base.iter_mut().zip(i.to_array()) {
+                    *b += i as usize * self.stride[a];
+                }
+            }
+            let w = base.map(|b| {
+                let lo = b.checked_sub(sz)?;
+                d.get(lo..=lo.checked_add(reach?)?)
+            });
+            (w, f)
+        });
+        let Some(([Some(c0), Some(c1), Some(c2), Some(c3)], f)) = windows else {
+            let v = std::array::from_fn::<_, 4, _>(|l| {
+                self.gradient(Vec3::new(
+                    p[0].to_array()[l],
+                    p[1].to_array()[l],
+                    p[2].to_array()[l],
+                ))
+            });
+            return v;
+        };
+        let corner = |k: usize| -> Vec4 {
+            debug_assert!(k < c0.len());
+            // SAFETY: every `k` below is `sz` plus or minus one stride plus a sum of some
+            // strides, at most `2 sz + sx + sy + sz` (`reach`, which did not overflow), and
+            // each slice holds `reach + 1` values.
+            unsafe {
+                Vec4::new(
+                    (*c0.get_unchecked(k)).into(),
+                    (*c1.get_unchecked(k)).into(),
+                    (*c2.get_unchecked(k)).into(),
+                    (*c3.get_unchecked(k)).into(),
+                )
+            }
+        };
+        let cell = |o: usize| {
+            interpolate(
+                [0, sx, sy, sy + sx, sz, sz + sx, sz + sy, sz + sy + sx].map(|c| corner(o + c)),
+                f,
+            )
+        };
+        let gx = cell(sz + sx) - cell(sz - sx);
+        let gy = cell(sz + sy) - cell(sz - sy);
+        let gz = cell(2 * sz) - cell(0);
+        let two = 2.0 * self.spacing;
+        let (gx, gy, gz) = (gx.to_array(), gy.to_array(), gz.to_array());
+        std::array::from_fn(|l| Vec3::new(gx[l], gy[l], gz[l]) / two)
+    }
+
     /// World-space gradient by central differences of the interpolated field, one voxel apart.
     pub fn gradient(&self, p: Vec3) -> Vec3 {
         let g = match self.vol.scalars() {
@@ -471,6 +567,60 @@ mod tests {
                 n += out.len();
             }
             assert!(n > 500, "{n}");
+        }
+    }
+
+    #[test]
+    fn gradients_four_at_a_time_equal_one_at_a_time() {
+        // Shaded run images shade from `gradients`, the direct ray caster from `gradient`.
+        let (nx, ny, nz) = (12usize, 10usize, 9usize);
+        let u = noise(nx * ny * nz, 4093);
+        let vols = [
+            Volume::new([nx, ny, nz], [1.0, 0.7, 1.9], Scalars::U16(u.clone())).unwrap(),
+            Volume::new(
+                [nx, ny, nz],
+                [1.0, 1.0, 1.0],
+                Scalars::U8(u.iter().map(|&v| v as u8).collect()),
+            )
+            .unwrap(),
+            Volume::new(
+                [nx, ny, nz],
+                [0.8, 1.0, 1.3],
+                Scalars::I16(u.iter().map(|&v| v as i16 - 2000).collect()),
+            )
+            .unwrap(),
+            Volume::new(
+                [nx, ny, nz],
+                [1.0, 1.2, 1.0],
+                Scalars::F32(u.iter().map(|&v| v as f32 * 0.37).collect()),
+            )
+            .unwrap(),
+        ];
+        for v in &vols {
+            let s = Sampler::new(v, Some(0.43)).unwrap();
+            let (mut n, mut wide) = (0, 0);
+            for k in 0..300u32 {
+                let a = k as f32 * 0.731;
+                let b = k as f32 * 0.377;
+                let dir = Vec3::new(a.cos() * b.cos(), a.sin() * b.cos(), b.sin()).normalize();
+                let c = Vec3::from(v.extent()) * 0.5;
+                let origin = c - dir * 20.0 + Vec3::new(a.sin(), b.cos(), 0.3) * 1.5;
+                let ray = Ray { origin, dir };
+                let span = s.span(&ray);
+                let mut out = Vec::new();
+                s.gradients(&ray, span.first, span.count as usize, &mut out);
+                assert_eq!(out.len(), span.count as usize);
+                for (j, &got) in out.iter().enumerate() {
+                    let p = s.position(&ray, span.first + j as i64);
+                    let want = s.gradient(p);
+                    for a in 0..3 {
+                        assert_eq!(got[a].to_bits(), want[a].to_bits(), "ray {k} sample {j}");
+                    }
+                    wide += usize::from((0..3).all(|a| p[a] >= 1.0 && p[a] + 2.0 <= s.hi[a]));
+                }
+                n += out.len();
+            }
+            assert!(n > 1000 && wide > n / 4, "{n} {wide}");
         }
     }
 }
