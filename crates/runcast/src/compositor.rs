@@ -8,6 +8,7 @@ use crate::sampler::Sampler;
 use crate::shading::{Lighting, Shader, shade};
 use crate::transfer::Lut;
 use crate::volume::Volume;
+use glam::Vec3;
 use rayon::prelude::*;
 
 /// Default opacity at which a ray stops.
@@ -210,15 +211,12 @@ impl<'a> DirectRenderer<'a> {
         let mut acc = Accum::default();
         let ert = self.settings.ert;
         let l = self.settings.shading.as_ref();
-        for k in 0..span.count as i64 {
-            let p = s.position(&ray, span.first + k);
-            if empty[blocks.index(p.into())] {
-                continue;
-            }
-            let q = dom.quantise(s.value_at(p) * scale + offset);
+        // Adds the sample at `p` of value `v` (data units); true once the ray is opaque.
+        let add = |acc: &mut Accum, p: Vec3, v: f32| -> bool {
+            let q = dom.quantise(v * scale + offset);
             let mut e = lut.get(q);
             if e[3] <= 0.0 {
-                continue;
+                return false;
             }
             if let (Some(sh), Some(l)) = (&self.shader, l) {
                 let (d, sp) = sh.factors(s.gradient(p));
@@ -232,7 +230,30 @@ impl<'a> DirectRenderer<'a> {
                 );
             }
             acc.add(e);
-            if acc.alpha() >= ert {
+            acc.alpha() >= ert
+        };
+        let n = span.count as i64;
+        let mut k = 0;
+        // Four samples at a time, as a run image is built; samples in empty blocks are
+        // interpolated only when a sample beside them is not.
+        while s.wide() && k + 4 <= n {
+            let at = span.first + k;
+            k += 4;
+            let ps = s.positions4(&ray, at);
+            let skip = ps.map(|p| empty[blocks.index(p.into())]);
+            if skip == [true; 4] {
+                continue;
+            }
+            let vs = s.values4(&ray, at).to_array();
+            for ((&p, &v), skip) in ps.iter().zip(&vs).zip(skip) {
+                if !skip && add(&mut acc, p, v) {
+                    return acc.rgba();
+                }
+            }
+        }
+        for k in k..n {
+            let p = s.position(&ray, span.first + k);
+            if !empty[blocks.index(p.into())] && add(&mut acc, p, s.value_at(p)) {
                 break;
             }
         }

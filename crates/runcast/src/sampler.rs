@@ -240,6 +240,40 @@ impl<'a> Sampler<'a> {
         interpolate([0, ox, oy, yx, oz, zx, yz, yz + ox].map(corner), f)
     }
 
+    /// Whether the four-at-a-time calls ([`Self::positions4`], [`Self::values4`],
+    /// [`Self::gradients`]) take their vector path on this volume.
+    pub fn wide(&self) -> bool {
+        self.wide
+    }
+
+    /// [`Self::position`] of samples `k..k + 4`, computed as [`Self::values4`] computes them.
+    #[inline(always)]
+    pub fn positions4(&self, ray: &Ray, k: i64) -> [Vec3; 4] {
+        let t = Vec4::new(k as f32, (k + 1) as f32, (k + 2) as f32, (k + 3) as f32) * self.step;
+        let p: [[f32; 4]; 3] = std::array::from_fn(|a| {
+            ((Vec4::splat(ray.origin[a]) + Vec4::splat(ray.dir[a]) * t) * self.inv_spacing[a])
+                .to_array()
+        });
+        std::array::from_fn(|l| Vec3::new(p[0][l], p[1][l], p[2][l]))
+    }
+
+    /// [`Self::value_at`] at samples `k..k + 4` of the ray's lattice, in data units, to the
+    /// bit (one at a time where [`Self::wide`] is false).
+    #[inline]
+    pub fn values4(&self, ray: &Ray, k: i64) -> Vec4 {
+        if !self.wide {
+            return Vec4::from_array(std::array::from_fn(|l| {
+                self.value_at(self.position(ray, k + l as i64))
+            }));
+        }
+        match self.vol.scalars() {
+            Scalars::U8(d) => self.trilinear4(d, ray, k),
+            Scalars::U16(d) => self.trilinear4(d, ray, k),
+            Scalars::I16(d) => self.trilinear4(d, ray, k),
+            Scalars::F32(d) => self.trilinear4(d, ray, k),
+        }
+    }
+
     /// Appends the gradients ([`Self::gradient`]) at samples `first .. first + count` of the
     /// ray's lattice to `out`, four at a time where their cells allow, to the bit as one at
     /// a time. Shading a run image as it is built spends most of its time here.
@@ -563,6 +597,23 @@ mod tests {
                         _ => want,
                     };
                     assert_eq!(got.to_bits(), want.to_bits(), "ray {k} sample {j}");
+                }
+                // The direct ray caster's calls, four at a time.
+                for j in (0..span.count as i64).step_by(4) {
+                    let at = span.first + j;
+                    let (ps, vs) = (s.positions4(&ray, at), s.values4(&ray, at).to_array());
+                    for l in 0..4 {
+                        let p = s.position(&ray, at + l as i64);
+                        assert_eq!(
+                            ps[l].to_array().map(f32::to_bits),
+                            p.to_array().map(f32::to_bits)
+                        );
+                        assert_eq!(
+                            vs[l].to_bits(),
+                            s.value_at(p).to_bits(),
+                            "ray {k} sample {j}+{l}"
+                        );
+                    }
                 }
                 n += out.len();
             }
