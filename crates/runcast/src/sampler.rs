@@ -211,31 +211,18 @@ impl<'a> Sampler<'a> {
             }
         }
         let [ox, oy, oz] = self.corner;
-        let cells = ox
+        let quad = ox
             .checked_add(oy)
             .and_then(|s| s.checked_add(oz))
-            .map(|span| base.map(|b| b.checked_add(span).and_then(|e| d.get(b..=e))));
-        let Some([Some(c0), Some(c1), Some(c2), Some(c3)]) = cells else {
+            .and_then(|span| Quad::new(d, base, span));
+        let Some(quad) = quad else {
             // Not reached: the cells are clamped inside the volume.
             let fl = f.map(|v| v.to_array());
             return Vec4::from_array(std::array::from_fn(|l| {
                 cell(d, base[l], self.corner, [fl[0][l], fl[1][l], fl[2][l]])
             }));
         };
-        let corner = |k: usize| -> Vec4 {
-            debug_assert!(k < c0.len());
-            // SAFETY: every `k` below is a sum of some of `ox`, `oy` and `oz`, whose sum
-            // `span` did not overflow, so `k <= span`, and each cell slice holds `span + 1`
-            // values. A bounds check per corner made sampling about a tenth slower.
-            unsafe {
-                Vec4::new(
-                    (*c0.get_unchecked(k)).into(),
-                    (*c1.get_unchecked(k)).into(),
-                    (*c2.get_unchecked(k)).into(),
-                    (*c3.get_unchecked(k)).into(),
-                )
-            }
-        };
+        let corner = |k: usize| quad.corner(k);
         let (yz, zx, yx) = (oz + oy, oz + ox, oy + ox);
         interpolate([0, ox, oy, yx, oz, zx, yz, yz + ox].map(corner), f)
     }
@@ -326,36 +313,23 @@ impl<'a> Sampler<'a> {
                     *b += i as usize * self.stride[a];
                 }
             }
-            let w = base.map(|b| {
-                let lo = b.checked_sub(sz)?;
-                d.get(lo..=lo.checked_add(reach?)?)
-            });
-            (w, f)
+            let lo = base.map(|b| b.checked_sub(sz));
+            let quad = match (lo, reach) {
+                ([Some(a), Some(b), Some(c), Some(e)], Some(r)) => Quad::new(d, [a, b, c, e], r),
+                _ => None,
+            };
+            quad.map(|q| (q, f))
         });
-        let Some(([Some(c0), Some(c1), Some(c2), Some(c3)], f)) = windows else {
-            let v = std::array::from_fn::<_, 4, _>(|l| {
+        let Some((quad, f)) = windows.flatten() else {
+            return std::array::from_fn(|l| {
                 self.gradient(Vec3::new(
                     p[0].to_array()[l],
                     p[1].to_array()[l],
                     p[2].to_array()[l],
                 ))
             });
-            return v;
         };
-        let corner = |k: usize| -> Vec4 {
-            debug_assert!(k < c0.len());
-            // SAFETY: every `k` below is `sz` plus or minus one stride plus a sum of some
-            // strides, at most `2 sz + sx + sy + sz` (`reach`, which did not overflow), and
-            // each slice holds `reach + 1` values.
-            unsafe {
-                Vec4::new(
-                    (*c0.get_unchecked(k)).into(),
-                    (*c1.get_unchecked(k)).into(),
-                    (*c2.get_unchecked(k)).into(),
-                    (*c3.get_unchecked(k)).into(),
-                )
-            }
-        };
+        let corner = |k: usize| quad.corner(k);
         let cell = |o: usize| {
             interpolate(
                 [0, sx, sy, sy + sx, sz, sz + sx, sz + sy, sz + sy + sx].map(|c| corner(o + c)),
@@ -441,6 +415,45 @@ where
     let c0 = c00 + (c10 - c00) * f[1];
     let c1 = c01 + (c11 - c01) * f[1];
     c0 + (c1 - c0) * f[2]
+}
+
+/// Four stretches of a volume (each sample's cell, or all six cells of its gradient), read
+/// one value of all four at a time.
+struct Quad<'a, T> {
+    c: [&'a [T]; 4],
+    /// Each stretch holds `span + 1` values.
+    span: usize,
+}
+
+impl<'a, T: Copy + Into<f32>> Quad<'a, T> {
+    /// The stretches of `span + 1` values from each of `starts`, if they all lie in `d`.
+    #[inline(always)]
+    fn new(d: &'a [T], starts: [usize; 4], span: usize) -> Option<Self> {
+        let [a, b, c, e] = starts.map(|s| s.checked_add(span).and_then(|e| d.get(s..=e)));
+        Some(Quad {
+            c: [a?, b?, c?, e?],
+            span,
+        })
+    }
+
+    /// Value `k` (at most `span`) of each stretch, as one vector. For integer voxels the
+    /// compiler builds it in an integer register and converts the four at once.
+    #[inline(always)]
+    fn corner(&self, k: usize) -> Vec4 {
+        debug_assert!(k <= self.span);
+        let k = k.min(self.span);
+        let [a, b, c, e] = self.c;
+        // SAFETY: each stretch holds `span + 1` values (`new`) and `k <= span`. Checked
+        // reads, a branch per corner, made sampling about a tenth slower.
+        unsafe {
+            Vec4::new(
+                (*a.get_unchecked(k)).into(),
+                (*b.get_unchecked(k)).into(),
+                (*c.get_unchecked(k)).into(),
+                (*e.get_unchecked(k)).into(),
+            )
+        }
+    }
 }
 
 /// `x` truncated to integers, for lanes in `0 ..= 2^24` (see [`Sampler::wide`]): one
@@ -541,51 +554,81 @@ mod tests {
         assert!((out[0] - (1.0 + 5.0 + 50.0)).abs() < 1e-4);
     }
 
+    /// Noisy volumes of every voxel type, `n` voxels a side but for `flat` (one voxel thick
+    /// along z) and `thin` (along x).
+    fn typed_volumes([nx, ny, nz]: [usize; 3]) -> Vec<(&'static str, Volume)> {
+        let u = noise(nx * ny * nz, 4093);
+        let v = |dims, sp, s| Volume::new(dims, sp, s).unwrap();
+        vec![
+            (
+                "u16",
+                v([nx, ny, nz], [1.0, 0.7, 1.9], Scalars::U16(u.clone())),
+            ),
+            (
+                "u8",
+                v(
+                    [nx, ny, nz],
+                    [1.0; 3],
+                    Scalars::U8(u.iter().map(|&v| v as u8).collect()),
+                ),
+            ),
+            (
+                "i16",
+                v(
+                    [nx, ny, nz],
+                    [0.8, 1.0, 1.3],
+                    Scalars::I16(u.iter().map(|&v| v as i16 - 2000).collect()),
+                ),
+            ),
+            (
+                "f32",
+                v(
+                    [nx, ny, nz],
+                    [1.0, 1.2, 1.0],
+                    Scalars::F32(u.iter().map(|&v| v as f32 * 0.37).collect()),
+                ),
+            ),
+            (
+                "flat",
+                v(
+                    [nx, ny, 1],
+                    [1.0; 3],
+                    Scalars::F32(u[..nx * ny].iter().map(|&v| v as f32 * 0.37).collect()),
+                ),
+            ),
+            // The cells' x corners are the same voxel.
+            (
+                "thin",
+                v(
+                    [1, ny, nz],
+                    [1.0; 3],
+                    Scalars::U8(u[..ny * nz].iter().map(|&v| v as u8).collect()),
+                ),
+            ),
+        ]
+    }
+
+    /// 300 rays through the volume from all around it, with their spans.
+    fn test_rays(s: &Sampler<'_>) -> impl Iterator<Item = (Ray, Span)> {
+        let c = Vec3::from(s.volume().extent()) * 0.5;
+        (0..300u32).map(move |k| {
+            let a = k as f32 * 0.731;
+            let b = k as f32 * 0.377;
+            let dir = Vec3::new(a.cos() * b.cos(), a.sin() * b.cos(), b.sin()).normalize();
+            let origin = c - dir * 20.0 + Vec3::new(a.sin(), b.cos(), 0.3) * 1.5;
+            let ray = Ray { origin, dir };
+            (ray, s.span(&ray))
+        })
+    }
+
     #[test]
     fn four_at_a_time_equals_one_at_a_time() {
         // Samples four at a time must be bit-identical to `value_at` at each sample's
         // position: every strategy and the direct ray caster rely on seeing the same samples.
-        let (nx, ny, nz) = (11usize, 9usize, 7usize);
-        let u = noise(nx * ny * nz, 4093);
-        let vols = [
-            Volume::new([nx, ny, nz], [1.0, 0.7, 1.9], Scalars::U16(u.clone())).unwrap(),
-            Volume::new(
-                [nx, ny, nz],
-                [1.0, 1.0, 1.0],
-                Scalars::U8(u.iter().map(|&v| v as u8).collect()),
-            )
-            .unwrap(),
-            Volume::new(
-                [nx, ny, 1],
-                [1.0, 1.0, 1.0],
-                Scalars::F32(u[..nx * ny].iter().map(|&v| v as f32 * 0.37).collect()),
-            )
-            .unwrap(),
-            Volume::new(
-                [nx, ny, nz],
-                [0.8, 1.0, 1.3],
-                Scalars::I16(u.iter().map(|&v| v as i16 - 2000).collect()),
-            )
-            .unwrap(),
-            // One voxel thick along x: the cells' x corners are the same voxel.
-            Volume::new(
-                [1, ny, nz],
-                [1.0, 1.0, 1.0],
-                Scalars::U8(u[..ny * nz].iter().map(|&v| v as u8).collect()),
-            )
-            .unwrap(),
-        ];
-        for v in &vols {
-            let s = Sampler::new(v, Some(0.61)).unwrap();
+        for (name, v) in typed_volumes([11, 9, 7]) {
+            let s = Sampler::new(&v, Some(0.61)).unwrap();
             let mut n = 0;
-            for k in 0..300u32 {
-                let a = k as f32 * 0.731;
-                let b = k as f32 * 0.377;
-                let dir = Vec3::new(a.cos() * b.cos(), a.sin() * b.cos(), b.sin()).normalize();
-                let c = Vec3::from(v.extent()) * 0.5;
-                let origin = c - dir * 20.0 + Vec3::new(a.sin(), b.cos(), 0.3) * 1.5;
-                let ray = Ray { origin, dir };
-                let span = s.span(&ray);
+            for (k, (ray, span)) in test_rays(&s).enumerate() {
                 let mut out = Vec::new();
                 s.samples(&ray, span, &mut out);
                 assert_eq!(out.len(), span.count as usize);
@@ -596,7 +639,7 @@ mod tests {
                         Scalars::F32(_) => want * s.domain.scale as f32 + s.domain.offset as f32,
                         _ => want,
                     };
-                    assert_eq!(got.to_bits(), want.to_bits(), "ray {k} sample {j}");
+                    assert_eq!(got.to_bits(), want.to_bits(), "{name} ray {k} sample {j}");
                 }
                 // The direct ray caster's calls, four at a time.
                 for j in (0..span.count as i64).step_by(4) {
@@ -611,53 +654,23 @@ mod tests {
                         assert_eq!(
                             vs[l].to_bits(),
                             s.value_at(p).to_bits(),
-                            "ray {k} sample {j}+{l}"
+                            "{name} ray {k} sample {j}+{l}"
                         );
                     }
                 }
                 n += out.len();
             }
-            assert!(n > 500, "{n}");
+            assert!(n > 500, "{name}: {n}");
         }
     }
 
     #[test]
     fn gradients_four_at_a_time_equal_one_at_a_time() {
         // Shaded run images shade from `gradients`, the direct ray caster from `gradient`.
-        let (nx, ny, nz) = (12usize, 10usize, 9usize);
-        let u = noise(nx * ny * nz, 4093);
-        let vols = [
-            Volume::new([nx, ny, nz], [1.0, 0.7, 1.9], Scalars::U16(u.clone())).unwrap(),
-            Volume::new(
-                [nx, ny, nz],
-                [1.0, 1.0, 1.0],
-                Scalars::U8(u.iter().map(|&v| v as u8).collect()),
-            )
-            .unwrap(),
-            Volume::new(
-                [nx, ny, nz],
-                [0.8, 1.0, 1.3],
-                Scalars::I16(u.iter().map(|&v| v as i16 - 2000).collect()),
-            )
-            .unwrap(),
-            Volume::new(
-                [nx, ny, nz],
-                [1.0, 1.2, 1.0],
-                Scalars::F32(u.iter().map(|&v| v as f32 * 0.37).collect()),
-            )
-            .unwrap(),
-        ];
-        for v in &vols {
-            let s = Sampler::new(v, Some(0.43)).unwrap();
+        for (name, v) in typed_volumes([12, 10, 9]) {
+            let s = Sampler::new(&v, Some(0.43)).unwrap();
             let (mut n, mut wide) = (0, 0);
-            for k in 0..300u32 {
-                let a = k as f32 * 0.731;
-                let b = k as f32 * 0.377;
-                let dir = Vec3::new(a.cos() * b.cos(), a.sin() * b.cos(), b.sin()).normalize();
-                let c = Vec3::from(v.extent()) * 0.5;
-                let origin = c - dir * 20.0 + Vec3::new(a.sin(), b.cos(), 0.3) * 1.5;
-                let ray = Ray { origin, dir };
-                let span = s.span(&ray);
+            for (k, (ray, span)) in test_rays(&s).enumerate() {
                 let mut out = Vec::new();
                 s.gradients(&ray, span.first, span.count as usize, &mut out);
                 assert_eq!(out.len(), span.count as usize);
@@ -665,13 +678,19 @@ mod tests {
                     let p = s.position(&ray, span.first + j as i64);
                     let want = s.gradient(p);
                     for a in 0..3 {
-                        assert_eq!(got[a].to_bits(), want[a].to_bits(), "ray {k} sample {j}");
+                        assert_eq!(
+                            got[a].to_bits(),
+                            want[a].to_bits(),
+                            "{name} ray {k} sample {j}"
+                        );
                     }
                     wide += usize::from((0..3).all(|a| p[a] >= 1.0 && p[a] + 2.0 <= s.hi[a]));
                 }
                 n += out.len();
             }
-            assert!(n > 1000 && wide > n / 4, "{n} {wide}");
+            // Flat and thin volumes have no inside: every gradient takes the scalar path.
+            let flat = v.dims().contains(&1);
+            assert!(n > 500 && (flat || wide > n / 4), "{name}: {n} {wide}");
         }
     }
 }
