@@ -195,13 +195,11 @@ impl<'a> Sampler<'a> {
     /// voxels and converts at once; the blend is then seven vector steps for four samples.
     #[inline(always)]
     fn trilinear4<T: Copy + Into<f32>>(&self, d: &[T], ray: &Ray, k: i64) -> Vec4 {
-        let t = Vec4::new(k as f32, (k + 1) as f32, (k + 2) as f32, (k + 3) as f32) * self.step;
+        let p = self.axes4(ray, k);
         let mut base = [0usize; 4];
         let mut f = [Vec4::ZERO; 3];
         for (a, fa) in f.iter_mut().enumerate() {
-            let p =
-                (Vec4::splat(ray.origin[a]) + Vec4::splat(ray.dir[a]) * t) * self.inv_spacing[a];
-            let x = p.max(Vec4::ZERO).min(Vec4::splat(self.hi[a]));
+            let x = p[a].max(Vec4::ZERO).min(Vec4::splat(self.hi[a]));
             // x ≥ 0 and the last cell an integer: truncating x clamped to it is the clamped
             // truncation, in one vector conversion each way.
             let i0 = truncate(x.min(Vec4::splat(self.last_cell[a] as f32)));
@@ -233,15 +231,20 @@ impl<'a> Sampler<'a> {
         self.wide
     }
 
-    /// [`Self::position`] of samples `k..k + 4`, computed as [`Self::values4`] computes them.
+    /// [`Self::position`] of samples `k..k + 4`, as the four-at-a-time calls compute them.
     #[inline(always)]
     pub fn positions4(&self, ray: &Ray, k: i64) -> [Vec3; 4] {
+        by_lane(self.axes4(ray, k))
+    }
+
+    /// The index-space positions of samples `k..k + 4`, an axis to a vector: lane by lane the
+    /// arithmetic of [`Self::position`].
+    #[inline(always)]
+    fn axes4(&self, ray: &Ray, k: i64) -> [Vec4; 3] {
         let t = Vec4::new(k as f32, (k + 1) as f32, (k + 2) as f32, (k + 3) as f32) * self.step;
-        let p: [[f32; 4]; 3] = std::array::from_fn(|a| {
-            ((Vec4::splat(ray.origin[a]) + Vec4::splat(ray.dir[a]) * t) * self.inv_spacing[a])
-                .to_array()
-        });
-        std::array::from_fn(|l| Vec3::new(p[0][l], p[1][l], p[2][l]))
+        std::array::from_fn(|a| {
+            (Vec4::splat(ray.origin[a]) + Vec4::splat(ray.dir[a]) * t) * self.inv_spacing[a]
+        })
     }
 
     /// [`Self::value_at`] at samples `k..k + 4` of the ray's lattice, in data units, to the
@@ -288,10 +291,7 @@ impl<'a> Sampler<'a> {
     /// corners read as in [`Self::trilinear4`].
     #[inline(always)]
     fn gradient4<T: Copy + Into<f32>>(&self, d: &[T], ray: &Ray, k: i64) -> [Vec3; 4] {
-        let t = Vec4::new(k as f32, (k + 1) as f32, (k + 2) as f32, (k + 3) as f32) * self.step;
-        let p: [Vec4; 3] = std::array::from_fn(|a| {
-            (Vec4::splat(ray.origin[a]) + Vec4::splat(ray.dir[a]) * t) * self.inv_spacing[a]
-        });
+        let p = self.axes4(ray, k);
         let inside = (0..3).all(|a| {
             p[a].cmpge(Vec4::ONE).all()
                 && (p[a] + Vec4::splat(2.0))
@@ -321,13 +321,7 @@ impl<'a> Sampler<'a> {
             quad.map(|q| (q, f))
         });
         let Some((quad, f)) = windows.flatten() else {
-            return std::array::from_fn(|l| {
-                self.gradient(Vec3::new(
-                    p[0].to_array()[l],
-                    p[1].to_array()[l],
-                    p[2].to_array()[l],
-                ))
-            });
+            return by_lane(p).map(|p| self.gradient(p));
         };
         let corner = |k: usize| quad.corner(k);
         let cell = |o: usize| {
@@ -340,8 +334,7 @@ impl<'a> Sampler<'a> {
         let gy = cell(sz + sy) - cell(sz - sy);
         let gz = cell(2 * sz) - cell(0);
         let two = 2.0 * self.spacing;
-        let (gx, gy, gz) = (gx.to_array(), gy.to_array(), gz.to_array());
-        std::array::from_fn(|l| Vec3::new(gx[l], gy[l], gz[l]) / two)
+        by_lane([gx, gy, gz]).map(|g| g / two)
     }
 
     /// World-space gradient by central differences of the interpolated field, one voxel apart.
@@ -415,6 +408,13 @@ where
     let c0 = c00 + (c10 - c00) * f[1];
     let c1 = c01 + (c11 - c01) * f[1];
     c0 + (c1 - c0) * f[2]
+}
+
+/// Four 3-vectors from their x, y and z lanes.
+#[inline(always)]
+fn by_lane(v: [Vec4; 3]) -> [Vec3; 4] {
+    let [x, y, z] = v.map(|a| a.to_array());
+    std::array::from_fn(|l| Vec3::new(x[l], y[l], z[l]))
 }
 
 /// Four stretches of a volume (each sample's cell, or all six cells of its gradient), read
