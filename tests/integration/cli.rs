@@ -194,35 +194,29 @@ fn bench_stops_quietly_when_its_reader_goes_away() {
         assert_eq!(json.exists(), with_json, "{args:?}: {err}");
     }
     // A full disk is an error, not the end of a reader.
-    if let Ok(full) = std::fs::OpenOptions::new().write(true).open("/dev/full") {
-        let out = Command::new(env!("CARGO_BIN_EXE_runcast"))
-            .args(base)
-            .stdout(full)
-            .output()
-            .expect("run runcast");
-        let err = String::from_utf8_lossy(&out.stderr);
-        assert!(
-            !out.status.success() && err.contains("writing the tables"),
-            "{err}"
-        );
-        assert!(!err.contains("panicked"), "{err}");
-    }
+    fails_on_a_full_disk(&base, "writing the tables");
 }
 
 #[test]
 fn info_to_a_full_disk_is_an_error() {
+    fails_on_a_full_disk(&["info", "phantom:marschner-lobb:16"], "writing the volume");
+}
+
+/// `args` with standard output on a full disk: a clear error and a non-zero exit, no panic.
+fn fails_on_a_full_disk(args: &[&str], needle: &str) {
     let Ok(full) = std::fs::OpenOptions::new().write(true).open("/dev/full") else {
         eprintln!("skipping: no /dev/full");
         return;
     };
     let out = Command::new(env!("CARGO_BIN_EXE_runcast"))
-        .args(["info", "phantom:marschner-lobb:16"])
+        .args(args)
         .stdout(full)
         .output()
         .expect("run runcast");
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
-        !out.status.success() && err.contains("writing the volume"),
-        "{err}"
+        !out.status.success() && err.contains(needle),
+        "{args:?}: {err}"
     );
+    assert!(!err.contains("panicked"), "{args:?}: {err}");
 }

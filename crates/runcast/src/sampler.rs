@@ -269,16 +269,27 @@ impl<'a> Sampler<'a> {
     /// a time. Shading a run image as it is built spends most of its time here.
     pub fn gradients(&self, ray: &Ray, first: i64, count: usize, out: &mut Vec<Vec3>) {
         out.reserve(count);
+        match self.vol.scalars() {
+            Scalars::U8(d) => self.fill_gradients(d, ray, first, count, out),
+            Scalars::U16(d) => self.fill_gradients(d, ray, first, count, out),
+            Scalars::I16(d) => self.fill_gradients(d, ray, first, count, out),
+            Scalars::F32(d) => self.fill_gradients(d, ray, first, count, out),
+        }
+    }
+
+    #[inline(always)]
+    fn fill_gradients<T: Copy + Into<f32>>(
+        &self,
+        d: &[T],
+        ray: &Ray,
+        first: i64,
+        count: usize,
+        out: &mut Vec<Vec3>,
+    ) {
         let n = count as i64;
         let mut k = 0;
         while self.wide && k + 4 <= n {
-            let g = match self.vol.scalars() {
-                Scalars::U8(d) => self.gradient4(d, ray, first + k),
-                Scalars::U16(d) => self.gradient4(d, ray, first + k),
-                Scalars::I16(d) => self.gradient4(d, ray, first + k),
-                Scalars::F32(d) => self.gradient4(d, ray, first + k),
-            };
-            out.extend(g);
+            out.extend(self.gradient4(d, ray, first + k));
             k += 4;
         }
         for k in k..n {
