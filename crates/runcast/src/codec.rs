@@ -86,6 +86,17 @@ impl Width {
     pub fn values(self, b: &[u8]) -> impl Iterator<Item = i32> + '_ {
         b.chunks_exact(self.bytes()).map(move |c| self.get(c, 0))
     }
+    /// Appends the values held in `b` (a LIST's bytes), each less `base`, to `out`: one loop
+    /// per width, with no test of the width or bounds check per value.
+    #[inline]
+    pub fn extend_offsets(self, b: &[u8], base: i32, out: &mut Vec<u32>) {
+        let pairs = || b.chunks_exact(2).map(|c| [c[0], c[1]]);
+        match self {
+            Width::U8 => out.extend(b.iter().map(|&v| (v as i32 - base) as u32)),
+            Width::U16 => out.extend(pairs().map(|c| (u16::from_le_bytes(c) as i32 - base) as u32)),
+            Width::I16 => out.extend(pairs().map(|c| (i16::from_le_bytes(c) as i32 - base) as u32)),
+        }
+    }
 }
 
 /// Which fit the encoder makes.
@@ -354,10 +365,11 @@ impl<'a> Runs<'a> {
         Ok(v)
     }
 
-    /// The next run, or `None` at the end. Inlined, with its errors made out of line: every
-    /// build of the exact cache walks every run twice, and as a call it cost more than the
-    /// work.
-    #[inline]
+    /// The next run, or `None` at the end. Always inlined, with its errors made out of line:
+    /// every build of the exact cache walks every run twice, and as a call it cost more than
+    /// the work: `#[inline]` left it a call in the second walk, and inlining it there made the
+    /// CT head's cache build about 15% faster on one thread.
+    #[inline(always)]
     pub fn next_run(&mut self) -> Result<Option<Run<'a>>> {
         let Some(&h) = self.bytes.get(self.pos) else {
             return Ok(None);

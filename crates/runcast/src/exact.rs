@@ -291,15 +291,30 @@ impl<T: PieceId> RowPieces<T> {
 /// on its own line; the buffer is never reallocated, so the alignment holds.
 fn concat<T: PieceId>(parts: Vec<RowPieces<T>>, pad: Option<u32>, shaded: bool) -> Stream {
     let n: usize = parts.iter().map(|p| p.lens.len()).sum();
-    let mut ids: Vec<T> = Vec::with_capacity(parts.iter().map(|p| p.ids.len()).sum::<usize>() + 64);
+    let total: usize = parts.iter().map(|p| p.ids.len()).sum();
+    // Zeroed, the buffer comes as fresh pages that nothing has touched, and the rows are
+    // copied in in parallel: the first touch of each page is a fault, and the faults, more
+    // than the copy, made a serial join 8% of the CT head's cache build on two cores.
+    let mut ids: Vec<T> = vec![T::from_u32(0); total + 64];
     let lead = match pad {
         Some(pad) => {
             let lead = ids.as_ptr().align_offset(64).min(63);
-            ids.resize(lead, T::from_u32(pad));
+            ids[..lead].fill(T::from_u32(pad));
             lead
         }
         None => 0,
     };
+    ids.truncate(lead + total);
+    let mut rows = Vec::with_capacity(parts.len());
+    let mut rest = &mut ids[lead..];
+    for p in &parts {
+        let (row, tail) = rest.split_at_mut(p.ids.len());
+        rows.push(row);
+        rest = tail;
+    }
+    rows.into_par_iter()
+        .zip(parts.par_iter())
+        .for_each(|(row, p)| row.copy_from_slice(&p.ids));
     let mut offsets = Vec::with_capacity(n + 1);
     let mut chunk_off = Vec::with_capacity(n + 1);
     let mut masks = Vec::with_capacity(n);
@@ -311,7 +326,6 @@ fn concat<T: PieceId>(parts: Vec<RowPieces<T>>, pad: Option<u32>, shaded: bool) 
     offsets.push(lead as u64);
     chunk_off.push(0u64);
     for p in parts {
-        ids.extend_from_slice(&p.ids);
         for (&l, &c) in p.lens.iter().zip(&p.chunks) {
             offsets.push(offsets[offsets.len() - 1] + l);
             chunk_off.push(chunk_off[chunk_off.len() - 1] + c);
@@ -678,7 +692,7 @@ impl Assemble<'_> {
                 }
                 // The stream was validated as it was walked: the values are in range.
                 Run::List { bytes, .. } => {
-                    out.extend(vw.values(bytes).map(|v| (v - dmin) as u32));
+                    vw.extend_offsets(bytes, dmin, out);
                 }
             }
         }

@@ -54,43 +54,40 @@ impl Pairs {
     }
 }
 
-/// Every pair by its children, to replace them in rays: each first child's partners in a short
-/// sorted list, behind a one-hash Bloom filter.
+/// Every pair by its children, to replace them in rays: a one-hash Bloom filter in front of
+/// an open-addressed table of the pairs. Most ids pair with nothing, and one read of the
+/// filter, in a core's L1 cache, says so; the rest find their partner in one or two reads.
 pub(super) struct Lookup {
-    /// A bit per hash of a pair's children: most ids pair with nothing, and one L1 read
-    /// says so.
     filter: Vec<u64>,
-    /// The partners of first child `a` are `seconds[starts[a]..starts[a + 1]]`, sorted, with
-    /// the pairs' ids in `ids`.
-    starts: Vec<u32>,
-    seconds: Vec<u16>,
-    ids: Vec<u16>,
+    /// Each slot a pair's children as one key (`a << 16 | b`) in its high 32 bits and its id
+    /// in the low ones, or [`EMPTY`]; probed linearly, at most a quarter full.
+    slots: Vec<u64>,
+    mask: usize,
 }
+
+/// An empty slot: no key is `u32::MAX`, as no id is 65535 and a pair's child at once.
+const EMPTY: u64 = u64::MAX;
 
 impl Lookup {
     fn new(children: &[[u32; 2]], first: u32) -> Self {
-        let space = 1usize << 16;
         let mut filter = vec![0u64; FILTER_BITS / 64];
-        let mut starts = vec![0u32; space + 1];
-        for c in children {
+        let len = (children.len() * 4).next_power_of_two().max(16);
+        let mut slots = vec![EMPTY; len];
+        let mask = len - 1;
+        for (k, c) in children.iter().enumerate() {
             let h = filter_bit(c[0], c[1]);
             filter[h / 64] |= 1 << (h % 64);
-            starts[c[0] as usize + 1] += 1;
+            let key = (c[0] << 16) | c[1];
+            let mut at = slot_of(key) & mask;
+            while slots[at] != EMPTY {
+                at = (at + 1) & mask;
+            }
+            slots[at] = (key as u64) << 32 | (first + k as u32) as u64;
         }
-        for k in 0..space {
-            starts[k + 1] += starts[k];
-        }
-        let mut order: Vec<(u32, u32, u32)> = children
-            .iter()
-            .enumerate()
-            .map(|(k, c)| (c[0], c[1], first + k as u32))
-            .collect();
-        order.sort_unstable();
         Lookup {
             filter,
-            starts,
-            seconds: order.iter().map(|o| o.1 as u16).collect(),
-            ids: order.iter().map(|o| o.2 as u16).collect(),
+            slots,
+            mask,
         }
     }
 
@@ -100,16 +97,19 @@ impl Lookup {
         if self.filter.get(h / 64)? & (1 << (h % 64)) == 0 {
             return None;
         }
-        let s = *self.starts.get(a as usize)? as usize;
-        let e = *self.starts.get(a as usize + 1)? as usize;
-        let list = self.seconds.get(s..e)?;
-        let b = b as u16;
-        let k = if list.len() <= 16 {
-            list.iter().position(|&x| x == b)?
-        } else {
-            list.binary_search(&b).ok()?
-        };
-        self.ids.get(s + k).map(|&id| id as u32)
+        let key = (a << 16) | b;
+        let mut at = slot_of(key) & self.mask;
+        // At most a quarter full: the probe ends at an empty slot within a few.
+        loop {
+            let s = *self.slots.get(at)?;
+            if s == EMPTY {
+                return None;
+            }
+            if (s >> 32) as u32 == key {
+                return Some(s as u32);
+            }
+            at = (at + 1) & self.mask;
+        }
     }
 
     /// Replaces pairs in one ray, in place, in one pass: each id is pushed on the ray so far,
@@ -117,15 +117,20 @@ impl Lookup {
     /// their parts do. Returns the ray's new length.
     pub fn replace(&self, ids: &mut [u32]) -> usize {
         let mut w = 0usize;
+        // The id on top of the ray so far, kept in a register: read back from `ids`, every
+        // look-up would wait for the store of the id before it.
+        let mut top = None;
         for r in 0..ids.len() {
             // w <= r: the read comes before any write that could reach it.
             let mut x = ids[r];
-            while let Some(id) = w.checked_sub(1).and_then(|t| self.find(ids[t], x)) {
+            while let Some(id) = top.and_then(|t| self.find(t, x)) {
                 w -= 1;
                 x = id;
+                top = w.checked_sub(1).and_then(|t| ids.get(t).copied());
             }
             ids[w] = x;
             w += 1;
+            top = Some(x);
         }
         w
     }
@@ -146,6 +151,11 @@ impl Lookup {
 
 /// Bits of [`Lookup`]'s filter: 8 KiB, with few false hits for [`MAX_PAIRS`].
 const FILTER_BITS: usize = 1 << 16;
+
+#[inline(always)]
+fn slot_of(key: u32) -> usize {
+    (key.wrapping_mul(0x85eb_ca6b) >> 12) as usize
+}
 
 #[inline(always)]
 fn filter_bit(a: u32, b: u32) -> usize {
@@ -182,9 +192,9 @@ pub(super) fn sampled_rows(h: usize) -> impl Iterator<Item = usize> {
 /// rows' ids and the value intervals).
 pub(super) fn bound(sampled_pieces: u64) -> u64 {
     let space = 1u64 << 16;
-    // Pairs and their spans; the lookup and its sort; the keys, their sort and the counts.
+    // Pairs and their spans; the lookup; the keys, their sort and the counts.
     let pairs = MAX_PAIRS as u64;
-    pairs * 24 + space * 4 + pairs * 28 + FILTER_BITS as u64 / 8 + sampled_pieces * 16 + space * 8
+    pairs * 24 + pairs * 4 * 8 + FILTER_BITS as u64 / 8 + sampled_pieces * 16 + space * 8
 }
 
 /// Finds pairs in `sampled` (per sampled row: its rays' ids, flat, and their lengths), giving
@@ -329,6 +339,39 @@ mod tests {
             expand(&pairs, id, &mut back);
         }
         assert_eq!(back, vec![1, 2, 1, 2, 1, 2, 1, 2, 3]);
+    }
+
+    #[test]
+    fn lookup_finds_every_pair_and_nothing_else() {
+        // As many pairs as are ever kept, over few first children, so that keys collide in
+        // the filter and in the table's slots.
+        let first = 60_000u32;
+        let mut seen = std::collections::HashSet::new();
+        let mut children = Vec::new();
+        let mut x = 12345u64;
+        while children.len() < MAX_PAIRS {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            let c = [(x % 97) as u32, ((x >> 20) % first as u64) as u32];
+            if seen.insert(c) {
+                children.push(c);
+            }
+        }
+        let lookup = Lookup::new(&children, first);
+        for (k, c) in children.iter().enumerate() {
+            assert_eq!(lookup.find(c[0], c[1]), Some(first + k as u32), "{c:?}");
+        }
+        let mut misses = 0;
+        for a in 0..97 {
+            for b in (0..first).step_by(37) {
+                if !seen.contains(&[a, b]) {
+                    assert_eq!(lookup.find(a, b), None, "{a} {b}");
+                    misses += 1;
+                }
+            }
+        }
+        assert!(misses > 100_000);
     }
 
     #[test]
