@@ -228,7 +228,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
     ))?;
     let mut all = Vec::new();
     let mut all_modes = Vec::new();
-    let mut all_lazy = Vec::new();
+    let mut all_startup = Vec::new();
     for name in &a.volumes {
         let vol = runcast::io::open(name, &ReadOptions::default())
             .with_context(|| format!("opening {name}"))?;
@@ -245,13 +245,11 @@ pub fn run(a: BenchArgs) -> Result<()> {
             print_modes(&mut out, &short, &rows)?;
             all_modes.extend(rows);
         }
-        if !a.unshaded_only {
-            let rows = bench_lazy(&mut out, &vol, &short, &camera, &tfs)?;
-            all_lazy.extend(rows);
-        }
+        let rows = bench_startup(&mut out, &vol, &short, &camera, &tfs, !a.unshaded_only)?;
+        all_startup.extend(rows);
     }
     if let Some(p) = &a.json {
-        let doc = serde_json::json!({ "machine": machine, "width": w, "height": h, "reps": a.reps, "rows": all, "modes": all_modes, "lazy_shading": all_lazy });
+        let doc = serde_json::json!({ "machine": machine, "width": w, "height": h, "reps": a.reps, "rows": all, "modes": all_modes, "start_up": all_startup });
         runcast::image::write_atomic(p, serde_json::to_string_pretty(&doc)?.as_bytes())?;
         note!("wrote {}", p.display());
     }
@@ -259,37 +257,44 @@ pub fn run(a: BenchArgs) -> Result<()> {
 }
 
 #[derive(Serialize)]
-struct LazyRow {
+struct StartupRow {
     dataset: String,
     tf: String,
-    lazy: bool,
+    /// `none`, `eager` or `lazy`.
+    shading: &'static str,
     build_s: f64,
     first_frame_ms: f64,
     second_frame_ms: f64,
 }
 
-/// Start-up of shaded rendering with and without lazy shading (paper §3.2): build plus the
-/// first frame, and a second frame of another TF, at density error 5 and shade error 0.1.
-fn bench_lazy(
+/// Start-up after a camera change at density error 5: the run image's build, the first
+/// `exact` frame (which builds the exact cache) and a second frame of another TF; unshaded,
+/// and if `shaded`, with shade error 0.1 and with and without lazy shading (paper §3.2).
+fn bench_startup(
     out: &mut Out,
     vol: &Volume,
     name: &str,
     camera: &Camera,
     tfs: &[TransferFunction],
-) -> Result<Vec<LazyRow>> {
-    let settings = RenderSettings {
-        shading: Some(Lighting::default()),
-        ..Default::default()
-    };
+    shaded: bool,
+) -> Result<Vec<StartupRow>> {
     let vol_arc = std::sync::Arc::new(vol.clone());
+    let modes: &[&'static str] = if shaded {
+        &["none", "eager", "lazy"]
+    } else {
+        &["none"]
+    };
     let mut rows = Vec::new();
     for tf in tfs {
-        for lazy in [false, true] {
+        for &shading in modes {
             let opts = BuildOptions {
                 threshold: 5,
                 shade_threshold: 0.1,
-                settings: settings.clone(),
-                lazy_shading: lazy,
+                settings: RenderSettings {
+                    shading: (shading != "none").then(Lighting::default),
+                    ..Default::default()
+                },
+                lazy_shading: shading == "lazy",
                 ..Default::default()
             };
             let runs = RunImage::build(vol, camera, &opts, &no_progress)?;
@@ -311,10 +316,10 @@ fn bench_lazy(
                 .1
                 .seconds
                 * 1e3;
-            rows.push(LazyRow {
+            rows.push(StartupRow {
                 dataset: name.into(),
                 tf: tf.name.clone(),
-                lazy,
+                shading,
                 build_s,
                 first_frame_ms: first,
                 second_frame_ms: second,
@@ -325,7 +330,12 @@ fn bench_lazy(
     writeln!(o)?;
     writeln!(
         o,
-        "### {name}: shaded start-up, eager vs lazy shading (density error 5, shade error 0.1)"
+        "### {name}: start-up after a camera change (density error 5{})",
+        if shaded {
+            "; shaded: shade error 0.1, eager vs lazy shading"
+        } else {
+            ""
+        }
     )?;
     writeln!(o)?;
     writeln!(
@@ -338,7 +348,7 @@ fn bench_lazy(
             o,
             "| {} | {} | {:.2} | {:.1} | {:.2} | {:.1} |",
             r.tf,
-            if r.lazy { "lazy" } else { "eager" },
+            r.shading,
             r.build_s,
             r.first_frame_ms,
             r.build_s + r.first_frame_ms / 1e3,
