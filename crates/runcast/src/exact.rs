@@ -604,16 +604,28 @@ impl Pieces {
 /// (`u32::MAX`: not in the dictionary, to be expanded). Rows are merged a length at a time so
 /// the POLYs left out, most of them short, are never hashed globally.
 fn dictionary(rows: &[RowPolys], budget: usize) -> (Vec<Poly>, Vec<Vec<u32>>) {
-    // Each row's POLYs, longest first.
-    let orders: Vec<Vec<u32>> = rows
+    // Each row's POLYs, longest first (a counting sort: lengths are at most 128), and its remap,
+    // made in parallel too: it is a write to every fresh page of a few MB.
+    let (orders, mut remaps): (Vec<Vec<u32>>, Vec<Vec<u32>>) = rows
         .par_iter()
         .map(|r| {
-            let mut o: Vec<u32> = (0..r.polys.len() as u32).collect();
-            o.sort_unstable_by_key(|&k| std::cmp::Reverse(r.polys[k as usize].2));
-            o
+            // Bucket 128 − length; bucket b starts at `starts[b]`.
+            let mut starts = [0u32; 130];
+            for p in &r.polys {
+                starts[129 - p.2.min(128) as usize] += 1;
+            }
+            for b in 1..starts.len() {
+                starts[b] += starts[b - 1];
+            }
+            let mut o = vec![0u32; r.polys.len()];
+            for (k, p) in r.polys.iter().enumerate() {
+                let s = &mut starts[128 - p.2.min(128) as usize];
+                o[*s as usize] = k as u32;
+                *s += 1;
+            }
+            (o, vec![u32::MAX; r.polys.len()])
         })
-        .collect();
-    let mut remaps: Vec<Vec<u32>> = rows.iter().map(|r| vec![u32::MAX; r.polys.len()]).collect();
+        .unzip();
     let mut at = vec![0usize; rows.len()];
     let mut map: FxHashMap<(i32, i32, u8), u32> = FxHashMap::default();
     let mut polys: Vec<Poly> = Vec::new();
