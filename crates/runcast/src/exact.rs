@@ -1669,8 +1669,8 @@ impl ExactCache {
                     done,
                 };
                 match ids {
-                    Ids::U16(ids) => composite_rows(p, st, ids, &mut state, &lit, lut, ert, bins),
-                    Ids::U32(ids) => composite_rows(p, st, ids, &mut state, &lit, lut, ert, bins),
+                    Ids::U16(ids) => composite_rows(p, st, ids, &mut state, &lit, ert, bins),
+                    Ids::U32(ids) => composite_rows(p, st, ids, &mut state, &lit, ert, bins),
                 }
             }
             (Ids::U16(ids), None, _) => {
@@ -1679,16 +1679,16 @@ impl ExactCache {
                         "exact cache entries are misallocated".into(),
                     ));
                 };
-                composite_rows(p, st, ids, &mut state, &Plain16(table), lut, ert, bins)
+                composite_rows(p, st, ids, &mut state, &Plain16(table), ert, bins)
             }
             (Ids::U32(ids), None, _) => {
-                composite_rows(p, st, ids, &mut state, &Plain32(&entries), lut, ert, bins)
+                composite_rows(p, st, ids, &mut state, &Plain32(&entries), ert, bins)
             }
             (ids, Some(shades), Some(c)) => {
                 let lit = Lit::new(&lut.entries, shades, c);
                 match ids {
-                    Ids::U16(ids) => composite_rows(p, st, ids, &mut state, &lit, lut, ert, bins),
-                    Ids::U32(ids) => composite_rows(p, st, ids, &mut state, &lit, lut, ert, bins),
+                    Ids::U16(ids) => composite_rows(p, st, ids, &mut state, &lit, ert, bins),
+                    Ids::U32(ids) => composite_rows(p, st, ids, &mut state, &lit, ert, bins),
                 }
             }
             (_, Some(_), None) => (0, 0),
@@ -1719,7 +1719,6 @@ fn composite_rows<T: PieceId>(
     ids: &[T],
     state: &mut State,
     cls: &impl Classify<T>,
-    lut: &Lut,
     ert: f32,
     bins: Bins,
 ) -> (usize, usize) {
@@ -1771,16 +1770,7 @@ fn composite_rows<T: PieceId>(
                     chunk0: c0,
                     tail: s.tails.get(i).map_or(CHUNK, |&t| t as usize),
                 };
-                *px = exact_pixel(
-                    p,
-                    ray,
-                    (masks, chunks, reach),
-                    cls,
-                    lut,
-                    ert,
-                    bins,
-                    &mut pieces,
-                );
+                *px = exact_pixel(p, ray, (masks, chunks, reach), cls, ert, bins, &mut pieces);
             }
             count.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
             walked.fetch_add(pieces, std::sync::atomic::Ordering::Relaxed);
@@ -1957,7 +1947,6 @@ fn exact_pixel<T: PieceId>(
     ray: Ray<'_, T>,
     (masks, chunks, reach): (&[u64], &mut [Vec4], &mut Reach),
     cls: &impl Classify<T>,
-    lut: &Lut,
     ert: f32,
     bins: Bins,
     pieces: &mut usize,
@@ -1995,7 +1984,7 @@ fn exact_pixel<T: PieceId>(
                 // walking to the end anyway. The chunk's composite stays to be computed.
                 c.w = f32::NAN;
                 let mut a = acc;
-                let ended = walk(p, cls, (base, piece), lut, ert, &mut a);
+                let ended = walk(p, cls, (base, piece), ert, &mut a);
                 acc = a;
                 if let Some(at) = ended {
                     end = Some((k + 1, at));
@@ -2015,7 +2004,7 @@ fn exact_pixel<T: PieceId>(
         if acc.alpha_with(v) >= ert {
             // Rounding may leave the ray just short; then it goes on with the next chunk.
             let piece = &piece[..len.min(piece.len())];
-            if let Some(at) = finish_chunk(p, cls, (base, piece, parts), lut, ert, &mut acc) {
+            if let Some(at) = finish_chunk(p, cls, (base, piece, parts), ert, &mut acc) {
                 end = Some((k + 1, at));
                 break;
             }
@@ -2169,14 +2158,13 @@ fn finish_chunk<T: PieceId>(
     p: &Pieces,
     cls: &impl Classify<T>,
     (base, ids, parts): (usize, &[T], Option<Parts>),
-    lut: &Lut,
     ert: f32,
     acc: &mut TAccum,
 ) -> Option<usize> {
     // A local copy stays in registers; `acc` itself would live in memory, and the piece by
     // piece loop below would wait on a store and a reload for every piece.
     let mut a = *acc;
-    let ended = finish_parts(p, cls, (base, ids, parts), lut, ert, &mut a);
+    let ended = finish_parts(p, cls, (base, ids, parts), ert, &mut a);
     *acc = a;
     ended
 }
@@ -2186,7 +2174,6 @@ fn finish_parts<T: PieceId>(
     p: &Pieces,
     cls: &impl Classify<T>,
     (base, ids, parts): (usize, &[T], Option<Parts>),
-    lut: &Lut,
     ert: f32,
     acc: &mut TAccum,
 ) -> Option<usize> {
@@ -2202,7 +2189,7 @@ fn finish_parts<T: PieceId>(
             acc.then(&q);
             continue;
         }
-        if let Some(k) = walk(p, cls, (at, part), lut, ert, acc) {
+        if let Some(k) = walk(p, cls, (at, part), ert, acc) {
             return Some(j * part_len + k);
         }
         // Rounding left the ray just short: on with the next part.
@@ -2217,7 +2204,6 @@ fn walk<T: PieceId>(
     p: &Pieces,
     cls: &impl Classify<T>,
     (at, ids): (usize, &[T]),
-    lut: &Lut,
     ert: f32,
     acc: &mut TAccum,
 ) -> Option<usize> {
@@ -2227,14 +2213,12 @@ fn walk<T: PieceId>(
         let t = cls.get(at + k, id);
         if acc.alpha_with(t) >= ert {
             // A single sample (most pieces of noisy data) goes in here; only POLYs and pairs
-            // need `expand`, which is not inlined.
+            // need `expand`.
             let ended = if id.idx() < p.dlen as usize {
                 acc.add(t);
                 acc.alpha() >= ert
             } else {
-                let (ended, a) = expand(p, cls, id.idx(), t, lut, ert, *acc);
-                *acc = a;
-                ended
+                expand(p, cls, id.idx(), ert, acc)
             };
             if ended {
                 return Some(k);
@@ -2247,48 +2231,79 @@ fn walk<T: PieceId>(
     None
 }
 
-/// Adds the piece `id` (whose composite `t` would end the ray) to `acc` sample by sample up
-/// to the sample that ends it: a pair through its children, a POLY through its samples.
+/// Adds the piece `id` (whose composite would end the ray) to `acc` sample by sample up to
+/// the sample that ends it: a pair through its children, a POLY through its samples.
 /// Returns whether the ray ended (composited part by part, rounding can leave it just short,
-/// and then the whole piece is in) and the accumulated ray, by value so that it stays in
-/// registers.
+/// and then the whole piece is in).
+///
+/// Rays that end early end in a pair or a POLY in every frame. Walked by recursion, with the
+/// accumulator passed and returned by value (through memory), this was a fifth of the
+/// bonsai's opaque frames; with a stack and the accumulator in registers those frames are
+/// 7–14% faster and the CT head's 4–6% (A/B in one process, one thread).
 fn expand<T: PieceId>(
     p: &Pieces,
     cls: &impl Classify<T>,
     id: usize,
-    t: Vec4,
-    lut: &Lut,
     ert: f32,
-    mut acc: TAccum,
-) -> (bool, TAccum) {
+    acc: &mut TAccum,
+) -> bool {
+    // A local copy stays in registers (see `finish_chunk`).
+    let mut a = *acc;
+    let ended = expand_tree(p, cls, id, ert, &mut a);
+    *acc = a;
+    ended
+}
+
+/// [`expand`] on a local accumulator: the pieces of `id`'s pair tree depth first, leftmost
+/// first, each added whole while it leaves the ray short of `ert`. Pairs nest at most a few
+/// deep (one level per round of pairing), so a small stack holds what is left to visit.
+#[inline(always)]
+fn expand_tree<T: PieceId>(
+    p: &Pieces,
+    cls: &impl Classify<T>,
+    id: usize,
+    ert: f32,
+    acc: &mut TAccum,
+) -> bool {
     // Only unshaded caches have pairs and dictionary POLYs, and their classification does not
     // depend on the piece's place.
-    if let Some(children) = p.pairs.children_of(id) {
-        for c in children {
-            let e = cls.get(0, T::from_u32(c));
-            if acc.alpha_with(e) >= ert {
-                let ended;
-                (ended, acc) = expand(p, cls, c as usize, e, lut, ert, acc);
-                if ended {
-                    return (true, acc);
+    let mut stack = [0u32; 16];
+    stack[0] = id as u32;
+    let mut n = 1;
+    while n > 0 {
+        n -= 1;
+        let id = stack[n] as usize;
+        let e = cls.get(0, T::from_u32(id as u32));
+        if acc.alpha_with(e) < ert {
+            acc.add(e);
+            continue;
+        }
+        if let Some([x, y]) = p.pairs.children_of(id) {
+            if n + 2 <= stack.len() {
+                stack[n] = y;
+                stack[n + 1] = x;
+                n += 2;
+                continue;
+            }
+            // Deeper than pairing nests: cannot happen; the pair goes in whole.
+            acc.add(e);
+            return acc.alpha() >= ert;
+        }
+        if let Some(q) = id.checked_sub(p.dlen as usize).and_then(|k| p.polys.get(k)) {
+            for v in PolyIter::new(q.start, q.end, q.len as i32) {
+                acc.add(cls.get(0, T::from_u32((v - p.dmin) as u32)));
+                if acc.alpha() >= ert {
+                    return true;
                 }
-            } else {
-                acc.add(e);
             }
+            continue;
         }
-        (false, acc)
-    } else if let Some(q) = id.checked_sub(p.dlen as usize).and_then(|k| p.polys.get(k)) {
-        for v in PolyIter::new(q.start, q.end, q.len as i32) {
-            acc.add(entry(lut.get(v)));
-            if acc.alpha() >= ert {
-                return (true, acc);
-            }
+        acc.add(e);
+        if acc.alpha() >= ert {
+            return true;
         }
-        (false, acc)
-    } else {
-        acc.add(t);
-        (acc.alpha() >= ert, acc)
     }
+    false
 }
 
 #[cfg(test)]
