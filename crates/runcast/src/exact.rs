@@ -2249,33 +2249,20 @@ fn expand<T: PieceId>(
 ) -> bool {
     // A local copy stays in registers (see `finish_chunk`).
     let mut a = *acc;
-    let ended = expand_tree(p, cls, id, ert, &mut a);
-    *acc = a;
-    ended
-}
-
-/// [`expand`] on a local accumulator: the pieces of `id`'s pair tree depth first, leftmost
-/// first, each added whole while it leaves the ray short of `ert`. Pairs nest at most a few
-/// deep (one level per round of pairing), so a small stack holds what is left to visit.
-#[inline(always)]
-fn expand_tree<T: PieceId>(
-    p: &Pieces,
-    cls: &impl Classify<T>,
-    id: usize,
-    ert: f32,
-    acc: &mut TAccum,
-) -> bool {
-    // Only unshaded caches have pairs and dictionary POLYs, and their classification does not
-    // depend on the piece's place.
+    // The pieces of `id`'s pair tree depth first, leftmost first, each added whole while it
+    // leaves the ray short of `ert`. Pairs nest at most a few deep (one level per round of
+    // pairing), so a small stack holds what is left to visit. Only unshaded caches have pairs
+    // and dictionary POLYs, and their classification does not depend on the piece's place.
     let mut stack = [0u32; 16];
     stack[0] = id as u32;
     let mut n = 1;
-    while n > 0 {
+    let mut ended = false;
+    'tree: while n > 0 {
         n -= 1;
         let id = stack[n] as usize;
         let e = cls.get(0, T::from_u32(id as u32));
-        if acc.alpha_with(e) < ert {
-            acc.add(e);
+        if a.alpha_with(e) < ert {
+            a.add(e);
             continue;
         }
         if let Some([x, y]) = p.pairs.children_of(id) {
@@ -2286,24 +2273,28 @@ fn expand_tree<T: PieceId>(
                 continue;
             }
             // Deeper than pairing nests: cannot happen; the pair goes in whole.
-            acc.add(e);
-            return acc.alpha() >= ert;
+            a.add(e);
+            ended = a.alpha() >= ert;
+            break;
         }
         if let Some(q) = id.checked_sub(p.dlen as usize).and_then(|k| p.polys.get(k)) {
             for v in PolyIter::new(q.start, q.end, q.len as i32) {
-                acc.add(cls.get(0, T::from_u32((v - p.dmin) as u32)));
-                if acc.alpha() >= ert {
-                    return true;
+                a.add(cls.get(0, T::from_u32((v - p.dmin) as u32)));
+                if a.alpha() >= ert {
+                    ended = true;
+                    break 'tree;
                 }
             }
             continue;
         }
-        acc.add(e);
-        if acc.alpha() >= ert {
-            return true;
+        a.add(e);
+        if a.alpha() >= ert {
+            ended = true;
+            break;
         }
     }
-    false
+    *acc = a;
+    ended
 }
 
 #[cfg(test)]
