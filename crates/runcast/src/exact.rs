@@ -293,8 +293,8 @@ fn concat<T: PieceId>(parts: Vec<RowPieces<T>>, pad: Option<u32>, shaded: bool) 
     let n: usize = parts.iter().map(|p| p.lens.len()).sum();
     let total: usize = parts.iter().map(|p| p.ids.len()).sum();
     // Zeroed, the buffer comes as fresh pages that nothing has touched, and the rows are
-    // copied in in parallel: the first touch of each page is a fault, and the faults, more
-    // than the copy, made a serial join 8% of the CT head's cache build on two cores.
+    // copied in in parallel, first touches (page faults) and all: the serial join was 8% of
+    // the CT head's cache build on two cores.
     let mut ids: Vec<T> = vec![T::from_u32(0); total + 64];
     let lead = match pad {
         Some(pad) => {
