@@ -264,12 +264,13 @@ impl<T: PieceId> RowPieces<T> {
     fn push_ray(&mut self, ids: &[u32], shades: &[[u8; 2]], id_masks: &[u64], pad: Option<u32>) {
         let (before, chunks_before) = (self.ids.len(), self.chunk_masks.len());
         let mut mask = 0u64;
+        // Each chunk's mask in one pass and its ids copied in another: pushed one by one
+        // with their masks, the filtered copy took 15% longer (CT head, in turn).
         for part in ids.chunks(CHUNK) {
-            let mut cmask = 0u64;
-            for &id in part {
-                cmask |= id_masks.get(id as usize).copied().unwrap_or(u64::MAX);
-                self.ids.push(T::from_u32(id));
-            }
+            let cmask = part.iter().fold(0u64, |m, &id| {
+                m | id_masks.get(id as usize).copied().unwrap_or(u64::MAX)
+            });
+            self.ids.extend(part.iter().map(|&id| T::from_u32(id)));
             if let (Some(pad), true) = (pad, part.len() < CHUNK) {
                 self.ids
                     .extend(std::iter::repeat_n(T::from_u32(pad), CHUNK - part.len()));
