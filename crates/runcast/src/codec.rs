@@ -680,4 +680,26 @@ mod tests {
             let _ = decode(&b, Width::I16, (-1000, 1000), 10_000);
         }
     }
+
+    #[test]
+    fn offsets_of_list_values_as_the_values_less_the_base() {
+        let cases: [(Width, Vec<i32>); 3] = [
+            (Width::U8, vec![0, 7, 255, 128]),
+            (Width::U16, vec![0, 65535, 300, 1]),
+            (Width::I16, vec![-1024, 3071, -32768, 32767, 0]),
+        ];
+        for (w, vals) in cases {
+            let mut bytes = Vec::new();
+            for &v in &vals {
+                w.put(&mut bytes, v);
+            }
+            let base = *vals.iter().min().unwrap();
+            let mut got = vec![9];
+            w.extend_offsets(&bytes, base, &mut got);
+            let want: Vec<u32> = std::iter::once(9)
+                .chain(vals.iter().map(|&v| (v - base) as u32))
+                .collect();
+            assert_eq!(got, want, "{w:?}");
+        }
+    }
 }

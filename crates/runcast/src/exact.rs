@@ -2338,11 +2338,13 @@ mod tests {
 
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(24))]
-        /// Random 16-bit volumes, codec settings, dictionary budgets and TF sequences: `exact`
-        /// stays within 1/255 of decoding every sample.
+        /// Random 16-bit volumes, unsigned and signed (as CT in HU), codec settings,
+        /// dictionary budgets and TF sequences: `exact` stays within 1/255 of decoding every
+        /// sample.
         #[test]
         fn exact_matches_decode_on_random_volumes(
             seed in any::<u64>(),
+            signed in any::<bool>(),
             range in 1u16..4096,
             smooth_field in any::<bool>(),
             threshold in 0u32..12,
@@ -2359,7 +2361,12 @@ mod tests {
                     if smooth_field { ((i % n) as u16 * range / n as u16).saturating_add(noise / 8) } else { noise }
                 })
                 .collect();
-            let vol = Volume::new([n, n, n], [1.0; 3], Scalars::U16(data)).unwrap();
+            let scalars = if signed {
+                Scalars::I16(data.iter().map(|&v| v as i16 - 1024).collect())
+            } else {
+                Scalars::U16(data)
+            };
+            let vol = Volume::new([n, n, n], [1.0; 3], scalars).unwrap();
             let cam = Camera { width: 14, height: 12, azimuth: 30.0, elevation: 20.0, ..Default::default() };
             let opts = BuildOptions {
                 threshold,
