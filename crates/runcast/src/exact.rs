@@ -2388,6 +2388,46 @@ mod tests {
 
     /// A volume whose rays repeat a few values: pairs form, and rays end inside them.
     #[test]
+    fn exact_matches_decode_with_32_bit_ids() {
+        // A domain of all 65536 values leaves no 16-bit ids for the dictionary and the pad, so
+        // the ids are 32 bits wide and there are no pairs.
+        let n = 12usize;
+        let mut next = xorshift(77);
+        let mut data: Vec<u16> = (0..n * n * n)
+            .map(|i| ((i % n) as u64 * 5000 + next() % 3000).min(65535) as u16)
+            .collect();
+        data[0] = 0;
+        data[1] = 65535;
+        let vol = Volume::new([n, n, n], [1.0; 3], Scalars::U16(data)).unwrap();
+        let cam = Camera {
+            width: 16,
+            height: 12,
+            azimuth: 25.0,
+            elevation: 10.0,
+            ..Default::default()
+        };
+        let opts = BuildOptions {
+            threshold: 40,
+            ..Default::default()
+        };
+        let runs = RunImage::build(&vol, &cam, &opts, &no_progress).unwrap();
+        assert_eq!(runs.domain.len(), 1 << 16);
+        let ctx = LutContext::new(&vol, runs.step_ratio);
+        let mut e = Engine::new(runs);
+        let tfs = [
+            vec![[0.0, 0.0], [0.3, 0.05], [1.0, 0.4]],
+            vec![[0.0, 0.0], [0.5, 0.9], [1.0, 1.0]],
+            vec![[0.0, 0.0], [0.2, 0.0], [0.6, 0.3], [1.0, 0.1]],
+        ];
+        for opacity in tfs {
+            let d = exact_error(&mut e, &Lut::new(&tf(opacity), &ctx));
+            assert!(d <= 1.0 / 255.0, "{d}");
+        }
+        assert!(e.distinct_polys().unwrap() > 0);
+        assert_eq!(e.dictionary_pairs(), Some(0));
+    }
+
+    #[test]
     fn pairs_composite_as_their_samples() {
         let n = 24usize;
         let pattern = [40u8, 200, 90, 160, 40, 120];
