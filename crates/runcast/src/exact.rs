@@ -2386,7 +2386,6 @@ mod tests {
         }
     }
 
-    /// A volume whose rays repeat a few values: pairs form, and rays end inside them.
     #[test]
     fn exact_matches_decode_with_32_bit_ids() {
         // A domain of all 65536 values leaves no 16-bit ids for the dictionary and the pad, so
@@ -2427,6 +2426,7 @@ mod tests {
         assert_eq!(e.dictionary_pairs(), Some(0));
     }
 
+    /// A volume whose rays repeat a few values: pairs form, and rays end inside them.
     #[test]
     fn pairs_composite_as_their_samples() {
         let n = 24usize;
