@@ -535,6 +535,9 @@ pub fn render(a: RenderArgs) -> Result<()> {
         let runs = build_runs(&vol, &cam, &a.runs.options(settings.clone())?)?;
         let lut = Lut::new(&tf, &LutContext::new(&vol, runs.step_ratio));
         let mut engine = runcast::engine::Engine::new(runs);
+        // One frame: a copy of the exact cache without its transparent pieces, which serves
+        // the frames after the one that makes it, would only cost this one time.
+        engine.set_deferred_filters(true);
         if engine.runs().lazy.is_some() {
             engine.attach_volume(std::sync::Arc::new(vol.clone()));
         }
