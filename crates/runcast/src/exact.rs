@@ -2329,6 +2329,13 @@ mod tests {
         }
     }
 
+    /// An engine over the run image of `vol` seen by `cam`, and the LUT context of its TFs.
+    fn engine_of(vol: &Volume, cam: &Camera, opts: &BuildOptions) -> (Engine, LutContext) {
+        let runs = RunImage::build(vol, cam, opts, &no_progress).unwrap();
+        let ctx = LutContext::new(vol, runs.step_ratio);
+        (Engine::new(runs), ctx)
+    }
+
     /// How far `exact` is from decoding every sample under `lut`.
     fn exact_error(e: &mut Engine, lut: &Lut) -> f32 {
         let (got, _) = e.render(lut, Strategy::Exact, None).unwrap();
@@ -2373,9 +2380,7 @@ mod tests {
                 encoder: if knots { Encoder::Knots } else { Encoder::Greedy },
                 ..Default::default()
             };
-            let runs = RunImage::build(&vol, &cam, &opts, &no_progress).unwrap();
-            let ctx = LutContext::new(&vol, runs.step_ratio);
-            let mut e = Engine::new(runs);
+            let (mut e, ctx) = engine_of(&vol, &cam, &opts);
             e.set_dictionary_budget(budget);
             for pts in tfs {
                 let mut opacity: Vec<[f64; 2]> = pts.iter().map(|&(x, a)| [x, a]).collect();
@@ -2409,10 +2414,8 @@ mod tests {
             threshold: 40,
             ..Default::default()
         };
-        let runs = RunImage::build(&vol, &cam, &opts, &no_progress).unwrap();
-        assert_eq!(runs.domain.len(), 1 << 16);
-        let ctx = LutContext::new(&vol, runs.step_ratio);
-        let mut e = Engine::new(runs);
+        let (mut e, ctx) = engine_of(&vol, &cam, &opts);
+        assert_eq!(e.runs().domain.len(), 1 << 16);
         let tfs = [
             vec![[0.0, 0.0], [0.3, 0.05], [1.0, 0.4]],
             vec![[0.0, 0.0], [0.5, 0.9], [1.0, 1.0]],
@@ -2442,9 +2445,7 @@ mod tests {
             elevation: 0.0,
             ..Default::default()
         };
-        let runs = RunImage::build(&vol, &cam, &BuildOptions::default(), &no_progress).unwrap();
-        let ctx = LutContext::new(&vol, runs.step_ratio);
-        let mut e = Engine::new(runs);
+        let (mut e, ctx) = engine_of(&vol, &cam, &BuildOptions::default());
         let tfs = [
             tf(vec![[0.0, 0.0], [0.3, 0.02], [1.0, 0.1]]),
             // Opaque above 0.7: rays end at their first bright sample, inside a pair.
@@ -2522,9 +2523,7 @@ mod tests {
                 },
                 ..Default::default()
             };
-            let runs = RunImage::build(&vol, &cam, &opts, &no_progress).unwrap();
-            let ctx = LutContext::new(&vol, runs.step_ratio);
-            let mut e = Engine::new(runs);
+            let (mut e, ctx) = engine_of(&vol, &cam, &opts);
             for a in [0.9999, 0.999_999, 1.0, 0.5] {
                 let t = tf(vec![[0.0, 0.0], [0.5, 0.002], [0.6, a], [1.0, a]]);
                 let d = exact_error(&mut e, &Lut::new(&t, &ctx));
@@ -2581,9 +2580,7 @@ mod tests {
                 threshold: 0,
                 ..Default::default()
             };
-            let runs = RunImage::build(&vol, &cam, &opts, &no_progress).unwrap();
-            let ctx = LutContext::new(&vol, runs.step_ratio);
-            let mut e = Engine::new(runs);
+            let (mut e, ctx) = engine_of(&vol, &cam, &opts);
             // Every sample its own piece, so each slab fills chunks of its own.
             e.set_dictionary_budget(0);
             for (step, (low, mid, red)) in [
@@ -2649,14 +2646,12 @@ mod tests {
         if shaded {
             opts.settings.shading = Some(Default::default());
         }
-        let runs = RunImage::build(&vol, &cam, &opts, &no_progress).unwrap();
-        let ctx = LutContext::new(&vol, runs.step_ratio);
+        let (mut e, ctx) = engine_of(&vol, &cam, &opts);
         let coef = shaded.then_some(crate::engine::Coefficients {
             ambient: 0.3,
             diffuse: 0.7,
             specular: 0.3,
         });
-        let mut e = Engine::new(runs);
         e.attach_volume(std::sync::Arc::new(vol.clone()));
         (e, ctx, coef)
     }
@@ -2820,9 +2815,7 @@ mod tests {
                 opts.settings.shading = Some(Default::default());
             }
             opts.lazy_shading = kind == 3;
-            let runs = RunImage::build(&vol, &cam, &opts, &no_progress).unwrap();
-            let ctx = LutContext::new(&vol, runs.step_ratio);
-            let mut e = Engine::new(runs);
+            let (mut e, ctx) = engine_of(&vol, &cam, &opts);
             if kind == 3 {
                 e.attach_volume(std::sync::Arc::new(vol.clone()));
             }
