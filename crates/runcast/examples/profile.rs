@@ -153,6 +153,70 @@ fn main() -> runcast::Result<()> {
         );
         return Ok(());
     }
+    if let Some(m) = std::env::var("PROFILE_AB")
+        .ok()
+        .and_then(|s| s.parse::<usize>().ok())
+    {
+        let lut0 = Lut::new(&tf(1.0), &ctx);
+        e.render_frame(&lut0, Strategy::Exact, coef)?;
+        e.render_frame(&Lut::new(&tf(0.99), &ctx), Strategy::Exact, coef)?;
+        for kind in 0..3usize {
+            let mut t: [Vec<f64>; 8] = Default::default();
+            let mut pieces = [0usize; 8];
+            for i in 0..4 * m {
+                let v = match std::env::var("PROFILE_AB_ONLY")
+                    .ok()
+                    .and_then(|s| s.parse().ok())
+                {
+                    Some(v) => v,
+                    None => {
+                        let b: u8 = std::env::var("PROFILE_AB_B")
+                            .ok()
+                            .and_then(|s| s.parse().ok())
+                            .unwrap_or(1);
+                        let a: u8 = std::env::var("PROFILE_AB_A")
+                            .ok()
+                            .and_then(|s| s.parse().ok())
+                            .unwrap_or(0);
+                        [a, b, b, a][i % 4]
+                    }
+                };
+                e.set_row_mode(
+                    [
+                        runcast::engine::RowMode::Walk,
+                        runcast::engine::RowMode::Adaptive,
+                        runcast::engine::RowMode::ChunkFirst,
+                    ][v as usize % 3],
+                );
+                let mut f = tf(1.0);
+                if kind == 0 {
+                    f = tf(0.8 + 0.02 * (i % 21) as f64);
+                } else {
+                    f.opacity[kind + 1][0] += 0.005 * ((i % 6) as f64 - 2.5);
+                }
+                let (_, st) = e.render_frame(&Lut::new(&f, &ctx), Strategy::Exact, coef)?;
+                t[v as usize].push(st.seconds * 1e3);
+                pieces[v as usize] = st.pieces_composited;
+            }
+            let ia: usize = std::env::var("PROFILE_AB_A")
+                .ok()
+                .and_then(|s| s.parse().ok())
+                .unwrap_or(0);
+            let ib: usize = std::env::var("PROFILE_AB_B")
+                .ok()
+                .and_then(|s| s.parse().ok())
+                .unwrap_or(1);
+            let (a, b) = (med(t[ia].clone()).0, med(t[ib].clone()).0);
+            let pieces = [pieces[ia], pieces[ib]];
+            println!(
+                "{}: A {a:.3} ms B {b:.3} ms  B/A {:.3}  pieces {:?}",
+                ["global", "local 2", "local 3"][kind],
+                b / a,
+                pieces
+            );
+        }
+        return Ok(());
+    }
     let only_exact = std::env::var_os("PROFILE_EXACT_ONLY").is_some();
     for s in [Strategy::Decode, Strategy::Exact] {
         if only_exact && s != Strategy::Exact {
