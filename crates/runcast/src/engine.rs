@@ -25,7 +25,7 @@ use crate::transfer::Lut;
 use rayon::prelude::*;
 
 use crate::exact::ExactCache;
-pub use crate::exact::{CHUNK, DICTIONARY_BUDGET, RowMode, StreamInfo};
+pub use crate::exact::{CHUNK, DICTIONARY_BUDGET, StreamInfo};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -465,7 +465,6 @@ pub struct Engine {
     table: Option<(Table, Lut)>,
     volume: Option<std::sync::Arc<crate::volume::Volume>>,
     defer_filters: bool,
-    row_mode: RowMode,
 }
 
 impl Engine {
@@ -479,7 +478,6 @@ impl Engine {
             table: None,
             volume: None,
             defer_filters: false,
-            row_mode: RowMode::Adaptive,
         }
     }
     /// Leaves making the exact strategy's filtered streams (a copy of the pieces without
@@ -492,17 +490,6 @@ impl Engine {
         self.defer_filters = on;
         if let Some(e) = &mut self.exact {
             e.defer = on;
-        }
-    }
-    /// Sets how the `exact` strategy composites a row of rays. Rows where nearly every ray
-    /// went to its end in the last frame are composited chunk-first: the stale chunks of all
-    /// the row's rays four at a time, then each ray joins its chunks; rows where rays end
-    /// early walk each ray and stop where it does ([`RowMode::Adaptive`], the default).
-    /// Images are the same either way (within rounding); the others are for comparisons.
-    pub fn set_row_mode(&mut self, mode: RowMode) {
-        self.row_mode = mode;
-        if let Some(e) = &mut self.exact {
-            e.rows = mode;
         }
     }
     /// Whether [`Engine::idle`] has work to do.
@@ -601,7 +588,6 @@ impl Engine {
             Strategy::Exact if self.exact.is_none() => {
                 let mut e = ExactCache::build(&self.runs, self.dictionary_budget)?;
                 e.defer = self.defer_filters;
-                e.rows = self.row_mode;
                 self.exact = Some(e)
             }
             Strategy::Table if self.table.is_none() => {
@@ -732,7 +718,6 @@ impl Engine {
                 if self.exact.is_none() {
                     let mut e = ExactCache::build(r, self.dictionary_budget)?;
                     e.defer = self.defer_filters;
-                    e.rows = self.row_mode;
                     self.exact = Some(e);
                 }
                 let exact = self
@@ -1463,17 +1448,9 @@ mod tests {
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(12))]
         #[test]
-        fn partial_updates_match_scratch(
-            edits in proptest::collection::vec((0usize..4, 0.0f64..255.0, 0.0f64..1.0), 1..8),
-            mode in proptest::prop_oneof![
-                proptest::strategy::Just(RowMode::Adaptive),
-                proptest::strategy::Just(RowMode::Walk),
-                proptest::strategy::Just(RowMode::ChunkFirst)
-            ],
-        ) {
+        fn partial_updates_match_scratch(edits in proptest::collection::vec((0usize..4, 0.0f64..255.0, 0.0f64..1.0), 1..8)) {
             let v = vol();
             let mut live = engine(&v, 2, false);
-            live.set_row_mode(mode);
             let ctx = LutContext::new(&v, live.runs().step_ratio);
             let mut pts = vec![(0.0, 0.0), (50.0, 0.05), (120.0, 0.3), (255.0, 0.8)];
             live.render(&Lut::new(&tf(&pts), &ctx), Strategy::Exact, None).unwrap();

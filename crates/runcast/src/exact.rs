@@ -30,13 +30,6 @@
 //! being composited, and the last chunk's chains may run into the pad unchecked. Shaded
 //! pieces' shade bytes are a second stream, prefetched the same way.
 //!
-//! A row of rays is composited one of two ways (see [`composite_rows`]). Walking each ray
-//! chunk by chunk stops where the ray becomes opaque, but pays a ray's set-up, its chunks'
-//! branches and the join of each chunk's four chains; where nearly every ray of the row
-//! went to its end in the last frame, the row is composited chunk-first instead: the stale
-//! chunks of all its rays are gathered and composited four at a time, one chain each, and
-//! each ray then joins its chunk composites.
-//!
 //! Pieces whose values are all exactly transparent under the TF still fill visible chunks:
 //! air and values just under the TF's first visible one, mixed with visible ones, and in
 //! shaded caches every such sample is a piece of its own. Once a frame's set of transparent
@@ -171,8 +164,6 @@ struct Stream {
     chunk_masks: Vec<u64>,
     /// Per pixel: the pieces in its last chunk before the pad (0 for a ray without pieces).
     tails: Vec<u8>,
-    /// Per chunk: its pieces before the pad ([`CHUNK`] but in a ray's last chunk).
-    chunk_lens: Vec<u8>,
 }
 
 impl Stream {
@@ -183,7 +174,7 @@ impl Stream {
         };
         ids + self.shades.as_ref().map_or(0, |s| s.len() * 2)
             + (self.offsets.len() + self.masks.len() + self.chunk_off.len()) * 8
-            + self.chunk_masks.len() * 9
+            + self.chunk_masks.len() * 8
             + self.tails.len()
     }
 
@@ -335,12 +326,10 @@ fn concat<T: PieceId>(parts: Vec<RowPieces<T>>, pad: Option<u32>, shaded: bool) 
     shades.resize(if shaded { lead } else { 0 }, [0, 0]);
     offsets.push(lead as u64);
     chunk_off.push(0u64);
-    let mut chunk_lens = Vec::with_capacity(chunk_masks.capacity());
     for p in parts {
-        for ((&l, &c), &t) in p.lens.iter().zip(&p.chunks).zip(&p.tails) {
+        for (&l, &c) in p.lens.iter().zip(&p.chunks) {
             offsets.push(offsets[offsets.len() - 1] + l);
             chunk_off.push(chunk_off[chunk_off.len() - 1] + c);
-            chunk_lens.extend((0..c).map(|k| if k + 1 == c { t } else { CHUNK as u8 }));
         }
         masks.extend_from_slice(&p.masks);
         chunk_masks.extend_from_slice(&p.chunk_masks);
@@ -355,7 +344,6 @@ fn concat<T: PieceId>(parts: Vec<RowPieces<T>>, pad: Option<u32>, shaded: bool) 
         chunk_off,
         chunk_masks,
         tails,
-        chunk_lens,
     }
 }
 
@@ -1011,9 +999,6 @@ struct State {
     stream: u32,
     /// The values transparent under `lut` (see [`zero_values`]).
     zero: Vec<u64>,
-    /// Per row: the share (of 255) of its recomposited rays that went to their end in the
-    /// last frame that recomposited any (see [`composite_rows`]).
-    lean_rows: Vec<u8>,
 }
 
 /// A copy of the stream without the pieces whose values are all transparent under the TFs
@@ -1162,8 +1147,6 @@ pub(crate) struct ExactCache {
     pub(crate) defer: bool,
     /// Deferred: the filtered stream the last frame would have made.
     wanted: Option<Wanted>,
-    /// How rows of rays are composited.
-    pub(crate) rows: RowMode,
 }
 
 /// A filtered stream a frame would have made (see [`ExactCache::idle`]).
@@ -1207,7 +1190,6 @@ impl ExactCache {
             filters_made: 0,
             defer: false,
             wanted: None,
-            rows: RowMode::Adaptive,
         })
     }
 
@@ -1232,9 +1214,8 @@ impl ExactCache {
             };
         let chunks = pieces / CHUNK as u64 + pixels;
         StreamBound {
-            // Each chunk's mask and length; per pixel: offsets, masks and chunk offsets, and
-            // its last chunk's length.
-            bytes: pieces * id + samples * shade + chunks * 9 + pixels * 25,
+            // Per pixel: offsets, masks and chunk offsets, and its last chunk's length.
+            bytes: pieces * id + samples * shade + chunks * 8 + pixels * 25,
             polys,
             dictionary,
             slots,
@@ -1305,21 +1286,7 @@ impl ExactCache {
             .max()
             .unwrap_or(0);
         let threads = rayon::current_num_threads() as u64;
-        // A frame's scratch: each thread's lists of a row's rays and chunks (chunk-first).
-        let w = runs.width as usize;
-        let row_chunks = runs
-            .segments
-            .chunks(w.max(1))
-            .map(|r| {
-                r.iter()
-                    .map(|s| s.count as u64 / CHUNK as u64 + 1)
-                    .sum::<u64>()
-            })
-            .max()
-            .unwrap_or(0);
-        let frame = threads * (row_chunks * 12 + w as u64 * 16) + runs.height as u64;
-        let scratch =
-            (slots + 1 + pairs::MAX_PAIRS as u64) * 8 + longest * (4 + shade) * threads + frame;
+        let scratch = (slots + 1 + pairs::MAX_PAIRS as u64) * 8 + longest * (4 + shade) * threads;
         // Pairing: the sampled rows' ids and their rays' lengths, the ids' value intervals, the
         // counted pairs and the lookup.
         let pairing = if pairs_possible(shaded, budget, runs.domain.len() as u64) {
@@ -1610,7 +1577,6 @@ impl ExactCache {
             image: Image::new(w, h),
             stream: key,
             zero: Vec::new(),
-            lean_rows: Vec::new(),
         });
         // In place: the zero set is compared with the next frame's.
         state.zero.clone_from(&zero);
@@ -1686,7 +1652,6 @@ impl ExactCache {
             bin_mask(p.dmin, p.dlen, lo, hi)
         };
         let bins = Bins { changed, visible };
-        let mode = self.rows;
         let entries = std::mem::take(&mut state.entries);
         let count = match (&st.ids, &st.shades, coef) {
             (ids, None, Some(c)) if lazy.is_some() => {
@@ -1705,12 +1670,8 @@ impl ExactCache {
                     done,
                 };
                 match ids {
-                    Ids::U16(ids) => {
-                        composite_rows(p, st, ids, &mut state, &lit, (ert, bins, mode))
-                    }
-                    Ids::U32(ids) => {
-                        composite_rows(p, st, ids, &mut state, &lit, (ert, bins, mode))
-                    }
+                    Ids::U16(ids) => composite_rows(p, st, ids, &mut state, &lit, ert, bins),
+                    Ids::U32(ids) => composite_rows(p, st, ids, &mut state, &lit, ert, bins),
                 }
             }
             (Ids::U16(ids), None, _) => {
@@ -1719,25 +1680,16 @@ impl ExactCache {
                         "exact cache entries are misallocated".into(),
                     ));
                 };
-                composite_rows(p, st, ids, &mut state, &Plain16(table), (ert, bins, mode))
+                composite_rows(p, st, ids, &mut state, &Plain16(table), ert, bins)
             }
-            (Ids::U32(ids), None, _) => composite_rows(
-                p,
-                st,
-                ids,
-                &mut state,
-                &Plain32(&entries),
-                (ert, bins, mode),
-            ),
+            (Ids::U32(ids), None, _) => {
+                composite_rows(p, st, ids, &mut state, &Plain32(&entries), ert, bins)
+            }
             (ids, Some(shades), Some(c)) => {
                 let lit = Lit::new(&lut.entries, shades, c);
                 match ids {
-                    Ids::U16(ids) => {
-                        composite_rows(p, st, ids, &mut state, &lit, (ert, bins, mode))
-                    }
-                    Ids::U32(ids) => {
-                        composite_rows(p, st, ids, &mut state, &lit, (ert, bins, mode))
-                    }
+                    Ids::U16(ids) => composite_rows(p, st, ids, &mut state, &lit, ert, bins),
+                    Ids::U32(ids) => composite_rows(p, st, ids, &mut state, &lit, ert, bins),
                 }
             }
             (_, Some(_), None) => (0, 0),
@@ -1761,13 +1713,6 @@ struct Bins {
 
 /// Recomposites every pixel whose ray meets the changed bins, rows in parallel; returns how
 /// many, and how many pieces were composited.
-///
-/// A row of a padded stream goes one of two ways, chosen by what its rays did in the last
-/// frame that recomposited it. Where nearly every ray went to its end (a semi-transparent
-/// TF), the row is composited chunk-first ([`lean_row`]): the stale chunks of all its rays
-/// are gathered and composited four at a time, one chain per chunk, and each ray then only
-/// joins its chunk composites. Where rays end early, each ray walks its chunks in order
-/// ([`exact_pixel`]) and stops where it becomes opaque, without compositing what lies behind.
 #[allow(clippy::too_many_arguments)]
 fn composite_rows<T: PieceId>(
     p: &Pieces,
@@ -1775,7 +1720,8 @@ fn composite_rows<T: PieceId>(
     ids: &[T],
     state: &mut State,
     cls: &impl Classify<T>,
-    (ert, bins, mode): (f32, Bins, RowMode),
+    ert: f32,
+    bins: Bins,
 ) -> (usize, usize) {
     let wu = state.image.width as usize;
     let h = state.image.height as usize;
@@ -1788,10 +1734,6 @@ fn composite_rows<T: PieceId>(
         chunk_rows.push(row);
         rest = tail;
     }
-    state.lean_rows.resize(h, 0);
-    // Chunk-first needs every ray padded to whole chunks (unshaded streams).
-    let padded = p.pad.is_some() && s.shades.is_none() && !p.lazy;
-    let lead = s.offsets.first().copied().unwrap_or(0) as usize;
     let count = std::sync::atomic::AtomicUsize::new(0);
     let walked = std::sync::atomic::AtomicUsize::new(0);
     state
@@ -1800,334 +1742,41 @@ fn composite_rows<T: PieceId>(
         .par_chunks_mut(wu)
         .zip(state.reach.par_chunks_mut(wu))
         .zip(chunk_rows.into_par_iter())
-        .zip(state.lean_rows.par_iter_mut())
         .enumerate()
-        .for_each_init(Scratch::default, |sc, (y, (((row, rrow), crow), share))| {
+        .for_each(|(y, ((row, rrow), crow))| {
+            let (mut n, mut pieces) = (0, 0);
             let base = s.chunk_off[y * wu] as usize;
-            let lean = padded
-                && match mode {
-                    RowMode::Walk => false,
-                    RowMode::ChunkFirst => true,
-                    RowMode::Adaptive => *share >= LEAN_SHARE,
+            for (x, px) in row.iter_mut().enumerate() {
+                let i = y * wu + x;
+                if let Some(r) = rrow.get(x + AHEAD) {
+                    prefetch_ray(s, ids, cls, i + AHEAD, r.first, bins);
+                }
+                let Some(reach) = rrow.get_mut(x) else {
+                    break;
                 };
-            let mut pieces = 0;
-            let (n, ends) = if lean {
-                let place = (y, wu, base, lead);
-                pieces += lean_row(s, ids, cls, place, rrow, crow, bins, sc);
-                let ends = sc.lean.len();
-                let n = sc.lean.len() + sc.old.len();
-                // The lean rays' visible chunks are all current: each ray joins them, and
-                // one that ends early walks them instead (none of them recomputed).
-                for &x in &sc.lean {
-                    let x = x as usize;
-                    let i = y * wu + x;
-                    let (c0, c1) = (
-                        s.chunk_off[i] as usize - base,
-                        s.chunk_off[i + 1] as usize - base,
-                    );
-                    let masks = &s.chunk_masks[base + c0..base + c1];
-                    let mut acc = TAccum::new();
-                    let mut first = None;
-                    for (k, (&m, &c)) in masks.iter().zip(&crow[c0..c1]).enumerate() {
-                        let visible = m & bins.visible != 0;
-                        if visible {
-                            first.get_or_insert(k);
-                        }
-                        acc.add(if visible && c.w < 1.0 { c } else { Vec4::W });
-                    }
-                    if acc.alpha() >= ert {
-                        sc.old.push((x as u32, u64::MAX));
-                        continue;
-                    }
-                    if let (Some(px), Some(r)) = (row.get_mut(x), rrow.get_mut(x)) {
-                        *px = acc.rgba();
-                        *r = Reach {
-                            first: first.map_or(0, |k| k.min(255) as u8),
-                            ..Reach::WHOLE
-                        };
-                    }
+                if s.masks[i] & bins.changed == 0 {
+                    continue;
                 }
-                for (j, &(x, pre)) in sc.old.iter().enumerate() {
-                    if let Some(&(xa, _)) = sc.old.get(j + AHEAD)
-                        && let Some(r) = rrow.get(xa as usize)
-                    {
-                        prefetch_ray(s, ids, cls, y * wu + xa as usize, r.first, bins);
-                    }
-                    let x = x as usize;
-                    if let (Some(reach), Some(px)) = (rrow.get_mut(x), row.get_mut(x)) {
-                        let i = y * wu + x;
-                        let ray = Ray::of(s, ids, i);
-                        let (c0, c1) = (s.chunk_off[i] as usize, s.chunk_off[i + 1] as usize);
-                        let masks = &s.chunk_masks[c0..c1];
-                        let chunks = &mut crow[c0 - base..c1 - base];
-                        *px = exact_pixel(
-                            p,
-                            ray,
-                            (masks, chunks, reach),
-                            cls,
-                            ert,
-                            bins,
-                            pre,
-                            &mut pieces,
-                        );
-                    }
-                }
-                (n, ends)
-            } else {
-                let (mut n, mut ends) = (0, 0);
-                for (x, px) in row.iter_mut().enumerate() {
-                    let i = y * wu + x;
-                    if let Some(r) = rrow.get(x + AHEAD) {
-                        prefetch_ray(s, ids, cls, i + AHEAD, r.first, bins);
-                    }
-                    let Some(reach) = rrow.get_mut(x) else {
-                        break;
-                    };
-                    if s.masks[i] & bins.changed == 0 {
-                        continue;
-                    }
-                    n += 1;
-                    ends += (reach.from == u32::MAX) as usize;
-                    let (c0, c1) = (s.chunk_off[i] as usize, s.chunk_off[i + 1] as usize);
-                    let masks = &s.chunk_masks[c0..c1];
-                    let chunks = &mut crow[c0 - base..c1 - base];
-                    let ray = Ray::of(s, ids, i);
-                    *px = exact_pixel(
-                        p,
-                        ray,
-                        (masks, chunks, reach),
-                        cls,
-                        ert,
-                        bins,
-                        0,
-                        &mut pieces,
-                    );
-                }
-                (n, ends)
-            };
-            // A row with no ray to recomposite keeps its share.
-            if let Some(q) = (ends * 255).checked_div(n) {
-                *share = q as u8;
+                n += 1;
+                let (c0, c1) = (s.chunk_off[i] as usize, s.chunk_off[i + 1] as usize);
+                let first = s.offsets[i] as usize;
+                let ray = &ids[first..s.offsets[i + 1] as usize];
+                let masks = &s.chunk_masks[c0..c1];
+                let chunks = &mut crow[c0 - base..c1 - base];
+                let ray = Ray {
+                    ids: ray,
+                    all: ids,
+                    first,
+                    pixel: i,
+                    chunk0: c0,
+                    tail: s.tails.get(i).map_or(CHUNK, |&t| t as usize),
+                };
+                *px = exact_pixel(p, ray, (masks, chunks, reach), cls, ert, bins, &mut pieces);
             }
             count.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
             walked.fetch_add(pieces, std::sync::atomic::Ordering::Relaxed);
         });
     (count.into_inner(), walked.into_inner())
-}
-
-/// How the `exact` strategy composites a row of rays: chunk-first or by walking each ray
-/// (see [`Engine::set_row_mode`](crate::engine::Engine::set_row_mode)).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-#[non_exhaustive]
-pub enum RowMode {
-    /// Each row as suits what its rays did in the last frame that recomposited it.
-    #[default]
-    Adaptive,
-    /// Every row ray by ray.
-    Walk,
-    /// Every row of an unshaded cache chunk-first (shaded ones walk).
-    ChunkFirst,
-}
-
-/// The share (of 255) of a row's recomposited rays that must have gone to their end in the
-/// last frame for the row to be composited chunk-first.
-const LEAN_SHARE: u8 = 192;
-
-/// One worker's scratch space for chunk-first rows.
-#[derive(Default)]
-struct Scratch {
-    /// Rays that went to their end in the frame before (pixels in the row).
-    lean: Vec<u32>,
-    /// Rays to walk: those that ended early in the frame before, and lean ones that end
-    /// early now, with the chunks made current (bit k for chunk k).
-    old: Vec<(u32, u64)>,
-    /// Chunks of lean rays, as ranges of the row's chunks.
-    spans: Vec<(u32, u32)>,
-    /// Stale chunks (indices in the row): full ones, short ones (a ray's last) in the order
-    /// found and by length.
-    fulls: Vec<u32>,
-    shorts: Vec<u32>,
-    sorted: Vec<u32>,
-}
-
-/// The chunk-first pass over a row: sorts out its rays that meet the change into lean ones
-/// (those that went to their end in the frame before) and ones to walk, then composites
-/// the lean rays' stale visible chunks, four chunks at a time, one chain each. Returns the
-/// pieces composited. Padded streams only: a chunk's ids are then at a fixed place.
-#[allow(clippy::too_many_arguments)]
-fn lean_row<T: PieceId>(
-    s: &Stream,
-    ids: &[T],
-    cls: &impl Classify<T>,
-    (y, wu, base, lead): (usize, usize, usize, usize),
-    rrow: &[Reach],
-    crow: &mut [Vec4],
-    bins: Bins,
-    sc: &mut Scratch,
-) -> usize {
-    sc.lean.clear();
-    sc.old.clear();
-    sc.spans.clear();
-    // Only the pixels between the row's first and last ray with chunks.
-    let Some(row_off) = s.chunk_off.get(y * wu..(y + 1) * wu + 1) else {
-        return 0;
-    };
-    let (start, end) = (row_off[0], row_off[wu]);
-    let x0 = row_off[1..].partition_point(|&o| o <= start);
-    let x1 = row_off[..wu].partition_point(|&o| o < end).max(x0);
-    let mut span: Option<u32> = None;
-    for (x, ((&mask, reach), o)) in s.masks[y * wu + x0..y * wu + x1]
-        .iter()
-        .zip(&rrow[x0..x1])
-        .zip(row_off[x0..=x1].windows(2))
-        .enumerate()
-    {
-        let x = x + x0;
-        if o[1] == o[0] {
-            // No chunks: the spans of lean rays go on across it.
-            continue;
-        }
-        let lean = mask & bins.changed != 0 && reach.from == u32::MAX;
-        if mask & bins.changed != 0 {
-            if lean {
-                sc.lean.push(x as u32);
-            } else {
-                sc.old.push((x as u32, 0));
-            }
-        }
-        let at = (o[0] - start) as u32;
-        match (lean, span) {
-            (true, None) => span = Some(at),
-            (false, Some(a)) => {
-                sc.spans.push((a, at));
-                span = None;
-            }
-            _ => {}
-        }
-    }
-    if let Some(a) = span {
-        sc.spans.push((a, (row_off[x1] - start) as u32));
-    }
-    // Each chunk is written to both lists and kept where it belongs, without a branch.
-    let nc = crow.len();
-    sc.fulls.resize(nc + 1, 0);
-    sc.shorts.resize(nc + 1, 0);
-    let (mut nf, mut ns) = (0usize, 0usize);
-    let mut counts = [0u32; CHUNK + 1];
-    let mut pieces = 0;
-    let lens = &s.chunk_lens[base..base + nc];
-    let masks = &s.chunk_masks[base..base + nc];
-    for &(a, b) in &sc.spans {
-        let (a, b) = (a as usize, b as usize);
-        for (j, ((&m, &len), c)) in masks[a..b]
-            .iter()
-            .zip(&lens[a..b])
-            .zip(&crow[a..b])
-            .enumerate()
-        {
-            let need = (m & bins.visible != 0) & ((m & bins.changed != 0) | c.w.is_nan());
-            let len = (len as usize).min(CHUNK);
-            let full = len == CHUNK;
-            let j = (a + j) as u32;
-            if let Some(f) = sc.fulls.get_mut(nf) {
-                *f = j;
-            }
-            if let Some(t) = sc.shorts.get_mut(ns) {
-                *t = j;
-            }
-            nf += (need & full) as usize;
-            ns += (need & !full) as usize;
-            counts[len] += (need & !full) as u32;
-            pieces += len * need as usize;
-        }
-    }
-    let place = (lead, base, lens);
-    run_jobs(ids, cls, crow, &sc.fulls[..nf], place, true);
-    // Short chunks by length (a counting sort), so that four of about the same length go
-    // together.
-    let mut at = [0u32; CHUNK + 1];
-    let mut sum = 0;
-    for (a, &c) in at.iter_mut().zip(&counts) {
-        *a = sum;
-        sum += c;
-    }
-    sc.sorted.resize(ns, 0);
-    for &j in &sc.shorts[..ns] {
-        let l = lens
-            .get(j as usize)
-            .map_or(CHUNK, |&l| (l as usize).min(CHUNK));
-        if let Some(o) = sc.sorted.get_mut(at[l] as usize) {
-            *o = j;
-        }
-        at[l] += 1;
-    }
-    run_jobs(ids, cls, crow, &sc.sorted, place, false);
-    pieces
-}
-
-/// Composites the chunks `jobs` (indices in the row, whose first chunk is `base` and whose
-/// chunk lengths are `lens`), four at a time, one multiply chain each, into `crow`: no chains
-/// to join, and the four run as long as the longest. Short chunks come sorted by length, so
-/// the four are about as long; their chains run into the pad.
-#[inline]
-fn run_jobs<T: PieceId>(
-    ids: &[T],
-    cls: &impl Classify<T>,
-    crow: &mut [Vec4],
-    jobs: &[u32],
-    (lead, base, lens): (usize, usize, &[u8]),
-    full: bool,
-) {
-    // Far enough ahead that the ids are in by the time their chunks come.
-    const AHEAD_JOBS: usize = 16;
-    let at = |j: u32| lead + (base + j as usize) * CHUNK;
-    let chunk = |j: u32| {
-        let a = at(j);
-        ids.get(a..a + CHUNK)
-            .and_then(|p| <&[T; CHUNK]>::try_from(p).ok())
-    };
-    let mut groups = jobs.chunks_exact(4);
-    for (g, four) in groups.by_ref().enumerate() {
-        for &j in jobs
-            .get(g * 4 + AHEAD_JOBS..g * 4 + AHEAD_JOBS + 4)
-            .unwrap_or(&[])
-        {
-            prefetch(ids.get(at(j)..).unwrap_or(&[]));
-        }
-        let [j0, j1, j2, j3] = [four[0], four[1], four[2], four[3]];
-        let (Some(p0), Some(p1), Some(p2), Some(p3)) = (chunk(j0), chunk(j1), chunk(j2), chunk(j3))
-        else {
-            continue;
-        };
-        let (b0, b1, b2, b3) = (at(j0), at(j1), at(j2), at(j3));
-        let n = if full {
-            CHUNK
-        } else {
-            lens.get(j3 as usize)
-                .map_or(CHUNK, |&l| (l as usize).min(CHUNK))
-        };
-        let mut a = [TAccum::new(); 4];
-        for k in 0..n {
-            a[0].add(cls.get(b0 + k, p0[k]));
-            a[1].add(cls.get(b1 + k, p1[k]));
-            a[2].add(cls.get(b2 + k, p2[k]));
-            a[3].add(cls.get(b3 + k, p3[k]));
-        }
-        for (&j, a) in four.iter().zip(a) {
-            if let Some(c) = crow.get_mut(j as usize) {
-                *c = a.piece();
-            }
-        }
-    }
-    for &j in groups.remainder() {
-        let len = lens.get(j as usize).map_or(CHUNK, |&l| l as usize);
-        if let Some(p) = chunk(j) {
-            let (v, _) = chunk_composite(cls, at(j), p, len);
-            if let Some(c) = crow.get_mut(j as usize) {
-                *c = v;
-            }
-        }
-    }
 }
 
 /// How a piece is classified, in transmittance form: unshaded pieces are entries (the LUT
@@ -2283,22 +1932,6 @@ struct Ray<'a, T> {
     tail: usize,
 }
 
-impl<'a, T> Ray<'a, T> {
-    /// Pixel `i`'s ray in the stream `s`, whose ids are `ids`.
-    #[inline(always)]
-    fn of(s: &Stream, ids: &'a [T], i: usize) -> Self {
-        let first = s.offsets[i] as usize;
-        Ray {
-            ids: &ids[first..s.offsets[i + 1] as usize],
-            all: ids,
-            first,
-            pixel: i,
-            chunk0: s.chunk_off[i] as usize,
-            tail: s.tails.get(i).map_or(CHUNK, |&t| t as usize),
-        }
-    }
-}
-
 /// One ray from cached pieces, combining cached chunk composites.
 ///
 /// A chunk's cached composite is valid while the TF keeps its values on the chunk's bins:
@@ -2317,7 +1950,6 @@ fn exact_pixel<T: PieceId>(
     cls: &impl Classify<T>,
     ert: f32,
     bins: Bins,
-    pre: u64,
     pieces: &mut usize,
 ) -> [f32; 4] {
     let mut acc = TAccum::new();
@@ -2340,13 +1972,11 @@ fn exact_pixel<T: PieceId>(
         // Pieces of the chunk before the pad: all but in a ray's last chunk.
         let len = if k == last { ray.tail } else { CHUNK };
         let base = ray.first + k * CHUNK;
-        if pre == 0 {
-            prefetch(ray.all.get(base + PREFETCH * CHUNK..).unwrap_or(&[]));
-            cls.prefetch(base + PREFETCH * CHUNK);
-        }
+        prefetch(ray.all.get(base + PREFETCH * CHUNK..).unwrap_or(&[]));
+        cls.prefetch(base + PREFETCH * CHUNK);
         // The composite stays in a register: reading it back from the cache right after
         // storing it would stall on store forwarding.
-        let (v, parts) = if (stale || c.w.is_nan()) && (k >= 64 || pre >> k & 1 == 0) {
+        let (v, parts) = if stale || c.w.is_nan() {
             cls.ensure(ray.chunk0 + k, ray.pixel, ray.first, base, piece.len());
             *pieces += len.min(piece.len());
             if k + 1 == from && (reach.at as usize) < WALK {
@@ -2727,7 +2357,6 @@ mod tests {
             threshold in 0u32..12,
             knots in any::<bool>(),
             budget in prop_oneof![Just(0usize), Just(3), Just(64), Just(usize::MAX)],
-            mode in prop_oneof![Just(RowMode::Adaptive), Just(RowMode::Walk), Just(RowMode::ChunkFirst)],
             tfs in proptest::collection::vec(proptest::collection::vec((0.0f64..1.0, 0.0f64..1.0), 2..5), 1..5),
         ) {
             let n = 10usize;
@@ -2753,7 +2382,6 @@ mod tests {
             };
             let (mut e, ctx) = engine_of(&vol, &cam, &opts);
             e.set_dictionary_budget(budget);
-            e.set_row_mode(mode);
             for pts in tfs {
                 let mut opacity: Vec<[f64; 2]> = pts.iter().map(|&(x, a)| [x, a]).collect();
                 opacity.sort_by(|a, b| a[0].total_cmp(&b[0]));
@@ -2941,12 +2569,7 @@ mod tests {
             ],
             shading: None,
         };
-        for (azimuth, mode) in [
-            (90.0, RowMode::Adaptive),
-            (270.0, RowMode::Adaptive),
-            (90.0, RowMode::ChunkFirst),
-            (270.0, RowMode::ChunkFirst),
-        ] {
+        for azimuth in [90.0, 270.0] {
             let cam = Camera {
                 width: 20,
                 height: 16,
@@ -2960,7 +2583,6 @@ mod tests {
             let (mut e, ctx) = engine_of(&vol, &cam, &opts);
             // Every sample its own piece, so each slab fills chunks of its own.
             e.set_dictionary_budget(0);
-            e.set_row_mode(mode);
             for (step, (low, mid, red)) in [
                 (0.02, 0.02, 1.0),
                 // The rays stop in the middle slab; the high values change colour there.
@@ -2980,10 +2602,7 @@ mod tests {
             .enumerate()
             {
                 let d = exact_error(&mut e, &Lut::new(&tf(low, mid, red), &ctx));
-                assert!(
-                    d <= 1.0 / 255.0,
-                    "azimuth {azimuth}, {mode:?}, step {step}: {d}"
-                );
+                assert!(d <= 1.0 / 255.0, "azimuth {azimuth}, step {step}: {d}");
             }
         }
     }
@@ -3168,10 +2787,7 @@ mod tests {
         let opacities = [0.0, 0.0, 0.003, 0.05, 0.3, 1.0, 1.0];
         let reds = [0.0, 0.3, 0.7, 1.0];
         let mut failures = Vec::new();
-        // Unshaded caches also with every row composited chunk-first.
-        let chunk_first = [(0, 0.99f32, 90.0), (0, 1.0, 0.0), (1, 0.9, 180.0)]
-            .map(|(k, ert, az)| (k, ert, az, RowMode::ChunkFirst));
-        for (kind, ert, azimuth, mode) in [
+        for (kind, ert, azimuth) in [
             (0, 0.99f32, 0.0),
             (0, 0.9, 90.0),
             (0, 1.0, 180.0),
@@ -3181,11 +2797,7 @@ mod tests {
             (2, 0.95, 90.0),
             (3, 0.99, 180.0),
             (3, 0.9, 270.0),
-        ]
-        .map(|(k, ert, az)| (k, ert, az, RowMode::Adaptive))
-        .into_iter()
-        .chain(chunk_first)
-        {
+        ] {
             let cam = Camera {
                 width: 20,
                 height: 16,
@@ -3210,7 +2822,6 @@ mod tests {
             if kind == 0 {
                 e.set_dictionary_budget(0);
             }
-            e.set_row_mode(mode);
             let mut states = [[(1.0, 0.5); 4], [(0.0, 0.5); 4]];
             let mut coef = [None, None];
             for step in 0..300 {
@@ -3253,7 +2864,7 @@ mod tests {
                 let d = got.max_diff(&want);
                 if d > 1.0 / 255.0 {
                     failures.push(format!(
-                        "kind {kind} ert {ert} az {azimuth} {mode:?} step {step} state {which}: {d}"
+                        "kind {kind} ert {ert} az {azimuth} step {step} state {which}: {d}"
                     ));
                     break;
                 }
