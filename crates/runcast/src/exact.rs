@@ -1748,9 +1748,7 @@ fn composite_rows<T: PieceId>(
             let base = s.chunk_off[y * wu] as usize;
             for (x, px) in row.iter_mut().enumerate() {
                 let i = y * wu + x;
-                if let Some(r) = rrow.get(x + AHEAD) {
-                    prefetch_ray(s, ids, cls, i + AHEAD, r.first, bins);
-                }
+                prefetch_ray(s, ids, cls, (i + AHEAD, rrow.get(x + AHEAD)), bins);
                 let Some(reach) = rrow.get_mut(x) else {
                     break;
                 };
@@ -2037,21 +2035,22 @@ const AHEAD: usize = 2;
 /// when rays end early or skip transparent chunks, and the chunk-ahead prefetch of the ray
 /// before cannot know where they are. Remembering the chunk costs less than looking for it
 /// among the ray's chunk masks: 2–8% faster frames than that search on the CT head, the
-/// bonsai and neghip, both TFs. (The first [`AHEAD`] pixels of a row go without.)
+/// bonsai and neghip, both TFs. (The first [`AHEAD`] pixels of a row go without.) The
+/// pixel's reach is read only once its mask says its ray is recomposited: most pixels'
+/// rays are not, and their reaches would take memory traffic of their own.
 #[inline(always)]
 fn prefetch_ray<T: PieceId>(
     s: &Stream,
     ids: &[T],
     cls: &impl Classify<T>,
-    i: usize,
-    first: u8,
+    (i, reach): (usize, Option<&Reach>),
     bins: Bins,
 ) {
     if s.masks.get(i).is_none_or(|&m| m & bins.changed == 0) {
         return;
     }
-    if let Some(&start) = s.offsets.get(i) {
-        let at = start as usize + first as usize * CHUNK;
+    if let (Some(&start), Some(r)) = (s.offsets.get(i), reach) {
+        let at = start as usize + r.first as usize * CHUNK;
         prefetch(ids.get(at..).unwrap_or(&[]));
         prefetch(ids.get(at + CHUNK..).unwrap_or(&[]));
         cls.prefetch(at);
