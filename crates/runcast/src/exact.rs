@@ -1734,6 +1734,9 @@ fn composite_rows<T: PieceId>(
         chunk_rows.push(row);
         rest = tail;
     }
+    // Padded rays are whole chunks, back to back from the first: a ray's ids are where its
+    // chunks are, and the frame need not read the per-pixel offsets.
+    let lead = p.pad.and(s.offsets.first()).map(|&l| l as usize);
     let count = std::sync::atomic::AtomicUsize::new(0);
     let walked = std::sync::atomic::AtomicUsize::new(0);
     state
@@ -1748,7 +1751,7 @@ fn composite_rows<T: PieceId>(
             let base = s.chunk_off[y * wu] as usize;
             for (x, px) in row.iter_mut().enumerate() {
                 let i = y * wu + x;
-                prefetch_ray(s, ids, cls, (i + AHEAD, rrow.get(x + AHEAD)), bins);
+                prefetch_ray(s, ids, cls, (i + AHEAD, rrow.get(x + AHEAD)), (lead, bins));
                 let Some(reach) = rrow.get_mut(x) else {
                     break;
                 };
@@ -1757,8 +1760,11 @@ fn composite_rows<T: PieceId>(
                 }
                 n += 1;
                 let (c0, c1) = (s.chunk_off[i] as usize, s.chunk_off[i + 1] as usize);
-                let first = s.offsets[i] as usize;
-                let ray = &ids[first..s.offsets[i + 1] as usize];
+                let (first, end) = match lead {
+                    Some(l) => (l + c0 * CHUNK, l + c1 * CHUNK),
+                    None => (s.offsets[i] as usize, s.offsets[i + 1] as usize),
+                };
+                let ray = &ids[first..end];
                 let masks = &s.chunk_masks[c0..c1];
                 let chunks = &mut crow[c0 - base..c1 - base];
                 let ray = Ray {
@@ -2044,13 +2050,17 @@ fn prefetch_ray<T: PieceId>(
     ids: &[T],
     cls: &impl Classify<T>,
     (i, reach): (usize, Option<&Reach>),
-    bins: Bins,
+    (lead, bins): (Option<usize>, Bins),
 ) {
     if s.masks.get(i).is_none_or(|&m| m & bins.changed == 0) {
         return;
     }
-    if let (Some(&start), Some(r)) = (s.offsets.get(i), reach) {
-        let at = start as usize + r.first as usize * CHUNK;
+    let start = match lead {
+        Some(l) => s.chunk_off.get(i).map(|&c| l + c as usize * CHUNK),
+        None => s.offsets.get(i).map(|&o| o as usize),
+    };
+    if let (Some(start), Some(r)) = (start, reach) {
+        let at = start + r.first as usize * CHUNK;
         prefetch(ids.get(at..).unwrap_or(&[]));
         prefetch(ids.get(at + CHUNK..).unwrap_or(&[]));
         cls.prefetch(at);
@@ -2870,6 +2880,50 @@ mod tests {
             }
         }
         assert!(failures.is_empty(), "{failures:#?}");
+    }
+
+    /// Frames find a padded ray's ids from its chunks (see [`composite_rows`]): every ray of
+    /// an unshaded stream, full or filtered, must be whole chunks, back to back.
+    #[test]
+    fn padded_rays_are_whole_chunks_back_to_back() {
+        // Noise in rays of several chunks (see `noise_engine`), most of it transparent: the
+        // first frame makes a filtered stream.
+        let n = 64usize;
+        let mut next = xorshift(7);
+        let data: Vec<u8> = (0..n * n * n).map(|_| (next() % 256) as u8).collect();
+        let vol = Volume::new([n, n, n], [1.0; 3], Scalars::U8(data)).unwrap();
+        let cam = Camera {
+            width: 32,
+            height: 24,
+            azimuth: 20.0,
+            elevation: 15.0,
+            ..Default::default()
+        };
+        let opts = BuildOptions {
+            threshold: 2,
+            ..Default::default()
+        };
+        let runs = RunImage::build(&vol, &cam, &opts, &no_progress).unwrap();
+        let ctx = LutContext::new(&vol, runs.step_ratio);
+        let mut cache = ExactCache::build(&runs, DICTIONARY_BUDGET).unwrap();
+        let mut stats = FrameStats::default();
+        for top in [0.2, 0.3] {
+            let lut = Lut::new(&tf(vec![[0.0, 0.0], [0.7, 0.0], [1.0, top]]), &ctx);
+            cache
+                .render(&lut, None, None, (32, 24), 0.99, &mut stats)
+                .unwrap();
+        }
+        assert!(cache.filtered.is_some());
+        let streams = [
+            Some(&cache.pieces.stream),
+            cache.filtered.as_ref().map(|f| &f.stream),
+        ];
+        for st in streams.into_iter().flatten() {
+            let lead = st.offsets[0];
+            for (&o, &c) in st.offsets.iter().zip(&st.chunk_off) {
+                assert_eq!(o, lead + c * CHUNK as u64);
+            }
+        }
     }
 
     #[test]
