@@ -2356,6 +2356,13 @@ mod tests {
         }
     }
 
+    /// An `n`³ volume of uniform 8-bit noise from `seed`.
+    fn noise_volume(n: usize, seed: u64) -> Volume {
+        let mut next = xorshift(seed);
+        let data: Vec<u8> = (0..n * n * n).map(|_| (next() % 256) as u8).collect();
+        Volume::new([n, n, n], [1.0; 3], Scalars::U8(data)).unwrap()
+    }
+
     /// An engine over the run image of `vol` seen by `cam`, and the LUT context of its TFs.
     fn engine_of(vol: &Volume, cam: &Camera, opts: &BuildOptions) -> (Engine, LutContext) {
         let runs = RunImage::build(vol, cam, opts, &no_progress).unwrap();
@@ -2534,9 +2541,7 @@ mod tests {
     #[test]
     fn nearly_opaque_entries_stay_exact() {
         let n = 20usize;
-        let mut next = xorshift(7);
-        let data: Vec<u8> = (0..n * n * n).map(|_| (next() % 256) as u8).collect();
-        let vol = Volume::new([n, n, n], [1.0; 3], Scalars::U8(data)).unwrap();
+        let vol = noise_volume(n, 7);
         let cam = Camera {
             width: 24,
             height: 20,
@@ -2650,14 +2655,9 @@ mod tests {
         }
     }
 
-    /// An engine over random noise, `kind` one of "unshaded", "shaded", "lazily shaded",
-    /// with rays of several chunks: leaving pieces out of one-chunk rays saves no chunks.
-    fn noise_engine(kind: &str) -> (Engine, LutContext, Option<crate::engine::Coefficients>) {
-        let n = 64usize;
-        let mut next = xorshift(4242);
-        let data: Vec<u8> = (0..n * n * n).map(|_| (next() % 256) as u8).collect();
-        let vol = Volume::new([n, n, n], [1.0; 3], Scalars::U8(data)).unwrap();
-        let shaded = kind != "unshaded";
+    /// Random noise seen with rays of several chunks (leaving pieces out of one-chunk rays
+    /// saves no chunks), `kind` one of "unshaded", "shaded", "lazily shaded".
+    fn noise_scene(kind: &str) -> (Volume, Camera, BuildOptions) {
         let cam = Camera {
             width: 32,
             height: 24,
@@ -2670,9 +2670,16 @@ mod tests {
             lazy_shading: kind == "lazily shaded",
             ..Default::default()
         };
-        if shaded {
+        if kind != "unshaded" {
             opts.settings.shading = Some(Default::default());
         }
+        (noise_volume(64, 4242), cam, opts)
+    }
+
+    /// An engine over [`noise_scene`].
+    fn noise_engine(kind: &str) -> (Engine, LutContext, Option<crate::engine::Coefficients>) {
+        let (vol, cam, opts) = noise_scene(kind);
+        let shaded = kind != "unshaded";
         let (mut e, ctx) = engine_of(&vol, &cam, &opts);
         let coef = shaded.then_some(crate::engine::Coefficients {
             ambient: 0.3,
@@ -2904,23 +2911,8 @@ mod tests {
     /// an unshaded stream, full or filtered, must be whole chunks, back to back.
     #[test]
     fn padded_rays_are_whole_chunks_back_to_back() {
-        // Noise in rays of several chunks (see `noise_engine`), most of it transparent: the
-        // first frame makes a filtered stream.
-        let n = 64usize;
-        let mut next = xorshift(7);
-        let data: Vec<u8> = (0..n * n * n).map(|_| (next() % 256) as u8).collect();
-        let vol = Volume::new([n, n, n], [1.0; 3], Scalars::U8(data)).unwrap();
-        let cam = Camera {
-            width: 32,
-            height: 24,
-            azimuth: 20.0,
-            elevation: 15.0,
-            ..Default::default()
-        };
-        let opts = BuildOptions {
-            threshold: 2,
-            ..Default::default()
-        };
+        // Most of the noise transparent: the first frame makes a filtered stream.
+        let (vol, cam, opts) = noise_scene("unshaded");
         let runs = RunImage::build(&vol, &cam, &opts, &no_progress).unwrap();
         let ctx = LutContext::new(&vol, runs.step_ratio);
         let mut cache = ExactCache::build(&runs, DICTIONARY_BUDGET).unwrap();
