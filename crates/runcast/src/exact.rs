@@ -2059,7 +2059,7 @@ const AHEAD: usize = 2;
 /// when rays end early or skip transparent chunks, and the chunk-ahead prefetch of the ray
 /// before cannot know where they are. Remembering the chunk costs less than looking for it
 /// among the ray's chunk masks: 2–8% faster frames than that search on the CT head, the
-/// bonsai and neghip, both TFs. (The first [`AHEAD`] pixels of a row go without.) The
+/// bonsai and neghip, both TFs. (The first [`AHEAD`] pixels a row walks go without.) The
 /// pixel's reach is read only once its mask says its ray is recomposited: most pixels'
 /// rays are not, and their reaches would take memory traffic of their own.
 #[inline(always)]
