@@ -1734,8 +1734,7 @@ fn composite_rows<T: PieceId>(
         chunk_rows.push(row);
         rest = tail;
     }
-    // Padded rays are whole chunks, back to back from the first: a ray's ids are where its
-    // chunks are, and the frame need not read the per-pixel offsets.
+    // Padded streams: where ids start (see `ids_at`).
     let lead = p.pad.and(s.offsets.first()).map(|&l| l as usize);
     let count = std::sync::atomic::AtomicUsize::new(0);
     let walked = std::sync::atomic::AtomicUsize::new(0);
@@ -1762,9 +1761,8 @@ fn composite_rows<T: PieceId>(
                 }
                 n += 1;
                 let (c0, c1) = (s.chunk_off[i] as usize, s.chunk_off[i + 1] as usize);
-                let (first, end) = match lead {
-                    Some(l) => (l + c0 * CHUNK, l + c1 * CHUNK),
-                    None => (s.offsets[i] as usize, s.offsets[i + 1] as usize),
+                let (Some(first), Some(end)) = (ids_at(s, lead, i), ids_at(s, lead, i + 1)) else {
+                    continue;
                 };
                 let ray = &ids[first..end];
                 let masks = &s.chunk_masks[c0..c1];
@@ -2073,16 +2071,23 @@ fn prefetch_ray<T: PieceId>(
     if s.masks.get(i).is_none_or(|&m| m & bins.changed == 0) {
         return;
     }
-    let start = match lead {
-        Some(l) => s.chunk_off.get(i).map(|&c| l + c as usize * CHUNK),
-        None => s.offsets.get(i).map(|&o| o as usize),
-    };
-    if let (Some(start), Some(r)) = (start, reach) {
+    if let (Some(start), Some(r)) = (ids_at(s, lead, i), reach) {
         let at = start + r.first as usize * CHUNK;
         prefetch(ids.get(at..).unwrap_or(&[]));
         prefetch(ids.get(at + CHUNK..).unwrap_or(&[]));
         cls.prefetch(at);
         cls.prefetch(at + CHUNK);
+    }
+}
+
+/// Where pixel `i`'s ids start in the stream `s` (`i` one past the last pixel: where they
+/// end). Padded rays are whole chunks back to back from `lead`, found from the chunk
+/// offsets the frame reads anyway; unpadded ones (`lead` none) from the id offsets.
+#[inline(always)]
+fn ids_at(s: &Stream, lead: Option<usize>, i: usize) -> Option<usize> {
+    match lead {
+        Some(l) => s.chunk_off.get(i).map(|&c| l + c as usize * CHUNK),
+        None => s.offsets.get(i).map(|&o| o as usize),
     }
 }
 
