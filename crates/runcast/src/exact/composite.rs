@@ -178,19 +178,7 @@ pub(super) fn finish_chunk<T: PieceId>(
     // A local copy stays in registers; `acc` itself would live in memory, and the piece by
     // piece loop below would wait on a store and a reload for every piece.
     let mut a = *acc;
-    let ended = finish_parts(p, cls, (base, ids, parts), ert, &mut a);
-    *acc = a;
-    ended
-}
-
-#[inline(always)]
-fn finish_parts<T: PieceId>(
-    p: &Pieces,
-    cls: &impl Classify<T>,
-    (base, ids, parts): (usize, &[T], Option<Parts>),
-    ert: f32,
-    acc: &mut TAccum,
-) -> Option<usize> {
+    let mut ended = None;
     // The parts as the chunk was composited; a cached chunk is split the same way.
     let part_len = parts.map_or(ids.len().div_ceil(4), |p| p.len).max(1);
     for (j, part) in ids.chunks(part_len).enumerate() {
@@ -199,16 +187,18 @@ fn finish_parts<T: PieceId>(
         let q = parts
             .and_then(|q| q.acc.get(j).copied())
             .unwrap_or_else(|| chain(cls, at, part));
-        if 1.0 - acc.t.w * q.t.w < ert {
-            acc.then(&q);
+        if 1.0 - a.t.w * q.t.w < ert {
+            a.then(&q);
             continue;
         }
-        if let Some(k) = walk(p, cls, (at, part), ert, acc) {
-            return Some(j * part_len + k);
+        if let Some(k) = walk(p, cls, (at, part), ert, &mut a) {
+            ended = Some(j * part_len + k);
+            break;
         }
         // Rounding left the ray just short: on with the next part.
     }
-    None
+    *acc = a;
+    ended
 }
 
 /// Adds `ids` (starting at index `at`) to `acc` piece by piece, up to the sample that ends the
