@@ -205,6 +205,66 @@ fn corpus(dir: &Path) -> Vec<Case> {
         .map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8)
         .collect();
 
+    add(
+        "nrrd with four space directions",
+        "dirs4.nrrd",
+        &nrrd(
+            "type: uchar\ndimension: 3\nsizes: 2 2 2\n\
+             space directions: (1,0,0) (0,1,0) (0,0,1) (1,0,0)\nencoding: raw\n",
+            &[1, 2, 3, 4, 5, 6, 7, 8],
+        ),
+    );
+    // Found by review: sizes that overflow when added or multiplied.
+    add(
+        "mha file pattern over the whole i64 range",
+        "pattern_min.mhd",
+        b"NDims = 3\nDimSize = 2 2 2\nElementType = MET_UCHAR\n\
+          ElementDataFile = s%d.raw 0 -9223372036854775808 -1\n",
+    );
+    let appended = |header: &str, ty: &str, extent: &str, words: &[u8]| -> Vec<u8> {
+        [
+            format!(
+                "<?xml version=\"1.0\"?><VTKFile type=\"ImageData\" version=\"1.0\" \
+                 byte_order=\"LittleEndian\" header_type=\"{header}\" \
+                 compressor=\"vtkZLibDataCompressor\"><ImageData WholeExtent=\"{extent}\" \
+                 Origin=\"0 0 0\" Spacing=\"1 1 1\"><Piece Extent=\"{extent}\"><PointData>\
+                 <DataArray type=\"{ty}\" Name=\"v\" format=\"appended\" offset=\"0\"/>\
+                 </PointData></Piece></ImageData><AppendedData encoding=\"raw\">_"
+            )
+            .as_bytes(),
+            words,
+            b"xxxx</AppendedData></VTKFile>",
+        ]
+        .concat()
+    };
+    let u64s = |w: &[u64]| w.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+    let u32s = |w: &[u32]| w.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+    add(
+        "vti block sizes whose sum overflows",
+        "wrap.vti",
+        &appended(
+            "UInt64",
+            "UInt8",
+            "0 2 0 0 0 0",
+            &u64s(&[3, 1, 1, 1 << 63, 1 << 63, 1]),
+        ),
+    );
+    add(
+        "vti 2^29 blocks of one byte in a short header",
+        "blocks.vti",
+        &appended(
+            "UInt32",
+            "UInt8",
+            "0 1023 0 1023 0 511",
+            &[u32s(&[1 << 29, 1, 1]), vec![0; 16]].concat(),
+        ),
+    );
+    let mut nii_gz = gz(&nii([2, 2, 2], 2, 8, &[7u8; 8]));
+    let n = nii_gz.len();
+    // The stored CRC and length: the data decompresses, the trailer does not match it.
+    nii_gz[n - 8] ^= 1;
+    add("nii.gz with a wrong checksum", "crc.nii.gz", &nii_gz);
+    add("nii.gz without its trailer", "cut.nii.gz", &nii_gz[..n - 8]);
     // raw
     add("raw truncated", "short_4x4x4_uint8.raw", &[0u8; 63]);
     add("raw too long", "long_4x4x4_uint8.raw", &[0u8; 65]);
@@ -564,6 +624,20 @@ fn corpus(dir: &Path) -> Vec<Case> {
         name: "dicom folder of garbage",
         path: d,
         args: vec![],
+    });
+    let d = dir.join("raw-header-bytes");
+    write(&d, "t.raw", &[0u8; 100]);
+    cases.push(Case {
+        name: "raw header bytes that overflow with the data",
+        path: d.join("t.raw"),
+        args: vec![
+            "--dims",
+            "4,4,4",
+            "--type",
+            "uint8",
+            "--header-bytes",
+            "18446744073709551600",
+        ],
     });
     let d = dir.join("dicom-empty");
     std::fs::create_dir_all(&d).unwrap();

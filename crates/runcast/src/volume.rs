@@ -455,7 +455,11 @@ pub fn check_voxels(dims: [u64; 3], limit: u64) -> Result<usize> {
             dims[0], dims[1], dims[2]
         )));
     }
-    let n = dims.iter().map(|&d| d as u128).product::<u128>();
+    // Three u64s overflow even a u128: saturate, which is over any limit.
+    let n = dims
+        .iter()
+        .try_fold(1u128, |a, &d| a.checked_mul(d as u128))
+        .unwrap_or(u128::MAX);
     if n > limit as u128 {
         return Err(Error::TooLarge { voxels: n, limit });
     }
@@ -465,6 +469,16 @@ pub fn check_voxels(dims: [u64; 3], limit: u64) -> Result<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn voxel_counts_that_overflow_are_over_any_limit() {
+        let d = 1u64 << 63;
+        assert!(matches!(
+            check_voxels([d, d, 4], u64::MAX),
+            Err(Error::TooLarge { .. })
+        ));
+        assert_eq!(check_voxels([2, 3, 4], 24).unwrap(), 24);
+    }
 
     #[test]
     fn quantise_rounds_like_floor() {

@@ -80,7 +80,7 @@ fn read_series(
     }
     names.sort();
 
-    let (mut not_dicom, mut no_image) = (0usize, 0usize);
+    let (mut not_dicom, mut no_image, mut broken) = (0usize, 0usize, 0usize);
     // Why the first DICOM file that could not be read was refused, for the error message.
     let mut first_problem: Option<String> = None;
     let mut slices = Vec::new();
@@ -93,7 +93,10 @@ fn read_series(
             Ok(s) if s.rows > 0 && s.cols > 0 => slices.push(s),
             Ok(_) => no_image += 1,
             Err(e) => {
+                // DICOM by its magic, yet unreadable: a truncated or corrupt image, likely
+                // of the series, whose absence the volume's warning must tell.
                 not_dicom += 1;
+                broken += 1;
                 first_problem.get_or_insert_with(|| format!("{}: {e}", name(p)));
             }
         }
@@ -124,7 +127,15 @@ fn read_series(
             .iter()
             .position(|g| g.iter().any(|s| s.path == file))
             .ok_or_else(|| {
-                Error::format(format!("{} is not a readable DICOM image", file.display()))
+                // Why it was refused, when it was read and refused.
+                let why = first_problem
+                    .as_deref()
+                    .filter(|p| p.starts_with(&format!("{}: ", name(file))))
+                    .map_or_else(String::new, |p| format!(" ({p})"));
+                Error::format(format!(
+                    "{} is not a readable DICOM image{why}",
+                    file.display()
+                ))
             })?
     } else {
         match (groups.len(), choice) {
@@ -158,7 +169,10 @@ fn read_series(
             .map(|(_, g)| g.len())
             .sum::<usize>();
     let slices = groups.swap_remove(group);
-    build(slices, skipped, max_voxels)
+    let broken = first_problem.filter(|_| broken > 0).map(|first| {
+        format!("{broken} DICOM file(s) could not be read and were left out (first: {first})")
+    });
+    build(slices, skipped, broken, max_voxels)
 }
 
 fn describe_series(g: &[Slice]) -> String {
@@ -635,7 +649,12 @@ fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 
-fn build(mut slices: Vec<Slice>, skipped: usize, max_voxels: u64) -> Result<Volume> {
+fn build(
+    mut slices: Vec<Slice>,
+    skipped: usize,
+    broken: Option<String>,
+    max_voxels: u64,
+) -> Result<Volume> {
     let first = slices[0].clone();
     if let Some(s) = slices
         .iter()
@@ -678,7 +697,7 @@ fn build(mut slices: Vec<Slice>, skipped: usize, max_voxels: u64) -> Result<Volu
     let dims = [first.cols as u64, first.rows as u64, slices.len() as u64];
     check_voxels(dims, max_voxels)?;
 
-    let mut warnings = Vec::new();
+    let mut warnings: Vec<String> = broken.into_iter().collect();
     let mut notes: Vec<(String, String)> = Vec::new();
     // Directions of the index axes (LPS), when the series has them.
     let mut axes = None;

@@ -491,22 +491,24 @@ fn source_of(header: &Path, h: &Header, header_len: u64) -> Result<Source> {
                 )));
             }
         };
-        if step == 0 || (last - first).signum() * step.signum() < 0 {
+        // In i128: the difference of two i64s, and MIN / -1, overflow i64.
+        let (span, step128) = (last as i128 - first as i128, step as i128);
+        if step == 0 || span.signum() * step128.signum() < 0 {
             return Err(Error::format(format!(
                 "ElementDataFile pattern '{v}' has an empty or endless range"
             )));
         }
-        let count = (last - first) / step + 1;
-        if count > MAX_LINES as i64 {
+        let count = span / step128 + 1;
+        if count > MAX_LINES as i128 {
             return Err(Error::format(format!(
                 "ElementDataFile pattern '{v}' names too many files"
             )));
         }
         let mut files = Vec::new();
-        let mut i = first;
-        for _ in 0..count {
+        for k in 0..count {
+            // Within first..=last, so it fits an i64.
+            let i = (first as i128 + k * step128) as i64;
             files.push(join(&format_pattern(toks[0], i)?));
-            i += step;
         }
         return Ok(Source::Slices(files));
     }

@@ -176,6 +176,24 @@ pub(crate) fn read_file_limited(path: &Path, max_bytes: u64) -> Result<Vec<u8>> 
     Ok(buf)
 }
 
+/// Reads a small text file (a TF, a camera, mode parameters) of at most `max_bytes`. The
+/// bound is on what is read, not on what the file's metadata says: a device or a pipe
+/// reports no length.
+pub fn read_text(path: &Path, max_bytes: u64) -> Result<String> {
+    let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut buf = Vec::new();
+    f.take(max_bytes.saturating_add(1))
+        .read_to_end(&mut buf)
+        .map_err(|e| Error::io(path, e))?;
+    if buf.len() as u64 > max_bytes {
+        return Err(Error::format(format!(
+            "{}: more than {max_bytes} bytes; not a text file of this kind",
+            path.display()
+        )));
+    }
+    String::from_utf8(buf).map_err(|_| Error::format(format!("{}: not UTF-8 text", path.display())))
+}
+
 /// Inflates gzip or zlib data to exactly `expected` bytes; more or less is an error, and no
 /// more than `expected + 1` bytes are ever produced (a compression bomb stops there).
 pub(crate) fn inflate_exact(data: &[u8], expected: usize, what: &str) -> Result<Vec<u8>> {

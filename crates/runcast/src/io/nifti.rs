@@ -25,9 +25,9 @@ pub fn read_nifti(path: &Path, max_voxels: u64) -> Result<Volume> {
         .map_err(|e| Error::io(path, e))?
         .starts_with(&[0x1f, 0x8b]);
     let res = if gz {
-        read_from(flate2::read::MultiGzDecoder::new(br), max_voxels)
+        read_from(flate2::read::MultiGzDecoder::new(br), max_voxels, true)
     } else {
-        read_from(br, max_voxels)
+        read_from(br, max_voxels, false)
     };
     res.map_err(|e| prefix(path, e))
 }
@@ -56,7 +56,11 @@ fn read_full<R: Read>(src: &mut R, buf: &mut [u8]) -> Result<usize> {
     Ok(n)
 }
 
-fn read_from<R: Read>(mut src: R, max_voxels: u64) -> Result<Volume> {
+/// What is read past a single gzipped volume to reach the stream's end, whose checksum and
+/// length are checked only there: a flipped bit in the data is otherwise read silently.
+const GZIP_TAIL_BYTES: u64 = 1 << 20;
+
+fn read_from<R: Read>(mut src: R, max_voxels: u64, gzipped: bool) -> Result<Volume> {
     let mut raw = [0u8; HEADER_BYTES];
     let got = read_full(&mut src, &mut raw)?;
     if got < HEADER_BYTES {
@@ -162,6 +166,12 @@ fn read_from<R: Read>(mut src: R, max_voxels: u64) -> Result<Volume> {
         1,
     ];
     let data = InMemNiftiVolume::from_reader(&mut src, &first).map_err(crate_error)?;
+    // One volume: read on to the end of the gzip stream, so that its checksum is checked.
+    // (The rest of a 4D series can be gigabytes; its first volume goes unchecked.)
+    if gzipped && (h.dim[0] <= 3 || h.dim[4] <= 1) {
+        std::io::copy(&mut (&mut src).take(GZIP_TAIL_BYTES), &mut std::io::sink())
+            .map_err(|e| Error::format(format!("gzip data is corrupt: {e}")))?;
+    }
     let scalars = match ty {
         NiftiType::Uint8 => Scalars::U8(data.into_nifti_typed_data().map_err(crate_error)?),
         NiftiType::Int16 => Scalars::I16(data.into_nifti_typed_data().map_err(crate_error)?),

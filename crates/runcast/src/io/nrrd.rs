@@ -70,6 +70,12 @@ fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume>
             h.sizes.len()
         )));
     }
+    if let Some(d) = h.directions.as_ref().filter(|d| d.len() != 3) {
+        return Err(Error::format(format!(
+            "'space directions' has {} entries, dimension is 3",
+            d.len()
+        )));
+    }
     let dims = [h.sizes[0], h.sizes[1], h.sizes[2]];
     let n = check_voxels(dims, max_voxels)?;
     let need = n * ty.size();
@@ -111,7 +117,10 @@ fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume>
             } else {
                 let skip = h.byte_skip.max(0) as usize;
                 if payload.len() < skip {
-                    return Err(truncated(payload.len(), need));
+                    return Err(Error::format(format!(
+                        "data is truncated: {} bytes, fewer than the {skip} the byte skip passes over",
+                        payload.len()
+                    )));
                 }
                 &payload[skip..]
             };
@@ -128,9 +137,12 @@ fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume>
         }
         "gzip" | "gz" => {
             let skip = h.byte_skip.max(0) as usize;
-            let data = payload
-                .get(skip..)
-                .ok_or_else(|| truncated(payload.len(), need))?;
+            let data = payload.get(skip..).ok_or_else(|| {
+                Error::format(format!(
+                    "gzip data is truncated: {} bytes, fewer than the {skip} the byte skip passes over",
+                    payload.len()
+                ))
+            })?;
             super::inflate_exact(data, need, "gzip data")?
         }
         other => return Err(Error::Unsupported(format!("NRRD encoding '{other}'"))),
@@ -139,11 +151,12 @@ fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume>
     let spacing = spacing_of(&h)?;
     let mut vol = Volume::new(dims.map(|d| d as usize), spacing, scalars)?;
     if let Some(dirs) = &h.directions {
-        let axis_aligned = dirs
-            .iter()
-            .flatten()
-            .enumerate()
-            .all(|(i, d)| (0..3).all(|j| j == i || d[j].abs() < 1e-6 * d[i].abs().max(1e-12)));
+        let axis_aligned = dirs.iter().flatten().enumerate().all(|(i, d)| {
+            // A direction past the third has no axis of its own: not aligned.
+            d.get(i).is_some_and(|&di| {
+                (0..3).all(|j| j == i || d[j].abs() < 1e-6 * di.abs().max(1e-12))
+            })
+        });
         if !axis_aligned {
             vol = vol.with_metadata(
                 "orientation",

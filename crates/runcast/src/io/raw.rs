@@ -49,7 +49,7 @@ pub fn read_raw(path: &Path, spec: Option<&RawSpec>, max_voxels: u64) -> Result<
     let len = std::fs::metadata(path)
         .map_err(|e| Error::io(path, e))?
         .len();
-    if len != need + spec.header_bytes {
+    if need.checked_add(spec.header_bytes) != Some(len) {
         return Err(Error::format(format!(
             "{}: {}x{}x{} {} needs {} bytes{}, the file has {len}",
             path.display(),

@@ -510,7 +510,9 @@ struct Blocks {
 
 impl Blocks {
     fn header_len(doc: &Doc, count: u64) -> u64 {
-        (3 + count) * word_size(doc) as u64
+        count
+            .saturating_add(3)
+            .saturating_mul(word_size(doc) as u64)
     }
 
     /// Parses the header (`count, block size, last block size, compressed sizes...`).
@@ -531,6 +533,15 @@ impl Blocks {
                  which does not hold the {need} bytes the extent needs"
             )));
         }
+        // The header must hold every block's size before a table of them is made: its count
+        // comes from the file, and a block size of 1 would ask for one entry per byte.
+        let want = Self::header_len(doc, count) as usize;
+        if h.len() < want {
+            return Err(Error::format(format!(
+                "compressed header is truncated: {} bytes, {want} needed",
+                h.len()
+            )));
+        }
         let mut raw_sizes = vec![bs as usize; count as usize];
         if let Some(l) = raw_sizes.last_mut()
             && last != 0
@@ -543,29 +554,33 @@ impl Blocks {
                 "compressed blocks hold {total} bytes, the extent needs {need} (header/data size mismatch)"
             )));
         }
-        let want = Self::header_len(doc, count) as usize;
-        if h.len() < want {
-            return Err(Error::format(format!(
-                "compressed header is truncated: {} bytes, {want} needed",
-                h.len()
-            )));
-        }
-        let sizes = (0..count as usize)
+        let sizes: Vec<usize> = (0..count as usize)
             .map(|i| read_word(doc, &h[(3 + i) * ws..]) as usize)
             .collect();
+        // Their sum is what the data must hold; a hostile header makes it overflow.
+        if sizes
+            .iter()
+            .try_fold(0usize, |a, &c| a.checked_add(c))
+            .is_none_or(|t| t > isize::MAX as usize)
+        {
+            return Err(Error::format(
+                "compressed block sizes add up to more than any file holds",
+            ));
+        }
         Ok(Blocks { raw_sizes, sizes })
     }
 
+    /// The blocks' compressed bytes (their sum was checked by [`Blocks::parse`]).
     fn compressed_len(&self) -> usize {
         self.sizes.iter().sum()
     }
 
     fn inflate(&self, data: &[u8]) -> Result<Vec<u8>> {
-        if data.len() < self.compressed_len() {
+        let len = self.compressed_len();
+        if data.len() < len {
             return Err(Error::format(format!(
-                "compressed data is truncated: {} bytes, the block header says {}",
+                "compressed data is truncated: {} bytes, the block header says {len}",
                 data.len(),
-                self.compressed_len()
             )));
         }
         let mut out = Vec::with_capacity(self.raw_sizes.iter().sum());
@@ -625,7 +640,7 @@ fn b64(text: &[u8]) -> Result<Vec<u8>> {
 }
 
 fn chars_for(bytes: u64) -> usize {
-    (bytes.div_ceil(3) * 4) as usize
+    usize::try_from(bytes.div_ceil(3).saturating_mul(4)).unwrap_or(usize::MAX)
 }
 
 /// Base64 data: VTK encodes the header and the data as two separate base64 runs; some writers
@@ -669,18 +684,20 @@ fn base64_parts(doc: &Doc, text: &[u8], need: usize, separate: bool) -> Result<V
             let header = b64(take(hc)?)?;
             let blocks = Blocks::parse(doc, &header, need)?;
             let dc = chars_for(blocks.compressed_len() as u64);
-            let data = b64(text.get(hc..hc + dc).ok_or_else(|| {
+            let data = b64(text.get(hc..hc.saturating_add(dc)).ok_or_else(|| {
                 Error::format(format!(
                     "base64 data is truncated: {} characters, {} needed",
                     text.len(),
-                    hc + dc
+                    hc.saturating_add(dc)
                 ))
             })?)?;
             blocks.inflate(&data)
         } else {
             let header = b64(take(chars_for(hl).min(text.len()))?)?;
             let blocks = Blocks::parse(doc, &header, need)?;
-            let all = b64(take(chars_for(hl + blocks.compressed_len() as u64))?)?;
+            let all = b64(take(chars_for(
+                hl.saturating_add(blocks.compressed_len() as u64),
+            ))?)?;
             blocks.inflate(&all[hl as usize..])
         }
     } else {
@@ -697,7 +714,7 @@ fn base64_parts(doc: &Doc, text: &[u8], need: usize, separate: bool) -> Result<V
                 Error::format(format!(
                     "base64 data is truncated: {} characters, {} needed",
                     text.len(),
-                    hc + dc
+                    hc.saturating_add(dc)
                 ))
             })?)?
         } else {
