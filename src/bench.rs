@@ -157,30 +157,41 @@ fn generated_tfs() -> Vec<TransferFunction> {
     ]
 }
 
-/// The i-th TF change: every opacity point but the first and last moves a little, so the
-/// whole TF changes (nothing can be served from a previous frame).
+/// The i-th TF change: every opacity point but the first moves a little, so the whole TF
+/// changes (nothing can be served from a previous frame). A one-point TF scales its point.
 fn global_change(tf: &TransferFunction, i: usize) -> TransferFunction {
     let mut t = tf.clone();
     let f = 0.8 + 0.4 * ((i * 7919) % 97) as f64 / 97.0;
-    let n = t.opacity.len();
-    for p in t.opacity[1..n.saturating_sub(1)].iter_mut() {
+    let skip = usize::from(t.opacity.len() > 1);
+    for p in t.opacity.iter_mut().skip(skip) {
         p[1] = (p[1] * f).min(1.0);
     }
-    t.opacity[n - 1][1] = (tf.opacity[n - 1][1] * f).min(1.0);
     t
 }
 
-/// The i-th local edit: one interior control point moves along x by a small amount.
+/// The i-th local edit: one interior control point (the third, or the last interior one)
+/// moves along x by a small amount and its opacity changes. TFs of one or two points have no
+/// interior point; their last point's opacity changes.
 fn local_edit(tf: &TransferFunction, i: usize) -> TransferFunction {
     let mut t = tf.clone();
-    let k = 2.min(t.opacity.len() - 1);
-    let (lo, hi) = (
-        t.opacity[k - 1][0],
-        t.opacity.get(k + 1).map_or(t.opacity[k][0], |p| p[0]),
-    );
-    let w = (hi - lo) * 0.1;
-    t.opacity[k][0] += w * (((i % 5) as f64) - 2.0) / 2.0;
-    t.opacity[k][1] = (t.opacity[k][1] * (1.0 + 0.05 * (i % 3) as f64)).min(1.0);
+    let n = t.opacity.len();
+    let k = if n >= 3 {
+        2.min(n - 2)
+    } else {
+        n.saturating_sub(1)
+    };
+    if n >= 3 {
+        let (lo, hi) = (t.opacity[k - 1][0], t.opacity[k + 1][0]);
+        let w = (hi - lo) * 0.1;
+        t.opacity[k][0] += w * (((i % 5) as f64) - 2.0) / 2.0;
+    }
+    if let Some(p) = t.opacity.get_mut(k) {
+        p[1] = (p[1] * (1.0 + 0.05 * (i % 3) as f64)).min(1.0);
+        if n < 3 {
+            // Without an x move, the opacity alone must change from edit to edit.
+            p[1] = (p[1] * (0.9 + 0.02 * (i % 5) as f64)).min(1.0);
+        }
+    }
     t
 }
 
@@ -201,10 +212,25 @@ fn time_changes(reps: usize, mut f: impl FnMut(usize) -> Result<()>) -> Result<f
     Ok(median(t))
 }
 
+/// Whether `p` holds a bench report (one this command wrote before), so that `--json` may
+/// replace it.
+fn is_report(p: &std::path::Path) -> bool {
+    runcast::io::read_text(p, 256 << 20)
+        .ok()
+        .and_then(|s| serde_json::from_str::<serde_json::Value>(&s).ok())
+        .is_some_and(|v| v.get("rows").is_some() && v.get("machine").is_some())
+}
+
 pub fn run(a: BenchArgs) -> Result<()> {
+    if let Some(p) = &a.json {
+        let mut inputs: Vec<Option<&str>> = a.volumes.iter().map(|v| Some(v.as_str())).collect();
+        inputs.push(a.tf.as_deref());
+        inputs.push(a.camera.as_ref().and_then(|c| c.to_str()));
+        crate::cli::check_output(p, &inputs, "bench report", is_report)?;
+    }
     let (w, h) = parse_size(&a.size)?;
     let camera = CameraArgs {
-        size: format!("{w}x{h}"),
+        size: Some(format!("{w}x{h}")),
         camera: a.camera.clone(),
         azimuth: 0.0,
         elevation: 0.0,
@@ -232,6 +258,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
     for name in &a.volumes {
         let vol = runcast::io::open(name, &ReadOptions::default())
             .with_context(|| format!("opening {name}"))?;
+        crate::cli::warn_about(&vol);
         let short = std::path::Path::new(name)
             .file_stem()
             .map_or(name.clone(), |s| s.to_string_lossy().into_owned());

@@ -111,9 +111,10 @@ impl VolumeArgs {
 /// The camera, from flags or a JSON file.
 #[derive(ClapArgs, Debug, Clone)]
 pub struct CameraArgs {
-    /// Image size WxH (or one number for a square).
-    #[arg(long, default_value = "512x512")]
-    pub size: String,
+    /// Image size WxH (or one number for a square); 512x512, or the camera file's size, when
+    /// not given.
+    #[arg(long)]
+    pub size: Option<String>,
     /// Camera JSON file (overrides the camera flags below, except --size when given).
     #[arg(long)]
     pub camera: Option<PathBuf>,
@@ -157,18 +158,76 @@ pub fn parse_size(s: &str) -> Result<(u32, u32)> {
     Ok((w, h))
 }
 
+/// Refuses to write `out` over one of `inputs`, or over an existing file that `ours` does not
+/// recognise as what this command writes: a slip in `-o` must not destroy a volume, a TF or
+/// the data file a header points to. A missing file, or a path that is not a file, is left to
+/// the write to accept or report.
+pub fn check_output(
+    out: &std::path::Path,
+    inputs: &[Option<&str>],
+    kind: &str,
+    ours: impl Fn(&std::path::Path) -> bool,
+) -> Result<()> {
+    let Ok(meta) = std::fs::metadata(out) else {
+        return Ok(());
+    };
+    if !meta.is_file() {
+        return Ok(());
+    }
+    if let Ok(o) = std::fs::canonicalize(out) {
+        for i in inputs.iter().flatten() {
+            if std::fs::canonicalize(i).is_ok_and(|p| p == o) {
+                bail!(
+                    "{} is also an input ({i}); write the {kind} to another file",
+                    out.display()
+                );
+            }
+        }
+    }
+    if meta.len() > 0 && !ours(out) {
+        bail!(
+            "{} exists and is not a {kind}; not overwriting it (remove it first)",
+            out.display()
+        );
+    }
+    Ok(())
+}
+
+/// Prints what a reader warned of (a slice left out, a guessed spacing): an image rendered
+/// from such a volume may be wrong, and `info` is not the only place to learn why.
+pub fn warn_about(vol: &Volume) {
+    for (k, v) in &vol.metadata {
+        if k == "warning" {
+            note!("warning: {v}");
+        }
+    }
+}
+
+/// Whether `p` starts with the PNG signature.
+pub fn is_png(p: &std::path::Path) -> bool {
+    use std::io::Read;
+    let mut head = [0u8; 8];
+    std::fs::File::open(p).is_ok_and(|mut f| f.read_exact(&mut head).is_ok())
+        && head == *b"\x89PNG\r\n\x1a\n"
+}
+
+/// The largest camera or mode-parameter file read.
+const SMALL_FILE: u64 = 1 << 20;
+
 impl CameraArgs {
     pub fn camera(&self) -> Result<Camera> {
-        let (width, height) = parse_size(&self.size)?;
+        let size = self.size.as_deref().map(parse_size).transpose()?;
+        let (width, height) = size.unwrap_or((512, 512));
         three("--up", self.up.as_deref())?;
         let cam = match &self.camera {
             Some(p) => {
-                let s = std::fs::read_to_string(p)
+                let s = runcast::io::read_text(p, SMALL_FILE)
                     .with_context(|| format!("reading camera {}", p.display()))?;
                 let mut c: Camera =
                     serde_json::from_str(&s).with_context(|| format!("camera {}", p.display()))?;
-                c.width = width;
-                c.height = height;
+                if let Some((w, h)) = size {
+                    (c.width, c.height) = (w, h);
+                }
                 c
             }
             None => Camera {
@@ -293,18 +352,33 @@ pub struct RenderArgs {
     pub runs: RunArgs,
 }
 
+/// `--encoder`, checked by the argument parser whatever the strategy.
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+pub enum EncoderArg {
+    Greedy,
+    Knots,
+}
+
+/// `--smooth`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+pub enum SmoothArg {
+    None,
+    Median3,
+    Box3,
+}
+
 /// How a run image is built.
 #[derive(ClapArgs, Debug, Clone)]
 pub struct RunArgs {
     /// Density error threshold of the run codec (domain units; 0 = lossless).
     #[arg(long, default_value_t = 0)]
     pub threshold: u32,
-    /// greedy (the paper's) or knots.
-    #[arg(long, default_value = "greedy")]
-    pub encoder: String,
-    /// none, median3 or box3.
-    #[arg(long, default_value = "none")]
-    pub smooth: String,
+    /// Run encoder: greedy (the paper's) or knots.
+    #[arg(long, value_enum, default_value_t = EncoderArg::Greedy)]
+    pub encoder: EncoderArg,
+    /// Smoothing of the samples before they are encoded.
+    #[arg(long, value_enum, default_value_t = SmoothArg::None)]
+    pub smooth: SmoothArg,
     /// Error threshold of the pre-shaded factors (0..1).
     #[arg(long, default_value_t = 0.1)]
     pub shade_threshold: f32,
@@ -317,16 +391,14 @@ impl RunArgs {
     pub fn options(&self, settings: RenderSettings) -> Result<runcast::runimage::BuildOptions> {
         use runcast::codec::Encoder;
         use runcast::runimage::Smoothing;
-        let encoder = match self.encoder.as_str() {
-            "greedy" => Encoder::Greedy,
-            "knots" => Encoder::Knots,
-            e => bail!("unknown --encoder '{e}' (greedy or knots)"),
+        let encoder = match self.encoder {
+            EncoderArg::Greedy => Encoder::Greedy,
+            EncoderArg::Knots => Encoder::Knots,
         };
-        let smooth = match self.smooth.as_str() {
-            "none" => Smoothing::None,
-            "median3" => Smoothing::Median3,
-            "box3" => Smoothing::Box3,
-            s => bail!("unknown --smooth '{s}' (none, median3 or box3)"),
+        let smooth = match self.smooth {
+            SmoothArg::None => Smoothing::None,
+            SmoothArg::Median3 => Smoothing::Median3,
+            SmoothArg::Box3 => Smoothing::Box3,
         };
         Ok(runcast::runimage::BuildOptions {
             threshold: self.threshold,
@@ -487,21 +559,37 @@ pub fn info(a: InfoArgs) -> Result<()> {
 }
 
 pub fn render(a: RenderArgs) -> Result<()> {
+    let camera = a.cam.camera.as_ref().and_then(|p| p.to_str());
+    let inputs = [
+        Some(a.vol.volume.as_str()),
+        Some(a.tf.as_str()),
+        a.tf2.as_deref(),
+        camera,
+        a.mode_params.as_deref(),
+    ];
+    check_output(&a.output, &inputs, "PNG image", is_png)?;
     let vol = a.vol.load()?;
+    warn_about(&vol);
     let tf = runcast::transfer::load(&a.tf)?;
     let cam = a.cam.camera()?;
     let settings = a.shade.settings(tf.shading.as_ref())?;
     three("--background", Some(&a.background))?;
+    if a.background.iter().any(|c| !(0.0..=1.0).contains(c)) {
+        bail!(
+            "--background takes three values in 0..1, got {:?}",
+            a.background
+        );
+    }
     use runcast::modes::{Mode, ModeRenderer, render_mode};
     let mode = match &a.mode_params {
         Some(p) => {
             let s = if p.trim_start().starts_with('{') {
                 p.clone()
             } else {
-                std::fs::read_to_string(p)
+                runcast::io::read_text(std::path::Path::new(p), SMALL_FILE)
                     .with_context(|| format!("reading mode parameters {p}"))?
             };
-            serde_json::from_str::<Mode>(&s).with_context(|| format!("mode parameters {p}"))?
+            Mode::from_json(&s).with_context(|| format!("mode parameters {p}"))?
         }
         None => Mode::parse(&a.mode)
             .with_context(|| format!("unknown --mode '{}' ({})", a.mode, Mode::NAMES.join(", ")))?,

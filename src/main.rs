@@ -27,7 +27,16 @@ fn main() {
         if gone {
             std::process::exit(0);
         }
-        note!("runcast: error: {e:#}");
+        // The chain, less the causes whose text a message above already carries (an I/O
+        // error's message names its cause, which is also its source).
+        let mut msg = e.to_string();
+        for c in e.chain().skip(1) {
+            let s = c.to_string();
+            if !msg.contains(&s) {
+                msg = format!("{msg}: {s}");
+            }
+        }
+        note!("runcast: error: {msg}");
         std::process::exit(1);
     }
 }

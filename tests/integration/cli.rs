@@ -220,3 +220,148 @@ fn fails_on_a_full_disk(args: &[&str], needle: &str) {
     );
     assert!(!err.contains("panicked"), "{args:?}: {err}");
 }
+
+#[test]
+fn outputs_never_overwrite_inputs_or_foreign_files() {
+    let vol = tmp("keep_8x8x8_uint8.raw");
+    std::fs::write(&vol, [9u8; 512]).unwrap();
+    let tf = tmp("keep-tf.json");
+    std::fs::write(&tf, r#"{"opacity":[[0,0],[255,1]]}"#).unwrap();
+    let (v, t) = (vol.to_str().unwrap(), tf.to_str().unwrap());
+    fails_cleanly(&["render", v, "--size", "8", "-o", v], "is also an input");
+    fails_cleanly(
+        &[
+            "render",
+            "phantom:shepp-logan:8",
+            "--size",
+            "8",
+            "--tf",
+            t,
+            "-o",
+            t,
+        ],
+        "is also an input",
+    );
+    let args = ["bench", "phantom:shepp-logan:8", "--size", "8", "--tf", t];
+    let bench = |json: &str| {
+        let mut a = args.to_vec();
+        a.extend([
+            "--unshaded-only",
+            "--thresholds",
+            "0",
+            "--reps",
+            "1",
+            "--json",
+            json,
+        ]);
+        a.iter().map(|s| s.to_string()).collect::<Vec<_>>()
+    };
+    let a = bench(t);
+    fails_cleanly(
+        &a.iter().map(|s| s.as_str()).collect::<Vec<_>>(),
+        "is also an input",
+    );
+    // A file of another kind (a data file a header points to, say) is not replaced either.
+    fails_cleanly(
+        &["render", "phantom:shepp-logan:8", "--size", "8", "-o", v],
+        "is not a PNG image",
+    );
+    assert_eq!(std::fs::read(&vol).unwrap(), [9u8; 512]);
+    assert_eq!(
+        std::fs::read_to_string(&tf).unwrap(),
+        r#"{"opacity":[[0,0],[255,1]]}"#
+    );
+    // What the command wrote before is replaced.
+    let png = tmp("again.png");
+    let p = png.to_str().unwrap();
+    for _ in 0..2 {
+        let (ok, _, err) = runcast(&["render", "phantom:shepp-logan:8", "--size", "8", "-o", p]);
+        assert!(ok, "{err}");
+    }
+    let json = tmp("again.json");
+    let a = bench(json.to_str().unwrap());
+    for _ in 0..2 {
+        let (ok, _, err) = runcast(&a.iter().map(|s| s.as_str()).collect::<Vec<_>>());
+        assert!(ok, "{err}");
+    }
+}
+
+#[test]
+fn bench_takes_a_one_point_tf_and_a_camera_file_keeps_its_size() {
+    let tf = tmp("one-point.json");
+    std::fs::write(&tf, r#"{"opacity":[[100,0.5]]}"#).unwrap();
+    let (ok, _, err) = runcast(&[
+        "bench",
+        "phantom:shepp-logan:16",
+        "--size",
+        "16",
+        "--tf",
+        tf.to_str().unwrap(),
+        "--unshaded-only",
+        "--thresholds",
+        "0",
+        "--reps",
+        "1",
+    ]);
+    assert!(ok && !err.contains("panicked"), "{err}");
+    let cam = tmp("cam-size.json");
+    std::fs::write(&cam, r#"{"width":24,"height":10}"#).unwrap();
+    let png = tmp("cam-size.png");
+    let (ok, _, err) = runcast(&[
+        "render",
+        "phantom:shepp-logan:16",
+        "--camera",
+        cam.to_str().unwrap(),
+        "-o",
+        png.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let bytes = std::fs::read(&png).unwrap();
+    // The IHDR's width and height.
+    assert_eq!(&bytes[16..24], &[0, 0, 0, 24, 0, 0, 0, 10]);
+}
+
+#[test]
+fn values_out_of_range_are_clear_errors() {
+    let out = tmp("never.png");
+    let o = out.to_str().unwrap();
+    let r = |extra: &[&str], needle: &str| {
+        let mut a = vec!["render", "phantom:shepp-logan:8", "--size", "8", "-o", o];
+        a.extend(extra);
+        fails_cleanly(&a, needle);
+    };
+    r(&["--background", "nan,0,0"], "--background");
+    r(
+        &["--mode-params", r#"{"mode":"mip","attenuatd":true}"#],
+        "attenuatd",
+    );
+    r(
+        &["--mode-params", r#"{"mode":"xray","extra":1}"#],
+        "no parameters",
+    );
+    r(&["--up=3e38,3e38,0", "--azimuth", "nan"], "azimuth");
+    let tf = tmp("far-points.json");
+    std::fs::write(&tf, r#"{"opacity":[[1e308,0.5],[-1e308,1]]}"#).unwrap();
+    r(&["--tf", tf.to_str().unwrap()], "beyond");
+    #[cfg(unix)]
+    r(&["--tf", "/dev/zero"], "more than");
+    assert!(!out.exists());
+}
+
+#[test]
+fn a_direction_of_huge_components_is_still_a_direction() {
+    let (a, b) = (tmp("up-big.png"), tmp("up-one.png"));
+    for (up, o) in [("--up=1e20,1e20,1e20", &a), ("--up=1,1,1", &b)] {
+        let (ok, _, err) = runcast(&[
+            "render",
+            "phantom:shepp-logan:16",
+            "--size",
+            "16",
+            up,
+            "-o",
+            o.to_str().unwrap(),
+        ]);
+        assert!(ok, "{err}");
+    }
+    assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+}

@@ -69,6 +69,18 @@ pub struct View {
     half_h: f32,
 }
 
+/// The unit vector along `v`, if it has a direction: finite, not zero. Scaled by its largest
+/// component first, as the squared length of a vector like (1e20, 1e20, 1e20) overflows f32
+/// and `normalize` would return zeros.
+pub(crate) fn direction(v: [f32; 3]) -> Option<Vec3> {
+    let v = Vec3::from(v);
+    let m = v.abs().max_element();
+    if !(m.is_finite() && m > 0.0) {
+        return None;
+    }
+    Some((v / m).normalize()).filter(|u| u.is_finite())
+}
+
 impl Camera {
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(Error::Camera(m));
@@ -94,9 +106,11 @@ impl Camera {
         if !self.azimuth.is_finite() || !self.elevation.is_finite() {
             return bad("azimuth and elevation must be finite".into());
         }
-        let up = Vec3::from(self.up);
-        if !up.is_finite() || up.length() < 1e-6 {
-            return bad(format!("up vector {:?} must be non-zero", self.up));
+        if direction(self.up).is_none() {
+            return bad(format!(
+                "up vector {:?} must be finite and non-zero",
+                self.up
+            ));
         }
         Ok(())
     }
@@ -107,7 +121,7 @@ impl Camera {
         let ext = Vec3::from(extent);
         let centre = ext * 0.5;
         let radius = (ext.length() * 0.5).max(1e-3);
-        let u = Vec3::from(self.up).normalize();
+        let u = direction(self.up).unwrap_or(Vec3::Z);
         // Front reference: -y made perpendicular to up (or -x if up is along y).
         let mut f0 = Vec3::NEG_Y - u * u.dot(Vec3::NEG_Y);
         if f0.length() < 1e-3 {
@@ -179,6 +193,17 @@ impl View {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn directions_of_any_finite_size() {
+        let u = direction([1e20, 1e20, 1e20]).unwrap();
+        assert!((u - Vec3::splat(1.0 / 3f32.sqrt())).length() < 1e-6);
+        assert_eq!(direction([3e38, 0.0, 0.0]), Some(Vec3::X));
+        assert_eq!(direction([0.0, -1e-30, 0.0]), Some(Vec3::NEG_Y));
+        for bad in [[0.0; 3], [f32::NAN, 1.0, 0.0], [f32::INFINITY, 0.0, 0.0]] {
+            assert_eq!(direction(bad), None, "{bad:?}");
+        }
+    }
 
     #[test]
     fn default_looks_along_y() {

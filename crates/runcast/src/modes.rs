@@ -81,7 +81,7 @@ pub const MAX_LEVELS: usize = 64;
 /// A compositing mode and its parameters. JSON: `{"mode": "mip", "attenuated": true}`,
 /// `{"mode": "two-level", "levels": [{"min": 0, "max": 80, "mode": "xray"}]}`.
 #[derive(Clone, Debug, PartialEq, Default, serde::Serialize, serde::Deserialize)]
-#[serde(tag = "mode", rename_all = "lowercase")]
+#[serde(tag = "mode", rename_all = "lowercase", deny_unknown_fields)]
 pub enum Mode {
     #[default]
     Dvr,
@@ -126,6 +126,25 @@ impl Mode {
         "intermix",
         "two-level",
     ];
+
+    /// Mode parameters from JSON, refusing fields the mode does not have (a misspelt
+    /// parameter must not be ignored). Serde's own check does not cover the modes without
+    /// parameters, which would take any field.
+    pub fn from_json(s: &str) -> Result<Self> {
+        let bad = Error::Invalid;
+        let v: serde_json::Value = serde_json::from_str(s).map_err(|e| bad(e.to_string()))?;
+        let m: Mode = serde_json::from_value(v.clone()).map_err(|e| bad(e.to_string()))?;
+        if matches!(m, Mode::Dvr | Mode::Xray | Mode::Intermix)
+            && let Some(k) = v
+                .as_object()
+                .and_then(|o| o.keys().find(|k| k.as_str() != "mode"))
+        {
+            return Err(bad(format!(
+                "unknown field `{k}`: this mode has no parameters"
+            )));
+        }
+        Ok(m)
+    }
 
     /// A mode by name with default parameters.
     pub fn parse(s: &str) -> Option<Self> {
@@ -1163,5 +1182,24 @@ mod tests {
         assert!(serde_json::from_str::<Mode>(r#"{"mode":"nope"}"#).is_err());
         assert!(Mode::parse("nope").is_none());
         assert_eq!(Mode::NAMES.iter().filter_map(|n| Mode::parse(n)).count(), 8);
+    }
+}
+
+#[cfg(test)]
+mod unknown_field_tests {
+    use super::Mode;
+
+    #[test]
+    fn mode_parameters_with_unknown_fields_are_refused() {
+        for bad in [
+            r#"{"mode":"mip","attenuatd":true}"#,
+            r#"{"mode":"xray","extra":1}"#,
+            r#"{"mode":"dvr","x":0}"#,
+        ] {
+            assert!(Mode::from_json(bad).is_err(), "{bad}");
+        }
+        let ok = Mode::from_json(r#"{"mode":"mip","attenuated":true}"#).unwrap();
+        assert_eq!(ok, Mode::Mip { attenuated: true });
+        assert_eq!(Mode::from_json(r#"{"mode":"xray"}"#).unwrap(), Mode::Xray);
     }
 }

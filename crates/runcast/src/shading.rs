@@ -40,13 +40,10 @@ impl Lighting {
                 "shading coefficients must be within 0..4 (shininess 0..1000)".into(),
             ));
         }
-        if let Some(l) = self.light {
-            let l = Vec3::from(l);
-            if !l.is_finite() || l.length() < 1e-6 {
-                return Err(crate::Error::Invalid(
-                    "light direction must be a non-zero vector".into(),
-                ));
-            }
+        if self.light.is_some_and(|l| crate::camera::direction(l).is_none()) {
+            return Err(crate::Error::Invalid(
+                "light direction must be a finite, non-zero vector".into(),
+            ));
         }
         Ok(())
     }
@@ -70,7 +67,9 @@ impl Shader {
         let to_eye = view.to_eye();
         let light = match lighting.light {
             None => to_eye,
-            Some(l) => view.camera_to_world(Vec3::from(l)).normalize(),
+            Some(l) => {
+                crate::camera::direction(l).map_or(to_eye, |l| view.camera_to_world(l).normalize())
+            }
         };
         Shader {
             light,

@@ -21,6 +21,9 @@ pub enum Units {
 /// Most control points a transfer function may have, per curve.
 pub const MAX_POINTS: usize = 4096;
 
+/// The largest TF file read: far more than 4096 points take.
+pub const MAX_TF_BYTES: u64 = 16 << 20;
+
 /// A 1D transfer function in the style of ParaView's editor. JSON format in `docs/formats.md`.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -59,6 +62,19 @@ impl TransferFunction {
         }
         if self.opacity.len() > MAX_POINTS || self.color.len() > MAX_POINTS {
             return bad(format!("at most {MAX_POINTS} points per curve"));
+        }
+        // Far past any data, and small enough that spans between points and the mapping of
+        // relative units to data values stay finite.
+        let max_x = match self.units {
+            Units::Relative => 1e6,
+            _ => 1e300,
+        };
+        let xs = self.opacity.iter().map(|p| p[0]);
+        if let Some(x) = xs
+            .chain(self.color.iter().map(|p| p[0]))
+            .find(|x| x.abs() > max_x)
+        {
+            return bad(format!("control point value {x:e} is beyond ±{max_x:e}"));
         }
         for p in &self.opacity {
             if !p[0].is_finite() || !(0.0..=1.0).contains(&p[1]) {
@@ -392,20 +408,18 @@ pub fn load(name_or_path: &str) -> Result<TransferFunction> {
         return preset(name_or_path);
     }
     let path = std::path::Path::new(name_or_path);
-    let meta = std::fs::metadata(path).map_err(|e| {
+    std::fs::metadata(path).map_err(|e| {
         Error::TransferFunction(format!(
             "'{name_or_path}' is neither a preset ({}) nor a readable file: {e}",
             PRESETS.join(", ")
         ))
     })?;
-    if meta.len() > 16 << 20 {
-        return Err(Error::TransferFunction(format!(
-            "{name_or_path}: file is larger than 16 MiB"
-        )));
-    }
-    let s = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    TransferFunction::from_json(&s)
-        .map_err(|e| Error::TransferFunction(format!("{name_or_path}: {e}")))
+    let s = crate::io::read_text(path, MAX_TF_BYTES)
+        .map_err(|e| Error::TransferFunction(e.to_string()))?;
+    TransferFunction::from_json(&s).map_err(|e| match e {
+        Error::TransferFunction(m) => Error::TransferFunction(format!("{name_or_path}: {m}")),
+        e => Error::TransferFunction(format!("{name_or_path}: {e}")),
+    })
 }
 
 #[cfg(test)]
