@@ -564,6 +564,11 @@ impl Engine {
     }
 
     /// Keeps the view's samples uncompressed, for [`Strategy::Samples`].
+    /// Whether the uncompressed samples are in memory (see [`Engine::attach_samples`]).
+    pub fn has_samples(&self) -> bool {
+        self.samples.is_some()
+    }
+
     pub fn attach_samples(&mut self, vol: &crate::volume::Volume) -> Result<()> {
         self.samples = Some(SampleImage::build(vol, &self.runs)?);
         Ok(())

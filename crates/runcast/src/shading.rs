@@ -40,7 +40,10 @@ impl Lighting {
                 "shading coefficients must be within 0..4 (shininess 0..1000)".into(),
             ));
         }
-        if self.light.is_some_and(|l| crate::camera::direction(l).is_none()) {
+        if self
+            .light
+            .is_some_and(|l| crate::camera::direction(l).is_none())
+        {
             return Err(crate::Error::Invalid(
                 "light direction must be a finite, non-zero vector".into(),
             ));

@@ -9,7 +9,9 @@
 //! 127.0.0.1 unless told otherwise; the WebSocket needs the random per-run token printed in the
 //! URL and an `Origin` equal to the page's own; `Host` is checked against the loopback names to
 //! defeat DNS rebinding; only embedded assets are served; messages are size- and rate-limited and
-//! validated, and image size, sessions and cache memory are capped.
+//! validated, and image size, sessions and cache memory are capped. A page's place counts
+//! until its last build has ended, even after the page has gone; open connections are
+//! capped, and one that does not send a whole request head within a few seconds is closed.
 
 pub mod protocol;
 pub mod session;
@@ -42,7 +44,8 @@ use tokio::sync::mpsc;
 pub struct Limits {
     /// Largest image side a page may ask for.
     pub max_side: u32,
-    /// Pages connected at once; more are refused with 503.
+    /// Pages at once; more are refused with 503. A page counts until its worker and its last
+    /// build have ended.
     pub max_sessions: usize,
     /// Memory one page's cache may use ([`BuildSettings::max_bytes`]).
     pub max_cache_bytes: usize,
@@ -236,17 +239,51 @@ pub async fn start(config: ServerConfig) -> Result<Server> {
         .route("/ws", get(ws_handler))
         .route("/{file}", get(asset))
         .with_state(app);
-    let task = tokio::spawn(async move {
-        use axum::serve::ListenerExt;
-        // Frames are written as soon as they are ready: no Nagle delay behind the last segment.
-        let listener = listener.tap_io(|tcp| {
-            let _ = tcp.set_nodelay(true);
-        });
-        if let Err(e) = axum::serve(listener, router).await {
-            warn(&format!("runcast view: server stopped: {e}"));
-        }
-    });
+    let task = tokio::spawn(accept_loop(listener, router));
     Ok(Server { addr, token, task })
+}
+
+/// A client that has not sent a whole request head by then is dropped, and so is a kept-alive
+/// connection idle that long: a page's requests come at once, and its socket is a WebSocket.
+const HEADER_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(10);
+
+/// Open connections at most, WebSockets included; more wait in the listen queue. Far above
+/// what the pages of one browser open, far below the process's file limit.
+const MAX_CONNECTIONS: usize = 512;
+
+/// Accepts connections until the task is aborted. axum's `serve` would do, but it sets no
+/// header timeout, so connections that never finish a request stayed open until the process
+/// ran out of files and stopped answering.
+async fn accept_loop(listener: tokio::net::TcpListener, router: Router) {
+    use tower::ServiceExt;
+    let open = Arc::new(tokio::sync::Semaphore::new(MAX_CONNECTIONS));
+    loop {
+        let Ok(permit) = open.clone().acquire_owned().await else {
+            return;
+        };
+        let tcp = match listener.accept().await {
+            Ok((tcp, _)) => tcp,
+            Err(e) => {
+                // Out of files or a reset before accept: wait a little, then go on.
+                warn(&format!("runcast view: accept: {e}"));
+                tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+                continue;
+            }
+        };
+        // Frames are written as soon as they are ready: no Nagle delay behind the last segment.
+        let _ = tcp.set_nodelay(true);
+        let svc = hyper_util::service::TowerToHyperService::new(router.clone().map_request(
+            |r: axum::http::Request<hyper::body::Incoming>| r.map(axum::body::Body::new),
+        ));
+        tokio::spawn(async move {
+            let mut b = hyper::server::conn::http1::Builder::new();
+            b.timer(hyper_util::rt::TokioTimer::new())
+                .header_read_timeout(HEADER_TIMEOUT);
+            let conn = b.serve_connection(hyper_util::rt::TokioIo::new(tcp), svc);
+            let _ = conn.with_upgrades().await;
+            drop(permit);
+        });
+    }
 }
 
 fn random_token() -> Result<String> {
@@ -466,19 +503,27 @@ async fn ws_handler(
         Ok(ws) => ws,
         Err(e) => return e.into_response(),
     };
+    // Given back when the last holder goes: the page, its worker, its last build, or, if the
+    // handshake fails, the upgrade callback that never runs.
     let n = app.sessions.fetch_add(1, Ordering::SeqCst);
+    let slot = Arc::new(Slot(app.clone()));
     if n >= app.limits.max_sessions {
-        app.sessions.fetch_sub(1, Ordering::SeqCst);
         return (StatusCode::SERVICE_UNAVAILABLE, "too many pages connected").into_response();
     }
     // Frames above the app limit are still read (up to 2x) so that they get an error reply
     // instead of a dropped connection.
     ws.max_message_size(2 * MAX_MESSAGE)
         .max_frame_size(2 * MAX_MESSAGE)
-        .on_upgrade(move |socket| async move {
-            page(app.clone(), socket).await;
-            app.sessions.fetch_sub(1, Ordering::SeqCst);
-        })
+        .on_upgrade(move |socket| page(app, socket, slot))
+}
+
+/// One of the server's page places (see [`Limits::max_sessions`]), given back on drop.
+struct Slot(Arc<App>);
+
+impl Drop for Slot {
+    fn drop(&mut self) {
+        self.0.sessions.fetch_sub(1, Ordering::SeqCst);
+    }
 }
 
 /// A token bucket: never waits, only says whether a message may pass.
@@ -515,7 +560,7 @@ fn error_msg(message: impl Into<String>, version: Option<u32>) -> Message {
     text(json!({"type": "error", "message": message.into(), "version": version}))
 }
 
-async fn page(app: Arc<App>, socket: WebSocket) {
+async fn page(app: Arc<App>, socket: WebSocket, slot: Arc<Slot>) {
     let (mut sink, mut stream) = socket.split();
     // Bounded: the worker waits for a slow page (its mailbox coalesces meanwhile); the reader
     // only ever try_sends, so input handling never blocks.
@@ -546,6 +591,7 @@ async fn page(app: Arc<App>, socket: WebSocket) {
             })
         },
         out: tx.clone(),
+        hold: slot,
     };
     let mb = match session::start(init) {
         Ok(mb) => mb,
@@ -618,13 +664,15 @@ async fn page(app: Arc<App>, socket: WebSocket) {
                 let (tx, importing) = (tx.clone(), importing.clone());
                 tokio::spawn(async move {
                     let res = tokio::task::spawn_blocking(move || import(format, &body)).await;
-                    importing.store(false, Ordering::SeqCst);
                     let reply = match res {
                         Ok(Ok(tfs)) => text(json!({"type": "imported", "tfs": tfs})),
                         Ok(Err(e)) => error_msg(format!("import: {e:#}"), None),
                         Err(_) => error_msg("import failed", None),
                     };
+                    // Only once the reply is queued may another import start: a page that
+                    // does not read would otherwise pile up replies without bound.
                     let _ = tx.send(reply).await;
+                    importing.store(false, Ordering::SeqCst);
                 });
             }
         }

@@ -83,6 +83,10 @@ pub struct SessionInit {
     /// Cache memory this page may use now (shrinks as other pages connect).
     pub max_cache_bytes: Arc<dyn Fn() -> usize + Send + Sync>,
     pub out: mpsc::Sender<Message>,
+    /// The page's place among the server's pages, held until the page's worker and its last
+    /// build have ended: a build goes on after its page closes, and it counts against the
+    /// page limit and the memory shared out until it does.
+    pub hold: Arc<dyn std::any::Any + Send + Sync>,
 }
 
 /// Starts a page's worker thread; it ends when the mailbox is closed or the page goes away.
@@ -110,6 +114,7 @@ struct Worker {
     mb: Mailbox,
     out: mpsc::Sender<Message>,
     max_cache_bytes: Arc<dyn Fn() -> usize + Send + Sync>,
+    hold: Arc<dyn std::any::Any + Send + Sync>,
     tf: TransferFunction,
     tf2: TransferFunction,
     settings: ViewSettings,
@@ -140,6 +145,7 @@ impl Worker {
             mb,
             out: i.out,
             max_cache_bytes: i.max_cache_bytes,
+            hold: i.hold,
             tf: i.tf,
             tf2: i.tf2,
             settings: i.settings,
@@ -303,9 +309,11 @@ impl Worker {
         let frame = self.settings.frame(Some(&self.tf2));
         let tf = self.tf.clone();
         let last = Mutex::new(Instant::now() - Duration::from_secs(1));
+        let hold = self.hold.clone();
         let spawned = std::thread::Builder::new()
             .name("runcast-build".into())
             .spawn(move || {
+                let _hold = hold;
                 let progress = |f: f32| {
                     // At most ~20 progress messages a second; dropped when the page is behind.
                     if let Ok(mut l) = last.lock()
@@ -650,6 +658,7 @@ mod tests {
             camera: Camera::default(),
             max_cache_bytes: Arc::new(|| 1 << 30),
             out,
+            hold: Arc::new(()),
         })
         .expect("worker");
         until("idle work after the first frame", || {

@@ -254,17 +254,25 @@ impl FrameSource for EngineSource {
         }
         let engine = mr.engine_mut();
         let runs = engine.runs();
-        let lossy = runs.options.threshold != 0 || runs.shade.is_some();
-        if settings.strategy == Strategy::Samples && lossy {
-            // Raw samples cost about as much as the uncompressed cache: check the cap first.
-            let raw = runs.stats.raw_bytes as usize;
-            if runs.stats.total_bytes() as usize + raw > self.max_bytes {
+        if settings.strategy == Strategy::Samples && !engine.has_samples() {
+            // The uncompressed samples: a 32-bit value each (twice that while lossless runs
+            // are expanded), two shade bytes each when shaded, and an offset per pixel. Checked
+            // against the cap before anything is allocated, lossless runs or not.
+            let lossy = runs.options.threshold != 0 || runs.shade.is_some();
+            let shaded = runs.shade.is_some() || runs.lazy.is_some();
+            let per_sample = if lossy { 4 } else { 8 } + if shaded { 2 } else { 0 };
+            let need = (runs.stats.samples as u128 * per_sample
+                + (runs.pixel_count() as u128 + 1) * 8)
+                .min(usize::MAX as u128) as usize;
+            if (runs.stats.total_bytes() as usize).saturating_add(need) > self.max_bytes {
                 bail!(
                     "the samples strategy would need {} MiB, over the cache limit",
-                    raw >> 20
+                    need >> 20
                 );
             }
-            engine.attach_samples(&self.vol)?;
+            if lossy {
+                engine.attach_samples(&self.vol)?;
+            }
         }
         let coef = settings.shading.as_ref().map(|l| Coefficients {
             ambient: l.ambient,

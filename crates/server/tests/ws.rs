@@ -623,3 +623,105 @@ async fn rate_limit_drops_excess_without_blocking() {
     }
     s.stop();
 }
+
+/// Sends a valid upgrade request and resets the connection at once: the handshake fails
+/// inside the server, after the page's place was taken.
+async fn aborted_handshake(s: &Server) {
+    let port = s.addr.port();
+    let tcp = tokio::net::TcpStream::connect(("127.0.0.1", port))
+        .await
+        .unwrap();
+    // A reset on drop rather than an orderly close.
+    #[allow(deprecated)]
+    tcp.set_linger(Some(Duration::ZERO)).unwrap();
+    let mut tcp = tcp;
+    let req = format!(
+        "GET /ws?token={} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nOrigin: http://127.0.0.1:{port}\r\n\
+         Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Version: 13\r\n\
+         Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n\r\n",
+        s.token
+    );
+    tcp.write_all(req.as_bytes()).await.unwrap();
+    drop(tcp);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn pages_that_go_during_the_handshake_give_their_place_back() {
+    let mut c = config("phantom:shepp-logan:32");
+    c.limits.max_sessions = 4;
+    let s = runcast_server::start(c).await.unwrap();
+    for _ in 0..12 {
+        aborted_handshake(&s).await;
+    }
+    // Their pages (if their handshake got through) and builds end soon; then a page connects.
+    let origin = format!("http://127.0.0.1:{}", s.addr.port());
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
+    loop {
+        match connect_with(&s, &s.token, Some(&origin), None).await {
+            Ok(mut ws) => {
+                hello_and_first(&mut ws).await;
+                break;
+            }
+            Err(code) => {
+                assert_eq!(code, 503);
+                assert!(
+                    tokio::time::Instant::now() < deadline,
+                    "pages that went during the handshake kept their places"
+                );
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        }
+    }
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn connections_that_never_finish_a_request_are_closed() {
+    let s = server().await;
+    let mut half = tokio::net::TcpStream::connect(s.addr).await.unwrap();
+    half.write_all(b"GET / HTTP/1.1\r\nHost: 127.0.0.1")
+        .await
+        .unwrap();
+    let mut silent = tokio::net::TcpStream::connect(s.addr).await.unwrap();
+    for c in [&mut half, &mut silent] {
+        let mut b = [0u8; 256];
+        // Closed (or answered with an error and closed) within the header timeout.
+        let r = tokio::time::timeout(Duration::from_secs(30), async {
+            loop {
+                match c.read(&mut b).await {
+                    Ok(0) | Err(_) => return,
+                    Ok(_) => {}
+                }
+            }
+        })
+        .await;
+        assert!(r.is_ok(), "an idle connection stayed open");
+    }
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_samples_strategy_stays_within_the_cache_limit() {
+    let mut c = config("phantom:shepp-logan:64");
+    // Room for the run image, not for its samples uncompressed; decode needs no more.
+    c.limits.max_cache_bytes = 8 << 20;
+    c.settings.strategy = runcast::engine::Strategy::Decode;
+    let s = runcast_server::start(c).await.unwrap();
+    let mut ws = connect(&s).await;
+    hello_and_first(&mut ws).await;
+    send(
+        &mut ws,
+        json!({"type": "settings", "version": 1, "width": 256, "height": 256,
+               "error_threshold": 0, "strategy": "samples"}),
+    )
+    .await;
+    let e = next_error(&mut ws).await;
+    assert!(
+        e["message"]
+            .as_str()
+            .unwrap()
+            .contains("over the cache limit"),
+        "{e}"
+    );
+    s.stop();
+}
