@@ -754,6 +754,20 @@ mod tests {
     use crate::transfer::{LutContext, TransferFunction, Units};
     use crate::volume::Volume;
 
+    #[test]
+    fn mode_parameters_with_unknown_fields_are_refused() {
+        for bad in [
+            r#"{"mode":"mip","attenuatd":true}"#,
+            r#"{"mode":"xray","extra":1}"#,
+            r#"{"mode":"dvr","x":0}"#,
+        ] {
+            assert!(Mode::from_json(bad).is_err(), "{bad}");
+        }
+        let ok = Mode::from_json(r#"{"mode":"mip","attenuated":true}"#).unwrap();
+        assert_eq!(ok, Mode::Mip { attenuated: true });
+        assert_eq!(Mode::from_json(r#"{"mode":"xray"}"#).unwrap(), Mode::Xray);
+    }
+
     const TOL: f32 = 1.0 / 255.0;
 
     fn vol() -> Volume {
@@ -1182,24 +1196,5 @@ mod tests {
         assert!(serde_json::from_str::<Mode>(r#"{"mode":"nope"}"#).is_err());
         assert!(Mode::parse("nope").is_none());
         assert_eq!(Mode::NAMES.iter().filter_map(|n| Mode::parse(n)).count(), 8);
-    }
-}
-
-#[cfg(test)]
-mod unknown_field_tests {
-    use super::Mode;
-
-    #[test]
-    fn mode_parameters_with_unknown_fields_are_refused() {
-        for bad in [
-            r#"{"mode":"mip","attenuatd":true}"#,
-            r#"{"mode":"xray","extra":1}"#,
-            r#"{"mode":"dvr","x":0}"#,
-        ] {
-            assert!(Mode::from_json(bad).is_err(), "{bad}");
-        }
-        let ok = Mode::from_json(r#"{"mode":"mip","attenuated":true}"#).unwrap();
-        assert_eq!(ok, Mode::Mip { attenuated: true });
-        assert_eq!(Mode::from_json(r#"{"mode":"xray"}"#).unwrap(), Mode::Xray);
     }
 }
