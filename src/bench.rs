@@ -174,23 +174,18 @@ fn global_change(tf: &TransferFunction, i: usize) -> TransferFunction {
 /// interior point; their last point's opacity changes.
 fn local_edit(tf: &TransferFunction, i: usize) -> TransferFunction {
     let mut t = tf.clone();
+    let scale = |p: &mut [f64; 2]| p[1] = (p[1] * (1.0 + 0.05 * (i % 3) as f64)).min(1.0);
     let n = t.opacity.len();
-    let k = if n >= 3 {
-        2.min(n - 2)
-    } else {
-        n.saturating_sub(1)
-    };
     if n >= 3 {
+        let k = 2.min(n - 2);
         let (lo, hi) = (t.opacity[k - 1][0], t.opacity[k + 1][0]);
         let w = (hi - lo) * 0.1;
         t.opacity[k][0] += w * (((i % 5) as f64) - 2.0) / 2.0;
-    }
-    if let Some(p) = t.opacity.get_mut(k) {
-        p[1] = (p[1] * (1.0 + 0.05 * (i % 3) as f64)).min(1.0);
-        if n < 3 {
-            // Without an x move, the opacity alone must change from edit to edit.
-            p[1] = (p[1] * (0.9 + 0.02 * (i % 5) as f64)).min(1.0);
-        }
+        scale(&mut t.opacity[k]);
+    } else if let Some(p) = t.opacity.last_mut() {
+        scale(p);
+        // Without an x move, the opacity alone must change from edit to edit.
+        p[1] = (p[1] * (0.9 + 0.02 * (i % 5) as f64)).min(1.0);
     }
     t
 }

@@ -133,7 +133,7 @@ impl Mode {
     pub fn from_json(s: &str) -> Result<Self> {
         let bad = Error::Invalid;
         let v: serde_json::Value = serde_json::from_str(s).map_err(|e| bad(e.to_string()))?;
-        let m: Mode = serde_json::from_value(v.clone()).map_err(|e| bad(e.to_string()))?;
+        let m = <Mode as serde::Deserialize>::deserialize(&v).map_err(|e| bad(e.to_string()))?;
         if matches!(m, Mode::Dvr | Mode::Xray | Mode::Intermix)
             && let Some(k) = v
                 .as_object()

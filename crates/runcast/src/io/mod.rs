@@ -158,39 +158,40 @@ fn gunzipped_head(head: &[u8]) -> Vec<u8> {
     out
 }
 
-/// Reads a whole file, refusing files far larger than `max_bytes` so a wrong path to a huge
-/// file fails fast instead of filling memory.
-pub(crate) fn read_file_limited(path: &Path, max_bytes: u64) -> Result<Vec<u8>> {
+/// The whole file if it holds at most `max_bytes`, else `None`. The bound is on what is
+/// read, not only on what the file's metadata says: a device or a pipe reports no length.
+fn read_bounded(path: &Path, max_bytes: u64) -> Result<Option<Vec<u8>>> {
     let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
     let len = f.metadata().map_err(|e| Error::io(path, e))?.len();
     if len > max_bytes {
-        return Err(Error::format(format!(
-            "{}: file is {len} bytes, more than the {max_bytes} a volume within the voxel limit can need",
-            path.display()
-        )));
+        return Ok(None);
     }
     let mut buf = Vec::with_capacity(len as usize);
-    f.take(max_bytes)
-        .read_to_end(&mut buf)
-        .map_err(|e| Error::io(path, e))?;
-    Ok(buf)
-}
-
-/// Reads a small text file (a TF, a camera, mode parameters) of at most `max_bytes`. The
-/// bound is on what is read, not on what the file's metadata says: a device or a pipe
-/// reports no length.
-pub fn read_text(path: &Path, max_bytes: u64) -> Result<String> {
-    let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let mut buf = Vec::new();
     f.take(max_bytes.saturating_add(1))
         .read_to_end(&mut buf)
         .map_err(|e| Error::io(path, e))?;
-    if buf.len() as u64 > max_bytes {
-        return Err(Error::format(format!(
+    Ok((buf.len() as u64 <= max_bytes).then_some(buf))
+}
+
+/// Reads a whole file, refusing files far larger than `max_bytes` so a wrong path to a huge
+/// file fails fast instead of filling memory.
+pub(crate) fn read_file_limited(path: &Path, max_bytes: u64) -> Result<Vec<u8>> {
+    read_bounded(path, max_bytes)?.ok_or_else(|| {
+        Error::format(format!(
+            "{}: file is more than the {max_bytes} bytes a volume within the voxel limit can need",
+            path.display()
+        ))
+    })
+}
+
+/// Reads a small text file (a TF, a camera, mode parameters) of at most `max_bytes`.
+pub fn read_text(path: &Path, max_bytes: u64) -> Result<String> {
+    let buf = read_bounded(path, max_bytes)?.ok_or_else(|| {
+        Error::format(format!(
             "{}: more than {max_bytes} bytes; not a text file of this kind",
             path.display()
-        )));
-    }
+        ))
+    })?;
     String::from_utf8(buf).map_err(|_| Error::format(format!("{}: not UTF-8 text", path.display())))
 }
 
