@@ -36,7 +36,7 @@ use serde_json::json;
 use std::net::{IpAddr, Ipv4Addr, SocketAddr};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 use tokio::sync::mpsc;
 
 /// Caps on what one server will do for its clients.
@@ -55,6 +55,13 @@ pub struct Limits {
     /// Client messages per second per page, with bursts up to `burst`; excess is dropped.
     pub rate_per_sec: f64,
     pub burst: f64,
+    /// How often the server pings a page. Browsers answer pings themselves, even in
+    /// background tabs; a client that stops reading its socket cannot.
+    pub ping_every: Duration,
+    /// A page from which nothing has come for this long (not even a pong) is closed, and so
+    /// is one that has taken a single message no further in this long: otherwise a client
+    /// that never reads holds one of the [`max_sessions`](Self::max_sessions) places for good.
+    pub silent_after: Duration,
 }
 
 impl Default for Limits {
@@ -66,6 +73,8 @@ impl Default for Limits {
             max_total_cache_bytes: 4 << 30,
             rate_per_sec: 2000.0,
             burst: 2000.0,
+            ping_every: Duration::from_secs(15),
+            silent_after: Duration::from_secs(60),
         }
     }
 }
@@ -245,7 +254,7 @@ pub async fn start(config: ServerConfig) -> Result<Server> {
 
 /// A client that has not sent a whole request head by then is dropped, and so is a kept-alive
 /// connection idle that long: a page's requests come at once, and its socket is a WebSocket.
-const HEADER_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(10);
+const HEADER_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// Open connections at most, WebSockets included; more wait in the listen queue. Far above
 /// what the pages of one browser open, far below the process's file limit.
@@ -266,7 +275,7 @@ async fn accept_loop(listener: tokio::net::TcpListener, router: Router) {
             Err(e) => {
                 // Out of files or a reset before accept: wait a little, then go on.
                 warn(&format!("runcast view: accept: {e}"));
-                tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+                tokio::time::sleep(Duration::from_millis(50)).await;
                 continue;
             }
         };
@@ -565,13 +574,17 @@ async fn page(app: Arc<App>, socket: WebSocket, slot: Arc<Slot>) {
     // Bounded: the worker waits for a slow page (its mailbox coalesces meanwhile); the reader
     // only ever try_sends, so input handling never blocks.
     let (tx, mut rx) = mpsc::channel::<Message>(16);
-    let writer = tokio::spawn(async move {
+    let silent_after = app.limits.silent_after;
+    // Ends when the page goes, or when one message has not gone out in `silent_after`: the
+    // page stopped reading, and the reader below closes it.
+    let mut writer = tokio::spawn(async move {
         while let Some(m) = rx.recv().await {
-            if sink.send(m).await.is_err() {
-                break;
+            match tokio::time::timeout(silent_after, sink.send(m)).await {
+                Ok(Ok(())) => {}
+                _ => return,
             }
         }
-        let _ = sink.close().await;
+        let _ = tokio::time::timeout(silent_after, sink.close()).await;
     });
     let _ = tx.send(text(app.hello.clone())).await;
     let init = session::SessionInit {
@@ -613,11 +626,27 @@ async fn page(app: Arc<App>, socket: WebSocket, slot: Arc<Slot>) {
         last_warned: None,
     };
     let importing = Arc::new(std::sync::atomic::AtomicBool::new(false));
-    while let Some(msg) = stream.next().await {
-        let msg = match msg {
-            Ok(m) => m,
-            Err(_) => break, // protocol error or oversized frame: the socket is unusable
+    let mut pings = tokio::time::interval(app.limits.ping_every);
+    pings.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut heard = Instant::now();
+    loop {
+        let msg = tokio::select! {
+            msg = stream.next() => msg,
+            _ = pings.tick() => {
+                if heard.elapsed() >= silent_after {
+                    break;
+                }
+                let _ = tx.try_send(Message::Ping(Default::default()));
+                continue;
+            }
+            _ = &mut writer => break,
         };
+        let msg = match msg {
+            Some(Ok(m)) => m,
+            // Gone, or a protocol error or oversized frame: the socket is unusable.
+            None | Some(Err(_)) => break,
+        };
+        heard = Instant::now();
         let t = match msg {
             Message::Text(t) => t,
             Message::Binary(_) => {

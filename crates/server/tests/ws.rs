@@ -675,6 +675,62 @@ async fn pages_that_go_during_the_handshake_give_their_place_back() {
     s.stop();
 }
 
+/// A server for one page at a time that gives up on a silent page after a second.
+async fn impatient_server() -> Server {
+    let mut c = config("phantom:shepp-logan:32");
+    c.limits.max_sessions = 1;
+    c.limits.ping_every = Duration::from_millis(100);
+    c.limits.silent_after = Duration::from_secs(1);
+    runcast_server::start(c).await.unwrap()
+}
+
+/// Connects until the server has a place, for at most 30 s.
+async fn connect_when_free(s: &Server, why: &str) -> Ws {
+    let origin = format!("http://127.0.0.1:{}", s.addr.port());
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
+    loop {
+        match connect_with(s, &s.token, Some(&origin), None).await {
+            Ok(ws) => return ws,
+            Err(code) => {
+                assert_eq!(code, 503);
+                assert!(tokio::time::Instant::now() < deadline, "{why}");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_page_that_never_reads_is_closed() {
+    let s = impatient_server().await;
+    // Never polled, so it never answers the server's pings.
+    let _deaf = connect(&s).await;
+    let mut ws = connect_when_free(&s, "a page that never reads kept its place").await;
+    hello_and_first(&mut ws).await;
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_page_that_sends_but_never_reads_is_closed() {
+    let s = impatient_server().await;
+    let mut deaf = connect(&s).await;
+    // Edits keep it heard from; the frames they ask for pile up unread until the server's
+    // writes stall.
+    let sender = tokio::spawn(async move {
+        for v in 1.. {
+            let m = Message::Text(tf(v, 0.2 + (v % 50) as f64 * 0.01).to_string().into());
+            if deaf.send(m).await.is_err() {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(2)).await;
+        }
+    });
+    let mut ws = connect_when_free(&s, "a page that sends but never reads kept its place").await;
+    hello_and_first(&mut ws).await;
+    sender.abort();
+    s.stop();
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn connections_that_never_finish_a_request_are_closed() {
     let s = server().await;
