@@ -56,9 +56,11 @@ fn read_full<R: Read>(src: &mut R, buf: &mut [u8]) -> Result<usize> {
     Ok(n)
 }
 
-/// What is read past a single gzipped volume to reach the stream's end, whose checksum and
-/// length are checked only there: a flipped bit in the data is otherwise read silently.
-const GZIP_TAIL_BYTES: u64 = 1 << 20;
+/// What is read past a gzipped file's first volume to reach the stream's end, whose checksum
+/// and length are checked only there: a flipped bit in the data is otherwise read silently.
+/// Past a single volume only a few bytes are left; the rest of a 4D series is read too, up to
+/// this much (about a second; a series longer than that goes unchecked, and says so).
+const GZIP_TAIL_BYTES: u64 = 512 << 20;
 
 fn read_from<R: Read>(mut src: R, max_voxels: u64, gzipped: bool) -> Result<Volume> {
     let mut raw = [0u8; HEADER_BYTES];
@@ -166,11 +168,16 @@ fn read_from<R: Read>(mut src: R, max_voxels: u64, gzipped: bool) -> Result<Volu
         1,
     ];
     let data = InMemNiftiVolume::from_reader(&mut src, &first).map_err(crate_error)?;
-    // One volume: read on to the end of the gzip stream, so that its checksum is checked.
-    // (The rest of a 4D series can be gigabytes; its first volume goes unchecked.)
-    if gzipped && (h.dim[0] <= 3 || h.dim[4] <= 1) {
-        std::io::copy(&mut (&mut src).take(GZIP_TAIL_BYTES), &mut std::io::sink())
-            .map_err(|e| Error::format(format!("gzip data is corrupt: {e}")))?;
+    // Read on to the end of the gzip stream, so that its checksum is checked.
+    let mut unchecked = false;
+    if gzipped {
+        let corrupt = |e: std::io::Error| Error::format(format!("gzip data is corrupt: {e}"));
+        let read = std::io::copy(
+            &mut (&mut src).take(GZIP_TAIL_BYTES + 1),
+            &mut std::io::sink(),
+        )
+        .map_err(corrupt)?;
+        unchecked = read > GZIP_TAIL_BYTES;
     }
     let scalars = match ty {
         NiftiType::Uint8 => Scalars::U8(data.into_nifti_typed_data().map_err(crate_error)?),
@@ -233,6 +240,16 @@ fn read_from<R: Read>(mut src: R, max_voxels: u64, gzipped: bool) -> Result<Volu
         vol = vol.with_metadata(
             "volumes",
             format!("{volumes} in the file; the first is shown"),
+        );
+    }
+    if unchecked {
+        vol = vol.with_metadata(
+            "warning",
+            format!(
+                "gzip checksum not checked: the series runs on for over {} MiB past its \
+                 first volume",
+                GZIP_TAIL_BYTES >> 20
+            ),
         );
     }
     vol.metadata.extend(notes);
@@ -443,6 +460,30 @@ mod tests {
             v.metadata
                 .iter()
                 .any(|(k, t)| k == "volumes" && t.starts_with('3'))
+        );
+        // Gzipped, its checksum covers the whole series, which is read on to check it.
+        let mut z = gz(&n.bytes(&[1, 2, 3, 4, 5, 6]));
+        let v = read_bytes("t.nii.gz", &z).unwrap();
+        assert!(!v.metadata.iter().any(|(k, _)| k == "warning"));
+        let at = z.len() - 8;
+        z[at] ^= 1;
+        let e = read_bytes("t.nii.gz", &z).unwrap_err().to_string();
+        assert!(e.contains("corrupt"), "{e}");
+        // A series longer than the bound is read as far as it, and says it went unchecked.
+        let mut e = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+        use std::io::Write;
+        e.write_all(&n.bytes(&[1, 2, 3, 4, 5, 6])).unwrap();
+        let zeros = vec![0u8; 1 << 20];
+        for _ in 0..(GZIP_TAIL_BYTES >> 20) + 1 {
+            e.write_all(&zeros).unwrap();
+        }
+        let v = read_bytes("long.nii.gz", &e.finish().unwrap()).unwrap();
+        assert!(
+            v.metadata
+                .iter()
+                .any(|(k, t)| k == "warning" && t.contains("not checked")),
+            "{:?}",
+            v.metadata
         );
     }
 
