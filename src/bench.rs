@@ -1,11 +1,10 @@
 //! `runcast bench`: the paper's Table 1, measured in one run on this machine.
 
 use crate::cli::{CameraArgs, parse_size};
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use clap::Args;
 use runcast::codec::Encoder;
 use runcast::engine::{Coefficients, Engine, Strategy};
-use runcast::io::ReadOptions;
 use runcast::runimage::{BuildOptions, RunImage, Smoothing, no_progress};
 use runcast::transfer::{TransferFunction, Units};
 use runcast::{Camera, DirectRenderer, Lighting, Lut, LutContext, RenderSettings, Volume};
@@ -20,12 +19,14 @@ pub struct BenchArgs {
     /// Volumes to measure (files or phantom:NAME).
     #[arg(required = true)]
     pub volumes: Vec<String>,
-    /// Image side (or WxH).
-    #[arg(long, default_value = "512")]
-    pub size: String,
-    /// Camera JSON file.
+    /// Image side (or WxH); 512, or the camera file's size, when not given.
+    #[arg(long)]
+    pub size: Option<String>,
+    /// Camera JSON file (its size too, unless --size is given).
     #[arg(long)]
     pub camera: Option<PathBuf>,
+    #[command(flatten)]
+    pub read: crate::cli::ReadArgs,
     /// Use this TF (preset or file) instead of the two generated ones.
     #[arg(long)]
     pub tf: Option<String>,
@@ -223,9 +224,17 @@ pub fn run(a: BenchArgs) -> Result<()> {
         inputs.push(a.camera.as_ref().and_then(|c| c.to_str()));
         crate::cli::check_output(p, &inputs, "bench report", is_report)?;
     }
-    let (w, h) = parse_size(&a.size)?;
+    if a.volumes.len() > 1 && a.read.names_one_volume() {
+        bail!(
+            "--dims, --type, --spacing, --endian, --header-bytes and --series describe one \
+             volume: bench it on its own"
+        );
+    }
+    if let Some(s) = &a.size {
+        parse_size(s)?;
+    }
     let camera = CameraArgs {
-        size: Some(format!("{w}x{h}")),
+        size: a.size.clone(),
         camera: a.camera.clone(),
         azimuth: 0.0,
         elevation: 0.0,
@@ -234,6 +243,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
         up: None,
     }
     .camera()?;
+    let (w, h) = (camera.width, camera.height);
     let tfs = match &a.tf {
         Some(t) => vec![runcast::transfer::load(t)?],
         None => generated_tfs(),
@@ -251,7 +261,9 @@ pub fn run(a: BenchArgs) -> Result<()> {
     let mut all_modes = Vec::new();
     let mut all_startup = Vec::new();
     for name in &a.volumes {
-        let vol = runcast::io::open(name, &ReadOptions::default())
+        let vol = a
+            .read
+            .load(name)
             .with_context(|| format!("opening {name}"))?;
         crate::cli::warn_about(&vol);
         let short = std::path::Path::new(name)

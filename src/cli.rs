@@ -1,5 +1,6 @@
 use anyhow::{Context, Result, bail};
 use clap::{Args as ClapArgs, Parser, Subcommand};
+use runcast::engine::Strategy;
 use runcast::io::{RawSpec, ReadOptions};
 use runcast::{
     Camera, DirectRenderer, Lighting, Lut, LutContext, Projection, RenderSettings, ScalarType,
@@ -33,19 +34,32 @@ pub enum Command {
     View(ViewArgs),
 }
 
-/// How to read a volume.
+/// A volume and how to read it.
 #[derive(ClapArgs, Debug, Clone)]
 pub struct VolumeArgs {
     /// A volume file (.nrrd, .nhdr, NAME_XxYxZ_TYPE.raw, ...) or phantom:shepp-logan[:N],
     /// phantom:marschner-lobb[:N].
     pub volume: String,
+    #[command(flatten)]
+    pub read: ReadArgs,
+}
+
+impl VolumeArgs {
+    pub fn load(&self) -> Result<Volume> {
+        self.read.load(&self.volume)
+    }
+}
+
+/// How to read a volume: raw layouts, limits, DICOM series.
+#[derive(ClapArgs, Debug, Clone)]
+pub struct ReadArgs {
     /// Raw files: dimensions X,Y,Z.
     #[arg(long, value_delimiter = ',')]
     pub dims: Option<Vec<u64>>,
     /// Raw files: uint8, uint16, int16 or float32.
     #[arg(long = "type")]
     pub scalar_type: Option<String>,
-    /// Raw files: voxel spacing X,Y,Z.
+    /// Voxel spacing X,Y,Z (of a raw file, or replacing the file's own).
     #[arg(long, value_delimiter = ',')]
     pub spacing: Option<Vec<f32>>,
     /// Raw files: byte order (little or big).
@@ -62,8 +76,18 @@ pub struct VolumeArgs {
     pub series: Option<usize>,
 }
 
-impl VolumeArgs {
-    pub fn load(&self) -> Result<Volume> {
+impl ReadArgs {
+    /// Whether any option is about one particular volume rather than all of them.
+    pub fn names_one_volume(&self) -> bool {
+        self.dims.is_some()
+            || self.scalar_type.is_some()
+            || self.spacing.is_some()
+            || self.series.is_some()
+            || self.header_bytes != 0
+            || self.endian != "little"
+    }
+
+    pub fn load(&self, name: &str) -> Result<Volume> {
         three("--dims", self.dims.as_deref())?;
         three("--spacing", self.spacing.as_deref())?;
         let raw = match (&self.dims, &self.scalar_type) {
@@ -93,7 +117,7 @@ impl VolumeArgs {
         };
         let start = Instant::now();
         let mut vol = runcast::io::open(
-            &self.volume,
+            name,
             &ReadOptions {
                 raw,
                 max_voxels: self.max_voxels,
@@ -103,7 +127,7 @@ impl VolumeArgs {
         if let (Some(s), None) = (&self.spacing, &self.dims) {
             vol = Volume::new(vol.dims(), [s[0], s[1], s[2]], vol.scalars().clone())?;
         }
-        log_slow(start, &format!("read {}", self.volume));
+        log_slow(start, &format!("read {name}"));
         Ok(vol)
     }
 }
@@ -334,11 +358,12 @@ pub struct RenderArgs {
     /// Output PNG.
     #[arg(short, long)]
     pub output: PathBuf,
-    /// direct (sample the volume), or render from a run image: exact, table, decode, samples.
-    #[arg(long, default_value = "direct")]
-    pub strategy: String,
+    /// How dvr renders: direct (sample the volume), or from a run image of the view: exact,
+    /// table, decode, samples.
+    #[arg(long, value_enum, default_value_t = StrategyArg::Direct)]
+    pub strategy: StrategyArg,
     /// Compositing mode: dvr, mip, minip, average, xray, merge, intermix or two-level.
-    /// Anything but dvr renders from a run image of the view.
+    /// Anything but dvr renders from a run image of the view (and takes no --strategy).
     #[arg(long, default_value = "dvr")]
     pub mode: String,
     /// Mode parameters as JSON, inline or a file path, e.g. '{"mode":"mip","attenuated":true}' or
@@ -350,6 +375,29 @@ pub struct RenderArgs {
     pub tf2: Option<String>,
     #[command(flatten)]
     pub runs: RunArgs,
+}
+
+/// `--strategy`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StrategyArg {
+    Direct,
+    Exact,
+    Table,
+    Decode,
+    Samples,
+}
+
+impl StrategyArg {
+    /// The engine's strategy; none for the direct ray caster.
+    fn cached(self) -> Option<Strategy> {
+        match self {
+            StrategyArg::Direct => None,
+            StrategyArg::Exact => Some(Strategy::Exact),
+            StrategyArg::Table => Some(Strategy::Table),
+            StrategyArg::Decode => Some(Strategy::Decode),
+            StrategyArg::Samples => Some(Strategy::Samples),
+        }
+    }
 }
 
 /// `--encoder`, checked by the argument parser whatever the strategy.
@@ -476,9 +524,8 @@ pub struct ViewArgs {
     /// Render every frame directly instead of from the run cache (the reference).
     #[arg(long)]
     pub direct: bool,
-    /// Refuse volumes with more voxels than this.
-    #[arg(long, default_value_t = runcast::volume::DEFAULT_MAX_VOXELS)]
-    pub max_voxels: u64,
+    #[command(flatten)]
+    pub read: ReadArgs,
     /// Degrees around the up axis the view starts at (the page orbits from there).
     #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     pub azimuth: f32,
@@ -523,7 +570,7 @@ pub fn info(a: InfoArgs) -> Result<()> {
     } else if v.hu_offset() != 0.0 {
         let _ = writeln!(
             o,
-            "units:    CT presets in HU are applied with +{} (unsigned CT numbers)",
+            "units:    data; TFs in HU (the CT presets) are applied with +{}, as to unsigned CT numbers",
             v.hu_offset()
         );
     }
@@ -598,6 +645,12 @@ pub fn render(a: RenderArgs) -> Result<()> {
     if mode.needs_two() && a.tf2.is_none() {
         bail!("--mode {} needs --tf2", mode.name());
     }
+    if mode != Mode::Dvr && a.strategy != StrategyArg::Direct {
+        bail!(
+            "--strategy is for dvr: --mode {} renders from a run image of the view",
+            mode.name()
+        );
+    }
     let start = Instant::now();
     let img = if mode != Mode::Dvr {
         let runs = build_runs(&vol, &cam, &a.runs.options(settings.clone())?)?;
@@ -609,17 +662,7 @@ pub fn render(a: RenderArgs) -> Result<()> {
         };
         let mut r = ModeRenderer::new(runs);
         render_mode(&mut r, &lut, lut2.as_ref(), &mode)?
-    } else if a.strategy == "direct" {
-        let r = DirectRenderer::new(&vol, &cam, &settings)?;
-        let lut = Lut::new(&tf, &LutContext::new(&vol, r.sampler().step_ratio()));
-        r.render(&lut)
-    } else {
-        let strategy = runcast::engine::Strategy::parse(&a.strategy).with_context(|| {
-            format!(
-                "unknown --strategy '{}' (direct, exact, table, decode, samples)",
-                a.strategy
-            )
-        })?;
+    } else if let Some(strategy) = a.strategy.cached() {
         let runs = build_runs(&vol, &cam, &a.runs.options(settings.clone())?)?;
         let lut = Lut::new(&tf, &LutContext::new(&vol, runs.step_ratio));
         let mut engine = runcast::engine::Engine::new(runs);
@@ -629,7 +672,7 @@ pub fn render(a: RenderArgs) -> Result<()> {
         if engine.runs().lazy.is_some() {
             engine.attach_volume(std::sync::Arc::new(vol.clone()));
         }
-        if strategy == runcast::engine::Strategy::Samples {
+        if strategy == Strategy::Samples {
             engine.attach_samples(&vol)?;
         }
         let (img, stats) = engine.render(&lut, strategy, None)?;
@@ -639,6 +682,10 @@ pub fn render(a: RenderArgs) -> Result<()> {
             stats.seconds * 1e3
         );
         img
+    } else {
+        let r = DirectRenderer::new(&vol, &cam, &settings)?;
+        let lut = Lut::new(&tf, &LutContext::new(&vol, r.sampler().step_ratio()));
+        r.render(&lut)
     };
     log_slow(start, "render");
     let bg = [a.background[0], a.background[1], a.background[2]];
@@ -659,16 +706,7 @@ pub fn view(a: ViewArgs) -> Result<()> {
         .volume
         .clone()
         .unwrap_or_else(|| "phantom:shepp-logan:256".to_string());
-    let start = Instant::now();
-    let vol = runcast::io::open(
-        &name,
-        &ReadOptions {
-            raw: None,
-            max_voxels: a.max_voxels,
-            ..Default::default()
-        },
-    )?;
-    log_slow(start, &format!("read {name}"));
+    let vol = a.read.load(&name)?;
     let mut config = runcast_server::ServerConfig::new(vol, &name);
     if let Some(ip) = a.bind {
         config.bind = ip;

@@ -319,6 +319,59 @@ fn bench_takes_a_one_point_tf_and_a_camera_file_keeps_its_size() {
     let bytes = std::fs::read(&png).unwrap();
     // The IHDR's width and height.
     assert_eq!(&bytes[16..24], &[0, 0, 0, 24, 0, 0, 0, 10]);
+    // bench too.
+    let (ok, out, err) = runcast(&[
+        "bench",
+        "phantom:shepp-logan:16",
+        "--camera",
+        cam.to_str().unwrap(),
+        "--unshaded-only",
+        "--thresholds",
+        "0",
+        "--reps",
+        "1",
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("image 24x10"), "{out}");
+}
+
+#[test]
+fn options_that_do_not_apply_are_refused() {
+    let png = tmp("strategy.png");
+    let png = png.to_str().unwrap();
+    fails_cleanly(
+        &[
+            "render",
+            "phantom:shepp-logan:16",
+            "--mode",
+            "mip",
+            "--strategy",
+            "exact",
+            "-o",
+            png,
+        ],
+        "--strategy is for dvr",
+    );
+    fails_cleanly(
+        &[
+            "bench",
+            "phantom:shepp-logan:16",
+            "phantom:shepp-logan:8",
+            "--dims",
+            "2,2,2",
+        ],
+        "describe one volume",
+    );
+    // The volume options are the same in every command.
+    let raw = tmp("view-raw.bin");
+    std::fs::write(&raw, [0u8; 7]).unwrap();
+    let raw = raw.to_str().unwrap();
+    for cmd in ["info", "view", "bench"] {
+        fails_cleanly(
+            &[cmd, raw, "--dims", "2,2,2", "--type", "uint8"],
+            "needs 8 bytes",
+        );
+    }
 }
 
 #[test]

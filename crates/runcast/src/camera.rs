@@ -12,7 +12,8 @@ pub enum Projection {
 }
 
 /// A camera orbiting the volume centre. At azimuth 0 and elevation 0 it looks along +y with +z
-/// up, which shows a head in the usual RAS-like index order upright and facing the viewer.
+/// up and +x to the right, which shows a head upright and facing the viewer when its index axes
+/// run to the patient's left, back and top (LPS, as the readers orient it).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Camera {

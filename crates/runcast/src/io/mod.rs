@@ -178,7 +178,8 @@ fn read_bounded(path: &Path, max_bytes: u64) -> Result<Option<Vec<u8>>> {
 pub(crate) fn read_file_limited(path: &Path, max_bytes: u64) -> Result<Vec<u8>> {
     read_bounded(path, max_bytes)?.ok_or_else(|| {
         Error::format(format!(
-            "{}: file is more than the {max_bytes} bytes a volume within the voxel limit can need",
+            "{}: file is more than the {max_bytes} bytes a volume within the voxel limit can \
+             need (raise it with --max-voxels)",
             path.display()
         ))
     })

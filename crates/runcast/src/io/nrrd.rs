@@ -1,5 +1,6 @@
 //! NRRD (`.nrrd` attached, `.nhdr` detached): the header is a few `key: value` lines.
 
+use super::orient;
 use super::raw::prefix;
 use crate::error::{Error, Result};
 use crate::volume::{ScalarType, Scalars, Volume, check_voxels};
@@ -12,6 +13,8 @@ struct Header {
     sizes: Vec<u64>,
     spacings: Option<Vec<f32>>,
     directions: Option<Vec<Option<[f64; 3]>>>,
+    /// The `space` field as written, lower case.
+    space: Option<String>,
     origin: Option<String>,
     big_endian: bool,
     encoding: String,
@@ -149,20 +152,41 @@ fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume>
     };
     let scalars = Scalars::from_bytes(ty, &raw, h.big_endian)?;
     let spacing = spacing_of(&h)?;
-    let mut vol = Volume::new(dims.map(|d| d as usize), spacing, scalars)?;
-    if let Some(dirs) = &h.directions {
-        let axis_aligned = dirs.iter().flatten().enumerate().all(|(i, d)| {
-            // A direction past the third has no axis of its own: not aligned.
-            d.get(i).is_some_and(|&di| {
-                (0..3).all(|j| j == i || d[j].abs() < 1e-6 * di.abs().max(1e-12))
-            })
-        });
-        if !axis_aligned {
-            vol = vol.with_metadata(
-                "orientation",
-                "space directions are not axis-aligned; rendered in index order",
-            );
+    let (mut dims, mut spacing, mut scalars) = (dims.map(|d| d as usize), spacing, scalars);
+    let orientation = match (&h.directions, lps_signs(h.space.as_deref())) {
+        (None, _) => None,
+        (Some(_), None) => Some(match &h.space {
+            Some(space) => {
+                format!("space '{space}' is not a patient frame; rendered in index order")
+            }
+            None => "space directions without a space; rendered in index order".into(),
+        }),
+        (Some(dirs), Some(sign)) => {
+            let axes: Option<Vec<[f64; 3]>> = dirs
+                .iter()
+                .map(|d| d.map(|d| std::array::from_fn(|k| d[k] * sign[k])))
+                .collect();
+            match axes
+                .as_deref()
+                .and_then(|a| <[[f64; 3]; 3]>::try_from(a).ok())
+            {
+                Some(axes) => match orient::plan(axes) {
+                    Some(p) => {
+                        let (d, s, v, text) = orient::apply(&p, dims, spacing, scalars)?;
+                        (dims, spacing, scalars) = (d, s, v);
+                        Some(format!("{text} (from the space directions)"))
+                    }
+                    None => Some("space directions are degenerate; rendered in index order".into()),
+                },
+                None => Some("space directions are incomplete; rendered in index order".into()),
+            }
         }
+    };
+    let mut vol = Volume::new(dims, spacing, scalars)?;
+    if let Some(o) = orientation {
+        vol = vol.with_metadata("orientation", o);
+    }
+    if let Some(dirs) = &h.directions {
         vol = vol.with_metadata("space directions", format!("{dirs:?}"));
     }
     if let Some(o) = &h.origin {
@@ -257,6 +281,7 @@ fn parse_header(lines: &[String]) -> Result<Header> {
                 )
             }
             "space directions" => h.directions = Some(parse_directions(value)?),
+            "space" => h.space = Some(value.to_ascii_lowercase()),
             "space origin" => h.origin = Some(value.to_string()),
             "endian" => {
                 endian_given = true;
@@ -288,6 +313,17 @@ fn parse_header(lines: &[String]) -> Result<Header> {
         return Err(Error::format("multi-byte data needs an 'endian' field"));
     }
     Ok(h)
+}
+
+/// The signs that turn coordinates of an anatomical NRRD `space` into LPS; none for spaces
+/// without a patient frame (scanner-xyz, 3D-right-handed, ...) and for time-varying ones.
+fn lps_signs(space: Option<&str>) -> Option<[f64; 3]> {
+    Some(match space? {
+        "left-posterior-superior" | "lps" => [1.0, 1.0, 1.0],
+        "right-anterior-superior" | "ras" => [-1.0, -1.0, 1.0],
+        "left-anterior-superior" | "las" => [1.0, -1.0, 1.0],
+        _ => return None,
+    })
 }
 
 fn parse_directions(value: &str) -> Result<Vec<Option<[f64; 3]>>> {
@@ -363,6 +399,52 @@ mod tests {
             panic!()
         };
         assert_eq!(d, &[-256, 7]);
+    }
+
+    #[test]
+    fn anatomical_spaces_are_brought_to_lps() {
+        let read = |space: &str, dirs: &str| {
+            let h = format!(
+                "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 2 2 1\n{space}\
+                 space directions: {dirs}\nencoding: raw\n\n"
+            );
+            read_nrrd_bytes(&nrrd(&h, &[1, 2, 3, 4]), Path::new("x.nrrd"), 1000).unwrap()
+        };
+        let bytes = |v: &Volume| match v.scalars() {
+            Scalars::U8(d) => d.clone(),
+            _ => panic!("uint8 data"),
+        };
+        let orientation = |v: &Volume| {
+            v.metadata
+                .iter()
+                .find(|(k, _)| k == "orientation")
+                .map(|(_, t)| t.clone())
+                .unwrap_or_default()
+        };
+        // RAS axes: x and y flip.
+        let v = read(
+            "space: right-anterior-superior\n",
+            "(1,0,0) (0,1,0) (0,0,2)",
+        );
+        assert_eq!(bytes(&v), [4, 3, 2, 1]);
+        assert_eq!(v.spacing(), [1.0, 1.0, 2.0]);
+        assert!(orientation(&v).contains("file axes point RAS"), "{v:?}");
+        // The same axes written in RAS as pointing left and back: as they are.
+        let v = read("space: RAS\n", "(-1,0,0) (0,-1,0) (0,0,1)");
+        assert_eq!(bytes(&v), [1, 2, 3, 4]);
+        assert!(orientation(&v).contains("LPS, as rendered"), "{v:?}");
+        // Slicer's usual LPS with a flipped y.
+        let v = read(
+            "space: left-posterior-superior\n",
+            "(1,0,0) (0,-1,0) (0,0,1)",
+        );
+        assert_eq!(bytes(&v), [3, 4, 1, 2]);
+        // No patient frame: index order, and said so.
+        let v = read("space: scanner-xyz\n", "(-1,0,0) (0,-1,0) (0,0,1)");
+        assert_eq!(bytes(&v), [1, 2, 3, 4]);
+        assert!(orientation(&v).contains("not a patient frame"), "{v:?}");
+        let v = read("", "(-1,0,0) (0,-1,0) (0,0,1)");
+        assert!(orientation(&v).contains("index order"), "{v:?}");
     }
 
     #[test]
