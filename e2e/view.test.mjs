@@ -210,6 +210,30 @@ test('switching to MIP changes the image', async () => {
   assert.equal((await frameDigest(page)).hash, before.hash, 'back to DVR is the first image');
 });
 
+test('settings out of range are brought into range and do not hold back the others', async () => {
+  await settled(page);
+  const dvr = await frameDigest(page);
+  const pixels = await page.evaluate(() => {
+    const c = document.getElementById('frame');
+    return Array.from(c.getContext('2d').getImageData(0, 0, c.width, c.height).data);
+  });
+  await page.selectOption('select[name=mode]', 'shaded');
+  await settled(page);
+  await page.fill('input[name=ambient]', '5');
+  await page.press('input[name=ambient]', 'Tab');
+  await settled(page);
+  assert.equal(await page.inputValue('input[name=ambient]'), '4');
+  await page.selectOption('select[name=mode]', 'mip');
+  await settled(page);
+  assert.notEqual((await frameDigest(page)).hash, dvr.hash, 'the mode did not change');
+  assert.deepEqual(await page.evaluate(() => window.runcast.errors), []);
+  await page.selectOption('select[name=mode]', 'dvr');
+  await settled(page);
+  // Rebuilt after the shaded view: the same image within rounding.
+  assert.equal(await pixelsOff(page, pixels, false), 0, 'back to DVR is not the first image');
+  assert.deepEqual(await page.evaluate(() => window.runcast.errors), []);
+});
+
 // Pixels of the frame shown that differ by more than 2 in a channel from `d0` (RGBA bytes of
 // an earlier frame), or from `d0` turned by 180° about its centre.
 async function pixelsOff(page, d0, turned) {

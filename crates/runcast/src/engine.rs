@@ -650,6 +650,16 @@ impl Engine {
         Ok((img.ok_or_else(|| Error::Invalid("no frame".into()))?, stats))
     }
 
+    /// Whether the exact strategy can render these runs: its cache is built, or fits within
+    /// the run image's memory limit
+    /// ([`BuildOptions::max_bytes`](crate::runimage::BuildOptions::max_bytes)).
+    pub fn exact_fits(&self) -> bool {
+        self.exact.is_some() || {
+            let (need, free) = ExactCache::need_and_free(&self.runs, self.dictionary_budget);
+            need <= free
+        }
+    }
+
     /// As [`Engine::render`], but the image is borrowed: `exact` updates its image in place,
     /// and a caller that only reads the frame (to encode or compare it) need not copy it.
     pub fn render_frame(

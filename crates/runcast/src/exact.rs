@@ -294,14 +294,19 @@ struct Wanted {
 }
 
 impl ExactCache {
-    pub(crate) fn build(runs: &RunImage, budget: usize) -> Result<Self> {
-        // The cache, like the run image, stays within the build's memory limit.
-        let (need, free) = (
+    /// What the cache could need for `runs`, and what their memory limit leaves for it.
+    pub(crate) fn need_and_free(runs: &RunImage, budget: usize) -> (u64, u64) {
+        (
             Self::bound(runs, budget),
             runs.options
                 .max_bytes
                 .saturating_sub(runs.stats.total_bytes()),
-        );
+        )
+    }
+
+    pub(crate) fn build(runs: &RunImage, budget: usize) -> Result<Self> {
+        // The cache, like the run image, stays within the build's memory limit.
+        let (need, free) = Self::need_and_free(runs, budget);
         if need > free {
             return Err(Error::Invalid(format!(
                 "the exact cache could need {} MiB, over the {} MiB left by the memory limit \

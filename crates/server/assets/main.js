@@ -84,21 +84,46 @@ function readSettings() {
   const num = (n, d) => { const v = parseFloat(f[n].value); return Number.isFinite(v) ? v : d; };
   const d = state.hello.settings;
   const size = parseInt(f.size.value, 10) || 512;
+  const prev = state.settings || d;
+  // Fields the server would refuse are brought into range (and shown so), or keep their last
+  // good value with a message: one bad field must not hold back every other setting.
+  const clamped = (n, lo, hi, dflt) => {
+    const v = Math.min(hi, Math.max(lo, num(n, dflt)));
+    if (String(v) !== f[n].value) f[n].value = String(r3(v));
+    return v;
+  };
   let light = null;
+  f.light.setCustomValidity('');
   if (!f.headlight.checked) {
-    const v = f.light.value.split(',').map(Number);
-    light = v.length === 3 && v.every(Number.isFinite) && v.some((x) => x !== 0) ? v : null;
+    const v = f.light.value.split(',').map((x) => (x.trim() === '' ? NaN : Number(x)));
+    if (v.length === 3 && v.every(Number.isFinite) && v.some((x) => x !== 0)) light = v;
+    else {
+      light = prev.light || null;
+      f.light.setCustomValidity('three numbers x,y,z, not all zero');
+      log('light x,y,z needs three numbers, not all zero; the last light is kept', true);
+    }
+  }
+  const threshold = clamped('error_threshold', 0, 64, d.error_threshold);
+  const weight = f.merge_weight.value.trim();
+  const mergeWeight = optNum(weight, (w) => w >= 0 && w <= 1);
+  if (weight !== '' && mergeWeight === null) {
+    log('merge weight must be within 0..1 (blank adds the two images); the images are added', true);
+    f.merge_weight.value = '';
+  }
+  if (f.win_width.value.trim() !== '' && optNum(f.win_width.value, (x) => x > 0) === null) {
+    log('window width must be positive; the whole value range is shown', true);
+    f.win_width.value = '';
   }
   return {
     mode: f.mode.value, strategy: f.strategy.value,
     width: size, height: size,
-    error_threshold: Math.round(Math.min(64, Math.max(0, num('error_threshold', d.error_threshold)))),
+    error_threshold: Math.round(threshold),
     encoder: f.encoder.value, smoothing: f.smoothing.value,
-    ambient: num('ambient', d.ambient), diffuse: num('diffuse', d.diffuse),
-    specular: num('specular', d.specular), shininess: num('shininess', d.shininess),
+    ambient: clamped('ambient', 0, 4, d.ambient), diffuse: clamped('diffuse', 0, 4, d.diffuse),
+    specular: clamped('specular', 0, 4, d.specular), shininess: clamped('shininess', 0, 1000, d.shininess),
     light, png: f.png.checked, partial_frames: true, background: hexToRgb(f.background.value),
     attenuated: f.attenuated.checked,
-    merge_weight: optNum(f.merge_weight.value, (w) => w >= 0 && w <= 1),
+    merge_weight: mergeWeight,
     window: readWindow(f),
     levels: readLevels(),
   };
@@ -120,8 +145,11 @@ function readLevels() {
   const max = state.hello ? state.hello.limits.max_levels || 64 : 64;
   const out = [];
   for (const row of $('levels').querySelectorAll('.level')) {
-    const a = optNum(row.querySelector('.lmin').value), b = optNum(row.querySelector('.lmax').value);
+    const lo = row.querySelector('.lmin'), hi = row.querySelector('.lmax');
+    const a = optNum(lo.value), b = optNum(hi.value);
     if (a === null || b === null) continue;
+    // A range typed backwards is turned round where it is shown too.
+    if (a > b) { lo.value = String(b); hi.value = String(a); }
     out.push({ min: Math.min(a, b), max: Math.max(a, b), mode: row.querySelector('.lmode').value });
   }
   return out.slice(0, max);
@@ -254,6 +282,8 @@ $('presets').addEventListener('change', (e) => {
   const list = v[0] === 'b' ? state.presets : state.imported;
   const tf = list[parseInt(v.slice(1), 10)];
   if (tf) applyTF(clone(tf), e.timeStamp);
+  // Back to the prompt, so that the same preset can be chosen again after edits.
+  e.target.value = '';
 });
 
 let fileMode = 'import';
@@ -313,6 +343,10 @@ function syncWindow() {
   $('vhi').value = +editor.view[1].toPrecision(6);
 }
 $('tf').addEventListener('wheel', () => requestAnimationFrame(syncWindow));
+// Shift-drag pans the plot: the window fields follow.
+$('tf').addEventListener('pointermove', () => {
+  if (editor.drag && editor.drag.kind === 'pan') requestAnimationFrame(syncWindow);
+});
 $('colors').addEventListener('wheel', () => requestAnimationFrame(syncWindow));
 
 // Camera --------------------------------------------------------------------------------------
@@ -404,7 +438,8 @@ async function paint(buf) {
   $('badge').classList.toggle('hidden', !preview);
   // Latency: from the input event of this version to the frame being on screen.
   const t0 = sentAt.get(version);
-  for (const v of sentAt.keys()) if (v <= version) sentAt.delete(v);
+  // A preview leaves its version's input time for the sharp frame that follows it.
+  for (const v of sentAt.keys()) if (v < version || (v === version && !preview)) sentAt.delete(v);
   if (t0 !== undefined) {
     const drawn = performance.now();
     requestAnimationFrame(() => {
@@ -435,7 +470,9 @@ function onText(m) {
       } else {
         $('st-render').textContent = `preview ${m.render_ms.toFixed(1)} ms`;
       }
-      if (m.note) log(m.note);
+      // A note stands for every frame that has it: logged when it first appears.
+      if (m.note && m.note !== state.lastNote) log(m.note);
+      state.lastNote = m.note || null;
       return;
     case 'progress': {
       $('progress').classList.remove('hidden');
@@ -512,7 +549,9 @@ function connect() {
   ws.onclose = () => {
     $('conn').textContent = 'disconnected';
     $('conn').classList.remove('ok');
-    log('connection closed (is the server still running? is the token in the URL?)', true);
+    // A new server has a new token, so this page cannot reconnect; what it had is kept.
+    log('connection closed: edits no longer reach the server. This page\'s TF and settings are ' +
+      'kept in the browser: start runcast view again and open the URL it prints.', true);
   };
   ws.onmessage = (ev) => {
     if (typeof ev.data === 'string') {

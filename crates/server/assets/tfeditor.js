@@ -36,13 +36,18 @@ export class TFEditor {
     this.view = [...this.range];
     this.huOffset = vol.hu_offset;
     this.hounsfield = vol.hounsfield;
+    this.ct = !!vol.ct;
   }
 
   setTF(tf) { this.tf = tf; this.draw(); }
 
   setView(lo, hi) {
-    const [a, b] = this.range;
+    let [a, b] = this.range;
     const span = b - a;
+    // Out to the TF's own points too (a preset's may lie past the data), so all can be reached.
+    for (const p of this.tf ? [...this.tf.opacity, ...this.tf.color] : []) {
+      if (Number.isFinite(p[0])) { a = Math.min(a, p[0]); b = Math.max(b, p[0]); }
+    }
     lo = Math.max(a - 0.05 * span, lo);
     hi = Math.min(b + 0.05 * span, hi);
     if (hi - lo < span * 1e-3) return;
@@ -214,7 +219,8 @@ export class TFEditor {
     if (this.cursor) {
       const [x, a] = this.cursor;
       let t = `value ${fmt(x)}`;
-      if (this.huOffset && !this.hounsfield) t += ` (${fmt(x - this.huOffset)} HU)`;
+      if (this.hounsfield) t += ' HU';
+      else if (this.ct && this.huOffset) t += ` (${fmt(x - this.huOffset)} HU)`;
       t += `  opacity ${a.toFixed(3)}`;
       ctx.textAlign = 'right';
       ctx.textBaseline = 'top';
@@ -369,7 +375,8 @@ export class TFEditor {
       const [px, , w] = this.pos(e, cc);
       const i = this.hitColor(px, w);
       if (e.button === 2) {
-        if (i >= 0) { this.tf.color.splice(i, 1); this.changed(e); }
+        // As with a double click, the last stop stays: without stops the TF is all white.
+        if (i >= 0 && this.tf.color.length > 1) { this.tf.color.splice(i, 1); this.changed(e); }
         return;
       }
       cc.setPointerCapture(e.pointerId);

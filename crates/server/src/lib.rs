@@ -301,12 +301,19 @@ fn random_token() -> Result<String> {
     Ok(b.iter().map(|x| format!("{x:02x}")).collect())
 }
 
-/// CT-like volumes (HU, or unsigned CT numbers spanning more than 8 bits) start with skin and
-/// bone; everything else with a grey ramp.
+/// In HU, or unsigned CT numbers spanning more than 8 bits. (An MR volume may span as much;
+/// the page then shows the values in both, which the default TF's look makes plain.)
+fn looks_like_ct(vol: &Volume) -> bool {
+    vol.hounsfield || (vol.scalar_type() != runcast::ScalarType::U8 && vol.value_range().1 > 1500.0)
+}
+
+/// CT-like volumes start with skin and bone; everything else with a grey ramp.
 fn default_tf(vol: &Volume) -> TransferFunction {
-    let ct = vol.hounsfield
-        || (vol.scalar_type() != runcast::ScalarType::U8 && vol.value_range().1 > 1500.0);
-    let name = if ct { "ct-skin-bone" } else { "grey" };
+    let name = if looks_like_ct(vol) {
+        "ct-skin-bone"
+    } else {
+        "grey"
+    };
     runcast::transfer::preset(name).unwrap_or_else(|_| TransferFunction {
         name: "ramp".into(),
         units: runcast::transfer::Units::Relative,
@@ -359,6 +366,8 @@ fn hello(
             "domain": d,
             "hu_offset": vol.hu_offset(),
             "hounsfield": vol.hounsfield,
+            // Whether values mean anything in HU: the page shows HU only then.
+            "ct": looks_like_ct(vol),
         },
         "histogram": hist,
         "presets": presets,

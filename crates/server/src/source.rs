@@ -279,17 +279,26 @@ impl FrameSource for EngineSource {
             diffuse: l.diffuse,
             specular: l.specular,
         });
+        // A view whose exact cache would pass the page's memory limit (a close zoom, a large
+        // image) is still drawn, by decoding every sample, and the page is told why.
+        let (strategy, note) = if settings.strategy == Strategy::Exact && !engine.exact_fits() {
+            let why = "the exact cache of this view would pass the page's memory limit: decoding \
+                       every sample instead (slower; a smaller image or zoom brings it back)";
+            (Strategy::Decode, Some(why.to_string()))
+        } else {
+            (settings.strategy, None)
+        };
         let cache = engine.runs().stats.total_bytes() as usize;
-        let (img, st) = engine.render_frame(&lut, settings.strategy, coef)?;
+        let (img, st) = engine.render_frame(&lut, strategy, coef)?;
         Ok((
             img,
             FrameStats {
                 render_ms: t.elapsed().as_secs_f64() * 1e3,
-                strategy: Some(settings.strategy),
+                strategy: Some(strategy),
                 entries_recomputed: Some(st.entries_recomputed),
                 pixels_recomposited: Some(st.pixels_recomposited),
                 cache_bytes: Some(cache + st.cache_bytes),
-                note: None,
+                note,
             },
         ))
     }
@@ -403,6 +412,10 @@ mod tests {
     use super::*;
 
     fn source() -> EngineSource {
+        source_within(1 << 30)
+    }
+
+    fn source_within(max_bytes: usize) -> EngineSource {
         let vol = runcast::io::open("phantom:shepp-logan:32", &Default::default())
             .expect("phantom volume");
         let mut src = EngineSource::new(Arc::new(vol));
@@ -418,10 +431,29 @@ mod tests {
             error_threshold: 2,
             encoder: Encoder::Greedy,
             smoothing: Smoothing::None,
-            max_bytes: 1 << 30,
+            max_bytes,
         };
         src.rebuild(&cam, &opts, &|_| {}).expect("rebuild");
         src
+    }
+
+    #[test]
+    fn a_view_whose_exact_cache_does_not_fit_is_decoded() {
+        let tf = runcast::transfer::preset("grey").expect("preset");
+        let mut roomy = source();
+        let (want, stats) = roomy.render(&tf, &settings(Mode::Dvr)).expect("frame");
+        let want = want.clone();
+        assert!(stats.note.is_none());
+        // Room for the run image, not for its exact cache.
+        let runs = roomy
+            .engine
+            .as_ref()
+            .map_or(0, |mr| mr.runs().stats.total_bytes());
+        let mut tight = source_within(runs as usize + 1);
+        let (got, stats) = tight.render(&tf, &settings(Mode::Dvr)).expect("frame");
+        assert_eq!(stats.strategy, Some(Strategy::Decode));
+        assert!(stats.note.is_some_and(|n| n.contains("memory limit")));
+        assert!(got.max_diff(&want) <= 1.0 / 255.0);
     }
 
     fn settings(mode: Mode) -> FrameSettings {
