@@ -128,6 +128,36 @@ test('dragging an opacity point changes the image', async () => {
   await page.screenshot({ path: path.join(artifacts, 'dragged-point.png') });
 });
 
+test('undo and redo step through TF edits, and Delete removes the point under the pointer', async () => {
+  await settled(page);
+  const tfNow = () => page.evaluate(() => JSON.stringify(window.runcast.forWire()));
+  const before = await tfNow();
+  const n = (await pointPos(page, 0)).n;
+  const p = await pointPos(page, n - 1);
+  await page.mouse.move(p.x, p.y);
+  await page.mouse.down();
+  for (let k = 1; k <= 6; k++) await page.mouse.move(p.x - 3 * k, p.y + 10 * k);
+  await page.mouse.up();
+  await settled(page);
+  const dragged = await tfNow();
+  assert.notEqual(dragged, before);
+  await page.waitForTimeout(700); // the drag's step ends
+  await page.click('#undo');
+  await settled(page);
+  assert.equal(await tfNow(), before, 'undo did not bring back the TF before the drag');
+  await page.keyboard.press('Control+Shift+Z');
+  await settled(page);
+  assert.equal(await tfNow(), dragged, 'redo did not bring back the dragged TF');
+  const q = await pointPos(page, n - 1);
+  await page.mouse.move(q.x, q.y);
+  await page.keyboard.press('Delete');
+  await settled(page);
+  assert.equal((await pointPos(page, 0)).n, n - 1, 'Delete did not remove the point');
+  await page.keyboard.press('Control+Z');
+  await settled(page);
+  assert.equal(await tfNow(), dragged, 'undo did not bring back the deleted point');
+});
+
 test('choosing a preset changes the image', async () => {
   const before = await frameDigest(page);
   await page.selectOption('#presets', { label: 'neghip' });
@@ -162,11 +192,15 @@ test('an orbit drag shows a preview, then a full frame', async () => {
 
 test('a saved TF loads back identical, and survives a reload', async () => {
   await settled(page);
-  const saved = await page.evaluate(() => window.runcast.forWire());
+  const wire = await page.evaluate(() => window.runcast.forWire());
   const [download] = await Promise.all([page.waitForEvent('download'), page.click('#save')]);
   const file = path.join(artifacts, 'saved-tf.json');
   await download.saveAs(file);
-  assert.deepEqual(JSON.parse(fs.readFileSync(file, 'utf8')), saved);
+  // The TF as the page has it, with the shading coefficients set now.
+  const saved = JSON.parse(fs.readFileSync(file, 'utf8'));
+  const st = await page.evaluate(() => window.runcast.settings);
+  const shading = { ambient: st.ambient, diffuse: st.diffuse, specular: st.specular, shininess: st.shininess };
+  assert.deepEqual(saved, { ...wire, shading });
   // Change the TF, then load the file back.
   await page.selectOption('#presets', { label: 'grey' });
   await settled(page);

@@ -17,7 +17,7 @@ const sentAt = new Map(); // version -> input time (performance.now clock)
 let ws = null;
 let storeKey = 'runcast.tf';
 
-const editor = new TFEditor($('tf'), $('colors'), $('picker'), (t) => { sendTF(t); persist(); });
+const editor = new TFEditor($('tf'), $('colors'), $('picker'), (t) => { edited(); sendTF(t); persist(); });
 const editor2 = new TFEditor($('tf2'), $('colors2'), $('picker2'), (t) => { sendTF2(t); persist(); });
 state.editor = editor;
 state.editor2 = editor2;
@@ -75,8 +75,17 @@ function sendTF2(t) { sendEdit('tf2', t); }
 let persistTimer = 0;
 function persist() {
   clearTimeout(persistTimer);
-  persistTimer = setTimeout(() => store(storeKey, { tf: state.tf, tf2: state.tf2, settings: state.settings }), 200);
+  persistTimer = setTimeout(flushPersist, 200);
 }
+// Also when the page goes (a reload, a closed tab): the last edit must not be lost with it.
+function flushPersist() {
+  if (!persistTimer) return;
+  clearTimeout(persistTimer);
+  persistTimer = 0;
+  store(storeKey, { tf: state.tf, tf2: state.tf2, settings: state.settings });
+}
+window.addEventListener('pagehide', flushPersist);
+document.addEventListener('visibilitychange', () => { if (document.visibilityState === 'hidden') flushPersist(); });
 
 // Settings --------------------------------------------------------------------------------------
 function readSettings() {
@@ -262,7 +271,74 @@ $('presets2').addEventListener('change', (e) => {
 });
 $('copyab').addEventListener('click', (e) => applyTF2(clone(state.tf), e.timeStamp));
 
+// Undo and redo of TF A --------------------------------------------------------------------------
+// A step is one gesture: from a press on the TF's plots to its release (a click, a drag), or
+// edits without a press (the colour picker) until GESTURE_MS pass without one. `stable` is the TF
+// as the last step left it: what the next step is undone to.
+const GESTURE_MS = 600;
+const tfHistory = { past: [], future: [], stable: null, open: false, pressed: false, timer: 0 };
+function edited() {
+  if (!tfHistory.open && tfHistory.stable) {
+    tfHistory.past.push(tfHistory.stable);
+    if (tfHistory.past.length > 200) tfHistory.past.shift();
+    tfHistory.future = [];
+  }
+  tfHistory.open = true;
+  clearTimeout(tfHistory.timer);
+  if (!tfHistory.pressed) tfHistory.timer = setTimeout(settleHistory, GESTURE_MS);
+  showHistory();
+}
+function settleHistory() {
+  clearTimeout(tfHistory.timer);
+  tfHistory.open = false;
+  tfHistory.stable = clone(state.tf);
+}
+for (const id of ['tf', 'colors']) {
+  // Capturing, so that the step starts before the editor handles the press.
+  $(id).addEventListener('pointerdown', () => { settleHistory(); tfHistory.pressed = true; }, { capture: true });
+  const release = () => { tfHistory.pressed = false; settleHistory(); };
+  $(id).addEventListener('pointerup', release);
+  $(id).addEventListener('pointercancel', release);
+}
+function showHistory() {
+  $('undo').disabled = tfHistory.past.length === 0;
+  $('redo').disabled = tfHistory.future.length === 0;
+}
+function step(from, to) {
+  settleHistory();
+  const tf = from.pop();
+  if (!tf) return;
+  to.push(clone(state.tf));
+  state.tf = tf;
+  editor.setTF(state.tf);
+  sendTF();
+  persist();
+  tfHistory.stable = clone(state.tf);
+  showHistory();
+}
+const undo = () => step(tfHistory.past, tfHistory.future);
+const redo = () => step(tfHistory.future, tfHistory.past);
+$('undo').addEventListener('click', undo);
+$('redo').addEventListener('click', redo);
+document.addEventListener('keydown', (e) => {
+  const t = e.target;
+  if (t instanceof HTMLInputElement || t instanceof HTMLSelectElement || t instanceof HTMLTextAreaElement) return;
+  const mod = e.ctrlKey || e.metaKey;
+  if (mod && e.key.toLowerCase() === 'z') { e.preventDefault(); (e.shiftKey ? redo : undo)(); }
+  else if (mod && e.key.toLowerCase() === 'y') { e.preventDefault(); redo(); }
+  else if ((e.key === 'Delete' || e.key === 'Backspace') && editor.hover >= 0) {
+    e.preventDefault();
+    editor.removeOpacity(editor.hover, e);
+  }
+});
+
 function applyTF(tf, t) {
+  // A whole new TF is a step of its own.
+  if (state.tf) {
+    settleHistory();
+    tfHistory.past.push(tfHistory.stable);
+    tfHistory.future = [];
+  }
   state.tf = toDataUnits(tf, state.hello.volume);
   // A preset's suggested shading fills the coefficients (mode stays the user's choice).
   if (tf.shading) {
@@ -274,6 +350,8 @@ function applyTF(tf, t) {
   editor.setTF(state.tf);
   sendTF(t);
   persist();
+  settleHistory();
+  showHistory();
 }
 
 $('presets').addEventListener('change', (e) => {
@@ -289,6 +367,18 @@ $('presets').addEventListener('change', (e) => {
 let fileMode = 'import';
 $('save').addEventListener('click', () => {
   const tf = forWire(state.tf);
+  // In HU on CT, so that the file means the same on a CT stored as HU and one stored as
+  // unsigned CT numbers; with the shading now set, which loading it sets again.
+  const v = state.hello.volume;
+  if (v.ct) {
+    const hu = (p) => [p[0] - v.hu_offset, ...p.slice(1)];
+    Object.assign(tf, { units: 'hu', opacity: tf.opacity.map(hu), color: tf.color.map(hu) });
+  }
+  const st = state.settings;
+  if (st) {
+    tf.shading = { ambient: st.ambient, diffuse: st.diffuse, specular: st.specular, shininess: st.shininess };
+    if (st.light) tf.shading.light = st.light;
+  }
   download(new Blob([JSON.stringify(tf, null, 2)], { type: 'application/json' }), `${slug(tf.name || 'transfer-function')}.json`);
 });
 $('load').addEventListener('click', () => { fileMode = 'load'; $('file').click(); });
@@ -530,6 +620,8 @@ function onHello(h) {
   const tf = saved && saved.tf && Array.isArray(saved.tf.opacity) ? saved.tf : toDataUnits(h.tf, v);
   state.tf = toDataUnits(tf, v);
   editor.setTF(state.tf);
+  settleHistory();
+  showHistory();
   const tf2 = saved && saved.tf2 && Array.isArray(saved.tf2.opacity) ? saved.tf2 : h.tf2;
   state.tf2 = toDataUnits(tf2 || h.tf, v);
   editor2.setTF(state.tf2);

@@ -282,8 +282,8 @@ export class TFEditor {
       }
       if (i >= 0) {
         this.drag = { kind: 'o', i, moved: false };
-      } else if (px >= PAD.l && px <= w - PAD.r) {
-        // Click to add: the new point is dragged straight away.
+      } else if (px >= PAD.l && px <= w - PAD.r && py >= PAD.t && py <= h - PAD.b) {
+        // Click to add (in the plot, not its axis labels): the new point is dragged straight away.
         const p = [this.clampX(this.pxToX(px, w)), this.yToA(py, h)];
         this.tf.opacity.push(p);
         this.tf.opacity.sort((a, b) => a[0] - b[0]);

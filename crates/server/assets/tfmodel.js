@@ -9,8 +9,18 @@ export function toDataUnits(tf, vol) {
   const opacity = (tf.opacity || []).map((p) => [map(p[0]), p[1]]);
   const color = (tf.color || []).map((p) => [map(p[0]), p[1], p[2], p[3]]);
   const out = { name: tf.name || '', units: 'data', opacity, color };
-  if (tf.shading) out.shading = tf.shading;
+  if (tf.shading) out.shading = cleanShading(tf.shading);
   return normalise(out);
+}
+
+// A TF's shading as written: the server's copy comes back in single precision (0.7 as
+// 0.699999988) and with `light: null` for a headlight.
+function cleanShading(s) {
+  const r = (x) => +Number(x).toPrecision(6);
+  const out = {};
+  for (const k of ['ambient', 'diffuse', 'specular', 'shininess']) if (Number.isFinite(s[k])) out[k] = r(s[k]);
+  if (Array.isArray(s.light)) out.light = s.light.map(r);
+  return out;
 }
 
 export function normalise(tf) {
