@@ -372,11 +372,16 @@ impl Volume {
         }
     }
 
-    /// Histogram of the domain values in `bins` equal bins over `domain.min..=domain.max`.
+    /// Histogram of the domain values over `domain.min..=domain.max` in at most `bins` bins,
+    /// each holding the same whole number of domain values (bins of unequal counts of values
+    /// would show as a comb); the last bin may reach past the maximum.
     pub fn histogram(&self, bins: usize) -> Histogram {
-        let bins = bins.clamp(1, 1 << 16);
         let d = self.domain;
-        let width = d.len() as f64 / bins as f64;
+        let per = (d.len() as u64)
+            .div_ceil(bins.clamp(1, 1 << 16) as u64)
+            .max(1);
+        let bins = (d.len() as u64).div_ceil(per) as usize;
+        let width = per as f64;
         let mut counts = vec![0u64; bins];
         let mut add = |q: f64| {
             let b = ((q - d.min as f64) / width) as usize;
@@ -400,7 +405,7 @@ impl Volume {
         }
         Histogram {
             data_min: d.to_data(d.min as f64),
-            data_max: d.to_data(d.max as f64 + 1.0),
+            data_max: d.to_data(d.min as f64 + (bins as u64 * per) as f64),
             counts,
         }
     }
@@ -527,5 +532,10 @@ mod tests {
         assert_eq!(h.counts.iter().sum::<u64>(), 4);
         assert_eq!(h.counts[0], 3);
         assert_eq!(h.counts[9], 1);
+        // 101 values a bin: the last bin reaches 1010.
+        assert_eq!((h.data_min, h.data_max), (0.0, 1010.0));
+        let v = Volume::new([2, 1, 1], [1.0; 3], Scalars::U8(vec![3, 200])).unwrap();
+        let h = v.histogram(1024);
+        assert_eq!((h.counts.len(), h.data_max), (198, 201.0));
     }
 }

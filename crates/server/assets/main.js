@@ -26,7 +26,15 @@ state.forWire = () => forWire(state.tf);
 function log(msg, err = false) {
   const d = document.createElement('div');
   d.textContent = `${new Date().toLocaleTimeString()}  ${msg}`;
-  if (err) { d.className = 'err'; state.errors.push(msg); }
+  if (err) {
+    d.className = 'err';
+    state.errors.push(msg);
+    // Also in the status line under the image, where it is seen, for a while.
+    const st = $('st-error');
+    st.textContent = msg;
+    clearTimeout(log.timer);
+    log.timer = setTimeout(() => { st.textContent = ''; }, 15000);
+  }
   $('messages').prepend(d);
   while ($('messages').childNodes.length > 40) $('messages').lastChild.remove();
 }

@@ -32,7 +32,9 @@ export class TFEditor {
 
   setVolume(vol, hist) {
     this.hist = hist;
-    this.range = [hist.data_min, hist.data_max];
+    // The values the data holds; the histogram's bins may reach a little past the maximum.
+    const [lo, hi] = vol.value_range;
+    this.range = [lo, hi > lo ? hi : lo + 1];
     this.view = [...this.range];
     this.huOffset = vol.hu_offset;
     this.hounsfield = vol.hounsfield;
@@ -119,16 +121,16 @@ export class TFEditor {
     ctx.fillRect(PAD.l, PAD.t, w - PAD.l - PAD.r, h - PAD.t - PAD.b);
     // Histogram, coloured by the TF colour at each bin.
     const c = this.hist.counts, n = c.length;
-    const bw = (this.range[1] - this.range[0]) / n;
+    const h0 = this.hist.data_min, bw = (this.hist.data_max - h0) / n;
     let max = 1;
     for (let i = 0; i < n; i++) max = Math.max(max, c[i]);
     const ph = h - PAD.t - PAD.b;
     for (let i = 0; i < n; i++) {
       if (c[i] === 0) continue;
-      const x0 = this.xToPx(this.range[0] + i * bw, w), x1 = this.xToPx(this.range[0] + (i + 1) * bw, w);
+      const x0 = this.xToPx(h0 + i * bw, w), x1 = this.xToPx(h0 + (i + 1) * bw, w);
       if (x1 < PAD.l || x0 > w - PAD.r) continue;
       const v = this.logHist ? Math.log1p(c[i]) / Math.log1p(max) : c[i] / max;
-      const rgb = interpColor(this.tf, this.range[0] + (i + 0.5) * bw);
+      const rgb = interpColor(this.tf, h0 + (i + 0.5) * bw);
       ctx.fillStyle = `rgba(${rgb.map((q) => Math.round(60 + q * 90)).join(',')},0.75)`;
       const l = Math.max(PAD.l, x0), r = Math.min(w - PAD.r, Math.max(x1, x0 + 1));
       ctx.fillRect(l, PAD.t + ph * (1 - v), r - l, ph * v);
