@@ -223,7 +223,8 @@ export class TFEditor {
       let t = `value ${fmt(x)}`;
       if (this.hounsfield) t += ' HU';
       else if (this.ct && this.huOffset) t += ` (${fmt(x - this.huOffset)} HU)`;
-      t += `  opacity ${a.toFixed(3)}`;
+      // The TF's own opacity there, and where the pointer would put a point.
+      t += `  TF opacity ${interpOpacity(this.tf, x).toFixed(3)}  pointer ${a.toFixed(3)}`;
       ctx.textAlign = 'right';
       ctx.textBaseline = 'top';
       ctx.fillStyle = '#c9d1dc';

@@ -209,7 +209,7 @@ pub async fn start(config: ServerConfig) -> Result<Server> {
     let token = random_token()?;
     let initial_tf = match config.initial_tf {
         Some(tf) => tf,
-        None => default_tf(&config.volume),
+        None => default_tf(&config.volume, &config.volume_name),
     };
     config
         .settings
@@ -307,10 +307,23 @@ fn looks_like_ct(vol: &Volume) -> bool {
     vol.hounsfield || (vol.scalar_type() != runcast::ScalarType::U8 && vol.value_range().1 > 1500.0)
 }
 
-/// CT-like volumes start with skin and bone; everything else with a grey ramp.
-fn default_tf(vol: &Volume) -> TransferFunction {
-    let name = if looks_like_ct(vol) {
+/// A volume whose file is named after a preset made for it (neghip, bonsai) starts with that
+/// preset, CT-like volumes with skin and bone, MR (by its modality) with the MR preset;
+/// everything else with a grey ramp.
+fn default_tf(vol: &Volume, file: &str) -> TransferFunction {
+    let stem = std::path::Path::new(file)
+        .file_name()
+        .map_or(String::new(), |s| s.to_string_lossy().to_ascii_lowercase());
+    let mr = vol
+        .metadata
+        .iter()
+        .any(|(k, v)| k == "modality" && matches!(v.as_str(), "MR" | "MET_MOD_MR"));
+    let name = if let Some(p) = ["neghip", "bonsai"].into_iter().find(|p| stem.contains(p)) {
+        p
+    } else if looks_like_ct(vol) {
         "ct-skin-bone"
+    } else if mr {
+        "mr-default"
     } else {
         "grey"
     };
@@ -325,7 +338,7 @@ fn default_tf(vol: &Volume) -> TransferFunction {
 
 /// TF B of the two-TF modes: bone for CT-like volumes, else a warm ramp over the upper half.
 fn default_tf2(vol: &Volume) -> TransferFunction {
-    if default_tf(vol).name == "ct-skin-bone"
+    if looks_like_ct(vol)
         && let Ok(tf) = runcast::transfer::preset("ct-bone")
     {
         return tf;
@@ -733,4 +746,30 @@ fn import(format: ImportFormat, text: &str) -> Result<Vec<TransferFunction>> {
 fn warn(line: &str) {
     use std::io::Write;
     let _ = writeln!(std::io::stderr(), "{line}");
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_page_starts_with_the_preset_that_suits_its_volume() {
+        let u8s = |n| Volume::new([2, 1, 1], [1.0; 3], runcast::volume::Scalars::U8(n)).unwrap();
+        let ct = Volume::new(
+            [2, 1, 1],
+            [1.0; 3],
+            runcast::volume::Scalars::U16(vec![0, 3000]),
+        )
+        .unwrap();
+        let name = |v: &Volume, f: &str| default_tf(v, f).name;
+        assert_eq!(
+            name(&u8s(vec![0, 9]), "data/neghip_64x64x64_uint8.raw"),
+            "neghip"
+        );
+        assert_eq!(name(&u8s(vec![0, 9]), "Bonsai.nrrd"), "bonsai");
+        assert_eq!(name(&u8s(vec![0, 9]), "phantom:shepp-logan"), "grey");
+        assert_eq!(name(&ct, "cthead.nhdr"), "ct-skin-bone");
+        let mr = u8s(vec![0, 9]).with_metadata("modality", "MR");
+        assert_eq!(name(&mr, "series"), "mr-default");
+    }
 }
