@@ -714,8 +714,14 @@ impl ModeRenderer {
                 ))
             })
         };
+        // Decoding gives the same image (within 1/255) where the exact cache would not fit.
+        let dvr = if self.engine.exact_fits() {
+            Strategy::Exact
+        } else {
+            Strategy::Decode
+        };
         match mode {
-            Mode::Dvr => Ok(self.engine.render(lut, Strategy::Exact, None)?.0),
+            Mode::Dvr => Ok(self.engine.render(lut, dvr, None)?.0),
             Mode::Mip { .. } | Mode::MinIp { .. } | Mode::Average { .. } => {
                 let ratio = self.engine.runs().step_ratio;
                 render_stats(self.stats()?, lut, mode, ratio)
@@ -723,13 +729,13 @@ impl ModeRenderer {
             Mode::Xray => render_xray(self.engine.runs(), lut),
             Mode::Merge { weight } => {
                 let b = need_second()?;
-                let a = self.engine.render(lut, Strategy::Exact, None)?.0;
-                let bimg = self.engine.render_second(b, Strategy::Exact, None)?.0;
+                let a = self.engine.render(lut, dvr, None)?.0;
+                let bimg = self.engine.render_second(b, dvr, None)?.0;
                 merge(&a, &bimg, *weight)
             }
             Mode::Intermix => {
                 let combined = intermix(lut, need_second()?)?;
-                Ok(self.engine.render(&combined, Strategy::Exact, None)?.0)
+                Ok(self.engine.render(&combined, dvr, None)?.0)
             }
             Mode::TwoLevel { levels } => render_two_level(self.engine.runs(), lut, levels),
         }

@@ -66,6 +66,11 @@ pub struct BuildStats {
     pub samples: u64,
 }
 
+/// Why a view is decoded rather than drawn from the exact cache.
+const OVER_LIMIT: &str = "the exact cache of this view would pass the page's memory limit: \
+                          decoding every sample instead (slower; a smaller image or zoom brings \
+                          it back)";
+
 /// Reported to the page after each frame.
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct FrameStats {
@@ -239,8 +244,14 @@ impl FrameSource for EngineSource {
             let cache = mr.runs().stats.total_bytes() as usize
                 + mr.engine().cache_bytes()
                 + mr.cache_bytes();
-            let note = (settings.strategy != Strategy::Exact)
-                .then(|| format!("{}: the strategy applies to DVR only", settings.mode.name()));
+            let decoded = matches!(settings.mode, Mode::Merge { .. } | Mode::Intermix)
+                && !mr.engine().exact_fits();
+            let note = if decoded {
+                Some(format!("{}: {OVER_LIMIT}", settings.mode.name()))
+            } else {
+                (settings.strategy != Strategy::Exact)
+                    .then(|| format!("{}: the strategy applies to DVR only", settings.mode.name()))
+            };
             return Ok((
                 img,
                 FrameStats {
@@ -282,9 +293,7 @@ impl FrameSource for EngineSource {
         // A view whose exact cache would pass the page's memory limit (a close zoom, a large
         // image) is still drawn, by decoding every sample, and the page is told why.
         let (strategy, note) = if settings.strategy == Strategy::Exact && !engine.exact_fits() {
-            let why = "the exact cache of this view would pass the page's memory limit: decoding \
-                       every sample instead (slower; a smaller image or zoom brings it back)";
-            (Strategy::Decode, Some(why.to_string()))
+            (Strategy::Decode, Some(OVER_LIMIT.to_string()))
         } else {
             (settings.strategy, None)
         };
@@ -452,6 +461,12 @@ mod tests {
         let mut tight = source_within(runs as usize + 1);
         let (got, stats) = tight.render(&tf, &settings(Mode::Dvr)).expect("frame");
         assert_eq!(stats.strategy, Some(Strategy::Decode));
+        assert!(stats.note.is_some_and(|n| n.contains("memory limit")));
+        assert!(got.max_diff(&want) <= 1.0 / 255.0);
+        // Merge and intermix draw their DVR images the same way.
+        let mut merge = settings(Mode::Merge { weight: Some(0.5) });
+        merge.tf2 = Some(tf.clone());
+        let (got, stats) = tight.render(&tf, &merge).expect("merge frame");
         assert!(stats.note.is_some_and(|n| n.contains("memory limit")));
         assert!(got.max_diff(&want) <= 1.0 / 255.0);
     }
