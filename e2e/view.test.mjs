@@ -215,6 +215,23 @@ test('a saved TF loads back identical, and survives a reload', async () => {
   assert.deepEqual(await page.evaluate(() => window.runcast.forWire()), saved, 'reload lost the TF');
 });
 
+test('two tabs on one volume keep their own work across reloads', async () => {
+  await settled(page);
+  const tfOf = (p) => p.evaluate(() => JSON.stringify(window.runcast.forWire()));
+  const mine = await tfOf(page);
+  const other = await browser.ctx.newPage();
+  await other.goto(server.url);
+  await settled(other);
+  await other.selectOption('#presets', { label: mine.includes('"grey"') ? 'neghip' : 'grey' });
+  await settled(other);
+  assert.notEqual(await tfOf(other), mine);
+  await other.waitForTimeout(500); // the other tab has stored its TF
+  await page.reload();
+  await settled(page);
+  assert.equal(await tfOf(page), mine, 'the other tab\'s TF came back in this one');
+  await other.close();
+});
+
 test('imports a 3D Slicer preset through the server', async () => {
   const xml = path.join(artifacts, 'presets.xml');
   fs.writeFileSync(xml, `<?xml version="1.0"?><VolumeProperties>

@@ -83,14 +83,22 @@ export function rgbToHex(rgb) {
   return '#' + rgb.map((c) => Math.round(Math.min(1, Math.max(0, c)) * 255).toString(16).padStart(2, '0')).join('');
 }
 
-// Local storage, keyed by volume, so a reload or a closed tab loses no design work.
+// Stored per volume, so a reload or a closed tab loses no design work: each tab's own copy
+// (sessionStorage) restores that tab on a reload, and the latest from any tab (localStorage)
+// starts a new one, so two tabs on one volume do not take each other's work on a reload.
 export function store(key, value) {
-  try { localStorage.setItem(key, JSON.stringify(value)); } catch { /* quota or privacy mode */ }
+  const s = JSON.stringify(value);
+  for (const st of [sessionStorage, localStorage]) {
+    try { st.setItem(key, s); } catch { /* quota or privacy mode */ }
+  }
 }
 
 export function load(key) {
-  try {
-    const s = localStorage.getItem(key);
-    return s ? JSON.parse(s) : null;
-  } catch { return null; }
+  for (const st of [sessionStorage, localStorage]) {
+    try {
+      const s = st.getItem(key);
+      if (s) return JSON.parse(s);
+    } catch { /* unreadable: try the next */ }
+  }
+  return null;
 }
