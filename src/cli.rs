@@ -112,9 +112,19 @@ impl ReadArgs {
                     header_bytes: self.header_bytes,
                 })
             }
-            (None, None) => None,
+            (None, None) => {
+                if self.endian != "little" || self.header_bytes != 0 {
+                    bail!(
+                        "--endian and --header-bytes describe a raw layout: give --dims and --type too"
+                    );
+                }
+                None
+            }
             _ => bail!("raw files need both --dims and --type"),
         };
+        if raw.is_some() && name.starts_with("phantom:") {
+            bail!("--dims and --type are for raw files, not {name}");
+        }
         let start = Instant::now();
         let mut vol = runcast::io::open(
             name,
@@ -125,7 +135,15 @@ impl ReadArgs {
             },
         )?;
         if let (Some(s), None) = (&self.spacing, &self.dims) {
-            vol = Volume::new(vol.dims(), [s[0], s[1], s[2]], vol.scalars().clone())?;
+            // Only the spacing changes: what the file said (units, modality, ...) stays.
+            let mut v = Volume::new(vol.dims(), [s[0], s[1], s[2]], vol.scalars().clone())?;
+            v.hounsfield = vol.hounsfield;
+            v.metadata = std::mem::take(&mut vol.metadata);
+            vol = v;
+        }
+        // The DICOM reader, and only it, counts its images.
+        if self.series.is_some() && !vol.metadata.iter().any(|(k, _)| k == "images") {
+            bail!("--series picks one series of a DICOM folder; {name} is not one");
         }
         log_slow(start, &format!("read {name}"));
         Ok(vol)
@@ -702,6 +720,9 @@ pub fn render(a: RenderArgs) -> Result<()> {
 }
 
 pub fn view(a: ViewArgs) -> Result<()> {
+    if a.volume.is_none() && a.read.names_one_volume() {
+        bail!("volume options were given without a volume");
+    }
     let name = a
         .volume
         .clone()

@@ -362,6 +362,31 @@ fn options_that_do_not_apply_are_refused() {
         ],
         "describe one volume",
     );
+    fails_cleanly(
+        &["view", "--dims", "2,2,2", "--type", "uint8"],
+        "without a volume",
+    );
+    fails_cleanly(
+        &[
+            "info",
+            "phantom:shepp-logan:8",
+            "--dims",
+            "2,2,2",
+            "--type",
+            "uint8",
+        ],
+        "for raw files",
+    );
+    fails_cleanly(
+        &["info", "phantom:shepp-logan:8", "--series", "1"],
+        "--series picks",
+    );
+    let named = tmp("named_2x2x2_uint8.raw");
+    std::fs::write(&named, [0u8; 8]).unwrap();
+    fails_cleanly(
+        &["info", named.to_str().unwrap(), "--header-bytes", "4"],
+        "raw layout",
+    );
     // The volume options are the same in every command.
     let raw = tmp("view-raw.bin");
     std::fs::write(&raw, [0u8; 7]).unwrap();

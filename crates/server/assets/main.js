@@ -104,9 +104,10 @@ function readSettings() {
   const prev = state.settings || d;
   // Fields the server would refuse are brought into range (and shown so), or keep their last
   // good value with a message: one bad field must not hold back every other setting.
+  // What is sent is what the field shows.
   const clamped = (n, lo, hi, dflt) => {
-    const v = Math.min(hi, Math.max(lo, num(n, dflt)));
-    if (String(v) !== f[n].value) f[n].value = String(r3(v));
+    const v = r3(Math.min(hi, Math.max(lo, num(n, dflt))));
+    if (String(v) !== f[n].value) f[n].value = String(v);
     return v;
   };
   let light = null;
@@ -313,6 +314,8 @@ function showHistory() {
   $('redo').disabled = tfHistory.future.length === 0;
 }
 function step(from, to) {
+  // Not in the middle of a drag: its point may not be in the TF it would step to.
+  if (editor.drag) return;
   settleHistory();
   const tf = from.pop();
   if (!tf) return;
@@ -329,8 +332,11 @@ const redo = () => step(tfHistory.future, tfHistory.past);
 $('undo').addEventListener('click', undo);
 $('redo').addEventListener('click', redo);
 document.addEventListener('keydown', (e) => {
+  // Fields that edit text keep their own keys; a menu or a checkbox does not.
   const t = e.target;
-  if (t instanceof HTMLInputElement || t instanceof HTMLSelectElement || t instanceof HTMLTextAreaElement) return;
+  const typing = t instanceof HTMLTextAreaElement
+    || (t instanceof HTMLInputElement && !['checkbox', 'radio', 'button', 'color', 'file'].includes(t.type));
+  if (typing) return;
   const mod = e.ctrlKey || e.metaKey;
   if (mod && e.key.toLowerCase() === 'z') { e.preventDefault(); (e.shiftKey ? redo : undo)(); }
   else if (mod && e.key.toLowerCase() === 'y') { e.preventDefault(); redo(); }
@@ -650,8 +656,9 @@ function connect() {
     $('conn').textContent = 'disconnected';
     $('conn').classList.remove('ok');
     // A new server has a new token, so this page cannot reconnect; what it had is kept.
-    log('connection closed: edits no longer reach the server. This page\'s TF and settings are ' +
-      'kept in the browser: start runcast view again and open the URL it prints.', true);
+    log('connection closed: edits no longer reach the server. Reload the page to connect again ' +
+      '(if runcast view was restarted, open the URL it printed); this page\'s TF and settings ' +
+      'are kept in the browser.', true);
   };
   ws.onmessage = (ev) => {
     if (typeof ev.data === 'string') {

@@ -43,13 +43,19 @@ export class TFEditor {
 
   setTF(tf) { this.tf = tf; this.draw(); }
 
-  setView(lo, hi) {
+  // The data's range, out to the TF's own points (a preset's may lie past the data), so that
+  // every point can be seen and dragged.
+  bounds() {
     let [a, b] = this.range;
-    const span = b - a;
-    // Out to the TF's own points too (a preset's may lie past the data), so all can be reached.
     for (const p of this.tf ? [...this.tf.opacity, ...this.tf.color] : []) {
       if (Number.isFinite(p[0])) { a = Math.min(a, p[0]); b = Math.max(b, p[0]); }
     }
+    return [a, b];
+  }
+
+  setView(lo, hi) {
+    const [a, b] = this.bounds();
+    const span = this.range[1] - this.range[0];
     lo = Math.max(a - 0.05 * span, lo);
     hi = Math.min(b + 0.05 * span, hi);
     if (hi - lo < span * 1e-3) return;
@@ -298,8 +304,9 @@ export class TFEditor {
       const [px, py, w, h] = this.pos(e, cv);
       const d = this.drag, o = this.tf.opacity;
       // Points keep their order: a point moves between its neighbours.
-      const lo = d.i > 0 ? o[d.i - 1][0] : this.range[0];
-      const hi = d.i < o.length - 1 ? o[d.i + 1][0] : this.range[1];
+      const [a, b] = this.bounds();
+      const lo = d.i > 0 ? o[d.i - 1][0] : a;
+      const hi = d.i < o.length - 1 ? o[d.i + 1][0] : b;
       const p = [Math.min(hi, Math.max(lo, this.pxToX(px, w))), this.yToA(py, h)];
       if (p[0] === o[d.i][0] && p[1] === o[d.i][1]) return; // a raw update already sent it
       o[d.i] = p;
@@ -403,8 +410,9 @@ export class TFEditor {
       }
       if (!d.moved && Math.abs(px - d.x0) < 3) return;
       const c = this.tf.color;
-      const lo = d.i > 0 ? c[d.i - 1][0] : this.range[0];
-      const hi = d.i < c.length - 1 ? c[d.i + 1][0] : this.range[1];
+      const [a, b] = this.bounds();
+      const lo = d.i > 0 ? c[d.i - 1][0] : a;
+      const hi = d.i < c.length - 1 ? c[d.i + 1][0] : b;
       c[d.i][0] = Math.min(hi, Math.max(lo, this.pxToX(px, w)));
       d.moved = true;
       this.changed(e);

@@ -58,9 +58,12 @@ pub struct Limits {
     /// How often the server pings a page. Browsers answer pings themselves, even in
     /// background tabs; a client that stops reading its socket cannot.
     pub ping_every: Duration,
-    /// A page from which nothing has come for this long (not even a pong) is closed, and so
-    /// is one that has taken a single message no further in this long: otherwise a client
-    /// that never reads holds one of the [`max_sessions`](Self::max_sessions) places for good.
+    /// A page is closed when a ping has gone unanswered this long after it went out, or when
+    /// one message has not gone out in this long: otherwise a client that never reads holds
+    /// one of the [`max_sessions`](Self::max_sessions) places for good. A ping waits behind
+    /// the frames queued before it, so a page on a slow link keeps its socket while its frames
+    /// go out, as long as each takes less than this (a 16 MiB frame, 2048² RGBA, needs about
+    /// 140 KB/s at the default).
     pub silent_after: Duration,
 }
 
@@ -74,7 +77,7 @@ impl Default for Limits {
             rate_per_sec: 2000.0,
             burst: 2000.0,
             ping_every: Duration::from_secs(15),
-            silent_after: Duration::from_secs(60),
+            silent_after: Duration::from_secs(120),
         }
     }
 }
@@ -301,10 +304,18 @@ fn random_token() -> Result<String> {
     Ok(b.iter().map(|x| format!("{x:02x}")).collect())
 }
 
-/// In HU, or unsigned CT numbers spanning more than 8 bits. (An MR volume may span as much;
-/// the page then shows the values in both, which the default TF's look makes plain.)
+/// In HU, or unsigned CT numbers spanning more than 8 bits and not marked as MR.
 fn looks_like_ct(vol: &Volume) -> bool {
-    vol.hounsfield || (vol.scalar_type() != runcast::ScalarType::U8 && vol.value_range().1 > 1500.0)
+    vol.hounsfield
+        || (!is_mr(vol)
+            && vol.scalar_type() != runcast::ScalarType::U8
+            && vol.value_range().1 > 1500.0)
+}
+
+fn is_mr(vol: &Volume) -> bool {
+    vol.metadata
+        .iter()
+        .any(|(k, v)| k == "modality" && matches!(v.as_str(), "MR" | "MET_MOD_MR"))
 }
 
 /// A volume whose file is named after a preset made for it (neghip, bonsai) starts with that
@@ -314,10 +325,7 @@ fn default_tf(vol: &Volume, file: &str) -> TransferFunction {
     let stem = std::path::Path::new(file)
         .file_name()
         .map_or(String::new(), |s| s.to_string_lossy().to_ascii_lowercase());
-    let mr = vol
-        .metadata
-        .iter()
-        .any(|(k, v)| k == "modality" && matches!(v.as_str(), "MR" | "MET_MOD_MR"));
+    let mr = is_mr(vol);
     let name = if let Some(p) = ["neghip", "bonsai"].into_iter().find(|p| stem.contains(p)) {
         p
     } else if looks_like_ct(vol) {
@@ -587,6 +595,9 @@ fn text(v: serde_json::Value) -> Message {
     Message::Text(v.to_string().into())
 }
 
+/// No ping waits for its answer (see `page`).
+const NO_PING: u64 = u64::MAX;
+
 fn error_msg(message: impl Into<String>, version: Option<u32>) -> Message {
     text(json!({"type": "error", "message": message.into(), "version": version}))
 }
@@ -597,11 +608,23 @@ async fn page(app: Arc<App>, socket: WebSocket, slot: Arc<Slot>) {
     // only ever try_sends, so input handling never blocks.
     let (tx, mut rx) = mpsc::channel::<Message>(16);
     let silent_after = app.limits.silent_after;
+    let opened = Instant::now();
+    // When the oldest ping not yet answered went out, in ms since `opened` (NO_PING: none).
+    // Its clock starts once it is sent, not queued: on a slow link a ping waits behind the
+    // frames before it, and the page is alive while they go out.
+    let ping_out = Arc::new(std::sync::atomic::AtomicU64::new(NO_PING));
+    let ping_w = ping_out.clone();
     // Ends when the page goes, or when one message has not gone out in `silent_after`: the
     // page stopped reading, and the reader below closes it.
     let mut writer = tokio::spawn(async move {
         while let Some(m) = rx.recv().await {
+            let ping = matches!(m, Message::Ping(_));
             match tokio::time::timeout(silent_after, sink.send(m)).await {
+                Ok(Ok(())) if ping => {
+                    let ms = opened.elapsed().as_millis().min(NO_PING as u128 - 1) as u64;
+                    let _ =
+                        ping_w.compare_exchange(NO_PING, ms, Ordering::Relaxed, Ordering::Relaxed);
+                }
                 Ok(Ok(())) => {}
                 _ => return,
             }
@@ -648,17 +671,20 @@ async fn page(app: Arc<App>, socket: WebSocket, slot: Arc<Slot>) {
         last_warned: None,
     };
     let importing = Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let mut pings = tokio::time::interval(app.limits.ping_every);
+    let mut pings = tokio::time::interval(app.limits.ping_every.max(Duration::from_millis(10)));
     pings.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    let mut heard = Instant::now();
     loop {
         let msg = tokio::select! {
             msg = stream.next() => msg,
             _ = pings.tick() => {
-                if heard.elapsed() >= silent_after {
-                    break;
+                match ping_out.load(Ordering::Relaxed) {
+                    NO_PING => {
+                        let _ = tx.try_send(Message::Ping(Default::default()));
+                    }
+                    // Unanswered that long: the page does not read what it is sent.
+                    at if opened.elapsed() >= Duration::from_millis(at) + silent_after => break,
+                    _ => {}
                 }
-                let _ = tx.try_send(Message::Ping(Default::default()));
                 continue;
             }
             _ = &mut writer => break,
@@ -668,7 +694,6 @@ async fn page(app: Arc<App>, socket: WebSocket, slot: Arc<Slot>) {
             // Gone, or a protocol error or oversized frame: the socket is unusable.
             None | Some(Err(_)) => break,
         };
-        heard = Instant::now();
         let t = match msg {
             Message::Text(t) => t,
             Message::Binary(_) => {
@@ -676,6 +701,10 @@ async fn page(app: Arc<App>, socket: WebSocket, slot: Arc<Slot>) {
                 continue;
             }
             Message::Close(_) => break,
+            Message::Pong(_) => {
+                ping_out.store(NO_PING, Ordering::Relaxed);
+                continue;
+            }
             _ => continue,
         };
         if !bucket.take() {
@@ -771,5 +800,9 @@ mod tests {
         assert_eq!(name(&ct, "cthead.nhdr"), "ct-skin-bone");
         let mr = u8s(vec![0, 9]).with_metadata("modality", "MR");
         assert_eq!(name(&mr, "series"), "mr-default");
+        // Wide unsigned values make a CT, unless the file says MR.
+        let mr = ct.clone().with_metadata("modality", "MET_MOD_MR");
+        assert_eq!(name(&mr, "t1.mha"), "mr-default");
+        assert!(!looks_like_ct(&mr));
     }
 }

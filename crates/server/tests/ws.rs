@@ -711,6 +711,21 @@ async fn a_page_that_never_reads_is_closed() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_page_that_reads_stays_past_the_silence_limit() {
+    let s = impatient_server().await;
+    let mut ws = connect(&s).await;
+    hello_and_first(&mut ws).await;
+    // Reading answers the pings; nothing else is sent for three times the limit.
+    let quiet = tokio::time::Instant::now() + Duration::from_secs(3);
+    while let Ok(m) = tokio::time::timeout_at(quiet, ws.next()).await {
+        assert!(matches!(m, Some(Ok(_))), "closed while reading: {m:?}");
+    }
+    send(&mut ws, tf(1, 0.4)).await;
+    full_frame(&mut ws, 1).await;
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_page_that_sends_but_never_reads_is_closed() {
     let s = impatient_server().await;
     let mut deaf = connect(&s).await;
