@@ -537,7 +537,7 @@ pub struct ViewArgs {
     #[arg(long, default_value_t = 2048)]
     pub max_size: u32,
     /// Most memory one page's run cache may use, in MiB.
-    #[arg(long, default_value_t = 1024)]
+    #[arg(long, default_value_t = 2048)]
     pub max_cache_mib: usize,
     /// Render every frame directly instead of from the run cache (the reference).
     #[arg(long)]
