@@ -78,6 +78,14 @@ async function frameDigest(page) {
   });
 }
 
+// The RGBA bytes of the frame shown.
+async function framePixels(page) {
+  return page.evaluate(() => {
+    const c = document.getElementById('frame');
+    return Array.from(c.getContext('2d').getImageData(0, 0, c.width, c.height).data);
+  });
+}
+
 // The page position of opacity point i.
 async function pointPos(page, i) {
   return page.evaluate((i) => {
@@ -264,10 +272,7 @@ test('switching to MIP changes the image', async () => {
 test('settings out of range are brought into range and do not hold back the others', async () => {
   await settled(page);
   const dvr = await frameDigest(page);
-  const pixels = await page.evaluate(() => {
-    const c = document.getElementById('frame');
-    return Array.from(c.getContext('2d').getImageData(0, 0, c.width, c.height).data);
-  });
+  const pixels = await framePixels(page);
   await page.selectOption('select[name=mode]', 'shaded');
   await settled(page);
   await page.fill('input[name=ambient]', '5');
@@ -303,10 +308,7 @@ async function pixelsOff(page, d0, turned) {
 test('Flip view turns the image upside down, and back', async () => {
   await settled(page);
   const before = await frameDigest(page);
-  const pixels = await page.evaluate(() => {
-    const c = document.getElementById('frame');
-    return Array.from(c.getContext('2d').getImageData(0, 0, c.width, c.height).data);
-  });
+  const pixels = await framePixels(page);
   // A rebuilt cache may round differently from one that has served edits: a few off by one.
   const few = before.w * before.h / 1000;
   await page.click('#flipview');
