@@ -72,9 +72,9 @@ impl Default for Limits {
         Limits {
             max_side: 2048,
             max_sessions: 32,
-            // The exact cache is checked against an upper bound of what it may need, several
-            // times what it takes: at 1 GiB a close zoom on the CT head already fell back to
-            // decoding.
+            // The exact cache is checked against an upper bound of what it may need: a close
+            // zoom on the CT head has a bound over 1 GiB and a peak of 0.6 GB, and at a 1 GiB
+            // limit it fell back to decoding.
             max_cache_bytes: 2 << 30,
             max_total_cache_bytes: 4 << 30,
             rate_per_sec: 2000.0,
