@@ -62,9 +62,9 @@ pub struct ReadArgs {
     /// Voxel spacing X,Y,Z (of a raw file, or replacing the file's own).
     #[arg(long, value_delimiter = ',')]
     pub spacing: Option<Vec<f32>>,
-    /// Raw files: byte order (little or big).
-    #[arg(long, default_value = "little")]
-    pub endian: String,
+    /// Raw files: byte order.
+    #[arg(long, value_enum, default_value_t = EndianArg::Little)]
+    pub endian: EndianArg,
     /// Raw files: bytes to skip before the data.
     #[arg(long, default_value_t = 0)]
     pub header_bytes: u64,
@@ -84,7 +84,7 @@ impl ReadArgs {
             || self.spacing.is_some()
             || self.series.is_some()
             || self.header_bytes != 0
-            || self.endian != "little"
+            || self.endian != EndianArg::Little
     }
 
     pub fn load(&self, name: &str) -> Result<Volume> {
@@ -95,11 +95,7 @@ impl ReadArgs {
                 let ty = ScalarType::parse(t).with_context(|| {
                     format!("unknown --type '{t}' (uint8, uint16, int16, float32)")
                 })?;
-                let big_endian = match self.endian.as_str() {
-                    "little" => false,
-                    "big" => true,
-                    e => bail!("unknown --endian '{e}' (little or big)"),
-                };
+                let big_endian = self.endian == EndianArg::Big;
                 let spacing = match &self.spacing {
                     Some(s) => [s[0], s[1], s[2]],
                     None => [1.0; 3],
@@ -113,7 +109,7 @@ impl ReadArgs {
                 })
             }
             (None, None) => {
-                if self.endian != "little" || self.header_bytes != 0 {
+                if self.endian != EndianArg::Little || self.header_bytes != 0 {
                     bail!(
                         "--endian and --header-bytes describe a raw layout: give --dims and --type too"
                     );
@@ -122,9 +118,6 @@ impl ReadArgs {
             }
             _ => bail!("raw files need both --dims and --type"),
         };
-        if raw.is_some() && name.starts_with("phantom:") {
-            bail!("--dims and --type are for raw files, not {name}");
-        }
         let start = Instant::now();
         let mut vol = runcast::io::open(
             name,
@@ -135,15 +128,7 @@ impl ReadArgs {
             },
         )?;
         if let (Some(s), None) = (&self.spacing, &self.dims) {
-            // Only the spacing changes: what the file said (units, modality, ...) stays.
-            let mut v = Volume::new(vol.dims(), [s[0], s[1], s[2]], vol.scalars().clone())?;
-            v.hounsfield = vol.hounsfield;
-            v.metadata = std::mem::take(&mut vol.metadata);
-            vol = v;
-        }
-        // The DICOM reader, and only it, counts its images.
-        if self.series.is_some() && !vol.metadata.iter().any(|(k, _)| k == "images") {
-            bail!("--series picks one series of a DICOM folder; {name} is not one");
+            vol = vol.with_spacing([s[0], s[1], s[2]])?;
         }
         log_slow(start, &format!("read {name}"));
         Ok(vol)
@@ -393,6 +378,13 @@ pub struct RenderArgs {
     pub tf2: Option<String>,
     #[command(flatten)]
     pub runs: RunArgs,
+}
+
+/// `--endian`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EndianArg {
+    Little,
+    Big,
 }
 
 /// `--strategy`.

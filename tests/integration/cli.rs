@@ -375,11 +375,11 @@ fn options_that_do_not_apply_are_refused() {
             "--type",
             "uint8",
         ],
-        "for raw files",
+        "raw layout was given",
     );
     fails_cleanly(
         &["info", "phantom:shepp-logan:8", "--series", "1"],
-        "--series picks",
+        "DICOM series was chosen",
     );
     let named = tmp("named_2x2x2_uint8.raw");
     std::fs::write(&named, [0u8; 8]).unwrap();

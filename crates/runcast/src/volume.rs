@@ -290,12 +290,7 @@ impl Volume {
                 scalars.len()
             )));
         }
-        if spacing.iter().any(|s| !s.is_finite() || *s <= 0.0) {
-            return Err(Error::format(format!(
-                "spacing {:?} must be positive and finite",
-                spacing
-            )));
-        }
+        check_spacing(spacing)?;
         let range = value_range(&scalars)?;
         let domain = match scalars {
             Scalars::F32(_) => {
@@ -357,6 +352,15 @@ impl Volume {
     pub fn extent(&self) -> [f32; 3] {
         std::array::from_fn(|i| (self.dims[i].max(2) - 1) as f32 * self.spacing[i])
     }
+    /// The same volume with another voxel spacing (no copy of the data); what the reader
+    /// found stays.
+    pub fn with_spacing(mut self, spacing: [f32; 3]) -> Result<Self> {
+        check_spacing(spacing)?;
+        self.spacing = spacing;
+        // Block ranges are in voxels and do not depend on the spacing.
+        Ok(self)
+    }
+
     pub fn with_metadata(mut self, key: &str, value: impl Into<String>) -> Self {
         self.metadata.push((key.to_string(), value.into()));
         self
@@ -417,6 +421,15 @@ pub struct Histogram {
     pub data_min: f64,
     pub data_max: f64,
     pub counts: Vec<u64>,
+}
+
+fn check_spacing(spacing: [f32; 3]) -> Result<()> {
+    if spacing.iter().any(|s| !s.is_finite() || *s <= 0.0) {
+        return Err(Error::format(format!(
+            "spacing {spacing:?} must be positive and finite"
+        )));
+    }
+    Ok(())
 }
 
 fn value_range(s: &Scalars) -> Result<(f64, f64)> {
@@ -523,6 +536,18 @@ mod tests {
         assert!(Volume::new([1, 1, 1], [0.0, 1.0, 1.0], Scalars::U8(vec![0])).is_err());
         assert!(Volume::new([1, 1, 1], [1.0; 3], Scalars::F32(vec![f32::NAN])).is_err());
         assert!(check_voxels([1 << 20, 1 << 20, 1 << 20], DEFAULT_MAX_VOXELS).is_err());
+    }
+
+    #[test]
+    fn a_new_spacing_keeps_what_the_reader_found() {
+        let mut v = Volume::new([2, 1, 1], [1.0; 3], Scalars::I16(vec![-1024, 40]))
+            .unwrap()
+            .with_metadata("modality", "CT");
+        v.hounsfield = true;
+        let v = v.with_spacing([0.5, 0.5, 2.0]).unwrap();
+        assert_eq!(v.spacing(), [0.5, 0.5, 2.0]);
+        assert!(v.hounsfield && v.metadata[0].1 == "CT");
+        assert!(v.with_spacing([1.0, f32::NAN, 1.0]).is_err());
     }
 
     #[test]

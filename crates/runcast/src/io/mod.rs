@@ -47,31 +47,50 @@ impl Default for ReadOptions {
 /// Opens a volume by name: `phantom:NAME[:N]`, or a file (or, for DICOM, a folder) whose format
 /// is known from its extension or first bytes.
 pub fn open(name: &str, opts: &ReadOptions) -> Result<Volume> {
+    // Options for a kind of file are refused elsewhere rather than ignored.
+    let not_dicom = |kind: &str| match opts.dicom_series {
+        Some(_) => Err(Error::Invalid(format!(
+            "{name}: a DICOM series was chosen, but this is {kind}"
+        ))),
+        None => Ok(()),
+    };
     if let Some(spec) = name.strip_prefix("phantom:") {
+        if opts.raw.is_some() {
+            return Err(Error::Invalid(format!(
+                "{name}: a raw layout was given, but this is a phantom"
+            )));
+        }
+        not_dicom("a phantom")?;
         return phantom::from_spec(spec, opts.max_voxels);
     }
     let path = Path::new(name);
     if opts.raw.is_some() {
+        not_dicom("read as raw")?;
         return read_raw(path, opts.raw.as_ref(), opts.max_voxels);
     }
     let lower = name.to_ascii_lowercase();
     let ext = |e: &[&str]| e.iter().any(|e| lower.ends_with(e));
     if ext(&[".nrrd", ".nhdr"]) {
+        not_dicom("NRRD")?;
         return read_nrrd(path, opts.max_voxels);
     }
     if ext(&[".mha", ".mhd"]) {
+        not_dicom("MetaImage")?;
         return read_metaimage(path, opts.max_voxels);
     }
     if ext(&[".nii", ".nii.gz"]) {
+        not_dicom("NIfTI")?;
         return read_nifti(path, opts.max_voxels);
     }
     if ext(&[".vti"]) {
+        not_dicom("VTK ImageData")?;
         return read_vti(path, opts.max_voxels);
     }
     if ext(&[".dcm"]) {
         return read_dicom(path, opts.dicom_series, opts.max_voxels);
     }
     if ext(&[".raw", ".bin", ".dat"]) {
+        not_dicom("raw")?;
         return read_raw(path, None, opts.max_voxels);
     }
     let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
@@ -84,10 +103,18 @@ pub fn open(name: &str, opts: &ReadOptions) -> Result<Volume> {
             .and_then(|f| f.take(512).read_to_end(&mut head))
             .map_err(|e| Error::io(path, e))?;
         match sniff(&head) {
-            Some(Format::Nrrd) => return read_nrrd(path, opts.max_voxels),
-            Some(Format::MetaImage) => return read_metaimage(path, opts.max_voxels),
-            Some(Format::Nifti) => return read_nifti(path, opts.max_voxels),
-            Some(Format::Vti) => return read_vti(path, opts.max_voxels),
+            Some(Format::Nrrd) => {
+                return not_dicom("NRRD").and_then(|_| read_nrrd(path, opts.max_voxels));
+            }
+            Some(Format::MetaImage) => {
+                return not_dicom("MetaImage").and_then(|_| read_metaimage(path, opts.max_voxels));
+            }
+            Some(Format::Nifti) => {
+                return not_dicom("NIfTI").and_then(|_| read_nifti(path, opts.max_voxels));
+            }
+            Some(Format::Vti) => {
+                return not_dicom("VTK ImageData").and_then(|_| read_vti(path, opts.max_voxels));
+            }
             Some(Format::Dicom) => return read_dicom(path, opts.dicom_series, opts.max_voxels),
             None => {}
         }
