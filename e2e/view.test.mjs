@@ -164,6 +164,15 @@ test('undo and redo step through TF edits, and Delete removes the point under th
   await page.keyboard.press('Control+Z');
   await settled(page);
   assert.equal(await tfNow(), dragged, 'undo did not bring back the deleted point');
+  // Arrow keys nudge the point under the pointer up.
+  const r = await pointPos(page, n - 1);
+  await page.mouse.move(r.x, r.y);
+  const a0 = await page.evaluate((i) => window.runcast.tf.opacity[i][1], n - 1);
+  await page.keyboard.press('ArrowUp');
+  await page.keyboard.press('ArrowUp');
+  await settled(page);
+  const a1 = await page.evaluate((i) => window.runcast.tf.opacity[i][1], n - 1);
+  assert.ok(Math.abs(a1 - Math.min(1, a0 + 0.02)) < 1e-9, `nudged from ${a0} to ${a1}`);
 });
 
 test('choosing a preset changes the image', async () => {

@@ -295,10 +295,11 @@ impl Volume {
         let domain = match scalars {
             Scalars::F32(_) => {
                 let (lo, hi) = range;
+                // A constant volume keeps its value at domain 0 (and to_data gives it back).
                 let scale = if hi > lo {
                     (Domain::FLOAT_LEVELS - 1) as f64 / (hi - lo)
                 } else {
-                    0.0
+                    1.0
                 };
                 Domain {
                     min: 0,
@@ -523,6 +524,12 @@ mod tests {
         let v = Volume::new([2, 1, 1], [1.0; 3], Scalars::I16(vec![-1024, 3000])).unwrap();
         assert_eq!((v.domain().min, v.domain().max), (-1024, 3000));
         assert_eq!(v.hu_offset(), 0.0);
+        let v = Volume::new([2, 1, 1], [1.0; 3], Scalars::F32(vec![1.5, 1.5])).unwrap();
+        assert_eq!(v.domain().from_data(1.5), 0.0);
+        assert_eq!(
+            (v.domain().to_data(0.0), v.histogram(16).data_min),
+            (1.5, 1.5)
+        );
         let v = Volume::new([2, 1, 1], [1.0; 3], Scalars::F32(vec![-1.0, 1.0])).unwrap();
         assert_eq!((v.domain().min, v.domain().max), (0, 4095));
         assert!((v.domain().from_data(1.0) - 4095.0).abs() < 1e-9);

@@ -343,6 +343,13 @@ document.addEventListener('keydown', (e) => {
   else if ((e.key === 'Delete' || e.key === 'Backspace') && editor.hover >= 0) {
     e.preventDefault();
     editor.removeOpacity(editor.hover, e);
+  } else if (e.key.startsWith('Arrow') && editor.hover >= 0 && !editor.drag) {
+    // Arrows nudge the point under the pointer: a hundredth of the window or of the opacity
+    // (Shift: a thousandth).
+    e.preventDefault();
+    const f = e.shiftKey ? 0.001 : 0.01;
+    const dx = { ArrowLeft: -1, ArrowRight: 1 }[e.key] || 0, dy = { ArrowDown: -1, ArrowUp: 1 }[e.key] || 0;
+    editor.nudge(editor.hover, dx * f * (editor.view[1] - editor.view[0]), dy * f, e);
   }
 });
 

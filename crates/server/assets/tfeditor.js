@@ -361,6 +361,16 @@ export class TFEditor {
     this.cc.addEventListener('wheel', zoom, { passive: false });
   }
 
+  // Moves opacity point i by dx in value and da in opacity, between its neighbours.
+  nudge(i, dx, da, e) {
+    const o = this.tf.opacity, p = o[i];
+    if (!p) return;
+    const [a, b] = this.bounds();
+    const lo = i > 0 ? o[i - 1][0] : a, hi = i < o.length - 1 ? o[i + 1][0] : b;
+    o[i] = [Math.min(hi, Math.max(lo, p[0] + dx)), Math.min(1, Math.max(0, p[1] + da))];
+    this.changed(e);
+  }
+
   removeOpacity(i, e) {
     if (this.tf.opacity.length <= 1) return;
     this.tf.opacity.splice(i, 1);
