@@ -249,6 +249,24 @@ test('two tabs on one volume keep their own work across reloads', async () => {
   await other.close();
 });
 
+test('a dropped connection connects again and keeps the TF', async () => {
+  await settled(page);
+  const tfOf = () => page.evaluate(() => JSON.stringify(window.runcast.forWire()));
+  const mine = await tfOf();
+  await page.evaluate(() => window.runcast.socket().close());
+  await page.waitForFunction(() => document.getElementById('conn').textContent === 'disconnected');
+  await page.waitForFunction(() => document.getElementById('conn').textContent === 'connected', null, { timeout: 20000 });
+  await settled(page);
+  assert.equal(await tfOf(), mine, 'the TF changed across the reconnection');
+  // Edits reach the new session.
+  const before = await frameDigest(page);
+  await page.selectOption('#presets', { label: mine.includes('"grey"') ? 'neghip' : 'grey' });
+  await settled(page);
+  assert.notEqual((await frameDigest(page)).hash, before.hash, 'an edit after reconnecting changed nothing');
+  // The drop's message is expected; the tests after this one expect none.
+  await page.evaluate(() => { window.runcast.errors.length = 0; });
+});
+
 test('imports a 3D Slicer preset through the server', async () => {
   const xml = path.join(artifacts, 'presets.xml');
   fs.writeFileSync(xml, `<?xml version="1.0"?><VolumeProperties>

@@ -654,18 +654,30 @@ function onHello(h) {
   log(saved ? 'restored the transfer function from the last session' : `started with ${h.tf.name || 'the default TF'}`);
 }
 
+// After a drop (a laptop that slept, a server that closed a silent page) the page connects
+// again by itself, waiting 1, 2, 4 … 30 s between tries, and its hello restores what it had
+// from storage. A restarted server has a new token and refuses it: then only its new URL helps.
+let retries = 0;
+state.socket = () => ws;
 function connect() {
   const proto = location.protocol === 'https:' ? 'wss' : 'ws';
   ws = new WebSocket(`${proto}://${location.host}/ws?token=${encodeURIComponent(token)}`);
   ws.binaryType = 'arraybuffer';
-  ws.onopen = () => { $('conn').textContent = 'connected'; $('conn').classList.add('ok'); };
+  ws.onopen = () => {
+    $('conn').textContent = 'connected';
+    $('conn').classList.add('ok');
+    if (retries > 0) log('connected again');
+    retries = 0;
+  };
   ws.onclose = () => {
     $('conn').textContent = 'disconnected';
     $('conn').classList.remove('ok');
-    // A new server has a new token, so this page cannot reconnect; what it had is kept.
-    log('connection closed: edits no longer reach the server. Reload the page to connect again ' +
-      '(if runcast view was restarted, open the URL it printed); this page\'s TF and settings ' +
-      'are kept in the browser.', true);
+    flushPersist();
+    if (retries === 0) {
+      log('connection closed: connecting again. If runcast view was restarted, open the URL it ' +
+        'printed; this page\'s TF and settings are kept in the browser.', true);
+    }
+    setTimeout(connect, Math.min(30000, 1000 * 2 ** retries++));
   };
   ws.onmessage = (ev) => {
     if (typeof ev.data === 'string') {
