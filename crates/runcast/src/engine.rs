@@ -660,6 +660,16 @@ impl Engine {
         }
     }
 
+    /// `strategy`, or decode where it is exact and its cache would not fit: the same image
+    /// within 1/255, without the cache.
+    pub fn fitting(&self, strategy: Strategy) -> Strategy {
+        if strategy == Strategy::Exact && !self.exact_fits() {
+            Strategy::Decode
+        } else {
+            strategy
+        }
+    }
+
     /// As [`Engine::render`], but the image is borrowed: `exact` updates its image in place,
     /// and a caller that only reads the frame (to encode or compare it) need not copy it.
     pub fn render_frame(

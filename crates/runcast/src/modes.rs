@@ -699,6 +699,11 @@ impl ModeRenderer {
         self.stats.as_ref().map_or(0, |s| s.bytes())
     }
 
+    /// How DVR images (of DVR, merge and intermix) are made: exact where its cache fits.
+    pub fn dvr_strategy(&self) -> Strategy {
+        self.engine.fitting(Strategy::Exact)
+    }
+
     /// Renders the view in `mode`. `second` is the second TF of merge and intermix.
     pub fn render(&mut self, mode: &Mode, lut: &Lut, second: Option<&Lut>) -> Result<Image> {
         mode.validate()?;
@@ -714,12 +719,7 @@ impl ModeRenderer {
                 ))
             })
         };
-        // Decoding gives the same image (within 1/255) where the exact cache would not fit.
-        let dvr = if self.engine.exact_fits() {
-            Strategy::Exact
-        } else {
-            Strategy::Decode
-        };
+        let dvr = self.dvr_strategy();
         match mode {
             Mode::Dvr => Ok(self.engine.render(lut, dvr, None)?.0),
             Mode::Mip { .. } | Mode::MinIp { .. } | Mode::Average { .. } => {

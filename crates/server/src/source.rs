@@ -245,7 +245,7 @@ impl FrameSource for EngineSource {
                 + mr.engine().cache_bytes()
                 + mr.cache_bytes();
             let decoded = matches!(settings.mode, Mode::Merge { .. } | Mode::Intermix)
-                && !mr.engine().exact_fits();
+                && mr.dvr_strategy() != Strategy::Exact;
             let note = if decoded {
                 Some(format!("{}: {OVER_LIMIT}", settings.mode.name()))
             } else {
@@ -292,11 +292,8 @@ impl FrameSource for EngineSource {
         });
         // A view whose exact cache would pass the page's memory limit (a close zoom, a large
         // image) is still drawn, by decoding every sample, and the page is told why.
-        let (strategy, note) = if settings.strategy == Strategy::Exact && !engine.exact_fits() {
-            (Strategy::Decode, Some(OVER_LIMIT.to_string()))
-        } else {
-            (settings.strategy, None)
-        };
+        let strategy = engine.fitting(settings.strategy);
+        let note = (strategy != settings.strategy).then(|| OVER_LIMIT.to_string());
         let cache = engine.runs().stats.total_bytes() as usize;
         let (img, st) = engine.render_frame(&lut, strategy, coef)?;
         Ok((

@@ -47,87 +47,91 @@ impl Default for ReadOptions {
 /// Opens a volume by name: `phantom:NAME[:N]`, or a file (or, for DICOM, a folder) whose format
 /// is known from its extension or first bytes.
 pub fn open(name: &str, opts: &ReadOptions) -> Result<Volume> {
-    // Options for a kind of file are refused elsewhere rather than ignored.
-    let not_dicom = |kind: &str| match opts.dicom_series {
-        Some(_) => Err(Error::Invalid(format!(
-            "{name}: a DICOM series was chosen, but this is {kind}"
-        ))),
-        None => Ok(()),
+    let Some(format) = format_of(name, opts)? else {
+        return Err(unknown_format(name));
     };
-    if let Some(spec) = name.strip_prefix("phantom:") {
-        if opts.raw.is_some() {
+    // Options for another kind of source are refused rather than ignored.
+    let kind = match format {
+        Format::Dicom => None,
+        Format::Phantom if opts.raw.is_some() => {
             return Err(Error::Invalid(format!(
                 "{name}: a raw layout was given, but this is a phantom"
             )));
         }
-        not_dicom("a phantom")?;
-        return phantom::from_spec(spec, opts.max_voxels);
+        Format::Phantom => Some("a phantom"),
+        Format::Raw => Some("raw"),
+        Format::Nrrd => Some("NRRD"),
+        Format::MetaImage => Some("MetaImage"),
+        Format::Nifti => Some("NIfTI"),
+        Format::Vti => Some("VTK ImageData"),
+    };
+    if let (Some(kind), Some(_)) = (kind, opts.dicom_series) {
+        return Err(Error::Invalid(format!(
+            "{name}: a DICOM series was chosen, but this is {kind}"
+        )));
     }
-    let path = Path::new(name);
+    let (path, max) = (Path::new(name), opts.max_voxels);
+    match format {
+        Format::Phantom => phantom::from_spec(name.strip_prefix("phantom:").unwrap_or(name), max),
+        Format::Raw => read_raw(path, opts.raw.as_ref(), max),
+        Format::Nrrd => read_nrrd(path, max),
+        Format::MetaImage => read_metaimage(path, max),
+        Format::Nifti => read_nifti(path, max),
+        Format::Vti => read_vti(path, max),
+        Format::Dicom => read_dicom(path, opts.dicom_series, max),
+    }
+}
+
+/// What `name` holds: a phantom, a raw layout given, then by extension, then (a folder is
+/// DICOM) by the file's first bytes; none when nothing says.
+fn format_of(name: &str, opts: &ReadOptions) -> Result<Option<Format>> {
+    if name.starts_with("phantom:") {
+        return Ok(Some(Format::Phantom));
+    }
     if opts.raw.is_some() {
-        not_dicom("read as raw")?;
-        return read_raw(path, opts.raw.as_ref(), opts.max_voxels);
+        return Ok(Some(Format::Raw));
     }
     let lower = name.to_ascii_lowercase();
     let ext = |e: &[&str]| e.iter().any(|e| lower.ends_with(e));
-    if ext(&[".nrrd", ".nhdr"]) {
-        not_dicom("NRRD")?;
-        return read_nrrd(path, opts.max_voxels);
-    }
-    if ext(&[".mha", ".mhd"]) {
-        not_dicom("MetaImage")?;
-        return read_metaimage(path, opts.max_voxels);
-    }
-    if ext(&[".nii", ".nii.gz"]) {
-        not_dicom("NIfTI")?;
-        return read_nifti(path, opts.max_voxels);
-    }
-    if ext(&[".vti"]) {
-        not_dicom("VTK ImageData")?;
-        return read_vti(path, opts.max_voxels);
-    }
-    if ext(&[".dcm"]) {
-        return read_dicom(path, opts.dicom_series, opts.max_voxels);
-    }
-    if ext(&[".raw", ".bin", ".dat"]) {
-        not_dicom("raw")?;
-        return read_raw(path, None, opts.max_voxels);
-    }
-    let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
-    if meta.is_dir() {
-        return read_dicom(path, opts.dicom_series, opts.max_voxels);
-    }
-    if meta.is_file() {
-        let mut head = Vec::with_capacity(512);
-        std::fs::File::open(path)
-            .and_then(|f| f.take(512).read_to_end(&mut head))
-            .map_err(|e| Error::io(path, e))?;
-        match sniff(&head) {
-            Some(Format::Nrrd) => {
-                return not_dicom("NRRD").and_then(|_| read_nrrd(path, opts.max_voxels));
-            }
-            Some(Format::MetaImage) => {
-                return not_dicom("MetaImage").and_then(|_| read_metaimage(path, opts.max_voxels));
-            }
-            Some(Format::Nifti) => {
-                return not_dicom("NIfTI").and_then(|_| read_nifti(path, opts.max_voxels));
-            }
-            Some(Format::Vti) => {
-                return not_dicom("VTK ImageData").and_then(|_| read_vti(path, opts.max_voxels));
-            }
-            Some(Format::Dicom) => return read_dicom(path, opts.dicom_series, opts.max_voxels),
-            None => {}
+    for (exts, f) in [
+        (&[".nrrd", ".nhdr"][..], Format::Nrrd),
+        (&[".mha", ".mhd"], Format::MetaImage),
+        (&[".nii", ".nii.gz"], Format::Nifti),
+        (&[".vti"], Format::Vti),
+        (&[".dcm"], Format::Dicom),
+        (&[".raw", ".bin", ".dat"], Format::Raw),
+    ] {
+        if ext(exts) {
+            return Ok(Some(f));
         }
     }
-    Err(Error::Unsupported(format!(
+    let path = Path::new(name);
+    let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
+    if meta.is_dir() {
+        return Ok(Some(Format::Dicom));
+    }
+    if !meta.is_file() {
+        return Ok(None);
+    }
+    let mut head = Vec::with_capacity(512);
+    std::fs::File::open(path)
+        .and_then(|f| f.take(512).read_to_end(&mut head))
+        .map_err(|e| Error::io(path, e))?;
+    Ok(sniff(&head))
+}
+
+fn unknown_format(name: &str) -> Error {
+    Error::Unsupported(format!(
         "{name}: unknown volume format (known: .nrrd, .nhdr, .mha, .mhd, .nii, .nii.gz, \
          .vti, a DICOM folder or .dcm file, \
          NAME_XxYxZ_TYPE.raw, raw with --dims/--type, phantom:shepp-logan, phantom:marschner-lobb)"
-    )))
+    ))
 }
 
 #[derive(Debug, PartialEq)]
 enum Format {
+    Phantom,
+    Raw,
     Nrrd,
     MetaImage,
     Nifti,
