@@ -1456,11 +1456,11 @@ mod tests {
 
     #[test]
     fn occupied_pixels_span_the_rays_with_chunks() {
-        assert_eq!(occupied(&[5, 5, 7, 7, 9, 9, 9]), (1, 4));
-        assert_eq!(occupied(&[0, 1, 1, 2]), (0, 3));
-        assert_eq!(occupied(&[3, 3, 3]), (2, 2));
-        assert_eq!(occupied(&[4]), (0, 0));
-        assert_eq!(occupied(&[]), (0, 0));
+        // Chunks per pixel.
+        assert_eq!(pieces::occupied(&[0, 2, 0, 2, 0, 0]), (1, 4));
+        assert_eq!(pieces::occupied(&[1, 0, 1]), (0, 3));
+        assert_eq!(pieces::occupied(&[0, 0]), (2, 2));
+        assert_eq!(pieces::occupied(&[]), (0, 0));
     }
 
     #[test]

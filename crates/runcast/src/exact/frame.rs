@@ -49,7 +49,10 @@ pub(super) fn composite_rows<T: PieceId>(
             let (mut n, mut pieces) = (0, 0);
             let base = s.chunk_off[y * wu] as usize;
             // Only the pixels from the row's first ray with chunks to its last.
-            let (x0, x1) = occupied(&s.chunk_off[y * wu..=(y + 1) * wu]);
+            let (x0, x1) = s
+                .spans
+                .get(y)
+                .map_or((0, 0), |&(a, b)| (a as usize, b as usize));
             for (x, px) in row.iter_mut().enumerate().take(x1).skip(x0) {
                 let i = y * wu + x;
                 prefetch_ray(s, ids, cls, (i + AHEAD, rrow.get(x + AHEAD)), (lead, bins));
@@ -81,22 +84,6 @@ pub(super) fn composite_rows<T: PieceId>(
             walked.fetch_add(pieces, std::sync::atomic::Ordering::Relaxed);
         });
     (count.into_inner(), walked.into_inner())
-}
-
-/// The pixels `x0..x1` of a row from its first ray with chunks to its last, from the row's
-/// chunk offsets (one per pixel and one past the last). The pixels around them hold rays
-/// that miss the volume or whose every piece is left out of a filtered stream; not even
-/// looking at their masks made frames 2–15% faster (most on neghip, whose 64³ volume fills
-/// a fraction of the 512² image).
-pub(super) fn occupied(offsets: &[u64]) -> (usize, usize) {
-    let (Some(&start), Some(&end)) = (offsets.first(), offsets.last()) else {
-        return (0, 0);
-    };
-    let w = offsets.len() - 1;
-    // Pixel x has chunks when offsets[x + 1] > offsets[x].
-    let x0 = offsets[1..].partition_point(|&o| o <= start);
-    let x1 = offsets[..w].partition_point(|&o| o < end);
-    (x0, x1.max(x0))
 }
 
 /// One ray's piece ids and where they start in the whole id array.
