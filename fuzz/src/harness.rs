@@ -269,23 +269,17 @@ pub fn paraview_json(data: &[u8]) {
 // ---------------------------------------------------------------------------------------------
 // Volume readers
 
-/// A scratch directory for this process and thread (tests replay inputs on several threads),
-/// created once and reused for every input.
+/// A scratch directory for this thread (tests replay inputs on several threads), created
+/// once and reused for every input. It is removed when its thread ends: a test's thread does;
+/// a fuzzing process exits without, and leaves its one directory.
 fn scratch() -> PathBuf {
-    use std::sync::atomic::{AtomicUsize, Ordering};
-    static NEXT: AtomicUsize = AtomicUsize::new(0);
     thread_local! {
-        static DIR: PathBuf = {
-            let d = std::env::temp_dir().join(format!(
-                "runcast-fuzz-{}-{}",
-                std::process::id(),
-                NEXT.fetch_add(1, Ordering::Relaxed)
-            ));
-            std::fs::create_dir_all(&d).expect("creating the fuzz scratch directory");
-            d
-        };
+        static DIR: tempfile::TempDir = tempfile::Builder::new()
+            .prefix("runcast-fuzz-")
+            .tempdir()
+            .expect("creating the fuzz scratch directory");
     }
-    DIR.with(|d| d.clone())
+    DIR.with(|d| d.path().to_path_buf())
 }
 
 /// Opens `path` the way the CLI does, with the fuzzing voxel limit, and checks what comes back.

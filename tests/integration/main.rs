@@ -7,7 +7,7 @@ mod golden;
 mod malformed;
 mod real_data;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 pub fn shared_data(name: &str) -> Option<PathBuf> {
     let p = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -21,8 +21,33 @@ pub fn shared_data(name: &str) -> Option<PathBuf> {
     }
 }
 
-pub fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("runcast-it-{}", std::process::id()));
-    std::fs::create_dir_all(&d).expect("temp dir");
-    d.join(name)
+/// A path in a temporary directory of its own, removed with the directory when dropped.
+pub struct Tmp {
+    path: PathBuf,
+    _dir: tempfile::TempDir,
+}
+
+impl std::ops::Deref for Tmp {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.path
+    }
+}
+
+impl AsRef<Path> for Tmp {
+    fn as_ref(&self) -> &Path {
+        &self.path
+    }
+}
+
+/// The path `name` (not created) in a fresh temporary directory.
+pub fn tmp(name: &str) -> Tmp {
+    let d = tempfile::Builder::new()
+        .prefix("runcast-it-")
+        .tempdir()
+        .expect("temp dir");
+    Tmp {
+        path: d.path().join(name),
+        _dir: d,
+    }
 }

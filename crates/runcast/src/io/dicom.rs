@@ -1165,11 +1165,8 @@ pub(crate) mod tests {
         file.write_to_file(p).unwrap();
     }
 
-    fn dir(name: &str) -> PathBuf {
-        let d = std::env::temp_dir().join(format!("runcast-dcm-{}-{name}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&d);
-        std::fs::create_dir_all(&d).unwrap();
-        d
+    fn dir(_name: &str) -> crate::io::scratch::Scratch {
+        crate::io::scratch::dir()
     }
 
     fn meta<'a>(v: &'a Volume, k: &str) -> Option<&'a str> {

@@ -587,10 +587,8 @@ mod tests {
     use crate::volume::{ScalarType, Scalars};
     use std::io::Write;
 
-    fn tmp(name: &str) -> PathBuf {
-        let d = std::env::temp_dir().join(format!("runcast-mhd-{}-{name}", std::process::id()));
-        std::fs::create_dir_all(&d).unwrap();
-        d
+    fn tmp(_name: &str) -> crate::io::scratch::Scratch {
+        crate::io::scratch::dir()
     }
 
     fn write(p: &Path, bytes: &[u8]) {

@@ -7,6 +7,8 @@ mod nifti;
 mod nrrd;
 mod orient;
 mod raw;
+#[cfg(test)]
+mod scratch;
 mod vti;
 
 pub use self::nifti::read_nifti;
@@ -261,10 +263,8 @@ mod tests {
     use super::*;
     use crate::volume::Scalars;
 
-    fn tmp(name: &str) -> std::path::PathBuf {
-        let d = std::env::temp_dir().join(format!("runcast-open-{}", std::process::id()));
-        std::fs::create_dir_all(&d).unwrap();
-        d.join(name)
+    fn tmp(name: &str) -> scratch::Scratch {
+        scratch::file(name)
     }
 
     fn open_bytes(name: &str, bytes: &[u8]) -> Result<Volume> {

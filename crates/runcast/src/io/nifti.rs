@@ -331,7 +331,6 @@ fn axes(h: &NiftiHeader) -> Option<Axes> {
 mod tests {
     use super::*;
     use crate::volume::ScalarType;
-    use std::path::PathBuf;
 
     struct Nii {
         dim: [i16; 8],
@@ -397,10 +396,8 @@ mod tests {
         }
     }
 
-    fn tmp(name: &str) -> PathBuf {
-        let d = std::env::temp_dir().join(format!("runcast-nii-{}", std::process::id()));
-        std::fs::create_dir_all(&d).unwrap();
-        d.join(name)
+    fn tmp(name: &str) -> crate::io::scratch::Scratch {
+        crate::io::scratch::file(name)
     }
 
     fn read_bytes(name: &str, b: &[u8]) -> Result<Volume> {

@@ -792,7 +792,6 @@ mod tests {
     use super::*;
     use crate::volume::ScalarType;
     use std::io::Write;
-    use std::path::PathBuf;
 
     #[derive(Clone, Copy, PartialEq, Debug)]
     enum Var {
@@ -911,10 +910,8 @@ mod tests {
         out
     }
 
-    fn tmp(name: &str) -> PathBuf {
-        let d = std::env::temp_dir().join(format!("runcast-vti-{}", std::process::id()));
-        std::fs::create_dir_all(&d).unwrap();
-        d.join(name)
+    fn tmp(name: &str) -> crate::io::scratch::Scratch {
+        crate::io::scratch::file(name)
     }
 
     fn read_spec(name: &str, s: &Spec) -> Result<Volume> {
