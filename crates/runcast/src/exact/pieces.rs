@@ -82,6 +82,7 @@ impl Stream {
             + (self.offsets.len() + self.masks.len() + self.chunk_off.len()) * 8
             + self.chunk_masks.len() * 8
             + self.tails.len()
+            + self.spans.len() * 8
     }
 
     pub(super) fn chunk_count(&self) -> usize {
