@@ -99,9 +99,21 @@ pub fn encode_png_rgba8(rgba: &[u8], width: u32, height: u32, fast: bool) -> Res
     Ok(out)
 }
 
-/// Writes `bytes` to a temporary file beside `path`, syncs it and renames it over `path`.
+/// Writes `bytes` to a temporary file beside `path`, syncs it and renames it over `path`, so
+/// that a failed write never leaves half a file. A symbolic link is written through: the file
+/// it points to is replaced and the link kept. A path that is neither a file nor a link (a
+/// device such as `/dev/null`, a named pipe) is written directly, as a shell redirection
+/// would: renaming over it would put a file in its place.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     use std::io::Write;
+    let path = &link_target(path)?;
+    if std::fs::metadata(path).is_ok_and(|m| !m.is_file() && !m.is_dir()) {
+        return std::fs::OpenOptions::new()
+            .write(true)
+            .open(path)
+            .and_then(|mut f| f.write_all(bytes).and_then(|()| f.flush()))
+            .map_err(|e| Error::io(path, e));
+    }
     let dir = path
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
@@ -127,9 +139,77 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     Ok(())
 }
 
+/// The path a chain of symbolic links at `path` ends at (`path` itself if it is no link; the
+/// end may not exist yet).
+fn link_target(path: &Path) -> Result<std::path::PathBuf> {
+    let mut p = path.to_path_buf();
+    // As many links as the kernel follows before it gives up (ELOOP).
+    for _ in 0..40 {
+        match std::fs::symlink_metadata(&p) {
+            Ok(m) if m.file_type().is_symlink() => {
+                let to = std::fs::read_link(&p).map_err(|e| Error::io(&p, e))?;
+                p = match p.parent() {
+                    Some(dir) if to.is_relative() => dir.join(to),
+                    _ => to,
+                };
+            }
+            _ => return Ok(p),
+        }
+    }
+    Err(Error::Invalid(format!(
+        "{} is a loop of symbolic links",
+        path.display()
+    )))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[cfg(unix)]
+    #[test]
+    fn writes_go_through_links_and_into_devices() {
+        let d = tempfile::tempdir().unwrap();
+        let file = d.path().join("a.png");
+        std::fs::write(&file, b"old").unwrap();
+        let link = d.path().join("link.png");
+        std::os::unix::fs::symlink("a.png", &link).unwrap();
+        write_atomic(&link, b"new").unwrap();
+        assert!(
+            std::fs::symlink_metadata(&link)
+                .unwrap()
+                .file_type()
+                .is_symlink()
+        );
+        assert_eq!(std::fs::read(&file).unwrap(), b"new");
+        // A dangling link makes its target.
+        let dangling = d.path().join("dangling.png");
+        std::os::unix::fs::symlink("made.png", &dangling).unwrap();
+        write_atomic(&dangling, b"x").unwrap();
+        assert_eq!(std::fs::read(d.path().join("made.png")).unwrap(), b"x");
+        // A loop is an error, not a hang.
+        let (p, q) = (d.path().join("p"), d.path().join("q"));
+        std::os::unix::fs::symlink("q", &p).unwrap();
+        std::os::unix::fs::symlink("p", &q).unwrap();
+        assert!(write_atomic(&p, b"x").is_err());
+        // A named pipe stays a pipe, and what is written comes out of it. (A pipe, not
+        // /dev/null: a broken version of this test must not replace a system device.)
+        let fifo = d.path().join("pipe.png");
+        if std::process::Command::new("mkfifo")
+            .arg(&fifo)
+            .status()
+            .is_ok_and(|s| s.success())
+        {
+            let reader = {
+                let fifo = fifo.clone();
+                std::thread::spawn(move || std::fs::read(fifo).unwrap())
+            };
+            write_atomic(&fifo, b"through").unwrap();
+            assert_eq!(reader.join().unwrap(), b"through");
+            use std::os::unix::fs::FileTypeExt;
+            assert!(std::fs::metadata(&fifo).unwrap().file_type().is_fifo());
+        }
+    }
 
     #[test]
     fn png_round_trip_and_metrics() {

@@ -9,7 +9,6 @@ use super::orient;
 use super::raw::prefix;
 use crate::error::{Error, Result};
 use crate::volume::{Volume, check_voxels};
-use std::fs::File;
 use std::io::{BufRead, BufReader, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
@@ -55,7 +54,7 @@ pub fn read_metaimage(path: &Path, max_voxels: u64) -> Result<Volume> {
 }
 
 fn read(path: &Path, max_voxels: u64) -> Result<Volume> {
-    let file = File::open(path).map_err(|e| Error::io(path, e))?;
+    let file = super::open_file(path).map_err(|e| Error::io(path, e))?;
     let file_len = file.metadata().map_err(|e| Error::io(path, e))?.len();
     let mut r = BufReader::new(file);
     let (h, header_len) = parse_header(&mut r)?;
@@ -230,7 +229,7 @@ fn read_stream(
     what: &str,
 ) -> Result<Vec<u8>> {
     let avail = file_len.saturating_sub(start);
-    let mut f = File::open(path).map_err(|e| data_file_error(path, e))?;
+    let mut f = super::open_file(path).map_err(|e| data_file_error(path, e))?;
     let mut read_at = |offset: u64, len: u64| -> Result<Vec<u8>> {
         f.seek(SeekFrom::Start(offset))
             .map_err(|e| Error::io(path, e))?;

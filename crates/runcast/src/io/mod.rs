@@ -193,8 +193,27 @@ fn gunzipped_head(head: &[u8]) -> Vec<u8> {
 
 /// The whole file if it holds at most `max_bytes`, else `None`. The bound is on what is
 /// read, not only on what the file's metadata says: a device or a pipe reports no length.
+/// Opens `path` to read, refusing a named pipe or a socket: opening a pipe waits until
+/// something writes to it, which may be never. (The pipe of a shell's process substitution,
+/// `/dev/fd/N`, has its writer and is read like a file.)
+pub(crate) fn open_file(path: &Path) -> std::io::Result<std::fs::File> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::FileTypeExt;
+        let t = std::fs::metadata(path)?.file_type();
+        let substituted = path.starts_with("/dev/fd") || path.starts_with("/proc/self/fd");
+        if (t.is_fifo() || t.is_socket()) && !substituted {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::InvalidInput,
+                "a named pipe or socket, not a file",
+            ));
+        }
+    }
+    std::fs::File::open(path)
+}
+
 fn read_bounded(path: &Path, max_bytes: u64) -> Result<Option<Vec<u8>>> {
-    let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let f = open_file(path).map_err(|e| Error::io(path, e))?;
     let len = f.metadata().map_err(|e| Error::io(path, e))?.len();
     if len > max_bytes {
         return Ok(None);
@@ -265,6 +284,25 @@ mod tests {
 
     fn tmp(name: &str) -> scratch::Scratch {
         scratch::file(name)
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn a_named_pipe_is_refused_not_waited_on() {
+        let p = tmp("pipe.nrrd");
+        if !std::process::Command::new("mkfifo")
+            .arg(&*p)
+            .status()
+            .is_ok_and(|s| s.success())
+        {
+            eprintln!("skipping: mkfifo is not available");
+            return;
+        }
+        // Nothing ever writes to the pipe: opening it to read would wait for good.
+        let e = open(p.to_str().unwrap(), &ReadOptions::default()).unwrap_err();
+        assert!(e.to_string().contains("named pipe"), "{e}");
+        let e = read_text(&p, 100).unwrap_err();
+        assert!(e.to_string().contains("named pipe"), "{e}");
     }
 
     fn open_bytes(name: &str, bytes: &[u8]) -> Result<Volume> {

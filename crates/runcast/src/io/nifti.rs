@@ -18,7 +18,7 @@ const MAX_EXTENSION_BYTES: u64 = 1 << 30;
 /// Reads a NIfTI-1 volume: uint8, int16, uint16 or float32, with `scl_slope`/`scl_inter`
 /// applied, spacing from `pixdim`, and sform/qform orientation. Of a 4D series, the first volume.
 pub fn read_nifti(path: &Path, max_voxels: u64) -> Result<Volume> {
-    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let file = super::open_file(path).map_err(|e| Error::io(path, e))?;
     let mut br = BufReader::new(file);
     let gz = br
         .fill_buf()

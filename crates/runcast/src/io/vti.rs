@@ -57,7 +57,7 @@ pub fn read_vti(path: &Path, max_voxels: u64) -> Result<Volume> {
 }
 
 fn read(path: &Path, max_voxels: u64) -> Result<Volume> {
-    let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let f = super::open_file(path).map_err(|e| Error::io(path, e))?;
     let len = f.metadata().map_err(|e| Error::io(path, e))?.len();
     // The size is checked from the head of the file before the whole of it is read.
     let mut head = Vec::new();
