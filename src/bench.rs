@@ -30,8 +30,8 @@ pub struct BenchArgs {
     /// Use this TF (preset or file) instead of the two generated ones.
     #[arg(long)]
     pub tf: Option<String>,
-    /// TF changes timed per cell (the median is reported).
-    #[arg(long, default_value_t = 21)]
+    /// TF changes timed per cell (the median is reported), 1 to 10000.
+    #[arg(long, default_value_t = 21, value_parser = clap::builder::TypedValueParser::map(clap::value_parser!(u16).range(1..=10_000), usize::from))]
     pub reps: usize,
     /// Only the unshaded rows.
     #[arg(long)]
@@ -265,6 +265,9 @@ pub fn run(a: BenchArgs) -> Result<()> {
             .read
             .load(name)
             .with_context(|| format!("opening {name}"))?;
+        if let Some(p) = &a.json {
+            crate::cli::check_not_source(p, &vol, "bench report")?;
+        }
         crate::cli::warn_about(&vol);
         let short = std::path::Path::new(name)
             .file_stem()

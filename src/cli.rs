@@ -198,19 +198,14 @@ pub fn check_output(
     let Ok(meta) = std::fs::metadata(out) else {
         return Ok(());
     };
+    if meta.is_dir() {
+        bail!("{} is a folder; give the {kind} a file name", out.display());
+    }
     if !meta.is_file() {
         return Ok(());
     }
-    if let Ok(o) = std::fs::canonicalize(out) {
-        for i in inputs.iter().flatten() {
-            if std::fs::canonicalize(i).is_ok_and(|p| p == o) {
-                bail!(
-                    "{} is also an input ({i}); write the {kind} to another file",
-                    out.display()
-                );
-            }
-        }
-    }
+    let inputs: Vec<&std::path::Path> = inputs.iter().flatten().map(std::path::Path::new).collect();
+    check_not_input(out, &inputs, kind)?;
     if meta.len() > 0 && !ours(out) {
         bail!(
             "{} exists and is not a {kind}; not overwriting it (remove it first)",
@@ -218,6 +213,35 @@ pub fn check_output(
         );
     }
     Ok(())
+}
+
+/// Refuses `out` when it is one of `inputs` (followed through links). Volumes are checked
+/// again once read, against the data files and slices their headers name
+/// ([`Volume::sources`]).
+pub fn check_not_input(
+    out: &std::path::Path,
+    inputs: &[&std::path::Path],
+    kind: &str,
+) -> Result<()> {
+    let Ok(o) = std::fs::canonicalize(out) else {
+        return Ok(());
+    };
+    for i in inputs {
+        if std::fs::canonicalize(i).is_ok_and(|p| p == o) {
+            bail!(
+                "{} is also an input ({}); write the {kind} to another file",
+                out.display(),
+                i.display()
+            );
+        }
+    }
+    Ok(())
+}
+
+/// [`check_not_input`] against the files `vol` was read from.
+pub fn check_not_source(out: &std::path::Path, vol: &Volume, kind: &str) -> Result<()> {
+    let sources: Vec<&std::path::Path> = vol.sources().iter().map(|p| p.as_path()).collect();
+    check_not_input(out, &sources, kind)
 }
 
 /// Prints what a reader warned of (a slice left out, a guessed spacing): an image rendered
@@ -626,6 +650,7 @@ pub fn render(a: RenderArgs) -> Result<()> {
     ];
     check_output(&a.output, &inputs, "PNG image", is_png)?;
     let vol = a.vol.load()?;
+    check_not_source(&a.output, &vol, "PNG image")?;
     warn_about(&vol);
     let tf = runcast::transfer::load(&a.tf)?;
     let cam = a.cam.camera()?;

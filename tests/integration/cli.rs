@@ -271,6 +271,26 @@ fn outputs_never_overwrite_inputs_or_foreign_files() {
         std::fs::read_to_string(&tf).unwrap(),
         r#"{"opacity":[[0,0],[255,1]]}"#
     );
+    // A data file a header points to, even one that happens to start like a PNG image.
+    let data = tmp("pngish.raw");
+    let mut bytes = b"\x89PNG\r\n\x1a\n".to_vec();
+    bytes.resize(512, 7);
+    std::fs::write(&data, &bytes).unwrap();
+    let header = data.with_file_name("detached.nhdr");
+    std::fs::write(
+        &header,
+        "NRRD0004\ntype: uint8\ndimension: 3\nsizes: 8 8 8\nencoding: raw\ndata file: pngish.raw\n\n",
+    )
+    .unwrap();
+    let (h, d) = (header.to_str().unwrap(), data.to_str().unwrap());
+    fails_cleanly(&["render", h, "--size", "8", "-o", d], "is also an input");
+    assert_eq!(std::fs::read(&data).unwrap(), bytes);
+    // A folder is not a file name.
+    let dir = data.parent().unwrap().to_str().unwrap();
+    fails_cleanly(
+        &["render", "phantom:shepp-logan:8", "-o", dir],
+        "is a folder",
+    );
     // What the command wrote before is replaced.
     let png = tmp("again.png");
     let p = png.to_str().unwrap();

@@ -95,10 +95,10 @@ impl Camera {
                 self.width, self.height
             ));
         }
-        if !(self.zoom.is_finite() && self.zoom > 1e-3 && self.zoom < 1e3) {
+        if !(self.zoom.is_finite() && (1e-3..=1e3).contains(&self.zoom)) {
             return bad(format!("zoom {} must be within 0.001..1000", self.zoom));
         }
-        if !(self.fov.is_finite() && self.fov > 0.5 && self.fov < 170.0) {
+        if !(self.fov.is_finite() && (0.5..=170.0).contains(&self.fov)) {
             return bad(format!(
                 "field of view {} must be within 0.5..170 degrees",
                 self.fov

@@ -203,6 +203,9 @@ pub struct Volume {
     pub metadata: Vec<(String, String)>,
     /// True where the reader knows the values are Hounsfield units.
     pub hounsfield: bool,
+    /// The files it was read from: the file or folder named, and the data files or slices
+    /// that names. An output must not be written over any of them.
+    sources: Vec<std::path::PathBuf>,
     /// Value range per block, built on first use (empty-space skipping).
     blocks: std::sync::OnceLock<Blocks>,
 }
@@ -318,6 +321,7 @@ impl Volume {
             domain,
             metadata: Vec::new(),
             hounsfield: false,
+            sources: Vec::new(),
             blocks: std::sync::OnceLock::new(),
         })
     }
@@ -360,6 +364,17 @@ impl Volume {
         self.spacing = spacing;
         // Block ranges are in voxels and do not depend on the spacing.
         Ok(self)
+    }
+
+    /// The files the volume was read from (none for a phantom).
+    pub fn sources(&self) -> &[std::path::PathBuf] {
+        &self.sources
+    }
+
+    /// Records that the volume was read from `path` too.
+    pub fn with_source(mut self, path: impl Into<std::path::PathBuf>) -> Self {
+        self.sources.push(path.into());
+        self
     }
 
     pub fn with_metadata(mut self, key: &str, value: impl Into<String>) -> Self {

@@ -818,6 +818,9 @@ fn build(
         )),
     }
     let mut vol = Volume::new(dims, spacing, scalars)?;
+    for s in &slices {
+        vol = vol.with_source(&s.path);
+    }
     let modality = first.modality.clone().unwrap_or_default();
     vol.hounsfield = modality.eq_ignore_ascii_case("CT");
     if !modality.is_empty() {

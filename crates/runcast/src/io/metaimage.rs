@@ -102,6 +102,11 @@ fn read(path: &Path, max_voxels: u64) -> Result<Volume> {
     let need = n as u64 * elem.size() as u64;
 
     let source = source_of(path, &h, header_len)?;
+    let data_files = match &source {
+        Source::File(f) => vec![f.clone()],
+        Source::Slices(files) => files.clone(),
+        Source::Local(_) => Vec::new(),
+    };
     let bytes = match source {
         Source::Local(start) => {
             read_stream(path, start, file_len, need, &h, "the data after the header")?
@@ -160,6 +165,9 @@ fn read(path: &Path, max_voxels: u64) -> Result<Volume> {
         }
     }
     let mut vol = Volume::new(dims, spacing, scalars)?;
+    for f in data_files {
+        vol = vol.with_source(f);
+    }
     vol.hounsfield = looks_like_hu(elem, h.modality.as_deref(), vol.value_range().0);
     if let Some(o) = orientation {
         vol = vol.with_metadata("orientation", o);

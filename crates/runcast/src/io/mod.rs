@@ -73,7 +73,11 @@ pub fn open(name: &str, opts: &ReadOptions) -> Result<Volume> {
         )));
     }
     let (path, max) = (Path::new(name), opts.max_voxels);
-    match format {
+    // A missing file is that, not a raw file that lacks its layout.
+    if format != Format::Phantom {
+        std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
+    }
+    let vol = match format {
         Format::Phantom => phantom::from_spec(name.strip_prefix("phantom:").unwrap_or(name), max),
         Format::Raw => read_raw(path, opts.raw.as_ref(), max),
         Format::Nrrd => read_nrrd(path, max),
@@ -81,7 +85,11 @@ pub fn open(name: &str, opts: &ReadOptions) -> Result<Volume> {
         Format::Nifti => read_nifti(path, max),
         Format::Vti => read_vti(path, max),
         Format::Dicom => read_dicom(path, opts.dicom_series, max),
-    }
+    }?;
+    Ok(match format {
+        Format::Phantom => vol,
+        _ => vol.with_source(path),
+    })
 }
 
 /// What `name` holds: a phantom, a raw layout given, then by extension, then (a folder is

@@ -84,6 +84,7 @@ fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume>
     let need = n * ty.size();
 
     let detached;
+    let mut data_file = None;
     let payload: &[u8] = match &h.data_file {
         Some(f) => {
             let f = f.trim();
@@ -93,6 +94,7 @@ fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume>
                 ));
             }
             let dp = data_path(path, f);
+            data_file = Some(dp.clone());
             detached = super::read_file_limited(
                 &dp,
                 (need as u64).saturating_mul(2).saturating_add(1 << 20),
@@ -183,6 +185,9 @@ fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume>
         }
     };
     let mut vol = Volume::new(dims, spacing, scalars)?;
+    if let Some(f) = data_file {
+        vol = vol.with_source(f);
+    }
     if let Some(o) = orientation {
         vol = vol.with_metadata("orientation", o);
     }
