@@ -115,6 +115,7 @@ impl SampleImage {
                 }
             },
             Row::default,
+            &|| false,
         )?;
         if segments != runs.segments {
             return Err(Error::Invalid("volume does not match the run image".into()));

@@ -190,7 +190,8 @@ pub struct RunImage {
 
 /// Calls `f(pixel, span, samples, shades)` for every ray, rows in parallel, and collects what it
 /// returns per row. Shared by the RunImage build and the uncompressed sample cache, so that
-/// every strategy sees the same samples.
+/// every strategy sees the same samples. Rows not begun when `stop()` says so are skipped.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn sample_rows<R: Send>(
     vol: &Volume,
     camera: &Camera,
@@ -199,6 +200,7 @@ pub(crate) fn sample_rows<R: Send>(
     progress: &(dyn Fn(usize, usize) + Sync),
     f: impl Fn(&mut R, Span, &[i32], Option<(&[i32], &[i32])>) + Sync,
     new_row: impl Fn() -> R + Sync,
+    stop: &(dyn Fn() -> bool + Sync),
 ) -> Result<(Vec<R>, Vec<RaySegment>, View, f32)> {
     settings.validate()?;
     let sampler = Sampler::new(vol, settings.step)?;
@@ -210,6 +212,11 @@ pub(crate) fn sample_rows<R: Send>(
         .into_par_iter()
         .map(|y| {
             let mut row = new_row();
+            // The caller has what it needs to know (its memory limit is passed): the rows
+            // left are skipped.
+            if stop() {
+                return (row, Vec::new());
+            }
             let mut segs = Vec::with_capacity(view.width as usize);
             let mut vals = Vec::new();
             let mut q = Vec::new();
@@ -270,10 +277,33 @@ struct RowStreams {
     specular: (Vec<u8>, Vec<u32>),
 }
 
-fn push_stream(s: &mut (Vec<u8>, Vec<u32>), samples: &[i32], t: u32, w: Width, enc: Encoder) {
+/// Encodes one ray's `samples` onto a row's stream; returns the bytes it took.
+fn push_stream(
+    s: &mut (Vec<u8>, Vec<u32>),
+    samples: &[i32],
+    t: u32,
+    w: Width,
+    enc: Encoder,
+) -> usize {
     let before = s.0.len();
     codec::encode(samples, t, w, enc, &mut s.0);
-    s.1.push((s.0.len() - before) as u32);
+    let n = s.0.len() - before;
+    s.1.push(n as u32);
+    n
+}
+
+/// How many samples the rays of `camera` take through `vol`, from their spans alone.
+fn view_samples(vol: &Volume, camera: &Camera, settings: &RenderSettings) -> Result<u64> {
+    let sampler = Sampler::new(vol, settings.step)?;
+    let view = camera.view(vol.extent())?;
+    Ok((0..view.height)
+        .into_par_iter()
+        .map(|y| {
+            (0..view.width)
+                .map(|x| sampler.span(&view.ray(x, y)).count as u64)
+                .sum::<u64>()
+        })
+        .sum())
 }
 
 impl RunImage {
@@ -295,20 +325,39 @@ impl RunImage {
         let domain = vol.domain();
         let w = Width::for_range(domain.min, domain.max);
         let st = (opts.shade_threshold * 255.0 + 1e-4).floor() as u32;
-        // A rough bound before any work: refuse images whose raw samples alone would not fit.
-        let est = camera.width as u64
-            * camera.height as u64
-            * (vol.extent().iter().map(|e| e * e).sum::<f32>().sqrt() as u64 + 2);
-        if est * w.bytes() as u64 > opts.max_bytes.saturating_mul(4) {
-            return Err(Error::Invalid(format!(
-                "a {}x{} run image of this volume could need about {} MiB, over the {} MiB limit",
+        let lazy = opts.lazy_shading && opts.settings.shading.is_some();
+        // The view's samples, counted before any is taken (a ray's span is a box
+        // intersection): images whose raw samples could not fit even compressed four times
+        // are refused at once, and so are those whose lazy shade slots and per-ray index alone
+        // pass the limit.
+        let est = view_samples(vol, camera, &opts.settings)?;
+        let over = |bytes: u64| {
+            Error::Invalid(format!(
+                "a {}x{} run image of this view needs more than {} MiB, over the {} MiB limit",
                 camera.width,
                 camera.height,
-                (est * w.bytes() as u64) >> 20,
+                bytes >> 20,
                 opts.max_bytes >> 20
-            )));
+            ))
+        };
+        let pixels = camera.width as u64 * camera.height as u64;
+        let eager = opts.settings.shading.is_some() && !lazy;
+        let index =
+            pixels * (std::mem::size_of::<RaySegment>() as u64 + if eager { 24 } else { 8 });
+        let fixed = index + if lazy { est * 2 } else { 0 };
+        if est.saturating_mul(w.bytes() as u64) > opts.max_bytes.saturating_mul(4) {
+            return Err(over(est.saturating_mul(w.bytes() as u64) / 4));
         }
-        let lazy = opts.lazy_shading && opts.settings.shading.is_some();
+        if fixed > opts.max_bytes {
+            return Err(over(fixed));
+        }
+        // The encoded bytes so far: the build stops once they pass the limit, instead of
+        // finishing a run image it must then refuse.
+        let used = std::sync::atomic::AtomicU64::new(fixed);
+        let add = |bytes: usize| {
+            used.fetch_add(bytes as u64, std::sync::atomic::Ordering::Relaxed);
+        };
+        let stop = || used.load(std::sync::atomic::Ordering::Relaxed) > opts.max_bytes;
         let mut sample_settings = opts.settings.clone();
         if lazy {
             sample_settings.shading = None;
@@ -320,14 +369,36 @@ impl RunImage {
             opts.smooth,
             progress,
             |row: &mut RowStreams, _span, q, shades| {
-                push_stream(&mut row.density, q, opts.threshold, w, opts.encoder);
+                add(push_stream(
+                    &mut row.density,
+                    q,
+                    opts.threshold,
+                    w,
+                    opts.encoder,
+                ));
                 if let Some((d, s)) = shades {
-                    push_stream(&mut row.diffuse, d, st, Width::U8, opts.encoder);
-                    push_stream(&mut row.specular, s, st, Width::U8, opts.encoder);
+                    add(push_stream(
+                        &mut row.diffuse,
+                        d,
+                        st,
+                        Width::U8,
+                        opts.encoder,
+                    ));
+                    add(push_stream(
+                        &mut row.specular,
+                        s,
+                        st,
+                        Width::U8,
+                        opts.encoder,
+                    ));
                 }
             },
             RowStreams::default,
+            &stop,
         )?;
+        if stop() {
+            return Err(over(used.into_inner()));
+        }
         let n = segments.len();
         let shaded = opts.settings.shading.is_some() && !lazy;
         let (mut dens, mut dif, mut spec) = (Vec::new(), Vec::new(), Vec::new());
@@ -440,3 +511,82 @@ impl RunImage {
 
 /// No progress reporting.
 pub fn no_progress(_: usize, _: usize) {}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn phantom() -> Volume {
+        crate::phantom::from_spec("shepp-logan:64", 1 << 20).unwrap()
+    }
+
+    fn cam(side: u32) -> Camera {
+        Camera {
+            width: side,
+            height: side,
+            ..Camera::default()
+        }
+    }
+
+    #[test]
+    fn a_build_past_its_memory_limit_stops_early() {
+        // Noise: lossless runs are about as large as the samples, so the bound before
+        // sampling lets the view through and the running count must stop it.
+        let mut x = 1u32;
+        let noise = (0..32 * 32 * 32)
+            .map(|_| {
+                x = x.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                (x >> 24) as u8
+            })
+            .collect();
+        let vol = Volume::new([32; 3], [1.0; 3], crate::volume::Scalars::U8(noise)).unwrap();
+        let lossless = BuildOptions {
+            threshold: 0,
+            ..Default::default()
+        };
+        let fits = RunImage::build(&vol, &cam(64), &lossless, &no_progress).unwrap();
+        let rows = AtomicUsize::new(0);
+        let count = |_: usize, _: usize| {
+            rows.fetch_add(1, Ordering::Relaxed);
+        };
+        let opts = BuildOptions {
+            max_bytes: fits.stats.index_bytes + fits.stats.density_bytes / 2,
+            ..lossless
+        };
+        let e = RunImage::build(&vol, &cam(64), &opts, &count)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("over the"), "{e}");
+        // Sampling started (the bound before it let the view through); rows already started
+        // finish, the others are skipped.
+        let n = rows.load(Ordering::Relaxed);
+        assert!(
+            n > 0 && n < 64,
+            "{n} rows: {e} (whole: {} bytes)",
+            fits.stats.total_bytes()
+        );
+    }
+
+    #[test]
+    fn lazy_shade_slots_past_the_limit_are_refused_before_sampling() {
+        let vol = phantom();
+        let sampled = AtomicUsize::new(0);
+        let count = |_: usize, _: usize| {
+            sampled.fetch_add(1, Ordering::Relaxed);
+        };
+        let opts = BuildOptions {
+            lazy_shading: true,
+            settings: RenderSettings {
+                shading: Some(crate::Lighting::default()),
+                ..Default::default()
+            },
+            max_bytes: 64 * 64 * 40,
+            ..Default::default()
+        };
+        let e = RunImage::build(&vol, &cam(64), &opts, &count)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("over the"), "{e}");
+        assert_eq!(sampled.load(Ordering::Relaxed), 0);
+    }
+}
