@@ -106,14 +106,19 @@ pub fn encode_png_rgba8(rgba: &[u8], width: u32, height: u32, fast: bool) -> Res
 /// would: renaming over it would put a file in its place.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     use std::io::Write;
-    let path = &link_target(path)?;
-    if std::fs::metadata(path).is_ok_and(|m| !m.is_file() && !m.is_dir()) {
-        return std::fs::OpenOptions::new()
-            .write(true)
-            .open(path)
-            .and_then(|mut f| f.write_all(bytes).and_then(|()| f.flush()))
-            .map_err(|e| Error::io(path, e));
-    }
+    // Metadata follows links the way opening does, `/dev/stdout`'s too.
+    let path = &match std::fs::metadata(path) {
+        Ok(m) if !m.is_file() && !m.is_dir() => {
+            return std::fs::OpenOptions::new()
+                .write(true)
+                .open(path)
+                .and_then(|mut f| f.write_all(bytes).and_then(|()| f.flush()))
+                .map_err(|e| Error::io(path, e));
+        }
+        Ok(m) if m.is_file() => std::fs::canonicalize(path).map_err(|e| Error::io(path, e))?,
+        // Missing, or a link to a file not made yet.
+        _ => link_target(path)?,
+    };
     let dir = path
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
