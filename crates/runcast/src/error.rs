@@ -29,6 +29,9 @@ pub enum Error {
     Codec(String),
     #[error("invalid argument: {0}")]
     Invalid(String),
+    /// The caller asked for the work to stop (its page went away, say).
+    #[error("cancelled")]
+    Cancelled,
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;

@@ -315,6 +315,18 @@ impl RunImage {
         opts: &BuildOptions,
         progress: &(dyn Fn(usize, usize) + Sync),
     ) -> Result<Self> {
+        Self::build_cancellable(vol, camera, opts, progress, &|| false)
+    }
+
+    /// As [`RunImage::build`], but rows not begun once `cancel()` says so are skipped and the
+    /// build ends with [`Error::Cancelled`]: a server stops building for a page that has gone.
+    pub fn build_cancellable(
+        vol: &Volume,
+        camera: &Camera,
+        opts: &BuildOptions,
+        progress: &(dyn Fn(usize, usize) + Sync),
+        cancel: &(dyn Fn() -> bool + Sync),
+    ) -> Result<Self> {
         let start = std::time::Instant::now();
         if !(opts.shade_threshold.is_finite() && (0.0..=1.0).contains(&opts.shade_threshold)) {
             return Err(Error::Invalid(format!(
@@ -357,7 +369,8 @@ impl RunImage {
         let add = |bytes: usize| {
             used.fetch_add(bytes as u64, std::sync::atomic::Ordering::Relaxed);
         };
-        let stop = || used.load(std::sync::atomic::Ordering::Relaxed) > opts.max_bytes;
+        let over_limit = || used.load(std::sync::atomic::Ordering::Relaxed) > opts.max_bytes;
+        let stop = || over_limit() || cancel();
         let mut sample_settings = opts.settings.clone();
         if lazy {
             sample_settings.shading = None;
@@ -396,8 +409,11 @@ impl RunImage {
             RowStreams::default,
             &stop,
         )?;
-        if stop() {
+        if over_limit() {
             return Err(over(used.into_inner()));
+        }
+        if cancel() {
+            return Err(Error::Cancelled);
         }
         let n = segments.len();
         let shaded = opts.settings.shading.is_some() && !lazy;
@@ -565,6 +581,20 @@ mod tests {
             "{n} rows: {e} (whole: {} bytes)",
             fits.stats.total_bytes()
         );
+    }
+
+    #[test]
+    fn a_cancelled_build_stops() {
+        let vol = phantom();
+        let rows = AtomicUsize::new(0);
+        let count = |_: usize, _: usize| {
+            rows.fetch_add(1, Ordering::Relaxed);
+        };
+        let cancel = || rows.load(Ordering::Relaxed) >= 2;
+        let r =
+            RunImage::build_cancellable(&vol, &cam(64), &BuildOptions::default(), &count, &cancel);
+        assert!(matches!(r, Err(Error::Cancelled)));
+        assert!(rows.load(Ordering::Relaxed) < 64);
     }
 
     #[test]

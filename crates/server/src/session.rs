@@ -330,9 +330,17 @@ impl Worker {
                     }
                 };
                 let t = Instant::now();
+                // A page that has gone sees nothing of its build: it stops, freeing the page's
+                // place and the cores for pages that are still there.
+                let gone = {
+                    let mb = mb.clone();
+                    move || mb.0.0.lock().map_or(true, |g| g.closed)
+                };
                 let res = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                    let stats = src.rebuild(&key.camera, &opts, &progress)?;
-                    src.prepare(&tf, &frame);
+                    let stats = src.rebuild(&key.camera, &opts, &progress, &gone)?;
+                    if !gone() {
+                        src.prepare(&tf, &frame);
+                    }
                     Ok(stats)
                 }));
                 let res = match res {
@@ -598,6 +606,7 @@ mod tests {
             _cam: &Camera,
             _opts: &BuildSettings,
             _progress: &(dyn Fn(f32) + Sync),
+            _cancel: &(dyn Fn() -> bool + Sync),
         ) -> anyhow::Result<BuildStats> {
             Ok(BuildStats::default())
         }

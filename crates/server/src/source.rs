@@ -95,11 +95,14 @@ pub struct FrameStats {
 /// server validates cameras, TFs and settings before calling). `progress` takes 0..=1 and may be
 /// called as often as the source likes; the server throttles what it sends.
 pub trait FrameSource: Send {
+    /// Builds the cache for `cam`; stops early with an error once `cancel()` says so (the
+    /// page has gone).
     fn rebuild(
         &mut self,
         cam: &Camera,
         opts: &BuildSettings,
         progress: &(dyn Fn(f32) + Sync),
+        cancel: &(dyn Fn() -> bool + Sync),
     ) -> Result<BuildStats>;
     fn render(
         &mut self,
@@ -179,6 +182,7 @@ impl FrameSource for EngineSource {
         cam: &Camera,
         opts: &BuildSettings,
         progress: &(dyn Fn(f32) + Sync),
+        cancel: &(dyn Fn() -> bool + Sync),
     ) -> Result<BuildStats> {
         // Free the old cache first: two at once could double the memory.
         self.engine = None;
@@ -209,7 +213,7 @@ impl FrameSource for EngineSource {
                 d as f32 / total as f32
             })
         };
-        let runs = RunImage::build(&self.vol, cam, &bo, &report)?;
+        let runs = RunImage::build_cancellable(&self.vol, cam, &bo, &report, cancel)?;
         progress(1.0);
         let stats = BuildStats {
             build_ms: t.elapsed().as_secs_f64() * 1e3,
@@ -336,6 +340,7 @@ impl FrameSource for DirectSource {
         cam: &Camera,
         opts: &BuildSettings,
         progress: &(dyn Fn(f32) + Sync),
+        _cancel: &(dyn Fn() -> bool + Sync),
     ) -> Result<BuildStats> {
         cam.validate()?;
         progress(1.0);
@@ -439,7 +444,8 @@ mod tests {
             smoothing: Smoothing::None,
             max_bytes,
         };
-        src.rebuild(&cam, &opts, &|_| {}).expect("rebuild");
+        src.rebuild(&cam, &opts, &|_| {}, &|| false)
+            .expect("rebuild");
         src
     }
 
