@@ -260,7 +260,9 @@ pub fn read_text(path: &Path, max_bytes: u64) -> Result<String> {
 /// more than `expected + 1` bytes are ever produced (a compression bomb stops there).
 pub(crate) fn inflate_exact(data: &[u8], expected: usize, what: &str) -> Result<Vec<u8>> {
     use flate2::read::{GzDecoder, ZlibDecoder};
-    let mut out = Vec::with_capacity(expected);
+    // Deflate expands at most about 1032-fold: a header that declares far more than its data
+    // could hold gets no reservation of that size (it would fail where memory is capped).
+    let mut out = Vec::with_capacity(expected.min(data.len().saturating_mul(1032)));
     let limit = expected as u64 + 1;
     let res = if data.starts_with(&[0x1f, 0x8b]) {
         flate2::read::MultiGzDecoder::new(data)
