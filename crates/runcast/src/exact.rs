@@ -355,8 +355,12 @@ impl ExactCache {
         let chunks = pieces / CHUNK as u64 + pixels;
         StreamBound {
             // Per pixel: offsets, masks and chunk offsets, and its last chunk's length; per
-            // row (no more than pixels), its span.
-            bytes: pieces * id + samples * shade + chunks * 8 + pixels * 33,
+            // row, its span.
+            bytes: pieces * id
+                + samples * shade
+                + chunks * 8
+                + pixels * 25
+                + runs.height as u64 * 8,
             polys,
             dictionary,
             slots,

@@ -106,11 +106,15 @@ pub fn encode_png_rgba8(rgba: &[u8], width: u32, height: u32, fast: bool) -> Res
 /// would: renaming over it would put a file in its place.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     use std::io::Write;
-    // Metadata follows links the way opening does, `/dev/stdout`'s too.
+    // Metadata follows links the way opening does, `/dev/stdout`'s too. A path under `/dev`
+    // or `/proc` (`/dev/stdout` redirected to a file) is written as a shell redirection would,
+    // into what it opens: a rename would replace the file, not write to the open descriptor.
+    let shells = path.starts_with("/dev") || path.starts_with("/proc");
     let path = &match std::fs::metadata(path) {
-        Ok(m) if !m.is_file() && !m.is_dir() => {
+        Ok(m) if (!m.is_file() && !m.is_dir()) || (shells && m.is_file()) => {
             return std::fs::OpenOptions::new()
                 .write(true)
+                .truncate(m.is_file())
                 .open(path)
                 .and_then(|mut f| f.write_all(bytes).and_then(|()| f.flush()))
                 .map_err(|e| Error::io(path, e));
@@ -205,12 +209,16 @@ mod tests {
             .status()
             .is_ok_and(|s| s.success())
         {
-            let reader = {
+            // Read on a thread, waited for with a timeout: a write that misses the pipe
+            // leaves the reader waiting, and the test must fail, not hang.
+            let (tx, rx) = std::sync::mpsc::channel();
+            {
                 let fifo = fifo.clone();
-                std::thread::spawn(move || std::fs::read(fifo).unwrap())
-            };
+                std::thread::spawn(move || tx.send(std::fs::read(fifo).unwrap()));
+            }
             write_atomic(&fifo, b"through").unwrap();
-            assert_eq!(reader.join().unwrap(), b"through");
+            let got = rx.recv_timeout(std::time::Duration::from_secs(20));
+            assert_eq!(got.as_deref(), Ok(&b"through"[..]));
             use std::os::unix::fs::FileTypeExt;
             assert!(std::fs::metadata(&fifo).unwrap().file_type().is_fifo());
         }

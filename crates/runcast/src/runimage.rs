@@ -536,6 +536,16 @@ mod tests {
         crate::phantom::from_spec("shepp-logan:64", 1 << 20).unwrap()
     }
 
+    /// Runs `f` on two threads: rows are checked as they start, and on a machine with as many
+    /// threads as rows every row would start before any had finished.
+    fn two_threads<T: Send>(f: impl FnOnce() -> T + Send) -> T {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap()
+            .install(f)
+    }
+
     fn cam(side: u32) -> Camera {
         Camera {
             width: side,
@@ -569,7 +579,7 @@ mod tests {
             max_bytes: fits.stats.index_bytes + fits.stats.density_bytes / 2,
             ..lossless
         };
-        let e = RunImage::build(&vol, &cam(64), &opts, &count)
+        let e = two_threads(|| RunImage::build(&vol, &cam(64), &opts, &count))
             .unwrap_err()
             .to_string();
         assert!(e.contains("over the"), "{e}");
@@ -591,8 +601,9 @@ mod tests {
             rows.fetch_add(1, Ordering::Relaxed);
         };
         let cancel = || rows.load(Ordering::Relaxed) >= 2;
-        let r =
-            RunImage::build_cancellable(&vol, &cam(64), &BuildOptions::default(), &count, &cancel);
+        let r = two_threads(|| {
+            RunImage::build_cancellable(&vol, &cam(64), &BuildOptions::default(), &count, &cancel)
+        });
         assert!(matches!(r, Err(Error::Cancelled)));
         assert!(rows.load(Ordering::Relaxed) < 64);
     }

@@ -36,6 +36,9 @@ pub struct Sampler<'a> {
     wide: bool,
 }
 
+/// The most samples a ray may take: a 2048³ volume at a twentieth of a voxel takes 71,000.
+pub const MAX_RAY_SAMPLES: f32 = 100_000.0;
+
 impl<'a> Sampler<'a> {
     /// `step` is in world units; `None` means one voxel of the smallest spacing.
     pub fn new(vol: &'a Volume, step: Option<f32>) -> Result<Self> {
@@ -45,6 +48,19 @@ impl<'a> Sampler<'a> {
         if !(step.is_finite() && step >= min_sp * 0.05 && step <= min_sp * 64.0) {
             return Err(Error::Invalid(format!(
                 "step {step} must be within 0.05..64 times the smallest spacing ({min_sp})"
+            )));
+        }
+        // The longest ray, along the diagonal, at this step: a header's slip of units (a
+        // spacing of 1e-6 beside 1) would make it millions of samples and a render that never
+        // ends.
+        let diagonal = vol.extent().iter().map(|e| e * e).sum::<f32>().sqrt();
+        if diagonal / step > MAX_RAY_SAMPLES {
+            return Err(Error::Invalid(format!(
+                "rays through this volume would take up to {:.0} samples at step {step} (at most \
+                 {MAX_RAY_SAMPLES}): its spacing {sp:?} makes it {:.0} steps of the smallest \
+                 side across; give the spacing with --spacing, or a larger --step",
+                diagonal / step,
+                diagonal / min_sp
             )));
         }
         let d = vol.dims();
@@ -488,6 +504,22 @@ fn truncate(x: Vec4) -> glam::IVec4 {
 mod tests {
     use super::*;
     use crate::volume::Scalars;
+
+    #[test]
+    fn rays_of_millions_of_samples_are_refused() {
+        let vol = Volume::new([8; 3], [1e-6, 1.0, 1.0], Scalars::U8(vec![0; 512])).unwrap();
+        let e = Sampler::new(&vol, None).err().unwrap().to_string();
+        assert!(e.contains("--spacing"), "{e}");
+        // The same file with its spacing given, and a thin slice in millimetres.
+        let ok = vol.with_spacing([1.0; 3]).unwrap();
+        assert!(Sampler::new(&ok, None).is_ok());
+        let slice = Volume::new(
+            [256, 256, 1],
+            [5e-4, 5e-4, 1.0],
+            Scalars::U8(vec![0; 65536]),
+        );
+        assert!(Sampler::new(&slice.unwrap(), None).is_ok());
+    }
 
     /// Pseudo-random values below `m`, one per voxel of `n` voxels.
     fn noise(n: usize, m: usize) -> Vec<u16> {

@@ -439,27 +439,10 @@ pub struct Histogram {
     pub counts: Vec<u64>,
 }
 
-/// The most one voxel side may be to another. Rays step by the smallest side, so a ratio of
-/// a million (a header's slip of units, say) makes every ray along the long sides a million
-/// samples per voxel, and a render that never ends. Real scanners stay far below: thick CT
-/// slices are tens of times their pixels, microscopy stacks about a hundred.
-pub const MAX_ANISOTROPY: f32 = 1000.0;
-
 fn check_spacing(spacing: [f32; 3]) -> Result<()> {
     if spacing.iter().any(|s| !s.is_finite() || *s <= 0.0) {
         return Err(Error::format(format!(
             "spacing {spacing:?} must be positive and finite"
-        )));
-    }
-    let (lo, hi) = (
-        spacing.iter().copied().fold(f32::INFINITY, f32::min),
-        spacing.iter().copied().fold(0.0, f32::max),
-    );
-    if hi > lo * MAX_ANISOTROPY {
-        return Err(Error::format(format!(
-            "spacing {spacing:?}: one voxel side is {:.0} times another, more than the \
-             {MAX_ANISOTROPY} a volume may have (give the spacing with --spacing)",
-            hi / lo
         )));
     }
     Ok(())
@@ -520,14 +503,6 @@ pub fn check_voxels(dims: [u64; 3], limit: u64) -> Result<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn spacing_of_absurd_anisotropy_is_refused() {
-        assert!(check_spacing([1.0, 1.0, 1000.0]).is_ok());
-        let e = check_spacing([1e-6, 1.0, 1.0]).unwrap_err().to_string();
-        assert!(e.contains("--spacing"), "{e}");
-        assert!(check_spacing([1.0, 1.0, 1e-30]).is_err());
-    }
 
     #[test]
     fn voxel_counts_that_overflow_are_over_any_limit() {

@@ -46,6 +46,7 @@ pub fn read_dicom(path: &Path, series: Option<usize>, max_voxels: u64) -> Result
     } else {
         (
             path.parent()
+                .filter(|p| !p.as_os_str().is_empty())
                 .map_or_else(|| PathBuf::from("."), Path::to_path_buf),
             Some(path),
         )
@@ -65,11 +66,8 @@ fn read_series(
     let mut names = Vec::new();
     for entry in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
         let entry = entry.map_err(|e| Error::io(dir, e))?;
-        if entry
-            .file_type()
-            .map(|t| t.is_file() || t.is_symlink())
-            .unwrap_or(false)
-        {
+        // Regular files, links followed: a link to a named pipe would be waited on for good.
+        if std::fs::metadata(entry.path()).is_ok_and(|m| m.is_file()) {
             names.push(entry.path());
             if names.len() > MAX_FILES {
                 return Err(Error::format(format!(

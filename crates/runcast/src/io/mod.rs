@@ -202,15 +202,15 @@ fn gunzipped_head(head: &[u8]) -> Vec<u8> {
 /// The whole file if it holds at most `max_bytes`, else `None`. The bound is on what is
 /// read, not only on what the file's metadata says: a device or a pipe reports no length.
 /// Opens `path` to read, refusing a named pipe or a socket: opening a pipe waits until
-/// something writes to it, which may be never. (The pipe of a shell's process substitution,
-/// `/dev/fd/N`, has its writer and is read like a file.)
+/// something writes to it, which may be never. (The pipes under `/dev` and `/proc` are the
+/// shell's, `/dev/stdin` and a process substitution's `/dev/fd/N`, and have their writers.)
 pub(crate) fn open_file(path: &Path) -> std::io::Result<std::fs::File> {
     #[cfg(unix)]
     {
         use std::os::unix::fs::FileTypeExt;
         let t = std::fs::metadata(path)?.file_type();
-        let substituted = path.starts_with("/dev/fd") || path.starts_with("/proc/self/fd");
-        if (t.is_fifo() || t.is_socket()) && !substituted {
+        let shells = path.starts_with("/dev") || path.starts_with("/proc");
+        if (t.is_fifo() || t.is_socket()) && !shells {
             return Err(std::io::Error::new(
                 std::io::ErrorKind::InvalidInput,
                 "a named pipe or socket, not a file",
@@ -308,11 +308,20 @@ mod tests {
             eprintln!("skipping: mkfifo is not available");
             return;
         }
-        // Nothing ever writes to the pipe: opening it to read would wait for good.
-        let e = open(p.to_str().unwrap(), &ReadOptions::default()).unwrap_err();
-        assert!(e.to_string().contains("named pipe"), "{e}");
-        let e = read_text(&p, 100).unwrap_err();
-        assert!(e.to_string().contains("named pipe"), "{e}");
+        // Nothing ever writes to the pipe: opening it to read would wait for good, so the
+        // reads run on a thread and the test fails on a timeout instead of hanging.
+        let (tx, rx) = std::sync::mpsc::channel();
+        let path = p.to_path_buf();
+        std::thread::spawn(move || {
+            let a = open(path.to_str().unwrap(), &ReadOptions::default()).map(|_| ());
+            let b = read_text(&path, 100).map(|_| ());
+            let _ = tx.send((a.unwrap_err().to_string(), b.unwrap_err().to_string()));
+        });
+        let (a, b) = rx
+            .recv_timeout(std::time::Duration::from_secs(20))
+            .expect("reading a named pipe waited");
+        assert!(a.contains("named pipe"), "{a}");
+        assert!(b.contains("named pipe"), "{b}");
     }
 
     fn open_bytes(name: &str, bytes: &[u8]) -> Result<Volume> {
