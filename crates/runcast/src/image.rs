@@ -109,9 +109,8 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     // Metadata follows links the way opening does, `/dev/stdout`'s too. A path under `/dev`
     // or `/proc` (`/dev/stdout` redirected to a file) is written as a shell redirection would,
     // into what it opens: a rename would replace the file, not write to the open descriptor.
-    let shells = path.starts_with("/dev") || path.starts_with("/proc");
     let path = &match std::fs::metadata(path) {
-        Ok(m) if (!m.is_file() && !m.is_dir()) || (shells && m.is_file()) => {
+        Ok(m) if (!m.is_file() && !m.is_dir()) || (crate::io::shell_path(path) && m.is_file()) => {
             return std::fs::OpenOptions::new()
                 .write(true)
                 .truncate(m.is_file())

@@ -201,6 +201,13 @@ fn gunzipped_head(head: &[u8]) -> Vec<u8> {
 
 /// The whole file if it holds at most `max_bytes`, else `None`. The bound is on what is
 /// read, not only on what the file's metadata says: a device or a pipe reports no length.
+/// Whether `path` is one of the system's, under `/dev` or `/proc` (`/dev/stdin`,
+/// `/dev/stdout`, a process substitution's `/dev/fd/N`): the shell's pipes and redirections,
+/// read and written as they are.
+pub(crate) fn shell_path(path: &Path) -> bool {
+    path.starts_with("/dev") || path.starts_with("/proc")
+}
+
 /// Opens `path` to read, refusing a named pipe or a socket: opening a pipe waits until
 /// something writes to it, which may be never. (The pipes under `/dev` and `/proc` are the
 /// shell's, `/dev/stdin` and a process substitution's `/dev/fd/N`, and have their writers.)
@@ -209,8 +216,7 @@ pub(crate) fn open_file(path: &Path) -> std::io::Result<std::fs::File> {
     {
         use std::os::unix::fs::FileTypeExt;
         let t = std::fs::metadata(path)?.file_type();
-        let shells = path.starts_with("/dev") || path.starts_with("/proc");
-        if (t.is_fifo() || t.is_socket()) && !shells {
+        if (t.is_fifo() || t.is_socket()) && !shell_path(path) {
             return Err(std::io::Error::new(
                 std::io::ErrorKind::InvalidInput,
                 "a named pipe or socket, not a file",
