@@ -190,6 +190,22 @@ struct App {
     settings: ViewSettings,
     camera: Camera,
     sessions: AtomicUsize,
+    /// Every page's cache bytes now, as its worker last reported them.
+    cache_use: std::sync::Mutex<Vec<std::sync::Weak<AtomicUsize>>>,
+}
+
+/// The cache memory a page's next build may use: its own limit, its share of the total among
+/// the pages connected, and no more than the other pages' caches leave of the total. (The
+/// share alone let pages that joined one after another each take the share of their time:
+/// six deep zooms held 6 GiB against a 4 GiB total.) The other caches count as their
+/// workers last reported them, after a build and after each frame: a cache that is still
+/// growing (its first exact frame builds the exact cache, within its own limit) counts once
+/// that frame is sent.
+fn page_cache_limit(limits: &Limits, pages: usize, others: usize) -> usize {
+    limits
+        .max_cache_bytes
+        .min(limits.max_total_cache_bytes / pages.max(1))
+        .min(limits.max_total_cache_bytes.saturating_sub(others))
 }
 
 /// Listens and serves in the current tokio runtime; returns once the port is bound.
@@ -248,6 +264,7 @@ pub async fn start(config: ServerConfig) -> Result<Server> {
         settings: config.settings,
         camera: config.camera,
         sessions: AtomicUsize::new(0),
+        cache_use: std::sync::Mutex::new(Vec::new()),
     });
     let router = Router::new()
         .route("/", get(index))
@@ -635,6 +652,11 @@ async fn page(app: Arc<App>, socket: WebSocket, slot: Arc<Slot>) {
         let _ = tokio::time::timeout(silent_after, sink.close()).await;
     });
     let _ = tx.send(text(app.hello.clone())).await;
+    let cache_use = Arc::new(AtomicUsize::new(0));
+    if let Ok(mut v) = app.cache_use.lock() {
+        v.retain(|u| u.strong_count() > 0);
+        v.push(Arc::downgrade(&cache_use));
+    }
     let init = session::SessionInit {
         vol: app.vol.clone(),
         source: (app.source)(app.vol.clone()),
@@ -644,13 +666,20 @@ async fn page(app: Arc<App>, socket: WebSocket, slot: Arc<Slot>) {
         camera: app.camera.clone(),
         max_cache_bytes: {
             let app = app.clone();
+            let mine = cache_use.clone();
             Arc::new(move || {
-                let pages = app.sessions.load(Ordering::SeqCst).max(1);
-                app.limits
-                    .max_cache_bytes
-                    .min(app.limits.max_total_cache_bytes / pages)
+                let pages = app.sessions.load(Ordering::SeqCst);
+                let others = app.cache_use.lock().map_or(0, |v| {
+                    v.iter()
+                        .filter_map(std::sync::Weak::upgrade)
+                        .filter(|u| !Arc::ptr_eq(u, &mine))
+                        .map(|u| u.load(Ordering::Relaxed))
+                        .sum()
+                });
+                page_cache_limit(&app.limits, pages, others)
             })
         },
+        cache_use,
         out: tx.clone(),
         hold: slot,
     };
@@ -783,6 +812,22 @@ fn warn(line: &str) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_page_gets_what_the_other_caches_leave() {
+        let gib = 1usize << 30;
+        let limits = Limits {
+            max_cache_bytes: 2 * gib,
+            max_total_cache_bytes: 4 * gib,
+            ..Limits::default()
+        };
+        // Alone: its own limit. Among four: a quarter of the total.
+        assert_eq!(page_cache_limit(&limits, 1, 0), 2 * gib);
+        assert_eq!(page_cache_limit(&limits, 4, 0), gib);
+        // Pages that joined earlier hold 3.5 GiB: half a GiB is left, whatever the share.
+        assert_eq!(page_cache_limit(&limits, 2, 3 * gib + gib / 2), gib / 2);
+        assert_eq!(page_cache_limit(&limits, 3, 5 * gib), 0);
+    }
 
     #[test]
     fn a_page_starts_with_the_preset_that_suits_its_volume() {

@@ -80,8 +80,11 @@ pub struct SessionInit {
     pub tf2: TransferFunction,
     pub settings: ViewSettings,
     pub camera: Camera,
-    /// Cache memory this page may use now (shrinks as other pages connect).
+    /// Cache memory this page's next build may use (shrinks as other pages connect and
+    /// fill their caches).
     pub max_cache_bytes: Arc<dyn Fn() -> usize + Send + Sync>,
+    /// Where the worker keeps the bytes its cache holds, for other pages' limits.
+    pub cache_use: Arc<std::sync::atomic::AtomicUsize>,
     pub out: mpsc::Sender<Message>,
     /// The page's place among the server's pages, held until the page's worker and its last
     /// build have ended: a build goes on after its page closes, and it counts against the
@@ -114,6 +117,7 @@ struct Worker {
     mb: Mailbox,
     out: mpsc::Sender<Message>,
     max_cache_bytes: Arc<dyn Fn() -> usize + Send + Sync>,
+    cache_use: Arc<std::sync::atomic::AtomicUsize>,
     hold: Arc<dyn std::any::Any + Send + Sync>,
     tf: TransferFunction,
     tf2: TransferFunction,
@@ -145,6 +149,7 @@ impl Worker {
             mb,
             out: i.out,
             max_cache_bytes: i.max_cache_bytes,
+            cache_use: i.cache_use,
             hold: i.hold,
             tf: i.tf,
             tf2: i.tf2,
@@ -215,6 +220,7 @@ impl Worker {
                 let key = self.building.take();
                 match res {
                     Ok(stats) => {
+                        self.use_cache(stats.bytes);
                         self.built = key;
                         self.send_json(json!({"type": "built", "stats": stats}));
                     }
@@ -296,8 +302,16 @@ impl Worker {
         Ok(())
     }
 
+    /// Records the bytes this page's cache holds.
+    fn use_cache(&self, bytes: usize) {
+        self.cache_use
+            .store(bytes, std::sync::atomic::Ordering::Relaxed);
+    }
+
     fn spawn_build(&mut self, mut src: Box<dyn FrameSource>, key: BuildKey) {
         self.building = Some(key.clone());
+        // The build frees the old cache before it makes the new one.
+        self.use_cache(0);
         // The source's cache is being replaced: nothing is built until this build reports.
         self.built = None;
         self.failed = None;
@@ -395,6 +409,9 @@ impl Worker {
         self.idle_work = true;
         match res {
             Ok(Ok((encoded, stats))) => {
+                if let Some(b) = stats.cache_bytes {
+                    self.use_cache(b);
+                }
                 let extra = serde_json::to_value(&stats).unwrap_or_default();
                 self.send_encoded(encoded, false, extra)
             }
@@ -666,6 +683,7 @@ mod tests {
             settings,
             camera: Camera::default(),
             max_cache_bytes: Arc::new(|| 1 << 30),
+            cache_use: Default::default(),
             out,
             hold: Arc::new(()),
         })
