@@ -49,8 +49,9 @@ pub struct Limits {
     pub max_sessions: usize,
     /// Memory one page's cache may use ([`BuildSettings::max_bytes`]).
     pub max_cache_bytes: usize,
-    /// Memory all pages' caches may use together: each page gets at most this over the number
-    /// of pages connected when its build starts.
+    /// Memory all pages' caches may use together: a page's build gets at most this over the
+    /// number of pages connected, and no more than the other pages' caches leave of it (see
+    /// `page_cache_limit`).
     pub max_total_cache_bytes: usize,
     /// Client messages per second per page, with bursts up to `burst`; excess is dropped.
     pub rate_per_sec: f64,
