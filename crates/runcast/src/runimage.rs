@@ -212,8 +212,8 @@ pub(crate) fn sample_rows<R: Send>(
         .into_par_iter()
         .map(|y| {
             let mut row = new_row();
-            // The caller has what it needs to know (its memory limit is passed): the rows
-            // left are skipped.
+            // The caller needs no more rows (its memory limit is passed, or the work was
+            // cancelled): the rows left are skipped.
             if stop() {
                 return (row, Vec::new());
             }
@@ -353,9 +353,10 @@ impl RunImage {
             ))
         };
         let pixels = camera.width as u64 * camera.height as u64;
-        let eager = opts.settings.shading.is_some() && !lazy;
+        // Eagerly shaded: the shade factors are runs of their own.
+        let shaded = opts.settings.shading.is_some() && !lazy;
         let index =
-            pixels * (std::mem::size_of::<RaySegment>() as u64 + if eager { 24 } else { 8 });
+            pixels * (std::mem::size_of::<RaySegment>() as u64 + if shaded { 24 } else { 8 });
         let fixed = index + if lazy { est * 2 } else { 0 };
         if est.saturating_mul(w.bytes() as u64) > opts.max_bytes.saturating_mul(4) {
             return Err(over(est.saturating_mul(w.bytes() as u64) / 4));
@@ -416,7 +417,6 @@ impl RunImage {
             return Err(Error::Cancelled);
         }
         let n = segments.len();
-        let shaded = opts.settings.shading.is_some() && !lazy;
         let (mut dens, mut dif, mut spec) = (Vec::new(), Vec::new(), Vec::new());
         for r in rows {
             dens.push(r.density);
