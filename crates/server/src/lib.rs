@@ -11,7 +11,8 @@
 //! defeat DNS rebinding; only embedded assets are served; messages are size- and rate-limited and
 //! validated, and image size, sessions and cache memory are capped. A page's place counts
 //! until its last build has ended, even after the page has gone; open connections are
-//! capped, and one that does not send a whole request head within a few seconds is closed.
+//! capped (past the cap a new one closes the one idle longest), and one that does not send a
+//! whole request head within a few seconds is closed.
 
 pub mod protocol;
 pub mod session;
@@ -66,6 +67,10 @@ pub struct Limits {
     /// go out, as long as each takes less than this (a 16 MiB frame, 2048² RGBA, needs about
     /// 140 KB/s at the default).
     pub silent_after: Duration,
+    /// HTTP connections open at once (pages' WebSockets are counted as pages). Past it, a new
+    /// connection closes the one idle longest. Far above what the pages of one browser open,
+    /// far below the process's file limit.
+    pub max_connections: usize,
 }
 
 impl Default for Limits {
@@ -82,6 +87,7 @@ impl Default for Limits {
             burst: 2000.0,
             ping_every: Duration::from_secs(15),
             silent_after: Duration::from_secs(120),
+            max_connections: 512,
         }
     }
 }
@@ -252,6 +258,7 @@ pub async fn start(config: ServerConfig) -> Result<Server> {
         &config.camera,
         &config.limits,
     );
+    let max_connections = config.limits.max_connections;
     let app = Arc::new(App {
         vol: config.volume,
         token: token.clone(),
@@ -272,7 +279,7 @@ pub async fn start(config: ServerConfig) -> Result<Server> {
         .route("/ws", get(ws_handler))
         .route("/{file}", get(asset))
         .with_state(app);
-    let task = tokio::spawn(accept_loop(listener, router));
+    let task = tokio::spawn(accept_loop(listener, router, max_connections));
     Ok(Server { addr, token, task })
 }
 
@@ -280,20 +287,70 @@ pub async fn start(config: ServerConfig) -> Result<Server> {
 /// connection idle that long: a page's requests come at once, and its socket is a WebSocket.
 const HEADER_TIMEOUT: Duration = Duration::from_secs(10);
 
-/// Open connections at most, WebSockets included; more wait in the listen queue. Far above
-/// what the pages of one browser open, far below the process's file limit.
-const MAX_CONNECTIONS: usize = 512;
+/// The HTTP connections open (WebSockets, once upgraded, are pages and counted as those), and
+/// when each last began a request: when all [`Limits::max_connections`] places are taken, a
+/// new connection closes the one idle longest. Without that, a local client holding every
+/// place with idle connections kept pages out until the header timeout, and again as soon
+/// as it opened the next ones; now a page's requests, the newest, are the last to go.
+#[derive(Default)]
+struct Conns {
+    open: std::sync::Mutex<Vec<Arc<Conn>>>,
+    next: std::sync::atomic::AtomicU64,
+}
+
+struct Conn {
+    id: u64,
+    /// Milliseconds from the accept loop's start to the connection's last request (or to its
+    /// accept, before its first).
+    last: std::sync::atomic::AtomicU64,
+    close: tokio::sync::Notify,
+}
+
+impl Conns {
+    fn add(&self, now: u64) -> Arc<Conn> {
+        let c = Arc::new(Conn {
+            id: self.next.fetch_add(1, Ordering::Relaxed),
+            last: now.into(),
+            close: tokio::sync::Notify::new(),
+        });
+        if let Ok(mut v) = self.open.lock() {
+            v.push(c.clone());
+        }
+        c
+    }
+    fn remove(&self, c: &Conn) {
+        if let Ok(mut v) = self.open.lock()
+            && let Some(k) = v.iter().position(|o| o.id == c.id)
+        {
+            v.swap_remove(k);
+        }
+    }
+    /// Tells the connection idle longest to close; false if there is none.
+    fn close_idlest(&self) -> bool {
+        let Ok(v) = self.open.lock() else {
+            return false;
+        };
+        match v.iter().min_by_key(|c| c.last.load(Ordering::Relaxed)) {
+            Some(c) => {
+                // Stored if the connection's task is not waiting yet.
+                c.close.notify_one();
+                true
+            }
+            None => false,
+        }
+    }
+}
 
 /// Accepts connections until the task is aborted. axum's `serve` would do, but it sets no
 /// header timeout, so connections that never finish a request stayed open until the process
-/// ran out of files and stopped answering.
-async fn accept_loop(listener: tokio::net::TcpListener, router: Router) {
+/// ran out of files and stopped answering, and it does not bound how many are open.
+async fn accept_loop(listener: tokio::net::TcpListener, router: Router, max: usize) {
     use tower::ServiceExt;
-    let open = Arc::new(tokio::sync::Semaphore::new(MAX_CONNECTIONS));
+    let open = Arc::new(tokio::sync::Semaphore::new(max.max(1)));
+    let conns = Arc::new(Conns::default());
+    let start = Instant::now();
+    let ms = move || start.elapsed().as_millis() as u64;
     loop {
-        let Ok(permit) = open.clone().acquire_owned().await else {
-            return;
-        };
         let tcp = match listener.accept().await {
             Ok((tcp, _)) => tcp,
             Err(e) => {
@@ -303,17 +360,40 @@ async fn accept_loop(listener: tokio::net::TcpListener, router: Router) {
                 continue;
             }
         };
+        let permit = match open.clone().try_acquire_owned() {
+            Ok(p) => p,
+            Err(tokio::sync::TryAcquireError::Closed) => return,
+            Err(tokio::sync::TryAcquireError::NoPermits) => {
+                // Make room; the closed connection's task gives its place back at once.
+                conns.close_idlest();
+                match open.clone().acquire_owned().await {
+                    Ok(p) => p,
+                    Err(_) => return,
+                }
+            }
+        };
         // Frames are written as soon as they are ready: no Nagle delay behind the last segment.
         let _ = tcp.set_nodelay(true);
+        let me = conns.add(ms());
+        let seen = me.clone();
         let svc = hyper_util::service::TowerToHyperService::new(router.clone().map_request(
-            |r: axum::http::Request<hyper::body::Incoming>| r.map(axum::body::Body::new),
+            move |r: axum::http::Request<hyper::body::Incoming>| {
+                seen.last.store(ms(), Ordering::Relaxed);
+                r.map(axum::body::Body::new)
+            },
         ));
+        let conns = conns.clone();
         tokio::spawn(async move {
             let mut b = hyper::server::conn::http1::Builder::new();
             b.timer(hyper_util::rt::TokioTimer::new())
                 .header_read_timeout(HEADER_TIMEOUT);
             let conn = b.serve_connection(hyper_util::rt::TokioIo::new(tcp), svc);
-            let _ = conn.with_upgrades().await;
+            // Done once closed, or upgraded to a WebSocket: its page runs on in its own task.
+            tokio::select! {
+                _ = conn.with_upgrades() => {}
+                _ = me.close.notified() => {}
+            }
+            conns.remove(&me);
             drop(permit);
         });
     }

@@ -796,3 +796,59 @@ async fn the_samples_strategy_stays_within_the_cache_limit() {
     );
     s.stop();
 }
+
+/// Reads until the peer closes; false if it is still open after `wait`.
+async fn closed_within(c: &mut tokio::net::TcpStream, wait: Duration) -> bool {
+    let mut b = [0u8; 256];
+    tokio::time::timeout(wait, async {
+        loop {
+            match c.read(&mut b).await {
+                Ok(0) | Err(_) => return,
+                Ok(_) => {}
+            }
+        }
+    })
+    .await
+    .is_ok()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn idle_connections_make_room_for_pages() {
+    let mut c = config("phantom:shepp-logan:32");
+    c.limits.max_connections = 4;
+    let s = runcast_server::start(c).await.unwrap();
+    let mut idle = Vec::new();
+    for _ in 0..4 {
+        idle.push(tokio::net::TcpStream::connect(s.addr).await.unwrap());
+        // Accepted in this order, so that the first is the one idle longest.
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    // Every place is taken by a silent client: the page still loads and connects well
+    // before the 10 s header timeout would have freed a place.
+    let host = format!("127.0.0.1:{}", s.addr.port());
+    let req = format!("GET / HTTP/1.1\r\nHost: {host}\r\nConnection: close\r\n\r\n");
+    let mut page = tokio::net::TcpStream::connect(s.addr).await.unwrap();
+    page.write_all(req.as_bytes()).await.unwrap();
+    let mut out = Vec::new();
+    tokio::time::timeout(Duration::from_secs(3), page.read_to_end(&mut out))
+        .await
+        .expect("the page waited for a place")
+        .unwrap();
+    assert!(String::from_utf8_lossy(&out).starts_with("HTTP/1.1 200"));
+    assert!(
+        closed_within(&mut idle[0], Duration::from_secs(3)).await,
+        "the connection idle longest was not the one closed"
+    );
+    let mut ws = tokio::time::timeout(Duration::from_secs(3), connect(&s))
+        .await
+        .expect("the WebSocket waited for a place");
+    hello_and_first(&mut ws).await;
+    // A page's WebSocket holds no HTTP place: more silent clients do not close it.
+    for _ in 0..6 {
+        idle.push(tokio::net::TcpStream::connect(s.addr).await.unwrap());
+    }
+    send(&mut ws, tf(1, 0.5)).await;
+    let (h, _, _) = full_frame(&mut ws, 1).await;
+    assert_eq!(h.version, 1);
+    s.stop();
+}
