@@ -71,7 +71,8 @@ pub struct ReadArgs {
     /// Refuse volumes with more voxels than this.
     #[arg(long, default_value_t = runcast::volume::DEFAULT_MAX_VOXELS)]
     pub max_voxels: u64,
-    /// DICOM folders with several series: which one (numbered as `runcast info` lists them).
+    /// DICOM folders with several series: which one, from 1 (such a folder read without it
+    /// lists them; `runcast info` says which was read as "series: K of N").
     #[arg(long)]
     pub series: Option<usize>,
 }
@@ -138,21 +139,24 @@ impl ReadArgs {
 /// The camera, from flags or a JSON file.
 #[derive(ClapArgs, Debug, Clone)]
 pub struct CameraArgs {
-    /// Image size WxH (or one number for a square); 512x512, or the camera file's size, when
-    /// not given.
+    /// Image size WxH (or one number for a square), 1..8192 per side; 512x512, or the camera
+    /// file's size, when not given.
     #[arg(long)]
     pub size: Option<String>,
     /// Camera JSON file (overrides the camera flags below, except --size when given).
     #[arg(long)]
     pub camera: Option<PathBuf>,
+    /// Degrees around the up axis.
     #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     pub azimuth: f32,
+    /// Degrees above the horizontal plane, -89..89 (clamped).
     #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     pub elevation: f32,
-    #[arg(long, default_value_t = 1.0)]
+    /// Magnification, 0.001..1000 (1 fits the volume's bounding sphere).
+    #[arg(long, default_value_t = 1.0, allow_negative_numbers = true)]
     pub zoom: f32,
-    /// Perspective projection with this vertical field of view (degrees).
-    #[arg(long)]
+    /// Perspective projection with this vertical field of view, 0.5..170 degrees.
+    #[arg(long, allow_negative_numbers = true)]
     pub perspective: Option<f32>,
     /// Up vector X,Y,Z (default 0,0,1; 0,0,-1 for volumes whose first slice is the top).
     #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
@@ -307,31 +311,48 @@ impl CameraArgs {
 /// Sampling and shading flags.
 #[derive(ClapArgs, Debug, Clone)]
 pub struct ShadeArgs {
-    /// Blinn-Phong shading (headlight unless --light is given).
+    /// Blinn-Phong shading (headlight unless --light is given). A TF's own shading block sets
+    /// the coefficients below, but does not turn shading on.
     #[arg(long)]
     pub shade: bool,
-    #[arg(long)]
+    /// Ambient coefficient, 0..4, with --shade (default: the TF's, else 0.25).
+    #[arg(long, allow_negative_numbers = true)]
     pub ambient: Option<f32>,
-    #[arg(long)]
+    /// Diffuse coefficient, 0..4, with --shade (default: the TF's, else 0.7).
+    #[arg(long, allow_negative_numbers = true)]
     pub diffuse: Option<f32>,
-    #[arg(long)]
+    /// Specular coefficient, 0..4, with --shade (default: the TF's, else 0.35).
+    #[arg(long, allow_negative_numbers = true)]
     pub specular: Option<f32>,
-    #[arg(long)]
+    /// Specular exponent, 0..1000, with --shade (default: the TF's, else 24).
+    #[arg(long, allow_negative_numbers = true)]
     pub shininess: Option<f32>,
-    /// Light direction X,Y,Z in camera space (x right, y up, z towards the viewer).
+    /// Light direction X,Y,Z in camera space (x right, y up, z towards the viewer), with
+    /// --shade.
     #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
     pub light: Option<Vec<f32>>,
-    /// Sampling step in world units (default: one voxel of the smallest spacing).
-    #[arg(long)]
+    /// Sampling step in world units, 0.05..64 times the smallest spacing (default: one voxel
+    /// of the smallest spacing).
+    #[arg(long, allow_negative_numbers = true)]
     pub step: Option<f32>,
-    /// Early ray termination opacity.
-    #[arg(long, default_value_t = runcast::compositor::DEFAULT_ERT)]
+    /// Early ray termination opacity, in (0, 1].
+    #[arg(long, default_value_t = runcast::compositor::DEFAULT_ERT, allow_negative_numbers = true)]
     pub ert: f32,
 }
 
 impl ShadeArgs {
     pub fn settings(&self, preset: Option<&Lighting>) -> Result<RenderSettings> {
         three("--light", self.light.as_deref())?;
+        let given = [
+            ("--ambient", self.ambient.is_some()),
+            ("--diffuse", self.diffuse.is_some()),
+            ("--specular", self.specular.is_some()),
+            ("--shininess", self.shininess.is_some()),
+            ("--light", self.light.is_some()),
+        ];
+        if let Some((flag, _)) = given.iter().find(|(_, g)| *g).filter(|_| !self.shade) {
+            bail!("{flag} sets shading, which is off: add --shade");
+        }
         let shading = self.shade.then(|| {
             let mut l = preset.cloned().unwrap_or_default();
             if let Some(x) = self.ambient {
@@ -452,19 +473,22 @@ pub enum SmoothArg {
 /// How a run image is built.
 #[derive(ClapArgs, Debug, Clone)]
 pub struct RunArgs {
-    /// Density error threshold of the run codec (domain units; 0 = lossless).
-    #[arg(long, default_value_t = 0)]
-    pub threshold: u32,
-    /// Run encoder: greedy (the paper's) or knots.
-    #[arg(long, value_enum, default_value_t = EncoderArg::Greedy)]
-    pub encoder: EncoderArg,
-    /// Smoothing of the samples before they are encoded.
-    #[arg(long, value_enum, default_value_t = SmoothArg::None)]
-    pub smooth: SmoothArg,
-    /// Error threshold of the pre-shaded factors (0..1).
-    #[arg(long, default_value_t = 0.1)]
-    pub shade_threshold: f32,
-    /// Shade samples when rays first reach them, instead of all of them up front.
+    /// Density error threshold of the run codec, in TF-domain units, 0..=65535 (0 = lossless;
+    /// default 0). This and the run options below need a run image: a --strategy other than
+    /// direct, or a --mode other than dvr.
+    #[arg(long, value_parser = clap::value_parser!(u32).range(0..=65535))]
+    pub threshold: Option<u32>,
+    /// Run encoder: greedy (the paper's; default) or knots.
+    #[arg(long, value_enum)]
+    pub encoder: Option<EncoderArg>,
+    /// Smoothing of the samples before they are encoded (default none).
+    #[arg(long, value_enum)]
+    pub smooth: Option<SmoothArg>,
+    /// Error threshold of the pre-shaded factors, 0..1, with --shade (default 0.1).
+    #[arg(long, allow_negative_numbers = true)]
+    pub shade_threshold: Option<f32>,
+    /// Shade samples when rays first reach them, instead of all of them up front (with
+    /// --shade).
     #[arg(long)]
     pub lazy_shading: bool,
 }
@@ -473,24 +497,45 @@ impl RunArgs {
     pub fn options(&self, settings: RenderSettings) -> Result<runcast::runimage::BuildOptions> {
         use runcast::codec::Encoder;
         use runcast::runimage::Smoothing;
-        let encoder = match self.encoder {
+        let encoder = match self.encoder.unwrap_or(EncoderArg::Greedy) {
             EncoderArg::Greedy => Encoder::Greedy,
             EncoderArg::Knots => Encoder::Knots,
         };
-        let smooth = match self.smooth {
+        let smooth = match self.smooth.unwrap_or(SmoothArg::None) {
             SmoothArg::None => Smoothing::None,
             SmoothArg::Median3 => Smoothing::Median3,
             SmoothArg::Box3 => Smoothing::Box3,
         };
+        if settings.shading.is_none() {
+            if self.shade_threshold.is_some() {
+                bail!("--shade-threshold is for shaded run images: add --shade");
+            }
+            if self.lazy_shading {
+                bail!("--lazy-shading is for shaded run images: add --shade");
+            }
+        }
         Ok(runcast::runimage::BuildOptions {
-            threshold: self.threshold,
+            threshold: self.threshold.unwrap_or(0),
             encoder,
             smooth,
             settings,
-            shade_threshold: self.shade_threshold,
+            shade_threshold: self.shade_threshold.unwrap_or(0.1),
             lazy_shading: self.lazy_shading,
             ..Default::default()
         })
+    }
+
+    /// The first run option given, for a render that builds no run image.
+    fn given(&self) -> Option<&'static str> {
+        [
+            ("--threshold", self.threshold.is_some()),
+            ("--encoder", self.encoder.is_some()),
+            ("--smooth", self.smooth.is_some()),
+            ("--shade-threshold", self.shade_threshold.is_some()),
+            ("--lazy-shading", self.lazy_shading),
+        ]
+        .into_iter()
+        .find_map(|(f, g)| g.then_some(f))
     }
 }
 
@@ -549,8 +594,8 @@ pub struct ViewArgs {
     /// Transfer function to start with: a preset name or a JSON file.
     #[arg(long)]
     pub tf: Option<String>,
-    /// Largest image side a page may ask for.
-    #[arg(long, default_value_t = 2048)]
+    /// Largest image side a page may ask for, 16..=8192; pages start at 512 or this, if less.
+    #[arg(long, default_value_t = 2048, value_parser = clap::value_parser!(u32).range(16..=8192))]
     pub max_size: u32,
     /// Most memory one page's run cache may use, in MiB.
     #[arg(long, default_value_t = 2048)]
@@ -718,6 +763,12 @@ pub fn render(a: RenderArgs) -> Result<()> {
         );
         img
     } else {
+        if let Some(flag) = a.runs.given() {
+            bail!(
+                "{flag} is a run image option, and --strategy direct samples the volume: choose \
+                 --strategy exact, table, decode or samples"
+            );
+        }
         let r = DirectRenderer::new(&vol, &cam, &settings)?;
         let lut = Lut::new(&tf, &LutContext::new(&vol, r.sampler().step_ratio()));
         r.render(&lut)
@@ -754,6 +805,9 @@ pub fn view(a: ViewArgs) -> Result<()> {
     config.open_browser = a.open;
     config.initial_tf = a.tf.as_deref().map(runcast::transfer::load).transpose()?;
     config.limits.max_side = a.max_size.clamp(16, runcast::camera::MAX_IMAGE_SIDE);
+    // A page's first view must be one it may ask for.
+    config.settings.width = config.settings.width.min(config.limits.max_side);
+    config.settings.height = config.settings.height.min(config.limits.max_side);
     config.limits.max_cache_bytes = a.max_cache_mib.saturating_mul(1 << 20);
     config.limits.max_total_cache_bytes = config
         .limits

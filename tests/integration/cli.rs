@@ -407,6 +407,21 @@ fn options_that_do_not_apply_are_refused() {
         &["info", named.to_str().unwrap(), "--header-bytes", "4"],
         "raw layout",
     );
+    // Options that would do nothing here.
+    let r = |extra: &[&str], needle: &str| {
+        let mut a = vec!["render", "phantom:shepp-logan:8", "--size", "8", "-o", png];
+        a.extend(extra);
+        fails_cleanly(&a, needle);
+    };
+    r(&["--threshold", "5"], "run image option");
+    r(&["--smooth", "median3"], "run image option");
+    r(&["--ambient", "0.5"], "add --shade");
+    r(&["--light", "1,0,0"], "add --shade");
+    r(&["--strategy", "exact", "--lazy-shading"], "add --shade");
+    r(
+        &["--strategy", "exact", "--shade-threshold", "0.2"],
+        "add --shade",
+    );
     // The volume options are the same in every command.
     let raw = tmp("view-raw.bin");
     std::fs::write(&raw, [0u8; 7]).unwrap();
@@ -438,6 +453,21 @@ fn values_out_of_range_are_clear_errors() {
         "no parameters",
     );
     r(&["--up=3e38,3e38,0", "--azimuth", "nan"], "azimuth");
+    // Negative numbers reach the range checks.
+    r(&["--zoom", "-1"], "zoom -1");
+    r(&["--ert", "-1"], "early termination");
+    r(&["--step", "-1"], "step -1");
+    r(&["--shade", "--ambient", "-1"], "shading coefficients");
+    r(
+        &[
+            "--strategy",
+            "exact",
+            "--shade",
+            "--shade-threshold",
+            "-0.1",
+        ],
+        "shade threshold",
+    );
     let tf = tmp("far-points.json");
     std::fs::write(&tf, r#"{"opacity":[[1e308,0.5],[-1e308,1]]}"#).unwrap();
     r(&["--tf", tf.to_str().unwrap()], "beyond");
@@ -462,4 +492,28 @@ fn a_direction_of_huge_components_is_still_a_direction() {
         assert!(ok, "{err}");
     }
     assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+}
+
+#[test]
+fn view_starts_under_a_small_size_limit() {
+    use std::io::BufRead;
+    // The first view (512²) is brought within --max-size instead of refused.
+    let mut child = Command::new(env!("CARGO_BIN_EXE_runcast"))
+        .args(["view", "phantom:shepp-logan:8", "--max-size", "64"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("run runcast");
+    let out = child.stdout.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(out).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    let line = rx.recv_timeout(std::time::Duration::from_secs(60));
+    let _ = child.kill();
+    let _ = child.wait();
+    let line = line.expect("runcast view printed nothing");
+    assert!(line.contains("http://127.0.0.1:"), "{line}");
 }

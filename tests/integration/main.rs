@@ -2,6 +2,7 @@
 //! Tests that need `../shared/data` skip with a message where it is absent.
 
 mod cli;
+mod docs;
 mod fuzz_regressions;
 mod golden;
 mod malformed;

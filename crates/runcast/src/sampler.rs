@@ -55,10 +55,19 @@ impl<'a> Sampler<'a> {
         // ends.
         let diagonal = vol.extent().iter().map(|e| e * e).sum::<f32>().sqrt();
         if diagonal / step > MAX_RAY_SAMPLES {
+            // A larger step helps only if one within the step's range is enough.
+            let fix = if diagonal / (min_sp * 64.0) <= MAX_RAY_SAMPLES {
+                format!(
+                    "give the spacing with --spacing, or a step of at least {}",
+                    diagonal / MAX_RAY_SAMPLES
+                )
+            } else {
+                "give the spacing with --spacing (no step is large enough)".to_string()
+            };
             return Err(Error::Invalid(format!(
                 "rays through this volume would take up to {:.0} samples at step {step} (at most \
                  {MAX_RAY_SAMPLES}): its spacing {sp:?} makes it {:.0} steps of the smallest \
-                 side across; give the spacing with --spacing, or a larger --step",
+                 side across; {fix}",
                 diagonal / step,
                 diagonal / min_sp
             )));
@@ -509,7 +518,12 @@ mod tests {
     fn rays_of_millions_of_samples_are_refused() {
         let vol = Volume::new([8; 3], [1e-6, 1.0, 1.0], Scalars::U8(vec![0; 512])).unwrap();
         let e = Sampler::new(&vol, None).err().unwrap().to_string();
-        assert!(e.contains("--spacing"), "{e}");
+        assert!(e.contains("--spacing") && e.contains("no step"), "{e}");
+        // Where a step within its range would do, the message names the smallest.
+        let near = Volume::new([64; 3], [1e-4, 1.0, 1.0], Scalars::U8(vec![0; 1 << 18])).unwrap();
+        let e = Sampler::new(&near, None).err().unwrap().to_string();
+        let least: f32 = e.rsplit("at least ").next().unwrap().parse().unwrap();
+        assert!(Sampler::new(&near, Some(least * 1.001)).is_ok(), "{e}");
         // The same file with its spacing given, and a thin slice in millimetres.
         let ok = vol.with_spacing([1.0; 3]).unwrap();
         assert!(Sampler::new(&ok, None).is_ok());

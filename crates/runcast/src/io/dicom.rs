@@ -166,11 +166,14 @@ fn read_series(
             .filter(|&(i, _)| i != group)
             .map(|(_, g)| g.len())
             .sum::<usize>();
+    let n = groups.len();
     let slices = groups.swap_remove(group);
     let broken = first_problem.filter(|_| broken > 0).map(|first| {
         format!("{broken} DICOM file(s) could not be read and were left out (first: {first})")
     });
-    build(slices, skipped, broken, max_voxels)
+    // The number the series option takes, which is not the file's own series number.
+    Ok(build(slices, skipped, broken, max_voxels)?
+        .with_metadata("series", format!("{} of {n} in the folder", group + 1)))
 }
 
 fn describe_series(g: &[Slice]) -> String {
@@ -828,7 +831,7 @@ fn build(
         vol = vol.with_metadata("series description", d.clone());
     }
     if let Some(n) = first.series_number {
-        vol = vol.with_metadata("series number", n.to_string());
+        vol = vol.with_metadata("DICOM series number", n.to_string());
     }
     vol = vol.with_metadata("images", slices.len().to_string());
     if rescaled {
@@ -1237,6 +1240,15 @@ pub(crate) mod tests {
         let v = read_dicom(&d, Some(2), 1000).unwrap();
         assert_eq!(v.dims(), [3, 2, 1]);
         assert!(!v.hounsfield);
+        // `info` says which to pass to the series option, beside the file's own number.
+        let meta = |k: &str| {
+            v.metadata
+                .iter()
+                .find(|(m, _)| m == k)
+                .map(|(_, x)| x.clone())
+        };
+        assert_eq!(meta("series").as_deref(), Some("2 of 2 in the folder"));
+        assert_eq!(meta("DICOM series number").as_deref(), Some("7"));
         let v = read_dicom(&d, Some(1), 1000).unwrap();
         assert_eq!(v.dims(), [3, 2, 2]);
         let e = read_dicom(&d, Some(3), 1000).unwrap_err().to_string();
