@@ -306,8 +306,10 @@ mod tests {
     #[test]
     fn a_named_pipe_is_refused_not_waited_on() {
         let p = tmp("pipe.nrrd");
+        let raw = tmp("pipe_2x2x2_uint8.raw");
         if !std::process::Command::new("mkfifo")
             .arg(&*p)
+            .arg(&*raw)
             .status()
             .is_ok_and(|s| s.success())
         {
@@ -317,17 +319,19 @@ mod tests {
         // Nothing ever writes to the pipe: opening it to read would wait for good, so the
         // reads run on a thread and the test fails on a timeout instead of hanging.
         let (tx, rx) = std::sync::mpsc::channel();
-        let path = p.to_path_buf();
+        let (path, raw_path) = (p.to_path_buf(), raw.to_path_buf());
         std::thread::spawn(move || {
             let a = open(path.to_str().unwrap(), &ReadOptions::default()).map(|_| ());
             let b = read_text(&path, 100).map(|_| ());
-            let _ = tx.send((a.unwrap_err().to_string(), b.unwrap_err().to_string()));
+            let c = open(raw_path.to_str().unwrap(), &ReadOptions::default()).map(|_| ());
+            let _ = tx.send([a, b, c].map(|r| r.unwrap_err().to_string()));
         });
-        let (a, b) = rx
+        let msgs = rx
             .recv_timeout(std::time::Duration::from_secs(20))
             .expect("reading a named pipe waited");
-        assert!(a.contains("named pipe"), "{a}");
-        assert!(b.contains("named pipe"), "{b}");
+        for m in msgs {
+            assert!(m.contains("named pipe"), "{m}");
+        }
     }
 
     fn open_bytes(name: &str, bytes: &[u8]) -> Result<Volume> {

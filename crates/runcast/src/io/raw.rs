@@ -46,7 +46,9 @@ pub fn read_raw(path: &Path, spec: Option<&RawSpec>, max_voxels: u64) -> Result<
     };
     let n = check_voxels(spec.dims, max_voxels)?;
     let need = n as u64 * spec.scalar_type.size() as u64;
-    let len = std::fs::metadata(path)
+    // Opened first, so that a named pipe is refused as one rather than as a file too short.
+    let len = super::open_file(path)
+        .and_then(|f| f.metadata())
         .map_err(|e| Error::io(path, e))?
         .len();
     if need.checked_add(spec.header_bytes) != Some(len) {
