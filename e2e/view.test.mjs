@@ -351,6 +351,128 @@ test('Flip view turns the image upside down, and back', async () => {
   assert.deepEqual(await page.evaluate(() => window.runcast.errors), []);
 });
 
+test('the frame stays square and the page fits in narrow windows', async () => {
+  await settled(page);
+  try {
+    for (const [w, h] of [[1024, 768], [800, 600], [600, 900]]) {
+      await page.setViewportSize({ width: w, height: h });
+      await page.waitForTimeout(100);
+      const box = await page.locator('#frame').boundingBox();
+      assert.ok(Math.abs(box.width - box.height) <= 1, `${w}x${h}: the frame is ${box.width}x${box.height}`);
+      assert.ok(box.width >= 200, `${w}x${h}: the frame is only ${box.width} px wide`);
+      const wide = await page.evaluate(() => document.documentElement.scrollWidth);
+      assert.ok(wide <= w, `${w}x${h}: the page is ${wide} px wide`);
+    }
+    await page.screenshot({ path: path.join(artifacts, 'narrow.png') });
+  } finally {
+    await page.setViewportSize({ width: 1400, height: 860 });
+  }
+});
+
+test('keys act only on the point under the pointer after an undo moves it away', async () => {
+  await settled(page);
+  const n = (await pointPos(page, 0)).n;
+  const p = await pointPos(page, n - 1);
+  await page.mouse.move(p.x, p.y);
+  await page.mouse.down();
+  for (let k = 1; k <= 6; k++) await page.mouse.move(p.x - 10 * k, p.y + 10 * k);
+  await page.mouse.up();
+  await settled(page);
+  await page.waitForTimeout(700); // the drag's step ends
+  // Undo puts the point back, away from the pointer, which has not moved.
+  await page.keyboard.press('Control+Z');
+  await settled(page);
+  const tf = await page.evaluate(() => JSON.stringify(window.runcast.forWire()));
+  await page.keyboard.press('Delete');
+  await page.keyboard.press('ArrowUp');
+  await page.waitForTimeout(300);
+  assert.equal(await page.evaluate(() => JSON.stringify(window.runcast.forWire())), tf,
+    'a key changed a point the pointer is not over');
+  await page.mouse.move(5, 5);
+});
+
+test('undo and Delete act on TF B after an edit of B, and leave A alone', async () => {
+  await settled(page);
+  await page.evaluate(() => { document.getElementById('tf2box').open = true; });
+  const a = await page.evaluate(() => JSON.stringify(window.runcast.tf));
+  const b0 = await page.evaluate(() => JSON.stringify(window.runcast.tf2));
+  const nB = await page.evaluate(() => window.runcast.tf2.opacity.length);
+  // Delete over a point of B, then undo.
+  const q = await page.evaluate(() => {
+    const e = window.runcast.editor2;
+    const r = e.cv.getBoundingClientRect();
+    const i = e.tf.opacity.length - 1, p = e.tf.opacity[i];
+    return { x: r.left + e.xToPx(p[0], r.width), y: r.top + e.aToY(p[1], r.height) };
+  });
+  await page.mouse.move(q.x, q.y);
+  await page.keyboard.press('Delete');
+  await settled(page);
+  assert.equal(await page.evaluate(() => window.runcast.tf2.opacity.length), nB - 1, 'Delete over B removed nothing');
+  await page.mouse.move(5, 5);
+  await page.keyboard.press('Control+Z');
+  await settled(page);
+  assert.equal(await page.evaluate(() => JSON.stringify(window.runcast.tf2)), b0, 'undo did not bring B back');
+  assert.equal(await page.evaluate(() => JSON.stringify(window.runcast.tf)), a, 'undo changed A');
+  // A copy of A into B is a step of B's too.
+  await page.click('#copyab');
+  await settled(page);
+  await page.keyboard.press('Control+Z');
+  await settled(page);
+  assert.equal(await page.evaluate(() => JSON.stringify(window.runcast.tf2)), b0, 'undo did not take back the copy');
+});
+
+test('a loaded TF brings back its light, and the view survives a reload', async () => {
+  await settled(page);
+  await page.selectOption('select[name=mode]', 'shaded');
+  await page.uncheck('input[name=headlight]');
+  await page.fill('input[name=light]', '1,0,0');
+  await page.locator('input[name=light]').dispatchEvent('change');
+  await settled(page);
+  const [download] = await Promise.all([page.waitForEvent('download'), page.click('#save')]);
+  const file = path.join(artifacts, 'lit-tf.json');
+  await download.saveAs(file);
+  await page.check('input[name=headlight]');
+  await settled(page);
+  const [chooser] = await Promise.all([page.waitForEvent('filechooser'), page.click('#load')]);
+  await chooser.setFiles(file);
+  await page.waitForFunction(() => window.runcast.settings && window.runcast.settings.light, null, { timeout: 30000 });
+  await settled(page);
+  assert.deepEqual(await page.evaluate(() => window.runcast.settings.light), [1, 0, 0]);
+  await page.selectOption('select[name=mode]', 'dvr');
+  // Orbit and flip, then reload: the same view comes back.
+  await page.evaluate(() => { Object.assign(window.runcast.camera, { azimuth: 40, elevation: 20, zoom: 1.5 }); });
+  await page.click('#flipview');
+  await settled(page);
+  const cam = await page.evaluate(() => window.runcast.camera);
+  const shown = await frameDigest(page);
+  await page.waitForTimeout(400); // stored
+  await page.reload();
+  await settled(page);
+  assert.deepEqual(await page.evaluate(() => window.runcast.camera), cam, 'the reload lost the view');
+  assert.equal((await frameDigest(page)).hash, shown.hash, 'the reloaded view shows another image');
+  assert.deepEqual(await page.evaluate(() => window.runcast.imported.map((t) => t.name)), ['Test-Slicer'],
+    'the reload lost the imported presets');
+});
+
+test('Add range splits the last range instead of adding an empty one', async () => {
+  await settled(page);
+  await page.selectOption('select[name=mode]', 'two-level');
+  await settled(page);
+  const before = await page.evaluate(() => window.runcast.settings.levels);
+  await page.click('#addlevel');
+  await settled(page);
+  const after = await page.evaluate(() => window.runcast.settings.levels);
+  assert.equal(after.length, before.length + 1);
+  const last = before[before.length - 1];
+  const [x, y] = after.slice(-2);
+  assert.equal(x.min, last.min);
+  assert.equal(y.max, last.max);
+  assert.ok(x.max === y.min && y.min > last.min && y.min < last.max, JSON.stringify(after));
+  await page.selectOption('select[name=mode]', 'dvr');
+  await settled(page);
+  assert.deepEqual(await page.evaluate(() => window.runcast.errors), []);
+});
+
 test('median input-to-frame latency over 50 edits at 512x512 on the CT head', async (t) => {
   const ct = path.resolve(root, '../shared/data/cthead.nhdr');
   if (!fs.existsSync(ct)) { t.skip(`${ct} not found`); return; }

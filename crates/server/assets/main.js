@@ -17,8 +17,8 @@ const sentAt = new Map(); // version -> input time (performance.now clock)
 let ws = null;
 let storeKey = 'runcast.tf';
 
-const editor = new TFEditor($('tf'), $('colors'), $('picker'), (t) => { edited(); sendTF(t); persist(); });
-const editor2 = new TFEditor($('tf2'), $('colors2'), $('picker2'), (t) => { sendTF2(t); persist(); });
+const editor = new TFEditor($('tf'), $('colors'), $('picker'), (t) => { edited(histA); sendTF(t); persist(); });
+const editor2 = new TFEditor($('tf2'), $('colors2'), $('picker2'), (t) => { edited(histB); sendTF2(t); persist(); });
 state.editor = editor;
 state.editor2 = editor2;
 state.forWire = () => forWire(state.tf);
@@ -81,6 +81,7 @@ function sendTF(t) { sendEdit('tf', t); }
 function sendTF2(t) { sendEdit('tf2', t); }
 
 let persistTimer = 0;
+const MAX_IMPORTED = 256;
 function persist() {
   clearTimeout(persistTimer);
   persistTimer = setTimeout(flushPersist, 200);
@@ -90,13 +91,20 @@ function flushPersist() {
   if (!persistTimer) return;
   clearTimeout(persistTimer);
   persistTimer = 0;
-  store(storeKey, { tf: state.tf, tf2: state.tf2, settings: state.settings });
+  store(storeKey, {
+    tf: state.tf, tf2: state.tf2, settings: state.settings, camera: state.camera,
+    imported: state.imported.slice(-MAX_IMPORTED),
+  });
 }
 window.addEventListener('pagehide', flushPersist);
 document.addEventListener('visibilitychange', () => { if (document.visibilityState === 'hidden') flushPersist(); });
 
 // Settings --------------------------------------------------------------------------------------
+// What readSettings found wrong in the fields, reported by sendSettings once (not again with
+// every other change while the field stays wrong), and taken off the status line when mended.
+let problems = [], reported = [];
 function readSettings() {
+  problems = [];
   const f = $('settings').elements;
   const num = (n, d) => { const v = parseFloat(f[n].value); return Number.isFinite(v) ? v : d; };
   const d = state.hello.settings;
@@ -118,18 +126,18 @@ function readSettings() {
     else {
       light = prev.light || null;
       f.light.setCustomValidity('three numbers x,y,z, not all zero');
-      log('light x,y,z needs three numbers, not all zero; the last light is kept', true);
+      problems.push('light x,y,z needs three numbers, not all zero; the last light is kept');
     }
   }
   const threshold = clamped('error_threshold', 0, 64, d.error_threshold);
   const weight = f.merge_weight.value.trim();
   const mergeWeight = optNum(weight, (w) => w >= 0 && w <= 1);
   if (weight !== '' && mergeWeight === null) {
-    log('merge weight must be within 0..1 (blank adds the two images); the images are added', true);
+    problems.push('merge weight must be within 0..1 (blank adds the two images); the images are added');
     f.merge_weight.value = '';
   }
   if (f.win_width.value.trim() !== '' && optNum(f.win_width.value, (x) => x > 0) === null) {
-    log('window width must be positive; the whole value range is shown', true);
+    problems.push('window width must be positive; the whole value range is shown');
     f.win_width.value = '';
   }
   return {
@@ -194,15 +202,37 @@ function writeLevels(levels) {
   $('levels').replaceChildren();
   for (const l of levels || []) addLevelRow(l);
 }
+// A new range splits the last one in two, so that it covers values the data has (the last
+// range usually reaches the top of the data: a range above it would hold nothing).
 $('addlevel').addEventListener('click', () => {
   const [lo, hi] = state.hello.volume.value_range;
-  const prev = readLevels();
-  const from = prev.length ? prev[prev.length - 1].max : lo + 0.3 * (hi - lo);
-  addLevelRow({ min: from, max: hi, mode: prev.length ? 'mip' : 'xray' });
+  const rows = $('levels').querySelectorAll('.level');
+  const last = rows[rows.length - 1];
+  const a = last ? optNum(last.querySelector('.lmin').value) : null;
+  const b = last ? optNum(last.querySelector('.lmax').value) : null;
+  if (a !== null && b !== null && b > a) {
+    const mid = +(a + (b - a) / 2).toPrecision(6);
+    last.querySelector('.lmax').value = String(mid);
+    const mode = last.querySelector('.lmode').value;
+    const other = LOCAL_MODES[(LOCAL_MODES.indexOf(mode) + 1) % LOCAL_MODES.length];
+    addLevelRow({ min: mid, max: b, mode: other });
+  } else {
+    addLevelRow({ min: lo + 0.3 * (hi - lo), max: hi, mode: 'xray' });
+  }
   sendSettings();
 });
+// Modes that do not use the TF as DVR does say so by the TF's plots.
+const TF_NOTES = {
+  average: 'average: the mean value along each ray through the grey window (Rendering); the TF is not used',
+  minip: 'MinIP: the TF colour of the smallest value along each ray, where the TF gives it any opacity (attenuated: weighted by it); around a scan that value is air, which most TFs leave transparent',
+  mip: 'MIP: the TF colour of the largest value along each ray, where the TF gives it any opacity (attenuated: weighted by it)',
+};
 function showModeOptions() {
   const m = $('settings').elements.mode.value;
+  const note = TF_NOTES[m];
+  $('tfunused').textContent = note || '';
+  $('tfunused').classList.toggle('hidden', !note);
+  $('tf').classList.toggle('unused', m === 'average');
   for (const el of document.querySelectorAll('.mode-opt')) el.classList.toggle('hidden', !el.dataset.modes.split(' ').includes(m));
   if (m === 'merge' || m === 'intermix') $('tf2box').open = true;
 }
@@ -228,7 +258,9 @@ function writeSettings(s) {
   showModeOptions();
 }
 
-function sendSettings(t) {
+// `remember`: false when the page only brings the server to what it restored, so that opening or
+// reloading a tab does not make its state the latest of the volume's (which a new tab starts from).
+function sendSettings(t, remember = true) {
   const f = $('settings').elements;
   // Two-level without ranges is plain DVR: start from a useful pair (low values X-ray, high MIP).
   if (f.mode.value === 'two-level' && !$('levels').querySelector('.level')) {
@@ -238,10 +270,15 @@ function sendSettings(t) {
   }
   showModeOptions();
   state.settings = readSettings();
+  for (const p of problems) if (!reported.includes(p)) log(p, true);
+  if (reported.includes($('st-error').textContent) && !problems.includes($('st-error').textContent)) {
+    $('st-error').textContent = '';
+  }
+  reported = problems;
   const c = $('frame');
   if (c.width !== state.settings.width) { c.width = state.settings.width; c.height = state.settings.height; }
   send({ type: 'settings', version: next(), ...state.settings }, t);
-  persist();
+  if (remember) persist();
 }
 
 $('settings').addEventListener('change', (e) => sendSettings(e.timeStamp));
@@ -266,10 +303,13 @@ function fillPresets() {
 }
 
 function applyTF2(tf, t) {
+  newStep(histB);
   state.tf2 = toDataUnits(tf, state.hello.volume);
   editor2.setTF(state.tf2);
   sendTF2(t);
   persist();
+  settleHistory(histB);
+  showHistory();
 }
 $('presets2').addEventListener('change', (e) => {
   const v = e.target.value;
@@ -280,57 +320,92 @@ $('presets2').addEventListener('change', (e) => {
 });
 $('copyab').addEventListener('click', (e) => applyTF2(clone(state.tf), e.timeStamp));
 
-// Undo and redo of TF A --------------------------------------------------------------------------
+// Undo and redo, one history per TF ----------------------------------------------------------
 // A step is one gesture: from a press on the TF's plots to its release (a click, a drag), or
-// edits without a press (the colour picker) until GESTURE_MS pass without one. `stable` is the TF
-// as the last step left it: what the next step is undone to.
+// edits without a press (the colour picker) until GESTURE_MS pass without one. `stable` is the
+// TF as the last step left it, with the shading coefficients then set (a preset sets them):
+// what the next step is undone to. Undo and redo act on the TF edited last.
 const GESTURE_MS = 600;
-const tfHistory = { past: [], future: [], stable: null, open: false, pressed: false, timer: 0 };
-function edited() {
-  if (!tfHistory.open && tfHistory.stable) {
-    tfHistory.past.push(tfHistory.stable);
-    if (tfHistory.past.length > 200) tfHistory.past.shift();
-    tfHistory.future = [];
+function makeHistory(which, ed) {
+  return { which, ed, past: [], future: [], stable: null, open: false, pressed: false, timer: 0 };
+}
+const histA = makeHistory('tf', editor), histB = makeHistory('tf2', editor2);
+let activeHist = histA;
+const tfOf = (h) => (h.which === 'tf' ? state.tf : state.tf2);
+function coefficients() {
+  const s = state.settings;
+  return s ? { ambient: s.ambient, diffuse: s.diffuse, specular: s.specular, shininess: s.shininess, light: s.light } : null;
+}
+const snapshot = (h) => ({ tf: clone(tfOf(h)), coef: coefficients() });
+function edited(h) {
+  activeHist = h;
+  if (!h.open && h.stable) {
+    h.past.push(h.stable);
+    if (h.past.length > 200) h.past.shift();
+    h.future = [];
   }
-  tfHistory.open = true;
-  clearTimeout(tfHistory.timer);
-  if (!tfHistory.pressed) tfHistory.timer = setTimeout(settleHistory, GESTURE_MS);
+  h.open = true;
+  clearTimeout(h.timer);
+  if (!h.pressed) h.timer = setTimeout(() => settleHistory(h), GESTURE_MS);
   showHistory();
 }
-function settleHistory() {
-  clearTimeout(tfHistory.timer);
-  tfHistory.open = false;
-  tfHistory.stable = clone(state.tf);
+function settleHistory(h = histA) {
+  clearTimeout(h.timer);
+  h.open = false;
+  if (tfOf(h)) h.stable = snapshot(h);
 }
-for (const id of ['tf', 'colors']) {
-  // Capturing, so that the step starts before the editor handles the press.
-  $(id).addEventListener('pointerdown', () => { settleHistory(); tfHistory.pressed = true; }, { capture: true });
-  const release = () => { tfHistory.pressed = false; settleHistory(); };
-  $(id).addEventListener('pointerup', release);
-  $(id).addEventListener('pointercancel', release);
+// A whole new TF (a preset, a file, a copy) is a step of its own.
+function newStep(h) {
+  activeHist = h;
+  if (!tfOf(h)) return;
+  settleHistory(h);
+  h.past.push(h.stable);
+  h.future = [];
+}
+for (const h of [histA, histB]) {
+  for (const c of [h.ed.cv, h.ed.cc]) {
+    // Capturing, so that the step starts before the editor handles the press.
+    c.addEventListener('pointerdown', () => { settleHistory(h); h.pressed = true; activeHist = h; }, { capture: true });
+    const release = () => { h.pressed = false; settleHistory(h); };
+    c.addEventListener('pointerup', release);
+    c.addEventListener('pointercancel', release);
+  }
 }
 function showHistory() {
-  $('undo').disabled = tfHistory.past.length === 0;
-  $('redo').disabled = tfHistory.future.length === 0;
+  const t = activeHist === histA ? 'TF A' : 'TF B';
+  $('undo').disabled = activeHist.past.length === 0;
+  $('redo').disabled = activeHist.future.length === 0;
+  $('undo').title = `Undo the last edit of ${t} (Ctrl+Z)`;
+  $('redo').title = `Redo on ${t} (Ctrl+Shift+Z or Ctrl+Y)`;
 }
-function step(from, to) {
+function step(h, from, to) {
   // Not in the middle of a drag: its point may not be in the TF it would step to.
-  if (editor.drag) return;
-  settleHistory();
-  const tf = from.pop();
-  if (!tf) return;
-  to.push(clone(state.tf));
-  state.tf = tf;
-  editor.setTF(state.tf);
-  sendTF();
+  if (h.ed.drag) return;
+  settleHistory(h);
+  const s = from.pop();
+  if (!s) return;
+  to.push(snapshot(h));
+  const tf = clone(s.tf);
+  if (h.which === 'tf') state.tf = tf; else state.tf2 = tf;
+  h.ed.setTF(tf);
+  sendEdit(h.which);
+  // The coefficients a preset set come back with the TF before it.
+  const c = coefficients();
+  if (s.coef && c && JSON.stringify(s.coef) !== JSON.stringify(c)) writeCoefficients(s.coef);
   persist();
-  tfHistory.stable = clone(state.tf);
+  h.stable = snapshot(h);
   showHistory();
 }
-const undo = () => step(tfHistory.past, tfHistory.future);
-const redo = () => step(tfHistory.future, tfHistory.past);
+const undo = () => step(activeHist, activeHist.past, activeHist.future);
+const redo = () => step(activeHist, activeHist.future, activeHist.past);
 $('undo').addEventListener('click', undo);
 $('redo').addEventListener('click', redo);
+// The editor the keys act on: the one under the pointer, else the one focused.
+function keyEditor() {
+  for (const ed of [editor, editor2]) if (ed.pointer) return ed;
+  for (const ed of [editor, editor2]) if (document.activeElement === ed.cv) return ed;
+  return null;
+}
 document.addEventListener('keydown', (e) => {
   // Fields that edit text keep their own keys; a menu or a checkbox does not.
   const t = e.target;
@@ -338,41 +413,61 @@ document.addEventListener('keydown', (e) => {
     || (t instanceof HTMLInputElement && !['checkbox', 'radio', 'button', 'color', 'file'].includes(t.type));
   if (typing) return;
   const mod = e.ctrlKey || e.metaKey;
-  if (mod && e.key.toLowerCase() === 'z') { e.preventDefault(); (e.shiftKey ? redo : undo)(); }
-  else if (mod && e.key.toLowerCase() === 'y') { e.preventDefault(); redo(); }
-  else if ((e.key === 'Delete' || e.key === 'Backspace') && editor.hover >= 0) {
+  if (mod && e.key.toLowerCase() === 'z') { e.preventDefault(); (e.shiftKey ? redo : undo)(); return; }
+  if (mod && e.key.toLowerCase() === 'y') { e.preventDefault(); redo(); return; }
+  const ed = keyEditor();
+  if (!ed || mod) return;
+  if ((e.key === '[' || e.key === ']') && document.activeElement === ed.cv) {
     e.preventDefault();
-    editor.removeOpacity(editor.hover, e);
-  } else if (e.key.startsWith('Arrow') && editor.hover >= 0 && !editor.drag) {
-    // Arrows nudge the point under the pointer: a hundredth of the window or of the opacity
-    // (Shift: a thousandth).
+    ed.select(e.key === ']' ? 1 : -1);
+    return;
+  }
+  const i = ed.keyTarget();
+  if (i < 0) return;
+  if (e.key === 'Delete' || e.key === 'Backspace') {
+    e.preventDefault();
+    ed.removeOpacity(i, e);
+  } else if (e.key.startsWith('Arrow') && !ed.drag) {
+    // Arrows nudge the point: a hundredth of the window or of the opacity (Shift: a thousandth).
     e.preventDefault();
     const f = e.shiftKey ? 0.001 : 0.01;
     const dx = { ArrowLeft: -1, ArrowRight: 1 }[e.key] || 0, dy = { ArrowDown: -1, ArrowUp: 1 }[e.key] || 0;
-    editor.nudge(editor.hover, dx * f * (editor.view[1] - editor.view[0]), dy * f, e);
+    ed.nudge(i, dx * f * (ed.view[1] - ed.view[0]), dy * f, e);
   }
 });
 
+function writeCoefficients(c) {
+  const f = $('settings').elements;
+  f.ambient.value = r3(c.ambient); f.diffuse.value = r3(c.diffuse);
+  f.specular.value = r3(c.specular); f.shininess.value = r3(c.shininess);
+  f.headlight.checked = !c.light;
+  if (c.light) f.light.value = c.light.join(',');
+  sendSettings();
+}
+
 function applyTF(tf, t) {
-  // A whole new TF is a step of its own.
-  if (state.tf) {
-    settleHistory();
-    tfHistory.past.push(tfHistory.stable);
-    tfHistory.future = [];
-  }
+  newStep(histA);
   state.tf = toDataUnits(tf, state.hello.volume);
-  // A preset's suggested shading fills the coefficients (mode stays the user's choice).
+  // A TF's shading fills the coefficients and the light (none: the headlight); the mode
+  // stays the user's choice.
   if (tf.shading) {
-    const f = $('settings').elements;
-    f.ambient.value = r3(tf.shading.ambient); f.diffuse.value = r3(tf.shading.diffuse);
-    f.specular.value = r3(tf.shading.specular); f.shininess.value = r3(tf.shading.shininess);
-    sendSettings(t);
+    const d = state.hello.settings, sh = tf.shading;
+    const pick = (k) => (Number.isFinite(sh[k]) ? sh[k] : d[k]);
+    writeCoefficients({
+      ambient: pick('ambient'), diffuse: pick('diffuse'), specular: pick('specular'),
+      shininess: pick('shininess'), light: Array.isArray(sh.light) ? sh.light : null,
+    });
   }
   editor.setTF(state.tf);
   sendTF(t);
   persist();
-  settleHistory();
+  settleHistory(histA);
   showHistory();
+  showTFName();
+}
+// The TF's name, where its preset menu resets to its prompt.
+function showTFName() {
+  $('tfname').textContent = state.tf && state.tf.name ? state.tf.name : '';
 }
 
 $('presets').addEventListener('change', (e) => {
@@ -464,8 +559,9 @@ $('colors').addEventListener('wheel', () => requestAnimationFrame(syncWindow));
 const frame = $('frame');
 let orbit = null;
 let wheelTimer = 0;
-function sendCamera(interactive, t) {
+function sendCamera(interactive, t, remember = true) {
   send({ type: 'camera', version: next(), camera: state.camera, interactive }, t);
+  if (!interactive && remember) persist();
 }
 frame.addEventListener('pointerdown', (e) => {
   if (e.button !== 0) return;
@@ -488,8 +584,14 @@ const release = (e) => {
   if (moved) sendCamera(false, e.timeStamp);
 };
 // Some volumes store their first slice at the top (the UNC CT head): the same view, up reversed.
+// Reversing up alone would move the eye to the mirror of its place when the view is above or
+// beside the front (the orbit's reference turns with up); negating the azimuth and elevation
+// keeps it where it is, so the image turns by 180° whatever the orbit.
 $('flipview').addEventListener('click', (e) => {
-  state.camera.up = state.camera.up.map((c) => -c);
+  const c = state.camera;
+  c.up = c.up.map((x) => (x === 0 ? 0 : -x));
+  c.azimuth = c.azimuth === 0 ? 0 : -c.azimuth;
+  c.elevation = c.elevation === 0 ? 0 : -c.elevation;
   sendCamera(false, e.timeStamp);
 });
 frame.addEventListener('pointerup', release);
@@ -605,7 +707,9 @@ function onText(m) {
       pendingImport = null;
       if (!imp.load) {
         state.imported.push(...tfs);
+        state.imported = state.imported.slice(-MAX_IMPORTED);
         fillPresets();
+        persist();
         log(`imported ${tfs.length} transfer function${tfs.length === 1 ? '' : 's'} from ${imp.name}`);
       } else {
         log(`loaded ${imp.name}`);
@@ -636,19 +740,36 @@ function onHello(h) {
   syncWindow();
   fillPresets();
   const saved = load(storeKey);
+  const isTF = (t) => t && typeof t === 'object' && Array.isArray(t.opacity);
+  if (saved && Array.isArray(saved.imported)) {
+    state.imported = saved.imported.filter(isTF).slice(-MAX_IMPORTED);
+    fillPresets();
+  }
+  // The view as the page left it (orbit, zoom, Flip), field by field over the server's.
+  const cam = saved && saved.camera;
+  const restoredCamera = !!cam && typeof cam === 'object';
+  if (restoredCamera) {
+    for (const k of ['azimuth', 'elevation', 'zoom']) if (Number.isFinite(cam[k])) state.camera[k] = cam[k];
+    if (Array.isArray(cam.up) && cam.up.length === 3 && cam.up.every(Number.isFinite) && cam.up.some((x) => x !== 0)) {
+      state.camera.up = cam.up;
+    }
+  }
   writeSettings(saved && saved.settings ? { ...h.settings, ...saved.settings } : h.settings);
   state.settings = readSettings();
-  const tf = saved && saved.tf && Array.isArray(saved.tf.opacity) ? saved.tf : toDataUnits(h.tf, v);
+  const tf = isTF(saved && saved.tf) ? saved.tf : toDataUnits(h.tf, v);
   state.tf = toDataUnits(tf, v);
   editor.setTF(state.tf);
-  settleHistory();
-  showHistory();
-  const tf2 = saved && saved.tf2 && Array.isArray(saved.tf2.opacity) ? saved.tf2 : h.tf2;
+  showTFName();
+  const tf2 = isTF(saved && saved.tf2) ? saved.tf2 : h.tf2;
   state.tf2 = toDataUnits(tf2 || h.tf, v);
   editor2.setTF(state.tf2);
+  settleHistory(histA);
+  settleHistory(histB);
+  showHistory();
   // The server starts from its defaults; bring it to what this page shows.
   inflight = 0; dirty.clear();
-  sendSettings();
+  sendSettings(undefined, false);
+  if (restoredCamera) sendCamera(false, undefined, false);
   sendTF();
   sendTF2();
   log(saved ? 'restored the transfer function from the last session' : `started with ${h.tf.name || 'the default TF'}`);

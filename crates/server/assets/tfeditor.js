@@ -24,6 +24,12 @@ export class TFEditor {
     this.drag = null;
     this.hover = -1;
     this.cursor = null;
+    // The pointer over the opacity plot ([px, py, w, h], null when elsewhere), the point last
+    // pressed, added or nudged (the keyboard's, with the plot focused), and the point a run of
+    // arrow-key nudges moves until the pointer moves.
+    this.pointer = null;
+    this.selected = -1;
+    this.keyPoint = -1;
     this.huOffset = 0;
     this.bindOpacity();
     this.bindColor();
@@ -41,7 +47,35 @@ export class TFEditor {
     this.ct = !!vol.ct;
   }
 
-  setTF(tf) { this.tf = tf; this.draw(); }
+  // A TF from elsewhere (undo, a preset, a file): the points the keys and the highlight were on
+  // may be gone or moved, so the highlight is found again under the pointer.
+  setTF(tf) {
+    this.tf = tf;
+    this.selected = -1;
+    this.keyPoint = -1;
+    this.hover = this.pointer ? this.hitOpacity(...this.pointer) : -1;
+    this.draw();
+  }
+
+  // The opacity point the keys act on: the one being nudged while the pointer stays put, else
+  // the one under the pointer, else, with the plot focused by the keyboard, the selected one.
+  keyTarget() {
+    if (!this.tf) return -1;
+    const n = this.tf.opacity.length;
+    if (this.keyPoint >= 0 && this.keyPoint < n) return this.keyPoint;
+    if (this.pointer) return this.hitOpacity(...this.pointer);
+    if (document.activeElement === this.cv && this.selected < n) return this.selected;
+    return -1;
+  }
+
+  // Keyboard selection of the previous (-1) or next (+1) opacity point.
+  select(d) {
+    if (!this.tf) return;
+    const n = this.tf.opacity.length;
+    this.selected = this.selected < 0 ? (d > 0 ? 0 : n - 1) : Math.min(n - 1, Math.max(0, this.selected + d));
+    this.keyPoint = -1;
+    this.drawOpacity();
+  }
 
   // The data's range, out to the TF's own points (a preset's may lie past the data), so that
   // every point can be seen and dragged.
@@ -216,11 +250,13 @@ export class TFEditor {
       const X = this.xToPx(p[0], w), Y = this.aToY(p[1], h);
       if (X < PAD.l - HIT || X > w - PAD.r + HIT) return;
       ctx.beginPath();
-      ctx.arc(X, Y, i === this.hover || (this.drag && this.drag.kind === 'o' && this.drag.i === i) ? 6 : 4.5, 0, 2 * Math.PI);
+      const focused = i === this.selected && document.activeElement === this.cv;
+      const lit = i === this.hover || focused || (this.drag && this.drag.kind === 'o' && this.drag.i === i);
+      ctx.arc(X, Y, lit ? 6 : 4.5, 0, 2 * Math.PI);
       ctx.fillStyle = rgbToHex(interpColor(this.tf, p[0]));
       ctx.fill();
       ctx.lineWidth = 1.5;
-      ctx.strokeStyle = i === this.hover ? '#ffb347' : '#f4f6f9';
+      ctx.strokeStyle = i === this.hover || focused ? '#ffb347' : '#f4f6f9';
       ctx.stroke();
     });
     // Cursor read-out.
@@ -291,12 +327,14 @@ export class TFEditor {
       }
       if (i >= 0) {
         this.drag = { kind: 'o', i, moved: false };
+        this.selected = i;
       } else if (px >= PAD.l && px <= w - PAD.r && py >= PAD.t && py <= h - PAD.b) {
         // Click to add (in the plot, not its axis labels): the new point is dragged straight away.
         const p = [this.clampX(this.pxToX(px, w)), this.yToA(py, h)];
         this.tf.opacity.push(p);
         this.tf.opacity.sort((a, b) => a[0] - b[0]);
         this.drag = { kind: 'o', i: this.tf.opacity.indexOf(p), moved: true };
+        this.selected = this.drag.i;
         this.changed(e);
       }
     });
@@ -322,6 +360,8 @@ export class TFEditor {
       if (!this.tf) return;
       const [px, py, w, h] = this.pos(e, cv);
       this.cursor = [this.pxToX(px, w), this.yToA(py, h)];
+      this.pointer = [px, py, w, h];
+      this.keyPoint = -1;
       const d = this.drag;
       if (d && d.kind === 'pan') {
         const dx = (px - d.x0) / (d.w - PAD.l - PAD.r) * (d.view[1] - d.view[0]);
@@ -344,7 +384,11 @@ export class TFEditor {
     };
     cv.addEventListener('pointerup', end);
     cv.addEventListener('pointercancel', end);
-    cv.addEventListener('pointerleave', () => { this.cursor = null; this.hover = -1; this.drawOpacity(); });
+    cv.addEventListener('pointerleave', () => {
+      this.cursor = null; this.pointer = null; this.hover = -1; this.keyPoint = -1; this.drawOpacity();
+    });
+    cv.addEventListener('focus', () => this.drawOpacity());
+    cv.addEventListener('blur', () => this.drawOpacity());
     cv.addEventListener('dblclick', (e) => {
       const [px, py, w, h] = this.pos(e, cv);
       const i = this.hitOpacity(px, py, w, h);
@@ -368,6 +412,8 @@ export class TFEditor {
     const [a, b] = this.bounds();
     const lo = i > 0 ? o[i - 1][0] : a, hi = i < o.length - 1 ? o[i + 1][0] : b;
     o[i] = [Math.min(hi, Math.max(lo, p[0] + dx)), Math.min(1, Math.max(0, p[1] + da))];
+    this.keyPoint = i;
+    this.selected = i;
     this.changed(e);
   }
 
@@ -375,6 +421,8 @@ export class TFEditor {
     if (this.tf.opacity.length <= 1) return;
     this.tf.opacity.splice(i, 1);
     this.hover = -1;
+    this.keyPoint = -1;
+    this.selected = Math.min(i, this.tf.opacity.length - 1);
     this.changed(e);
   }
 
