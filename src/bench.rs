@@ -37,7 +37,7 @@ pub struct BenchArgs {
     #[arg(long)]
     pub unshaded_only: bool,
     /// Only these unshaded thresholds (comma separated).
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, value_delimiter = ',', value_parser = clap::value_parser!(u32).range(0..=65535))]
     pub thresholds: Option<Vec<u32>>,
     /// Write the numbers as JSON too.
     #[arg(long)]

@@ -60,7 +60,7 @@ pub struct ReadArgs {
     #[arg(long = "type")]
     pub scalar_type: Option<String>,
     /// Voxel spacing X,Y,Z (of a raw file, or replacing the file's own).
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     pub spacing: Option<Vec<f32>>,
     /// Raw files: byte order.
     #[arg(long, value_enum, default_value_t = EndianArg::Little)]
@@ -159,7 +159,7 @@ pub struct CameraArgs {
     #[arg(long, allow_negative_numbers = true)]
     pub perspective: Option<f32>,
     /// Up vector X,Y,Z (default 0,0,1; 0,0,-1 for volumes whose first slice is the top).
-    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     pub up: Option<Vec<f32>>,
 }
 
@@ -329,7 +329,7 @@ pub struct ShadeArgs {
     pub shininess: Option<f32>,
     /// Light direction X,Y,Z in camera space (x right, y up, z towards the viewer), with
     /// --shade.
-    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     pub light: Option<Vec<f32>>,
     /// Sampling step in world units, 0.05..64 times the smallest spacing (default: one voxel
     /// of the smallest spacing).
@@ -351,7 +351,7 @@ impl ShadeArgs {
             ("--light", self.light.is_some()),
         ];
         if let Some((flag, _)) = given.iter().find(|(_, g)| *g).filter(|_| !self.shade) {
-            bail!("{flag} sets shading, which is off: add --shade");
+            bail!("{flag} sets shading, which is off: add --shade (dvr, merge and intermix)");
         }
         let shading = self.shade.then(|| {
             let mut l = preset.cloned().unwrap_or_default();
@@ -401,7 +401,12 @@ pub struct RenderArgs {
     #[command(flatten)]
     pub shade: ShadeArgs,
     /// Background colour R,G,B in 0..1.
-    #[arg(long, value_delimiter = ',', default_value = "0,0,0")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "0,0,0",
+        allow_hyphen_values = true
+    )]
     pub background: Vec<f32>,
     /// Output PNG.
     #[arg(short, long)]
@@ -476,7 +481,7 @@ pub struct RunArgs {
     /// Density error threshold of the run codec, in TF-domain units, 0..=65535 (0 = lossless;
     /// default 0). This and the run options below need a run image: a --strategy other than
     /// direct, or a --mode other than dvr.
-    #[arg(long, value_parser = clap::value_parser!(u32).range(0..=65535))]
+    #[arg(long, value_parser = clap::value_parser!(u32).range(0..=65535), allow_negative_numbers = true)]
     pub threshold: Option<u32>,
     /// Run encoder: greedy (the paper's; default) or knots.
     #[arg(long, value_enum)]
@@ -523,6 +528,18 @@ impl RunArgs {
             lazy_shading: self.lazy_shading,
             ..Default::default()
         })
+    }
+
+    /// The first option given that the samples strategy does not use: it keeps every sample
+    /// as sampled (and smoothed), with exact shades.
+    fn unused_by_samples(&self) -> Option<&'static str> {
+        [
+            ("--threshold", self.threshold.is_some()),
+            ("--encoder", self.encoder.is_some()),
+            ("--shade-threshold", self.shade_threshold.is_some()),
+        ]
+        .into_iter()
+        .find_map(|(f, g)| g.then_some(f))
     }
 
     /// The first run option given, for a render that builds no run image.
@@ -613,7 +630,7 @@ pub struct ViewArgs {
     pub elevation: f32,
     /// Up vector X,Y,Z the view starts with (default 0,0,1; 0,0,-1 for volumes whose first
     /// slice is the top, such as the UNC CT head). The page's Flip button turns it over.
-    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     pub up: Option<Vec<f32>>,
 }
 
@@ -731,6 +748,12 @@ pub fn render(a: RenderArgs) -> Result<()> {
             mode.name()
         );
     }
+    if settings.shading.is_some() && !mode.uses_shading() {
+        bail!(
+            "--shade is for dvr, merge and intermix: --mode {} ignores shading",
+            mode.name()
+        );
+    }
     let start = Instant::now();
     let img = if mode != Mode::Dvr {
         let runs = build_runs(&vol, &cam, &a.runs.options(settings.clone())?)?;
@@ -743,6 +766,16 @@ pub fn render(a: RenderArgs) -> Result<()> {
         let mut r = ModeRenderer::new(runs);
         render_mode(&mut r, &lut, lut2.as_ref(), &mode)?
     } else if let Some(strategy) = a.strategy.cached() {
+        if let Some(flag) = a
+            .runs
+            .unused_by_samples()
+            .filter(|_| strategy == Strategy::Samples)
+        {
+            bail!(
+                "{flag} shapes the runs, and --strategy samples keeps every sample as sampled: \
+                 choose --strategy exact, table or decode"
+            );
+        }
         let runs = build_runs(&vol, &cam, &a.runs.options(settings.clone())?)?;
         let lut = Lut::new(&tf, &LutContext::new(&vol, runs.step_ratio));
         let mut engine = runcast::engine::Engine::new(runs);
@@ -766,7 +799,7 @@ pub fn render(a: RenderArgs) -> Result<()> {
         if let Some(flag) = a.runs.given() {
             bail!(
                 "{flag} is a run image option, and --strategy direct samples the volume: choose \
-                 --strategy exact, table, decode or samples"
+                 --strategy exact, table or decode"
             );
         }
         let r = DirectRenderer::new(&vol, &cam, &settings)?;

@@ -422,6 +422,11 @@ fn options_that_do_not_apply_are_refused() {
         &["--strategy", "exact", "--shade-threshold", "0.2"],
         "add --shade",
     );
+    r(
+        &["--strategy", "samples", "--threshold", "5"],
+        "keeps every sample",
+    );
+    r(&["--mode", "mip", "--shade"], "ignores shading");
     // The volume options are the same in every command.
     let raw = tmp("view-raw.bin");
     std::fs::write(&raw, [0u8; 7]).unwrap();
@@ -454,6 +459,8 @@ fn values_out_of_range_are_clear_errors() {
     );
     r(&["--up=3e38,3e38,0", "--azimuth", "nan"], "azimuth");
     // Negative numbers reach the range checks.
+    r(&["--background", "-1,0,0"], "--background");
+    r(&["--spacing", "-1,1,1"], "spacing");
     r(&["--zoom", "-1"], "zoom -1");
     r(&["--ert", "-1"], "early termination");
     r(&["--step", "-1"], "step -1");

@@ -174,6 +174,11 @@ impl Mode {
         }
     }
 
+    /// Does the mode light samples when the run image is shaded? The others ignore shading.
+    pub fn uses_shading(&self) -> bool {
+        matches!(self, Mode::Dvr | Mode::Merge { .. } | Mode::Intermix)
+    }
+
     /// Does the mode need a second transfer function?
     pub fn needs_two(&self) -> bool {
         matches!(self, Mode::Merge { .. } | Mode::Intermix)

@@ -57,10 +57,12 @@ impl<'a> Sampler<'a> {
         if diagonal / step > MAX_RAY_SAMPLES {
             // A larger step helps only if one within the step's range is enough.
             let fix = if diagonal / (min_sp * 64.0) <= MAX_RAY_SAMPLES {
-                format!(
-                    "give the spacing with --spacing, or a step of at least {}",
-                    diagonal / MAX_RAY_SAMPLES
-                )
+                // The quotient rounds: up to the first step this check accepts.
+                let mut least = (diagonal / MAX_RAY_SAMPLES).max(min_sp * 0.05);
+                while diagonal / least > MAX_RAY_SAMPLES {
+                    least = f32::from_bits(least.to_bits() + 1);
+                }
+                format!("give the spacing with --spacing, or a step of at least {least}")
             } else {
                 "give the spacing with --spacing (no step is large enough)".to_string()
             };
@@ -519,11 +521,19 @@ mod tests {
         let vol = Volume::new([8; 3], [1e-6, 1.0, 1.0], Scalars::U8(vec![0; 512])).unwrap();
         let e = Sampler::new(&vol, None).err().unwrap().to_string();
         assert!(e.contains("--spacing") && e.contains("no step"), "{e}");
-        // Where a step within its range would do, the message names the smallest.
-        let near = Volume::new([64; 3], [1e-4, 1.0, 1.0], Scalars::U8(vec![0; 1 << 18])).unwrap();
-        let e = Sampler::new(&near, None).err().unwrap().to_string();
-        let least: f32 = e.rsplit("at least ").next().unwrap().parse().unwrap();
-        assert!(Sampler::new(&near, Some(least * 1.001)).is_ok(), "{e}");
+        // Where a step within its range would do, the message names the smallest, exactly as
+        // printed (some quotients round to a step just short of it).
+        for k in 0..40 {
+            let sp = [
+                1e-4,
+                if k == 0 { 1.5 } else { 1.0 + 0.0137 * k as f32 },
+                1.5,
+            ];
+            let near = Volume::new([64; 3], sp, Scalars::U8(vec![0; 1 << 18])).unwrap();
+            let e = Sampler::new(&near, None).err().unwrap().to_string();
+            let least: f32 = e.rsplit("at least ").next().unwrap().parse().unwrap();
+            assert!(Sampler::new(&near, Some(least)).is_ok(), "{e}");
+        }
         // The same file with its spacing given, and a thin slice in millimetres.
         let ok = vol.with_spacing([1.0; 3]).unwrap();
         assert!(Sampler::new(&ok, None).is_ok());

@@ -306,6 +306,20 @@ struct Conn {
     close: tokio::sync::Notify,
 }
 
+/// A connection's place: its entry in the list and its permit, given up together (the entry
+/// first, in `drop`, then the permit with the fields).
+struct Place {
+    conns: Arc<Conns>,
+    conn: Arc<Conn>,
+    _permit: tokio::sync::OwnedSemaphorePermit,
+}
+
+impl Drop for Place {
+    fn drop(&mut self) {
+        self.conns.remove(&self.conn);
+    }
+}
+
 impl Conns {
     fn add(&self, now: u64) -> Arc<Conn> {
         let c = Arc::new(Conn {
@@ -375,14 +389,26 @@ async fn accept_loop(listener: tokio::net::TcpListener, router: Router, max: usi
         // Frames are written as soon as they are ready: no Nagle delay behind the last segment.
         let _ = tcp.set_nodelay(true);
         let me = conns.add(ms());
-        let seen = me.clone();
-        let svc = hyper_util::service::TowerToHyperService::new(router.clone().map_request(
-            move |r: axum::http::Request<hyper::body::Incoming>| {
-                seen.last.store(ms(), Ordering::Relaxed);
-                r.map(axum::body::Body::new)
-            },
-        ));
-        let conns = conns.clone();
+        let (seen, done) = (me.clone(), me.clone());
+        // A connection is busy from a request's head to its response.
+        let svc = hyper_util::service::TowerToHyperService::new(
+            router
+                .clone()
+                .map_request(move |r: axum::http::Request<hyper::body::Incoming>| {
+                    seen.last.store(ms(), Ordering::Relaxed);
+                    r.map(axum::body::Body::new)
+                })
+                .map_response(move |r| {
+                    done.last.store(ms(), Ordering::Relaxed);
+                    r
+                }),
+        );
+        // Leaves the list however the task ends, before its place is given back.
+        let place = Place {
+            conns: conns.clone(),
+            conn: me.clone(),
+            _permit: permit,
+        };
         tokio::spawn(async move {
             let mut b = hyper::server::conn::http1::Builder::new();
             b.timer(hyper_util::rt::TokioTimer::new())
@@ -393,8 +419,7 @@ async fn accept_loop(listener: tokio::net::TcpListener, router: Router, max: usi
                 _ = conn.with_upgrades() => {}
                 _ = me.close.notified() => {}
             }
-            conns.remove(&me);
-            drop(permit);
+            drop(place);
         });
     }
 }
