@@ -473,6 +473,119 @@ test('Add range splits the last range instead of adding an empty one', async () 
   assert.deepEqual(await page.evaluate(() => window.runcast.errors), []);
 });
 
+test('keys act on a clicked point only while the pointer is over it; Tab and ] select one', async () => {
+  await settled(page);
+  await page.selectOption('select[name=mode]', 'dvr');
+  const n = (await pointPos(page, 0)).n;
+  const p = await pointPos(page, n - 1);
+  await page.mouse.move(p.x, p.y);
+  await page.mouse.down();
+  await page.mouse.move(p.x - 4, p.y + 4);
+  await page.mouse.up();
+  await settled(page);
+  // The press focused the plot; away from it, the keys leave the TF alone.
+  const box = await page.locator('#frame').boundingBox();
+  await page.mouse.move(box.x + 10, box.y + 10);
+  const tf = await page.evaluate(() => JSON.stringify(window.runcast.forWire()));
+  await page.keyboard.press('ArrowDown');
+  await page.keyboard.press('Delete');
+  await page.waitForTimeout(300);
+  assert.equal(await page.evaluate(() => JSON.stringify(window.runcast.forWire())), tf, 'keys acted off the plot');
+  // Focused from the keyboard, ] picks the first point and Delete removes it, with the
+  // pointer resting over an empty part of the plot.
+  const r = await page.locator('#tf').boundingBox();
+  await page.mouse.move(r.x + r.width / 2, r.y + 6);
+  await page.focus('#tf');
+  await page.keyboard.press(']');
+  await page.keyboard.press(']');
+  await page.keyboard.press('Delete');
+  await settled(page);
+  assert.equal((await pointPos(page, 0)).n, n - 1, 'Delete did not remove the selected point');
+  await page.keyboard.press('Control+Z');
+  await settled(page);
+  await page.mouse.move(box.x + 10, box.y + 10);
+});
+
+test('undo walks back through both TFs in order and leaves the shading settings alone', async () => {
+  await settled(page);
+  await page.evaluate(() => { document.getElementById('tf2box').open = true; });
+  const get = () => page.evaluate(() => ({ a: JSON.stringify(window.runcast.tf), b: JSON.stringify(window.runcast.tf2) }));
+  const start = await get();
+  await page.selectOption('select[name=mode]', 'shaded');
+  await settled(page);
+  // An edit of A, a change of ambient, an edit of B.
+  const p = await pointPos(page, 1);
+  await page.mouse.move(p.x, p.y);
+  await page.keyboard.press('ArrowUp');
+  await page.waitForTimeout(700);
+  await page.fill('input[name=ambient]', '1.5');
+  await page.locator('input[name=ambient]').dispatchEvent('change');
+  // The field keeps the arrow keys while it has the focus.
+  await page.evaluate(() => document.activeElement.blur());
+  const q = await page.evaluate(() => {
+    const e = window.runcast.editor2;
+    const r = e.cv.getBoundingClientRect();
+    const p = e.tf.opacity[e.tf.opacity.length - 1];
+    return { x: r.left + e.xToPx(p[0], r.width), y: r.top + e.aToY(p[1], r.height) };
+  });
+  await page.mouse.move(q.x, q.y);
+  await page.keyboard.press('ArrowDown');
+  await page.waitForTimeout(700);
+  await page.mouse.move(5, 5);
+  await settled(page);
+  const edited = await get();
+  assert.ok(edited.a !== start.a && edited.b !== start.b, JSON.stringify(await page.evaluate(() => window.runcast.timeline())));
+  await page.keyboard.press('Control+Z');
+  await settled(page);
+  assert.equal((await get()).b, start.b, 'the first undo did not take back the edit of B');
+  await page.keyboard.press('Control+Z');
+  await settled(page);
+  assert.deepEqual(await get(), start, 'the second undo did not take back the edit of A');
+  assert.equal(await page.evaluate(() => window.runcast.settings.ambient), 1.5, 'undo reverted the ambient setting');
+  await page.selectOption('select[name=mode]', 'dvr');
+  await settled(page);
+});
+
+test('stored state that does not fit this server, or is damaged, gives way to the server\'s', async () => {
+  await settled(page);
+  const key = await page.evaluate(() => Object.keys(localStorage).find((k) => k.startsWith('runcast.v1:') && !k.endsWith(':imported')));
+  const edit = (f) => page.evaluate(([k, src]) => {
+    for (const st of [localStorage, sessionStorage]) {
+      const v = JSON.parse(st.getItem(k));
+      // eslint-disable-next-line no-new-func
+      new Function('v', src)(v);
+      st.setItem(k, JSON.stringify(v));
+    }
+  }, [key, f]);
+  // A size above the server's limit is brought within it.
+  await edit('v.settings.width = 4096; v.settings.height = 4096;');
+  await page.reload();
+  await settled(page);
+  assert.equal(await page.evaluate(() => window.runcast.settings.width), 2048);
+  await page.selectOption('select[name=size]', '512');
+  await settled(page);
+  // The server started with another TF than the stored one was made under: the server's wins,
+  // and Undo brings back the stored one.
+  const stored = await page.evaluate(() => JSON.stringify(window.runcast.tf));
+  await page.waitForTimeout(400);
+  await edit('v.server.tf = { name: "another", opacity: [[0, 0]] };');
+  await page.reload();
+  await settled(page);
+  const hello = await page.evaluate(() => window.runcast.hello.tf.name);
+  assert.equal(await page.evaluate(() => window.runcast.tf.name), hello);
+  await page.keyboard.press('Control+Z');
+  await settled(page);
+  assert.equal(await page.evaluate(() => JSON.stringify(window.runcast.tf)), stored, 'Undo did not bring back the stored TF');
+  // Damaged parts are left out; the page still renders.
+  await page.waitForTimeout(400);
+  await edit('v.tf.opacity = [null]; v.camera.up = [1e-50, 0, 0];');
+  await page.reload();
+  await settled(page);
+  assert.equal(await page.evaluate(() => window.runcast.tf.name), hello);
+  assert.deepEqual(await page.evaluate(() => window.runcast.camera.up), await page.evaluate(() => window.runcast.server.camera.up));
+  assert.deepEqual(await page.evaluate(() => window.runcast.errors), []);
+});
+
 test('median input-to-frame latency over 50 edits at 512x512 on the CT head', async (t) => {
   const ct = path.resolve(root, '../shared/data/cthead.nhdr');
   if (!fs.existsSync(ct)) { t.skip(`${ct} not found`); return; }

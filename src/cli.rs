@@ -598,7 +598,9 @@ pub fn build_runs(
 pub struct ViewArgs {
     /// Volume to open (default: the built-in Shepp-Logan phantom at 256^3).
     pub volume: Option<String>,
-    /// Port to listen on (default: a free one).
+    /// Port to listen on (default: the first free one of 8765..=8774, else any free one; the
+    /// page keeps its TF, settings and view in the browser per port, so the same port finds
+    /// them again after a restart). 0: any free port.
     #[arg(long)]
     pub port: Option<u16>,
     /// Open the URL in the default browser (xdg-open).
@@ -835,6 +837,9 @@ pub fn view(a: ViewArgs) -> Result<()> {
         config.allow_remote = true;
     }
     config.port = a.port.unwrap_or(0);
+    if a.port.is_none() {
+        config.preferred_ports = (8765..=8774).collect();
+    }
     config.open_browser = a.open;
     config.initial_tf = a.tf.as_deref().map(runcast::transfer::load).transpose()?;
     config.limits.max_side = a.max_size.clamp(16, runcast::camera::MAX_IMAGE_SIDE);

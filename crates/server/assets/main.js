@@ -91,10 +91,14 @@ function flushPersist() {
   if (!persistTimer) return;
   clearTimeout(persistTimer);
   persistTimer = 0;
-  store(storeKey, {
-    tf: state.tf, tf2: state.tf2, settings: state.settings, camera: state.camera,
-    imported: state.imported.slice(-MAX_IMPORTED),
+  const ok = store(storeKey, {
+    tf: state.tf, tf2: state.tf2, settings: state.settings, camera: state.camera, server: state.server,
+    ui: { logHist: editor.logHist, logOpacity: editor.logOpacity },
   });
+  if (!ok && !flushPersist.warned) {
+    flushPersist.warned = true;
+    log('the browser refused to keep this page\'s work (storage full or blocked): save the TF to a file', true);
+  }
 }
 window.addEventListener('pagehide', flushPersist);
 document.addEventListener('visibilitychange', () => { if (document.visibilityState === 'hidden') flushPersist(); });
@@ -126,7 +130,9 @@ function readSettings() {
     else {
       light = prev.light || null;
       f.light.setCustomValidity('three numbers x,y,z, not all zero');
-      problems.push('light x,y,z needs three numbers, not all zero; the last light is kept');
+      problems.push(light
+        ? 'light x,y,z needs three numbers, not all zero; the last light is kept'
+        : 'light x,y,z needs three numbers, not all zero; the headlight is used until then');
     }
   }
   const threshold = clamped('error_threshold', 0, 64, d.error_threshold);
@@ -173,7 +179,10 @@ function readLevels() {
   for (const row of $('levels').querySelectorAll('.level')) {
     const lo = row.querySelector('.lmin'), hi = row.querySelector('.lmax');
     const a = optNum(lo.value), b = optNum(hi.value);
-    if (a === null || b === null) continue;
+    if (a === null || b === null) {
+      problems.push('a value range with a blank or non-numeric end is left out until it has both');
+      continue;
+    }
     // A range typed backwards is turned round where it is shown too.
     if (a > b) { lo.value = String(b); hi.value = String(a); }
     out.push({ min: Math.min(a, b), max: Math.max(a, b), mode: row.querySelector('.lmode').value });
@@ -226,13 +235,15 @@ const TF_NOTES = {
   average: 'average: the mean value along each ray through the grey window (Rendering); the TF is not used',
   minip: 'MinIP: the TF colour of the smallest value along each ray, where the TF gives it any opacity (attenuated: weighted by it); around a scan that value is air, which most TFs leave transparent',
   mip: 'MIP: the TF colour of the largest value along each ray, where the TF gives it any opacity (attenuated: weighted by it)',
+  xray: 'X-ray: the TF opacity as attenuation along each ray, drawn white; the TF colour is not used',
 };
 function showModeOptions() {
   const m = $('settings').elements.mode.value;
   const note = TF_NOTES[m];
   $('tfunused').textContent = note || '';
   $('tfunused').classList.toggle('hidden', !note);
-  $('tf').classList.toggle('unused', m === 'average');
+  for (const id of ['tf', 'colors', 'tf2', 'colors2']) $(id).classList.toggle('unused', m === 'average');
+  $('colors').classList.toggle('unused', m === 'average' || m === 'xray');
   for (const el of document.querySelectorAll('.mode-opt')) el.classList.toggle('hidden', !el.dataset.modes.split(' ').includes(m));
   if (m === 'merge' || m === 'intermix') $('tf2box').open = true;
 }
@@ -262,8 +273,10 @@ function writeSettings(s) {
 // reloading a tab does not make its state the latest of the volume's (which a new tab starts from).
 function sendSettings(t, remember = true) {
   const f = $('settings').elements;
-  // Two-level without ranges is plain DVR: start from a useful pair (low values X-ray, high MIP).
-  if (f.mode.value === 'two-level' && !$('levels').querySelector('.level')) {
+  // Two-level without ranges is plain DVR: entering it starts from a useful pair (low values
+  // X-ray, high MIP). Once there, removing every range is the user's choice.
+  const entering = f.mode.value === 'two-level' && state.settings && state.settings.mode !== 'two-level';
+  if (entering && !$('levels').querySelector('.level')) {
     const [lo, hi] = state.hello.volume.value_range, r = hi - lo;
     addLevelRow({ min: lo + 0.2 * r, max: lo + 0.4 * r, mode: 'xray' });
     addLevelRow({ min: lo + 0.4 * r, max: hi, mode: 'mip' });
@@ -319,31 +332,45 @@ $('presets2').addEventListener('change', (e) => {
   e.target.value = '';
 });
 $('copyab').addEventListener('click', (e) => applyTF2(clone(state.tf), e.timeStamp));
+// Swapping is how TF B is saved to a file or edited with TF A's tools: two steps, one per TF.
+$('swapab').addEventListener('click', (e) => {
+  const a = clone(state.tf), b = clone(state.tf2);
+  applyTF2(a, e.timeStamp);
+  applyTF(b, e.timeStamp);
+});
 
-// Undo and redo, one history per TF ----------------------------------------------------------
-// A step is one gesture: from a press on the TF's plots to its release (a click, a drag), or
-// edits without a press (the colour picker) until GESTURE_MS pass without one. `stable` is the
-// TF as the last step left it, with the shading coefficients then set (a preset sets them):
-// what the next step is undone to. Undo and redo act on the TF edited last.
+// Undo and redo ---------------------------------------------------------------------------------
+// TF A and TF B each keep their steps, and one timeline says in which order they were made, so
+// Undo walks back through both as they were edited. A step is one gesture: from a press on the
+// TF's plots to its release (a click, a drag), or edits without a press (the colour picker, the
+// keys) until GESTURE_MS pass without one. `stable` is the TF as the last step left it: what the
+// next step is undone to. A step that set the shading coefficients (a preset, a file) keeps
+// those it replaced, and only such a step puts them back: the coefficients are settings, which
+// undo otherwise leaves alone.
 const GESTURE_MS = 600;
 function makeHistory(which, ed) {
   return { which, ed, past: [], future: [], stable: null, open: false, pressed: false, timer: 0 };
 }
 const histA = makeHistory('tf', editor), histB = makeHistory('tf2', editor2);
-let activeHist = histA;
+const done = [], undone = []; // the histories of the steps, oldest first
+state.timeline = () => ({ done: done.map((h) => h.which), undone: undone.map((h) => h.which) });
 const tfOf = (h) => (h.which === 'tf' ? state.tf : state.tf2);
 function coefficients() {
   const s = state.settings;
   return s ? { ambient: s.ambient, diffuse: s.diffuse, specular: s.specular, shininess: s.shininess, light: s.light } : null;
 }
-const snapshot = (h) => ({ tf: clone(tfOf(h)), coef: coefficients() });
-function edited(h) {
-  activeHist = h;
-  if (!h.open && h.stable) {
-    h.past.push(h.stable);
-    if (h.past.length > 200) h.past.shift();
-    h.future = [];
+const snapshot = (h, coef = false) => ({ tf: clone(tfOf(h)), coef: coef ? coefficients() : null });
+function pushStep(h, entry) {
+  h.past.push(entry);
+  done.push(h);
+  if (h.past.length > 200) {
+    h.past.shift();
+    done.splice(done.indexOf(h), 1);
   }
+  histA.future = []; histB.future = []; undone.length = 0;
+}
+function edited(h) {
+  if (!h.open && h.stable) pushStep(h, h.stable);
   h.open = true;
   clearTimeout(h.timer);
   if (!h.pressed) h.timer = setTimeout(() => settleHistory(h), GESTURE_MS);
@@ -355,49 +382,61 @@ function settleHistory(h = histA) {
   if (tfOf(h)) h.stable = snapshot(h);
 }
 // A whole new TF (a preset, a file, a copy) is a step of its own.
-function newStep(h) {
-  activeHist = h;
+function newStep(h, coef = false) {
   if (!tfOf(h)) return;
   settleHistory(h);
-  h.past.push(h.stable);
-  h.future = [];
+  pushStep(h, coef ? { ...h.stable, coef: coefficients() } : h.stable);
 }
 for (const h of [histA, histB]) {
   for (const c of [h.ed.cv, h.ed.cc]) {
     // Capturing, so that the step starts before the editor handles the press.
-    c.addEventListener('pointerdown', () => { settleHistory(h); h.pressed = true; activeHist = h; }, { capture: true });
+    c.addEventListener('pointerdown', () => { settleHistory(h); h.pressed = true; }, { capture: true });
     const release = () => { h.pressed = false; settleHistory(h); };
     c.addEventListener('pointerup', release);
     c.addEventListener('pointercancel', release);
   }
 }
+const tfLabel = (h) => (h === histA ? 'TF A' : 'TF B');
 function showHistory() {
-  const t = activeHist === histA ? 'TF A' : 'TF B';
-  $('undo').disabled = activeHist.past.length === 0;
-  $('redo').disabled = activeHist.future.length === 0;
-  $('undo').title = `Undo the last edit of ${t} (Ctrl+Z)`;
-  $('redo').title = `Redo on ${t} (Ctrl+Shift+Z or Ctrl+Y)`;
+  const u = done[done.length - 1], r = undone[undone.length - 1];
+  $('undo').disabled = !u;
+  $('redo').disabled = !r;
+  $('undo').title = u ? `Undo the last edit, of ${tfLabel(u)} (Ctrl+Z)` : 'Undo (Ctrl+Z)';
+  $('redo').title = r ? `Redo the edit of ${tfLabel(r)} (Ctrl+Shift+Z or Ctrl+Y)` : 'Redo (Ctrl+Shift+Z or Ctrl+Y)';
 }
 function step(h, from, to) {
-  // Not in the middle of a drag: its point may not be in the TF it would step to.
-  if (h.ed.drag) return;
   settleHistory(h);
   const s = from.pop();
   if (!s) return;
-  to.push(snapshot(h));
+  to.push(snapshot(h, !!s.coef));
   const tf = clone(s.tf);
   if (h.which === 'tf') state.tf = tf; else state.tf2 = tf;
   h.ed.setTF(tf);
   sendEdit(h.which);
-  // The coefficients a preset set come back with the TF before it.
   const c = coefficients();
   if (s.coef && c && JSON.stringify(s.coef) !== JSON.stringify(c)) writeCoefficients(s.coef);
   persist();
   h.stable = snapshot(h);
+  showTFName();
+}
+// Not in the middle of a drag: its point may not be in the TF it would step to.
+const busy = () => editor.drag || editor2.drag;
+function undo() {
+  const h = done[done.length - 1];
+  if (!h || busy()) return;
+  done.pop();
+  step(h, h.past, h.future);
+  undone.push(h);
   showHistory();
 }
-const undo = () => step(activeHist, activeHist.past, activeHist.future);
-const redo = () => step(activeHist, activeHist.future, activeHist.past);
+function redo() {
+  const h = undone[undone.length - 1];
+  if (!h || busy()) return;
+  undone.pop();
+  step(h, h.future, h.past);
+  done.push(h);
+  showHistory();
+}
 $('undo').addEventListener('click', undo);
 $('redo').addEventListener('click', redo);
 // The editor the keys act on: the one under the pointer, else the one focused.
@@ -446,7 +485,7 @@ function writeCoefficients(c) {
 }
 
 function applyTF(tf, t) {
-  newStep(histA);
+  newStep(histA, !!tf.shading);
   state.tf = toDataUnits(tf, state.hello.volume);
   // A TF's shading fills the coefficients and the light (none: the headlight); the mode
   // stays the user's choice.
@@ -534,8 +573,12 @@ function download(blob, name) {
 const slug = (s) => s.replace(/[^A-Za-z0-9._-]+/g, '_').slice(0, 60);
 
 // Editor view controls ------------------------------------------------------------------------
-$('loghist').addEventListener('change', (e) => { editor.logHist = e.target.checked; editor.draw(); });
-$('logopacity').addEventListener('change', (e) => { editor.logOpacity = e.target.checked; editor.draw(); });
+$('loghist').addEventListener('change', (e) => {
+  editor.logHist = editor2.logHist = e.target.checked; editor.draw(); editor2.draw(); persist();
+});
+$('logopacity').addEventListener('change', (e) => {
+  editor.logOpacity = editor2.logOpacity = e.target.checked; editor.draw(); editor2.draw(); persist();
+});
 $('resetview').addEventListener('click', () => { editor.setView(...editor.range); syncWindow(); });
 for (const id of ['vlo', 'vhi']) {
   $(id).addEventListener('change', () => {
@@ -592,6 +635,12 @@ $('flipview').addEventListener('click', (e) => {
   c.up = c.up.map((x) => (x === 0 ? 0 : -x));
   c.azimuth = c.azimuth === 0 ? 0 : -c.azimuth;
   c.elevation = c.elevation === 0 ? 0 : -c.elevation;
+  sendCamera(false, e.timeStamp);
+});
+// The view runcast view started with.
+$('resetcamera').addEventListener('click', (e) => {
+  if (!state.server) return;
+  state.camera = clone(state.server.camera);
   sendCamera(false, e.timeStamp);
 });
 frame.addEventListener('pointerup', release);
@@ -706,10 +755,8 @@ function onText(m) {
       const imp = pendingImport || { name: 'file', load: false };
       pendingImport = null;
       if (!imp.load) {
-        state.imported.push(...tfs);
-        state.imported = state.imported.slice(-MAX_IMPORTED);
+        addImported(tfs);
         fillPresets();
-        persist();
         log(`imported ${tfs.length} transfer function${tfs.length === 1 ? '' : 's'} from ${imp.name}`);
       } else {
         log(`loaded ${imp.name}`);
@@ -727,52 +774,117 @@ function onText(m) {
   }
 }
 
+// Stored state is the browser's, written by this page, but it may be from an older page or
+// damaged: each part is checked before use, and a part that fails is left out.
+const finite = (x) => typeof x === 'number' && Number.isFinite(x);
+const isPoints = (a, n) => Array.isArray(a) && a.length > 0 && a.length <= 4096
+  && a.every((p) => Array.isArray(p) && p.length === n && p.every(finite));
+const isTF = (t) => !!t && typeof t === 'object' && isPoints(t.opacity, 2)
+  && (t.color === undefined || t.color.length === 0 || isPoints(t.color, 4));
+function goodCamera(c) {
+  return !!c && typeof c === 'object' && ['azimuth', 'elevation', 'zoom'].every((k) => finite(c[k]))
+    && c.zoom >= 0.1 && c.zoom <= 50 && Math.abs(c.elevation) <= 89
+    && Array.isArray(c.up) && c.up.length === 3 && c.up.every(finite) && Math.hypot(...c.up) > 1e-6;
+}
+const same = (a, b) => JSON.stringify(a) === JSON.stringify(b);
+
 function onHello(h) {
+  const again = !!state.hello && storeKey === `runcast.v1:${h.volume.name}:${h.volume.dims.join('x')}`;
   state.hello = h;
   state.presets = h.presets;
-  state.camera = { ...h.camera };
-  delete state.camera.width; delete state.camera.height;
   const v = h.volume;
   storeKey = `runcast.v1:${v.name}:${v.dims.join('x')}`;
   $('volinfo').textContent = `${v.name} · ${v.dims.join('×')} ${v.scalar_type} · values ${v.value_range[0]} … ${v.value_range[1]}`;
+  // A reconnection keeps the plots' value windows.
+  const views = again ? [editor.view, editor2.view] : null;
   editor.setVolume(v, h.histogram);
   editor2.setVolume(v, h.histogram);
+  if (views) { editor.view = views[0]; editor2.view = views[1]; }
   syncWindow();
+  // Image sizes the server takes.
+  const maxSide = h.limits.max_side || 2048;
+  for (const o of [...$('settings').elements.size.options]) if (parseInt(o.value, 10) > maxSide) o.remove();
+  let saved = load(storeKey);
+  if (!saved || typeof saved !== 'object') saved = {};
+  const imported = loadImported();
+  state.imported = imported.filter(isTF).slice(-MAX_IMPORTED);
   fillPresets();
-  const saved = load(storeKey);
-  const isTF = (t) => t && typeof t === 'object' && Array.isArray(t.opacity);
-  if (saved && Array.isArray(saved.imported)) {
-    state.imported = saved.imported.filter(isTF).slice(-MAX_IMPORTED);
-    fillPresets();
+  const ui = saved.ui || {};
+  if (typeof ui.logHist === 'boolean') { editor.logHist = editor2.logHist = ui.logHist; $('loghist').checked = ui.logHist; }
+  if (typeof ui.logOpacity === 'boolean') { editor.logOpacity = editor2.logOpacity = ui.logOpacity; $('logopacity').checked = ui.logOpacity; }
+  // What the server was started with wins over what is stored when it differs from what it was
+  // started with when that was stored (runcast view was given another --tf or view): the stored
+  // TF is then a step back in Undo.
+  const server = saved.server || {};
+  const serverCam = { ...h.camera }; delete serverCam.width; delete serverCam.height;
+  const keepTF = isTF(saved.tf) && (!server.tf || same(server.tf, h.tf));
+  const keepCam = goodCamera(saved.camera) && (!server.camera || same(server.camera, serverCam));
+  state.server = { tf: h.tf, camera: serverCam };
+  state.camera = { ...serverCam };
+  if (keepCam) {
+    for (const k of ['azimuth', 'elevation', 'zoom', 'up']) state.camera[k] = saved.camera[k];
   }
-  // The view as the page left it (orbit, zoom, Flip), field by field over the server's.
-  const cam = saved && saved.camera;
-  const restoredCamera = !!cam && typeof cam === 'object';
-  if (restoredCamera) {
-    for (const k of ['azimuth', 'elevation', 'zoom']) if (Number.isFinite(cam[k])) state.camera[k] = cam[k];
-    if (Array.isArray(cam.up) && cam.up.length === 3 && cam.up.every(Number.isFinite) && cam.up.some((x) => x !== 0)) {
-      state.camera.up = cam.up;
-    }
+  // Settings: the stored ones over the server's, the size within its limit. Without stored
+  // ones, the starting TF's shading sets the coefficients, as choosing it would.
+  let settings = { ...h.settings };
+  if (saved.settings && typeof saved.settings === 'object') settings = { ...settings, ...saved.settings };
+  else if (h.tf.shading) {
+    for (const k of ['ambient', 'diffuse', 'specular', 'shininess']) if (finite(h.tf.shading[k])) settings[k] = h.tf.shading[k];
+    if (Array.isArray(h.tf.shading.light)) settings.light = h.tf.shading.light;
   }
-  writeSettings(saved && saved.settings ? { ...h.settings, ...saved.settings } : h.settings);
+  for (const k of ['width', 'height']) {
+    settings[k] = Math.min(maxSide, Math.max(16, parseInt(settings[k], 10) || 512));
+  }
+  try {
+    writeSettings(settings);
+  } catch {
+    writeSettings(h.settings);
+  }
   state.settings = readSettings();
-  const tf = isTF(saved && saved.tf) ? saved.tf : toDataUnits(h.tf, v);
-  state.tf = toDataUnits(tf, v);
+  state.tf = toDataUnits(keepTF ? saved.tf : h.tf, v);
   editor.setTF(state.tf);
   showTFName();
-  const tf2 = isTF(saved && saved.tf2) ? saved.tf2 : h.tf2;
-  state.tf2 = toDataUnits(tf2 || h.tf, v);
+  state.tf2 = toDataUnits(isTF(saved.tf2) ? saved.tf2 : (h.tf2 || h.tf), v);
   editor2.setTF(state.tf2);
   settleHistory(histA);
   settleHistory(histB);
+  if (isTF(saved.tf) && !keepTF) {
+    // Undo brings back the stored TF.
+    histA.past.push({ tf: toDataUnits(saved.tf, v), coef: null });
+    done.push(histA);
+  }
   showHistory();
   // The server starts from its defaults; bring it to what this page shows.
   inflight = 0; dirty.clear();
   sendSettings(undefined, false);
-  if (restoredCamera) sendCamera(false, undefined, false);
+  if (keepCam) sendCamera(false, undefined, false);
   sendTF();
   sendTF2();
-  log(saved ? 'restored the transfer function from the last session' : `started with ${h.tf.name || 'the default TF'}`);
+  if (again) log('connected again: the page\'s TF, settings and view were sent to the server');
+  else if (isTF(saved.tf) && !keepTF) log(`started with ${h.tf.name || 'the TF'} runcast view was given; Undo brings back the last session's`);
+  else log(keepTF ? 'restored the transfer function from the last session' : `started with ${h.tf.name || 'the default TF'}`);
+}
+
+// Imported presets are kept apart from each tab's state, for every tab of the volume: a tab
+// that saves its own state must not take back another tab's imports. Read again before each
+// change, so that two tabs' imports add up.
+const importedKey = () => `${storeKey}:imported`;
+function loadImported() {
+  try {
+    const a = JSON.parse(localStorage.getItem(importedKey()) || '[]');
+    return Array.isArray(a) ? a : [];
+  } catch {
+    return [];
+  }
+}
+function addImported(tfs) {
+  const all = [...loadImported().filter(isTF), ...tfs].slice(-MAX_IMPORTED);
+  state.imported = all;
+  try {
+    localStorage.setItem(importedKey(), JSON.stringify(all));
+  } catch (e) {
+    log(`the imported presets could not be kept in the browser (${e.name}); they last until this page is closed`, true);
+  }
 }
 
 // After a drop (a laptop that slept, a server that closed a silent page) the page connects
@@ -796,7 +908,18 @@ function connect() {
     flushPersist();
     if (retries === 0) {
       log('connection closed: connecting again. If runcast view was restarted, open the URL it ' +
-        'printed; this page\'s TF and settings are kept in the browser.', true);
+        'printed; this page\'s TF, settings and view are kept in the browser for this port.', true);
+    }
+    // A server that answers but refuses the token was restarted: say so once.
+    if (retries > 0 && !state.tokenRefused) {
+      fetch(`/ws?token=${encodeURIComponent(token)}`).then((r) => {
+        if (r.status === 403 && !state.tokenRefused) {
+          state.tokenRefused = true;
+          $('conn').textContent = 'new server';
+          log('runcast view was restarted and no longer takes this page\'s token: open the URL it printed ' +
+            '(on this port, this page\'s work comes back there)', true);
+        }
+      }).catch(() => { /* not up yet */ });
     }
     setTimeout(connect, Math.min(30000, 1000 * 2 ** retries++));
   };

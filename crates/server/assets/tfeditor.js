@@ -30,6 +30,10 @@ export class TFEditor {
     this.pointer = null;
     this.selected = -1;
     this.keyPoint = -1;
+    // Whether the plot was focused from the keyboard (Tab, or [ and ] since): a mouse press
+    // focuses it too, and must not leave the keys acting where the pointer no longer is.
+    this.keyFocus = false;
+    this.pressed = false;
     this.huOffset = 0;
     this.bindOpacity();
     this.bindColor();
@@ -63,10 +67,12 @@ export class TFEditor {
     if (!this.tf) return -1;
     const n = this.tf.opacity.length;
     if (this.keyPoint >= 0 && this.keyPoint < n) return this.keyPoint;
-    if (this.pointer) return this.hitOpacity(...this.pointer);
-    if (document.activeElement === this.cv && this.selected < n) return this.selected;
-    return -1;
+    const hit = this.pointer ? this.hitOpacity(...this.pointer) : -1;
+    if (hit >= 0) return hit;
+    return this.keyFocused() && this.selected < n ? this.selected : -1;
   }
+
+  keyFocused() { return this.keyFocus && document.activeElement === this.cv; }
 
   // Keyboard selection of the previous (-1) or next (+1) opacity point.
   select(d) {
@@ -74,6 +80,7 @@ export class TFEditor {
     const n = this.tf.opacity.length;
     this.selected = this.selected < 0 ? (d > 0 ? 0 : n - 1) : Math.min(n - 1, Math.max(0, this.selected + d));
     this.keyPoint = -1;
+    this.keyFocus = true;
     this.drawOpacity();
   }
 
@@ -250,7 +257,7 @@ export class TFEditor {
       const X = this.xToPx(p[0], w), Y = this.aToY(p[1], h);
       if (X < PAD.l - HIT || X > w - PAD.r + HIT) return;
       ctx.beginPath();
-      const focused = i === this.selected && document.activeElement === this.cv;
+      const focused = i === this.selected && this.keyFocused();
       const lit = i === this.hover || focused || (this.drag && this.drag.kind === 'o' && this.drag.i === i);
       ctx.arc(X, Y, lit ? 6 : 4.5, 0, 2 * Math.PI);
       ctx.fillStyle = rgbToHex(interpColor(this.tf, p[0]));
@@ -313,6 +320,8 @@ export class TFEditor {
     const cv = this.cv;
     cv.addEventListener('contextmenu', (e) => e.preventDefault());
     cv.addEventListener('pointerdown', (e) => {
+      this.pressed = true;
+      this.keyFocus = false;
       if (!this.tf) return;
       const [px, py, w, h] = this.pos(e, cv);
       cv.setPointerCapture(e.pointerId);
@@ -378,6 +387,7 @@ export class TFEditor {
       this.drawOpacity();
     });
     const end = (e) => {
+      this.pressed = false;
       this.drag = null;
       try { cv.releasePointerCapture(e.pointerId); } catch { /* not captured */ }
       this.drawOpacity();
@@ -387,8 +397,8 @@ export class TFEditor {
     cv.addEventListener('pointerleave', () => {
       this.cursor = null; this.pointer = null; this.hover = -1; this.keyPoint = -1; this.drawOpacity();
     });
-    cv.addEventListener('focus', () => this.drawOpacity());
-    cv.addEventListener('blur', () => this.drawOpacity());
+    cv.addEventListener('focus', () => { this.keyFocus = !this.pressed; this.drawOpacity(); });
+    cv.addEventListener('blur', () => { this.keyFocus = false; this.drawOpacity(); });
     cv.addEventListener('dblclick', (e) => {
       const [px, py, w, h] = this.pos(e, cv);
       const i = this.hitOpacity(px, py, w, h);
@@ -478,22 +488,29 @@ export class TFEditor {
     cc.addEventListener('pointerup', (e) => {
       const d = this.drag;
       this.drag = null;
-      if (d && d.kind === 'c' && !d.moved) this.pick(d.i);
+      // A click picks a colour once it is not the first of a double click (which removes the
+      // stop): the picker must not open for a stop that is going, or for the one after it.
+      if (d && d.kind === 'c' && !d.moved) {
+        const stop = this.tf.color[d.i];
+        clearTimeout(this.pickTimer);
+        this.pickTimer = setTimeout(() => this.pick(stop), 250);
+      }
       this.drawColor();
     });
     cc.addEventListener('dblclick', (e) => {
+      clearTimeout(this.pickTimer);
       const [px, , w] = this.pos(e, cc);
       const i = this.hitColor(px, w);
       if (i >= 0 && this.tf.color.length > 1) { this.tf.color.splice(i, 1); this.changed(e); }
     });
   }
 
-  pick(i) {
-    const p = this.tf.color[i];
-    if (!p) return;
+  // Opens the colour picker for a stop (the array itself: indices move as stops come and go).
+  pick(p) {
+    if (!p || !this.tf.color.includes(p)) return;
     this.picker.value = rgbToHex(p.slice(1));
     this.picker.oninput = (ev) => {
-      const q = this.tf.color[i];
+      const q = this.tf.color.includes(p) ? p : null;
       if (!q) return;
       const rgb = hexToRgb(this.picker.value);
       q[1] = rgb[0]; q[2] = rgb[1]; q[3] = rgb[2];

@@ -86,11 +86,14 @@ export function rgbToHex(rgb) {
 // Stored per volume, so a reload or a closed tab loses no design work: each tab's own copy
 // (sessionStorage) restores that tab on a reload, and the latest from any tab (localStorage)
 // starts a new one, so two tabs on one volume do not take each other's work on a reload.
+// False when the browser refused (its quota, or privacy settings).
 export function store(key, value) {
   const s = JSON.stringify(value);
+  let ok = true;
   for (const st of [sessionStorage, localStorage]) {
-    try { st.setItem(key, s); } catch { /* quota or privacy mode */ }
+    try { st.setItem(key, s); } catch { ok = false; }
   }
+  return ok;
 }
 
 export function load(key) {

@@ -98,8 +98,11 @@ pub struct ServerConfig {
     pub volume_name: String,
     /// Address to listen on; anything but loopback needs `allow_remote`.
     pub bind: IpAddr,
-    /// 0 picks a free port.
+    /// 0 picks a free port: the first of `preferred_ports` that is free, else any.
     pub port: u16,
+    /// Ports tried in turn when `port` is 0. A page keeps its work in the browser's storage,
+    /// which is per origin, so the same port from run to run finds it again.
+    pub preferred_ports: Vec<u16>,
     pub allow_remote: bool,
     /// The TF a new page starts with (default: a preset that suits the volume).
     pub initial_tf: Option<TransferFunction>,
@@ -120,6 +123,7 @@ impl ServerConfig {
             volume_name: volume_name.into(),
             bind: IpAddr::V4(Ipv4Addr::LOCALHOST),
             port: 0,
+            preferred_ports: Vec::new(),
             allow_remote: false,
             initial_tf: None,
             limits: Limits::default(),
@@ -231,9 +235,21 @@ pub async fn start(config: ServerConfig) -> Result<Server> {
             config.bind
         ));
     }
-    let listener = tokio::net::TcpListener::bind((config.bind, config.port))
-        .await
-        .with_context(|| format!("listening on {}:{}", config.bind, config.port))?;
+    let mut listener = None;
+    if config.port == 0 {
+        for &p in &config.preferred_ports {
+            if let Ok(l) = tokio::net::TcpListener::bind((config.bind, p)).await {
+                listener = Some(l);
+                break;
+            }
+        }
+    }
+    let listener = match listener {
+        Some(l) => l,
+        None => tokio::net::TcpListener::bind((config.bind, config.port))
+            .await
+            .with_context(|| format!("listening on {}:{}", config.bind, config.port))?,
+    };
     let addr = listener.local_addr()?;
     let token = random_token()?;
     let initial_tf = match config.initial_tf {
