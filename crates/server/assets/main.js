@@ -219,8 +219,12 @@ $('addlevel').addEventListener('click', () => {
   const last = rows[rows.length - 1];
   const a = last ? optNum(last.querySelector('.lmin').value) : null;
   const b = last ? optNum(last.querySelector('.lmax').value) : null;
+  const mid = a !== null && b !== null ? +(a + (b - a) / 2).toPrecision(12) : NaN;
+  if (a !== null && b !== null && b > a && !(mid > a && mid < b)) {
+    log('the last range is too narrow to split', true);
+    return;
+  }
   if (a !== null && b !== null && b > a) {
-    const mid = +(a + (b - a) / 2).toPrecision(6);
     last.querySelector('.lmax').value = String(mid);
     const mode = last.querySelector('.lmode').value;
     const other = LOCAL_MODES[(LOCAL_MODES.indexOf(mode) + 1) % LOCAL_MODES.length];
