@@ -33,7 +33,7 @@
 //! X-ray and two-level walk every sample of the runs; shading, when the RunImage has it, is
 //! used by DVR, merge and intermix (through the engine) and ignored by the other modes.
 
-use crate::codec::{POLY, Run, Runs, Width, poly_value};
+use crate::codec::{POLY, PolyIter, Run, Runs, Width, poly_value};
 use crate::compositor::{Accum, per_pixel};
 use crate::engine::{Engine, Strategy};
 use crate::error::{Error, Result};
@@ -427,8 +427,10 @@ fn walk(b: &[u8], w: Width, lo: i32, hi: i32, mut f: impl FnMut(i32) -> bool) {
             }
             let e = w.get(b, pos).clamp(lo, hi);
             pos += wb;
-            for k in 1..=len {
-                if !f(poly_value(prev, e, k, len)) {
+            // Stepped, not divided per sample: a 64-bit division per sample was most of an
+            // X-ray or two-level frame.
+            for v in PolyIter::new(prev, e, len) {
+                if !f(v) {
                     return;
                 }
             }
