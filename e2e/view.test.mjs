@@ -578,11 +578,14 @@ test('stored state that does not fit this server, or is damaged, gives way to th
   assert.equal(await page.evaluate(() => JSON.stringify(window.runcast.tf)), stored, 'Undo did not bring back the stored TF');
   // Damaged parts are left out; the page still renders.
   await page.waitForTimeout(400);
-  await edit('v.tf.opacity = [null]; v.camera.up = [1e-50, 0, 0];');
+  await edit('v.tf.opacity = [null]; v.tf2.color = null; v.camera.up = [1e-50, 0, 0]; v.settings.mode = "bogus"; v.settings.levels = "abc";');
+  await page.evaluate((k) => localStorage.setItem(`${k}:imported`, JSON.stringify([{ opacity: [[0, 1]], color: null }])), key);
   await page.reload();
   await settled(page);
   assert.equal(await page.evaluate(() => window.runcast.tf.name), hello);
   assert.deepEqual(await page.evaluate(() => window.runcast.camera.up), await page.evaluate(() => window.runcast.server.camera.up));
+  assert.equal(await page.evaluate(() => window.runcast.settings.mode), 'dvr');
+  assert.deepEqual(await page.evaluate(() => window.runcast.imported), []);
   assert.deepEqual(await page.evaluate(() => window.runcast.errors), []);
 });
 

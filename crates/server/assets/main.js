@@ -194,7 +194,7 @@ function addLevelRow(l) {
   row.className = 'level';
   const num = (cls, v, title) => {
     const i = document.createElement('input');
-    i.type = 'number'; i.step = 'any'; i.className = cls; i.title = title; i.value = +Number(v).toPrecision(6);
+    i.type = 'number'; i.step = 'any'; i.className = cls; i.title = title; i.value = +Number(v).toPrecision(12);
     return i;
   };
   const sel = document.createElement('select');
@@ -209,7 +209,9 @@ function addLevelRow(l) {
 }
 function writeLevels(levels) {
   $('levels').replaceChildren();
-  for (const l of levels || []) addLevelRow(l);
+  for (const l of Array.isArray(levels) ? levels : []) {
+    if (l && typeof l === 'object' && finite(l.min) && finite(l.max)) addLevelRow(l);
+  }
 }
 // A new range splits the last one in two, so that it covers values the data has (the last
 // range usually reaches the top of the data: a range above it would hold nothing).
@@ -220,7 +222,7 @@ $('addlevel').addEventListener('click', () => {
   const a = last ? optNum(last.querySelector('.lmin').value) : null;
   const b = last ? optNum(last.querySelector('.lmax').value) : null;
   const mid = a !== null && b !== null ? +(a + (b - a) / 2).toPrecision(12) : NaN;
-  if (a !== null && b !== null && b > a && !(mid > a && mid < b)) {
+  if (a !== null && b !== null && !(mid > a && mid < b)) {
     log('the last range is too narrow to split', true);
     return;
   }
@@ -340,7 +342,7 @@ $('copyab').addEventListener('click', (e) => applyTF2(clone(state.tf), e.timeSta
 $('swapab').addEventListener('click', (e) => {
   const a = clone(state.tf), b = clone(state.tf2);
   applyTF2(a, e.timeStamp);
-  applyTF(b, e.timeStamp);
+  applyTF(b, e.timeStamp, false);
 });
 
 // Undo and redo ---------------------------------------------------------------------------------
@@ -445,8 +447,9 @@ $('undo').addEventListener('click', undo);
 $('redo').addEventListener('click', redo);
 // The editor the keys act on: the one under the pointer, else the one focused.
 function keyEditor() {
-  for (const ed of [editor, editor2]) if (ed.pointer) return ed;
+  for (const ed of [editor, editor2]) if (ed.pointer && ed.keyTarget() >= 0) return ed;
   for (const ed of [editor, editor2]) if (document.activeElement === ed.cv) return ed;
+  for (const ed of [editor, editor2]) if (ed.pointer) return ed;
   return null;
 }
 document.addEventListener('keydown', (e) => {
@@ -488,12 +491,14 @@ function writeCoefficients(c) {
   sendSettings();
 }
 
-function applyTF(tf, t) {
-  newStep(histA, !!tf.shading);
+// `shading`: whether the TF's shading block sets the coefficients (a preset, a file), or not
+// (a swap of A and B).
+function applyTF(tf, t, shading = true) {
+  newStep(histA, shading && !!tf.shading);
   state.tf = toDataUnits(tf, state.hello.volume);
   // A TF's shading fills the coefficients and the light (none: the headlight); the mode
   // stays the user's choice.
-  if (tf.shading) {
+  if (shading && tf.shading) {
     const d = state.hello.settings, sh = tf.shading;
     const pick = (k) => (Number.isFinite(sh[k]) ? sh[k] : d[k]);
     writeCoefficients({
@@ -784,7 +789,7 @@ const finite = (x) => typeof x === 'number' && Number.isFinite(x);
 const isPoints = (a, n) => Array.isArray(a) && a.length > 0 && a.length <= 4096
   && a.every((p) => Array.isArray(p) && p.length === n && p.every(finite));
 const isTF = (t) => !!t && typeof t === 'object' && isPoints(t.opacity, 2)
-  && (t.color === undefined || t.color.length === 0 || isPoints(t.color, 4));
+  && (t.color === undefined || (Array.isArray(t.color) && (t.color.length === 0 || isPoints(t.color, 4))));
 function goodCamera(c) {
   return !!c && typeof c === 'object' && ['azimuth', 'elevation', 'zoom'].every((k) => finite(c[k]))
     && c.zoom >= 0.1 && c.zoom <= 50 && Math.abs(c.elevation) <= 89
@@ -793,7 +798,18 @@ function goodCamera(c) {
 const same = (a, b) => JSON.stringify(a) === JSON.stringify(b);
 
 function onHello(h) {
-  const again = !!state.hello && storeKey === `runcast.v1:${h.volume.name}:${h.volume.dims.join('x')}`;
+  try {
+    hello(h);
+  } catch (e) {
+    // Whatever the stored state holds, the page must come up: from the server's state.
+    log(`the stored state could not be used (${e.message}); started from the server's`, true);
+    try { sessionStorage.removeItem(storeKey); localStorage.removeItem(storeKey); } catch { /* blocked */ }
+    hello(h, true);
+  }
+}
+
+function hello(h, fresh = false) {
+  const again = !fresh && !!state.hello && storeKey === `runcast.v1:${h.volume.name}:${h.volume.dims.join('x')}`;
   state.hello = h;
   state.presets = h.presets;
   const v = h.volume;
@@ -808,8 +824,14 @@ function onHello(h) {
   // Image sizes the server takes.
   const maxSide = h.limits.max_side || 2048;
   for (const o of [...$('settings').elements.size.options]) if (parseInt(o.value, 10) > maxSide) o.remove();
-  let saved = load(storeKey);
+  // A reconnection goes on from what this page shows, not from storage (which another tab
+  // may have written since).
+  let saved = again
+    ? clone({ tf: state.tf, tf2: state.tf2, settings: state.settings, camera: state.camera, server: state.server })
+    : (fresh ? null : load(storeKey));
   if (!saved || typeof saved !== 'object') saved = {};
+  // The page before kept imports in the state itself: moved to their own entry once.
+  if (Array.isArray(saved.imported) && loadImported().length === 0) addImported(saved.imported.filter(isTF));
   const imported = loadImported();
   state.imported = imported.filter(isTF).slice(-MAX_IMPORTED);
   fillPresets();
@@ -832,15 +854,19 @@ function onHello(h) {
   // ones, the starting TF's shading sets the coefficients, as choosing it would.
   let settings = { ...h.settings };
   if (saved.settings && typeof saved.settings === 'object') settings = { ...settings, ...saved.settings };
-  else if (h.tf.shading) {
+  if ((!saved.settings || !keepTF) && h.tf.shading) {
     for (const k of ['ambient', 'diffuse', 'specular', 'shininess']) if (finite(h.tf.shading[k])) settings[k] = h.tf.shading[k];
     if (Array.isArray(h.tf.shading.light)) settings.light = h.tf.shading.light;
   }
   for (const k of ['width', 'height']) {
     settings[k] = Math.min(maxSide, Math.max(16, parseInt(settings[k], 10) || 512));
   }
+  // Damaged settings (a mode no menu has, ranges that are not a list) fall back to the
+  // server's.
+  const f = $('settings').elements;
   try {
     writeSettings(settings);
+    if (!['mode', 'strategy', 'encoder', 'smoothing', 'size'].every((k) => f[k].value)) throw new Error('menu');
   } catch {
     writeSettings(h.settings);
   }
@@ -907,7 +933,7 @@ function connect() {
     retries = 0;
   };
   ws.onclose = () => {
-    $('conn').textContent = 'disconnected';
+    $('conn').textContent = state.tokenRefused ? 'new server' : 'disconnected';
     $('conn').classList.remove('ok');
     flushPersist();
     if (retries === 0) {
@@ -916,8 +942,11 @@ function connect() {
     }
     // A server that answers but refuses the token was restarted: say so once.
     if (retries > 0 && !state.tokenRefused) {
-      fetch(`/ws?token=${encodeURIComponent(token)}`).then((r) => {
-        if (r.status === 403 && !state.tokenRefused) {
+      // Only the server's answer on the token itself (a page turned away for other reasons,
+      // as one too many, is not told its server was restarted).
+      fetch(`/ws?token=${encodeURIComponent(token)}`).then(async (r) => {
+        const why = r.status === 403 ? await r.text() : '';
+        if (why.includes('token') && !state.tokenRefused) {
           state.tokenRefused = true;
           $('conn').textContent = 'new server';
           log('runcast view was restarted and no longer takes this page\'s token: open the URL it printed ' +
@@ -925,7 +954,7 @@ function connect() {
         }
       }).catch(() => { /* not up yet */ });
     }
-    setTimeout(connect, Math.min(30000, 1000 * 2 ** retries++));
+    setTimeout(connect, state.tokenRefused ? 30000 : Math.min(30000, 1000 * 2 ** retries++));
   };
   ws.onmessage = (ev) => {
     if (typeof ev.data === 'string') {

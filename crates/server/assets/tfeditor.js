@@ -78,6 +78,8 @@ export class TFEditor {
   select(d) {
     if (!this.tf) return;
     const n = this.tf.opacity.length;
+    // A selection left by the mouse does not count: the keyboard starts from an end.
+    if (!this.keyFocus) this.selected = -1;
     this.selected = this.selected < 0 ? (d > 0 ? 0 : n - 1) : Math.min(n - 1, Math.max(0, this.selected + d));
     this.keyPoint = -1;
     this.keyFocus = true;
@@ -493,7 +495,8 @@ export class TFEditor {
       if (d && d.kind === 'c' && !d.moved) {
         const stop = this.tf.color[d.i];
         clearTimeout(this.pickTimer);
-        this.pickTimer = setTimeout(() => this.pick(stop), 250);
+        // Longer than the usual double-click interval (up to 500 ms).
+        this.pickTimer = setTimeout(() => this.pick(stop), 500);
       }
       this.drawColor();
     });

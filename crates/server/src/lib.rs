@@ -244,6 +244,17 @@ pub async fn start(config: ServerConfig) -> Result<Server> {
             }
         }
     }
+    if listener.is_none()
+        && let (Some(a), Some(b)) = (
+            config.preferred_ports.first(),
+            config.preferred_ports.last(),
+        )
+    {
+        warn(&format!(
+            "runcast view: ports {a}..{b} are taken, so this run takes another: the pages of \
+             earlier runs keep their stored work under those ports"
+        ));
+    }
     let listener = match listener {
         Some(l) => l,
         None => tokio::net::TcpListener::bind((config.bind, config.port))
