@@ -427,22 +427,18 @@ function step(h, from, to) {
 }
 // Not in the middle of a drag: its point may not be in the TF it would step to.
 const busy = () => editor.drag || editor2.drag;
-function undo() {
-  const h = done[done.length - 1];
+// Moves the latest step of the timeline `from` to `to`: back through the TF's past (undo), or
+// forward through its future (redo).
+function travel(from, to, back) {
+  const h = from[from.length - 1];
   if (!h || busy()) return;
-  done.pop();
-  step(h, h.past, h.future);
-  undone.push(h);
+  from.pop();
+  if (back) step(h, h.past, h.future); else step(h, h.future, h.past);
+  to.push(h);
   showHistory();
 }
-function redo() {
-  const h = undone[undone.length - 1];
-  if (!h || busy()) return;
-  undone.pop();
-  step(h, h.future, h.past);
-  done.push(h);
-  showHistory();
-}
+const undo = () => travel(done, undone, true);
+const redo = () => travel(undone, done, false);
 $('undo').addEventListener('click', undo);
 $('redo').addEventListener('click', redo);
 // The editor the keys act on: the one under the pointer, else the one focused.
