@@ -343,14 +343,14 @@ pub struct ShadeArgs {
 impl ShadeArgs {
     pub fn settings(&self, preset: Option<&Lighting>) -> Result<RenderSettings> {
         three("--light", self.light.as_deref())?;
-        let given = [
+        let given = first_given([
             ("--ambient", self.ambient.is_some()),
             ("--diffuse", self.diffuse.is_some()),
             ("--specular", self.specular.is_some()),
             ("--shininess", self.shininess.is_some()),
             ("--light", self.light.is_some()),
-        ];
-        if let Some((flag, _)) = given.iter().find(|(_, g)| *g).filter(|_| !self.shade) {
+        ]);
+        if let Some(flag) = given.filter(|_| !self.shade) {
             bail!("{flag} sets shading, which is off: add --shade (dvr, merge and intermix)");
         }
         let shading = self.shade.then(|| {
@@ -530,30 +530,32 @@ impl RunArgs {
         })
     }
 
-    /// The first option given that the samples strategy does not use: it keeps every sample
-    /// as sampled (and smoothed), with exact shades.
-    fn unused_by_samples(&self) -> Option<&'static str> {
+    /// Each run option: its flag, whether it was given, and whether the samples strategy uses
+    /// it (it keeps every sample as sampled and smoothed, with exact shades).
+    fn flags(&self) -> [(&'static str, bool, bool); 5] {
         [
-            ("--threshold", self.threshold.is_some()),
-            ("--encoder", self.encoder.is_some()),
-            ("--shade-threshold", self.shade_threshold.is_some()),
+            ("--threshold", self.threshold.is_some(), false),
+            ("--encoder", self.encoder.is_some(), false),
+            ("--smooth", self.smooth.is_some(), true),
+            ("--shade-threshold", self.shade_threshold.is_some(), false),
+            ("--lazy-shading", self.lazy_shading, true),
         ]
-        .into_iter()
-        .find_map(|(f, g)| g.then_some(f))
+    }
+
+    /// The first option given that the samples strategy does not use.
+    fn unused_by_samples(&self) -> Option<&'static str> {
+        first_given(self.flags().iter().filter(|f| !f.2).map(|f| (f.0, f.1)))
     }
 
     /// The first run option given, for a render that builds no run image.
     fn given(&self) -> Option<&'static str> {
-        [
-            ("--threshold", self.threshold.is_some()),
-            ("--encoder", self.encoder.is_some()),
-            ("--smooth", self.smooth.is_some()),
-            ("--shade-threshold", self.shade_threshold.is_some()),
-            ("--lazy-shading", self.lazy_shading),
-        ]
-        .into_iter()
-        .find_map(|(f, g)| g.then_some(f))
+        first_given(self.flags().iter().map(|f| (f.0, f.1)))
     }
+}
+
+/// The first of `flags` (name, given) that was given.
+fn first_given(flags: impl IntoIterator<Item = (&'static str, bool)>) -> Option<&'static str> {
+    flags.into_iter().find_map(|(f, g)| g.then_some(f))
 }
 
 /// Builds a run image with a progress bar on stderr when it takes more than a moment.
