@@ -517,6 +517,10 @@ impl Engine {
     pub fn attach_volume(&mut self, vol: std::sync::Arc<crate::volume::Volume>) {
         self.volume = Some(vol);
     }
+    /// Whether a volume is attached (lazily shaded run images need it to shade).
+    pub fn has_volume(&self) -> bool {
+        self.volume.is_some()
+    }
     pub fn runs(&self) -> &RunImage {
         &self.runs
     }
@@ -679,6 +683,25 @@ impl Engine {
         strategy: Strategy,
         coefficients: Option<Coefficients>,
     ) -> Result<(&Image, FrameStats)> {
+        let ert = self.runs.options.settings.ert;
+        self.render_frame_ert(lut, strategy, coefficients, ert)
+    }
+
+    /// As [`Engine::render_frame`], with rays stopping at opacity `ert` instead of the run
+    /// image's early-termination opacity: at 1, every ray goes on until nothing behind can
+    /// show (the X-ray mode). The exact cache starts afresh when `ert` changes.
+    pub fn render_frame_ert(
+        &mut self,
+        lut: &Lut,
+        strategy: Strategy,
+        coefficients: Option<Coefficients>,
+        ert: f32,
+    ) -> Result<(&Image, FrameStats)> {
+        if !(ert > 0.0 && ert <= 1.0) {
+            return Err(Error::Invalid(format!(
+                "early-termination opacity {ert} must be within (0, 1]"
+            )));
+        }
         let start = std::time::Instant::now();
         if lut.domain != self.runs.domain {
             return Err(Error::Invalid(
@@ -713,7 +736,6 @@ impl Engine {
         {
             self.prepare(strategy)?;
         }
-        let ert = self.runs.options.settings.ert;
         let (w, h) = (self.runs.width, self.runs.height);
         let mut stats = FrameStats::default();
         let image = match (strategy, coef) {

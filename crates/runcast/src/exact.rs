@@ -120,6 +120,9 @@ fn visible_bins(lut: &Lut, dmin: i32, dlen: u32) -> u64 {
 struct State {
     lut: Lut,
     coefficients: Option<Coefficients>,
+    /// The early-termination opacity the reaches were found with: a ray that stopped at one
+    /// may need to go on under a higher one, which its chunk masks cannot tell.
+    ert: f32,
     /// The LUT, then the composite of each dictionary POLY under it, as premultiplied
     /// colour and transmittance (`1 − α`), so compositing a piece needs no subtraction. With
     /// 16-bit ids it is 65536 long, and indexing it by an id needs no bounds check.
@@ -677,8 +680,13 @@ impl ExactCache {
             },
             (false, _) => None,
         };
-        // New coefficients change every shaded composite: start afresh.
-        if self.state.as_ref().is_some_and(|s| s.coefficients != coef) {
+        // New coefficients change every shaded composite, a new ert where rays stop: start
+        // afresh.
+        if self
+            .state
+            .as_ref()
+            .is_some_and(|s| s.coefficients != coef || s.ert != ert)
+        {
             self.state = None;
         }
         let zero = zero_values(lut);
@@ -712,6 +720,7 @@ impl ExactCache {
         }
         let mut state = self.state.take().unwrap_or_else(|| State {
             coefficients: coef,
+            ert,
             lut: Lut {
                 domain: lut.domain,
                 entries: vec![[f32::NAN; 4]; dlen],

@@ -14,7 +14,9 @@
 //! - **X-ray**: `I = 1 − exp(−Σ τ(d)·step)`, with `τ = −ln(1 − α)` per reference step from the
 //!   TF's opacity α. The Lut's opacity is already corrected for the step,
 //!   `α_s = 1 − (1 − α)^step`, so `τ(d)·step = −ln(1 − α_s(d))` exactly. The pixel is white at
-//!   opacity `I`, a radiograph over a black background.
+//!   opacity `I`, a radiograph over a black background. That is DVR of white samples at the
+//!   Lut's opacity without early termination ([`xray_lut`]), so it is rendered with the exact
+//!   strategy and its cache where the cache fits, and by walking the runs where not.
 //! - **Merge**: two images (TF A, TF B) rendered with the exact strategy, then added with clamp
 //!   or blended. The engine keeps each TF's composites apart over one set of cached pieces, so
 //!   alternating frames recompute neither.
@@ -30,12 +32,12 @@
 //!   RunImage's early-termination opacity. Local DVR composites straight into the ray (over is
 //!   associative), so a two-level image without ranges is the DVR image.
 //!
-//! X-ray and two-level walk every sample of the runs; shading, when the RunImage has it, is
-//! used by DVR, merge and intermix (through the engine) and ignored by the other modes.
+//! Two-level walks every sample of the runs; shading, when the RunImage has it, is used by
+//! DVR, merge and intermix (through the engine) and ignored by the other modes.
 
 use crate::codec::{POLY, PolyIter, Run, Runs, Width, poly_value};
 use crate::compositor::{Accum, per_pixel};
-use crate::engine::{Engine, Strategy};
+use crate::engine::{Coefficients, Engine, Strategy};
 use crate::error::{Error, Result};
 use crate::image::Image;
 use crate::runimage::RunImage;
@@ -475,6 +477,24 @@ pub fn render_xray(runs: &RunImage, lut: &Lut) -> Result<Image> {
     }))
 }
 
+/// X-ray as DVR: white samples at the Lut's opacity, composited front to back without early
+/// termination. The transmittance left is `Π(1 − α_s) = exp(−Σ τ·step)`, so the composite
+/// is white at opacity `1 − exp(−Σ τ·step)`, the X-ray image, and the exact cache's chunk
+/// composites and partial updates serve it as they serve DVR.
+pub fn xray_lut(lut: &Lut) -> Lut {
+    Lut {
+        domain: lut.domain,
+        entries: lut
+            .entries
+            .iter()
+            .map(|e| {
+                let a = e[3].clamp(0.0, 1.0);
+                [a, a, a, a]
+            })
+            .collect(),
+    }
+}
+
 /// The per-sample intermixing of two TFs as one Lut (premultiplied, like its inputs).
 pub fn intermix(a: &Lut, b: &Lut) -> Result<Lut> {
     if a.domain != b.domain || a.entries.len() != b.entries.len() {
@@ -706,6 +726,26 @@ impl ModeRenderer {
         self.stats.as_ref().map_or(0, |s| s.bytes())
     }
 
+    /// X-ray from the exact cache where it fits (see [`xray_lut`]), else walking the runs.
+    fn xray(&mut self, lut: &Lut) -> Result<Image> {
+        let lazy = self.engine.runs().lazy.is_some();
+        if self.dvr_strategy() != Strategy::Exact || (lazy && !self.engine.has_volume()) {
+            return render_xray(self.engine.runs(), lut);
+        }
+        // A shaded run image's exact cache lights its pieces: these coefficients leave the
+        // colour as it is, to the bit (X-ray ignores shading).
+        let unlit = Coefficients {
+            ambient: 1.0,
+            diffuse: 0.0,
+            specular: 0.0,
+        };
+        let white = xray_lut(lut);
+        let (img, _) = self
+            .engine
+            .render_frame_ert(&white, Strategy::Exact, Some(unlit), 1.0)?;
+        Ok(img.clone())
+    }
+
     /// How DVR images (of DVR, merge and intermix) are made: exact where its cache fits.
     pub fn dvr_strategy(&self) -> Strategy {
         self.engine.fitting(Strategy::Exact)
@@ -733,7 +773,7 @@ impl ModeRenderer {
                 let ratio = self.engine.runs().step_ratio;
                 render_stats(self.stats()?, lut, mode, ratio)
             }
-            Mode::Xray => render_xray(self.engine.runs(), lut),
+            Mode::Xray => self.xray(lut),
             Mode::Merge { weight } => {
                 let b = need_second()?;
                 let a = self.engine.render(lut, dvr, None)?.0;
@@ -813,6 +853,9 @@ mod tests {
             ],
             shading: None,
         }
+    }
+    fn runs_with(v: &Volume, cam: &Camera) -> RunImage {
+        RunImage::build(v, cam, &BuildOptions::default(), &no_progress).unwrap()
     }
     fn luts(v: &Volume, r: &RunImage) -> (Lut, Lut) {
         let ctx = LutContext::new(v, r.step_ratio);
@@ -951,8 +994,11 @@ mod tests {
             let r = runs(&v, t, step);
             let (a, b) = luts(&v, &r);
             let mut mr = ModeRenderer::new(r.clone());
-            for lut in [&a, &b] {
+            // DVR frames in between: X-ray shares the exact cache and its own ert.
+            for lut in [&a, &b, &a, &b] {
                 let img = mr.render(&Mode::Xray, lut, None).unwrap();
+                mr.render(&Mode::Dvr, lut, None).unwrap();
+                let walked = render_xray(&r, lut).unwrap();
                 // Unit-step τ from the unit-step opacity, times the step: same as −ln(1 − α_s).
                 let ratio = r.step_ratio as f64;
                 let want = reference(&r, |s| {
@@ -968,6 +1014,66 @@ mod tests {
                     [i, i, i, i]
                 });
                 close(&img, &want, "xray");
+                close(&walked, &want, "xray walked");
+            }
+            assert!(
+                mr.engine().exact_stream().is_some(),
+                "X-ray used the exact cache"
+            );
+        }
+    }
+
+    #[test]
+    fn xray_after_dvr_under_a_white_tf_goes_past_the_dvr_stops() {
+        // White samples: the X-ray Lut is the DVR Lut, so only the early-termination opacity
+        // tells the two frames apart.
+        let v = vol();
+        let r = runs(&v, 0, None);
+        let ctx = LutContext::new(&v, r.step_ratio);
+        let mut white = tf(&[(0.0, 0.0), (20.0, 0.0), (60.0, 0.6), (255.0, 0.9)], 0.0);
+        white.color = vec![[0.0, 1.0, 1.0, 1.0], [255.0, 1.0, 1.0, 1.0]];
+        let lut = Lut::new(&white, &ctx);
+        let mut mr = ModeRenderer::new(r.clone());
+        let dvr = mr.render(&Mode::Dvr, &lut, None).unwrap();
+        let want = render_xray(&r, &lut).unwrap();
+        assert!(
+            dvr.max_diff(&want) > 2.0 / 255.0,
+            "the rays stop early in DVR"
+        );
+        close(&mr.render(&Mode::Xray, &lut, None).unwrap(), &want, "xray");
+        close(
+            &mr.render(&Mode::Dvr, &lut, None).unwrap(),
+            &dvr,
+            "dvr again",
+        );
+    }
+
+    #[test]
+    fn xray_of_shaded_run_images_ignores_the_shading() {
+        let v = vol();
+        let cam = Camera {
+            width: 24,
+            height: 24,
+            azimuth: 30.0,
+            ..Default::default()
+        };
+        for lazy in [false, true] {
+            let mut opts = BuildOptions {
+                shade_threshold: 0.1,
+                lazy_shading: lazy,
+                ..Default::default()
+            };
+            opts.settings.shading = Some(crate::Lighting::default());
+            let r = RunImage::build(&v, &cam, &opts, &no_progress).unwrap();
+            let plain = runs_with(&v, &cam);
+            let (a, b) = luts(&v, &r);
+            let mut mr = ModeRenderer::new(r.clone());
+            mr.engine_mut()
+                .attach_volume(std::sync::Arc::new(v.clone()));
+            for lut in [&a, &b, &a] {
+                let img = mr.render(&Mode::Xray, lut, None).unwrap();
+                close(&img, &render_xray(&plain, lut).unwrap(), "shaded xray");
+                mr.render(&Mode::Dvr, lut, None).unwrap();
             }
         }
     }

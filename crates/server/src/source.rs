@@ -162,8 +162,9 @@ impl FrameSource for EngineSource {
         // long as the run image); under the exact strategy, the idle work then makes the
         // stream without the pieces `tf` makes transparent, and a second frame every chunk's
         // composite from it: the first frame after the build is then an edit of this one. The
-        // other modes keep their own summaries, built on their first frame.
-        if settings.mode == Mode::Dvr {
+        // other modes keep their own summaries, built on their first frame; X-ray is DVR of
+        // white samples and uses the exact cache the same way.
+        if matches!(settings.mode, Mode::Dvr | Mode::Xray) {
             let _ = self.render(tf, settings);
             self.idle(&|| false);
             let _ = self.render(tf, settings);
