@@ -546,6 +546,43 @@ test('undo walks back through both TFs in order and leaves the shading settings 
   await settled(page);
 });
 
+test('a swap of A and B is undone and redone as one step', async () => {
+  await settled(page);
+  await page.evaluate(() => { document.getElementById('tf2box').open = true; });
+  const get = () => page.evaluate(() => ({ a: JSON.stringify(window.runcast.tf), b: JSON.stringify(window.runcast.tf2) }));
+  const steps = () => page.evaluate(() => window.runcast.timeline().done.length);
+  // B made to differ from A: its last point a little lower.
+  const q = await page.evaluate(() => {
+    const e = window.runcast.editor2;
+    const r = e.cv.getBoundingClientRect();
+    const p = e.tf.opacity[e.tf.opacity.length - 1];
+    return { x: r.left + e.xToPx(p[0], r.width), y: r.top + e.aToY(p[1], r.height) };
+  });
+  await page.mouse.move(q.x, q.y);
+  await page.keyboard.press('ArrowDown');
+  await page.waitForTimeout(700);
+  await page.mouse.move(5, 5);
+  await settled(page);
+  const start = await get(), n = await steps();
+  assert.notEqual(start.a, start.b, 'A and B are the same');
+  await page.click('#swapab');
+  await settled(page);
+  const swapped = await get();
+  assert.notEqual(swapped.a, start.a, 'the swap did not change A');
+  assert.equal(await steps(), n + 2, 'a swap is a step of each TF');
+  await page.keyboard.press('Control+Z');
+  await settled(page);
+  assert.deepEqual(await get(), start, 'one undo did not take back the whole swap');
+  assert.equal(await steps(), n);
+  await page.keyboard.press('Control+Shift+Z');
+  await settled(page);
+  assert.deepEqual(await get(), swapped, 'one redo did not swap again');
+  await page.keyboard.press('Control+Z');
+  await page.keyboard.press('Control+Z');
+  await settled(page);
+  assert.notEqual((await get()).b, start.b, 'the second undo did not reach the edit of B');
+});
+
 test('stored state that does not fit this server, or is damaged, gives way to the server\'s', async () => {
   await settled(page);
   const key = await page.evaluate(() => Object.keys(localStorage).find((k) => k.startsWith('runcast.v1:') && !k.endsWith(':imported')));
@@ -557,7 +594,9 @@ test('stored state that does not fit this server, or is damaged, gives way to th
       st.setItem(k, JSON.stringify(v));
     }
   }, [key, f]);
-  // A size above the server's limit is brought within it.
+  // A size above the server's limit is brought within it. (After the page's last save: one
+  // still pending would be written over the edit when the page unloads.)
+  await page.waitForTimeout(400);
   await edit('v.settings.width = 4096; v.settings.height = 4096;');
   await page.reload();
   await settled(page);

@@ -338,11 +338,17 @@ $('presets2').addEventListener('change', (e) => {
   e.target.value = '';
 });
 $('copyab').addEventListener('click', (e) => applyTF2(clone(state.tf), e.timeStamp));
-// Swapping is how TF B is saved to a file or edited with TF A's tools: two steps, one per TF.
+// Swapping is how TF B is saved to a file or edited with TF A's tools: a step of each TF,
+// undone and redone as one.
 $('swapab').addEventListener('click', (e) => {
   const a = clone(state.tf), b = clone(state.tf2);
-  applyTF2(a, e.timeStamp);
-  applyTF(b, e.timeStamp, false);
+  joint = ++joints;
+  try {
+    applyTF2(a, e.timeStamp);
+    applyTF(b, e.timeStamp, false);
+  } finally {
+    joint = 0;
+  }
 });
 
 // Undo and redo ---------------------------------------------------------------------------------
@@ -359,6 +365,8 @@ function makeHistory(which, ed) {
 }
 const histA = makeHistory('tf', editor), histB = makeHistory('tf2', editor2);
 const done = [], undone = []; // the histories of the steps, oldest first
+// While `joint` is set, the steps made share it, and undo and redo take them together.
+let joint = 0, joints = 0;
 state.timeline = () => ({ done: done.map((h) => h.which), undone: undone.map((h) => h.which) });
 const tfOf = (h) => (h.which === 'tf' ? state.tf : state.tf2);
 function coefficients() {
@@ -367,7 +375,7 @@ function coefficients() {
 }
 const snapshot = (h, coef = false) => ({ tf: clone(tfOf(h)), coef: coef ? coefficients() : null });
 function pushStep(h, entry) {
-  h.past.push(entry);
+  h.past.push(joint ? { ...entry, joint } : entry);
   done.push(h);
   if (h.past.length > 200) {
     h.past.shift();
@@ -414,7 +422,7 @@ function step(h, from, to) {
   settleHistory(h);
   const s = from.pop();
   if (!s) return;
-  to.push(snapshot(h, !!s.coef));
+  to.push({ ...snapshot(h, !!s.coef), joint: s.joint || 0 });
   const tf = clone(s.tf);
   if (h.which === 'tf') state.tf = tf; else state.tf2 = tf;
   h.ed.setTF(tf);
@@ -430,11 +438,20 @@ const busy = () => editor.drag || editor2.drag;
 // Moves the latest step of the timeline `from` to `to`: back through the TF's past (undo), or
 // forward through its future (redo).
 function travel(from, to, back) {
-  const h = from[from.length - 1];
-  if (!h || busy()) return;
-  from.pop();
-  if (back) step(h, h.past, h.future); else step(h, h.future, h.past);
-  to.push(h);
+  if (!from.length || busy()) return;
+  // The steps of one joint gesture (a swap) go together.
+  let joined = 0;
+  for (;;) {
+    const h = from[from.length - 1];
+    const s = h && (back ? h.past : h.future).at(-1);
+    if (!s && !joined) from.pop(); // a history left without steps: nothing to walk
+    if (!s || (joined && s.joint !== joined)) break;
+    from.pop();
+    if (back) step(h, h.past, h.future); else step(h, h.future, h.past);
+    to.push(h);
+    joined = s.joint || 0;
+    if (!joined) break;
+  }
   showHistory();
 }
 const undo = () => travel(done, undone, true);
