@@ -546,6 +546,39 @@ test('undo walks back through both TFs in order and leaves the shading settings 
   await settled(page);
 });
 
+test('undoing a preset puts back the coefficients it set, and keeps those changed since', async () => {
+  await settled(page);
+  await page.selectOption('select[name=mode]', 'shaded');
+  await settled(page);
+  const setField = async (name, v) => {
+    await page.fill(`input[name=${name}]`, String(v));
+    await page.locator(`input[name=${name}]`).dispatchEvent('change');
+  };
+  const coef = () => page.evaluate(() => {
+    const s = window.runcast.settings;
+    return { ambient: s.ambient, diffuse: s.diffuse, specular: s.specular, shininess: s.shininess };
+  });
+  for (const [k, v] of [['ambient', 0.3], ['diffuse', 0.6], ['specular', 0.4], ['shininess', 30]]) await setField(k, v);
+  await settled(page);
+  const tf = await page.evaluate(() => JSON.stringify(window.runcast.tf));
+  await page.selectOption('#presets', { label: 'ct-bone' });
+  await settled(page);
+  assert.deepEqual(await coef(), { ambient: 0.2, diffuse: 0.8, specular: 0.3, shininess: 20 }, 'the preset set its shading');
+  await setField('specular', 0.9);
+  await page.evaluate(() => document.activeElement.blur());
+  await settled(page);
+  await page.keyboard.press('Control+Z');
+  await settled(page);
+  assert.equal(await page.evaluate(() => JSON.stringify(window.runcast.tf)), tf, 'undo did not take back the preset');
+  assert.deepEqual(await coef(), { ambient: 0.3, diffuse: 0.6, specular: 0.9, shininess: 30 },
+    'undo put back what the preset set and kept the specular set since');
+  await page.keyboard.press('Control+Shift+Z');
+  await settled(page);
+  assert.deepEqual(await coef(), { ambient: 0.2, diffuse: 0.8, specular: 0.9, shininess: 20 }, 'redo');
+  await page.selectOption('select[name=mode]', 'dvr');
+  await settled(page);
+});
+
 test('a swap of A and B is undone and redone as one step', async () => {
   await settled(page);
   await page.evaluate(() => { document.getElementById('tf2box').open = true; });

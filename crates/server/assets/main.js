@@ -357,8 +357,8 @@ $('swapab').addEventListener('click', (e) => {
 // TF's plots to its release (a click, a drag), or edits without a press (the colour picker, the
 // keys) until GESTURE_MS pass without one. `stable` is the TF as the last step left it: what the
 // next step is undone to. A step that set the shading coefficients (a preset, a file) keeps
-// those it replaced, and only such a step puts them back: the coefficients are settings, which
-// undo otherwise leaves alone.
+// those it replaced and those it set, and only such a step puts them back, those the user has
+// not changed since: the coefficients are settings, which undo otherwise leaves alone.
 const GESTURE_MS = 600;
 function makeHistory(which, ed) {
   return { which, ed, past: [], future: [], stable: null, open: false, pressed: false, timer: 0 };
@@ -375,13 +375,15 @@ function coefficients() {
 }
 const snapshot = (h, coef = false) => ({ tf: clone(tfOf(h)), coef: coef ? coefficients() : null });
 function pushStep(h, entry) {
-  h.past.push(joint ? { ...entry, joint } : entry);
+  const e = joint ? { ...entry, joint } : entry;
+  h.past.push(e);
   done.push(h);
   if (h.past.length > 200) {
     h.past.shift();
     done.splice(done.indexOf(h), 1);
   }
   histA.future = []; histB.future = []; undone.length = 0;
+  return e;
 }
 function edited(h) {
   if (!h.open && h.stable) pushStep(h, h.stable);
@@ -397,9 +399,9 @@ function settleHistory(h = histA) {
 }
 // A whole new TF (a preset, a file, a copy) is a step of its own.
 function newStep(h, coef = false) {
-  if (!tfOf(h)) return;
+  if (!tfOf(h)) return null;
   settleHistory(h);
-  pushStep(h, coef ? { ...h.stable, coef: coefficients() } : h.stable);
+  return pushStep(h, coef ? { ...h.stable, coef: coefficients() } : h.stable);
 }
 for (const h of [histA, histB]) {
   for (const c of [h.ed.cv, h.ed.cc]) {
@@ -418,17 +420,26 @@ function showHistory() {
   $('undo').title = u ? `Undo the last edit, of ${tfLabel(u)} (Ctrl+Z)` : 'Undo (Ctrl+Z)';
   $('redo').title = r ? `Redo the edit of ${tfLabel(r)} (Ctrl+Shift+Z or Ctrl+Y)` : 'Redo (Ctrl+Shift+Z or Ctrl+Y)';
 }
+// The coefficients a step that set them (`set`, from `coef`) goes back to: those still as it
+// set them; any the user changed since stay as they are.
+function restored(s, c) {
+  if (!s.set) return s.coef;
+  const same = (a, b) => JSON.stringify(a) === JSON.stringify(b);
+  return Object.fromEntries(Object.keys(c).map((k) => [k, same(c[k], s.set[k]) ? s.coef[k] : c[k]]));
+}
 function step(h, from, to) {
   settleHistory(h);
   const s = from.pop();
   if (!s) return;
-  to.push({ ...snapshot(h, !!s.coef), joint: s.joint || 0 });
+  const c = coefficients();
+  const put = s.coef && c ? restored(s, c) : null;
+  // Stepping back the other way restores what this step changed, from what it puts.
+  to.push({ tf: clone(tfOf(h)), coef: put ? c : null, set: put, joint: s.joint || 0 });
   const tf = clone(s.tf);
   if (h.which === 'tf') state.tf = tf; else state.tf2 = tf;
   h.ed.setTF(tf);
   sendEdit(h.which);
-  const c = coefficients();
-  if (s.coef && c && JSON.stringify(s.coef) !== JSON.stringify(c)) writeCoefficients(s.coef);
+  if (put && JSON.stringify(put) !== JSON.stringify(c)) writeCoefficients(put);
   persist();
   h.stable = snapshot(h);
   showTFName();
@@ -507,7 +518,7 @@ function writeCoefficients(c) {
 // `shading`: whether the TF's shading block sets the coefficients (a preset, a file), or not
 // (a swap of A and B).
 function applyTF(tf, t, shading = true) {
-  newStep(histA, shading && !!tf.shading);
+  const made = newStep(histA, shading && !!tf.shading);
   state.tf = toDataUnits(tf, state.hello.volume);
   // A TF's shading fills the coefficients and the light (none: the headlight); the mode
   // stays the user's choice.
@@ -518,6 +529,8 @@ function applyTF(tf, t, shading = true) {
       ambient: pick('ambient'), diffuse: pick('diffuse'), specular: pick('specular'),
       shininess: pick('shininess'), light: Array.isArray(sh.light) ? sh.light : null,
     });
+    // What the step set, as the fields read it back: undo puts back only what still holds it.
+    if (made && made.coef) made.set = coefficients();
   }
   editor.setTF(state.tf);
   sendTF(t);
