@@ -546,6 +546,53 @@ test('undo walks back through both TFs in order and leaves the shading settings 
   await settled(page);
 });
 
+test('the colour stops can be edited from the keyboard', async () => {
+  await settled(page);
+  const tf = () => page.evaluate(() => JSON.parse(JSON.stringify(window.runcast.tf)));
+  const start = await tf();
+  // The pointer rests on an opacity point: the keys still act on the focused colour bar only.
+  const p = await pointPos(page, 1);
+  await page.mouse.move(p.x, p.y);
+  await page.focus('#colors');
+  await page.keyboard.press(']');
+  await page.keyboard.press(']');
+  await page.keyboard.press('ArrowLeft');
+  await settled(page);
+  let now = await tf();
+  assert.deepEqual(now.opacity, start.opacity, 'a key on the colour bar moved an opacity point');
+  assert.ok(now.color[1][0] < start.color[1][0], `the second stop did not move left: ${JSON.stringify(now.color)}`);
+  await page.keyboard.press('Insert');
+  await settled(page);
+  now = await tf();
+  assert.equal(now.color.length, start.color.length + 1, 'Insert added no stop');
+  // Enter opens the picker for the stop; what is picked colours it.
+  await page.keyboard.press('Enter');
+  await page.evaluate(() => {
+    const k = document.getElementById('picker');
+    k.value = '#ff0000';
+    k.dispatchEvent(new Event('input'));
+  });
+  // The picker's dialog has the keys until it closes; then the bar has them again.
+  await page.keyboard.press('Escape');
+  await page.focus('#colors');
+  await settled(page);
+  now = await tf();
+  assert.ok(now.color.some((c) => c[1] === 1 && c[2] === 0 && c[3] === 0), `no red stop: ${JSON.stringify(now.color)}`);
+  await page.keyboard.press('Delete');
+  await settled(page);
+  now = await tf();
+  assert.equal(now.color.length, start.color.length, 'Delete removed no stop');
+  assert.ok(!now.color.some((c) => c[1] === 1 && c[2] === 0 && c[3] === 0), 'Delete removed another stop');
+  // Undo takes the keyboard's edits back, the first of them last.
+  for (let i = 0; i < 8 && JSON.stringify(await tf()) !== JSON.stringify(start); i++) {
+    await page.keyboard.press('Control+Z');
+    await settled(page);
+  }
+  assert.deepEqual(await tf(), start, 'undo did not bring the stops back');
+  await page.evaluate(() => document.activeElement.blur());
+  await page.mouse.move(5, 5);
+});
+
 test('undoing a preset puts back the coefficients it set, and keeps those changed since', async () => {
   await settled(page);
   await page.selectOption('select[name=mode]', 'shaded');

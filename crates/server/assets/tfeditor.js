@@ -1,7 +1,9 @@
 // The transfer-function editor: histogram behind an opacity curve, colour stops below.
 // Opacity: click to add, drag to move, double-click or right-click to remove.
 // Colour: click a stop for the colour picker, drag to move, click the bar to add,
-// double-click or right-click to remove. Wheel zooms the value window, shift-drag pans it.
+// double-click or right-click to remove; with the bar focused, [ and ] pick a stop, the arrows
+// move it, Enter picks its colour, Insert adds one and Delete removes it. Wheel zooms the value
+// window, shift-drag pans it.
 
 import { interpColor, interpOpacity, rgbToHex, hexToRgb } from './tfmodel.js';
 
@@ -34,6 +36,8 @@ export class TFEditor {
     // focuses it too, and must not leave the keys acting where the pointer no longer is.
     this.keyFocus = false;
     this.pressed = false;
+    // The colour stop the keys act on while the colour bar has the focus.
+    this.stop = -1;
     this.huOffset = 0;
     this.bindOpacity();
     this.bindColor();
@@ -57,6 +61,7 @@ export class TFEditor {
     this.tf = tf;
     this.selected = -1;
     this.keyPoint = -1;
+    this.stop = -1;
     this.hover = this.pointer ? this.hitOpacity(...this.pointer) : -1;
     this.draw();
   }
@@ -302,8 +307,9 @@ export class TFEditor {
       ctx.moveTo(X, barH - 5); ctx.lineTo(X - 6, h - 1); ctx.lineTo(X + 6, h - 1); ctx.closePath();
       ctx.fillStyle = rgbToHex(p.slice(1));
       ctx.fill();
-      ctx.lineWidth = 1.2;
-      ctx.strokeStyle = this.drag && this.drag.kind === 'c' && this.drag.i === i ? '#ffb347' : '#f4f6f9';
+      const keyed = i === this.stop && document.activeElement === this.cc;
+      ctx.lineWidth = keyed ? 2 : 1.2;
+      ctx.strokeStyle = keyed || (this.drag && this.drag.kind === 'c' && this.drag.i === i) ? '#ffb347' : '#f4f6f9';
       ctx.stroke();
     });
   }
@@ -462,12 +468,14 @@ export class TFEditor {
       cc.setPointerCapture(e.pointerId);
       if (i >= 0) {
         this.drag = { kind: 'c', i, moved: false, x0: px };
+        this.stop = i;
       } else if (px >= PAD.l && px <= w - PAD.r) {
         const x = this.clampX(this.pxToX(px, w));
         const p = [x, ...interpColor(this.tf, x)];
         this.tf.color.push(p);
         this.tf.color.sort((a, b) => a[0] - b[0]);
         this.drag = { kind: 'c', i: this.tf.color.indexOf(p), moved: false, x0: px };
+        this.stop = this.drag.i;
         this.changed(e);
       }
     });
@@ -506,6 +514,57 @@ export class TFEditor {
       const i = this.hitColor(px, w);
       if (i >= 0 && this.tf.color.length > 1) { this.tf.color.splice(i, 1); this.changed(e); }
     });
+    cc.addEventListener('focus', () => this.drawColor());
+    cc.addEventListener('blur', () => this.drawColor());
+    cc.addEventListener('keydown', (e) => {
+      if (this.tf && !e.ctrlKey && !e.metaKey && !e.altKey && this.colorKey(e)) {
+        // Handled here: the page's keys (for the opacity points) must not act on it too.
+        e.preventDefault();
+        e.stopPropagation();
+      }
+    });
+  }
+
+  // A key on the focused colour bar; returns whether it was one of the bar's.
+  colorKey(e) {
+    const c = this.tf.color, n = c.length;
+    if (this.stop >= n) this.stop = n - 1;
+    const i = this.stop;
+    if (e.key === '[' || e.key === ']') {
+      const d = e.key === ']' ? 1 : -1;
+      this.stop = i < 0 ? (d > 0 ? 0 : n - 1) : Math.min(n - 1, Math.max(0, i + d));
+      this.drawColor();
+    } else if (e.key === 'ArrowLeft' || e.key === 'ArrowRight') {
+      if (i < 0) return true;
+      // A hundredth of the window (Shift: a thousandth), between the neighbours.
+      const dx = (e.key === 'ArrowRight' ? 1 : -1) * (e.shiftKey ? 0.001 : 0.01) * (this.view[1] - this.view[0]);
+      const [a, b] = this.bounds();
+      const lo = i > 0 ? c[i - 1][0] : a, hi = i < n - 1 ? c[i + 1][0] : b;
+      c[i][0] = Math.min(hi, Math.max(lo, c[i][0] + dx));
+      this.changed(e);
+    } else if (e.key === 'Enter' || e.key === ' ') {
+      if (i >= 0) this.pick(c[i]);
+    } else if (e.key === 'Delete' || e.key === 'Backspace') {
+      // The last stop stays, as with the mouse.
+      if (i < 0 || n <= 1) return true;
+      c.splice(i, 1);
+      this.stop = Math.min(i, n - 2);
+      this.changed(e);
+    } else if (e.key === 'Insert' || e.key === '+') {
+      // Halfway to the next stop (from the last: halfway to the end of the window), in the
+      // colour the bar has there.
+      const from = i >= 0 ? c[i][0] : this.view[0];
+      const to = i >= 0 && i < n - 1 ? c[i + 1][0] : this.view[1];
+      const x = this.clampX((from + to) / 2);
+      const p = [x, ...interpColor(this.tf, x)];
+      c.push(p);
+      c.sort((u, v) => u[0] - v[0]);
+      this.stop = c.indexOf(p);
+      this.changed(e);
+    } else {
+      return false;
+    }
+    return true;
   }
 
   // Opens the colour picker for a stop (the array itself: indices move as stops come and go).
