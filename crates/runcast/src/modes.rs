@@ -30,10 +30,12 @@
 //!   value); samples outside every range form DVR stretches. Each stretch is composited
 //!   locally, and the stretches front to back with the over operator, stopping at the
 //!   RunImage's early-termination opacity. Local DVR composites straight into the ray (over is
-//!   associative), so a two-level image without ranges is the DVR image.
+//!   associative), so a two-level image without ranges is the DVR image. The stretches do not
+//!   depend on the TF: once two frames in a row have the same ranges, every ray is cut into
+//!   them once (the `stretches` module), and TF changes composite those.
 //!
-//! Two-level walks every sample of the runs; shading, when the RunImage has it, is used by
-//! DVR, merge and intermix (through the engine) and ignored by the other modes.
+//! Shading, when the RunImage has it, is used by DVR, merge and intermix (through the engine)
+//! and ignored by the other modes.
 
 use crate::codec::{POLY, PolyIter, Run, Runs, Width, poly_value};
 use crate::compositor::{Accum, per_pixel};
@@ -43,6 +45,9 @@ use crate::image::Image;
 use crate::runimage::RunImage;
 use crate::transfer::Lut;
 use rayon::prelude::*;
+
+mod stretches;
+use stretches::Stretches;
 
 /// A grey window in data units: `center − width/2` is black, `center + width/2` white.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -571,19 +576,7 @@ pub fn render_two_level(runs: &RunImage, lut: &Lut, levels: &[Level]) -> Result<
     let d = lut.domain;
     let ids = level_ids(lut, levels);
     let mode_of = |id: u8| levels.get(id as usize).map_or(LocalMode::Dvr, |l| l.mode);
-    // X-ray stretches: τ and τ·colour per value (colour = premultiplied / α).
-    let xray: Vec<[f32; 4]> = lut
-        .entries
-        .iter()
-        .map(|e| {
-            if e[3] <= 0.0 {
-                return [0.0; 4];
-            }
-            let t = tau(e[3]);
-            let k = t / e[3];
-            [e[0] * k, e[1] * k, e[2] * k, t]
-        })
-        .collect();
+    let xray = xray_terms(lut);
     let ert = runs.options.settings.ert;
     let ids = &ids[..];
     let xray = &xray[..];
@@ -636,6 +629,34 @@ pub fn render_two_level(runs: &RunImage, lut: &Lut, levels: &[Level]) -> Result<
     }))
 }
 
+/// What an X-ray stretch sums per sample: `[τ·r, τ·g, τ·b, τ]` of each value (colour =
+/// premultiplied / α).
+fn xray_terms(lut: &Lut) -> Vec<[f32; 4]> {
+    lut.entries
+        .iter()
+        .map(|e| {
+            if e[3] <= 0.0 {
+                return [0.0; 4];
+            }
+            let t = tau(e[3]);
+            let k = t / e[3];
+            [e[0] * k, e[1] * k, e[2] * k, t]
+        })
+        .collect()
+}
+
+/// An X-ray stretch's composite from its sums (see [`xray_terms`]): opacity `1 − exp(−Σ τ)`,
+/// colour the τ-weighted mean; `None` for a stretch with nothing to show.
+#[inline(always)]
+fn xray_stretch(x: [f32; 4]) -> Option<[f32; 4]> {
+    let t = x[3];
+    (t > 0.0).then(|| {
+        let a = 1.0 - (-t).exp();
+        let k = a / t;
+        [x[0] * k, x[1] * k, x[2] * k, a]
+    })
+}
+
 /// The open stretch of a two-level ray.
 struct Stretch {
     id: u8,
@@ -671,11 +692,8 @@ impl Stretch {
                 }
             }
             LocalMode::Xray => {
-                let t = self.x[3];
-                if t > 0.0 {
-                    let a = 1.0 - (-t).exp();
-                    let k = a / t;
-                    acc.add([self.x[0] * k, self.x[1] * k, self.x[2] * k, a]);
+                if let Some(e) = xray_stretch(self.x) {
+                    acc.add(e);
                 }
             }
         }
@@ -691,6 +709,10 @@ impl Stretch {
 pub struct ModeRenderer {
     engine: Engine,
     stats: Option<RayStats>,
+    /// Two-level stretches for the ranges of the frames before.
+    stretches: Option<Stretches>,
+    /// The ranges of the last two-level frame, and whether their stretches were tried.
+    last_levels: Option<(Vec<Level>, bool)>,
 }
 
 impl ModeRenderer {
@@ -701,6 +723,8 @@ impl ModeRenderer {
         ModeRenderer {
             engine,
             stats: None,
+            stretches: None,
+            last_levels: None,
         }
     }
     pub fn engine(&self) -> &Engine {
@@ -724,6 +748,36 @@ impl ModeRenderer {
     /// Bytes kept on top of the engine's own caches.
     pub fn cache_bytes(&self) -> usize {
         self.stats.as_ref().map_or(0, |s| s.bytes())
+            + self.stretches.as_ref().map_or(0, |s| s.bytes())
+    }
+
+    /// Two-level from the rays' stretches where they are found and fit, else walking the runs.
+    /// The stretches are found when a frame has the same ranges as the frame before, so that
+    /// dragging a range's end (new ranges every frame) walks, as a single frame would, instead
+    /// of finding them for every frame.
+    fn two_level(&mut self, lut: &Lut, levels: &[Level]) -> Result<Image> {
+        if let Some(s) = self.stretches.as_ref().filter(|s| s.levels == levels) {
+            return s.render(self.engine.runs(), lut);
+        }
+        let (settled, tried) = match &self.last_levels {
+            Some((l, t)) if l == levels => (true, *t),
+            _ => (false, false),
+        };
+        self.last_levels = Some((levels.to_vec(), settled));
+        if settled && !tried {
+            // The old stretches go first: both at once could exceed the limit.
+            self.stretches = None;
+            let runs = self.engine.runs();
+            let room = runs.options.max_bytes.saturating_sub(
+                runs.stats.total_bytes() + (self.engine.cache_bytes() + self.cache_bytes()) as u64,
+            );
+            if let Some(s) = Stretches::build(runs, lut, levels, room)? {
+                let img = s.render(runs, lut);
+                self.stretches = Some(s);
+                return img;
+            }
+        }
+        render_two_level(self.engine.runs(), lut, levels)
     }
 
     /// X-ray from the exact cache where it fits (see [`xray_lut`]), else walking the runs.
@@ -784,7 +838,7 @@ impl ModeRenderer {
                 let combined = intermix(lut, need_second()?)?;
                 Ok(self.engine.render(&combined, dvr, None)?.0)
             }
-            Mode::TwoLevel { levels } => render_two_level(self.engine.runs(), lut, levels),
+            Mode::TwoLevel { levels } => self.two_level(lut, levels),
         }
     }
 }
@@ -1251,20 +1305,39 @@ mod tests {
                 }],
             ];
             for levels in &sets {
-                for lut in [&a, &b] {
-                    let img = mr
-                        .render(
-                            &Mode::TwoLevel {
-                                levels: levels.clone(),
-                            },
-                            lut,
-                            None,
-                        )
-                        .unwrap();
+                // The first frame of new ranges walks the runs, the second finds the rays'
+                // stretches, the others use them: all give the walk's image to the bit.
+                for (k, lut) in [&a, &b, &a, &b].into_iter().enumerate() {
+                    let mode = Mode::TwoLevel {
+                        levels: levels.clone(),
+                    };
+                    let img = mr.render(&mode, lut, None).unwrap();
                     let want = reference(&r, |s| two_level_ref(s, lut, levels, ert));
                     close(&img, &want, "two-level");
+                    let walked = render_two_level(&r, lut, levels).unwrap();
+                    assert_eq!(
+                        img.pixels, walked.pixels,
+                        "frame {k}: stretches against walk"
+                    );
+                    let found = mr.stretches.as_ref().is_some_and(|s| &s.levels == levels);
+                    assert_eq!(found, k > 0, "frame {k}");
                 }
             }
+            // Too little memory for the stretches: frames walk.
+            let mut tight = r.clone();
+            tight.options.max_bytes = tight.stats.total_bytes() + 1024;
+            let mut mt = ModeRenderer::new(tight);
+            let mode = Mode::TwoLevel {
+                levels: sets[0].clone(),
+            };
+            for lut in [&a, &b, &a] {
+                let img = mt.render(&mode, lut, None).unwrap();
+                assert_eq!(
+                    img.pixels,
+                    render_two_level(&r, lut, &sets[0]).unwrap().pixels
+                );
+            }
+            assert!(mt.stretches.is_none());
             let bad = Mode::TwoLevel {
                 levels: vec![Level {
                     min: 5.0,

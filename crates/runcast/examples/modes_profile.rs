@@ -1,0 +1,84 @@
+//! Times a compositing mode's TF changes on one volume:
+//! `cargo run --release --example modes_profile -- VOLUME [MODE_JSON] [THRESHOLD]`.
+//! The default mode is the bench's two-level (X-ray below 0.3 of the value range, MIP above
+//! 0.6); `PROFILE_REPS=N` sets the frames timed, `PROFILE_SIZE=N` the image side (512).
+use runcast::modes::{Level, LocalMode, Mode, ModeRenderer};
+use runcast::runimage::{BuildOptions, RunImage, no_progress};
+use runcast::transfer::{TransferFunction, Units};
+use runcast::{Camera, Lut, LutContext};
+
+fn main() -> runcast::Result<()> {
+    let args: Vec<String> = std::env::args().collect();
+    let name = args.get(1).map_or("phantom:shepp-logan", |s| s.as_str());
+    let vol = runcast::io::open(name, &Default::default())?;
+    let (lo, hi) = vol.value_range();
+    let at = |f: f64| lo + f * (hi - lo);
+    let mode = match args.get(2) {
+        Some(s) if !s.is_empty() => Mode::from_json(s)?,
+        _ => Mode::TwoLevel {
+            levels: vec![
+                Level {
+                    min: at(0.0),
+                    max: at(0.3),
+                    mode: LocalMode::Xray,
+                },
+                Level {
+                    min: at(0.6),
+                    max: at(1.0),
+                    mode: LocalMode::Mip,
+                },
+            ],
+        },
+    };
+    let threshold: u32 = args.get(3).and_then(|s| s.parse().ok()).unwrap_or(0);
+    let env = |k: &str, d: usize| {
+        std::env::var(k)
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(d)
+    };
+    let side = env("PROFILE_SIZE", 512) as u32;
+    let cam = Camera {
+        width: side,
+        height: side,
+        ..Camera::default()
+    };
+    let opts = BuildOptions {
+        threshold,
+        ..Default::default()
+    };
+    let runs = RunImage::build(&vol, &cam, &opts, &no_progress)?;
+    let ctx = LutContext::new(&vol, runs.step_ratio);
+    let tf = |f: f64| TransferFunction {
+        name: String::new(),
+        units: Units::Relative,
+        opacity: vec![
+            [0.0, 0.0],
+            [0.08, 0.0],
+            [0.3, 0.02 * f],
+            [0.6, 0.06 * f],
+            [1.0, 0.12 * f],
+        ],
+        color: vec![[0.0, 0.9, 0.4, 0.2], [1.0, 1.0, 1.0, 1.0]],
+        shading: None,
+    };
+    let mut r = ModeRenderer::new(runs);
+    let reps = env("PROFILE_REPS", 21);
+    let mut t = Vec::with_capacity(reps);
+    for i in 0..=reps {
+        let lut = Lut::new(&tf(0.8 + 0.4 * (i % 7) as f64 / 7.0), &ctx);
+        let s = std::time::Instant::now();
+        r.render(&mode, &lut, None)?;
+        if i > 0 {
+            t.push(s.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    t.sort_by(f64::total_cmp);
+    println!(
+        "{}: median {:.2} ms (min {:.2}) over {reps} TF changes",
+        mode.name(),
+        t[t.len() / 2],
+        t[0]
+    );
+    Ok(())
+}
