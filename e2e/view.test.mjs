@@ -695,6 +695,13 @@ test('stored state that does not fit this server, or is damaged, gives way to th
   await page.keyboard.press('Control+Z');
   await settled(page);
   assert.equal(await page.evaluate(() => JSON.stringify(window.runcast.tf)), stored, 'Undo did not bring back the stored TF');
+  // The same for the view, which the page says.
+  await page.waitForTimeout(400);
+  await edit('v.server.camera.azimuth += 33; v.camera.azimuth = 5;');
+  await page.reload();
+  await settled(page);
+  assert.deepEqual(await page.evaluate(() => window.runcast.camera), await page.evaluate(() => window.runcast.server.camera));
+  assert.match(await page.locator('#messages').textContent(), /view runcast view was given/);
   // Damaged parts are left out; the page still renders.
   await page.waitForTimeout(400);
   await edit('v.tf.opacity = [null]; v.tf2.color = null; v.camera.up = [1e-50, 0, 0]; v.settings.mode = "bogus"; v.settings.levels = "abc";');
