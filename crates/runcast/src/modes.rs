@@ -47,7 +47,7 @@ use crate::transfer::Lut;
 use rayon::prelude::*;
 
 mod stretches;
-use stretches::Stretches;
+use stretches::{Found, Stretches};
 
 /// A grey window in data units: `center − width/2` is black, `center + width/2` white.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -553,8 +553,7 @@ pub fn merge(a: &Image, b: &Image, weight: Option<f32>) -> Result<Image> {
 const OUTSIDE: u8 = u8::MAX;
 
 /// Per domain value: the id of the first range containing it, or [`OUTSIDE`].
-fn level_ids(lut: &Lut, levels: &[Level]) -> Vec<u8> {
-    let d = lut.domain;
+fn level_ids(d: crate::volume::Domain, levels: &[Level]) -> Vec<u8> {
     (d.min..=d.max)
         .map(|q| {
             let x = d.to_data(q as f64);
@@ -574,7 +573,7 @@ pub fn render_two_level(runs: &RunImage, lut: &Lut, levels: &[Level]) -> Result<
     }
     .validate()?;
     let d = lut.domain;
-    let ids = level_ids(lut, levels);
+    let ids = level_ids(lut.domain, levels);
     let mode_of = |id: u8| levels.get(id as usize).map_or(LocalMode::Dvr, |l| l.mode);
     let xray = xray_terms(lut);
     let ert = runs.options.settings.ert;
@@ -711,8 +710,10 @@ pub struct ModeRenderer {
     stats: Option<RayStats>,
     /// Two-level stretches for the ranges of the frames before.
     stretches: Option<Stretches>,
-    /// The ranges of the last two-level frame, and whether their stretches were tried.
-    last_levels: Option<(Vec<Level>, bool)>,
+    /// The ranges of the last frame, if it was a two-level one.
+    last_levels: Option<Vec<Level>>,
+    /// Ranges whose stretches did not fit the memory limit.
+    no_room: Option<Vec<Level>>,
 }
 
 impl ModeRenderer {
@@ -725,6 +726,7 @@ impl ModeRenderer {
             stats: None,
             stretches: None,
             last_levels: None,
+            no_room: None,
         }
     }
     pub fn engine(&self) -> &Engine {
@@ -759,25 +761,51 @@ impl ModeRenderer {
         if let Some(s) = self.stretches.as_ref().filter(|s| s.levels == levels) {
             return s.render(self.engine.runs(), lut);
         }
-        let (settled, tried) = match &self.last_levels {
-            Some((l, t)) if l == levels => (true, *t),
-            _ => (false, false),
-        };
-        self.last_levels = Some((levels.to_vec(), settled));
-        if settled && !tried {
-            // The old stretches go first: both at once could exceed the limit.
-            self.stretches = None;
-            let runs = self.engine.runs();
-            let room = runs.options.max_bytes.saturating_sub(
-                runs.stats.total_bytes() + (self.engine.cache_bytes() + self.cache_bytes()) as u64,
-            );
-            if let Some(s) = Stretches::build(runs, lut, levels, room)? {
-                let img = s.render(runs, lut);
-                self.stretches = Some(s);
-                return img;
-            }
+        let settled = self.last_levels.as_deref() == Some(levels);
+        self.last_levels = Some(levels.to_vec());
+        if settled
+            && self.find_stretches(&|| false)?
+            && let Some(s) = &self.stretches
+        {
+            return s.render(self.engine.runs(), lut);
         }
         render_two_level(self.engine.runs(), lut, levels)
+    }
+
+    /// Finds the stretches of the last frame's ranges, unless they did not fit before;
+    /// returns whether they are there. The old ones go first: both at once could exceed the
+    /// memory limit.
+    fn find_stretches(&mut self, stop: &dyn Fn() -> bool) -> Result<bool> {
+        let Some(levels) = self.last_levels.as_deref() else {
+            return Ok(false);
+        };
+        if self.stretches.as_ref().is_some_and(|s| s.levels == levels) {
+            return Ok(true);
+        }
+        if self.no_room.as_deref() == Some(levels) {
+            return Ok(false);
+        }
+        self.stretches = None;
+        let runs = self.engine.runs();
+        let room = runs.options.max_bytes.saturating_sub(
+            runs.stats.total_bytes() + (self.engine.cache_bytes() + self.cache_bytes()) as u64,
+        );
+        match Stretches::build(runs, levels, room, stop)? {
+            Found::Built(s) => self.stretches = Some(s),
+            Found::NoRoom => self.no_room = Some(levels.to_vec()),
+            Found::Stopped => {}
+        }
+        Ok(self.stretches.is_some())
+    }
+
+    /// Work for while the page is quiet, giving up when `stop` says an edit came: the
+    /// engine's (see [`Engine::idle`]), then the stretches of the ranges of the last frame,
+    /// if it was a two-level one. Returns whether work is left.
+    pub fn idle(&mut self, stop: &dyn Fn() -> bool) -> Result<bool> {
+        if self.engine.idle(stop)? {
+            return Ok(true);
+        }
+        Ok(!self.find_stretches(stop)? && stop())
     }
 
     /// X-ray from the exact cache where it fits (see [`xray_lut`]), else walking the runs.
@@ -808,6 +836,11 @@ impl ModeRenderer {
     /// Renders the view in `mode`. `second` is the second TF of merge and intermix.
     pub fn render(&mut self, mode: &Mode, lut: &Lut, second: Option<&Lut>) -> Result<Image> {
         mode.validate()?;
+        if !matches!(mode, Mode::TwoLevel { .. }) {
+            // The engine's caches are sized without them: they go with the mode.
+            self.last_levels = None;
+            self.stretches = None;
+        }
         check_domain(self.engine.runs(), lut)?;
         if let Some(b) = second {
             check_domain(self.engine.runs(), b)?;
@@ -1323,6 +1356,26 @@ mod tests {
                     assert_eq!(found, k > 0, "frame {k}");
                 }
             }
+            // Idle time finds them after the first frame of new ranges, and gives up when told.
+            let mut mi = ModeRenderer::new(r.clone());
+            let mode = Mode::TwoLevel {
+                levels: sets[1].clone(),
+            };
+            mi.render(&mode, &a, None).unwrap();
+            assert!(mi.idle(&|| true).unwrap(), "stopped: work is left");
+            assert!(mi.stretches.is_none());
+            assert!(!mi.idle(&|| false).unwrap(), "no work left");
+            assert!(mi.stretches.is_some());
+            let img = mi.render(&mode, &b, None).unwrap();
+            assert_eq!(
+                img.pixels,
+                render_two_level(&r, &b, &sets[1]).unwrap().pixels
+            );
+            // Another mode lets them go, and its idle time finds none.
+            mi.render(&Mode::Dvr, &b, None).unwrap();
+            assert!(mi.stretches.is_none());
+            assert!(!mi.idle(&|| false).unwrap());
+            assert!(mi.stretches.is_none());
             // Too little memory for the stretches: frames walk.
             let mut tight = r.clone();
             tight.options.max_bytes = tight.stats.total_bytes() + 1024;

@@ -175,7 +175,7 @@ impl FrameSource for EngineSource {
         // An error here would be the next frame's to report.
         self.engine
             .as_mut()
-            .is_some_and(|mr| mr.engine_mut().idle(stop).unwrap_or(false))
+            .is_some_and(|mr| mr.idle(stop).unwrap_or(false))
     }
 
     fn rebuild(

@@ -67,83 +67,104 @@ impl Open {
     }
 }
 
+/// What looking for the stretches came to.
+pub(super) enum Found {
+    Built(Stretches),
+    /// They would take more than the room given (or the domain has more values than 16-bit
+    /// indices hold).
+    NoRoom,
+    /// Asked to stop before they were all found.
+    Stopped,
+}
+
+/// Blocks of rows the stretches are found in, so that finding them can stop between them.
+const BLOCKS: usize = 16;
+
 impl Stretches {
-    /// The stretches of every ray of `runs` for `levels`, or `None` if they would take more
-    /// than `room` bytes (or the domain has more values than 16-bit indices hold).
+    /// The stretches of every ray of `runs` for `levels`, within `room` bytes, asking `stop`
+    /// between blocks of rows whether to give up.
     pub(super) fn build(
         runs: &RunImage,
-        lut: &Lut,
         levels: &[Level],
         room: u64,
-    ) -> Result<Option<Self>> {
-        check_domain(runs, lut)?;
+        stop: &dyn Fn() -> bool,
+    ) -> Result<Found> {
+        Mode::TwoLevel {
+            levels: levels.to_vec(),
+        }
+        .validate()?;
         let d = runs.domain;
         if d.len() > 1 << 16 {
-            return Ok(None);
+            return Ok(Found::NoRoom);
         }
-        let ids = level_ids(lut, levels);
+        let ids = level_ids(d, levels);
         let mode_of = |id: u8| levels.get(id as usize).map_or(LocalMode::Dvr, |l| l.mode);
         let (w, h) = (runs.width as usize, runs.height as usize);
         let index_bytes = (w * h + 1) as u64 * 16;
         let used = AtomicU64::new(index_bytes);
         if index_bytes > room {
-            return Ok(None);
+            return Ok(Found::NoRoom);
         }
-        let rows: Vec<Option<Row>> = (0..h)
-            .into_par_iter()
-            .map(|y| {
-                let mut row = Row::default();
-                for x in 0..w {
-                    let (i0, s0) = (row.items.len(), row.samples.len());
-                    let mut open = Open {
-                        id: OUTSIDE,
-                        mode: LocalMode::Dvr,
-                        max: i32::MIN,
-                        sum: 0,
-                        n: 0,
-                    };
-                    walk(
-                        runs.density.get(y * w + x),
-                        runs.value_width,
-                        d.min,
-                        d.max,
-                        |v| {
-                            let k = (v - d.min) as usize;
-                            let id = ids[k];
-                            if id != open.id {
-                                let mode = mode_of(id);
-                                if !(mode == LocalMode::Dvr && open.mode == LocalMode::Dvr) {
-                                    open.close(d.min, d.max, &mut row);
-                                    open.mode = mode;
-                                    open.max = i32::MIN;
-                                    open.sum = 0;
-                                    open.n = 0;
-                                }
-                                open.id = id;
+        let find = |y: usize| {
+            let mut row = Row::default();
+            for x in 0..w {
+                let (i0, s0) = (row.items.len(), row.samples.len());
+                let mut open = Open {
+                    id: OUTSIDE,
+                    mode: LocalMode::Dvr,
+                    max: i32::MIN,
+                    sum: 0,
+                    n: 0,
+                };
+                walk(
+                    runs.density.get(y * w + x),
+                    runs.value_width,
+                    d.min,
+                    d.max,
+                    |v| {
+                        let k = (v - d.min) as usize;
+                        let id = ids[k];
+                        if id != open.id {
+                            let mode = mode_of(id);
+                            if !(mode == LocalMode::Dvr && open.mode == LocalMode::Dvr) {
+                                open.close(d.min, d.max, &mut row);
+                                open.mode = mode;
+                                open.max = i32::MIN;
+                                open.sum = 0;
+                                open.n = 0;
                             }
-                            match open.mode {
-                                LocalMode::Dvr | LocalMode::Xray => row.samples.push(k as u16),
-                                LocalMode::Mip => open.max = open.max.max(v),
-                                LocalMode::Average => open.sum += v as i64,
-                            }
-                            open.n += 1;
-                            true
-                        },
-                    );
-                    open.close(d.min, d.max, &mut row);
-                    row.counts.push((
-                        (row.items.len() - i0) as u32,
-                        (row.samples.len() - s0) as u32,
-                    ));
-                }
-                let bytes =
-                    (row.items.len() * std::mem::size_of::<Item>() + row.samples.len() * 2) as u64;
-                (used.fetch_add(bytes, Relaxed) + bytes <= room).then_some(row)
-            })
-            .collect();
-        let Some(rows) = rows.into_iter().collect::<Option<Vec<Row>>>() else {
-            return Ok(None);
+                            open.id = id;
+                        }
+                        match open.mode {
+                            LocalMode::Dvr | LocalMode::Xray => row.samples.push(k as u16),
+                            LocalMode::Mip => open.max = open.max.max(v),
+                            LocalMode::Average => open.sum += v as i64,
+                        }
+                        open.n += 1;
+                        true
+                    },
+                );
+                open.close(d.min, d.max, &mut row);
+                row.counts.push((
+                    (row.items.len() - i0) as u32,
+                    (row.samples.len() - s0) as u32,
+                ));
+            }
+            let bytes =
+                (row.items.len() * std::mem::size_of::<Item>() + row.samples.len() * 2) as u64;
+            (used.fetch_add(bytes, Relaxed) + bytes <= room).then_some(row)
         };
+        let mut rows = Vec::with_capacity(h);
+        for block in (0..h).collect::<Vec<_>>().chunks(h.div_ceil(BLOCKS).max(1)) {
+            if stop() {
+                return Ok(Found::Stopped);
+            }
+            let found: Vec<Option<Row>> = block.par_iter().map(|&y| find(y)).collect();
+            let Some(found) = found.into_iter().collect::<Option<Vec<Row>>>() else {
+                return Ok(Found::NoRoom);
+            };
+            rows.extend(found);
+        }
         let (ni, ns) = rows
             .iter()
             .fold((0, 0), |(a, b), r| (a + r.items.len(), b + r.samples.len()));
@@ -167,7 +188,7 @@ impl Stretches {
         }
         s.item_at.push(ia);
         s.sample_at.push(sa);
-        Ok(Some(s))
+        Ok(Found::Built(s))
     }
 
     pub(super) fn bytes(&self) -> usize {
