@@ -549,22 +549,45 @@ test('undo walks back through both TFs in order and leaves the shading settings 
 test('the colour stops can be edited from the keyboard', async () => {
   await settled(page);
   const tf = () => page.evaluate(() => JSON.parse(JSON.stringify(window.runcast.tf)));
+  const steps = () => page.evaluate(() => window.runcast.timeline().done.length);
   const start = await tf();
-  // The pointer rests on an opacity point: the keys still act on the focused colour bar only.
+  // With the pointer on an opacity point, the keys act on the point, even with the bar focused.
   const p = await pointPos(page, 1);
   await page.mouse.move(p.x, p.y);
   await page.focus('#colors');
-  await page.keyboard.press(']');
-  await page.keyboard.press(']');
-  await page.keyboard.press('ArrowLeft');
+  await page.keyboard.press('Delete');
   await settled(page);
   let now = await tf();
-  assert.deepEqual(now.opacity, start.opacity, 'a key on the colour bar moved an opacity point');
-  assert.ok(now.color[1][0] < start.color[1][0], `the second stop did not move left: ${JSON.stringify(now.color)}`);
-  await page.keyboard.press('Insert');
+  assert.equal(now.opacity.length, start.opacity.length - 1, 'Delete over an opacity point did not remove it');
+  assert.deepEqual(now.color, start.color);
+  await page.keyboard.press('Control+Z');
+  await settled(page);
+  assert.deepEqual(await tf(), start);
+  // Off the points, the focused bar takes them.
+  await page.mouse.move(5, 5);
+  await page.keyboard.press(']');
+  await page.keyboard.press(']');
+  assert.match(await page.locator('#announce').textContent(), /colour stop 2 of/);
+  await page.keyboard.press('ArrowLeft');
   await settled(page);
   now = await tf();
-  assert.equal(now.color.length, start.color.length + 1, 'Insert added no stop');
+  assert.deepEqual(now.opacity, start.opacity, 'a key on the colour bar moved an opacity point');
+  assert.ok(now.color[1][0] < start.color[1][0], `the second stop did not move left: ${JSON.stringify(now.color)}`);
+  // Keys that change nothing make no undo step.
+  const n = await steps();
+  await page.keyboard.press('ArrowUp');
+  await settled(page);
+  assert.equal(await steps(), n, 'ArrowUp made a step');
+  assert.deepEqual((await tf()).color, now.color);
+  // Insert on the last stop adds one between it and the one before.
+  const m = now.color.length;
+  for (let k = 0; k < m; k++) await page.keyboard.press(']');
+  await page.keyboard.press('Insert');
+  await settled(page);
+  const ins = await tf();
+  assert.equal(ins.color.length, m + 1, 'Insert added no stop');
+  assert.ok(ins.color[m - 1][0] > ins.color[m - 2][0] && ins.color[m - 1][0] < ins.color[m][0],
+    `the new stop is not between the last two: ${JSON.stringify(ins.color)}`);
   // Enter opens the picker for the stop; what is picked colours it.
   await page.keyboard.press('Enter');
   await page.evaluate(() => {
@@ -577,20 +600,20 @@ test('the colour stops can be edited from the keyboard', async () => {
   await page.focus('#colors');
   await settled(page);
   now = await tf();
-  assert.ok(now.color.some((c) => c[1] === 1 && c[2] === 0 && c[3] === 0), `no red stop: ${JSON.stringify(now.color)}`);
+  assert.ok(now.color[m - 1][1] === 1 && now.color[m - 1][2] === 0 && now.color[m - 1][3] === 0,
+    `the new stop is not red: ${JSON.stringify(now.color)}`);
   await page.keyboard.press('Delete');
   await settled(page);
   now = await tf();
-  assert.equal(now.color.length, start.color.length, 'Delete removed no stop');
+  assert.equal(now.color.length, m, 'Delete removed no stop');
   assert.ok(!now.color.some((c) => c[1] === 1 && c[2] === 0 && c[3] === 0), 'Delete removed another stop');
   // Undo takes the keyboard's edits back, the first of them last.
-  for (let i = 0; i < 8 && JSON.stringify(await tf()) !== JSON.stringify(start); i++) {
+  for (let k = 0; k < 8 && JSON.stringify(await tf()) !== JSON.stringify(start); k++) {
     await page.keyboard.press('Control+Z');
     await settled(page);
   }
   assert.deepEqual(await tf(), start, 'undo did not bring the stops back');
   await page.evaluate(() => document.activeElement.blur());
-  await page.mouse.move(5, 5);
 });
 
 test('undoing a preset puts back the coefficients it set, and keeps those changed since', async () => {
@@ -650,6 +673,7 @@ test('a swap of A and B is undone and redone as one step', async () => {
   const swapped = await get();
   assert.notEqual(swapped.a, start.a, 'the swap did not change A');
   assert.equal(await steps(), n + 2, 'a swap is a step of each TF');
+  assert.match(await page.getAttribute('#undo', 'title'), /TF A and TF B/);
   await page.keyboard.press('Control+Z');
   await settled(page);
   assert.deepEqual(await get(), start, 'one undo did not take back the whole swap');

@@ -544,6 +544,10 @@ impl Engine {
     }
     /// The pieces the exact strategy's last frame walked, and whether it left out those
     /// transparent under the TF.
+    /// Whether the exact strategy's cache of pieces is built.
+    pub fn has_exact_cache(&self) -> bool {
+        self.exact.is_some()
+    }
     pub fn exact_stream(&self) -> Option<StreamInfo> {
         self.exact.as_ref().map(|e| e.stream_info())
     }

@@ -712,6 +712,10 @@ pub struct ModeRenderer {
     stretches: Option<Stretches>,
     /// The ranges of the last frame, if it was a two-level one.
     last_levels: Option<Vec<Level>>,
+    /// Whether the last frame was an X-ray one.
+    last_xray: bool,
+    /// See [`ModeRenderer::over_limit`].
+    over_limit: bool,
     /// Ranges whose stretches did not fit the memory limit.
     no_room: Option<Vec<Level>>,
 }
@@ -726,6 +730,8 @@ impl ModeRenderer {
             stats: None,
             stretches: None,
             last_levels: None,
+            last_xray: false,
+            over_limit: false,
             no_room: None,
         }
     }
@@ -799,19 +805,35 @@ impl ModeRenderer {
     }
 
     /// Work for while the page is quiet, giving up when `stop` says an edit came: the
-    /// engine's (see [`Engine::idle`]), then the stretches of the ranges of the last frame,
-    /// if it was a two-level one. Returns whether work is left.
+    /// engine's (see [`Engine::idle`]), the exact cache of an X-ray page, then the stretches
+    /// of the ranges of the last frame, if it was a two-level one. Returns whether work is
+    /// left.
     pub fn idle(&mut self, stop: &dyn Fn() -> bool) -> Result<bool> {
         if self.engine.idle(stop)? {
             return Ok(true);
+        }
+        // An X-ray page's exact cache (see `xray`): not stoppable, but built once.
+        if self.last_xray
+            && !self.engine.has_exact_cache()
+            && self.engine.runs().lazy.is_none()
+            && self.dvr_strategy() == Strategy::Exact
+            && !stop()
+        {
+            self.engine.prepare(Strategy::Exact)?;
         }
         Ok(!self.find_stretches(stop)? && stop())
     }
 
     /// X-ray from the exact cache where it fits (see [`xray_lut`]), else walking the runs.
-    fn xray(&mut self, lut: &Lut) -> Result<Image> {
-        let lazy = self.engine.runs().lazy.is_some();
-        if self.dvr_strategy() != Strategy::Exact || (lazy && !self.engine.has_volume()) {
+    ///
+    /// The exact cache takes longer to build than a walk takes: a first X-ray frame without
+    /// one walks (a one-off render needs no more), and the cache is built by idle time or by
+    /// the next X-ray frame. Lazily shaded run images walk: their exact cache would shade
+    /// every piece it reaches for nothing.
+    fn xray(&mut self, lut: &Lut, again: bool) -> Result<Image> {
+        let fits = self.dvr_strategy() == Strategy::Exact;
+        self.over_limit = !fits;
+        if !fits || self.engine.runs().lazy.is_some() || !(again || self.engine.has_exact_cache()) {
             return render_xray(self.engine.runs(), lut);
         }
         // A shaded run image's exact cache lights its pieces: these coefficients leave the
@@ -828,7 +850,14 @@ impl ModeRenderer {
         Ok(img.clone())
     }
 
-    /// How DVR images (of DVR, merge and intermix) are made: exact where its cache fits.
+    /// Whether the last frame was drawn without the exact cache because the cache would pass
+    /// the run image's memory limit (DVR, X-ray, merge and intermix walk the runs instead).
+    pub fn over_limit(&self) -> bool {
+        self.over_limit
+    }
+
+    /// How DVR images (of DVR, X-ray, merge and intermix) are made: exact where its cache
+    /// fits.
     pub fn dvr_strategy(&self) -> Strategy {
         self.engine.fitting(Strategy::Exact)
     }
@@ -841,6 +870,8 @@ impl ModeRenderer {
             self.last_levels = None;
             self.stretches = None;
         }
+        let again = std::mem::replace(&mut self.last_xray, *mode == Mode::Xray);
+        self.over_limit = false;
         check_domain(self.engine.runs(), lut)?;
         if let Some(b) = second {
             check_domain(self.engine.runs(), b)?;
@@ -854,17 +885,27 @@ impl ModeRenderer {
             })
         };
         let dvr = self.dvr_strategy();
+        if matches!(mode, Mode::Dvr | Mode::Merge { .. } | Mode::Intermix) {
+            self.over_limit = dvr != Strategy::Exact;
+        }
         match mode {
             Mode::Dvr => Ok(self.engine.render(lut, dvr, None)?.0),
             Mode::Mip { .. } | Mode::MinIp { .. } | Mode::Average { .. } => {
                 let ratio = self.engine.runs().step_ratio;
                 render_stats(self.stats()?, lut, mode, ratio)
             }
-            Mode::Xray => self.xray(lut),
+            Mode::Xray => self.xray(lut, again),
             Mode::Merge { weight } => {
                 let b = need_second()?;
                 let a = self.engine.render(lut, dvr, None)?.0;
-                let bimg = self.engine.render_second(b, dvr, None)?.0;
+                // The second TF's composites may not fit beside the first's: then B decodes.
+                let bimg = match self.engine.render_second(b, dvr, None) {
+                    Err(_) if dvr == Strategy::Exact => {
+                        self.over_limit = true;
+                        self.engine.render_second(b, Strategy::Decode, None)?.0
+                    }
+                    r => r?.0,
+                };
                 merge(&a, &bimg, *weight)
             }
             Mode::Intermix => {
@@ -1133,6 +1174,68 @@ mod tests {
             &dvr,
             "dvr again",
         );
+    }
+
+    #[test]
+    fn a_first_xray_frame_walks_and_the_cache_comes_after() {
+        let v = vol();
+        let r = runs(&v, 0, None);
+        let (a, b) = luts(&v, &r);
+        let want = |l: &Lut| render_xray(&r, l).unwrap();
+        // A one-off frame builds no cache; the next X-ray frame does.
+        let mut mr = ModeRenderer::new(r.clone());
+        close(
+            &mr.render(&Mode::Xray, &a, None).unwrap(),
+            &want(&a),
+            "first",
+        );
+        assert!(!mr.engine().has_exact_cache());
+        close(
+            &mr.render(&Mode::Xray, &b, None).unwrap(),
+            &want(&b),
+            "second",
+        );
+        assert!(mr.engine().has_exact_cache());
+        // Or idle time does.
+        let mut mi = ModeRenderer::new(r.clone());
+        mi.render(&Mode::Xray, &a, None).unwrap();
+        assert!(!mi.idle(&|| false).unwrap());
+        assert!(mi.engine().has_exact_cache());
+        close(
+            &mi.render(&Mode::Xray, &b, None).unwrap(),
+            &want(&b),
+            "after idle",
+        );
+        assert!(!mi.over_limit());
+        // Past the memory limit, X-ray walks and says so.
+        let mut tight = r.clone();
+        tight.options.max_bytes = tight.stats.total_bytes() + 1024;
+        let mut mt = ModeRenderer::new(tight);
+        for l in [&a, &b] {
+            close(&mt.render(&Mode::Xray, l, None).unwrap(), &want(l), "tight");
+            assert!(mt.over_limit());
+        }
+        assert!(!mt.idle(&|| false).unwrap());
+        assert!(!mt.engine().has_exact_cache());
+    }
+
+    #[test]
+    fn merge_decodes_the_second_tf_where_its_composites_do_not_fit() {
+        let v = vol();
+        let mut r = runs(&v, 0, None);
+        let ert = r.options.settings.ert;
+        // Room for the exact cache and one TF's composites, not a second's.
+        let (need, _) =
+            crate::exact::ExactCache::need_and_free(&r, crate::exact::DICTIONARY_BUDGET);
+        r.options.max_bytes = r.stats.total_bytes() + need + 16;
+        let (a, b) = luts(&v, &r);
+        let mut mr = ModeRenderer::new(r.clone());
+        let img = mr
+            .render(&Mode::Merge { weight: None }, &a, Some(&b))
+            .unwrap();
+        assert!(mr.engine().has_exact_cache() && mr.over_limit());
+        let one = |l: &Lut| reference(&r, |s| dvr(s.iter().map(|&q| l.get(q)), ert));
+        close(&img, &merge(&one(&a), &one(&b), None).unwrap(), "merge");
     }
 
     #[test]

@@ -19,6 +19,8 @@ let storeKey = 'runcast.tf';
 
 const editor = new TFEditor($('tf'), $('colors'), $('picker'), (t) => { edited(histA); sendTF(t); persist(); });
 const editor2 = new TFEditor($('tf2'), $('colors2'), $('picker2'), (t) => { edited(histB); sendTF2(t); persist(); });
+// What the keys picked or changed, for screen readers.
+editor.say = editor2.say = (m) => { $('announce').textContent = m; };
 state.editor = editor;
 state.editor2 = editor2;
 state.forWire = () => forWire(state.tf);
@@ -378,12 +380,20 @@ function pushStep(h, entry) {
   const e = joint ? { ...entry, joint } : entry;
   h.past.push(e);
   done.push(h);
-  if (h.past.length > 200) {
-    h.past.shift();
-    done.splice(done.indexOf(h), 1);
-  }
+  if (h.past.length > 200) dropOldest(h);
   histA.future = []; histB.future = []; undone.length = 0;
   return e;
+}
+// Forgets h's oldest step, with every step made before it (the other TF's: they could not be
+// undone without it) and, if it was half of a swap, the other half.
+function dropOldest(h) {
+  const i = done.indexOf(h);
+  if (i < 0) return;
+  let cut = i + 1;
+  const first = h.past[0], o = h === histA ? histB : histA;
+  const next = done[cut] === o ? o.past[done.slice(0, cut).filter((x) => x === o).length] : null;
+  if (first && first.joint && next && next.joint === first.joint) cut += 1;
+  for (const x of done.splice(0, cut)) x.past.shift();
 }
 function edited(h) {
   if (!h.open && h.stable) pushStep(h, h.stable);
@@ -412,13 +422,15 @@ for (const h of [histA, histB]) {
     c.addEventListener('pointercancel', release);
   }
 }
-const tfLabel = (h) => (h === histA ? 'TF A' : 'TF B');
+// What a step changed: one TF, or both (a swap).
+const tfLabel = (h, s) => (s && s.joint ? 'TF A and TF B' : h === histA ? 'TF A' : 'TF B');
 function showHistory() {
   const u = done[done.length - 1], r = undone[undone.length - 1];
+  const us = u && u.past[u.past.length - 1], rs = r && r.future[r.future.length - 1];
   $('undo').disabled = !u;
   $('redo').disabled = !r;
-  $('undo').title = u ? `Undo the last edit, of ${tfLabel(u)} (Ctrl+Z)` : 'Undo (Ctrl+Z)';
-  $('redo').title = r ? `Redo the edit of ${tfLabel(r)} (Ctrl+Shift+Z or Ctrl+Y)` : 'Redo (Ctrl+Shift+Z or Ctrl+Y)';
+  $('undo').title = u ? `Undo the last edit, of ${tfLabel(u, us)} (Ctrl+Z)` : 'Undo (Ctrl+Z)';
+  $('redo').title = r ? `Redo the edit of ${tfLabel(r, rs)} (Ctrl+Shift+Z or Ctrl+Y)` : 'Redo (Ctrl+Shift+Z or Ctrl+Y)';
 }
 // The coefficients a step that set them (`set`, from `coef`) goes back to: those still as it
 // set them; any the user changed since stay as they are.
@@ -469,7 +481,9 @@ const undo = () => travel(done, undone, true);
 const redo = () => travel(undone, done, false);
 $('undo').addEventListener('click', undo);
 $('redo').addEventListener('click', redo);
-// The editor the keys act on: the one under the pointer, else the one focused.
+// The editor whose opacity points the keys act on: the one with a point under the pointer,
+// else the one whose plot is focused, else the one under the pointer. (A focused colour bar
+// takes the keys unless the pointer is on a point.)
 function keyEditor() {
   for (const ed of [editor, editor2]) if (ed.pointer && ed.keyTarget() >= 0) return ed;
   for (const ed of [editor, editor2]) if (document.activeElement === ed.cv) return ed;
@@ -486,6 +500,12 @@ document.addEventListener('keydown', (e) => {
   if (mod && e.key.toLowerCase() === 'z') { e.preventDefault(); (e.shiftKey ? redo : undo)(); return; }
   if (mod && e.key.toLowerCase() === 'y') { e.preventDefault(); redo(); return; }
   const ed = keyEditor();
+  // An opacity point under the pointer takes the keys; else a focused colour bar.
+  const bar = [editor, editor2].find((x) => document.activeElement === x.cc);
+  if (bar && !mod && !e.altKey && !(ed && ed.pointer && ed.keyTarget() >= 0)) {
+    if (bar.colorKey(e)) e.preventDefault();
+    return;
+  }
   if (!ed || mod) return;
   if ((e.key === '[' || e.key === ']') && document.activeElement === ed.cv) {
     e.preventDefault();

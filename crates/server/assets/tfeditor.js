@@ -1,9 +1,9 @@
 // The transfer-function editor: histogram behind an opacity curve, colour stops below.
 // Opacity: click to add, drag to move, double-click or right-click to remove.
 // Colour: click a stop for the colour picker, drag to move, click the bar to add,
-// double-click or right-click to remove; with the bar focused, [ and ] pick a stop, the arrows
-// move it, Enter picks its colour, Insert adds one and Delete removes it. Wheel zooms the value
-// window, shift-drag pans it.
+// double-click or right-click to remove; with the bar focused (and the pointer not on an
+// opacity point), [ and ] pick a stop, Left and Right move it, Enter picks its colour, Insert
+// adds one and Delete removes it. Wheel zooms the value window, shift-drag pans it.
 
 import { interpColor, interpOpacity, rgbToHex, hexToRgb } from './tfmodel.js';
 
@@ -38,6 +38,8 @@ export class TFEditor {
     this.pressed = false;
     // The colour stop the keys act on while the colour bar has the focus.
     this.stop = -1;
+    // Tells a screen reader what the keys picked or changed (set by the page).
+    this.say = () => {};
     this.huOffset = 0;
     this.bindOpacity();
     this.bindColor();
@@ -61,7 +63,8 @@ export class TFEditor {
     this.tf = tf;
     this.selected = -1;
     this.keyPoint = -1;
-    this.stop = -1;
+    // The keys' colour stop stays where it was, if the TF still has one there.
+    if (this.stop >= tf.color.length) this.stop = -1;
     this.hover = this.pointer ? this.hitOpacity(...this.pointer) : -1;
     this.draw();
   }
@@ -88,7 +91,13 @@ export class TFEditor {
     this.selected = this.selected < 0 ? (d > 0 ? 0 : n - 1) : Math.min(n - 1, Math.max(0, this.selected + d));
     this.keyPoint = -1;
     this.keyFocus = true;
+    this.say(this.pointText(this.selected));
     this.drawOpacity();
+  }
+
+  pointText(i) {
+    const o = this.tf.opacity, p = o[i];
+    return p ? `opacity point ${i + 1} of ${o.length} at ${fmt(p[0])}, opacity ${p[1].toFixed(3)}` : '';
   }
 
   // The data's range, out to the TF's own points (a preset's may lie past the data), so that
@@ -429,9 +438,12 @@ export class TFEditor {
     if (!p) return;
     const [a, b] = this.bounds();
     const lo = i > 0 ? o[i - 1][0] : a, hi = i < o.length - 1 ? o[i + 1][0] : b;
-    o[i] = [Math.min(hi, Math.max(lo, p[0] + dx)), Math.min(1, Math.max(0, p[1] + da))];
+    const q = [Math.min(hi, Math.max(lo, p[0] + dx)), Math.min(1, Math.max(0, p[1] + da))];
     this.keyPoint = i;
     this.selected = i;
+    if (q[0] === p[0] && q[1] === p[1]) return;
+    o[i] = q;
+    this.say(this.pointText(i));
     this.changed(e);
   }
 
@@ -462,7 +474,7 @@ export class TFEditor {
       const i = this.hitColor(px, w);
       if (e.button === 2) {
         // As with a double click, the last stop stays: without stops the TF is all white.
-        if (i >= 0 && this.tf.color.length > 1) { this.tf.color.splice(i, 1); this.changed(e); }
+        this.removeStop(i, e);
         return;
       }
       cc.setPointerCapture(e.pointerId);
@@ -511,55 +523,78 @@ export class TFEditor {
     cc.addEventListener('dblclick', (e) => {
       clearTimeout(this.pickTimer);
       const [px, , w] = this.pos(e, cc);
-      const i = this.hitColor(px, w);
-      if (i >= 0 && this.tf.color.length > 1) { this.tf.color.splice(i, 1); this.changed(e); }
+      this.removeStop(this.hitColor(px, w), e);
     });
     cc.addEventListener('focus', () => this.drawColor());
     cc.addEventListener('blur', () => this.drawColor());
-    cc.addEventListener('keydown', (e) => {
-      if (this.tf && !e.ctrlKey && !e.metaKey && !e.altKey && this.colorKey(e)) {
-        // Handled here: the page's keys (for the opacity points) must not act on it too.
-        e.preventDefault();
-        e.stopPropagation();
-      }
-    });
   }
 
-  // A key on the focused colour bar; returns whether it was one of the bar's.
+  // Removes colour stop i (not the last one left); the keys' stop follows its stop.
+  removeStop(i, e) {
+    const c = this.tf.color;
+    if (i < 0 || i >= c.length || c.length <= 1) return;
+    c.splice(i, 1);
+    if (this.stop === i) this.stop = -1;
+    else if (this.stop > i) this.stop -= 1;
+    this.changed(e);
+  }
+
+  stopText(i) {
+    const c = this.tf.color, p = c[i];
+    return `colour stop ${i + 1} of ${c.length} at ${fmt(p[0])}, ${rgbToHex(p.slice(1))}`;
+  }
+
+  // A key for the focused colour bar; returns whether it was one of the bar's. Only keys
+  // that change something make an edit (and an undo step).
   colorKey(e) {
+    if (!this.tf) return false;
     const c = this.tf.color, n = c.length;
     if (this.stop >= n) this.stop = n - 1;
     const i = this.stop;
+    const none = () => this.say('no colour stop picked: [ and ] pick one');
     if (e.key === '[' || e.key === ']') {
       const d = e.key === ']' ? 1 : -1;
       this.stop = i < 0 ? (d > 0 ? 0 : n - 1) : Math.min(n - 1, Math.max(0, i + d));
+      this.say(this.stopText(this.stop));
       this.drawColor();
     } else if (e.key === 'ArrowLeft' || e.key === 'ArrowRight') {
-      if (i < 0) return true;
+      if (i < 0) { none(); return true; }
       // A hundredth of the window (Shift: a thousandth), between the neighbours.
       const dx = (e.key === 'ArrowRight' ? 1 : -1) * (e.shiftKey ? 0.001 : 0.01) * (this.view[1] - this.view[0]);
       const [a, b] = this.bounds();
       const lo = i > 0 ? c[i - 1][0] : a, hi = i < n - 1 ? c[i + 1][0] : b;
-      c[i][0] = Math.min(hi, Math.max(lo, c[i][0] + dx));
+      const x = Math.min(hi, Math.max(lo, c[i][0] + dx));
+      if (x === c[i][0]) return true;
+      c[i][0] = x;
+      this.say(this.stopText(i));
       this.changed(e);
+    } else if (e.key === 'ArrowUp' || e.key === 'ArrowDown') {
+      // Nothing to move up or down; the page does not scroll under the bar either.
     } else if (e.key === 'Enter' || e.key === ' ') {
-      if (i >= 0) this.pick(c[i]);
+      if (i >= 0) this.pick(c[i]); else none();
     } else if (e.key === 'Delete' || e.key === 'Backspace') {
       // The last stop stays, as with the mouse.
-      if (i < 0 || n <= 1) return true;
-      c.splice(i, 1);
+      if (i < 0) { none(); return true; }
+      if (n <= 1) return true;
+      this.removeStop(i, e);
       this.stop = Math.min(i, n - 2);
-      this.changed(e);
+      this.say(`removed; ${this.stopText(this.stop)}`);
     } else if (e.key === 'Insert' || e.key === '+') {
-      // Halfway to the next stop (from the last: halfway to the end of the window), in the
-      // colour the bar has there.
-      const from = i >= 0 ? c[i][0] : this.view[0];
-      const to = i >= 0 && i < n - 1 ? c[i + 1][0] : this.view[1];
+      // Halfway between the picked stop and the next (from the last stop, the one before; from
+      // the only one, the far end of the window; with none picked, the window's middle), in
+      // the colour the bar has there.
+      const [v0, v1] = this.view;
+      let from = v0, to = v1;
+      if (i >= 0 && i < n - 1) [from, to] = [c[i][0], c[i + 1][0]];
+      else if (i > 0) [from, to] = [c[i - 1][0], c[i][0]];
+      else if (i === 0) [from, to] = [c[0][0], c[0][0] < (v0 + v1) / 2 ? v1 : v0];
       const x = this.clampX((from + to) / 2);
+      if (c.some((q) => q[0] === x)) return true;
       const p = [x, ...interpColor(this.tf, x)];
       c.push(p);
       c.sort((u, v) => u[0] - v[0]);
       this.stop = c.indexOf(p);
+      this.say(`added ${this.stopText(this.stop)}`);
       this.changed(e);
     } else {
       return false;

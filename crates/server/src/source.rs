@@ -249,8 +249,7 @@ impl FrameSource for EngineSource {
             let cache = mr.runs().stats.total_bytes() as usize
                 + mr.engine().cache_bytes()
                 + mr.cache_bytes();
-            let decoded = matches!(settings.mode, Mode::Merge { .. } | Mode::Intermix)
-                && mr.dvr_strategy() != Strategy::Exact;
+            let decoded = mr.over_limit();
             let note = if decoded {
                 Some(format!("{}: {OVER_LIMIT}", settings.mode.name()))
             } else {
