@@ -1,7 +1,8 @@
 //! Times a compositing mode's TF changes on one volume:
 //! `cargo run --release --example modes_profile -- VOLUME [MODE_JSON] [THRESHOLD]`.
 //! The default mode is the bench's two-level (X-ray below 0.3 of the value range, MIP above
-//! 0.6); `PROFILE_REPS=N` sets the frames timed, `PROFILE_SIZE=N` the image side (512).
+//! 0.6); `PROFILE_REPS=N` sets the frames timed, `PROFILE_SIZE=N` the image side (512). Merge
+//! and intermix take A with its opacity doubled as TF B.
 use runcast::modes::{Level, LocalMode, Mode, ModeRenderer};
 use runcast::runimage::{BuildOptions, RunImage, no_progress};
 use runcast::transfer::{TransferFunction, Units};
@@ -66,19 +67,25 @@ fn main() -> runcast::Result<()> {
     let reps = env("PROFILE_REPS", 21);
     let mut t = Vec::with_capacity(reps);
     for i in 0..=reps {
-        let lut = Lut::new(&tf(0.8 + 0.4 * (i % 7) as f64 / 7.0), &ctx);
+        let f = 0.8 + 0.4 * (i % 7) as f64 / 7.0;
+        let lut = Lut::new(&tf(f), &ctx);
+        // Merge and intermix: TF B is A with its opacity doubled.
+        let b = mode.needs_two().then(|| Lut::new(&tf(2.0 * f), &ctx));
         let s = std::time::Instant::now();
-        r.render(&mode, &lut, None)?;
+        r.render(&mode, &lut, b.as_ref())?;
         if i > 0 {
             t.push(s.elapsed().as_secs_f64() * 1e3);
         }
     }
     t.sort_by(f64::total_cmp);
     println!(
-        "{}: median {:.2} ms (min {:.2}) over {reps} TF changes",
+        "{}: median {:.2} ms (min {:.2}) over {reps} TF changes; caches {:.1} MB beside the \
+         run image's {:.1} MB",
         mode.name(),
         t[t.len() / 2],
-        t[0]
+        t[0],
+        (r.cache_bytes() + r.engine().cache_bytes()) as f64 / 1e6,
+        r.runs().stats.total_bytes() as f64 / 1e6
     );
     Ok(())
 }
