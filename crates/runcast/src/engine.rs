@@ -647,6 +647,26 @@ impl Engine {
         r
     }
 
+    /// As [`Engine::render_second`], handing the frame to `f` instead of copying it.
+    pub fn render_second_with<R>(
+        &mut self,
+        lut: &Lut,
+        strategy: Strategy,
+        coefficients: Option<Coefficients>,
+        f: impl FnOnce(&Image) -> R,
+    ) -> Result<R> {
+        if let Some(e) = &mut self.exact {
+            e.swap_states();
+        }
+        let r = self
+            .render_frame(lut, strategy, coefficients)
+            .map(|(img, _)| f(img));
+        if let Some(e) = &mut self.exact {
+            e.swap_states();
+        }
+        r
+    }
+
     /// The exact cache's frame, with the time since `start` and the cache size.
     fn exact_frame(
         &self,

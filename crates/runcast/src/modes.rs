@@ -530,23 +530,28 @@ pub fn intermix(a: &Lut, b: &Lut) -> Result<Lut> {
 
 /// Merges two rendered images: add with clamp (`None`) or `(1 − w)·a + w·b`.
 pub fn merge(a: &Image, b: &Image, weight: Option<f32>) -> Result<Image> {
-    if a.width != b.width || a.height != b.height {
+    let mut out = a.clone();
+    merge_into(&mut out, b, weight)?;
+    Ok(out)
+}
+
+/// [`merge`] into `a`.
+pub fn merge_into(a: &mut Image, b: &Image, weight: Option<f32>) -> Result<()> {
+    if a.width != b.width || a.height != b.height || a.pixels.len() != b.pixels.len() {
         return Err(Error::Invalid("merged images differ in size".into()));
     }
-    let pixels = a
-        .pixels
-        .par_iter()
-        .zip(&b.pixels)
-        .map(|(p, q)| match weight {
-            None => std::array::from_fn(|c| (p[c] + q[c]).min(1.0)),
-            Some(w) => std::array::from_fn(|c| p[c] + w * (q[c] - p[c])),
-        })
-        .collect();
-    Ok(Image {
-        width: a.width,
-        height: a.height,
-        pixels,
-    })
+    a.pixels
+        .par_chunks_mut(4096)
+        .zip(b.pixels.par_chunks(4096))
+        .for_each(|(ps, qs)| {
+            for (p, q) in ps.iter_mut().zip(qs) {
+                *p = match weight {
+                    None => std::array::from_fn(|c| (p[c] + q[c]).min(1.0)),
+                    Some(w) => std::array::from_fn(|c| p[c] + w * (q[c] - p[c])),
+                };
+            }
+        });
+    Ok(())
 }
 
 /// Stretch id of samples outside every two-level range.
@@ -897,16 +902,21 @@ impl ModeRenderer {
             Mode::Xray => self.xray(lut, again),
             Mode::Merge { weight } => {
                 let b = need_second()?;
-                let a = self.engine.render(lut, dvr, None)?.0;
+                // Merged into A's copy: images allocated afresh every frame cost more in page
+                // faults than their compositing (three per frame took 10 ms of neghip's 13).
+                let mut out = self.engine.render_frame(lut, dvr, None)?.0.clone();
+                let into = |img: &Image| merge_into(&mut out, img, *weight);
                 // The second TF's composites may not fit beside the first's: then B decodes.
-                let bimg = match self.engine.render_second(b, dvr, None) {
+                match self.engine.render_second_with(b, dvr, None, into) {
                     Err(_) if dvr == Strategy::Exact => {
                         self.over_limit = true;
-                        self.engine.render_second(b, Strategy::Decode, None)?.0
+                        let into = |img: &Image| merge_into(&mut out, img, *weight);
+                        self.engine
+                            .render_second_with(b, Strategy::Decode, None, into)??;
                     }
-                    r => r?.0,
-                };
-                merge(&a, &bimg, *weight)
+                    r => r??,
+                }
+                Ok(out)
             }
             Mode::Intermix => {
                 let combined = intermix(lut, need_second()?)?;
