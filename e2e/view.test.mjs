@@ -96,6 +96,22 @@ async function pointPos(page, i) {
   }, i);
 }
 
+// Lowers TF B's last opacity point with the keyboard (one step of B's), the pointer then off
+// the plots.
+async function lowerLastOfB(page) {
+  const q = await page.evaluate(() => {
+    const e = window.runcast.editor2;
+    const r = e.cv.getBoundingClientRect();
+    const p = e.tf.opacity[e.tf.opacity.length - 1];
+    return { x: r.left + e.xToPx(p[0], r.width), y: r.top + e.aToY(p[1], r.height) };
+  });
+  await page.mouse.move(q.x, q.y);
+  await page.keyboard.press('ArrowDown');
+  await page.waitForTimeout(700);
+  await page.mouse.move(5, 5);
+  await settled(page);
+}
+
 let server, browser, page;
 
 before(async () => {
@@ -356,6 +372,8 @@ test('the frame stays square and the page fits in narrow windows', async () => {
   try {
     for (const [w, h] of [[1024, 768], [800, 600], [600, 900]]) {
       await page.setViewportSize({ width: w, height: h });
+      // The layout follows the new size within a few frames; on a busy machine, more.
+      await page.waitForFunction((w) => document.documentElement.scrollWidth <= w, w, { timeout: 5000 }).catch(() => {});
       await page.waitForTimeout(100);
       const box = await page.locator('#frame').boundingBox();
       assert.ok(Math.abs(box.width - box.height) <= 1, `${w}x${h}: the frame is ${box.width}x${box.height}`);
@@ -522,17 +540,7 @@ test('undo walks back through both TFs in order and leaves the shading settings 
   await page.locator('input[name=ambient]').dispatchEvent('change');
   // The field keeps the arrow keys while it has the focus.
   await page.evaluate(() => document.activeElement.blur());
-  const q = await page.evaluate(() => {
-    const e = window.runcast.editor2;
-    const r = e.cv.getBoundingClientRect();
-    const p = e.tf.opacity[e.tf.opacity.length - 1];
-    return { x: r.left + e.xToPx(p[0], r.width), y: r.top + e.aToY(p[1], r.height) };
-  });
-  await page.mouse.move(q.x, q.y);
-  await page.keyboard.press('ArrowDown');
-  await page.waitForTimeout(700);
-  await page.mouse.move(5, 5);
-  await settled(page);
+  await lowerLastOfB(page);
   const edited = await get();
   assert.ok(edited.a !== start.a && edited.b !== start.b, JSON.stringify(await page.evaluate(() => window.runcast.timeline())));
   await page.keyboard.press('Control+Z');
@@ -655,17 +663,7 @@ test('a swap of A and B is undone and redone as one step', async () => {
   const get = () => page.evaluate(() => ({ a: JSON.stringify(window.runcast.tf), b: JSON.stringify(window.runcast.tf2) }));
   const steps = () => page.evaluate(() => window.runcast.timeline().done.length);
   // B made to differ from A: its last point a little lower.
-  const q = await page.evaluate(() => {
-    const e = window.runcast.editor2;
-    const r = e.cv.getBoundingClientRect();
-    const p = e.tf.opacity[e.tf.opacity.length - 1];
-    return { x: r.left + e.xToPx(p[0], r.width), y: r.top + e.aToY(p[1], r.height) };
-  });
-  await page.mouse.move(q.x, q.y);
-  await page.keyboard.press('ArrowDown');
-  await page.waitForTimeout(700);
-  await page.mouse.move(5, 5);
-  await settled(page);
+  await lowerLastOfB(page);
   const start = await get(), n = await steps();
   assert.notEqual(start.a, start.b, 'A and B are the same');
   await page.click('#swapab');

@@ -3,9 +3,10 @@
 //! The default mode is the bench's two-level (X-ray below 0.3 of the value range, MIP above
 //! 0.6); `PROFILE_REPS=N` sets the frames timed, `PROFILE_SIZE=N` the image side (512). Merge
 //! and intermix take A with its opacity doubled as TF B.
+mod common;
+
 use runcast::modes::{Level, LocalMode, Mode, ModeRenderer};
 use runcast::runimage::{BuildOptions, RunImage, no_progress};
-use runcast::transfer::{TransferFunction, Units};
 use runcast::{Camera, Lut, LutContext};
 
 fn main() -> runcast::Result<()> {
@@ -50,19 +51,7 @@ fn main() -> runcast::Result<()> {
     };
     let runs = RunImage::build(&vol, &cam, &opts, &no_progress)?;
     let ctx = LutContext::new(&vol, runs.step_ratio);
-    let tf = |f: f64| TransferFunction {
-        name: String::new(),
-        units: Units::Relative,
-        opacity: vec![
-            [0.0, 0.0],
-            [0.08, 0.0],
-            [0.3, 0.02 * f],
-            [0.6, 0.06 * f],
-            [1.0, 0.12 * f],
-        ],
-        color: vec![[0.0, 0.9, 0.4, 0.2], [1.0, 1.0, 1.0, 1.0]],
-        shading: None,
-    };
+    let tf = common::semi;
     let mut r = ModeRenderer::new(runs);
     let reps = env("PROFILE_REPS", 21);
     let mut t = Vec::with_capacity(reps);

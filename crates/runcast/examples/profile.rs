@@ -8,9 +8,11 @@
 //! builds the exact cache N times (each with its first frame) and prints the median;
 //! `PROFILE_ZERO=N` times N bursts of edits that each start with a new set of transparent
 //! values (`PROFILE_DEFER=1`: with filtered streams deferred to idle time).
+mod common;
+
 use runcast::engine::{Engine, Strategy};
 use runcast::runimage::{BuildOptions, RunImage, no_progress};
-use runcast::transfer::{TransferFunction, Units};
+use runcast::transfer::TransferFunction;
 use runcast::{Camera, Lut, LutContext};
 
 fn main() -> runcast::Result<()> {
@@ -73,8 +75,6 @@ fn main() -> runcast::Result<()> {
     // The bench's two TFs: semi-transparent (default) or mostly opaque (PROFILE_TF=opaque).
     let opaque = std::env::var("PROFILE_TF").is_ok_and(|s| s == "opaque");
     let tf = |f: f64| TransferFunction {
-        name: String::new(),
-        units: Units::Relative,
         opacity: if std::env::var("PROFILE_TF").is_ok_and(|s| s == "dense") {
             vec![
                 [0.0, 0.0],
@@ -91,16 +91,9 @@ fn main() -> runcast::Result<()> {
                 [1.0, 1.0],
             ]
         } else {
-            vec![
-                [0.0, 0.0],
-                [0.08, 0.0],
-                [0.3, 0.02 * f],
-                [0.6, 0.06 * f],
-                [1.0, 0.12 * f],
-            ]
+            return common::semi(f);
         },
-        color: vec![[0.0, 0.9, 0.4, 0.2], [1.0, 1.0, 1.0, 1.0]],
-        shading: None,
+        ..common::semi(f)
     };
     let med = |mut v: Vec<f64>| {
         v.sort_by(f64::total_cmp);
