@@ -29,6 +29,9 @@ pub enum Error {
     Codec(String),
     #[error("invalid argument: {0}")]
     Invalid(String),
+    /// A cache would pass the run image's memory limit; the caller may do without it.
+    #[error("{0}")]
+    MemoryLimit(String),
     /// The caller asked for the work to stop (its page went away, say).
     #[error("cancelled")]
     Cancelled,

@@ -311,7 +311,7 @@ impl ExactCache {
         // The cache, like the run image, stays within the build's memory limit.
         let (need, free) = Self::need_and_free(runs, budget);
         if need > free {
-            return Err(Error::Invalid(format!(
+            return Err(Error::MemoryLimit(format!(
                 "the exact cache could need {} MiB, over the {} MiB left by the memory limit \
                  (the decode strategy needs none)",
                 need >> 20,
@@ -710,7 +710,7 @@ impl ExactCache {
                 (w * h) as u64,
             );
             if need > self.room {
-                return Err(Error::Invalid(format!(
+                return Err(Error::MemoryLimit(format!(
                     "a second transfer function's composites need {} MiB, over the {} MiB \
                      the memory limit leaves",
                     need >> 20,

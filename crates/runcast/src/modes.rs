@@ -723,6 +723,8 @@ pub struct ModeRenderer {
     over_limit: bool,
     /// Ranges whose stretches did not fit the memory limit.
     no_room: Option<Vec<Level>>,
+    /// See [`ModeRenderer::set_deferred`].
+    deferred: bool,
 }
 
 impl ModeRenderer {
@@ -738,6 +740,7 @@ impl ModeRenderer {
             last_xray: false,
             over_limit: false,
             no_room: None,
+            deferred: false,
         }
     }
     pub fn engine(&self) -> &Engine {
@@ -749,15 +752,67 @@ impl ModeRenderer {
     pub fn runs(&self) -> &RunImage {
         self.engine.runs()
     }
-    /// The ray statistics, built on first use.
+    /// The ray statistics, built on first use, within what the run image's memory limit
+    /// leaves beside the engine's caches.
     pub fn stats(&mut self) -> Result<&RayStats> {
         if self.stats.is_none() {
+            let need = self.engine.runs().pixel_count() as u64 * 20;
+            let room = self.room();
+            if need > room {
+                return Err(Error::MemoryLimit(format!(
+                    "the ray statistics of MIP, MinIP and average need {} MiB, over the {} MiB \
+                     the memory limit leaves",
+                    need >> 20,
+                    room >> 20
+                )));
+            }
             self.stats = Some(RayStats::build(self.engine.runs())?);
         }
         self.stats
             .as_ref()
             .ok_or_else(|| Error::Invalid("no ray statistics".into()))
     }
+    /// What the run image's memory limit leaves beside the run image and every cache.
+    fn room(&self) -> u64 {
+        let runs = self.engine.runs();
+        runs.options.max_bytes.saturating_sub(
+            runs.stats.total_bytes() + (self.engine.cache_bytes() + self.cache_bytes()) as u64,
+        )
+    }
+
+    /// Frames that would find two-level stretches or an X-ray page's exact cache leave them
+    /// to [`ModeRenderer::idle`] instead (as `runcast view` does: finding them takes about as
+    /// long as two frames walking the runs).
+    pub fn set_deferred(&mut self, on: bool) {
+        self.deferred = on;
+    }
+
+    /// The engine, for DVR frames drawn with it directly: the modes' own caches go first, as
+    /// the engine's are sized without them.
+    pub fn engine_for_dvr(&mut self) -> &mut Engine {
+        self.leave(&Mode::Dvr);
+        &mut self.engine
+    }
+
+    /// Lets go of what the modes before `mode` kept and `mode` does not use.
+    fn leave(&mut self, mode: &Mode) {
+        let stats = matches!(
+            mode,
+            Mode::Mip { .. } | Mode::MinIp { .. } | Mode::Average { .. }
+        );
+        if !stats {
+            self.stats = None;
+        }
+        if !matches!(mode, Mode::TwoLevel { .. }) {
+            self.stretches = None;
+            self.last_levels = None;
+            self.no_room = None;
+        }
+        if *mode != Mode::Xray {
+            self.last_xray = false;
+        }
+    }
+
     /// Bytes kept on top of the engine's own caches.
     pub fn cache_bytes(&self) -> usize {
         self.stats.as_ref().map_or(0, |s| s.bytes())
@@ -775,11 +830,13 @@ impl ModeRenderer {
         let settled = self.last_levels.as_deref() == Some(levels);
         self.last_levels = Some(levels.to_vec());
         if settled
+            && !self.deferred
             && self.find_stretches(&|| false)?
             && let Some(s) = &self.stretches
         {
             return s.render(self.engine.runs(), lut);
         }
+        self.over_limit = self.no_room.as_deref() == Some(levels);
         render_two_level(self.engine.runs(), lut, levels)
     }
 
@@ -797,13 +854,11 @@ impl ModeRenderer {
             return Ok(false);
         }
         self.stretches = None;
-        let runs = self.engine.runs();
-        let room = runs.options.max_bytes.saturating_sub(
-            runs.stats.total_bytes() + (self.engine.cache_bytes() + self.cache_bytes()) as u64,
-        );
-        match Stretches::build(runs, levels, room, stop)? {
+        let room = self.room();
+        let levels = levels.to_vec();
+        match Stretches::build(self.engine.runs(), &levels, room, stop)? {
             Found::Built(s) => self.stretches = Some(s),
-            Found::NoRoom => self.no_room = Some(levels.to_vec()),
+            Found::NoRoom => self.no_room = Some(levels),
             Found::Stopped => {}
         }
         Ok(self.stretches.is_some())
@@ -838,7 +893,10 @@ impl ModeRenderer {
     fn xray(&mut self, lut: &Lut, again: bool) -> Result<Image> {
         let fits = self.dvr_strategy() == Strategy::Exact;
         self.over_limit = !fits;
-        if !fits || self.engine.runs().lazy.is_some() || !(again || self.engine.has_exact_cache()) {
+        if !fits
+            || self.engine.runs().lazy.is_some()
+            || !((again && !self.deferred) || self.engine.has_exact_cache())
+        {
             return render_xray(self.engine.runs(), lut);
         }
         // A shaded run image's exact cache lights its pieces: these coefficients leave the
@@ -870,12 +928,10 @@ impl ModeRenderer {
     /// Renders the view in `mode`. `second` is the second TF of merge and intermix.
     pub fn render(&mut self, mode: &Mode, lut: &Lut, second: Option<&Lut>) -> Result<Image> {
         mode.validate()?;
-        if !matches!(mode, Mode::TwoLevel { .. }) {
-            // The engine's caches are sized without them: they go with the mode.
-            self.last_levels = None;
-            self.stretches = None;
-        }
-        let again = std::mem::replace(&mut self.last_xray, *mode == Mode::Xray);
+        let again = self.last_xray && *mode == Mode::Xray;
+        // The engine's caches are sized without the modes' own: those go with their modes.
+        self.leave(mode);
+        self.last_xray = *mode == Mode::Xray;
         self.over_limit = false;
         check_domain(self.engine.runs(), lut)?;
         if let Some(b) = second {
@@ -908,7 +964,7 @@ impl ModeRenderer {
                 let into = |img: &Image| merge_into(&mut out, img, *weight);
                 // The second TF's composites may not fit beside the first's: then B decodes.
                 match self.engine.render_second_with(b, dvr, None, into) {
-                    Err(_) if dvr == Strategy::Exact => {
+                    Err(Error::MemoryLimit(_)) if dvr == Strategy::Exact => {
                         self.over_limit = true;
                         let into = |img: &Image| merge_into(&mut out, img, *weight);
                         self.engine
@@ -1484,11 +1540,30 @@ mod tests {
                 img.pixels,
                 render_two_level(&r, &b, &sets[1]).unwrap().pixels
             );
-            // Another mode lets them go, and its idle time finds none.
+            // Another mode lets them go, and its idle time finds none; so do DVR frames drawn
+            // with the engine itself.
             mi.render(&Mode::Dvr, &b, None).unwrap();
             assert!(mi.stretches.is_none());
             assert!(!mi.idle(&|| false).unwrap());
             assert!(mi.stretches.is_none());
+            mi.render(&mode, &a, None).unwrap();
+            mi.idle(&|| false).unwrap();
+            assert!(mi.stretches.is_some() && mi.cache_bytes() > 0);
+            mi.engine_for_dvr();
+            assert!(mi.stretches.is_none() && mi.cache_bytes() == 0);
+            // Deferred, frames walk until idle time finds the stretches.
+            let mut md = ModeRenderer::new(r.clone());
+            md.set_deferred(true);
+            for lut in [&a, &b, &a] {
+                let img = md.render(&mode, lut, None).unwrap();
+                assert_eq!(
+                    img.pixels,
+                    render_two_level(&r, lut, &sets[1]).unwrap().pixels
+                );
+                assert!(md.stretches.is_none());
+            }
+            assert!(!md.idle(&|| false).unwrap());
+            assert!(md.stretches.is_some());
             // Too little memory for the stretches: frames walk.
             let mut tight = r.clone();
             tight.options.max_bytes = tight.stats.total_bytes() + 1024;
@@ -1503,7 +1578,10 @@ mod tests {
                     render_two_level(&r, lut, &sets[0]).unwrap().pixels
                 );
             }
-            assert!(mt.stretches.is_none());
+            assert!(mt.stretches.is_none() && mt.over_limit());
+            // Nor the ray statistics: MIP says why it cannot draw.
+            let err = mt.render(&Mode::Mip { attenuated: false }, &a, None);
+            assert!(matches!(err, Err(Error::MemoryLimit(_))), "{err:?}");
             let bad = Mode::TwoLevel {
                 levels: vec![Level {
                     min: 5.0,

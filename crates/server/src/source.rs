@@ -71,6 +71,11 @@ const OVER_LIMIT: &str = "the exact cache of this view would pass the page's mem
                           decoding every sample instead (slower; a smaller image or zoom brings \
                           it back)";
 
+/// Why a two-level view walks the runs every frame.
+const STRETCHES_OVER_LIMIT: &str = "the stretches of this view's rays would pass the page's \
+                                    memory limit: walking every sample instead (slower; a \
+                                    smaller image or zoom brings them back)";
+
 /// Reported to the page after each frame.
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct FrameStats {
@@ -115,8 +120,9 @@ pub trait FrameSource: Send {
     /// frame to report.
     fn prepare(&mut self, _tf: &TransferFunction, _settings: &FrameSettings) {}
     /// Does work frames left for when the page waits for nothing (the engine's filtered
-    /// streams), asking `stop` every few milliseconds whether an edit has come; returns
-    /// whether work is left. Called on the page's worker thread between frames.
+    /// streams, an X-ray page's exact cache, a two-level page's stretches), asking `stop`
+    /// every few milliseconds whether an edit has come; returns whether work is left. Called
+    /// on the page's worker thread between frames.
     fn idle(&mut self, _stop: &dyn Fn() -> bool) -> bool {
         false
     }
@@ -227,6 +233,8 @@ impl FrameSource for EngineSource {
         mr.engine_mut().attach_volume(self.vol.clone());
         // A filtered stream takes tens of milliseconds to make: between edits, not in a frame.
         mr.engine_mut().set_deferred_filters(true);
+        // Likewise two-level stretches and an X-ray page's exact cache.
+        mr.set_deferred(true);
         self.engine = Some(mr);
         Ok(stats)
     }
@@ -251,7 +259,10 @@ impl FrameSource for EngineSource {
                 + mr.cache_bytes();
             let decoded = mr.over_limit();
             let note = if decoded {
-                Some(format!("{}: {OVER_LIMIT}", settings.mode.name()))
+                Some(match settings.mode {
+                    Mode::TwoLevel { .. } => format!("two-level: {STRETCHES_OVER_LIMIT}"),
+                    _ => format!("{}: {OVER_LIMIT}", settings.mode.name()),
+                })
             } else {
                 (settings.strategy != Strategy::Exact)
                     .then(|| format!("{}: the strategy applies to DVR only", settings.mode.name()))
@@ -267,7 +278,8 @@ impl FrameSource for EngineSource {
                 },
             ));
         }
-        let engine = mr.engine_mut();
+        // DVR frames go to the engine itself; the other modes' caches go first.
+        let engine = mr.engine_for_dvr();
         let runs = engine.runs();
         if settings.strategy == Strategy::Samples && !engine.has_samples() {
             // The uncompressed samples: a 32-bit value each (twice that while lossless runs

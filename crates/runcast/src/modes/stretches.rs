@@ -22,24 +22,32 @@ struct Item {
     x: u32,
 }
 
-/// Every ray's stretches for one set of ranges.
+/// Every ray's stretches for one set of ranges, row by row: rows are found in parallel and
+/// kept as they are, not copied into one array (which would hold twice their memory while
+/// it is made).
 pub(super) struct Stretches {
     pub(super) levels: Vec<Level>,
+    rows: Vec<Row>,
+    width: usize,
+}
+
+/// One row's stretches.
+#[derive(Default)]
+struct Row {
     items: Vec<Item>,
     /// The LUT indices of the samples of DVR and X-ray stretches, ray after ray.
     samples: Vec<u16>,
     /// Per pixel, and one past the last: where its items and its samples start.
-    item_at: Vec<u64>,
-    sample_at: Vec<u64>,
+    item_at: Vec<u32>,
+    sample_at: Vec<u32>,
 }
 
-/// One row's stretches while they are found.
-#[derive(Default)]
-struct Row {
-    items: Vec<Item>,
-    samples: Vec<u16>,
-    /// Per pixel: its items and samples.
-    counts: Vec<(u32, u32)>,
+impl Row {
+    fn bytes(&self) -> usize {
+        self.items.capacity() * std::mem::size_of::<Item>()
+            + self.samples.capacity() * 2
+            + (self.item_at.capacity() + self.sample_at.capacity()) * 4
+    }
 }
 
 /// The stretch being found.
@@ -52,7 +60,7 @@ struct Open {
 }
 
 impl Open {
-    fn close(&self, dmin: i32, dmax: i32, row: &mut Row) {
+    fn close(&self, dmin: i32, dmax: i32, items: &mut Vec<Item>) {
         let x = match self.mode {
             LocalMode::Dvr | LocalMode::Xray => self.n,
             LocalMode::Mip => (self.max - dmin) as u32,
@@ -62,7 +70,7 @@ impl Open {
             }
         };
         if self.n > 0 {
-            row.items.push(Item { mode: self.mode, x });
+            items.push(Item { mode: self.mode, x });
         }
     }
 }
@@ -100,15 +108,14 @@ impl Stretches {
         let ids = level_ids(d, levels);
         let mode_of = |id: u8| levels.get(id as usize).map_or(LocalMode::Dvr, |l| l.mode);
         let (w, h) = (runs.width as usize, runs.height as usize);
-        let index_bytes = (w * h + 1) as u64 * 16;
-        let used = AtomicU64::new(index_bytes);
-        if index_bytes > room {
-            return Ok(Found::NoRoom);
-        }
-        let find = |y: usize| {
+        let used = AtomicU64::new(0);
+        let find = |y: usize| -> Option<Row> {
             let mut row = Row::default();
+            row.item_at.reserve_exact(w + 1);
+            row.sample_at.reserve_exact(w + 1);
             for x in 0..w {
-                let (i0, s0) = (row.items.len(), row.samples.len());
+                row.item_at.push(u32::try_from(row.items.len()).ok()?);
+                row.sample_at.push(u32::try_from(row.samples.len()).ok()?);
                 let mut open = Open {
                     id: OUTSIDE,
                     mode: LocalMode::Dvr,
@@ -116,6 +123,8 @@ impl Stretches {
                     sum: 0,
                     n: 0,
                 };
+                let mut items = std::mem::take(&mut row.items);
+                let mut samples = std::mem::take(&mut row.samples);
                 walk(
                     runs.density.get(y * w + x),
                     runs.value_width,
@@ -127,7 +136,7 @@ impl Stretches {
                         if id != open.id {
                             let mode = mode_of(id);
                             if !(mode == LocalMode::Dvr && open.mode == LocalMode::Dvr) {
-                                open.close(d.min, d.max, &mut row);
+                                open.close(d.min, d.max, &mut items);
                                 open.mode = mode;
                                 open.max = i32::MIN;
                                 open.sum = 0;
@@ -136,7 +145,7 @@ impl Stretches {
                             open.id = id;
                         }
                         match open.mode {
-                            LocalMode::Dvr | LocalMode::Xray => row.samples.push(k as u16),
+                            LocalMode::Dvr | LocalMode::Xray => samples.push(k as u16),
                             LocalMode::Mip => open.max = open.max.max(v),
                             LocalMode::Average => open.sum += v as i64,
                         }
@@ -144,14 +153,16 @@ impl Stretches {
                         true
                     },
                 );
-                open.close(d.min, d.max, &mut row);
-                row.counts.push((
-                    (row.items.len() - i0) as u32,
-                    (row.samples.len() - s0) as u32,
-                ));
+                open.close(d.min, d.max, &mut items);
+                row.items = items;
+                row.samples = samples;
             }
-            let bytes =
-                (row.items.len() * std::mem::size_of::<Item>() + row.samples.len() * 2) as u64;
+            row.item_at.push(u32::try_from(row.items.len()).ok()?);
+            row.sample_at.push(u32::try_from(row.samples.len()).ok()?);
+            // Counted as held: what the vectors' growth left spare is given back first.
+            row.items.shrink_to_fit();
+            row.samples.shrink_to_fit();
+            let bytes = row.bytes() as u64;
             (used.fetch_add(bytes, Relaxed) + bytes <= room).then_some(row)
         };
         let mut rows = Vec::with_capacity(h);
@@ -165,43 +176,22 @@ impl Stretches {
             };
             rows.extend(found);
         }
-        let (ni, ns) = rows
-            .iter()
-            .fold((0, 0), |(a, b), r| (a + r.items.len(), b + r.samples.len()));
-        let mut s = Stretches {
+        Ok(Found::Built(Stretches {
             levels: levels.to_vec(),
-            items: Vec::with_capacity(ni),
-            samples: Vec::with_capacity(ns),
-            item_at: Vec::with_capacity(w * h + 1),
-            sample_at: Vec::with_capacity(w * h + 1),
-        };
-        let (mut ia, mut sa) = (0u64, 0u64);
-        for r in rows {
-            for &(a, b) in &r.counts {
-                s.item_at.push(ia);
-                s.sample_at.push(sa);
-                ia += a as u64;
-                sa += b as u64;
-            }
-            s.items.extend_from_slice(&r.items);
-            s.samples.extend_from_slice(&r.samples);
-        }
-        s.item_at.push(ia);
-        s.sample_at.push(sa);
-        Ok(Found::Built(s))
+            rows,
+            width: w,
+        }))
     }
 
     pub(super) fn bytes(&self) -> usize {
-        self.items.len() * std::mem::size_of::<Item>()
-            + self.samples.len() * 2
-            + (self.item_at.len() + self.sample_at.len()) * 8
+        self.rows.iter().map(Row::bytes).sum::<usize>() + self.rows.capacity() * 96
     }
 
     /// The two-level image under `lut`, which must be of the domain the stretches were found
     /// in.
     pub(super) fn render(&self, runs: &RunImage, lut: &Lut) -> Result<Image> {
         check_domain(runs, lut)?;
-        if self.item_at.len() != runs.pixel_count() + 1 {
+        if self.width != runs.width as usize || self.rows.len() != runs.height as usize {
             return Err(Error::Invalid(
                 "two-level stretches do not match their run image".into(),
             ));
@@ -209,15 +199,24 @@ impl Stretches {
         let ert = runs.options.settings.ert;
         let xray: Vec<Vec4> = xray_terms(lut).into_iter().map(Vec4::from).collect();
         let entries = &lut.entries[..];
+        let w = self.width.max(1);
         Ok(per_pixel(runs.width, runs.height, |i| {
             let mut acc = Accum::default();
-            let (a, b) = (self.item_at[i] as usize, self.item_at[i + 1] as usize);
-            let mut s = self.sample_at[i] as usize;
-            for it in self.items.get(a..b).unwrap_or(&[]) {
+            let Some(row) = self.rows.get(i / w) else {
+                return acc.rgba();
+            };
+            let x = i % w;
+            let span = |at: &[u32]| {
+                at.get(x)
+                    .zip(at.get(x + 1))
+                    .map_or(0..0, |(&a, &b)| a as usize..b as usize)
+            };
+            let mut s = span(&row.sample_at).start;
+            for it in row.items.get(span(&row.item_at)).unwrap_or(&[]) {
                 let n = it.x as usize;
                 match it.mode {
                     LocalMode::Dvr => {
-                        for &k in self.samples.get(s..s + n).unwrap_or(&[]) {
+                        for &k in row.samples.get(s..s + n).unwrap_or(&[]) {
                             let e = entries[k as usize];
                             if e[3] > 0.0 {
                                 acc.add(e);
@@ -231,7 +230,7 @@ impl Stretches {
                     }
                     LocalMode::Xray => {
                         let mut x = Vec4::ZERO;
-                        for &k in self.samples.get(s..s + n).unwrap_or(&[]) {
+                        for &k in row.samples.get(s..s + n).unwrap_or(&[]) {
                             x += xray[k as usize];
                         }
                         s += n;
