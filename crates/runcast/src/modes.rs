@@ -708,8 +708,10 @@ impl Stretch {
     }
 }
 
-/// A view's engine plus what the modes keep between TF changes: the ray statistics. (The
-/// engine keeps the composites of a merge's two TFs apart itself.)
+/// A view's engine plus what the modes keep between TF changes: the ray statistics (MIP,
+/// MinIP, average) and two-level stretches, each let go when a mode that does not use it is
+/// rendered, as the engine's caches are sized without them. (The engine keeps the
+/// composites of a merge's two TFs apart itself, and X-ray's beside DVR's pieces.)
 pub struct ModeRenderer {
     engine: Engine,
     stats: Option<RayStats>,
