@@ -59,7 +59,13 @@ fn main() -> runcast::Result<()> {
         let f = 0.8 + 0.4 * (i % 7) as f64 / 7.0;
         let lut = Lut::new(&tf(f), &ctx);
         // Merge and intermix: TF B is A with its opacity doubled.
-        let b = mode.needs_two().then(|| Lut::new(&tf(2.0 * f), &ctx));
+        let b = mode.needs_two().then(|| {
+            let mut t = tf(2.0 * f);
+            if std::env::var("PROFILE_B").is_ok_and(|s| s == "opaque") {
+                t.opacity = vec![[0.0, 0.0], [0.15, 0.0], [0.3, 0.7], [0.6, 0.9], [1.0, 1.0]];
+            }
+            Lut::new(&t, &ctx)
+        });
         let s = std::time::Instant::now();
         r.render(&mode, &lut, b.as_ref())?;
         if i > 0 {

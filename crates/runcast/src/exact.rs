@@ -248,6 +248,8 @@ pub struct StreamInfo {
     pub filtered: bool,
     /// How many such streams the cache has made.
     pub filters_made: u32,
+    /// How many it has made and then dropped for leaving out too little.
+    pub filters_rejected: u32,
 }
 
 /// Bounds of one stream's sizes, from a run image's counts.
@@ -277,10 +279,13 @@ pub(crate) struct ExactCache {
     filtered: Option<Filtered>,
     /// Whether filtered streams fit the memory limit.
     filterable: bool,
-    /// The last zero set a filtered stream was considered for and not made.
-    rejected: Option<Vec<u64>>,
+    /// The last zero sets a filtered stream was considered for and not made: two, for the
+    /// merge mode's two TFs, which would otherwise each find the other's in turn and make
+    /// (and reject) a stream every frame.
+    rejected: Vec<Vec<u64>>,
     /// Filtered streams made so far: the next one's key.
     filters_made: u32,
+    filters_rejected: u32,
     /// Filtered streams are made by [`ExactCache::idle`], not inside frames.
     pub(crate) defer: bool,
     /// Deferred: the filtered stream the last frame would have made.
@@ -329,8 +334,9 @@ impl ExactCache {
             room: free - need - if filterable { filter } else { 0 },
             filtered: None,
             filterable,
-            rejected: None,
+            rejected: Vec::new(),
             filters_made: 0,
+            filters_rejected: 0,
             defer: false,
             wanted: None,
         })
@@ -475,6 +481,7 @@ impl ExactCache {
             pieces,
             filtered,
             filters_made: self.filters_made,
+            filters_rejected: self.filters_rejected,
         }
     }
 
@@ -507,7 +514,7 @@ impl ExactCache {
             _ => zero.to_vec(),
         };
         let keep = current.map_or(0, |c| c.0);
-        if self.rejected.as_deref() == Some(&target[..]) || target.iter().all(|&z| z == 0) {
+        if self.rejected.contains(&target) || target.iter().all(|&z| z == 0) {
             return keep;
         }
         // A filtered stream that no longer holds cannot serve this frame: its memory goes
@@ -554,11 +561,15 @@ impl ExactCache {
         let drop = self.pieces.transparent_ids(target);
         let stream = self.pieces.filter(&drop, w, lazy, stop)?;
         if (stream.visible_chunks(visible) as f64) > (1.0 - FILTER_GAIN) * now as f64 || now == 0 {
-            self.rejected = Some(target.clone());
+            self.filters_rejected += 1;
+            if self.rejected.len() >= 2 {
+                self.rejected.remove(0);
+            }
+            self.rejected.push(target.clone());
             return Some(keep);
         }
         self.filters_made += 1;
-        self.rejected = None;
+        self.rejected.clear();
         self.filtered = Some(Filtered {
             zero: target.clone(),
             stream,
@@ -1236,6 +1247,31 @@ mod tests {
         let d = got.max_diff(&want);
         assert!(d <= 1.0 / 255.0, "{what}: {d}");
         info
+    }
+
+    #[test]
+    fn merged_tfs_do_not_remake_a_rejected_filter_every_frame() {
+        // Noise over the whole range: leaving out a few low values saves too little, so each
+        // TF's filtered stream is made once and rejected.
+        let (mut e, ctx, coef) = noise_engine("unshaded");
+        let (a, b) = (banded_tf(0.02, 0.5), banded_tf(0.04, 0.7));
+        for i in 0..6 {
+            let f = 1.0 + 0.05 * i as f64;
+            let mut ta = a.clone();
+            ta.opacity[3][1] *= f;
+            let mut tb = b.clone();
+            tb.opacity[3][1] /= f;
+            e.render(&Lut::new(&ta, &ctx), Strategy::Exact, coef)
+                .unwrap();
+            e.render_second(&Lut::new(&tb, &ctx), Strategy::Exact, coef)
+                .unwrap();
+        }
+        let info = e.exact_stream().unwrap();
+        assert_eq!(info.filters_made, 0, "{info:?}");
+        assert!(
+            (1..=2).contains(&info.filters_rejected),
+            "a filter made and rejected each frame: {info:?}"
+        );
     }
 
     #[test]
