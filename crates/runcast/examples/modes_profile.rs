@@ -2,7 +2,8 @@
 //! `cargo run --release --example modes_profile -- VOLUME [MODE_JSON] [THRESHOLD]`.
 //! The default mode is the bench's two-level (X-ray below 0.3 of the value range, MIP above
 //! 0.6); `PROFILE_REPS=N` sets the frames timed, `PROFILE_SIZE=N` the image side (512). Merge
-//! and intermix take A with its opacity doubled as TF B.
+//! and intermix take A with its opacity doubled as TF B (`PROFILE_B=opaque`: the bench's opaque
+//! TF, whose transparent values differ from A's).
 mod common;
 
 use runcast::modes::{Level, LocalMode, Mode, ModeRenderer};
