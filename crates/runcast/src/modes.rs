@@ -31,8 +31,9 @@
 //!   locally, and the stretches front to back with the over operator, stopping at the
 //!   RunImage's early-termination opacity. Local DVR composites straight into the ray (over is
 //!   associative), so a two-level image without ranges is the DVR image. The stretches do not
-//!   depend on the TF: once two frames in a row have the same ranges, every ray is cut into
-//!   them once (the `stretches` module), and TF changes composite those.
+//!   depend on the TF: once two frames in a row have the same ranges (or, deferred, in idle
+//!   time after one), every ray is cut into them once (the `stretches` module), and TF
+//!   changes composite those.
 //!
 //! Shading, when the RunImage has it, is used by DVR, merge and intermix (through the engine)
 //! and ignored by the other modes.
