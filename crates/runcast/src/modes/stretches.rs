@@ -184,7 +184,8 @@ impl Stretches {
     }
 
     pub(super) fn bytes(&self) -> usize {
-        self.rows.iter().map(Row::bytes).sum::<usize>() + self.rows.capacity() * 96
+        self.rows.iter().map(Row::bytes).sum::<usize>()
+            + self.rows.capacity() * std::mem::size_of::<Row>()
     }
 
     /// The two-level image under `lut`, which must be of the domain the stretches were found
