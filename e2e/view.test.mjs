@@ -724,6 +724,11 @@ test('stored state that does not fit this server, or is damaged, gives way to th
   await settled(page);
   assert.deepEqual(await page.evaluate(() => window.runcast.camera), await page.evaluate(() => window.runcast.server.camera));
   assert.match(await page.locator('#messages').textContent(), /view runcast view was given/);
+  // Said once: the page stores what it started from, and a reload keeps it quietly.
+  await page.waitForTimeout(400);
+  await page.reload();
+  await settled(page);
+  assert.doesNotMatch(await page.locator('#messages').textContent(), /view runcast view was given/);
   // Damaged parts are left out; the page still renders.
   await page.waitForTimeout(400);
   await edit('v.tf.opacity = [null]; v.tf2.color = null; v.camera.up = [1e-50, 0, 0]; v.settings.mode = "bogus"; v.settings.levels = "abc";');

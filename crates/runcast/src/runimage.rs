@@ -344,12 +344,13 @@ impl RunImage {
         // pass the limit.
         let est = view_samples(vol, camera, &opts.settings)?;
         let over = |bytes: u64| {
-            Error::Invalid(format!(
-                "a {}x{} run image of this view needs more than {} MiB, over the {} MiB limit",
+            Error::MemoryLimit(format!(
+                "a {}x{} run image of this view takes at least {:.1} MiB, over the memory limit of \
+                 {:.1} MiB (a smaller image or zoom, or a larger step, takes less)",
                 camera.width,
                 camera.height,
-                bytes >> 20,
-                opts.max_bytes >> 20
+                bytes as f64 / 1048576.0,
+                opts.max_bytes as f64 / 1048576.0
             ))
         };
         let pixels = camera.width as u64 * camera.height as u64;
@@ -455,11 +456,7 @@ impl RunImage {
             build_seconds: start.elapsed().as_secs_f64(),
         };
         if stats.total_bytes() > opts.max_bytes {
-            return Err(Error::Invalid(format!(
-                "run image takes {} MiB, over the {} MiB limit",
-                stats.total_bytes() >> 20,
-                opts.max_bytes >> 20
-            )));
+            return Err(over(stats.total_bytes()));
         }
         Ok(RunImage {
             width: camera.width,

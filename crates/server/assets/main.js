@@ -939,9 +939,13 @@ function hello(h, fresh = false) {
   if (again) log('connected again: the page\'s TF, settings and view were sent to the server');
   else if (isTF(saved.tf) && !keepTF) log(`started with ${h.tf.name || 'the TF'} runcast view was given; Undo brings back the last session's`);
   else log(keepTF ? 'restored the transfer function from the last session' : `started with ${h.tf.name || 'the default TF'}`);
-  if (!again && goodCamera(saved.camera) && !keepCam) {
+  const yieldedCam = !again && goodCamera(saved.camera) && !keepCam;
+  if (yieldedCam) {
     log('started from the view runcast view was given (its camera options), not the last session\'s');
   }
+  // What the server now starts with is stored, so that a reload does not yield (and say so)
+  // again.
+  if (!again && (yieldedCam || (isTF(saved.tf) && !keepTF))) persist();
 }
 
 // Imported presets are kept apart from each tab's state, for every tab of the volume: a tab

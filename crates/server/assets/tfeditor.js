@@ -63,8 +63,12 @@ export class TFEditor {
     this.tf = tf;
     this.selected = -1;
     this.keyPoint = -1;
-    // The keys' colour stop stays where it was, if the TF still has one there.
+    // The keys' colour stop stays where it was, if the TF still has one there, and a
+    // screen reader hears which stop that now is.
     if (this.stop >= tf.color.length) this.stop = -1;
+    if (document.activeElement === this.cc) {
+      this.say(this.stop >= 0 ? this.stopText(this.stop) : 'no colour stop picked: [ and ] pick one');
+    }
     this.hover = this.pointer ? this.hitOpacity(...this.pointer) : -1;
     this.draw();
   }

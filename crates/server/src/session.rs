@@ -227,9 +227,17 @@ impl Worker {
                     Err(e) => {
                         self.built = None;
                         self.failed = key;
-                        self.send_json(
-                            json!({"type": "error", "message": format!("build failed: {e:#}")}),
-                        );
+                        // Past the page's memory limit, say which option raises it.
+                        let hint = match e.downcast_ref::<runcast::Error>() {
+                            Some(runcast::Error::MemoryLimit(_)) => {
+                                "; runcast view --max-cache-mib raises the limit"
+                            }
+                            _ => "",
+                        };
+                        self.send_json(json!({
+                            "type": "error",
+                            "message": format!("build failed: {e:#}{hint}")
+                        }));
                     }
                 }
             }
