@@ -71,6 +71,16 @@ const OVER_LIMIT: &str = "the exact cache of this view would pass the page's mem
                           decoding every sample instead (slower; a smaller image or zoom brings \
                           it back)";
 
+/// Why a view is ray cast from the volume every frame.
+const RUNS_OVER_LIMIT: &str = "the run image of this view would pass the page's memory limit: \
+                               ray casting every frame from the volume instead (slow; a smaller \
+                               image or zoom, or runcast view --max-cache-mib, brings it back)";
+
+/// Why the other modes cannot draw such a view.
+const RUNS_OVER_LIMIT_MODES: &str = "the run image of this view would pass the page's memory \
+                                     limit, and only DVR can do without it (a smaller image or \
+                                     zoom, or runcast view --max-cache-mib, brings it back)";
+
 /// Why a two-level view walks the runs every frame.
 const STRETCHES_OVER_LIMIT: &str = "the stretches of this view's rays would pass the page's \
                                     memory limit: walking every sample instead (slower; a \
@@ -146,6 +156,8 @@ pub fn direct_factory() -> SourceFactory {
 pub struct EngineSource {
     vol: Arc<Volume>,
     engine: Option<ModeRenderer>,
+    /// A view whose run image would pass the memory limit: ray cast from the volume.
+    fallback: Option<DirectSource>,
     max_bytes: usize,
     /// The last frame of a mode other than DVR.
     frame: Option<Image>,
@@ -156,6 +168,7 @@ impl EngineSource {
         EngineSource {
             vol,
             engine: None,
+            fallback: None,
             max_bytes: usize::MAX,
             frame: None,
         }
@@ -193,6 +206,7 @@ impl FrameSource for EngineSource {
     ) -> Result<BuildStats> {
         // Free the old cache first: two at once could double the memory.
         self.engine = None;
+        self.fallback = None;
         let shading = opts.shaded.then(|| Lighting {
             light: opts.light,
             shininess: opts.shininess,
@@ -220,7 +234,17 @@ impl FrameSource for EngineSource {
                 d as f32 / total as f32
             })
         };
-        let runs = RunImage::build_cancellable(&self.vol, cam, &bo, &report, cancel)?;
+        let runs = match RunImage::build_cancellable(&self.vol, cam, &bo, &report, cancel) {
+            Ok(runs) => runs,
+            // DVR frames of the view are still drawn, by the direct ray caster (see `render`).
+            Err(runcast::Error::MemoryLimit(_)) if !cancel() => {
+                let mut direct = DirectSource::new(self.vol.clone());
+                let stats = direct.rebuild(cam, opts, progress, cancel)?;
+                self.fallback = Some(direct);
+                return Ok(stats);
+            }
+            Err(e) => return Err(e.into()),
+        };
         progress(1.0);
         let stats = BuildStats {
             build_ms: t.elapsed().as_secs_f64() * 1e3,
@@ -244,6 +268,14 @@ impl FrameSource for EngineSource {
         tf: &TransferFunction,
         settings: &FrameSettings,
     ) -> Result<(&Image, FrameStats)> {
+        if let Some(direct) = self.fallback.as_mut() {
+            if settings.mode != Mode::Dvr {
+                bail!("{}: {RUNS_OVER_LIMIT_MODES}", settings.mode.name());
+            }
+            let (img, mut stats) = direct.render(tf, settings)?;
+            stats.note = Some(RUNS_OVER_LIMIT.to_string());
+            return Ok((img, stats));
+        }
         let Some(mr) = self.engine.as_mut() else {
             bail!("render before rebuild")
         };
@@ -484,6 +516,29 @@ mod tests {
         let (got, stats) = tight.render(&tf, &merge).expect("merge frame");
         assert!(stats.note.is_some_and(|n| n.contains("memory limit")));
         assert!(got.max_diff(&want) <= 1.0 / 255.0);
+    }
+
+    #[test]
+    fn a_view_whose_run_image_does_not_fit_is_ray_cast() {
+        let tf = runcast::transfer::preset("grey").expect("preset");
+        let mut roomy = source();
+        let want = roomy
+            .render(&tf, &settings(Mode::Dvr))
+            .expect("frame")
+            .0
+            .clone();
+        let mut tight = source_within(4096);
+        assert!(tight.engine.is_none() && tight.fallback.is_some());
+        let (got, stats) = tight.render(&tf, &settings(Mode::Dvr)).expect("frame");
+        assert!(stats.note.is_some_and(|n| n.contains("ray casting")));
+        // The direct ray caster samples as the run image does; the run image's error of 2
+        // is all that tells them apart.
+        assert!(got.psnr(&want) > 35.0, "{} dB", got.psnr(&want));
+        let err = tight
+            .render(&tf, &settings(Mode::Mip { attenuated: false }))
+            .map(|_| ())
+            .expect_err("MIP needs the run image");
+        assert!(err.to_string().contains("only DVR"), "{err}");
     }
 
     fn settings(mode: Mode) -> FrameSettings {

@@ -553,23 +553,24 @@ async fn refuses_remote_bind_without_the_flag() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn cache_memory_is_capped_and_previews_still_answer() {
+async fn cache_memory_is_capped_and_views_are_still_drawn() {
     let mut c = config("phantom:shepp-logan:64");
     c.limits.max_cache_bytes = 1000;
     let s = runcast_server::start(c).await.unwrap();
     let mut ws = connect(&s).await;
-    let e = next_error(&mut ws).await;
-    assert!(
-        e["message"].as_str().unwrap().contains("build failed"),
-        "{e}"
-    );
     send(&mut ws, tf(1, 0.5)).await;
+    // No run image fits: the edit's full frame is ray cast from the volume, and says so.
     loop {
-        if let In::Frame(h, _) = next(&mut ws).await
-            && h.version == 1
-        {
-            assert!(h.flags & FLAG_PREVIEW != 0);
-            break;
+        match next(&mut ws).await {
+            In::Json(v)
+                if v["type"] == "frame" && v["version"] == 1 && v["strategy"] != "preview" =>
+            {
+                let note = v["note"].as_str().unwrap_or("");
+                assert!(note.contains("ray casting"), "{v}");
+                break;
+            }
+            In::Json(v) => assert_ne!(v["type"], "error", "{v}"),
+            In::Frame(..) => {}
         }
     }
     s.stop();
