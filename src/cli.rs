@@ -412,11 +412,12 @@ pub struct RenderArgs {
     #[arg(short, long)]
     pub output: PathBuf,
     /// How dvr renders: direct (sample the volume), or from a run image of the view: exact,
-    /// table, decode, samples.
+    /// table, decode, samples. The other modes take direct or exact.
     #[arg(long, value_enum, default_value_t = StrategyArg::Direct)]
     pub strategy: StrategyArg,
     /// Compositing mode: dvr, mip, minip, average, xray, merge, intermix or two-level.
-    /// Anything but dvr renders from a run image of the view (and takes no --strategy).
+    /// Every mode samples the volume with --strategy direct, or renders from a run image of
+    /// the view with --strategy exact.
     #[arg(long, default_value = "dvr")]
     pub mode: String,
     /// Mode parameters as JSON, inline or a file path, e.g. '{"mode":"mip","attenuated":true}' or
@@ -480,7 +481,7 @@ pub enum SmoothArg {
 pub struct RunArgs {
     /// Density error threshold of the run codec, in TF-domain units, 0..=65535 (0 = lossless;
     /// default 0). This and the run options below need a run image: a --strategy other than
-    /// direct, or a --mode other than dvr.
+    /// direct.
     #[arg(long, value_parser = clap::value_parser!(u32).range(0..=65535), allow_negative_numbers = true)]
     pub threshold: Option<u32>,
     /// Run encoder: greedy (the paper's; default) or knots.
@@ -746,10 +747,18 @@ pub fn render(a: RenderArgs) -> Result<()> {
     if mode.needs_two() && a.tf2.is_none() {
         bail!("--mode {} needs --tf2", mode.name());
     }
-    if mode != Mode::Dvr && a.strategy != StrategyArg::Direct {
+    if mode != Mode::Dvr && !matches!(a.strategy, StrategyArg::Direct | StrategyArg::Exact) {
         bail!(
-            "--strategy is for dvr: --mode {} renders from a run image of the view",
+            "--strategy table, decode and samples are for dvr: --mode {} samples the volume \
+             (--strategy direct) or renders from a run image of the view (--strategy exact)",
             mode.name()
+        );
+    }
+    if let Some(flag) = a.runs.given().filter(|_| a.strategy == StrategyArg::Direct) {
+        bail!(
+            "{flag} is a run image option, and --strategy direct samples the volume: choose \
+             --strategy exact{}",
+            if mode == Mode::Dvr { ", table or decode" } else { "" }
         );
     }
     if settings.shading.is_some() && !mode.uses_shading() {
@@ -759,7 +768,16 @@ pub fn render(a: RenderArgs) -> Result<()> {
         );
     }
     let start = Instant::now();
-    let img = if mode != Mode::Dvr {
+    let img = if mode != Mode::Dvr && a.strategy == StrategyArg::Direct {
+        let r = DirectRenderer::new(&vol, &cam, &settings)?;
+        let ctx = LutContext::new(&vol, r.sampler().step_ratio());
+        let lut2 = match &a.tf2 {
+            Some(t) => Some(Lut::new(&runcast::transfer::load(t)?, &ctx)),
+            None => None,
+        };
+        let mut modes = runcast::modes::DirectModes::new(0);
+        modes.render(&r, &mode, &Lut::new(&tf, &ctx), lut2.as_ref())?
+    } else if mode != Mode::Dvr {
         let runs = build_runs(&vol, &cam, &a.runs.options(settings.clone())?)?;
         let ctx = LutContext::new(&vol, runs.step_ratio);
         let lut = Lut::new(&tf, &ctx);
@@ -800,12 +818,6 @@ pub fn render(a: RenderArgs) -> Result<()> {
         );
         img
     } else {
-        if let Some(flag) = a.runs.given() {
-            bail!(
-                "{flag} is a run image option, and --strategy direct samples the volume: choose \
-                 --strategy exact, table or decode"
-            );
-        }
         let r = DirectRenderer::new(&vol, &cam, &settings)?;
         let lut = Lut::new(&tf, &LutContext::new(&vol, r.sampler().step_ratio()));
         r.render(&lut)

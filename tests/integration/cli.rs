@@ -48,6 +48,50 @@ fn renders_the_phantom() {
     assert_eq!(&bytes[1..4], b"PNG");
 }
 
+/// Every mode samples the volume by default, or renders from a lossless run image with
+/// `--strategy exact`: the same samples, so the same picture.
+#[test]
+fn modes_render_from_the_volume_or_a_run_image_alike() {
+    for mode in [
+        "mip",
+        "minip",
+        "average",
+        "xray",
+        "merge",
+        "intermix",
+        "two-level",
+    ] {
+        let png = |strategy: &str| {
+            let out = tmp(&format!("mode-{mode}-{strategy}.png"));
+            let (ok, _, err) = runcast(&[
+                "render",
+                "phantom:shepp-logan:32",
+                "--size",
+                "24x20",
+                "--tf",
+                "grey",
+                "--tf2",
+                "ct-bone",
+                "--mode",
+                mode,
+                "--strategy",
+                strategy,
+                "-o",
+                out.to_str().unwrap(),
+            ]);
+            assert!(ok, "{mode} {strategy}: {err}");
+            std::fs::read(&out).unwrap()
+        };
+        let (direct, exact) = (png("direct"), png("exact"));
+        assert_eq!(&direct[1..4], b"PNG");
+        // Merge and intermix composite TF A and B from the exact cache: within 1/255 of
+        // the walk, which a PNG level may show.
+        if !matches!(mode, "merge" | "intermix") {
+            assert_eq!(direct, exact, "{mode}");
+        }
+    }
+}
+
 #[test]
 fn info_prints_the_volume() {
     let (ok, out, err) = runcast(&["info", "phantom:marschner-lobb:16"]);
@@ -366,11 +410,11 @@ fn options_that_do_not_apply_are_refused() {
             "--mode",
             "mip",
             "--strategy",
-            "exact",
+            "decode",
             "-o",
             png,
         ],
-        "--strategy is for dvr",
+        "are for dvr",
     );
     fails_cleanly(
         &[
@@ -427,6 +471,7 @@ fn options_that_do_not_apply_are_refused() {
         "keeps every sample",
     );
     r(&["--mode", "mip", "--shade"], "ignores shading");
+    r(&["--mode", "xray", "--threshold", "5"], "run image option");
     // The volume options are the same in every command.
     let raw = tmp("view-raw.bin");
     std::fs::write(&raw, [0u8; 7]).unwrap();

@@ -178,6 +178,14 @@ impl<'a> DirectRenderer<'a> {
         &self.sampler
     }
 
+    pub fn view(&self) -> &View {
+        &self.view
+    }
+
+    pub fn settings(&self) -> &RenderSettings {
+        &self.settings
+    }
+
     pub fn render(&self, lut: &Lut) -> Image {
         let empty = self.empty_blocks(lut);
         render_tiles(self.view.width, self.view.height, |x, y| {

@@ -1,7 +1,10 @@
 //! Compositing modes on the cached runs: MIP, MinIP, average and X-ray, two transfer
 //! functions, two-level rendering.
 //!
-//! Every mode works from the [`RunImage`] of the current view; nothing is re-sampled.
+//! Every mode works from the [`RunImage`] of the current view; nothing is re-sampled. A view
+//! without one (a one-off render, or a run image past its memory limit) samples the volume
+//! instead ([`DirectModes`]): every mode but DVR is a function of each ray's samples in order,
+//! so on a lossless run image the two give the same image.
 //!
 //! - **DVR**: the engine's exact strategy.
 //! - **MIP / MinIP**: the largest / smallest value along the ray through the TF. The extrema do
@@ -47,7 +50,9 @@ use crate::runimage::RunImage;
 use crate::transfer::Lut;
 use rayon::prelude::*;
 
+mod direct;
 mod stretches;
+pub use direct::DirectModes;
 use stretches::{Found, Stretches};
 
 /// A grey window in data units: `center − width/2` is black, `center + width/2` white.
@@ -280,9 +285,14 @@ impl RayStats {
                 Ok((lo, hi, sum, n as u32))
             })
             .collect::<Result<_>>()?;
+        Ok(Self::gather(runs.width, runs.height, per))
+    }
+
+    /// Per-pixel (min, max, sum, count) as columns.
+    fn gather(width: u32, height: u32, per: Vec<(i32, i32, i64, u32)>) -> Self {
         let mut s = RayStats {
-            width: runs.width,
-            height: runs.height,
+            width,
+            height,
             min: Vec::with_capacity(per.len()),
             max: Vec::with_capacity(per.len()),
             sum: Vec::with_capacity(per.len()),
@@ -294,12 +304,35 @@ impl RayStats {
             s.sum.push(sum);
             s.count.push(n);
         }
-        Ok(s)
+        s
+    }
+
+    /// The statistics of any rays, sample by sample.
+    pub(crate) fn of(rays: &impl Rays) -> Self {
+        let (width, height) = rays.size();
+        let per: Vec<(i32, i32, i64, u32)> = (0..width as usize * height as usize)
+            .into_par_iter()
+            .map(|i| {
+                let (mut lo, mut hi, mut sum, mut n) = (i32::MAX, i32::MIN, 0i64, 0u32);
+                rays.each(i, |v| {
+                    lo = lo.min(v);
+                    hi = hi.max(v);
+                    sum += v as i64;
+                    n = n.saturating_add(1);
+                    true
+                });
+                if n == 0 { (0, 0, 0, 0) } else { (lo, hi, sum, n) }
+            })
+            .collect();
+        Self::gather(width, height, per)
     }
 
     pub fn bytes(&self) -> usize {
-        self.min.len() * (4 + 4 + 8 + 4)
+        self.min.len() * Self::PER_PIXEL as usize
     }
+
+    /// Bytes a pixel's statistics take.
+    pub const PER_PIXEL: u64 = 4 + 4 + 8 + 4;
 }
 
 /// The TF entry of an extremum: opaque TF colour, or (attenuated) the colour at the TF's
@@ -467,20 +500,55 @@ fn check_domain(runs: &RunImage, lut: &Lut) -> Result<()> {
     Ok(())
 }
 
+/// Where a mode's rays take their samples from: a run image's runs, or the volume itself
+/// (the `direct` module). Every mode but DVR is a function of each ray's samples in order, so
+/// the two give the same image wherever they hold the same samples (a lossless run image).
+pub(crate) trait Rays: Sync {
+    fn size(&self) -> (u32, u32);
+    /// Early ray termination opacity.
+    fn ert(&self) -> f32;
+    /// Calls `f` for every sample of ray `i`, front to back, in domain units within the
+    /// domain, until it returns false.
+    fn each(&self, i: usize, f: impl FnMut(i32) -> bool);
+}
+
+/// A run image's rays, walked run by run.
+struct RunRays<'a>(&'a RunImage);
+
+impl Rays for RunRays<'_> {
+    fn size(&self) -> (u32, u32) {
+        (self.0.width, self.0.height)
+    }
+    fn ert(&self) -> f32 {
+        self.0.options.settings.ert
+    }
+    #[inline(always)]
+    fn each(&self, i: usize, f: impl FnMut(i32) -> bool) {
+        let r = self.0;
+        walk(r.density.get(i), r.value_width, r.domain.min, r.domain.max, f);
+    }
+}
+
 /// X-ray: white at opacity `1 − exp(−Σ τ)`, walking every sample.
 pub fn render_xray(runs: &RunImage, lut: &Lut) -> Result<Image> {
     check_domain(runs, lut)?;
+    Ok(xray_of(&RunRays(runs), lut))
+}
+
+/// [`render_xray`] of any rays whose values are in `lut`'s domain.
+pub(crate) fn xray_of(rays: &impl Rays, lut: &Lut) -> Image {
     let d = lut.domain;
     let taus: Vec<f32> = lut.entries.iter().map(|e| tau(e[3])).collect();
-    Ok(per_pixel(runs.width, runs.height, |i| {
+    let (w, h) = rays.size();
+    per_pixel(w, h, |i| {
         let mut t = 0.0f32;
-        walk(runs.density.get(i), runs.value_width, d.min, d.max, |v| {
+        rays.each(i, |v| {
             t += taus[(v - d.min) as usize];
             t < OPAQUE_DEPTH
         });
         let a = 1.0 - (-t).exp();
         [a, a, a, a]
-    }))
+    })
 }
 
 /// X-ray as DVR: white samples at the Lut's opacity, composited front to back without early
@@ -574,6 +642,11 @@ fn level_ids(d: crate::volume::Domain, levels: &[Level]) -> Vec<u8> {
 /// Two-level rendering (see the module docs), rows in parallel.
 pub fn render_two_level(runs: &RunImage, lut: &Lut, levels: &[Level]) -> Result<Image> {
     check_domain(runs, lut)?;
+    two_level_of(&RunRays(runs), lut, levels)
+}
+
+/// [`render_two_level`] of any rays whose values are in `lut`'s domain.
+pub(crate) fn two_level_of(rays: &impl Rays, lut: &Lut, levels: &[Level]) -> Result<Image> {
     Mode::TwoLevel {
         levels: levels.to_vec(),
     }
@@ -582,10 +655,11 @@ pub fn render_two_level(runs: &RunImage, lut: &Lut, levels: &[Level]) -> Result<
     let ids = level_ids(lut.domain, levels);
     let mode_of = |id: u8| levels.get(id as usize).map_or(LocalMode::Dvr, |l| l.mode);
     let xray = xray_terms(lut);
-    let ert = runs.options.settings.ert;
+    let ert = rays.ert();
     let ids = &ids[..];
     let xray = &xray[..];
-    Ok(per_pixel(runs.width, runs.height, |i| {
+    let (w, h) = rays.size();
+    Ok(per_pixel(w, h, |i| {
         let mut acc = Accum::default();
         let mut st = Stretch {
             id: OUTSIDE,
@@ -595,7 +669,7 @@ pub fn render_two_level(runs: &RunImage, lut: &Lut, levels: &[Level]) -> Result<
             n: 0,
             x: [0.0; 4],
         };
-        walk(runs.density.get(i), runs.value_width, d.min, d.max, |v| {
+        rays.each(i, |v| {
             let k = (v - d.min) as usize;
             let id = ids[k];
             if id != st.id {
@@ -759,7 +833,7 @@ impl ModeRenderer {
     /// leaves beside the engine's caches.
     pub fn stats(&mut self) -> Result<&RayStats> {
         if self.stats.is_none() {
-            let need = self.engine.runs().pixel_count() as u64 * 20;
+            let need = self.engine.runs().pixel_count() as u64 * RayStats::PER_PIXEL;
             let room = self.room();
             if need > room {
                 return Err(Error::MemoryLimit(format!(

@@ -8,7 +8,7 @@
 
 use anyhow::{Result, bail};
 use runcast::engine::Coefficients;
-use runcast::modes::{Mode, ModeRenderer};
+use runcast::modes::{DirectModes, Mode, ModeRenderer};
 use runcast::runimage::{BuildOptions, RunImage};
 use runcast::{
     Camera, DirectRenderer, Image, Lighting, Lut, LutContext, RenderSettings, TransferFunction,
@@ -71,15 +71,10 @@ const OVER_LIMIT: &str = "the exact cache of this view would pass the page's mem
                           decoding every sample instead (slower; a smaller image or zoom brings \
                           it back)";
 
-/// Why a view is ray cast from the volume every frame.
+/// Why a view is sampled from the volume every frame.
 const RUNS_OVER_LIMIT: &str = "the run image of this view would pass the page's memory limit: \
-                               ray casting every frame from the volume instead (slow; a smaller \
+                               sampling the volume for every frame instead (slow; a smaller \
                                image or zoom, or runcast view --max-cache-mib, brings it back)";
-
-/// Why the other modes cannot draw such a view.
-const RUNS_OVER_LIMIT_MODES: &str = "the run image of this view would pass the page's memory \
-                                     limit, and only DVR can do without it (a smaller image or \
-                                     zoom, or runcast view --max-cache-mib, brings it back)";
 
 /// Why a two-level view walks the runs every frame.
 const STRETCHES_OVER_LIMIT: &str = "the stretches of this view's rays would pass the page's \
@@ -146,7 +141,7 @@ pub fn engine_factory() -> SourceFactory {
     Arc::new(|vol| Box::new(EngineSource::new(vol)))
 }
 
-/// Every frame a full direct ray cast: [`DirectSource`].
+/// Every frame sampled from the volume: [`DirectSource`].
 pub fn direct_factory() -> SourceFactory {
     Arc::new(|vol| Box::new(DirectSource::new(vol)))
 }
@@ -156,7 +151,7 @@ pub fn direct_factory() -> SourceFactory {
 pub struct EngineSource {
     vol: Arc<Volume>,
     engine: Option<ModeRenderer>,
-    /// A view whose run image would pass the memory limit: ray cast from the volume.
+    /// A view whose run image would pass the memory limit: sampled from the volume.
     fallback: Option<DirectSource>,
     max_bytes: usize,
     /// The last frame of a mode other than DVR.
@@ -236,7 +231,7 @@ impl FrameSource for EngineSource {
         };
         let runs = match RunImage::build_cancellable(&self.vol, cam, &bo, &report, cancel) {
             Ok(runs) => runs,
-            // DVR frames of the view are still drawn, by the direct ray caster (see `render`).
+            // The view is still drawn, sampled from the volume every frame (see `render`).
             Err(runcast::Error::MemoryLimit(_)) if !cancel() => {
                 let mut direct = DirectSource::new(self.vol.clone());
                 let stats = direct.rebuild(cam, opts, progress, cancel)?;
@@ -269,9 +264,6 @@ impl FrameSource for EngineSource {
         settings: &FrameSettings,
     ) -> Result<(&Image, FrameStats)> {
         if let Some(direct) = self.fallback.as_mut() {
-            if settings.mode != Mode::Dvr {
-                bail!("{}: {RUNS_OVER_LIMIT_MODES}", settings.mode.name());
-            }
             let (img, mut stats) = direct.render(tf, settings)?;
             stats.note = Some(RUNS_OVER_LIMIT.to_string());
             return Ok((img, stats));
@@ -358,12 +350,14 @@ impl FrameSource for EngineSource {
     }
 }
 
-/// Reference and fallback: every frame is a full direct ray cast, so it is correct but not
-/// fast. Ignores the codec settings and the strategy.
+/// Reference and fallback: every frame is sampled from the volume, so it is correct but not
+/// fast. Every mode is drawn (MIP, MinIP and average keep the rays' statistics from frame to
+/// frame where they fit the memory limit). Ignores the codec settings and the strategy.
 pub struct DirectSource {
     vol: Arc<Volume>,
     cam: Option<Camera>,
     build: Option<BuildSettings>,
+    modes: DirectModes,
     frame: Option<Image>,
 }
 
@@ -373,6 +367,7 @@ impl DirectSource {
             vol,
             cam: None,
             build: None,
+            modes: DirectModes::default(),
             frame: None,
         }
     }
@@ -390,6 +385,8 @@ impl FrameSource for DirectSource {
         progress(1.0);
         self.cam = Some(cam.clone());
         self.build = Some(opts.clone());
+        // The statistics are the last view's.
+        self.modes = DirectModes::new(opts.max_bytes as u64);
         Ok(BuildStats {
             build_ms: 0.0,
             bytes: 0,
@@ -406,23 +403,25 @@ impl FrameSource for DirectSource {
         let (Some(cam), Some(_)) = (&self.cam, &self.build) else {
             bail!("render before rebuild")
         };
-        if settings.mode != Mode::Dvr {
-            bail!(
-                "mode {} needs the run engine (the direct renderer does DVR only)",
-                settings.mode.name()
-            );
-        }
         let t = Instant::now();
-        let img = &*self
-            .frame
-            .insert(direct(&self.vol, cam, tf, settings.shading.as_ref())?);
+        let rs = RenderSettings {
+            shading: settings.shading.clone(),
+            ..Default::default()
+        };
+        let r = DirectRenderer::new(&self.vol, cam, &rs)?;
+        let ctx = LutContext::new(&self.vol, r.sampler().step_ratio());
+        let lut = Lut::new(tf, &ctx);
+        let lut2 = settings.tf2.as_ref().map(|b| Lut::new(b, &ctx));
+        let img = self.modes.render(&r, &settings.mode, &lut, lut2.as_ref())?;
+        let img = &*self.frame.insert(img);
         let note = (settings.strategy != Strategy::Exact)
             .then(|| "direct renderer: strategy ignored".to_string());
         Ok((
             img,
             FrameStats {
                 render_ms: t.elapsed().as_secs_f64() * 1e3,
-                strategy: Some(Strategy::Exact),
+                strategy: (settings.mode == Mode::Dvr).then_some(Strategy::Exact),
+                cache_bytes: Some(self.modes.bytes()),
                 note,
                 ..Default::default()
             },
@@ -530,15 +529,16 @@ mod tests {
         let mut tight = source_within(4096);
         assert!(tight.engine.is_none() && tight.fallback.is_some());
         let (got, stats) = tight.render(&tf, &settings(Mode::Dvr)).expect("frame");
-        assert!(stats.note.is_some_and(|n| n.contains("ray casting")));
+        assert!(stats.note.is_some_and(|n| n.contains("sampling the volume")));
         // The direct ray caster samples as the run image does; the run image's error of 2
         // is all that tells them apart.
         assert!(got.psnr(&want) > 35.0, "{} dB", got.psnr(&want));
-        let err = tight
-            .render(&tf, &settings(Mode::Mip { attenuated: false }))
-            .map(|_| ())
-            .expect_err("MIP needs the run image");
-        assert!(err.to_string().contains("only DVR"), "{err}");
+        // The other modes are drawn from the volume too.
+        let mip = settings(Mode::Mip { attenuated: false });
+        let want = roomy.render(&tf, &mip).expect("frame").0.clone();
+        let (got, stats) = tight.render(&tf, &mip).expect("MIP frame");
+        assert!(stats.note.is_some_and(|n| n.contains("sampling the volume")));
+        assert!(got.psnr(&want) > 35.0, "{} dB", got.psnr(&want));
     }
 
     fn settings(mode: Mode) -> FrameSettings {

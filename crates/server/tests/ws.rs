@@ -556,21 +556,34 @@ async fn refuses_remote_bind_without_the_flag() {
 async fn cache_memory_is_capped_and_views_are_still_drawn() {
     let mut c = config("phantom:shepp-logan:64");
     c.limits.max_cache_bytes = 1000;
+    let view = c.settings.clone();
     let s = runcast_server::start(c).await.unwrap();
     let mut ws = connect(&s).await;
     send(&mut ws, tf(1, 0.5)).await;
-    // No run image fits: the edit's full frame is ray cast from the volume, and says so.
-    loop {
-        match next(&mut ws).await {
-            In::Json(v)
-                if v["type"] == "frame" && v["version"] == 1 && v["strategy"] != "preview" =>
-            {
-                let note = v["note"].as_str().unwrap_or("");
-                assert!(note.contains("ray casting"), "{v}");
-                break;
+    // No run image fits: the edit's full frame is sampled from the volume, and says so; so
+    // are the other modes' frames.
+    let mut mip = serde_json::to_value(view).unwrap();
+    mip["type"] = "settings".into();
+    mip["version"] = 2.into();
+    mip["mode"] = "mip".into();
+    for version in [1, 2] {
+        loop {
+            match next(&mut ws).await {
+                In::Json(v)
+                    if v["type"] == "frame"
+                        && v["version"] == version
+                        && v["strategy"] != "preview" =>
+                {
+                    let note = v["note"].as_str().unwrap_or("");
+                    assert!(note.contains("sampling the volume"), "{v}");
+                    break;
+                }
+                In::Json(v) => assert_ne!(v["type"], "error", "{v}"),
+                In::Frame(..) => {}
             }
-            In::Json(v) => assert_ne!(v["type"], "error", "{v}"),
-            In::Frame(..) => {}
+        }
+        if version == 1 {
+            send(&mut ws, mip.clone()).await;
         }
     }
     s.stop();
