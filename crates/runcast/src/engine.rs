@@ -600,7 +600,7 @@ impl Engine {
                 self.samples = Some(SampleImage::from_runs(&self.runs)?)
             }
             Strategy::Exact if self.exact.is_none() => {
-                let mut e = ExactCache::build(&self.runs, self.dictionary_budget)?;
+                let mut e = ExactCache::build(&self.runs, self.dictionary_budget, &|| false)?;
                 e.defer = self.defer_filters;
                 self.exact = Some(e)
             }
@@ -615,6 +615,22 @@ impl Engine {
             _ => {}
         }
         Ok(())
+    }
+
+    /// Builds the exact strategy's cache as [`Engine::prepare`] does, unless `stop()` says to
+    /// give up first (asked row by row); returns whether the cache is there.
+    pub fn prepare_exact_until(&mut self, stop: &(dyn Fn() -> bool + Sync)) -> Result<bool> {
+        if self.exact.is_none() {
+            match ExactCache::build(&self.runs, self.dictionary_budget, stop) {
+                Ok(mut e) => {
+                    e.defer = self.defer_filters;
+                    self.exact = Some(e);
+                }
+                Err(Error::Cancelled) => return Ok(false),
+                Err(e) => return Err(e),
+            }
+        }
+        Ok(true)
     }
 
     /// Renders the view under `lut`. `coefficients` are required for shaded run images.
@@ -788,7 +804,7 @@ impl Engine {
             (Strategy::Exact, Some(c)) if self.runs.lazy.is_some() => {
                 let r = &self.runs;
                 if self.exact.is_none() {
-                    let mut e = ExactCache::build(r, self.dictionary_budget)?;
+                    let mut e = ExactCache::build(r, self.dictionary_budget, &|| false)?;
                     e.defer = self.defer_filters;
                     self.exact = Some(e);
                 }

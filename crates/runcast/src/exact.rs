@@ -312,7 +312,8 @@ impl ExactCache {
         )
     }
 
-    pub(crate) fn build(runs: &RunImage, budget: usize) -> Result<Self> {
+    /// Builds the cache; [`Error::Cancelled`] if `stop()` says to give up first.
+    pub(crate) fn build(runs: &RunImage, budget: usize, stop: &(dyn Fn() -> bool + Sync)) -> Result<Self> {
         // The cache, like the run image, stays within the build's memory limit.
         let (need, free) = Self::need_and_free(runs, budget);
         if need > free {
@@ -327,7 +328,7 @@ impl ExactCache {
         let filter = Self::filter_bound(runs, budget);
         let filterable = need + filter <= free;
         Ok(ExactCache {
-            pieces: Pieces::build(runs, budget)?,
+            pieces: Pieces::build(runs, budget, stop)?,
             state: None,
             spare: None,
             lazy_done: None,
@@ -1483,7 +1484,7 @@ mod tests {
         let (vol, cam, opts) = noise_scene("unshaded");
         let runs = RunImage::build(&vol, &cam, &opts, &no_progress).unwrap();
         let ctx = LutContext::new(&vol, runs.step_ratio);
-        let mut cache = ExactCache::build(&runs, DICTIONARY_BUDGET).unwrap();
+        let mut cache = ExactCache::build(&runs, DICTIONARY_BUDGET, &|| false).unwrap();
         let mut stats = FrameStats::default();
         for top in [0.2, 0.3] {
             let lut = Lut::new(&tf(vec![[0.0, 0.0], [0.7, 0.0], [1.0, top]]), &ctx);

@@ -945,18 +945,18 @@ impl ModeRenderer {
     /// engine's (see [`Engine::idle`]), the exact cache of an X-ray page, then the stretches
     /// of the ranges of the last frame, if it was a two-level one. Returns whether work is
     /// left.
-    pub fn idle(&mut self, stop: &dyn Fn() -> bool) -> Result<bool> {
+    pub fn idle(&mut self, stop: &(dyn Fn() -> bool + Sync)) -> Result<bool> {
         if self.engine.idle(stop)? {
             return Ok(true);
         }
-        // An X-ray page's exact cache (see `xray`): not stoppable, but built once.
+        // An X-ray page's exact cache (see `xray`), given up row by row for an edit.
         if self.last_xray
             && !self.engine.has_exact_cache()
             && self.engine.runs().lazy.is_none()
             && self.dvr_strategy() == Strategy::Exact
-            && !stop()
+            && !self.engine.prepare_exact_until(stop)?
         {
-            self.engine.prepare(Strategy::Exact)?;
+            return Ok(true);
         }
         Ok(!self.find_stretches(stop)? && stop())
     }
@@ -1339,9 +1339,13 @@ mod tests {
             "second",
         );
         assert!(mr.engine().has_exact_cache());
-        // Or idle time does.
+        // Or idle time does, giving up row by row when an edit comes.
         let mut mi = ModeRenderer::new(r.clone());
         mi.render(&Mode::Xray, &a, None).unwrap();
+        let asked = std::sync::atomic::AtomicUsize::new(0);
+        let edit_after_rows = || asked.fetch_add(1, std::sync::atomic::Ordering::Relaxed) >= 3;
+        assert!(mi.idle(&edit_after_rows).unwrap(), "stopped: work is left");
+        assert!(!mi.engine().has_exact_cache());
         assert!(!mi.idle(&|| false).unwrap());
         assert!(mi.engine().has_exact_cache());
         close(

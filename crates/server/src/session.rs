@@ -642,7 +642,7 @@ mod tests {
         ) -> anyhow::Result<(&Image, FrameStats)> {
             Ok((&self.image, FrameStats::default()))
         }
-        fn idle(&mut self, stop: &dyn Fn() -> bool) -> bool {
+        fn idle(&mut self, stop: &(dyn Fn() -> bool + Sync)) -> bool {
             self.calls.fetch_add(1, Ordering::SeqCst);
             let t = Instant::now();
             while t.elapsed() < Duration::from_secs(5) {

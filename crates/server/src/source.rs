@@ -128,7 +128,7 @@ pub trait FrameSource: Send {
     /// streams, an X-ray page's exact cache, a two-level page's stretches), asking `stop`
     /// every few milliseconds whether an edit has come; returns whether work is left. Called
     /// on the page's worker thread between frames.
-    fn idle(&mut self, _stop: &dyn Fn() -> bool) -> bool {
+    fn idle(&mut self, _stop: &(dyn Fn() -> bool + Sync)) -> bool {
         false
     }
 }
@@ -185,7 +185,7 @@ impl FrameSource for EngineSource {
         }
     }
 
-    fn idle(&mut self, stop: &dyn Fn() -> bool) -> bool {
+    fn idle(&mut self, stop: &(dyn Fn() -> bool + Sync)) -> bool {
         // An error here would be the next frame's to report.
         self.engine
             .as_mut()

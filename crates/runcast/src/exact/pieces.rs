@@ -272,7 +272,9 @@ pub(super) fn occupied(chunks: &[u64]) -> (u32, u32) {
 impl Pieces {
     /// Flattens `runs`. Shaded run images keep every sample as its own piece, with its shade:
     /// a POLY's shade varies along it, so it has no single composite.
-    pub(crate) fn build(runs: &RunImage, budget: usize) -> Result<Self> {
+    /// Flattens the rays; stops with [`Error::Cancelled`] at the next row once `stop()` says
+    /// so.
+    pub(crate) fn build(runs: &RunImage, budget: usize, stop: &(dyn Fn() -> bool + Sync)) -> Result<Self> {
         let budget = if runs.shade.is_some() || runs.lazy.is_some() {
             0
         } else {
@@ -287,6 +289,9 @@ impl Pieces {
         let rows: Vec<RowPolys> = (0..runs.height as usize)
             .into_par_iter()
             .map(|y| -> Result<RowPolys> {
+                if stop() {
+                    return Err(Error::Cancelled);
+                }
                 let counts = runs.segments[y * w..(y + 1) * w]
                     .iter()
                     .map(|s| s.count as usize);
@@ -346,6 +351,7 @@ impl Pieces {
             runs,
             pad,
             lookup: None,
+            stop,
         };
         // Pairs take the 16-bit ids left after the LUT, the dictionary and the pad.
         let (pairs, lookup) =
@@ -600,6 +606,8 @@ struct Assemble<'a> {
     pad: Option<u32>,
     /// The pairs, if any, to replace in each ray.
     lookup: Option<&'a Lookup>,
+    /// Asked row by row whether to give up.
+    stop: &'a (dyn Fn() -> bool + Sync + 'a),
 }
 
 impl Assemble<'_> {
@@ -678,7 +686,12 @@ impl Assemble<'_> {
             .par_iter()
             .zip(remaps)
             .enumerate()
-            .map(|(y, (row, remap))| self.row(y, row, remap))
+            .map(|(y, (row, remap))| {
+                if (self.stop)() {
+                    return Err(Error::Cancelled);
+                }
+                self.row(y, row, remap)
+            })
             .collect::<Result<_>>()?;
         Ok(concat(parts, self.pad, self.runs.shade.is_some()))
     }
