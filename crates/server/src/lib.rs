@@ -201,20 +201,17 @@ struct App {
     settings: ViewSettings,
     camera: Camera,
     sessions: AtomicUsize,
-    /// Every page's cache bytes now, as its worker last reported them (its whole limit while
-    /// it builds).
+    /// Every page's cache bytes now, as its worker last reported them.
     cache_use: std::sync::Mutex<Vec<std::sync::Weak<AtomicUsize>>>,
 }
 
 /// The cache memory a page's next build may use: its own limit, its share of the total among
 /// the pages connected, and no more than the other pages' caches leave of the total. (The
 /// share alone let pages that joined one after another each take the share of their time:
-/// six deep zooms held 6 GiB against a 4 GiB total.) A page that is building counts at its
-/// whole limit until the first frame after the build reports what its caches take (the
-/// build and that frame, which makes the exact cache, may fill the limit), and then as its
-/// worker last reported, after each frame. Caches made later in idle time (two-level
-/// stretches, an X-ray page's exact cache, filtered streams) stay within the page's limit
-/// but count once the next frame reports them.
+/// six deep zooms held 6 GiB against a 4 GiB total.) The other caches count as their
+/// workers last reported them, after a build and after each frame: a cache that is still
+/// growing (its first exact frame builds the exact cache, within its own limit) counts once
+/// that frame is sent.
 fn page_cache_limit(limits: &Limits, pages: usize, others: usize) -> usize {
     limits
         .max_cache_bytes

@@ -220,12 +220,11 @@ impl Worker {
                 let key = self.building.take();
                 match res {
                     Ok(stats) => {
-                        // The limit stays held until the next frame reports (`spawn_build`).
+                        self.use_cache(stats.bytes);
                         self.built = key;
                         self.send_json(json!({"type": "built", "stats": stats}));
                     }
                     Err(e) => {
-                        self.use_cache(0);
                         self.built = None;
                         self.failed = key;
                         // Past the page's memory limit, say which option raises it.
@@ -319,6 +318,8 @@ impl Worker {
 
     fn spawn_build(&mut self, mut src: Box<dyn FrameSource>, key: BuildKey) {
         self.building = Some(key.clone());
+        // The build frees the old cache before it makes the new one.
+        self.use_cache(0);
         // The source's cache is being replaced: nothing is built until this build reports.
         self.built = None;
         self.failed = None;
@@ -327,11 +328,6 @@ impl Worker {
         let version = self.version;
         let mut opts = key.build.clone();
         opts.max_bytes = (self.max_cache_bytes)();
-        // The build frees the old cache and may fill the new one up to its limit, and so may
-        // the first frame after it (the exact cache): the page holds the whole limit until
-        // that frame says what it uses. Other pages that build meanwhile are given what is
-        // left, so two builds at once cannot pass the total.
-        self.use_cache(opts.max_bytes);
         let frame = self.settings.frame(Some(&self.tf2));
         let tf = self.tf.clone();
         let last = Mutex::new(Instant::now() - Duration::from_secs(1));
@@ -717,79 +713,6 @@ mod tests {
             frames += matches!(m, Message::Binary(_)) as usize;
         }
         assert!(frames >= 2, "{frames} frames");
-        mb.close();
-    }
-
-    /// A source whose build waits for `go`, then reports a frame holding `bytes`.
-    struct Slow {
-        image: Image,
-        go: Arc<std::sync::atomic::AtomicBool>,
-        bytes: usize,
-    }
-
-    impl FrameSource for Slow {
-        fn rebuild(
-            &mut self,
-            _cam: &Camera,
-            _opts: &BuildSettings,
-            _progress: &(dyn Fn(f32) + Sync),
-            _cancel: &(dyn Fn() -> bool + Sync),
-        ) -> anyhow::Result<BuildStats> {
-            until("the test lets the build finish", || {
-                self.go.load(Ordering::SeqCst)
-            });
-            Ok(BuildStats::default())
-        }
-        fn render(
-            &mut self,
-            _tf: &TransferFunction,
-            _settings: &FrameSettings,
-        ) -> anyhow::Result<(&Image, FrameStats)> {
-            let stats = FrameStats {
-                cache_bytes: Some(self.bytes),
-                ..Default::default()
-            };
-            Ok((&self.image, stats))
-        }
-    }
-
-    /// A page holds its whole cache limit from the start of a build until its first frame
-    /// says what its caches take, so that pages building at once see each other's.
-    #[test]
-    fn a_building_page_holds_its_limit_until_its_frame_reports() {
-        let vol = Arc::new(
-            runcast::io::open("phantom:shepp-logan:16", &Default::default()).expect("volume"),
-        );
-        let settings = ViewSettings::default();
-        let go = Arc::new(std::sync::atomic::AtomicBool::new(false));
-        let source = Slow {
-            image: Image::new(settings.width, settings.height),
-            go: go.clone(),
-            bytes: 12_345,
-        };
-        let (out, _rx) = mpsc::channel(64);
-        let tf = runcast::transfer::preset("grey").expect("preset");
-        let cache_use = Arc::new(AtomicUsize::new(0));
-        let mb = start(SessionInit {
-            vol,
-            source: Box::new(source),
-            tf: tf.clone(),
-            tf2: tf,
-            settings,
-            camera: Camera::default(),
-            max_cache_bytes: Arc::new(|| 1 << 30),
-            cache_use: cache_use.clone(),
-            out,
-            hold: Arc::new(()),
-        })
-        .expect("worker");
-        until("the build holds the limit", || {
-            cache_use.load(Ordering::SeqCst) == 1 << 30
-        });
-        go.store(true, Ordering::SeqCst);
-        until("the frame reports its caches", || {
-            cache_use.load(Ordering::SeqCst) == 12_345
-        });
         mb.close();
     }
 
