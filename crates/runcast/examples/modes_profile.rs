@@ -3,7 +3,8 @@
 //! The default mode is the bench's two-level (X-ray below 0.3 of the value range, MIP above
 //! 0.6); `PROFILE_REPS=N` sets the frames timed, `PROFILE_SIZE=N` the image side (512). Merge
 //! and intermix take A with its opacity doubled as TF B (`PROFILE_B=opaque`: the bench's opaque
-//! TF, whose transparent values differ from A's).
+//! TF, whose transparent values differ from A's). `PROFILE_SWITCH=1` renders DVR and the mode
+//! in turn under the same TF, as a page whose user switches modes, and times both.
 mod common;
 
 use runcast::modes::{Level, LocalMode, Mode, ModeRenderer};
@@ -55,6 +56,31 @@ fn main() -> runcast::Result<()> {
     let tf = common::semi;
     let mut r = ModeRenderer::new(runs);
     let reps = env("PROFILE_REPS", 21);
+    if env("PROFILE_SWITCH", 0) == 1 {
+        let lut = Lut::new(&tf(1.0), &ctx);
+        let b = mode.needs_two().then(|| Lut::new(&tf(2.0), &ctx));
+        let (mut dvr, mut other) = (Vec::new(), Vec::new());
+        for i in 0..=2 * reps {
+            let m = if i % 2 == 0 { &Mode::Dvr } else { &mode };
+            let s = std::time::Instant::now();
+            r.render(m, &lut, b.as_ref())?;
+            let ms = s.elapsed().as_secs_f64() * 1e3;
+            // The first of each is the first frame, not a switch.
+            if i > 1 {
+                if i % 2 == 0 { &mut dvr } else { &mut other }.push(ms);
+            }
+        }
+        for (name, t) in [("dvr", &mut dvr), (mode.name(), &mut other)] {
+            t.sort_by(f64::total_cmp);
+            println!(
+                "switch to {name}: median {:.2} ms (min {:.2}) over {} switches",
+                t[t.len() / 2],
+                t[0],
+                t.len()
+            );
+        }
+        return Ok(());
+    }
     let mut t = Vec::with_capacity(reps);
     for i in 0..=reps {
         let f = 0.8 + 0.4 * (i % 7) as f64 / 7.0;

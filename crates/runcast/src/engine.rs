@@ -545,6 +545,11 @@ impl Engine {
     /// The pieces the exact strategy's last frame walked, and whether it left out those
     /// transparent under the TF.
     /// Whether the exact strategy's cache of pieces is built.
+    /// Bytes of the exact cache's TF state in use and of its second one (merge's TF B,
+    /// X-ray's), zero without the cache.
+    pub fn exact_states_bytes(&self) -> [usize; 2] {
+        self.exact.as_ref().map_or([0, 0], |e| e.states_bytes())
+    }
     pub fn has_exact_cache(&self) -> bool {
         self.exact.is_some()
     }
@@ -671,11 +676,25 @@ impl Engine {
         coefficients: Option<Coefficients>,
         f: impl FnOnce(&Image) -> R,
     ) -> Result<R> {
+        let ert = self.runs.options.settings.ert;
+        self.render_second_ert_with(lut, strategy, coefficients, ert, f)
+    }
+
+    /// As [`Engine::render_second_with`], with rays stopping at opacity `ert` (see
+    /// [`Engine::render_frame_ert`]): X-ray frames keep their composites apart from DVR's.
+    pub fn render_second_ert_with<R>(
+        &mut self,
+        lut: &Lut,
+        strategy: Strategy,
+        coefficients: Option<Coefficients>,
+        ert: f32,
+        f: impl FnOnce(&Image) -> R,
+    ) -> Result<R> {
         if let Some(e) = &mut self.exact {
             e.swap_states();
         }
         let r = self
-            .render_frame(lut, strategy, coefficients)
+            .render_frame_ert(lut, strategy, coefficients, ert)
             .map(|(img, _)| f(img));
         if let Some(e) = &mut self.exact {
             e.swap_states();

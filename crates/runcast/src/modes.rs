@@ -984,10 +984,24 @@ impl ModeRenderer {
             specular: 0.0,
         };
         let white = xray_lut(lut);
-        let (img, _) = self
-            .engine
-            .render_frame_ert(&white, Strategy::Exact, Some(unlit), 1.0)?;
-        Ok(img.clone())
+        // In the second TF state, so that DVR's survives a look at the X-ray and back (or
+        // the composites made afresh on each switch cost a frame of every ray). Where a second
+        // state does not fit, X-ray takes DVR's.
+        let clone = |img: &Image| img.clone();
+        match self.engine.render_second_ert_with(
+            &white,
+            Strategy::Exact,
+            Some(unlit),
+            1.0,
+            clone,
+        ) {
+            Err(Error::MemoryLimit(_)) => Ok(self
+                .engine
+                .render_frame_ert(&white, Strategy::Exact, Some(unlit), 1.0)?
+                .0
+                .clone()),
+            r => r,
+        }
     }
 
     /// Whether the last frame was drawn without the exact cache because the cache would pass
@@ -1304,19 +1318,31 @@ mod tests {
         let mut white = tf(&[(0.0, 0.0), (20.0, 0.0), (60.0, 0.6), (255.0, 0.9)], 0.0);
         white.color = vec![[0.0, 1.0, 1.0, 1.0], [255.0, 1.0, 1.0, 1.0]];
         let lut = Lut::new(&white, &ctx);
-        let mut mr = ModeRenderer::new(r.clone());
-        let dvr = mr.render(&Mode::Dvr, &lut, None).unwrap();
-        let want = render_xray(&r, &lut).unwrap();
-        assert!(
-            dvr.max_diff(&want) > 2.0 / 255.0,
-            "the rays stop early in DVR"
-        );
-        close(&mr.render(&Mode::Xray, &lut, None).unwrap(), &want, "xray");
-        close(
-            &mr.render(&Mode::Dvr, &lut, None).unwrap(),
-            &dvr,
-            "dvr again",
-        );
+        // With room for X-ray's own composites, and with room for one TF's only, where X-ray
+        // takes DVR's.
+        let (need, _) =
+            crate::exact::ExactCache::need_and_free(&r, crate::exact::DICTIONARY_BUDGET);
+        let mut tight = r.clone();
+        tight.options.max_bytes = r.stats.total_bytes() + need + 16;
+        for (runs, room) in [(&r, true), (&tight, false)] {
+            let mut mr = ModeRenderer::new(runs.clone());
+            let dvr = mr.render(&Mode::Dvr, &lut, None).unwrap();
+            let want = render_xray(&r, &lut).unwrap();
+            assert!(
+                dvr.max_diff(&want) > 2.0 / 255.0,
+                "the rays stop early in DVR"
+            );
+            close(&mr.render(&Mode::Xray, &lut, None).unwrap(), &want, "xray");
+            let [_, second] = mr.engine().exact_states_bytes();
+            assert_eq!(second > 0, room, "room {room}: second state {second}");
+            // DVR's composites outlive the X-ray frame where there is room for both.
+            let (again, st) = mr
+                .engine_for_dvr()
+                .render_frame(&lut, Strategy::Exact, None)
+                .unwrap();
+            close(again, &dvr, "dvr again");
+            assert_eq!(st.pixels_recomposited == 0, room, "room {room}");
+        }
     }
 
     #[test]
