@@ -758,7 +758,11 @@ pub fn render(a: RenderArgs) -> Result<()> {
         bail!(
             "{flag} is a run image option, and --strategy direct samples the volume: choose \
              --strategy exact{}",
-            if mode == Mode::Dvr { ", table or decode" } else { "" }
+            if mode == Mode::Dvr {
+                ", table or decode"
+            } else {
+                ""
+            }
         );
     }
     if settings.shading.is_some() && !mode.uses_shading() {

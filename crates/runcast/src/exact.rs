@@ -313,7 +313,11 @@ impl ExactCache {
     }
 
     /// Builds the cache; [`Error::Cancelled`] if `stop()` says to give up first.
-    pub(crate) fn build(runs: &RunImage, budget: usize, stop: &(dyn Fn() -> bool + Sync)) -> Result<Self> {
+    pub(crate) fn build(
+        runs: &RunImage,
+        budget: usize,
+        stop: &(dyn Fn() -> bool + Sync),
+    ) -> Result<Self> {
         // The cache, like the run image, stays within the build's memory limit.
         let (need, free) = Self::need_and_free(runs, budget);
         if need > free {

@@ -321,7 +321,11 @@ impl RayStats {
                     n = n.saturating_add(1);
                     true
                 });
-                if n == 0 { (0, 0, 0, 0) } else { (lo, hi, sum, n) }
+                if n == 0 {
+                    (0, 0, 0, 0)
+                } else {
+                    (lo, hi, sum, n)
+                }
             })
             .collect();
         Self::gather(width, height, per)
@@ -525,7 +529,13 @@ impl Rays for RunRays<'_> {
     #[inline(always)]
     fn each(&self, i: usize, f: impl FnMut(i32) -> bool) {
         let r = self.0;
-        walk(r.density.get(i), r.value_width, r.domain.min, r.domain.max, f);
+        walk(
+            r.density.get(i),
+            r.value_width,
+            r.domain.min,
+            r.domain.max,
+            f,
+        );
     }
 }
 
@@ -988,13 +998,10 @@ impl ModeRenderer {
         // the composites made afresh on each switch cost a frame of every ray). Where a second
         // state does not fit, X-ray takes DVR's.
         let clone = |img: &Image| img.clone();
-        match self.engine.render_second_ert_with(
-            &white,
-            Strategy::Exact,
-            Some(unlit),
-            1.0,
-            clone,
-        ) {
+        match self
+            .engine
+            .render_second_ert_with(&white, Strategy::Exact, Some(unlit), 1.0, clone)
+        {
             Err(Error::MemoryLimit(_)) => Ok(self
                 .engine
                 .render_frame_ert(&white, Strategy::Exact, Some(unlit), 1.0)?

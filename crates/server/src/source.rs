@@ -529,7 +529,11 @@ mod tests {
         let mut tight = source_within(4096);
         assert!(tight.engine.is_none() && tight.fallback.is_some());
         let (got, stats) = tight.render(&tf, &settings(Mode::Dvr)).expect("frame");
-        assert!(stats.note.is_some_and(|n| n.contains("sampling the volume")));
+        assert!(
+            stats
+                .note
+                .is_some_and(|n| n.contains("sampling the volume"))
+        );
         // The direct ray caster samples as the run image does; the run image's error of 2
         // is all that tells them apart.
         assert!(got.psnr(&want) > 35.0, "{} dB", got.psnr(&want));
@@ -537,7 +541,11 @@ mod tests {
         let mip = settings(Mode::Mip { attenuated: false });
         let want = roomy.render(&tf, &mip).expect("frame").0.clone();
         let (got, stats) = tight.render(&tf, &mip).expect("MIP frame");
-        assert!(stats.note.is_some_and(|n| n.contains("sampling the volume")));
+        assert!(
+            stats
+                .note
+                .is_some_and(|n| n.contains("sampling the volume"))
+        );
         assert!(got.psnr(&want) > 35.0, "{} dB", got.psnr(&want));
     }
 

@@ -274,7 +274,11 @@ impl Pieces {
     /// a POLY's shade varies along it, so it has no single composite.
     /// Flattens the rays; stops with [`Error::Cancelled`] at the next row once `stop()` says
     /// so.
-    pub(crate) fn build(runs: &RunImage, budget: usize, stop: &(dyn Fn() -> bool + Sync)) -> Result<Self> {
+    pub(crate) fn build(
+        runs: &RunImage,
+        budget: usize,
+        stop: &(dyn Fn() -> bool + Sync),
+    ) -> Result<Self> {
         let budget = if runs.shade.is_some() || runs.lazy.is_some() {
             0
         } else {

@@ -218,7 +218,10 @@ mod tests {
         }
         // Walking the runs is walking the same samples.
         let walked = render_xray(from_runs.runs(), &a).unwrap();
-        assert_eq!(walked.pixels, direct.render(&r, &Mode::Xray, &a, None).unwrap().pixels);
+        assert_eq!(
+            walked.pixels,
+            direct.render(&r, &Mode::Xray, &a, None).unwrap().pixels
+        );
         // Kept statistics are let go by the other modes, and not kept past the limit.
         direct.render(&r, &modes[1], &a, None).unwrap();
         assert!(direct.bytes() > 0);
@@ -227,7 +230,10 @@ mod tests {
         let mut tight = DirectModes::new(100);
         let img = tight.render(&r, &modes[1], &a, None).unwrap();
         assert_eq!(tight.bytes(), 0);
-        assert_eq!(img.pixels, direct.render(&r, &modes[1], &a, None).unwrap().pixels);
+        assert_eq!(
+            img.pixels,
+            direct.render(&r, &modes[1], &a, None).unwrap().pixels
+        );
         // Wrong inputs are errors.
         assert!(direct.render(&r, &Mode::Intermix, &a, None).is_err());
         let mut short = a.clone();
