@@ -747,6 +747,12 @@ pub fn render(a: RenderArgs) -> Result<()> {
     if mode.needs_two() && a.tf2.is_none() {
         bail!("--mode {} needs --tf2", mode.name());
     }
+    if !mode.needs_two() && a.tf2.is_some() {
+        bail!(
+            "--tf2 is for merge and intermix: --mode {} takes one TF",
+            mode.name()
+        );
+    }
     if mode != Mode::Dvr && !matches!(a.strategy, StrategyArg::Direct | StrategyArg::Exact) {
         bail!(
             "--strategy table, decode and samples are for dvr: --mode {} samples the volume \

@@ -63,22 +63,24 @@ fn modes_render_from_the_volume_or_a_run_image_alike() {
     ] {
         let png = |strategy: &str| {
             let out = tmp(&format!("mode-{mode}-{strategy}.png"));
-            let (ok, _, err) = runcast(&[
+            let mut args = vec![
                 "render",
                 "phantom:shepp-logan:32",
                 "--size",
                 "24x20",
                 "--tf",
                 "grey",
-                "--tf2",
-                "ct-bone",
                 "--mode",
                 mode,
                 "--strategy",
                 strategy,
                 "-o",
                 out.to_str().unwrap(),
-            ]);
+            ];
+            if matches!(mode, "merge" | "intermix") {
+                args.extend(["--tf2", "ct-bone"]);
+            }
+            let (ok, _, err) = runcast(&args);
             assert!(ok, "{mode} {strategy}: {err}");
             std::fs::read(&out).unwrap()
         };
@@ -472,6 +474,7 @@ fn options_that_do_not_apply_are_refused() {
     );
     r(&["--mode", "mip", "--shade"], "ignores shading");
     r(&["--mode", "xray", "--threshold", "5"], "run image option");
+    r(&["--mode", "mip", "--tf2", "grey"], "takes one TF");
     // The volume options are the same in every command.
     let raw = tmp("view-raw.bin");
     std::fs::write(&raw, [0u8; 7]).unwrap();

@@ -312,21 +312,7 @@ impl RayStats {
         let (width, height) = rays.size();
         let per: Vec<(i32, i32, i64, u32)> = (0..width as usize * height as usize)
             .into_par_iter()
-            .map(|i| {
-                let (mut lo, mut hi, mut sum, mut n) = (i32::MAX, i32::MIN, 0i64, 0u32);
-                rays.each(i, |v| {
-                    lo = lo.min(v);
-                    hi = hi.max(v);
-                    sum += v as i64;
-                    n = n.saturating_add(1);
-                    true
-                });
-                if n == 0 {
-                    (0, 0, 0, 0)
-                } else {
-                    (lo, hi, sum, n)
-                }
-            })
+            .map(|i| ray_stats(rays, i))
             .collect();
         Self::gather(width, height, per)
     }
@@ -366,7 +352,7 @@ fn extremum_colour(e: [f32; 4], attenuated: bool, inv_ratio: f32) -> [f32; 4] {
 /// MIP, MinIP and average from precomputed [`RayStats`]: one lookup per pixel.
 /// `step_ratio` is the RunImage's (the Lut's opacity correction).
 pub fn render_stats(stats: &RayStats, lut: &Lut, mode: &Mode, step_ratio: f32) -> Result<Image> {
-    mode.validate()?;
+    let look = StatsLook::new(lut, mode, step_ratio)?;
     let n = stats.width as usize * stats.height as usize;
     if [
         stats.min.len(),
@@ -381,62 +367,116 @@ pub fn render_stats(stats: &RayStats, lut: &Lut, mode: &Mode, step_ratio: f32) -
             "ray statistics do not match their image size".into(),
         ));
     }
-    let d = lut.domain;
-    let inv = if step_ratio > 0.0 && step_ratio.is_finite() {
-        1.0 / step_ratio
+    Ok(per_pixel(stats.width, stats.height, |i| {
+        look.colour(stats.min[i], stats.max[i], stats.sum[i], stats.count[i])
+    }))
+}
+
+/// A ray's statistics found and looked up at once, pixel by pixel, keeping none: for views
+/// whose statistics would not fit their memory limit.
+pub(crate) fn stats_of_each(
+    rays: &impl Rays,
+    lut: &Lut,
+    mode: &Mode,
+    step_ratio: f32,
+) -> Result<Image> {
+    let look = StatsLook::new(lut, mode, step_ratio)?;
+    let (w, h) = rays.size();
+    Ok(per_pixel(w, h, |i| {
+        let (lo, hi, sum, n) = ray_stats(rays, i);
+        look.colour(lo, hi, sum, n)
+    }))
+}
+
+/// Ray `i`'s (min, max, sum, count) of its samples; zeros on a ray without samples.
+fn ray_stats(rays: &impl Rays, i: usize) -> (i32, i32, i64, u32) {
+    let (mut lo, mut hi, mut sum, mut n) = (i32::MAX, i32::MIN, 0i64, 0u32);
+    rays.each(i, |v| {
+        lo = lo.min(v);
+        hi = hi.max(v);
+        sum += v as i64;
+        n = n.saturating_add(1);
+        true
+    });
+    if n == 0 {
+        (0, 0, 0, 0)
     } else {
-        1.0
-    };
-    let get = |v: i32| {
-        lut.entries
+        (lo, hi, sum, n)
+    }
+}
+
+/// How MIP, MinIP and average turn a ray's statistics into its pixel under one Lut.
+struct StatsLook<'a> {
+    lut: &'a Lut,
+    mode: &'a Mode,
+    /// Undoes the Lut's opacity correction (attenuated extrema).
+    inv: f32,
+    /// Average: the grey window in domain units, and one over its width.
+    lo: f64,
+    scale: f64,
+}
+
+impl<'a> StatsLook<'a> {
+    fn new(lut: &'a Lut, mode: &'a Mode, step_ratio: f32) -> Result<Self> {
+        mode.validate()?;
+        if !matches!(
+            mode,
+            Mode::Mip { .. } | Mode::MinIp { .. } | Mode::Average { .. }
+        ) {
+            return Err(Error::Invalid(format!(
+                "mode {} is not served from ray statistics",
+                mode.name()
+            )));
+        }
+        let d = lut.domain;
+        let inv = if step_ratio > 0.0 && step_ratio.is_finite() {
+            1.0 / step_ratio
+        } else {
+            1.0
+        };
+        let (lo, hi) = match mode {
+            Mode::Average { window: Some(w) } => {
+                let (a, b) = (
+                    d.from_data(w.center - w.width / 2.0),
+                    d.from_data(w.center + w.width / 2.0),
+                );
+                (a.min(b), a.max(b))
+            }
+            _ => (d.min as f64, d.max as f64),
+        };
+        Ok(StatsLook {
+            lut,
+            mode,
+            inv,
+            lo,
+            scale: 1.0 / (hi - lo).max(1e-9),
+        })
+    }
+
+    #[inline(always)]
+    fn get(&self, v: i32) -> [f32; 4] {
+        let d = self.lut.domain;
+        self.lut
+            .entries
             .get((v.clamp(d.min, d.max) - d.min) as usize)
             .copied()
             .unwrap_or([0.0; 4])
-    };
-    let img = match mode {
-        Mode::Mip { attenuated } => per_pixel(stats.width, stats.height, |i| {
-            if stats.count[i] == 0 {
-                [0.0; 4]
-            } else {
-                extremum_colour(get(stats.max[i]), *attenuated, inv)
-            }
-        }),
-        Mode::MinIp { attenuated } => per_pixel(stats.width, stats.height, |i| {
-            if stats.count[i] == 0 {
-                [0.0; 4]
-            } else {
-                extremum_colour(get(stats.min[i]), *attenuated, inv)
-            }
-        }),
-        Mode::Average { window } => {
-            let (lo, hi) = match window {
-                Some(w) => {
-                    let (a, b) = (
-                        d.from_data(w.center - w.width / 2.0),
-                        d.from_data(w.center + w.width / 2.0),
-                    );
-                    (a.min(b), a.max(b))
-                }
-                None => (d.min as f64, d.max as f64),
-            };
-            let scale = 1.0 / (hi - lo).max(1e-9);
-            per_pixel(stats.width, stats.height, |i| {
-                let n = stats.count[i];
-                if n == 0 {
-                    return [0.0; 4];
-                }
-                let g = ((stats.sum[i] as f64 / n as f64 - lo) * scale).clamp(0.0, 1.0) as f32;
+    }
+
+    #[inline(always)]
+    fn colour(&self, min: i32, max: i32, sum: i64, n: u32) -> [f32; 4] {
+        if n == 0 {
+            return [0.0; 4];
+        }
+        match self.mode {
+            Mode::Mip { attenuated } => extremum_colour(self.get(max), *attenuated, self.inv),
+            Mode::MinIp { attenuated } => extremum_colour(self.get(min), *attenuated, self.inv),
+            _ => {
+                let g = ((sum as f64 / n as f64 - self.lo) * self.scale).clamp(0.0, 1.0) as f32;
                 [g, g, g, 1.0]
-            })
+            }
         }
-        other => {
-            return Err(Error::Invalid(format!(
-                "mode {} is not served from ray statistics",
-                other.name()
-            )));
-        }
-    };
-    Ok(img)
+    }
 }
 
 /// `−ln(1 − α)` of a step-corrected opacity, finite for α = 1 (there `1 − exp(−τ)` is 1 in f32).
@@ -812,7 +852,15 @@ pub struct ModeRenderer {
     no_room: Option<Vec<Level>>,
     /// See [`ModeRenderer::set_deferred`].
     deferred: bool,
+    /// Frames in a row that walked, deferred, where stretches or the exact cache would have
+    /// served them (see [`EAGER_AFTER`]).
+    walks: u32,
 }
+
+/// Deferred frames that walk in a row before one builds what idle time has not: edits that
+/// keep coming interrupt every idle build (each starts afresh), and a drag would walk to its
+/// end. On the CT head at 512² a walk takes about 100 ms, the build a few hundred once.
+const EAGER_AFTER: u32 = 4;
 
 impl ModeRenderer {
     pub fn new(runs: RunImage) -> Self {
@@ -828,6 +876,7 @@ impl ModeRenderer {
             over_limit: false,
             no_room: None,
             deferred: false,
+            walks: 0,
         }
     }
     pub fn engine(&self) -> &Engine {
@@ -869,7 +918,8 @@ impl ModeRenderer {
 
     /// Frames that would find two-level stretches or an X-ray page's exact cache leave them
     /// to [`ModeRenderer::idle`] instead (as `runcast view` does: finding them takes about as
-    /// long as two frames walking the runs).
+    /// long as two frames walking the runs), unless [`EAGER_AFTER`] frames in a row have
+    /// walked.
     pub fn set_deferred(&mut self, on: bool) {
         self.deferred = on;
     }
@@ -916,14 +966,21 @@ impl ModeRenderer {
         }
         let settled = self.last_levels.as_deref() == Some(levels);
         self.last_levels = Some(levels.to_vec());
+        if !settled {
+            self.walks = 0;
+        }
         if settled
-            && !self.deferred
+            && (!self.deferred || self.walks >= EAGER_AFTER)
             && self.find_stretches(&|| false)?
             && let Some(s) = &self.stretches
         {
+            self.walks = 0;
             return s.render(self.engine.runs(), lut);
         }
         self.over_limit = self.no_room.as_deref() == Some(levels);
+        if settled && !self.over_limit {
+            self.walks += 1;
+        }
         render_two_level(self.engine.runs(), lut, levels)
     }
 
@@ -980,12 +1037,17 @@ impl ModeRenderer {
     fn xray(&mut self, lut: &Lut, again: bool) -> Result<Image> {
         let fits = self.dvr_strategy() == Strategy::Exact;
         self.over_limit = !fits;
+        let eager = !self.deferred || self.walks >= EAGER_AFTER;
         if !fits
             || self.engine.runs().lazy.is_some()
-            || !((again && !self.deferred) || self.engine.has_exact_cache())
+            || !((again && eager) || self.engine.has_exact_cache())
         {
+            if fits && self.engine.runs().lazy.is_none() {
+                self.walks = if again { self.walks + 1 } else { 0 };
+            }
             return render_xray(self.engine.runs(), lut);
         }
+        self.walks = 0;
         // A shaded run image's exact cache lights its pieces: these coefficients leave the
         // colour as it is, to the bit (X-ray ignores shading).
         let unlit = Coefficients {
@@ -1387,6 +1449,18 @@ mod tests {
             "after idle",
         );
         assert!(!mi.over_limit());
+        // Deferred to idle time, X-ray frames walk until EAGER_AFTER of them have.
+        let mut md = ModeRenderer::new(r.clone());
+        md.set_deferred(true);
+        for k in 0..EAGER_AFTER + 2 {
+            let l = if k % 2 == 0 { &a } else { &b };
+            close(&md.render(&Mode::Xray, l, None).unwrap(), &want(l), "eager");
+            assert_eq!(
+                md.engine().has_exact_cache(),
+                k == EAGER_AFTER + 1,
+                "frame {k}"
+            );
+        }
         // Past the memory limit, X-ray walks and says so.
         let mut tight = r.clone();
         tight.options.max_bytes = tight.stats.total_bytes() + 1024;
@@ -1678,6 +1752,18 @@ mod tests {
             }
             assert!(!md.idle(&|| false).unwrap());
             assert!(md.stretches.is_some());
+            // Edits that leave no idle time: the frame after EAGER_AFTER walks finds them.
+            let mut me = ModeRenderer::new(r.clone());
+            me.set_deferred(true);
+            for k in 0..EAGER_AFTER + 2 {
+                let lut = if k % 2 == 0 { &a } else { &b };
+                let img = me.render(&mode, lut, None).unwrap();
+                assert_eq!(
+                    img.pixels,
+                    render_two_level(&r, lut, &sets[1]).unwrap().pixels
+                );
+                assert_eq!(me.stretches.is_some(), k == EAGER_AFTER + 1, "frame {k}");
+            }
             // Too little memory for the stretches: frames walk.
             let mut tight = r.clone();
             tight.options.max_bytes = tight.stats.total_bytes() + 1024;

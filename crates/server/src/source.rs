@@ -177,8 +177,9 @@ impl FrameSource for EngineSource {
         // stream without the pieces `tf` makes transparent, and a second frame every chunk's
         // composite from it: the first frame after the build is then an edit of this one. The
         // other modes keep their own summaries, built on their first frame; X-ray is DVR of
-        // white samples and uses the exact cache the same way.
-        if matches!(settings.mode, Mode::Dvr | Mode::Xray) {
+        // white samples and uses the exact cache the same way. A view sampled from the volume
+        // has nothing to prepare: each frame would be a full one, thrown away.
+        if self.fallback.is_none() && matches!(settings.mode, Mode::Dvr | Mode::Xray) {
             let _ = self.render(tf, settings);
             self.idle(&|| false);
             let _ = self.render(tf, settings);
@@ -265,7 +266,10 @@ impl FrameSource for EngineSource {
     ) -> Result<(&Image, FrameStats)> {
         if let Some(direct) = self.fallback.as_mut() {
             let (img, mut stats) = direct.render(tf, settings)?;
-            stats.note = Some(RUNS_OVER_LIMIT.to_string());
+            stats.note = Some(match stats.note {
+                Some(n) => format!("{RUNS_OVER_LIMIT}; {n}"),
+                None => RUNS_OVER_LIMIT.to_string(),
+            });
             return Ok((img, stats));
         }
         let Some(mr) = self.engine.as_mut() else {
@@ -420,7 +424,8 @@ impl FrameSource for DirectSource {
             img,
             FrameStats {
                 render_ms: t.elapsed().as_secs_f64() * 1e3,
-                strategy: (settings.mode == Mode::Dvr).then_some(Strategy::Exact),
+                // Sampled from the volume: no strategy of the engine's.
+                strategy: None,
                 cache_bytes: Some(self.modes.bytes()),
                 note,
                 ..Default::default()
@@ -528,7 +533,11 @@ mod tests {
             .clone();
         let mut tight = source_within(4096);
         assert!(tight.engine.is_none() && tight.fallback.is_some());
+        // Nothing to prepare: a frame would be a full one, thrown away.
+        tight.prepare(&tf, &settings(Mode::Dvr));
+        assert!(tight.fallback.as_ref().is_some_and(|d| d.frame.is_none()));
         let (got, stats) = tight.render(&tf, &settings(Mode::Dvr)).expect("frame");
+        assert_eq!(stats.strategy, None, "no engine strategy made it");
         assert!(
             stats
                 .note

@@ -9,6 +9,7 @@
 //! a sample of the rows; replacing, all of them in one pass per ray (see [`Lookup::replace`]). Pairs take the 16-bit ids the LUT and
 //! the POLY dictionary leave free, so the id stream stays 16 bits wide.
 
+use crate::error::{Error, Result};
 use rayon::prelude::*;
 
 /// Rounds of pairing: each round may pair the last one's pairs.
@@ -199,12 +200,14 @@ pub(super) fn bound(sampled_pieces: u64) -> u64 {
 
 /// Finds pairs in `sampled` (per sampled row: its rays' ids, flat, and their lengths), giving
 /// them ids from `first` while they fit in 16 bits. `spans` holds the value interval of every
-/// id below `first`. Returns the pairs and the lookup that replaces them.
+/// id below `first`. Returns the pairs and the lookup that replaces them, or
+/// [`Error::Cancelled`] if `stop()` says to give up before a round.
 pub(super) fn find(
     mut sampled: Vec<(Vec<u32>, Vec<u32>)>,
     first: u32,
     spans: &[(i32, i32)],
-) -> (Pairs, Lookup) {
+    stop: &(dyn Fn() -> bool + Sync),
+) -> Result<(Pairs, Lookup)> {
     let space = 1usize << 16;
     let mut pairs = Pairs {
         first,
@@ -215,6 +218,9 @@ pub(super) fn find(
         None => spans[id as usize],
     };
     for round in 0..ROUNDS {
+        if stop() {
+            return Err(Error::Cancelled);
+        }
         let left = space
             .saturating_sub(first as usize + pairs.len())
             .min(MAX_PAIRS - pairs.len());
@@ -268,7 +274,7 @@ pub(super) fn find(
         }
     }
     let lookup = Lookup::new(&pairs.children, first);
-    (pairs, lookup)
+    Ok((pairs, lookup))
 }
 
 #[cfg(test)]
@@ -297,7 +303,7 @@ mod tests {
             let spans: Vec<(i32, i32)> = (0..6).map(|v| (v, v)).collect();
             let lens = rays.iter().map(|r| r.len() as u32).collect();
             let sampled = vec![(rays.concat(), lens)];
-            let (pairs, lookup) = find(sampled, 6, &spans);
+            let (pairs, lookup) = find(sampled, 6, &spans, &|| false).unwrap();
             prop_assert!(pairs.len() <= MAX_PAIRS);
             for ray in rays.iter().chain([&probe]) {
                 let mut ids = ray.clone();
@@ -323,7 +329,7 @@ mod tests {
         let spans: Vec<(i32, i32)> = (0..4).map(|v| (v, v)).collect();
         let ray = vec![1u32, 2, 1, 2, 1, 2, 1, 2, 3];
         let sampled = vec![(ray.clone(), vec![ray.len() as u32])];
-        let (pairs, lookup) = find(sampled, 4, &spans);
+        let (pairs, lookup) = find(sampled, 4, &spans, &|| false).unwrap();
         // (1, 2) is pair 4, then (4, 4) pairs it with itself.
         assert_eq!(pairs.children[0], [1, 2]);
         assert_eq!(pairs.spans[0], (1, 2));
@@ -379,7 +385,7 @@ mod tests {
         let spans: Vec<(i32, i32)> = (0..65534).map(|v| (v, v)).collect();
         // Four rays: (5, 6) occurs only across their boundaries.
         let sampled = vec![(vec![1, 5, 6, 2, 1, 5, 6, 2], vec![2, 2, 2, 2])];
-        let (pairs, _) = find(sampled, 65534, &spans);
+        let (pairs, _) = find(sampled, 65534, &spans, &|| false).unwrap();
         assert!(pairs.children.iter().all(|c| *c != [5, 6]));
         assert!(pairs.first as usize + pairs.len() <= 1 << 16);
     }

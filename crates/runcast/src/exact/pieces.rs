@@ -321,7 +321,17 @@ impl Pieces {
                 Ok(row)
             })
             .collect::<Result<_>>()?;
+        // Between the passes too: each takes tens of milliseconds on the CT head at 512².
+        let gave_up = || {
+            if stop() {
+                Err(Error::Cancelled)
+            } else {
+                Ok(())
+            }
+        };
+        gave_up()?;
         let (polys, remaps) = dictionary(&rows, budget);
+        gave_up()?;
         let poly_values: Vec<u32> = polys
             .iter()
             .flat_map(|p| PolyIter::new(p.start, p.end, p.len as i32).map(|v| (v - dmin) as u32))
@@ -373,6 +383,7 @@ impl Pieces {
             }
             slots += pairs.len() as u64;
         }
+        gave_up()?;
         env.masks = &value_masks;
         env.lookup = lookup.as_ref();
         let stream = if slots <= 1 << 16 {
@@ -659,6 +670,9 @@ impl Assemble<'_> {
             .collect::<Vec<_>>()
             .into_par_iter()
             .map(|y| {
+                if (self.stop)() {
+                    return Err(Error::Cancelled);
+                }
                 let mut ids = Vec::with_capacity(rows[y].samples);
                 let mut lens = Vec::with_capacity(w);
                 let mut next = 0;
@@ -682,7 +696,7 @@ impl Assemble<'_> {
             )
             .chain([(i32::MAX, i32::MIN)])
             .collect();
-        Ok(pairs::find(sampled, first, &spans))
+        pairs::find(sampled, first, &spans, self.stop)
     }
 
     pub(super) fn run<T: PieceId>(&self, rows: &[RowPolys], remaps: &[Vec<u32>]) -> Result<Stream> {

@@ -20,7 +20,7 @@ pub struct DirectModes {
 
 impl DirectModes {
     /// The statistics of MIP, MinIP and average are kept only within `max_bytes`; past it,
-    /// every such frame finds them again.
+    /// every such frame finds each ray's and looks it up at once, keeping none.
     pub fn new(max_bytes: u64) -> Self {
         DirectModes {
             stats: None,
@@ -74,10 +74,11 @@ impl DirectModes {
                 let need = w as u64 * h as u64 * RayStats::PER_PIXEL;
                 match &self.stats {
                     Some(s) if (s.width, s.height) == (w, h) => render_stats(s, lut, mode, ratio),
+                    _ if need > self.max_bytes => stats_of_each(&rays, lut, mode, ratio),
                     _ => {
                         let s = RayStats::of(&rays);
                         let img = render_stats(&s, lut, mode, ratio);
-                        self.stats = (need <= self.max_bytes).then_some(s);
+                        self.stats = Some(s);
                         img
                     }
                 }
