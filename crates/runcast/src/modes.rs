@@ -204,7 +204,9 @@ impl Mode {
                 if !(w.center.is_finite() && w.width.is_finite() && w.width > 0.0) =>
             {
                 bad(format!(
-                    "average window {w:?} needs a finite centre and a positive width"
+                    "average window (centre {}, width {}) needs a finite centre and a positive \
+                     width",
+                    w.center, w.width
                 ))
             }
             Mode::Merge { weight: Some(w) } if !(0.0..=1.0).contains(w) => {

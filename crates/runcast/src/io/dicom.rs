@@ -214,7 +214,7 @@ fn precheck(p: &Path, max_voxels: u64) -> std::result::Result<(), String> {
 /// untrusted bytes, so a panic in it is caught and taken as "not readable".
 fn read_header(p: &Path, max_voxels: u64) -> std::result::Result<Slice, String> {
     precheck(p, max_voxels)?;
-    let obj = std::panic::catch_unwind(|| {
+    let obj = super::quietly(|| {
         OpenFileOptions::new()
             .read_until(tags::PIXEL_DATA)
             .open_file(p)
@@ -795,7 +795,8 @@ fn build(
     let spacing = [col_spacing as f32, row_spacing as f32, z_spacing as f32];
 
     let per_slice = first.rows as usize * first.cols as usize;
-    let mut values: Vec<f32> = Vec::with_capacity(per_slice * slices.len());
+    let mut values: Vec<f32> =
+        super::room_for(per_slice.saturating_mul(slices.len()), "the series' voxels")?;
     let mut rescaled = false;
     for s in &slices {
         let (v, r) = read_pixels(s, per_slice)?;
@@ -889,7 +890,7 @@ fn gap_warning(gaps: &[f64], d: &[f64], median: f64) -> Option<String> {
 fn read_pixels(s: &Slice, per_slice: usize) -> Result<(Vec<f32>, bool)> {
     let bad = |e: String| Error::format(format!("{}: pixel data: {e}", name(&s.path)));
     // The parser is third-party code fed untrusted bytes: a panic in it becomes an error.
-    std::panic::catch_unwind(|| {
+    super::quietly(|| {
         let mut obj: DefaultDicomObject = OpenFileOptions::new()
             .read_until(tags::PIXEL_DATA)
             .open_file(&s.path)
@@ -1598,6 +1599,59 @@ pub(crate) mod tests {
         assert!(scan(b).is_err());
         // Files above the size a slice can need are refused before parsing.
         assert!(max_file_bytes(1 << 20) < 100 << 20);
+    }
+
+    /// RLE pixel data whose segments are far shorter than the image: the decoder panics
+    /// (found by a review), and that must be an error of the file, quietly.
+    #[test]
+    fn short_rle_segments_are_an_error() {
+        let d = dir("rle");
+        let mut sp = spec("1.9.7", 0.0, 1, 0);
+        sp.size = (64, 64);
+        sp.pixels = vec![0; 64 * 64];
+        for (k, z) in [0.0, 1.0].into_iter().enumerate() {
+            let p = d.join(format!("{k}.dcm"));
+            sp.pos = Some([0.0, 0.0, z]);
+            sp.instance = k as i32 + 1;
+            write_slice(&p, &sp);
+            let mut b = std::fs::read(&p).unwrap();
+            // The transfer syntax, explicit VR little endian, becomes RLE lossless (as long).
+            let (from, to) = (b"1.2.840.10008.1.2.1", b"1.2.840.10008.1.2.5");
+            let at = b.windows(from.len()).position(|w| w == from).unwrap();
+            b[at..at + to.len()].copy_from_slice(to);
+            // The native pixel data becomes one fragment of two ten-byte segments.
+            let px = [0xe0, 0x7f, 0x10, 0x00];
+            let at = b.windows(4).rposition(|w| w == px).unwrap();
+            b.truncate(at);
+            let mut frag = Vec::new();
+            frag.extend(2u32.to_le_bytes());
+            frag.extend(64u32.to_le_bytes());
+            frag.extend(74u32.to_le_bytes());
+            frag.resize(64, 0);
+            frag.extend([0x81, 0, 0x81, 0, 0x81, 0, 0x81, 0, 0x81, 0]);
+            frag.extend([0x81, 0, 0x81, 0, 0x81, 0, 0x81, 0, 0x81, 0]);
+            b.extend(px);
+            b.extend(b"OB\0\0");
+            b.extend(u32::MAX.to_le_bytes());
+            for (tag, len) in [
+                ([0xfe, 0xff, 0x00, 0xe0], 0u32),
+                ([0xfe, 0xff, 0x00, 0xe0], 84),
+            ] {
+                b.extend(tag);
+                b.extend(len.to_le_bytes());
+            }
+            b.extend(&frag);
+            b.extend([0xfe, 0xff, 0xdd, 0xe0, 0, 0, 0, 0]);
+            std::fs::write(&p, b).unwrap();
+        }
+        let quieted = || crate::io::QUIETED.load(std::sync::atomic::Ordering::Relaxed);
+        let before = quieted();
+        let e = read_dicom(&d, None, 1 << 20).unwrap_err().to_string();
+        assert!(e.contains("0.dcm") || e.contains("1.dcm"), "{e}");
+        assert!(
+            quieted() > before,
+            "the decoder's panic was not kept off stderr"
+        );
     }
 
     #[test]

@@ -126,7 +126,7 @@ fn read(path: &Path, max_voxels: u64) -> Result<Volume> {
                 )));
             }
             let slice = dims[0] * dims[1] * elem.size() as u64;
-            let mut all = Vec::with_capacity(need as usize);
+            let mut all = super::room_for(need as usize, "ElementDataFile LIST")?;
             for f in &files {
                 let len = std::fs::metadata(f)
                     .map_err(|e| data_file_error(f, e))?

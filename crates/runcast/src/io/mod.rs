@@ -239,6 +239,16 @@ fn read_bounded(path: &Path, max_bytes: u64) -> Result<Option<Vec<u8>>> {
     Ok((buf.len() as u64 <= max_bytes).then_some(buf))
 }
 
+/// The first `max_bytes` of a file (all of it if shorter).
+pub(crate) fn read_prefix(path: &Path, max_bytes: u64) -> Result<Vec<u8>> {
+    let f = open_file(path).map_err(|e| Error::io(path, e))?;
+    let mut buf = Vec::new();
+    f.take(max_bytes)
+        .read_to_end(&mut buf)
+        .map_err(|e| Error::io(path, e))?;
+    Ok(buf)
+}
+
 /// Reads a whole file, refusing files far larger than `max_bytes` so a wrong path to a huge
 /// file fails fast instead of filling memory.
 pub(crate) fn read_file_limited(path: &Path, max_bytes: u64) -> Result<Vec<u8>> {
@@ -291,6 +301,50 @@ pub(crate) fn inflate_exact(data: &[u8], expected: usize, what: &str) -> Result<
         )));
     }
     Ok(out)
+}
+
+/// An empty vector with room for the `n` items a header declares, or a clear error where
+/// the machine cannot give that much: an allocation that fails aborts the process.
+pub(crate) fn room_for<T>(n: usize, what: &str) -> Result<Vec<T>> {
+    let mut v = Vec::new();
+    v.try_reserve_exact(n).map_err(|_| {
+        Error::format(format!(
+            "{what}: {} MiB declared, more than this machine can allocate",
+            (n as u128 * std::mem::size_of::<T>() as u128) >> 20
+        ))
+    })?;
+    Ok(v)
+}
+
+/// Panics [`quietly`] kept off stderr.
+#[cfg(test)]
+pub(crate) static QUIETED: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
+/// Runs third-party parsing code fed untrusted bytes, taking a panic in it as an error of its
+/// input: `Err` instead of a crash, and without the panic's message and backtrace on stderr,
+/// which would bury the one-line error the caller makes of it. Panics elsewhere, on other
+/// threads included, are reported as usual.
+pub(crate) fn quietly<R>(f: impl FnOnce() -> R + std::panic::UnwindSafe) -> std::thread::Result<R> {
+    use std::cell::Cell;
+    thread_local! {
+        static QUIET: Cell<bool> = const { Cell::new(false) };
+    }
+    static HOOK: std::sync::Once = std::sync::Once::new();
+    HOOK.call_once(|| {
+        let report = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            if !QUIET.with(Cell::get) {
+                report(info);
+            } else {
+                #[cfg(test)]
+                QUIETED.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            }
+        }));
+    });
+    let was = QUIET.with(|q| q.replace(true));
+    let r = std::panic::catch_unwind(f);
+    QUIET.with(|q| q.set(was));
+    r
 }
 
 #[cfg(test)]

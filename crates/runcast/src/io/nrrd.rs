@@ -25,16 +25,64 @@ struct Header {
 
 /// Reads an NRRD volume: types uint8/uint16/int16/float, encodings raw and gzip.
 pub fn read_nrrd(path: &Path, max_voxels: u64) -> Result<Volume> {
-    let bytes =
-        super::read_file_limited(path, max_voxels.saturating_mul(4).saturating_add(1 << 20))?;
+    let bytes = read_within(path, max_voxels).map_err(|e| prefix(path, e))?;
     read_nrrd_bytes(&bytes, path, max_voxels).map_err(|e| prefix(path, e))
 }
 
-fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume> {
+/// Longest header read before its data (10,000 lines of 100 characters).
+const HEADER_MAX: u64 = 1 << 20;
+
+/// The file, read no further than its header says its attached data can reach: a huge file
+/// behind a small header (padding, a long comment) fails at once instead of after it is read.
+/// Within the voxel limit a volume needs at most four bytes a voxel; gzip data at most a
+/// little more than its inflated size.
+fn read_within(path: &Path, max_voxels: u64) -> Result<Vec<u8>> {
+    let mut limit = max_voxels.saturating_mul(4).saturating_add(HEADER_MAX);
+    let head = super::read_prefix(path, HEADER_MAX)?;
+    let len = std::fs::metadata(path)
+        .map_err(|e| Error::io(path, e))?
+        .len();
+    let (lines, end, ended) = header_lines(&head)?;
+    if !ended && len > head.len() as u64 {
+        return Err(Error::format(format!(
+            "header is implausibly long: no empty line ends it in its first {HEADER_MAX} bytes"
+        )));
+    }
+    if let Ok(h) = parse_header(lines.get(1..).unwrap_or(&[]))
+        && let (Some(ty), &[a, b, c]) = (h.ty, &h.sizes[..])
+    {
+        let need = (a as u128 * b as u128 * c as u128 * ty.size() as u128).min(u64::MAX as u128);
+        let attached = if h.data_file.is_some() {
+            0
+        } else {
+            need as u64
+        };
+        let skip = h.byte_skip.max(0) as u64;
+        let most = end
+            .saturating_add(skip)
+            .saturating_add(attached.saturating_add(attached / 8))
+            .saturating_add(HEADER_MAX);
+        // Skipped lines and data at the file's end (byte skip -1) make the start unknown.
+        let known = matches!(h.encoding.as_str(), "raw" | "gzip" | "gz");
+        if known && h.byte_skip != -1 && h.line_skip == 0 {
+            limit = limit.min(most);
+        }
+        if len > limit {
+            return Err(Error::format(format!(
+                "data has {} bytes, the header describes {attached}",
+                len - end
+            )));
+        }
+    }
+    super::read_file_limited(path, limit)
+}
+
+/// The header's lines (the magic first), where they end, and whether an empty line ended
+/// them (attached data follows it) rather than the end of `bytes`.
+fn header_lines(bytes: &[u8]) -> Result<(Vec<String>, u64, bool)> {
     if !bytes.starts_with(b"NRRD000") {
         return Err(Error::format("not an NRRD file (no NRRD000x magic)"));
     }
-    // The header ends at the first empty line; attached data follows it.
     let mut pos = 0;
     let mut lines = Vec::new();
     loop {
@@ -42,8 +90,7 @@ fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume>
             if lines.is_empty() {
                 return Err(Error::format("header has no line end"));
             }
-            pos = bytes.len();
-            break;
+            return Ok((lines, bytes.len() as u64, false));
         };
         let line = &bytes[pos..pos + nl];
         pos += nl + 1;
@@ -51,13 +98,19 @@ fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume>
             .map_err(|_| Error::format("header is not text"))?
             .trim_end_matches('\r');
         if line.is_empty() {
-            break;
+            return Ok((lines, pos as u64, true));
         }
         lines.push(line.to_string());
         if lines.len() > 10_000 {
             return Err(Error::format("header is implausibly long"));
         }
     }
+}
+
+fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume> {
+    // The header ends at the first empty line; attached data follows it.
+    let (lines, pos, _) = header_lines(bytes)?;
+    let pos = pos as usize;
     let h = parse_header(&lines[1..])?;
     let ty =
         h.ty.ok_or_else(|| Error::format("header has no 'type' field"))?;

@@ -30,23 +30,47 @@ impl Plan {
 }
 
 /// Plans the rearrangement for index-axis directions `axes[i]` in LPS, or `None` if they are
-/// degenerate (zero, non-finite, or two axes nearest to the same patient axis).
+/// degenerate (zero, non-finite, or not spanning a volume). Each index axis goes to a patient axis of its own, the
+/// assignment nearest overall (the largest sum of |cos|), so that axes at exactly 45° to
+/// two patient axes still get one each; ties go to index order.
 pub(crate) fn plan(axes: [[f64; 3]; 3]) -> Option<Plan> {
-    let mut src_of = [usize::MAX; 3];
-    let mut flip = [false; 3];
-    let mut worst_cos: f64 = 1.0;
-    let mut code = String::new();
-    for (i, a) in axes.iter().enumerate() {
+    let mut unit = [[0.0f64; 3]; 3];
+    for (u, a) in unit.iter_mut().zip(&axes) {
         let len = a.iter().map(|x| x * x).sum::<f64>().sqrt();
         if !len.is_finite() || len < 1e-12 {
             return None;
         }
-        let (k, c) = (0..3)
-            .map(|k| (k, a[k] / len))
-            .max_by(|x, y| x.1.abs().total_cmp(&y.1.abs()))?;
-        if src_of[k] != usize::MAX {
-            return None;
+        *u = a.map(|x| x / len);
+    }
+    // Parallel or coplanar axes span no volume.
+    let [a, b, c] = unit;
+    let det = a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0])
+        + a[2] * (b[0] * c[1] - b[1] * c[0]);
+    if det.abs() <= 1e-6 {
+        return None;
+    }
+    const PERMS: [[usize; 3]; 6] = [
+        [0, 1, 2],
+        [0, 2, 1],
+        [1, 0, 2],
+        [1, 2, 0],
+        [2, 0, 1],
+        [2, 1, 0],
+    ];
+    let score = |p: &[usize; 3]| (0..3).map(|i| unit[i][p[i]].abs()).sum::<f64>();
+    let mut best = PERMS[0];
+    for p in &PERMS[1..] {
+        // Strictly better only (with a margin for rounding), so ties keep index order.
+        if score(p) > score(&best) + 1e-9 {
+            best = *p;
         }
+    }
+    let mut src_of = [usize::MAX; 3];
+    let mut flip = [false; 3];
+    let mut worst_cos: f64 = 1.0;
+    let mut code = String::new();
+    for (i, &k) in best.iter().enumerate() {
+        let c = unit[i][k];
         src_of[k] = i;
         flip[i] = c < 0.0;
         worst_cos = worst_cos.min(c.abs());
@@ -209,7 +233,16 @@ mod tests {
             "{}",
             describe(&p)
         );
+        // Exactly 45° to two patient axes: each index axis still gets one (it was taken as
+        // degenerate, both going to the same one).
+        let h = std::f64::consts::FRAC_1_SQRT_2;
+        let p = plan([[h, h, 0.0], [-h, h, 0.0], [0.0, 0.0, 2.0]]).unwrap();
+        assert!(p.is_identity(), "{:?}", p.src_of);
+        assert!((p.oblique_deg - 45.0).abs() < 1e-6);
+        let p = plan([[h, -h, 0.0], [h, h, 0.0], [0.0, 0.0, 1.0]]).unwrap();
+        assert_eq!((p.src_of, p.flip), ([0, 1, 2], [false; 3]));
         assert!(plan([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]).is_none());
+        assert!(plan([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 0.0]]).is_none());
         assert!(plan([[0.0; 3], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]).is_none());
     }
 }

@@ -484,7 +484,31 @@ fn appended_payload(from: &[u8]) -> Result<(bool, &[u8])> {
     if rest[..us].iter().any(|b| !b.is_ascii_whitespace()) {
         return Err(Error::format("AppendedData has data before its '_' marker"));
     }
-    Ok((raw, &rest[us + 1..]))
+    Ok((raw, before_closing(&rest[us + 1..])))
+}
+
+/// Appended data up to its closing tag, where the file has one (the last `</AppendedData>`,
+/// with only `</VTKFile>` and white space after it), so that data shorter than its header
+/// says is found truncated instead of taking the closing tags in as voxels. The white space
+/// VTK writes before the tag stays: binary data may end in bytes that look like it.
+fn before_closing(data: &[u8]) -> &[u8] {
+    const TAG: &[u8] = b"</AppendedData>";
+    // The tags close the file: only its last few KiB are searched.
+    let from = data.len().saturating_sub(4096);
+    let Some(at) = data[from..]
+        .windows(TAG.len())
+        .rposition(|w| w == TAG)
+        .map(|k| from + k)
+    else {
+        return data;
+    };
+    let tail = String::from_utf8_lossy(&data[at + TAG.len()..]);
+    let tail = tail.trim();
+    if tail.is_empty() || tail == "</VTKFile>" {
+        &data[..at]
+    } else {
+        data
+    }
 }
 
 fn word_size(doc: &Doc) -> usize {
@@ -583,7 +607,10 @@ impl Blocks {
                 data.len(),
             )));
         }
-        let mut out = Vec::with_capacity(self.raw_sizes.iter().sum());
+        // Deflate expands at most about 1032-fold: a header that declares far more than its
+        // data could hold gets no reservation of that size (see `inflate_exact`).
+        let declared: usize = self.raw_sizes.iter().sum();
+        let mut out = super::room_for(declared.min(len.saturating_mul(1032)), "compressed data")?;
         let mut at = 0;
         for (i, (&c, &r)) in self.sizes.iter().zip(&self.raw_sizes).enumerate() {
             out.extend(super::inflate_exact(
@@ -732,7 +759,8 @@ fn base64_parts(doc: &Doc, text: &[u8], need: usize, separate: bool) -> Result<V
 }
 
 fn ascii(text: &str, elem: Elem, n: usize) -> Result<Scalars> {
-    let mut vals = Vec::with_capacity(n);
+    // Each value takes a character and a separator: no more room than the text can fill.
+    let mut vals = super::room_for(n.min(text.len() / 2 + 1), "ascii data")?;
     for tok in text.split_whitespace() {
         if vals.len() == n {
             return Err(Error::format(format!(
@@ -957,6 +985,28 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// Raw appended data shorter than its header says is truncated: the closing tags after
+    /// it are not voxels.
+    #[test]
+    fn short_raw_appended_data_is_truncated() {
+        let mut s = spec(Var::Appended, false, false);
+        s.ty = "UInt8";
+        s.data = (0..8).collect();
+        let full = build(&s);
+        let at = full.windows(4).position(|w| w == b"   _").unwrap() + 4;
+        // The size word (8), then three of the eight bytes.
+        let mut b = full[..at + 4 + 3].to_vec();
+        b.extend(b"\n</AppendedData>\n</VTKFile>\n");
+        let p = tmp("short-appended.vti");
+        std::fs::write(&p, &b).unwrap();
+        let e = read_vti(&p, 1000).unwrap_err().to_string();
+        assert!(e.contains("truncated"), "{e}");
+        // Whole, it reads.
+        let p = tmp("whole-appended.vti");
+        std::fs::write(&p, &full).unwrap();
+        assert!(read_vti(&p, 1000).is_ok());
     }
 
     #[test]
