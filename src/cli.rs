@@ -820,6 +820,18 @@ pub fn render(a: RenderArgs) -> Result<()> {
         if strategy == Strategy::Samples {
             engine.attach_samples(&vol)?;
         }
+        // An exact cache past the memory limit: decoding every sample gives the same image
+        // (within 1/255) without it.
+        let strategy = match engine.fitting(strategy) {
+            s if s != strategy => {
+                note!(
+                    "the exact cache of this view would pass the memory limit: decoding every \
+                     sample instead"
+                );
+                s
+            }
+            s => s,
+        };
         let (img, stats) = engine.render(&lut, strategy, None)?;
         note!(
             "{} first frame: {:.1} ms",

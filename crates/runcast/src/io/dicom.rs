@@ -913,6 +913,19 @@ fn read_pixels(s: &Slice, per_slice: usize) -> Result<(Vec<f32>, bool)> {
                 px.data().len()
             )));
         }
+        // More than the frames need (one byte pads an odd length): BitsAllocated or the size
+        // is wrong, and the values would be garbage.
+        let frames = (px.number_of_frames() as usize).max(1);
+        if px.data().len() > bytes.saturating_mul(frames) + 1 {
+            return Err(bad(format!(
+                "{} bytes, more than the {} that {frames} frame(s) of {}x{} at {} bits need",
+                px.data().len(),
+                bytes * frames,
+                s.cols,
+                s.rows,
+                px.bits_allocated()
+            )));
+        }
         let rescaled = px
             .rescale()
             .is_ok_and(|r| r.iter().any(|r| r.slope != 1.0 || r.intercept != 0.0));
@@ -1599,6 +1612,18 @@ pub(crate) mod tests {
         assert!(scan(b).is_err());
         // Files above the size a slice can need are refused before parsing.
         assert!(max_file_bytes(1 << 20) < 100 << 20);
+    }
+
+    /// Pixel data longer than its rows, columns and bits need: a wrong header, garbage
+    /// values.
+    #[test]
+    fn pixel_data_longer_than_the_image_is_an_error() {
+        let d = dir("long");
+        let mut sp = spec("1.9.8", 0.0, 1, 0);
+        sp.pixels = (0..8).collect();
+        write_slice(&d.join("a.dcm"), &sp);
+        let e = read_dicom(&d, None, 1000).unwrap_err().to_string();
+        assert!(e.contains("16 bytes, more than the 12"), "{e}");
     }
 
     /// RLE pixel data whose segments are far shorter than the image: the decoder panics
