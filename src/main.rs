@@ -36,9 +36,23 @@ fn main() {
                 msg = format!("{msg}: {s}");
             }
         }
-        note!("runcast: error: {msg}");
+        note!("runcast: error: {}", one_line(&msg));
         std::process::exit(1);
     }
+}
+
+/// An error on one line: a header value or file name with a line break or another control
+/// character in it is shown escaped, not as a second line of the error.
+fn one_line(msg: &str) -> String {
+    msg.chars()
+        .map(|c| {
+            if c.is_control() {
+                c.escape_default().to_string()
+            } else {
+                c.to_string()
+            }
+        })
+        .collect()
 }
 
 fn run(args: cli::Args) -> Result<()> {

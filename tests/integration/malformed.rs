@@ -529,6 +529,11 @@ fn corpus(dir: &Path) -> Vec<Case> {
         &vti("0 2 0 0 0 0", &arr("UInt8", "ascii", "1 2")),
     );
     add(
+        "vti type with a line break, echoed on one line",
+        "typebreak.vti",
+        &vti("0 1 0 0 0 0", &arr("Int\n16", "ascii", "1 2")),
+    );
+    add(
         "vti ascii NaN",
         "nan.vti",
         &vti("0 2 0 0 0 0", &arr("Float32", "ascii", "1 nan 2")),
