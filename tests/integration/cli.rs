@@ -52,15 +52,10 @@ fn renders_the_phantom() {
 /// `--strategy exact`: the same samples, so the same picture.
 #[test]
 fn modes_render_from_the_volume_or_a_run_image_alike() {
-    for mode in [
-        "mip",
-        "minip",
-        "average",
-        "xray",
-        "merge",
-        "intermix",
-        "two-level",
-    ] {
+    for mode in runcast::modes::Mode::NAMES
+        .into_iter()
+        .filter(|&m| m != "dvr")
+    {
         let png = |strategy: &str| {
             let out = tmp(&format!("mode-{mode}-{strategy}.png"));
             let mut args = vec![
