@@ -42,17 +42,23 @@ fn main() {
 }
 
 /// An error on one line: a header value or file name with a line break or another control
-/// character in it is shown escaped, not as a second line of the error.
+/// character in it is shown escaped, not as a second line of the error, and a message of
+/// hostile length (a megabyte header line quoted in it) is cut.
 fn one_line(msg: &str) -> String {
-    msg.chars()
-        .map(|c| {
-            if c.is_control() {
-                c.escape_default().to_string()
-            } else {
-                c.to_string()
-            }
-        })
-        .collect()
+    const MAX: usize = 4000;
+    let mut out = String::new();
+    for c in msg.chars() {
+        if out.len() >= MAX {
+            out.push_str(" …");
+            break;
+        }
+        if c.is_control() || matches!(c, '\u{2028}' | '\u{2029}') {
+            out.extend(c.escape_default());
+        } else {
+            out.push(c);
+        }
+    }
+    out
 }
 
 fn run(args: cli::Args) -> Result<()> {

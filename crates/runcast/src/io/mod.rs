@@ -232,7 +232,9 @@ fn read_bounded(path: &Path, max_bytes: u64) -> Result<Option<Vec<u8>>> {
     if len > max_bytes {
         return Ok(None);
     }
-    let mut buf = Vec::with_capacity(len as usize);
+    // A file within the limit may still be more than the machine can give: an error, not an
+    // abort.
+    let mut buf = room_for(len as usize, &path.display().to_string())?;
     f.take(max_bytes.saturating_add(1))
         .read_to_end(&mut buf)
         .map_err(|e| Error::io(path, e))?;
@@ -244,6 +246,19 @@ pub(crate) fn read_prefix(path: &Path, max_bytes: u64) -> Result<Vec<u8>> {
     let f = open_file(path).map_err(|e| Error::io(path, e))?;
     let mut buf = Vec::new();
     f.take(max_bytes)
+        .read_to_end(&mut buf)
+        .map_err(|e| Error::io(path, e))?;
+    Ok(buf)
+}
+
+/// The last `n` bytes of a file.
+pub(crate) fn read_tail(path: &Path, n: u64) -> Result<Vec<u8>> {
+    use std::io::{Seek, SeekFrom};
+    let mut f = open_file(path).map_err(|e| Error::io(path, e))?;
+    f.seek(SeekFrom::End(-(n.min(i64::MAX as u64) as i64)))
+        .map_err(|e| Error::io(path, e))?;
+    let mut buf = room_for(n as usize, &path.display().to_string())?;
+    f.take(n)
         .read_to_end(&mut buf)
         .map_err(|e| Error::io(path, e))?;
     Ok(buf)

@@ -58,13 +58,21 @@ fn read_within(path: &Path, max_voxels: u64) -> Result<Vec<u8>> {
             need as u64
         };
         let skip = h.byte_skip.max(0) as u64;
+        // Skipped lines are text lines, each held to a header line's length.
+        let lines = (h.line_skip as u64).saturating_mul(HEADER_MAX);
         let most = end
             .saturating_add(skip)
+            .saturating_add(lines)
             .saturating_add(attached.saturating_add(attached / 8))
             .saturating_add(HEADER_MAX);
-        // Skipped lines and data at the file's end (byte skip -1) make the start unknown.
         let known = matches!(h.encoding.as_str(), "raw" | "gzip" | "gz");
-        if known && h.byte_skip != -1 && h.line_skip == 0 {
+        if known && h.byte_skip == -1 && h.encoding == "raw" && h.line_skip == 0 && attached > 0 {
+            // The data is the file's last bytes, whatever comes between: only those are read.
+            let mut bytes = head[..end as usize].to_vec();
+            bytes.extend(super::read_tail(path, attached.min(len - end))?);
+            return Ok(bytes);
+        }
+        if known && h.byte_skip != -1 {
             limit = limit.min(most);
         }
         if len > limit {
@@ -503,6 +511,30 @@ mod tests {
         assert!(orientation(&v).contains("not a patient frame"), "{v:?}");
         let v = read("", "(-1,0,0) (0,-1,0) (0,0,1)");
         assert!(orientation(&v).contains("index order"), "{v:?}");
+    }
+
+    /// Files are read no further than their header's data can reach: padding behind the data
+    /// is refused before it is read, data at the file's end (byte skip -1) is read alone, and
+    /// skipped lines still read.
+    #[test]
+    fn attached_data_is_read_as_far_as_the_header_says() {
+        let dir = crate::io::scratch::dir();
+        let h = "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 2 2 2\nencoding: raw\n";
+        let write = |name: &str, extra: &str, body: &[u8]| {
+            let p = dir.join(name);
+            std::fs::write(&p, nrrd(&format!("{h}{extra}\n"), body)).unwrap();
+            p
+        };
+        let data = [1u8, 2, 3, 4, 5, 6, 7, 8];
+        let padded = [&data[..], &vec![0u8; 3 << 20]].concat();
+        let e = read_nrrd(&write("pad.nrrd", "", &padded), 1000).unwrap_err();
+        assert!(e.to_string().contains("the header describes 8"), "{e}");
+        let tail = [&vec![9u8; 3 << 20], &data[..]].concat();
+        let v = read_nrrd(&write("tail.nrrd", "byte skip: -1\n", &tail), 1000).unwrap();
+        assert!(matches!(v.scalars(), Scalars::U8(d) if d == &data));
+        let lines = [&b"a comment line\n"[..], &data[..]].concat();
+        let v = read_nrrd(&write("lines.nrrd", "line skip: 1\n", &lines), 1000).unwrap();
+        assert!(matches!(v.scalars(), Scalars::U8(d) if d == &data));
     }
 
     #[test]
