@@ -335,9 +335,10 @@ pub struct ShadeArgs {
     /// of the smallest spacing).
     #[arg(long, allow_negative_numbers = true)]
     pub step: Option<f32>,
-    /// Early ray termination opacity, in (0, 1].
-    #[arg(long, default_value_t = runcast::compositor::DEFAULT_ERT, allow_negative_numbers = true)]
-    pub ert: f32,
+    /// Early ray termination opacity, in (0, 1] (default 0.99). For dvr, merge, intermix and
+    /// two-level: the other modes look at every sample.
+    #[arg(long, allow_negative_numbers = true)]
+    pub ert: Option<f32>,
 }
 
 impl ShadeArgs {
@@ -374,7 +375,7 @@ impl ShadeArgs {
         });
         Ok(RenderSettings {
             step: self.step,
-            ert: self.ert,
+            ert: self.ert.unwrap_or(runcast::compositor::DEFAULT_ERT),
             shading,
         })
     }
@@ -769,6 +770,17 @@ pub fn render(a: RenderArgs) -> Result<()> {
             } else {
                 ""
             }
+        );
+    }
+    if a.shade.ert.is_some()
+        && matches!(
+            mode,
+            Mode::Mip { .. } | Mode::MinIp { .. } | Mode::Average { .. } | Mode::Xray
+        )
+    {
+        bail!(
+            "--ert is for dvr, merge, intermix and two-level: --mode {} looks at every sample",
+            mode.name()
         );
     }
     if settings.shading.is_some() && !mode.uses_shading() {

@@ -470,6 +470,7 @@ fn options_that_do_not_apply_are_refused() {
     r(&["--mode", "mip", "--shade"], "ignores shading");
     r(&["--mode", "xray", "--threshold", "5"], "run image option");
     r(&["--mode", "mip", "--tf2", "grey"], "takes one TF");
+    r(&["--mode", "xray", "--ert", "0.5"], "looks at every sample");
     // The volume options are the same in every command.
     let raw = tmp("view-raw.bin");
     std::fs::write(&raw, [0u8; 7]).unwrap();
