@@ -596,15 +596,22 @@ test('the colour stops can be edited from the keyboard', async () => {
   assert.equal(ins.color.length, m + 1, 'Insert added no stop');
   assert.ok(ins.color[m - 1][0] > ins.color[m - 2][0] && ins.color[m - 1][0] < ins.color[m][0],
     `the new stop is not between the last two: ${JSON.stringify(ins.color)}`);
-  // Enter opens the picker for the stop; what is picked colours it.
-  await page.keyboard.press('Enter');
+  // Enter opens the picker for the stop; what is picked colours it. The browser's own colour
+  // chooser is not opened: it opens at its own pace and took the next keys when it came up
+  // late (a flaky run under load), so the picker's click is counted instead.
   await page.evaluate(() => {
     const k = document.getElementById('picker');
+    window.pickerOpened = 0;
+    k.click = () => { window.pickerOpened += 1; };
+  });
+  await page.keyboard.press('Enter');
+  assert.equal(await page.evaluate(() => window.pickerOpened), 1, 'Enter did not open the picker');
+  await page.evaluate(() => {
+    const k = document.getElementById('picker');
+    delete k.click;
     k.value = '#ff0000';
     k.dispatchEvent(new Event('input'));
   });
-  // The picker's dialog has the keys until it closes; then the bar has them again.
-  await page.keyboard.press('Escape');
   await page.focus('#colors');
   await settled(page);
   now = await tf();
