@@ -456,23 +456,17 @@ impl<'a> StatsLook<'a> {
     }
 
     #[inline(always)]
-    fn get(&self, v: i32) -> [f32; 4] {
-        let d = self.lut.domain;
-        self.lut
-            .entries
-            .get((v.clamp(d.min, d.max) - d.min) as usize)
-            .copied()
-            .unwrap_or([0.0; 4])
-    }
-
-    #[inline(always)]
     fn colour(&self, min: i32, max: i32, sum: i64, n: u32) -> [f32; 4] {
         if n == 0 {
             return [0.0; 4];
         }
         match self.mode {
-            Mode::Mip { attenuated } => extremum_colour(self.get(max), *attenuated, self.inv),
-            Mode::MinIp { attenuated } => extremum_colour(self.get(min), *attenuated, self.inv),
+            Mode::Mip { attenuated } => {
+                extremum_colour(entry(self.lut, max), *attenuated, self.inv)
+            }
+            Mode::MinIp { attenuated } => {
+                extremum_colour(entry(self.lut, min), *attenuated, self.inv)
+            }
             _ => {
                 let g = ((sum as f64 / n as f64 - self.lo) * self.scale).clamp(0.0, 1.0) as f32;
                 [g, g, g, 1.0]
@@ -538,12 +532,27 @@ fn walk(b: &[u8], w: Width, lo: i32, hi: i32, mut f: impl FnMut(i32) -> bool) {
 }
 
 fn check_domain(runs: &RunImage, lut: &Lut) -> Result<()> {
-    if lut.domain != runs.domain || lut.entries.len() != runs.domain.len() {
+    check_lut(runs.domain, lut)
+}
+
+/// `lut` was rasterised over `domain`.
+fn check_lut(domain: crate::volume::Domain, lut: &Lut) -> Result<()> {
+    if lut.domain != domain || lut.entries.len() != domain.len() {
         return Err(Error::Invalid(
             "transfer function was rasterised for another volume".into(),
         ));
     }
     Ok(())
+}
+
+/// `lut`'s entry for value `v`, clamped into its domain (transparent for an empty Lut).
+#[inline(always)]
+fn entry(lut: &Lut, v: i32) -> [f32; 4] {
+    let d = lut.domain;
+    lut.entries
+        .get((v.clamp(d.min, d.max) - d.min) as usize)
+        .copied()
+        .unwrap_or([0.0; 4])
 }
 
 /// Where a mode's rays take their samples from: a run image's runs, or the volume itself
@@ -803,23 +812,16 @@ impl Stretch {
     /// Composites the stretch behind `acc` and empties it (DVR stretches are already in).
     #[inline(always)]
     fn flush(&mut self, acc: &mut Accum, lut: &Lut) {
-        let d = lut.domain;
-        let get = |v: i32| {
-            lut.entries
-                .get((v.clamp(d.min, d.max) - d.min) as usize)
-                .copied()
-                .unwrap_or([0.0; 4])
-        };
         match self.mode {
             LocalMode::Dvr => {}
             LocalMode::Mip => {
                 if self.max != i32::MIN {
-                    acc.add(get(self.max));
+                    acc.add(entry(lut, self.max));
                 }
             }
             LocalMode::Average => {
                 if self.n > 0 {
-                    acc.add(get((self.sum as f64 / self.n as f64).round() as i32));
+                    acc.add(entry(lut, (self.sum as f64 / self.n as f64).round() as i32));
                 }
             }
             LocalMode::Xray => {

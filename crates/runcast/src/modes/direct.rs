@@ -43,13 +43,8 @@ impl DirectModes {
         second: Option<&Lut>,
     ) -> Result<Image> {
         mode.validate()?;
-        let d = r.sampler().domain();
         for l in std::iter::once(lut).chain(second) {
-            if l.domain != d || l.entries.len() != d.len() {
-                return Err(Error::Invalid(
-                    "transfer function was rasterised for another volume".into(),
-                ));
-            }
+            check_lut(r.sampler().domain(), l)?;
         }
         let need_second = || {
             second.ok_or_else(|| {
