@@ -101,7 +101,8 @@ impl SampleImage {
     pub fn build(vol: &crate::volume::Volume, runs: &RunImage) -> Result<Self> {
         let opts = &runs.options;
         type Row = (Vec<i32>, Vec<u8>, Vec<u8>);
-        let (rows, segments, _, _) = crate::runimage::sample_rows(
+        let (mut values, mut d, mut sp) = (Vec::new(), Vec::new(), Vec::new());
+        let (segments, _, _) = crate::runimage::sample_rows(
             vol,
             &runs.camera,
             &opts.settings,
@@ -116,6 +117,11 @@ impl SampleImage {
             },
             Row::default,
             &|| false,
+            |r| {
+                values.extend(r.0);
+                d.extend(r.1);
+                sp.extend(r.2);
+            },
         )?;
         if segments != runs.segments {
             return Err(Error::Invalid("volume does not match the run image".into()));
@@ -126,12 +132,6 @@ impl SampleImage {
         for s in &segments {
             acc += s.count as u64;
             offsets.push(acc);
-        }
-        let (mut values, mut d, mut sp) = (Vec::new(), Vec::new(), Vec::new());
-        for r in rows {
-            values.extend(r.0);
-            d.extend(r.1);
-            sp.extend(r.2);
         }
         let shades = runs.shade.is_some().then_some((d, sp));
         Ok(SampleImage {

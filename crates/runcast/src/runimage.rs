@@ -94,20 +94,31 @@ impl Streams {
     pub fn get(&self, i: usize) -> &[u8] {
         &self.bytes[self.offsets[i] as usize..self.offsets[i + 1] as usize]
     }
-    fn from_rows(rows: Vec<(Vec<u8>, Vec<u32>)>, n: usize) -> Self {
-        let total: usize = rows.iter().map(|r| r.0.len()).sum();
-        let mut bytes = Vec::with_capacity(total);
+    /// Empty streams for `n` pixels whose bytes are expected to take at most `room` bytes:
+    /// that much is reserved where it can be, as capacity never written takes no memory, so
+    /// that appending rows seldom moves what is already there.
+    fn with_room(n: usize, room: u64) -> Self {
+        let mut bytes = Vec::new();
+        let _ = bytes.try_reserve_exact(usize::try_from(room).unwrap_or(usize::MAX));
         let mut offsets = Vec::with_capacity(n + 1);
         offsets.push(0);
-        for (b, lens) in rows {
-            let mut at = bytes.len() as u64;
-            for l in lens {
-                at += l as u64;
-                offsets.push(at);
-            }
-            bytes.extend_from_slice(&b);
-        }
         Streams { bytes, offsets }
+    }
+
+    /// Appends a row's streams: their bytes, and each ray's length in them.
+    fn push_row(&mut self, (bytes, lens): (Vec<u8>, Vec<u32>)) {
+        let mut at = self.bytes.len() as u64;
+        for l in lens {
+            at += l as u64;
+            self.offsets.push(at);
+        }
+        self.bytes.extend_from_slice(&bytes);
+    }
+
+    /// Gives back the capacity reserved and not used.
+    fn finish(mut self) -> Self {
+        self.bytes.shrink_to_fit();
+        self
     }
 }
 
@@ -188,9 +199,14 @@ pub struct RunImage {
     pub stats: RunStats,
 }
 
-/// Calls `f(pixel, span, samples, shades)` for every ray, rows in parallel, and collects what it
-/// returns per row. Shared by the RunImage build and the uncompressed sample cache, so that
-/// every strategy sees the same samples. Rows not begun when `stop()` says so are skipped.
+/// Calls `f(row, span, samples, shades)` for every ray, rows in parallel, and hands each
+/// finished row to `take`, in order. Shared by the RunImage build and the uncompressed sample
+/// cache, so that every strategy sees the same samples. Rows not begun when `stop()` says so
+/// are skipped, and so are the rows after them.
+///
+/// Rows are sampled a block at a time: `take` can append them to one buffer while no more
+/// than a block of rows is held apart from it, so a build takes little more memory than what
+/// it builds.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn sample_rows<R: Send>(
     vol: &Volume,
@@ -201,68 +217,74 @@ pub(crate) fn sample_rows<R: Send>(
     f: impl Fn(&mut R, Span, &[i32], Option<(&[i32], &[i32])>) + Sync,
     new_row: impl Fn() -> R + Sync,
     stop: &(dyn Fn() -> bool + Sync),
-) -> Result<(Vec<R>, Vec<RaySegment>, View, f32)> {
+    mut take: impl FnMut(R),
+) -> Result<(Vec<RaySegment>, View, f32)> {
     settings.validate()?;
     let sampler = Sampler::new(vol, settings.step)?;
     let view = camera.view(vol.extent())?;
     let shader = settings.shading.as_ref().map(|l| Shader::new(l, &view));
     let h = view.height as usize;
     let done = AtomicUsize::new(0);
-    let rows: Vec<(R, Vec<RaySegment>)> = (0..view.height)
-        .into_par_iter()
-        .map(|y| {
-            let mut row = new_row();
-            // The caller needs no more rows (its memory limit is passed, or the work was
-            // cancelled): the rows left are skipped.
-            if stop() {
-                return (row, Vec::new());
-            }
-            let mut segs = Vec::with_capacity(view.width as usize);
-            let mut vals = Vec::new();
-            let mut q = Vec::new();
-            let (mut dif, mut spec) = (Vec::new(), Vec::new());
-            let mut grads = Vec::new();
-            let dom = sampler.domain();
-            for x in 0..view.width {
-                let ray = view.ray(x, y);
-                let span = sampler.span(&ray);
-                vals.clear();
-                q.clear();
-                sampler.samples(&ray, span, &mut vals);
-                q.extend(vals.iter().map(|&v| dom.quantise(v)));
-                smooth.apply(&mut q);
-                let shades = shader.as_ref().map(|sh| {
-                    dif.clear();
-                    spec.clear();
-                    grads.clear();
-                    sampler.gradients(&ray, span.first, span.count as usize, &mut grads);
-                    for &g in &grads {
-                        let (d, s) = sh.factors(g);
-                        dif.push(unit_to_u8(d));
-                        spec.push(unit_to_u8(s));
-                    }
-                    smooth.apply(&mut dif);
-                    smooth.apply(&mut spec);
-                    (&dif[..], &spec[..])
-                });
-                f(&mut row, span, &q, shades);
-                segs.push(RaySegment {
-                    first: span.first,
-                    count: span.count,
-                });
-            }
-            let d = done.fetch_add(1, Ordering::Relaxed) + 1;
-            progress(d, h);
-            (row, segs)
-        })
-        .collect();
+    let sample_row = |y: u32| {
+        let mut row = new_row();
+        // The caller needs no more rows (its memory limit is passed, or the work was
+        // cancelled): the rows left are skipped.
+        if stop() {
+            return (row, Vec::new());
+        }
+        let mut segs = Vec::with_capacity(view.width as usize);
+        let mut vals = Vec::new();
+        let mut q = Vec::new();
+        let (mut dif, mut spec) = (Vec::new(), Vec::new());
+        let mut grads = Vec::new();
+        let dom = sampler.domain();
+        for x in 0..view.width {
+            let ray = view.ray(x, y);
+            let span = sampler.span(&ray);
+            vals.clear();
+            q.clear();
+            sampler.samples(&ray, span, &mut vals);
+            q.extend(vals.iter().map(|&v| dom.quantise(v)));
+            smooth.apply(&mut q);
+            let shades = shader.as_ref().map(|sh| {
+                dif.clear();
+                spec.clear();
+                grads.clear();
+                sampler.gradients(&ray, span.first, span.count as usize, &mut grads);
+                for &g in &grads {
+                    let (d, s) = sh.factors(g);
+                    dif.push(unit_to_u8(d));
+                    spec.push(unit_to_u8(s));
+                }
+                smooth.apply(&mut dif);
+                smooth.apply(&mut spec);
+                (&dif[..], &spec[..])
+            });
+            f(&mut row, span, &q, shades);
+            segs.push(RaySegment {
+                first: span.first,
+                count: span.count,
+            });
+        }
+        let d = done.fetch_add(1, Ordering::Relaxed) + 1;
+        progress(d, h);
+        (row, segs)
+    };
+    // A sixteenth of the image a block, and enough rows that no thread waits long for the
+    // others at a block's end.
+    let block = h.div_ceil(16).max(4 * rayon::current_num_threads()) as u32;
     let mut segments = Vec::with_capacity(view.pixel_count());
-    let mut out = Vec::with_capacity(rows.len());
-    for (r, s) in rows {
-        out.push(r);
-        segments.extend(s);
+    let mut y = 0;
+    while y < view.height && !stop() {
+        let end = y.saturating_add(block).min(view.height);
+        let rows: Vec<(R, Vec<RaySegment>)> = (y..end).into_par_iter().map(sample_row).collect();
+        for (r, s) in rows {
+            segments.extend(s);
+            take(r);
+        }
+        y = end;
     }
-    Ok((out, segments, view, sampler.step_ratio()))
+    Ok((segments, view, sampler.step_ratio()))
 }
 
 #[inline(always)]
@@ -327,6 +349,21 @@ impl RunImage {
         progress: &(dyn Fn(usize, usize) + Sync),
         cancel: &(dyn Fn() -> bool + Sync),
     ) -> Result<Self> {
+        Self::build_sharing(vol, camera, opts, progress, cancel, &|_| true)
+    }
+
+    /// As [`RunImage::build_cancellable`], for a build that shares memory with others (a
+    /// server's pages): `room(bytes)` is asked as rows begin whether the build may hold
+    /// `bytes`, the most it holds so far, and may tell others as much. Once it says no, the
+    /// build ends with [`Error::MemoryLimit`], as it does past `opts.max_bytes`.
+    pub fn build_sharing(
+        vol: &Volume,
+        camera: &Camera,
+        opts: &BuildOptions,
+        progress: &(dyn Fn(usize, usize) + Sync),
+        cancel: &(dyn Fn() -> bool + Sync),
+        room: &(dyn Fn(u64) -> bool + Sync),
+    ) -> Result<Self> {
         let start = std::time::Instant::now();
         if !(opts.shade_threshold.is_finite() && (0.0..=1.0).contains(&opts.shade_threshold)) {
             return Err(Error::Invalid(format!(
@@ -365,6 +402,18 @@ impl RunImage {
         if fixed > opts.max_bytes {
             return Err(over(fixed));
         }
+        let shared_out = |bytes: u64| {
+            Error::MemoryLimit(format!(
+                "a {}x{} run image of this view reached {:.1} MiB, more than the other caches \
+                 sharing its memory leave it",
+                camera.width,
+                camera.height,
+                bytes as f64 / 1048576.0
+            ))
+        };
+        if !room(fixed) {
+            return Err(shared_out(fixed));
+        }
         // The encoded bytes so far: the build stops once they pass the limit, instead of
         // finishing a run image it must then refuse.
         let used = std::sync::atomic::AtomicU64::new(fixed);
@@ -372,12 +421,33 @@ impl RunImage {
             used.fetch_add(bytes as u64, std::sync::atomic::Ordering::Relaxed);
         };
         let over_limit = || used.load(std::sync::atomic::Ordering::Relaxed) > opts.max_bytes;
-        let stop = || over_limit() || cancel();
+        // Once refused, the build stops: it asks no more.
+        let refused = std::sync::atomic::AtomicBool::new(false);
+        let out_of_room = || {
+            refused.load(std::sync::atomic::Ordering::Relaxed)
+                || !room(used.load(std::sync::atomic::Ordering::Relaxed)) && {
+                    refused.store(true, std::sync::atomic::Ordering::Relaxed);
+                    true
+                }
+        };
+        let stop = || over_limit() || cancel() || out_of_room();
         let mut sample_settings = opts.settings.clone();
         if lazy {
             sample_settings.shading = None;
         }
-        let (rows, segments, _view, step_ratio) = sample_rows(
+        let n = camera.width as usize * camera.height as usize;
+        // Every sample takes at most its value and a run header's byte (a LIST of one between
+        // POLYs), and the run image no more than its limit.
+        let expected = |per_sample: u64| {
+            est.saturating_mul(per_sample)
+                .min(opts.max_bytes.saturating_sub(fixed))
+        };
+        let mut density = Streams::with_room(n, expected(w.bytes() as u64 + 1));
+        let mut shade = shaded.then(|| ShadeRuns {
+            diffuse: Streams::with_room(n, expected(2)),
+            specular: Streams::with_room(n, expected(2)),
+        });
+        let (segments, _view, step_ratio) = sample_rows(
             vol,
             camera,
             &sample_settings,
@@ -410,6 +480,13 @@ impl RunImage {
             },
             RowStreams::default,
             &stop,
+            |row| {
+                density.push_row(row.density);
+                if let Some(sh) = shade.as_mut() {
+                    sh.diffuse.push_row(row.diffuse);
+                    sh.specular.push_row(row.specular);
+                }
+            },
         )?;
         if over_limit() {
             return Err(over(used.into_inner()));
@@ -417,17 +494,14 @@ impl RunImage {
         if cancel() {
             return Err(Error::Cancelled);
         }
-        let n = segments.len();
-        let (mut dens, mut dif, mut spec) = (Vec::new(), Vec::new(), Vec::new());
-        for r in rows {
-            dens.push(r.density);
-            dif.push(r.diffuse);
-            spec.push(r.specular);
+        if refused.into_inner() {
+            return Err(shared_out(used.into_inner()));
         }
-        let density = Streams::from_rows(dens, n);
-        let shade = shaded.then(|| ShadeRuns {
-            diffuse: Streams::from_rows(dif, n),
-            specular: Streams::from_rows(spec, n),
+        let n = segments.len();
+        let density = density.finish();
+        let shade = shade.map(|s| ShadeRuns {
+            diffuse: s.diffuse.finish(),
+            specular: s.specular.finish(),
         });
         let samples: u64 = segments.iter().map(|s| s.count as u64).sum();
         let lazy = lazy.then(|| {
@@ -457,6 +531,9 @@ impl RunImage {
         };
         if stats.total_bytes() > opts.max_bytes {
             return Err(over(stats.total_bytes()));
+        }
+        if !room(stats.total_bytes()) {
+            return Err(shared_out(stats.total_bytes()));
         }
         Ok(RunImage {
             width: camera.width,
@@ -588,6 +665,39 @@ mod tests {
             "{n} rows: {e} (whole: {} bytes)",
             fits.stats.total_bytes()
         );
+    }
+
+    /// A build sharing its memory stops once the room it is given runs out, having told
+    /// the room how much it held as it went; room for the whole builds it as it would alone.
+    #[test]
+    fn a_build_that_shares_memory_stops_where_the_others_leave_no_room() {
+        let vol = phantom();
+        let opts = BuildOptions::default();
+        let alone = RunImage::build(&vol, &cam(64), &opts, &no_progress).unwrap();
+        let size = alone.stats.total_bytes();
+        let half_way = alone.stats.index_bytes + alone.stats.density_bytes / 2;
+        let asked = std::sync::Mutex::new(Vec::new());
+        let half = |bytes: u64| {
+            asked.lock().unwrap().push(bytes);
+            bytes <= half_way
+        };
+        let e = two_threads(|| {
+            RunImage::build_sharing(&vol, &cam(64), &opts, &no_progress, &|| false, &half)
+        })
+        .unwrap_err();
+        assert!(matches!(e, Error::MemoryLimit(_)), "{e}");
+        assert!(e.to_string().contains("other caches"), "{e}");
+        let asked = asked.into_inner().unwrap();
+        // Asked as rows began, with what the build held, which grew past the room.
+        assert!(asked.len() > 2, "{asked:?}");
+        assert!(asked.iter().any(|&b| b > half_way), "{asked:?}");
+        let whole = |bytes: u64| bytes <= size;
+        let shared = two_threads(|| {
+            RunImage::build_sharing(&vol, &cam(64), &opts, &no_progress, &|| false, &whole)
+        })
+        .unwrap();
+        assert_eq!(shared.density.bytes, alone.density.bytes);
+        assert_eq!(shared.density.offsets, alone.density.offsets);
     }
 
     #[test]

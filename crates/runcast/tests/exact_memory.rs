@@ -29,10 +29,24 @@ unsafe impl GlobalAlloc for Counting {
         // SAFETY: `p` came from `System.alloc` with this layout.
         unsafe { System.dealloc(p, l) }
     }
+    /// Counted as if the block were copied (the old and new sizes at once), but left to the
+    /// system allocator, which moves large blocks without copying them: resident memory is
+    /// then what a program outside this test would take.
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, new_size: usize) -> *mut u8 {
+        let now = CURRENT.fetch_add(new_size, SeqCst) + new_size;
+        PEAK.fetch_max(now, SeqCst);
+        CURRENT.fetch_sub(l.size(), SeqCst);
+        // SAFETY: `p` came from `System.alloc` with layout `l`, and the caller keeps
+        // `realloc`'s contract.
+        unsafe { System.realloc(p, l, new_size) }
+    }
 }
 
 #[global_allocator]
 static ALLOCATOR: Counting = Counting;
+
+/// Both tests measure the whole process's memory: one runs at a time.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 /// Noise of `values` distinct values, 8-bit while they fit.
 fn noise(dims: [usize; 3], values: u64) -> Volume {
@@ -152,6 +166,7 @@ enum Shading {
 
 #[test]
 fn exact_cache_peak_stays_within_its_limit() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let phantom = runcast::phantom::from_spec("shepp-logan:96", 1 << 24).unwrap();
     // 16-bit values that grow along x: long POLYs and pairs of them.
     let n = 48usize;
@@ -219,6 +234,71 @@ fn exact_cache_peak_stays_within_its_limit() {
         assert!(
             peak <= room,
             "{name}: peak {peak} over the {room} bytes allowed"
+        );
+    }
+}
+
+/// Resident kilobytes of this process: now (`VmRSS`) and at its peak (`VmHWM`).
+#[cfg(target_os = "linux")]
+fn resident_kib() -> (u64, u64) {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap();
+    let field = |name: &str| {
+        status
+            .lines()
+            .find_map(|l| l.strip_prefix(name))
+            .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
+            .unwrap()
+    };
+    (field("VmRSS:"), field("VmHWM:"))
+}
+
+/// A run image is encoded row by row in parallel and its streams end up in one buffer: the
+/// build must not hold the rows and that buffer at once, so the memory it takes at its peak is
+/// the run image's own and little more. Measured as resident memory (allocated capacity that
+/// was never written takes none), whose peak the kernel resets on request.
+#[cfg(target_os = "linux")]
+#[test]
+fn run_image_build_takes_little_more_than_the_run_image() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    if std::fs::write("/proc/self/clear_refs", "5").is_err() {
+        eprintln!(
+            "SKIP: this kernel does not reset the peak resident size (/proc/self/clear_refs)"
+        );
+        return;
+    }
+    let vol = noise([160, 160, 160], 251);
+    let cam = |side| Camera {
+        width: side,
+        height: side,
+        azimuth: 20.0,
+        elevation: 10.0,
+        ..Default::default()
+    };
+    for shading in [Shading::None, Shading::Eager, Shading::Lazy] {
+        let opts = BuildOptions {
+            settings: RenderSettings {
+                shading: (shading != Shading::None).then(Default::default),
+                ..Default::default()
+            },
+            lazy_shading: shading == Shading::Lazy,
+            ..Default::default()
+        };
+        // Threads and their stacks first, so that they are not counted.
+        drop(RunImage::build(&vol, &cam(16), &opts, &no_progress).unwrap());
+        std::fs::write("/proc/self/clear_refs", "5").unwrap();
+        let (before, _) = resident_kib();
+        let runs = RunImage::build(&vol, &cam(768), &opts, &no_progress).unwrap();
+        let (_, peak) = resident_kib();
+        let grew = (peak.saturating_sub(before)) << 10;
+        let size = runs.stats.total_bytes();
+        eprintln!(
+            "{:?} shading: run image {size} B, the build's peak {grew} B ({:.2}x)",
+            shading as u8,
+            grew as f64 / size as f64
+        );
+        assert!(
+            grew <= size + size / 8 + (4 << 20),
+            "the build took {grew} B at its peak for a run image of {size} B"
         );
     }
 }
