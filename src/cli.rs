@@ -60,7 +60,7 @@ pub struct ReadArgs {
     #[arg(long = "type")]
     pub scalar_type: Option<String>,
     /// Voxel spacing X,Y,Z (of a raw file, or replacing the file's own).
-    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    #[arg(value_parser = finite_f32, long, value_delimiter = ',', allow_hyphen_values = true)]
     pub spacing: Option<Vec<f32>>,
     /// Raw files: byte order.
     #[arg(long, value_enum, default_value_t = EndianArg::Little)]
@@ -147,23 +147,34 @@ pub struct CameraArgs {
     #[arg(long)]
     pub camera: Option<PathBuf>,
     /// Degrees around the up axis.
-    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    #[arg(value_parser = finite_f32, long, default_value_t = 0.0, allow_negative_numbers = true)]
     pub azimuth: f32,
     /// Degrees above the horizontal plane, -89..89 (clamped).
-    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    #[arg(value_parser = finite_f32, long, default_value_t = 0.0, allow_negative_numbers = true)]
     pub elevation: f32,
     /// Magnification, 0.001..1000 (1 fits the volume's bounding sphere).
-    #[arg(long, default_value_t = 1.0, allow_negative_numbers = true)]
+    #[arg(value_parser = finite_f32, long, default_value_t = 1.0, allow_negative_numbers = true)]
     pub zoom: f32,
     /// Perspective projection with this vertical field of view, 0.5..170 degrees.
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(value_parser = finite_f32, long, allow_negative_numbers = true)]
     pub perspective: Option<f32>,
     /// Up vector X,Y,Z (default 0,0,1; 0,0,-1 for volumes whose first slice is the top).
-    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    #[arg(value_parser = finite_f32, long, value_delimiter = ',', allow_hyphen_values = true)]
     pub up: Option<Vec<f32>>,
 }
 
 /// Checks that a comma-separated flag has exactly three values.
+/// A number option's value: finite and within f32's range, so that a value too large for it
+/// is refused as written instead of becoming infinity in a later message.
+pub fn finite_f32(s: &str) -> std::result::Result<f32, String> {
+    let v: f32 = s.trim().parse().map_err(|e| format!("{e}"))?;
+    if v.is_finite() {
+        Ok(v)
+    } else {
+        Err(format!("{s} is not a finite number within ±3.4e38"))
+    }
+}
+
 pub fn three<T>(flag: &str, v: Option<&[T]>) -> Result<()> {
     match v {
         Some(v) if v.len() != 3 => {
@@ -316,28 +327,28 @@ pub struct ShadeArgs {
     #[arg(long)]
     pub shade: bool,
     /// Ambient coefficient, 0..4, with --shade (default: the TF's, else 0.25).
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(value_parser = finite_f32, long, allow_negative_numbers = true)]
     pub ambient: Option<f32>,
     /// Diffuse coefficient, 0..4, with --shade (default: the TF's, else 0.7).
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(value_parser = finite_f32, long, allow_negative_numbers = true)]
     pub diffuse: Option<f32>,
     /// Specular coefficient, 0..4, with --shade (default: the TF's, else 0.35).
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(value_parser = finite_f32, long, allow_negative_numbers = true)]
     pub specular: Option<f32>,
     /// Specular exponent, 0..1000, with --shade (default: the TF's, else 24).
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(value_parser = finite_f32, long, allow_negative_numbers = true)]
     pub shininess: Option<f32>,
     /// Light direction X,Y,Z in camera space (x right, y up, z towards the viewer), with
     /// --shade.
-    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    #[arg(value_parser = finite_f32, long, value_delimiter = ',', allow_hyphen_values = true)]
     pub light: Option<Vec<f32>>,
     /// Sampling step in world units, 0.05..64 times the smallest spacing (default: one voxel
     /// of the smallest spacing).
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(value_parser = finite_f32, long, allow_negative_numbers = true)]
     pub step: Option<f32>,
     /// Early ray termination opacity, in (0, 1] (default 0.99). For dvr, merge, intermix and
     /// two-level: the other modes look at every sample.
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(value_parser = finite_f32, long, allow_negative_numbers = true)]
     pub ert: Option<f32>,
 }
 
@@ -403,6 +414,7 @@ pub struct RenderArgs {
     pub shade: ShadeArgs,
     /// Background colour R,G,B in 0..1.
     #[arg(
+        value_parser = finite_f32,
         long,
         value_delimiter = ',',
         default_value = "0,0,0",
@@ -492,7 +504,7 @@ pub struct RunArgs {
     #[arg(long, value_enum)]
     pub smooth: Option<SmoothArg>,
     /// Error threshold of the pre-shaded factors, 0..1, with --shade (default 0.1).
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(value_parser = finite_f32, long, allow_negative_numbers = true)]
     pub shade_threshold: Option<f32>,
     /// Shade samples when rays first reach them, instead of all of them up front (with
     /// --shade).
@@ -629,14 +641,14 @@ pub struct ViewArgs {
     #[command(flatten)]
     pub read: ReadArgs,
     /// Degrees around the up axis the view starts at (the page orbits from there).
-    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    #[arg(value_parser = finite_f32, long, default_value_t = 0.0, allow_negative_numbers = true)]
     pub azimuth: f32,
     /// Degrees above the horizontal plane the view starts at.
-    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    #[arg(value_parser = finite_f32, long, default_value_t = 0.0, allow_negative_numbers = true)]
     pub elevation: f32,
     /// Up vector X,Y,Z the view starts with (default 0,0,1; 0,0,-1 for volumes whose first
     /// slice is the top, such as the UNC CT head). The page's Flip button turns it over.
-    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    #[arg(value_parser = finite_f32, long, value_delimiter = ',', allow_hyphen_values = true)]
     pub up: Option<Vec<f32>>,
 }
 

@@ -209,14 +209,27 @@ struct App {
 /// the pages connected, and no more than the other pages' caches leave of the total. (The
 /// share alone let pages that joined one after another each take the share of their time:
 /// six deep zooms held 6 GiB against a 4 GiB total.) The other caches count as their
-/// workers last reported them, after a build and after each frame: a cache that is still
-/// growing (its first exact frame builds the exact cache, within its own limit) counts once
-/// that frame is sent.
+/// workers last reported them: a run image being built as it grows (its build asks for room
+/// as each row begins, and stops, as if at its own limit, once the other pages' caches leave
+/// it none), the rest after each frame (a page's first exact frame builds its exact cache,
+/// within the page's own limit, and counts once that frame is sent).
 fn page_cache_limit(limits: &Limits, pages: usize, others: usize) -> usize {
     limits
         .max_cache_bytes
         .min(limits.max_total_cache_bytes / pages.max(1))
         .min(limits.max_total_cache_bytes.saturating_sub(others))
+}
+
+/// The cache bytes of every page but `mine`, as their workers last reported them (a build
+/// reports as it grows).
+fn others_cache_use(app: &App, mine: &Arc<AtomicUsize>) -> usize {
+    app.cache_use.lock().map_or(0, |v| {
+        v.iter()
+            .filter_map(std::sync::Weak::upgrade)
+            .filter(|u| !Arc::ptr_eq(u, mine))
+            .map(|u| u.load(Ordering::Relaxed))
+            .sum()
+    })
 }
 
 /// Listens and serves in the current tokio runtime; returns once the port is bound.
@@ -802,14 +815,16 @@ async fn page(app: Arc<App>, socket: WebSocket, slot: Arc<Slot>) {
             let mine = cache_use.clone();
             Arc::new(move || {
                 let pages = app.sessions.load(Ordering::SeqCst);
-                let others = app.cache_use.lock().map_or(0, |v| {
-                    v.iter()
-                        .filter_map(std::sync::Weak::upgrade)
-                        .filter(|u| !Arc::ptr_eq(u, &mine))
-                        .map(|u| u.load(Ordering::Relaxed))
-                        .sum()
-                });
-                page_cache_limit(&app.limits, pages, others)
+                page_cache_limit(&app.limits, pages, others_cache_use(&app, &mine))
+            })
+        },
+        cache_room: {
+            let app = app.clone();
+            let mine = cache_use.clone();
+            Arc::new(move |bytes| {
+                mine.store(bytes, Ordering::Relaxed);
+                others_cache_use(&app, &mine).saturating_add(bytes)
+                    <= app.limits.max_total_cache_bytes
             })
         },
         cache_use,

@@ -85,6 +85,9 @@ pub struct SessionInit {
     pub max_cache_bytes: Arc<dyn Fn() -> usize + Send + Sync>,
     /// Where the worker keeps the bytes its cache holds, for other pages' limits.
     pub cache_use: Arc<std::sync::atomic::AtomicUsize>,
+    /// Asked as a build grows: records the bytes it holds in `cache_use` and says whether the
+    /// other pages' caches leave it that much of the memory all pages share.
+    pub cache_room: Arc<dyn Fn(usize) -> bool + Send + Sync>,
     pub out: mpsc::Sender<Message>,
     /// The page's place among the server's pages, held until the page's worker and its last
     /// build have ended: a build goes on after its page closes, and it counts against the
@@ -118,6 +121,7 @@ struct Worker {
     out: mpsc::Sender<Message>,
     max_cache_bytes: Arc<dyn Fn() -> usize + Send + Sync>,
     cache_use: Arc<std::sync::atomic::AtomicUsize>,
+    cache_room: Arc<dyn Fn(usize) -> bool + Send + Sync>,
     hold: Arc<dyn std::any::Any + Send + Sync>,
     tf: TransferFunction,
     tf2: TransferFunction,
@@ -150,6 +154,7 @@ impl Worker {
             out: i.out,
             max_cache_bytes: i.max_cache_bytes,
             cache_use: i.cache_use,
+            cache_room: i.cache_room,
             hold: i.hold,
             tf: i.tf,
             tf2: i.tf2,
@@ -332,6 +337,7 @@ impl Worker {
         let tf = self.tf.clone();
         let last = Mutex::new(Instant::now() - Duration::from_secs(1));
         let hold = self.hold.clone();
+        let room = self.cache_room.clone();
         let spawned = std::thread::Builder::new()
             .name("runcast-build".into())
             .spawn(move || {
@@ -359,7 +365,7 @@ impl Worker {
                     move || mb.0.0.lock().map_or(true, |g| g.closed)
                 };
                 let res = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                    let stats = src.rebuild(&key.camera, &opts, &progress, &gone)?;
+                    let stats = src.rebuild(&key.camera, &opts, &progress, &gone, &*room)?;
                     if !gone() {
                         src.prepare(&tf, &frame);
                     }
@@ -632,6 +638,7 @@ mod tests {
             _opts: &BuildSettings,
             _progress: &(dyn Fn(f32) + Sync),
             _cancel: &(dyn Fn() -> bool + Sync),
+            _room: &(dyn Fn(usize) -> bool + Sync),
         ) -> anyhow::Result<BuildStats> {
             Ok(BuildStats::default())
         }
@@ -692,6 +699,7 @@ mod tests {
             camera: Camera::default(),
             max_cache_bytes: Arc::new(|| 1 << 30),
             cache_use: Default::default(),
+            cache_room: Arc::new(|_| true),
             out,
             hold: Arc::new(()),
         })

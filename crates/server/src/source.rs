@@ -106,13 +106,16 @@ pub struct FrameStats {
 /// called as often as the source likes; the server throttles what it sends.
 pub trait FrameSource: Send {
     /// Builds the cache for `cam`; stops early with an error once `cancel()` says so (the
-    /// page has gone).
+    /// page has gone). `room(bytes)` tells the server's other pages what the build holds as
+    /// it grows, and says whether they leave it that much (within `opts.max_bytes`); a build
+    /// refused treats it as its memory limit.
     fn rebuild(
         &mut self,
         cam: &Camera,
         opts: &BuildSettings,
         progress: &(dyn Fn(f32) + Sync),
         cancel: &(dyn Fn() -> bool + Sync),
+        room: &(dyn Fn(usize) -> bool + Sync),
     ) -> Result<BuildStats>;
     fn render(
         &mut self,
@@ -199,6 +202,7 @@ impl FrameSource for EngineSource {
         opts: &BuildSettings,
         progress: &(dyn Fn(f32) + Sync),
         cancel: &(dyn Fn() -> bool + Sync),
+        room: &(dyn Fn(usize) -> bool + Sync),
     ) -> Result<BuildStats> {
         // Free the old cache first: two at once could double the memory.
         self.engine = None;
@@ -230,12 +234,13 @@ impl FrameSource for EngineSource {
                 d as f32 / total as f32
             })
         };
-        let runs = match RunImage::build_cancellable(&self.vol, cam, &bo, &report, cancel) {
+        let room = |bytes: u64| room(usize::try_from(bytes).unwrap_or(usize::MAX));
+        let runs = match RunImage::build_sharing(&self.vol, cam, &bo, &report, cancel, &room) {
             Ok(runs) => runs,
             // The view is still drawn, sampled from the volume every frame (see `render`).
             Err(runcast::Error::MemoryLimit(_)) if !cancel() => {
                 let mut direct = DirectSource::new(self.vol.clone());
-                let stats = direct.rebuild(cam, opts, progress, cancel)?;
+                let stats = direct.rebuild(cam, opts, progress, cancel, &|_| true)?;
                 self.fallback = Some(direct);
                 return Ok(stats);
             }
@@ -384,6 +389,7 @@ impl FrameSource for DirectSource {
         opts: &BuildSettings,
         progress: &(dyn Fn(f32) + Sync),
         _cancel: &(dyn Fn() -> bool + Sync),
+        _room: &(dyn Fn(usize) -> bool + Sync),
     ) -> Result<BuildStats> {
         cam.validate()?;
         progress(1.0);
@@ -492,7 +498,7 @@ mod tests {
             smoothing: Smoothing::None,
             max_bytes,
         };
-        src.rebuild(&cam, &opts, &|_| {}, &|| false)
+        src.rebuild(&cam, &opts, &|_| {}, &|| false, &|_| true)
             .expect("rebuild");
         src
     }
