@@ -264,6 +264,19 @@ pub(crate) fn read_tail(path: &Path, n: u64) -> Result<Vec<u8>> {
     Ok(buf)
 }
 
+/// Reads `n` bytes of a file from `offset` on (fewer where the file ends first).
+pub(crate) fn read_range(path: &Path, offset: u64, n: u64) -> Result<Vec<u8>> {
+    use std::io::{Seek, SeekFrom};
+    let mut f = open_file(path).map_err(|e| Error::io(path, e))?;
+    f.seek(SeekFrom::Start(offset))
+        .map_err(|e| Error::io(path, e))?;
+    let mut buf = room_for(n as usize, &path.display().to_string())?;
+    f.take(n)
+        .read_to_end(&mut buf)
+        .map_err(|e| Error::io(path, e))?;
+    Ok(buf)
+}
+
 /// Reads a whole file, refusing files far larger than `max_bytes` so a wrong path to a huge
 /// file fails fast instead of filling memory.
 pub(crate) fn read_file_limited(path: &Path, max_bytes: u64) -> Result<Vec<u8>> {

@@ -146,6 +146,8 @@ fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume>
 
     let detached;
     let mut data_file = None;
+    // Set to 0 once the data read is the data alone.
+    let mut byte_skip = h.byte_skip;
     let payload: &[u8] = match &h.data_file {
         Some(f) => {
             let f = f.trim();
@@ -156,17 +158,52 @@ fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume>
             }
             let dp = data_path(path, f);
             data_file = Some(dp.clone());
-            detached = super::read_file_limited(
-                &dp,
-                (need as u64).saturating_mul(2).saturating_add(1 << 20),
-            )
-            .map_err(|e| match e {
+            let unreadable = |e: Error| match e {
                 Error::Io { source, .. } => Error::format(format!(
                     "data file {} cannot be read: {source}",
                     dp.display()
                 )),
                 e => e,
-            })?;
+            };
+            detached = if h.encoding == "raw" && h.line_skip == 0 {
+                // Only the data's own bytes are read, however many the byte skip passes over
+                // (a header over a file with a long preamble of its own).
+                let len = std::fs::metadata(&dp)
+                    .map_err(|e| unreadable(Error::io(&dp, e)))?
+                    .len();
+                let need = need as u64;
+                let part = if byte_skip == -1 {
+                    if len < need {
+                        return Err(truncated(len as usize, need as usize));
+                    }
+                    super::read_tail(&dp, need)
+                } else {
+                    let skip = byte_skip.max(0) as u64;
+                    let have = len.checked_sub(skip).ok_or_else(|| {
+                        Error::format(format!(
+                            "data is truncated: {len} bytes, fewer than the {skip} the byte skip passes over"
+                        ))
+                    })?;
+                    if have != need {
+                        return Err(if have < need {
+                            truncated(have as usize, need as usize)
+                        } else {
+                            Error::format(format!(
+                                "data has {have} bytes, the header describes {need}"
+                            ))
+                        });
+                    }
+                    super::read_range(&dp, skip, need)
+                };
+                byte_skip = 0;
+                part.map_err(unreadable)?
+            } else {
+                super::read_file_limited(
+                    &dp,
+                    (need as u64).saturating_mul(2).saturating_add(1 << 20),
+                )
+                .map_err(unreadable)?
+            };
             &detached
         }
         None => &bytes[pos..],
@@ -174,14 +211,14 @@ fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume>
     let payload = skip_lines(payload, h.line_skip)?;
     let raw = match h.encoding.as_str() {
         "raw" => {
-            let data = if h.byte_skip == -1 {
+            let data = if byte_skip == -1 {
                 // -1 means the data is the last bytes of the file.
                 if payload.len() < need {
                     return Err(truncated(payload.len(), need));
                 }
                 &payload[payload.len() - need..]
             } else {
-                let skip = h.byte_skip.max(0) as usize;
+                let skip = byte_skip.max(0) as usize;
                 if payload.len() < skip {
                     return Err(Error::format(format!(
                         "data is truncated: {} bytes, fewer than the {skip} the byte skip passes over",
@@ -202,7 +239,7 @@ fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume>
             data.to_vec()
         }
         "gzip" | "gz" => {
-            let skip = h.byte_skip.max(0) as usize;
+            let skip = byte_skip.max(0) as usize;
             let data = payload.get(skip..).ok_or_else(|| {
                 Error::format(format!(
                     "gzip data is truncated: {} bytes, fewer than the {skip} the byte skip passes over",
@@ -535,6 +572,39 @@ mod tests {
         let lines = [&b"a comment line\n"[..], &data[..]].concat();
         let v = read_nrrd(&write("lines.nrrd", "line skip: 1\n", &lines), 1000).unwrap();
         assert!(matches!(v.scalars(), Scalars::U8(d) if d == &data));
+    }
+
+    /// A detached raw data file is read from where the byte skip points, however far into
+    /// the file (past what a whole file of this volume could hold), and must then hold the
+    /// data exactly.
+    #[test]
+    fn detached_data_is_read_from_its_byte_skip_on() {
+        let dir = crate::io::scratch::dir();
+        let data = [1u8, 2, 3, 4, 5, 6, 7, 8];
+        let preamble = vec![0xeeu8; 3 << 20];
+        std::fs::write(dir.join("far.raw"), [&preamble[..], &data[..]].concat()).unwrap();
+        let header = |skip: &str| {
+            let p = dir.join(format!("far{}.nhdr", skip.len()));
+            let h = format!(
+                "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 2 2 2\nencoding: raw\n\
+                 data file: far.raw\nbyte skip: {skip}\n"
+            );
+            std::fs::write(&p, h).unwrap();
+            p
+        };
+        for skip in [format!("{}", 3 << 20), "-1".into()] {
+            let v = read_nrrd(&header(&skip), 1000).unwrap();
+            assert!(
+                matches!(v.scalars(), Scalars::U8(d) if d == &data),
+                "skip {skip}"
+            );
+        }
+        let short = read_nrrd(&header(&format!("{}", (3 << 20) + 1)), 1000).unwrap_err();
+        assert!(short.to_string().contains("truncated: 7 bytes"), "{short}");
+        let long = read_nrrd(&header(&format!("{}", (3 << 20) - 1)), 1000).unwrap_err();
+        assert!(long.to_string().contains("data has 9 bytes"), "{long}");
+        let past = read_nrrd(&header(&format!("{}", 4 << 20)), 1000).unwrap_err();
+        assert!(past.to_string().contains("fewer than the"), "{past}");
     }
 
     #[test]
