@@ -88,7 +88,8 @@ pub struct FrameStats {
     pub entries_seconds: f64,
 }
 
-/// Density values of all rays, uncompressed (u8 or u16 per sample as the codec width).
+/// Density values of all rays, uncompressed: each sample's TF-domain value as it is
+/// looked up, and its two shade bytes when shaded.
 pub struct SampleImage {
     pub values: Vec<i32>,
     pub offsets: Vec<u64>,
@@ -96,6 +97,13 @@ pub struct SampleImage {
 }
 
 impl SampleImage {
+    /// The memory it holds.
+    pub fn bytes(&self) -> usize {
+        self.values.len() * std::mem::size_of::<i32>()
+            + self.offsets.len() * std::mem::size_of::<u64>()
+            + self.shades.as_ref().map_or(0, |(d, s)| d.len() + s.len())
+    }
+
     /// Samples the view exactly as [`RunImage::build`] does (same rays, step, quantisation and
     /// smoothing) and keeps the samples uncompressed.
     pub fn build(vol: &crate::volume::Volume, runs: &RunImage) -> Result<Self> {
@@ -528,10 +536,7 @@ impl Engine {
     pub fn cache_bytes(&self) -> usize {
         self.exact.as_ref().map_or(0, |e| e.bytes())
             + self.table.as_ref().map_or(0, |t| t.0.entries.len() * 20)
-            + self
-                .samples
-                .as_ref()
-                .map_or(0, |s| s.values.len() * self.runs.value_width.bytes())
+            + self.samples.as_ref().map_or(0, SampleImage::bytes)
     }
     /// Entries of the exact strategy's POLY dictionary (after it has run once).
     pub fn distinct_polys(&self) -> Option<usize> {
@@ -1253,6 +1258,10 @@ mod tests {
             let (dec, _) = e0.render(&lut, Strategy::Decode, None).unwrap();
             e0.attach_samples(&v).unwrap();
             let (smp, _) = e0.render(&lut, Strategy::Samples, None).unwrap();
+            // The cache counts the samples as they are held: four bytes each, and shades.
+            let samples = e0.runs().stats.samples as usize;
+            let held = samples * (4 + if shading { 2 } else { 0 });
+            assert!(e0.cache_bytes() >= held, "{} < {held}", e0.cache_bytes());
             let (ex, _) = e0.render(&lut, Strategy::Exact, None).unwrap();
             assert!(
                 dec.max_diff(&smp) < 1e-6,
