@@ -632,7 +632,9 @@ pub struct ViewArgs {
     /// Largest image side a page may ask for, 16..=8192; pages start at 512 or this, if less.
     #[arg(long, default_value_t = 2048, value_parser = clap::value_parser!(u32).range(16..=8192))]
     pub max_size: u32,
-    /// Most memory one page's run cache may use, in MiB.
+    /// Most memory one page's run cache may use, in MiB. All pages' caches together use at
+    /// most 4096 MiB, or this if it is more; a page whose cache finds no room left is drawn
+    /// from the volume (its run image) or by decoding (its exact cache).
     #[arg(long, default_value_t = 2048)]
     pub max_cache_mib: usize,
     /// Render every frame directly instead of from the run cache (the reference).

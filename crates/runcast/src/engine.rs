@@ -474,6 +474,8 @@ pub struct Engine {
     table: Option<(Table, Lut)>,
     volume: Option<std::sync::Arc<crate::volume::Volume>>,
     defer_filters: bool,
+    /// Memory shared with other caches, asked before the exact cache is built.
+    room: Option<crate::runimage::MemoryRoom>,
 }
 
 impl Engine {
@@ -487,7 +489,38 @@ impl Engine {
             table: None,
             volume: None,
             defer_filters: false,
+            room: None,
         }
+    }
+    /// Shares the memory limit with other caches: before the exact cache is built, `room` is
+    /// asked for the run image, the caches built so far and the most the exact cache may
+    /// need together. Where it says no, the exact strategy does not fit ([`Engine::fitting`]
+    /// renders by decoding), as past the run image's own limit.
+    pub fn share_memory(&mut self, room: Option<crate::runimage::MemoryRoom>) {
+        self.room = room;
+    }
+
+    /// Whether the memory shared with other caches leaves room for the exact cache (always,
+    /// without [`Engine::share_memory`]).
+    fn room_for_exact(&self) -> bool {
+        self.room.as_ref().is_none_or(|room| {
+            let (need, _) = ExactCache::need_and_free(&self.runs, self.dictionary_budget);
+            room((self.runs.stats.total_bytes() + self.cache_bytes() as u64).saturating_add(need))
+        })
+    }
+
+    /// Builds the exact cache, within the run image's limit and the room shared with others.
+    fn build_exact(&self, stop: &(dyn Fn() -> bool + Sync)) -> Result<ExactCache> {
+        if !self.room_for_exact() {
+            return Err(Error::MemoryLimit(
+                "the exact cache does not fit beside the other caches sharing its memory (the \
+                 decode strategy needs none)"
+                    .into(),
+            ));
+        }
+        let mut e = ExactCache::build(&self.runs, self.dictionary_budget, stop)?;
+        e.defer = self.defer_filters;
+        Ok(e)
     }
     /// Leaves making the exact strategy's filtered streams (a copy of the pieces without
     /// those transparent under the TF, made once its transparent values settle) to
@@ -610,9 +643,7 @@ impl Engine {
                 self.samples = Some(SampleImage::from_runs(&self.runs)?)
             }
             Strategy::Exact if self.exact.is_none() => {
-                let mut e = ExactCache::build(&self.runs, self.dictionary_budget, &|| false)?;
-                e.defer = self.defer_filters;
-                self.exact = Some(e)
+                self.exact = Some(self.build_exact(&|| false)?)
             }
             Strategy::Table if self.table.is_none() => {
                 let t = Table::build(&self.runs)?;
@@ -631,11 +662,8 @@ impl Engine {
     /// give up first (asked row by row); returns whether the cache is there.
     pub fn prepare_exact_until(&mut self, stop: &(dyn Fn() -> bool + Sync)) -> Result<bool> {
         if self.exact.is_none() {
-            match ExactCache::build(&self.runs, self.dictionary_budget, stop) {
-                Ok(mut e) => {
-                    e.defer = self.defer_filters;
-                    self.exact = Some(e);
-                }
+            match self.build_exact(stop) {
+                Ok(e) => self.exact = Some(e),
                 Err(Error::Cancelled) => return Ok(false),
                 Err(e) => return Err(e),
             }
@@ -721,11 +749,12 @@ impl Engine {
 
     /// Whether the exact strategy can render these runs: its cache is built, or fits within
     /// the run image's memory limit
-    /// ([`BuildOptions::max_bytes`](crate::runimage::BuildOptions::max_bytes)).
+    /// ([`BuildOptions::max_bytes`](crate::runimage::BuildOptions::max_bytes)) and the room
+    /// other caches leave ([`Engine::share_memory`]).
     pub fn exact_fits(&self) -> bool {
         self.exact.is_some() || {
             let (need, free) = ExactCache::need_and_free(&self.runs, self.dictionary_budget);
-            need <= free
+            need <= free && self.room_for_exact()
         }
     }
 
@@ -826,12 +855,10 @@ impl Engine {
                 return self.exact_frame(start, stats);
             }
             (Strategy::Exact, Some(c)) if self.runs.lazy.is_some() => {
-                let r = &self.runs;
                 if self.exact.is_none() {
-                    let mut e = ExactCache::build(r, self.dictionary_budget, &|| false)?;
-                    e.defer = self.defer_filters;
-                    self.exact = Some(e);
+                    self.exact = Some(self.build_exact(&|| false)?);
                 }
+                let r = &self.runs;
                 let exact = self
                     .exact
                     .as_mut()
@@ -1243,6 +1270,36 @@ mod tests {
             ..Default::default()
         };
         Engine::new(RunImage::build(v, &cam(), &opts, &no_progress).unwrap())
+    }
+
+    /// An engine sharing memory asks before building its exact cache, with everything it
+    /// would then hold, and decodes where the others leave no room.
+    #[test]
+    fn the_exact_cache_asks_the_memory_it_shares() {
+        let v = vol();
+        let mut e = engine(&v, 3, false);
+        let ctx = LutContext::new(&v, e.runs().step_ratio);
+        let lut = Lut::new(&tf(&[(0.0, 0.0), (60.0, 0.2), (255.0, 0.9)]), &ctx);
+        let runs = e.runs().stats.total_bytes();
+        let asked = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let log = asked.clone();
+        e.share_memory(Some(std::sync::Arc::new(move |b| {
+            log.lock().unwrap().push(b);
+            false
+        })));
+        assert_eq!(e.fitting(Strategy::Exact), Strategy::Decode);
+        let err = e.prepare(Strategy::Exact).unwrap_err();
+        assert!(matches!(err, Error::MemoryLimit(_)), "{err}");
+        assert!(!e.has_exact_cache());
+        assert!(asked.lock().unwrap().iter().all(|&b| b > runs), "{asked:?}");
+        // Room given: built as alone, and no longer asked once built.
+        let (want, _) = e.render(&lut, Strategy::Decode, None).unwrap();
+        e.share_memory(Some(std::sync::Arc::new(|_| true)));
+        let (got, _) = e.render(&lut, Strategy::Exact, None).unwrap();
+        assert!(e.has_exact_cache());
+        assert!(got.max_diff(&want) <= 1.0 / 255.0);
+        e.share_memory(Some(std::sync::Arc::new(|_| false)));
+        assert_eq!(e.fitting(Strategy::Exact), Strategy::Exact);
     }
 
     #[test]

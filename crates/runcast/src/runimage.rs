@@ -18,6 +18,10 @@ use crate::volume::{Domain, Volume};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
+/// Memory shared with other caches (a server's pages): asked with the bytes a cache would
+/// hold, it records them for the others and says whether they leave that much.
+pub type MemoryRoom = std::sync::Arc<dyn Fn(u64) -> bool + Send + Sync>;
+
 /// Smoothing of each ray's samples before encoding (paper, end of §3.2).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]

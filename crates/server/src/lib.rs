@@ -211,8 +211,8 @@ struct App {
 /// six deep zooms held 6 GiB against a 4 GiB total.) The other caches count as their
 /// workers last reported them: a run image being built as it grows (its build asks for room
 /// as each row begins, and stops, as if at its own limit, once the other pages' caches leave
-/// it none), the rest after each frame (a page's first exact frame builds its exact cache,
-/// within the page's own limit, and counts once that frame is sent).
+/// it none), an exact cache at the most it may need from just before it is built (where that
+/// finds no room, the page decodes), and the rest after each frame.
 fn page_cache_limit(limits: &Limits, pages: usize, others: usize) -> usize {
     limits
         .max_cache_bytes
@@ -227,7 +227,7 @@ fn others_cache_use(app: &App, mine: &Arc<AtomicUsize>) -> usize {
         v.iter()
             .filter_map(std::sync::Weak::upgrade)
             .filter(|u| !Arc::ptr_eq(u, mine))
-            .map(|u| u.load(Ordering::Relaxed))
+            .map(|u| u.load(Ordering::SeqCst))
             .sum()
     })
 }
@@ -821,8 +821,11 @@ async fn page(app: Arc<App>, socket: WebSocket, slot: Arc<Slot>) {
         cache_room: {
             let app = app.clone();
             let mine = cache_use.clone();
-            Arc::new(move |bytes| {
-                mine.store(bytes, Ordering::Relaxed);
+            Arc::new(move |bytes: u64| {
+                let bytes = usize::try_from(bytes).unwrap_or(usize::MAX);
+                // Stored before the others are read, as theirs are: of two pages asking at
+                // once, one sees the other's bytes.
+                mine.store(bytes, Ordering::SeqCst);
                 others_cache_use(&app, &mine).saturating_add(bytes)
                     <= app.limits.max_total_cache_bytes
             })

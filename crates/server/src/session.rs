@@ -87,7 +87,7 @@ pub struct SessionInit {
     pub cache_use: Arc<std::sync::atomic::AtomicUsize>,
     /// Asked as a build grows: records the bytes it holds in `cache_use` and says whether the
     /// other pages' caches leave it that much of the memory all pages share.
-    pub cache_room: Arc<dyn Fn(usize) -> bool + Send + Sync>,
+    pub cache_room: runcast::runimage::MemoryRoom,
     pub out: mpsc::Sender<Message>,
     /// The page's place among the server's pages, held until the page's worker and its last
     /// build have ended: a build goes on after its page closes, and it counts against the
@@ -121,7 +121,7 @@ struct Worker {
     out: mpsc::Sender<Message>,
     max_cache_bytes: Arc<dyn Fn() -> usize + Send + Sync>,
     cache_use: Arc<std::sync::atomic::AtomicUsize>,
-    cache_room: Arc<dyn Fn(usize) -> bool + Send + Sync>,
+    cache_room: runcast::runimage::MemoryRoom,
     hold: Arc<dyn std::any::Any + Send + Sync>,
     tf: TransferFunction,
     tf2: TransferFunction,
@@ -318,7 +318,7 @@ impl Worker {
     /// Records the bytes this page's cache holds.
     fn use_cache(&self, bytes: usize) {
         self.cache_use
-            .store(bytes, std::sync::atomic::Ordering::Relaxed);
+            .store(bytes, std::sync::atomic::Ordering::SeqCst);
     }
 
     fn spawn_build(&mut self, mut src: Box<dyn FrameSource>, key: BuildKey) {
@@ -365,7 +365,7 @@ impl Worker {
                     move || mb.0.0.lock().map_or(true, |g| g.closed)
                 };
                 let res = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                    let stats = src.rebuild(&key.camera, &opts, &progress, &gone, &*room)?;
+                    let stats = src.rebuild(&key.camera, &opts, &progress, &gone, &room)?;
                     if !gone() {
                         src.prepare(&tf, &frame);
                     }
@@ -638,7 +638,7 @@ mod tests {
             _opts: &BuildSettings,
             _progress: &(dyn Fn(f32) + Sync),
             _cancel: &(dyn Fn() -> bool + Sync),
-            _room: &(dyn Fn(usize) -> bool + Sync),
+            _room: &runcast::runimage::MemoryRoom,
         ) -> anyhow::Result<BuildStats> {
             Ok(BuildStats::default())
         }
@@ -699,7 +699,7 @@ mod tests {
             camera: Camera::default(),
             max_cache_bytes: Arc::new(|| 1 << 30),
             cache_use: Default::default(),
-            cache_room: Arc::new(|_| true),
+            cache_room: crate::source::unshared(),
             out,
             hold: Arc::new(()),
         })

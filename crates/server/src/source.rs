@@ -9,7 +9,7 @@
 use anyhow::{Result, bail};
 use runcast::engine::Coefficients;
 use runcast::modes::{DirectModes, Mode, ModeRenderer};
-use runcast::runimage::{BuildOptions, RunImage};
+use runcast::runimage::{BuildOptions, MemoryRoom, RunImage};
 use runcast::{
     Camera, DirectRenderer, Image, Lighting, Lut, LutContext, RenderSettings, TransferFunction,
     Volume,
@@ -97,6 +97,11 @@ pub struct FrameStats {
     pub note: Option<String>,
 }
 
+/// Room for whatever a build asks: memory shared with no other page.
+pub fn unshared() -> MemoryRoom {
+    Arc::new(|_| true)
+}
+
 /// A per-page renderer with a per-view cache.
 ///
 /// Contract: `rebuild` is always called once before the first `render`, and again whenever the
@@ -115,7 +120,7 @@ pub trait FrameSource: Send {
         opts: &BuildSettings,
         progress: &(dyn Fn(f32) + Sync),
         cancel: &(dyn Fn() -> bool + Sync),
-        room: &(dyn Fn(usize) -> bool + Sync),
+        room: &MemoryRoom,
     ) -> Result<BuildStats>;
     fn render(
         &mut self,
@@ -202,7 +207,7 @@ impl FrameSource for EngineSource {
         opts: &BuildSettings,
         progress: &(dyn Fn(f32) + Sync),
         cancel: &(dyn Fn() -> bool + Sync),
-        room: &(dyn Fn(usize) -> bool + Sync),
+        room: &MemoryRoom,
     ) -> Result<BuildStats> {
         // Free the old cache first: two at once could double the memory.
         self.engine = None;
@@ -234,13 +239,12 @@ impl FrameSource for EngineSource {
                 d as f32 / total as f32
             })
         };
-        let room = |bytes: u64| room(usize::try_from(bytes).unwrap_or(usize::MAX));
-        let runs = match RunImage::build_sharing(&self.vol, cam, &bo, &report, cancel, &room) {
+        let runs = match RunImage::build_sharing(&self.vol, cam, &bo, &report, cancel, &**room) {
             Ok(runs) => runs,
             // The view is still drawn, sampled from the volume every frame (see `render`).
             Err(runcast::Error::MemoryLimit(_)) if !cancel() => {
                 let mut direct = DirectSource::new(self.vol.clone());
-                let stats = direct.rebuild(cam, opts, progress, cancel, &|_| true)?;
+                let stats = direct.rebuild(cam, opts, progress, cancel, room)?;
                 self.fallback = Some(direct);
                 return Ok(stats);
             }
@@ -256,6 +260,8 @@ impl FrameSource for EngineSource {
         self.max_bytes = opts.max_bytes;
         let mut mr = ModeRenderer::new(runs);
         mr.engine_mut().attach_volume(self.vol.clone());
+        // Its exact cache asks the other pages for room too, before it is built.
+        mr.engine_mut().share_memory(Some(room.clone()));
         // A filtered stream takes tens of milliseconds to make: between edits, not in a frame.
         mr.engine_mut().set_deferred_filters(true);
         // Likewise two-level stretches and an X-ray page's exact cache.
@@ -389,7 +395,7 @@ impl FrameSource for DirectSource {
         opts: &BuildSettings,
         progress: &(dyn Fn(f32) + Sync),
         _cancel: &(dyn Fn() -> bool + Sync),
-        _room: &(dyn Fn(usize) -> bool + Sync),
+        _room: &MemoryRoom,
     ) -> Result<BuildStats> {
         cam.validate()?;
         progress(1.0);
@@ -498,7 +504,7 @@ mod tests {
             smoothing: Smoothing::None,
             max_bytes,
         };
-        src.rebuild(&cam, &opts, &|_| {}, &|| false, &|_| true)
+        src.rebuild(&cam, &opts, &|_| {}, &|| false, &unshared())
             .expect("rebuild");
         src
     }
