@@ -253,23 +253,19 @@ pub(crate) fn read_prefix(path: &Path, max_bytes: u64) -> Result<Vec<u8>> {
 
 /// The last `n` bytes of a file.
 pub(crate) fn read_tail(path: &Path, n: u64) -> Result<Vec<u8>> {
-    use std::io::{Seek, SeekFrom};
-    let mut f = open_file(path).map_err(|e| Error::io(path, e))?;
-    f.seek(SeekFrom::End(-(n.min(i64::MAX as u64) as i64)))
-        .map_err(|e| Error::io(path, e))?;
-    let mut buf = room_for(n as usize, &path.display().to_string())?;
-    f.take(n)
-        .read_to_end(&mut buf)
-        .map_err(|e| Error::io(path, e))?;
-    Ok(buf)
+    read_from(path, std::io::SeekFrom::End(-(n.min(i64::MAX as u64) as i64)), n)
 }
 
 /// Reads `n` bytes of a file from `offset` on (fewer where the file ends first).
 pub(crate) fn read_range(path: &Path, offset: u64, n: u64) -> Result<Vec<u8>> {
-    use std::io::{Seek, SeekFrom};
+    read_from(path, std::io::SeekFrom::Start(offset), n)
+}
+
+/// Up to `n` bytes of a file from `at` on.
+fn read_from(path: &Path, at: std::io::SeekFrom, n: u64) -> Result<Vec<u8>> {
+    use std::io::Seek;
     let mut f = open_file(path).map_err(|e| Error::io(path, e))?;
-    f.seek(SeekFrom::Start(offset))
-        .map_err(|e| Error::io(path, e))?;
+    f.seek(at).map_err(|e| Error::io(path, e))?;
     let mut buf = room_for(n as usize, &path.display().to_string())?;
     f.take(n)
         .read_to_end(&mut buf)
