@@ -155,7 +155,8 @@ pub struct CameraArgs {
     /// Magnification, 0.001..1000 (1 fits the volume's bounding sphere).
     #[arg(value_parser = finite_f32, long, default_value_t = 1.0, allow_negative_numbers = true)]
     pub zoom: f32,
-    /// Perspective projection with this vertical field of view, 0.5..170 degrees.
+    /// Perspective projection with this field of view across the image's shorter side,
+    /// 0.5..170 degrees.
     #[arg(value_parser = finite_f32, long, allow_negative_numbers = true)]
     pub perspective: Option<f32>,
     /// Up vector X,Y,Z (default 0,0,1; 0,0,-1 for volumes whose first slice is the top).
@@ -405,9 +406,9 @@ pub struct InfoArgs {
 pub struct RenderArgs {
     #[command(flatten)]
     pub vol: VolumeArgs,
-    /// Transfer function: a preset name or a JSON file.
-    #[arg(long, default_value = "grey")]
-    pub tf: String,
+    /// Transfer function: a preset name or a JSON file (default grey).
+    #[arg(long)]
+    pub tf: Option<String>,
     #[command(flatten)]
     pub cam: CameraArgs,
     #[command(flatten)]
@@ -599,12 +600,17 @@ pub fn build_runs(
     let runs = runcast::runimage::RunImage::build(vol, cam, opts, &progress)?;
     bar.finish_and_clear();
     let s = &runs.stats;
+    // Noise compresses to more than its samples: said the right way round.
+    let (ratio, than) = if s.ratio() >= 1.0 {
+        (s.ratio(), "smaller")
+    } else {
+        (1.0 / s.ratio(), "larger")
+    };
     note!(
-        "run image: {:.2} s, {} samples, {:.1} MiB runs ({:.2}x smaller than {:.1} MiB of samples)",
+        "run image: {:.2} s, {} samples, {:.1} MiB runs ({ratio:.2}x {than} than {:.1} MiB of samples)",
         s.build_seconds,
         s.samples,
         (s.density_bytes + s.shade_bytes) as f64 / 1048576.0,
-        s.ratio(),
         s.raw_bytes as f64 / 1048576.0
     );
     Ok(runs)
@@ -725,7 +731,7 @@ pub fn render(a: RenderArgs) -> Result<()> {
     let camera = a.cam.camera.as_ref().and_then(|p| p.to_str());
     let inputs = [
         Some(a.vol.volume.as_str()),
-        Some(a.tf.as_str()),
+        a.tf.as_deref(),
         a.tf2.as_deref(),
         camera,
         a.mode_params.as_deref(),
@@ -734,7 +740,7 @@ pub fn render(a: RenderArgs) -> Result<()> {
     let vol = a.vol.load()?;
     check_not_source(&a.output, &vol, "PNG image")?;
     warn_about(&vol);
-    let tf = runcast::transfer::load(&a.tf)?;
+    let tf = runcast::transfer::load(a.tf.as_deref().unwrap_or("grey"))?;
     let cam = a.cam.camera()?;
     let settings = a.shade.settings(tf.shading.as_ref())?;
     three("--background", Some(&a.background))?;
@@ -786,6 +792,13 @@ pub fn render(a: RenderArgs) -> Result<()> {
             }
         );
     }
+    if let (Mode::Average { .. }, Some(_)) = (&mode, &a.tf) {
+        bail!(
+            "--mode average shows each ray's mean value through its window \
+             (--mode-params '{{\"mode\": \"average\", \"window\": {{\"center\": C, \"width\": W}}}}'), \
+             not through a TF: leave out --tf"
+        );
+    }
     if a.shade.ert.is_some()
         && matches!(
             mode,
@@ -801,6 +814,26 @@ pub fn render(a: RenderArgs) -> Result<()> {
         bail!(
             "--shade is for dvr, merge and intermix: --mode {} ignores shading",
             mode.name()
+        );
+    }
+    if tf.units == runcast::transfer::Units::Hu && vol.hu_offset() != 0.0 {
+        note!(
+            "note: the TF's HU are applied +{} higher, to values taken for unsigned CT \
+             numbers (see `runcast info`)",
+            vol.hu_offset()
+        );
+    }
+    // A TF that hides every value of the volume makes an empty image: said, not left to
+    // look like a failed render.
+    if !matches!(mode, Mode::Average { .. })
+        && Lut::new(&tf, &LutContext::new(&vol, 1.0))
+            .entries
+            .iter()
+            .all(|e| e[3] <= 0.0)
+    {
+        note!(
+            "warning: the TF is transparent over every value of this volume, so the image shows \
+             only the background (`runcast info` gives the volume's range)"
         );
     }
     let start = Instant::now();

@@ -16,7 +16,18 @@ use anyhow::Result;
 use clap::Parser;
 
 fn main() {
-    let args = cli::Args::parse();
+    let args = match cli::Args::try_parse() {
+        Ok(a) => a,
+        // A value refused (a number out of range) is one line, as every error after parsing
+        // is; clap's other errors keep their usage lines.
+        Err(e) if e.kind() == clap::error::ErrorKind::ValueValidation => {
+            let text = e.render().to_string();
+            let first = text.lines().next().unwrap_or_default();
+            note!("runcast: {}", one_line(first));
+            std::process::exit(2);
+        }
+        Err(e) => e.exit(),
+    };
     if let Err(e) = run(args) {
         // A reader of standard output that went away (`runcast bench | head`) is the end of
         // the output it wanted, not a failure.

@@ -63,8 +63,6 @@ fn modes_render_from_the_volume_or_a_run_image_alike() {
                 "phantom:shepp-logan:32",
                 "--size",
                 "24x20",
-                "--tf",
-                "grey",
                 "--mode",
                 mode,
                 "--strategy",
@@ -74,6 +72,10 @@ fn modes_render_from_the_volume_or_a_run_image_alike() {
             ];
             if matches!(mode, "merge" | "intermix") {
                 args.extend(["--tf2", "ct-bone"]);
+            }
+            // Average shows the mean through its window, and refuses a TF.
+            if mode != "average" {
+                args.extend(["--tf", "grey"]);
             }
             let (ok, _, err) = runcast(&args);
             assert!(ok, "{mode} {strategy}: {err}");
@@ -493,6 +495,8 @@ fn values_out_of_range_are_clear_errors() {
         fails_cleanly(&a, needle);
     };
     r(&["--background", "nan,0,0"], "--background");
+    r(&["--zoom", "1e300"], "1e300 is not a finite number");
+    r(&["--mode", "average", "--tf", "grey"], "leave out --tf");
     r(
         &["--mode-params", r#"{"mode":"mip","attenuatd":true}"#],
         "attenuatd",

@@ -24,7 +24,7 @@ pub struct Camera {
     pub elevation: f32,
     /// 1 fits the volume's bounding sphere in the image; larger magnifies.
     pub zoom: f32,
-    /// Vertical field of view in degrees (perspective only).
+    /// Field of view across the image's shorter side, in degrees (perspective only).
     pub fov: f32,
     pub up: [f32; 3],
     pub width: u32,
@@ -121,7 +121,16 @@ impl Camera {
         self.validate()?;
         let ext = Vec3::from(extent);
         let centre = ext * 0.5;
-        let radius = (ext.length() * 0.5).max(1e-3);
+        // The bounding sphere, in f64 so that a huge spacing does not overflow its square,
+        // and only kept off zero: a volume a micrometre across fills the image as one a metre
+        // across does.
+        let radius = (extent
+            .iter()
+            .map(|&e| e as f64 * e as f64)
+            .sum::<f64>()
+            .sqrt()
+            * 0.5)
+            .clamp(f32::MIN_POSITIVE as f64, f32::MAX as f64) as f32;
         let u = direction(self.up).unwrap_or(Vec3::Z);
         // Front reference: -y made perpendicular to up (or -x if up is along y).
         let mut f0 = Vec3::NEG_Y - u * u.dot(Vec3::NEG_Y);
@@ -139,13 +148,20 @@ impl Camera {
         let right = forward.cross(u).normalize();
         let up = right.cross(forward);
         let aspect = self.width as f32 / self.height as f32;
-        let (eye, half_h) = match self.projection {
+        // `half` is the image's shorter half-side: at zoom 1 the sphere fits it, in a portrait
+        // image as in a landscape one (the field of view is the shorter side's).
+        let (eye, half) = match self.projection {
             Projection::Orthographic => (centre + to_eye * (radius * 2.0), radius / self.zoom),
             Projection::Perspective => {
                 let t = (self.fov.to_radians() * 0.5).tan();
                 let dist = radius / (self.fov.to_radians() * 0.5).sin();
                 (centre + to_eye * dist, t / self.zoom)
             }
+        };
+        let (half_w, half_h) = if aspect >= 1.0 {
+            (half * aspect, half)
+        } else {
+            (half, half / aspect)
         };
         Ok(View {
             width: self.width,
@@ -155,7 +171,7 @@ impl Camera {
             forward,
             right,
             up,
-            half_w: half_h * aspect,
+            half_w,
             half_h,
         })
     }
@@ -194,6 +210,46 @@ impl View {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// At zoom 1 the bounding sphere fits the image's shorter side, portrait or landscape,
+    /// orthographic or perspective, and volumes of any size fill the image alike.
+    #[test]
+    fn the_volume_fits_the_shorter_side() {
+        let extent = [3.0, 4.0, 12.0];
+        let radius = 6.5;
+        for projection in [Projection::Orthographic, Projection::Perspective] {
+            for (w, h) in [(400, 100), (100, 400), (200, 200)] {
+                let cam = Camera {
+                    width: w,
+                    height: h,
+                    projection,
+                    ..Default::default()
+                };
+                let v = cam.view(extent).unwrap();
+                let short = v.half_w.min(v.half_h);
+                assert!((v.half_w / v.half_h - w as f32 / h as f32).abs() < 1e-5);
+                match projection {
+                    Projection::Orthographic => assert!((short - radius).abs() < 1e-4),
+                    Projection::Perspective => {
+                        let dist = (v.eye - Vec3::from(extent) * 0.5).length();
+                        // The sphere's tangent from the eye at the shorter side's edge.
+                        assert!(
+                            (short - (radius / (dist * dist - radius * radius).sqrt())).abs()
+                                < 1e-4
+                        );
+                    }
+                }
+                // The same volume a millionth the size: the same view, scaled.
+                let tiny = cam.view(extent.map(|e| e * 1e-6)).unwrap();
+                assert!(((tiny.eye - v.eye * 1e-6).length()) < 1e-9);
+                let scale = match projection {
+                    Projection::Orthographic => 1e-6,
+                    Projection::Perspective => 1.0,
+                };
+                assert!((tiny.half_w / (v.half_w * scale) - 1.0).abs() < 1e-4);
+            }
+        }
+    }
 
     #[test]
     fn directions_of_any_finite_size() {

@@ -134,8 +134,20 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         name.to_string_lossy(),
         std::process::id()
     ));
+    // A file written over keeps its permissions (a private image stays private), and a
+    // read-only one is not replaced.
+    let existing = std::fs::metadata(path).ok().map(|m| m.permissions());
+    if existing.as_ref().is_some_and(|p| p.readonly()) {
+        return Err(Error::Invalid(format!(
+            "{} is read-only: not written over",
+            path.display()
+        )));
+    }
     let res = (|| {
         let mut f = std::fs::File::create(&tmp)?;
+        if let Some(p) = existing {
+            f.set_permissions(p)?;
+        }
         f.write_all(bytes)?;
         f.sync_all()?;
         std::fs::rename(&tmp, path)
@@ -173,6 +185,28 @@ fn link_target(path: &Path) -> Result<std::path::PathBuf> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// An image written over keeps the file's permissions; a read-only file is left alone.
+    /// (Root may write over read-only files, so only the permissions are checked there.)
+    #[cfg(unix)]
+    #[test]
+    fn files_written_over_keep_their_permissions() {
+        use std::os::unix::fs::PermissionsExt;
+        let d = tempfile::tempdir().unwrap();
+        let file = d.path().join("private.png");
+        std::fs::write(&file, b"old").unwrap();
+        std::fs::set_permissions(&file, std::fs::Permissions::from_mode(0o600)).unwrap();
+        write_atomic(&file, b"new").unwrap();
+        let mode = std::fs::metadata(&file).unwrap().permissions().mode() & 0o777;
+        assert_eq!(
+            (mode, std::fs::read(&file).unwrap()),
+            (0o600, b"new".to_vec())
+        );
+        std::fs::set_permissions(&file, std::fs::Permissions::from_mode(0o444)).unwrap();
+        let e = write_atomic(&file, b"newer").unwrap_err();
+        assert!(e.to_string().contains("read-only"), "{e}");
+        assert_eq!(std::fs::read(&file).unwrap(), b"new");
+    }
 
     #[cfg(unix)]
     #[test]

@@ -53,7 +53,14 @@ impl<'a> Sampler<'a> {
         // The longest ray, along the diagonal, at this step: a header's slip of units (a
         // spacing of 1e-6 beside 1) would make it millions of samples and a render that never
         // ends.
-        let diagonal = vol.extent().iter().map(|e| e * e).sum::<f32>().sqrt();
+        // In f64: the square of a huge extent overflows f32.
+        let diagonal = vol
+            .extent()
+            .iter()
+            .map(|&e| e as f64 * e as f64)
+            .sum::<f64>()
+            .sqrt()
+            .min(f32::MAX as f64) as f32;
         if diagonal / step > MAX_RAY_SAMPLES {
             // A larger step helps only if one within the step's range is enough.
             let fix = if diagonal / (min_sp * 64.0) <= MAX_RAY_SAMPLES {
@@ -115,7 +122,9 @@ impl<'a> Sampler<'a> {
             let d = ray.dir[a];
             let (lo, hi) = (0.0, self.box_max[a]);
             if d.abs() < 1e-12 {
-                if o < lo - 1e-4 || o > hi + 1e-4 {
+                // A ten-thousandth of a voxel: in scale with volumes of any size.
+                let tol = 1e-4 * self.spacing[a];
+                if o < lo - tol || o > hi + tol {
                     return Span::default();
                 }
             } else {

@@ -33,13 +33,40 @@ pub struct TransferFunction {
     #[serde(default)]
     pub units: Units,
     /// `[value, opacity]`, opacity in 0..1.
+    #[serde(deserialize_with = "points::<_, 2>")]
     pub opacity: Vec<[f64; 2]>,
     /// `[value, r, g, b]`, components in 0..1. Empty means white.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "points::<_, 4>")]
     pub color: Vec<[f64; 4]>,
     /// Shading coefficients suggested by the preset.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shading: Option<Lighting>,
+}
+
+/// Control points of `N` numbers each, read as lists so that a point of the wrong length is
+/// named as such (a fixed-size array with one number too many reads as "trailing characters").
+fn points<'de, D: serde::Deserializer<'de>, const N: usize>(
+    d: D,
+) -> std::result::Result<Vec<[f64; N]>, D::Error> {
+    let what = if N == 2 {
+        "[value, opacity]"
+    } else {
+        "[value, r, g, b]"
+    };
+    let lists: Vec<Vec<f64>> = serde::Deserialize::deserialize(d)?;
+    lists
+        .into_iter()
+        .enumerate()
+        .map(|(i, p)| {
+            <[f64; N]>::try_from(p.as_slice()).map_err(|_| {
+                serde::de::Error::custom(format!(
+                    "point {} has {} numbers: a point is {what}",
+                    i + 1,
+                    p.len()
+                ))
+            })
+        })
+        .collect()
 }
 
 impl TransferFunction {

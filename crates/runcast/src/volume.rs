@@ -203,6 +203,9 @@ pub struct Volume {
     pub metadata: Vec<(String, String)>,
     /// True where the reader knows the values are Hounsfield units.
     pub hounsfield: bool,
+    /// True where the format stores scaled real-world values (NIfTI): a CT there is in HU,
+    /// never in unsigned CT numbers, whatever its range.
+    pub real_world: bool,
     /// The files it was read from: the file or folder named, and the data files or slices
     /// that names. An output must not be written over any of them.
     sources: Vec<std::path::PathBuf>,
@@ -321,6 +324,7 @@ impl Volume {
             domain,
             metadata: Vec::new(),
             hounsfield: false,
+            real_world: false,
             sources: Vec::new(),
             blocks: std::sync::OnceLock::new(),
         })
@@ -385,7 +389,11 @@ impl Volume {
     /// Offset to add to Hounsfield units to get this volume's values: 0 for volumes in HU,
     /// 1024 for unsigned CT numbers (the usual stored form, as in the UNC/Stanford head).
     pub fn hu_offset(&self) -> f64 {
-        if self.hounsfield || self.range.0 < 0.0 || self.scalar_type() == ScalarType::F32 {
+        if self.hounsfield
+            || self.real_world
+            || self.range.0 < 0.0
+            || self.scalar_type() == ScalarType::F32
+        {
             0.0
         } else {
             1024.0

@@ -470,12 +470,15 @@ fn random_token() -> Result<String> {
     Ok(b.iter().map(|x| format!("{x:02x}")).collect())
 }
 
-/// In HU, or unsigned CT numbers spanning more than 8 bits and not marked as MR.
+/// In HU, or values spanning more than 8 bits and not marked as MR: unsigned CT numbers, or
+/// HU with air in them where the format stores real-world values (an MRI in NIfTI has no
+/// modality to tell it apart, and no values far below zero).
 fn looks_like_ct(vol: &Volume) -> bool {
     vol.hounsfield
         || (!is_mr(vol)
             && vol.scalar_type() != runcast::ScalarType::U8
-            && vol.value_range().1 > 1500.0)
+            && vol.value_range().1 > 1500.0
+            && (!vol.real_world || vol.value_range().0 < -500.0))
 }
 
 fn is_mr(vol: &Volume) -> bool {
@@ -1003,5 +1006,18 @@ mod tests {
         let mr = ct.clone().with_metadata("modality", "MET_MOD_MR");
         assert_eq!(name(&mr, "t1.mha"), "mr-default");
         assert!(!looks_like_ct(&mr));
+        // Real-world values (NIfTI) with no air far below zero: not a CT, and no offset.
+        let mut nifti = ct.clone();
+        nifti.real_world = true;
+        assert!(!looks_like_ct(&nifti));
+        assert_eq!(nifti.hu_offset(), 0.0);
+        let mut hu = Volume::new(
+            [2, 1, 1],
+            [1.0; 3],
+            runcast::volume::Scalars::I16(vec![-1000, 2000]),
+        )
+        .unwrap();
+        hu.real_world = true;
+        assert!(looks_like_ct(&hu));
     }
 }

@@ -87,8 +87,10 @@ impl Default for ViewSettings {
             specular: l.specular,
             shininess: l.shininess,
             light: None,
-            // The paper's working threshold; `runcast bench` measures at least 50 dB PSNR
-            // against lossless runs for it on the shared 8- and 16-bit volumes.
+            // The paper's working threshold. Against lossless runs `runcast bench` measures
+            // 71-73 dB PSNR for it on the 16-bit CT head, 54 dB on the 8-bit bonsai and neghip
+            // under semi-transparent TFs, and 32-36 dB under their opaque ones, where a
+            // surface shows every step of the error.
             error_threshold: 5,
             encoder: Encoder::Greedy,
             smoothing: Smoothing::None,

@@ -638,6 +638,59 @@ impl<R: Read + std::io::Seek> Scan<R> {
     }
 }
 
+/// Gives the images of an oriented series that lack a usable ImagePositionPatient (a
+/// damaged tag) a position along the slice normal, fitted to the InstanceNumbers of the
+/// images that have one, so that one bad tag does not cost the whole series its geometry.
+/// Says what it did; does nothing where the fit has too little to go on.
+fn place_unpositioned(slices: &mut [Slice]) -> Option<String> {
+    let missing = slices.iter().filter(|s| s.position.is_none()).count();
+    let iop = slices.iter().find_map(|s| s.orientation)?;
+    if missing == 0
+        || slices.iter().any(|s| s.instance.is_none())
+        || slices.iter().any(|s| {
+            s.orientation
+                .is_some_and(|o| o.iter().zip(&iop).any(|(a, b)| (a - b).abs() > 1e-3))
+        })
+    {
+        return None;
+    }
+    let normal = cross([iop[0], iop[1], iop[2]], [iop[3], iop[4], iop[5]]);
+    let len = dot(normal, normal).sqrt();
+    if !(len > 0.5) {
+        return None;
+    }
+    let normal = normal.map(|x| x / len);
+    // Least squares of the distance along the normal against the instance number.
+    let known: Vec<(f64, f64)> = slices
+        .iter()
+        .filter_map(|s| Some((s.instance? as f64, dot(s.position?, normal))))
+        .collect();
+    let n = known.len() as f64;
+    let (mx, my) = known
+        .iter()
+        .fold((0.0, 0.0), |(a, b), &(x, y)| (a + x / n, b + y / n));
+    let sxx: f64 = known.iter().map(|&(x, _)| (x - mx) * (x - mx)).sum();
+    let sxy: f64 = known.iter().map(|&(x, y)| (x - mx) * (y - my)).sum();
+    if known.len() < 2 || !(sxx > 0.0) {
+        return None;
+    }
+    let slope = sxy / sxx;
+    let anchor = slices.iter().find_map(|s| s.position)?;
+    let base = dot(anchor, normal);
+    for s in slices.iter_mut().filter(|s| s.position.is_none()) {
+        let along = my + slope * (s.instance? as f64 - mx);
+        s.position = Some(std::array::from_fn(|k| {
+            anchor[k] + normal[k] * (along - base)
+        }));
+        s.orientation = Some(iop);
+    }
+    Some(format!(
+        "{missing} of {} images have no usable ImagePositionPatient: placed along the slice \
+         normal by their InstanceNumber, fitted to the others' positions",
+        slices.len()
+    ))
+}
+
 fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
     [
         a[1] * b[2] - a[2] * b[1],
@@ -700,6 +753,9 @@ fn build(
 
     let mut warnings: Vec<String> = broken.into_iter().collect();
     let mut notes: Vec<(String, String)> = Vec::new();
+    if let Some(w) = place_unpositioned(&mut slices) {
+        warnings.push(w);
+    }
     // Directions of the index axes (LPS), when the series has them.
     let mut axes = None;
     let geometry = first.orientation.filter(|_| {
@@ -1358,6 +1414,30 @@ pub(crate) mod tests {
         write_slice(&d.join("1.dcm"), &s);
         let e = read_dicom(&d, None, 1000).unwrap_err().to_string();
         assert!(e.contains("truncated") || e.contains("pixel data"), "{e}");
+
+        // One image of four without a position: placed by its instance number among the
+        // others, whose gaps (7 mm) give the spacing.
+        let d = dir("onepos");
+        for i in 0..4 {
+            let mut s = spec("1.9.1", 7.0 * i as f64, i + 1, 10 * i as i16);
+            if i == 2 {
+                s.pos = None;
+            }
+            write_slice(&d.join(format!("{}.dcm", 3 - i)), &s);
+        }
+        let v = read_dicom(&d, None, 1000).unwrap();
+        assert!(
+            meta(&v, "warning").unwrap().contains("1 of 4 images"),
+            "{v:?}"
+        );
+        assert!((v.spacing()[2] - 7.0).abs() < 1e-4, "{v:?}");
+        let Scalars::I16(s) = v.scalars() else {
+            panic!()
+        };
+        assert_eq!(
+            [s[0], s[6], s[12], s[18]],
+            [-1024, 10 - 1024, 20 - 1024, 30 - 1024]
+        );
 
         // No positions: instance order, with a warning.
         let d = dir("nopos");

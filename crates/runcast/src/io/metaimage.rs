@@ -67,9 +67,12 @@ fn read(path: &Path, max_voxels: u64) -> Result<Volume> {
             "MetaImage ObjectType '{t}' (only Image)"
         )));
     }
+    // A key missing may have been written after ElementDataFile, where the header ends.
+    const LAST: &str = "(a MetaImage header ends at its ElementDataFile line: keys after it \
+                        are not read)";
     let ndims = h
         .ndims
-        .ok_or_else(|| Error::format("header has no NDims"))?;
+        .ok_or_else(|| Error::format(format!("header has no NDims {LAST}")))?;
     if !(2..=3).contains(&ndims) {
         return Err(Error::Unsupported(format!(
             "MetaImage NDims = {ndims} (2 or 3 only)"
@@ -77,8 +80,13 @@ fn read(path: &Path, max_voxels: u64) -> Result<Volume> {
     }
     if h.dims.len() != ndims {
         return Err(Error::format(format!(
-            "DimSize has {} values, NDims is {ndims}",
-            h.dims.len()
+            "DimSize has {} values, NDims is {ndims}{}",
+            h.dims.len(),
+            if h.dims.is_empty() {
+                format!(" {LAST}")
+            } else {
+                String::new()
+            }
         )));
     }
     let dims = [h.dims[0], h.dims[1], if ndims == 3 { h.dims[2] } else { 1 }];

@@ -253,7 +253,11 @@ pub(crate) fn read_prefix(path: &Path, max_bytes: u64) -> Result<Vec<u8>> {
 
 /// The last `n` bytes of a file.
 pub(crate) fn read_tail(path: &Path, n: u64) -> Result<Vec<u8>> {
-    read_from(path, std::io::SeekFrom::End(-(n.min(i64::MAX as u64) as i64)), n)
+    read_from(
+        path,
+        std::io::SeekFrom::End(-(n.min(i64::MAX as u64) as i64)),
+        n,
+    )
 }
 
 /// Reads `n` bytes of a file from `offset` on (fewer where the file ends first).

@@ -232,6 +232,7 @@ fn read_from<R: Read>(mut src: R, max_voxels: u64, gzipped: bool) -> Result<Volu
         )),
     }
     let mut vol = Volume::new(dims, spacing, scalars)?;
+    vol.real_world = true;
     vol = vol.with_metadata("datatype", format!("{ty:?}").to_lowercase());
     if let Some(s) = scaling {
         vol = vol.with_metadata("scaling", s);
@@ -246,7 +247,7 @@ fn read_from<R: Read>(mut src: R, max_voxels: u64, gzipped: bool) -> Result<Volu
         vol = vol.with_metadata(
             "warning",
             format!(
-                "gzip checksum not checked: the series runs on for over {} MiB past its \
+                "gzip checksum not checked: the file runs on for over {} MiB past its \
                  first volume",
                 GZIP_TAIL_BYTES >> 20
             ),

@@ -291,6 +291,14 @@ fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume>
     }
     if let Some(dirs) = &h.directions {
         vol = vol.with_metadata("space directions", format!("{dirs:?}"));
+        if h.spacings.is_some() {
+            // The format allows one or the other.
+            vol = vol.with_metadata(
+                "warning",
+                "both 'spacings' and 'space directions' are given: the directions' lengths are \
+                 the spacing",
+            );
+        }
     }
     if let Some(o) = &h.origin {
         vol = vol.with_metadata("origin", o.clone());
@@ -395,7 +403,13 @@ fn parse_header(lines: &[String]) -> Result<Header> {
                 }
             }
             "encoding" => h.encoding = value.to_ascii_lowercase(),
-            "data file" | "datafile" => h.data_file = Some(value.to_string()),
+            "data file" | "datafile" => {
+                h.data_file = Some(value.to_string());
+                // The header's lines after `data file: LIST` name the data files.
+                if value.starts_with("LIST") {
+                    break;
+                }
+            }
             "byte skip" | "byteskip" => {
                 h.byte_skip = value
                     .parse()
