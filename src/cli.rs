@@ -673,7 +673,7 @@ pub fn info(a: InfoArgs) -> Result<()> {
     let _ = writeln!(o, "type:     {}", v.scalar_type().name());
     let _ = writeln!(o, "spacing:  {} {} {}", s[0], s[1], s[2]);
     let _ = writeln!(o, "extent:   {:?}", v.extent());
-    let _ = writeln!(o, "range:    {lo} .. {hi}");
+    let _ = writeln!(o, "range:    {} .. {}", short(lo), short(hi));
     let d = v.domain();
     let _ = writeln!(
         o,
@@ -706,15 +706,21 @@ pub fn info(a: InfoArgs) -> Result<()> {
         o,
         "histogram ({} bins over {} .. {}):",
         h.counts.len(),
-        h.data_min,
-        h.data_max
+        short(h.data_min),
+        short(h.data_max)
     );
     let w = (h.data_max - h.data_min) / h.counts.len() as f64;
+    // As many decimals as tell neighbouring bins apart (none for integer data's bins).
+    let decimals = if w > 0.0 && w.is_finite() {
+        (-w.log10()).ceil().clamp(0.0, 12.0) as usize
+    } else {
+        1
+    };
     for (i, c) in h.counts.iter().enumerate() {
         let bar = ((*c as f64 / max as f64) * 40.0).round() as usize;
         let _ = writeln!(
             o,
-            "  {:>10.1} {:>6.2}% {}",
+            "  {:>10.decimals$} {:>6.2}% {}",
             h.data_min + i as f64 * w,
             100.0 * *c as f64 / total as f64,
             "#".repeat(bar)
@@ -725,6 +731,15 @@ pub fn info(a: InfoArgs) -> Result<()> {
     std::io::Write::write_all(&mut out, o.as_bytes())
         .and_then(|()| std::io::Write::flush(&mut out))
         .context("writing the volume's description")
+}
+
+/// A value for people: integers as they are, others to seven significant digits (an f32's).
+fn short(x: f64) -> String {
+    if x.fract() == 0.0 && x.abs() < 1e15 {
+        format!("{x}")
+    } else {
+        format!("{}", format!("{x:.6e}").parse::<f64>().unwrap_or(x))
+    }
 }
 
 pub fn render(a: RenderArgs) -> Result<()> {
