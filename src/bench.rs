@@ -236,9 +236,9 @@ pub fn run(a: BenchArgs) -> Result<()> {
     let camera = CameraArgs {
         size: a.size.clone(),
         camera: a.camera.clone(),
-        azimuth: 0.0,
-        elevation: 0.0,
-        zoom: 1.0,
+        azimuth: None,
+        elevation: None,
+        zoom: None,
         perspective: None,
         up: None,
     }

@@ -143,18 +143,18 @@ pub struct CameraArgs {
     /// file's size, when not given.
     #[arg(long)]
     pub size: Option<String>,
-    /// Camera JSON file (overrides the camera flags below, except --size when given).
+    /// Camera JSON file; the camera flags below that are given replace its fields.
     #[arg(long)]
     pub camera: Option<PathBuf>,
-    /// Degrees around the up axis.
-    #[arg(value_parser = finite_f32, long, default_value_t = 0.0, allow_negative_numbers = true)]
-    pub azimuth: f32,
-    /// Degrees above the horizontal plane, -89..89 (clamped).
-    #[arg(value_parser = finite_f32, long, default_value_t = 0.0, allow_negative_numbers = true)]
-    pub elevation: f32,
-    /// Magnification, 0.001..1000 (1 fits the volume's bounding sphere).
-    #[arg(value_parser = finite_f32, long, default_value_t = 1.0, allow_negative_numbers = true)]
-    pub zoom: f32,
+    /// Degrees around the up axis (default 0).
+    #[arg(value_parser = finite_f32, long, allow_negative_numbers = true)]
+    pub azimuth: Option<f32>,
+    /// Degrees above the horizontal plane, -89..89 (clamped; default 0).
+    #[arg(value_parser = finite_f32, long, allow_negative_numbers = true)]
+    pub elevation: Option<f32>,
+    /// Magnification, 0.001..1000 (default 1, which fits the volume's bounding sphere).
+    #[arg(value_parser = finite_f32, long, allow_negative_numbers = true)]
+    pub zoom: Option<f32>,
     /// Perspective projection with this field of view across the image's shorter side,
     /// 0.5..170 degrees.
     #[arg(value_parser = finite_f32, long, allow_negative_numbers = true)]
@@ -164,7 +164,6 @@ pub struct CameraArgs {
     pub up: Option<Vec<f32>>,
 }
 
-/// Checks that a comma-separated flag has exactly three values.
 /// A number option's value: finite and within f32's range, so that a value too large for it
 /// is refused as written instead of becoming infinity in a later message.
 pub fn finite_f32(s: &str) -> std::result::Result<f32, String> {
@@ -176,6 +175,7 @@ pub fn finite_f32(s: &str) -> std::result::Result<f32, String> {
     }
 }
 
+/// Checks that a comma-separated flag has exactly three values.
 pub fn three<T>(flag: &str, v: Option<&[T]>) -> Result<()> {
     match v {
         Some(v) if v.len() != 3 => {
@@ -286,35 +286,31 @@ impl CameraArgs {
         let size = self.size.as_deref().map(parse_size).transpose()?;
         let (width, height) = size.unwrap_or((512, 512));
         three("--up", self.up.as_deref())?;
-        let cam = match &self.camera {
+        let mut cam = match &self.camera {
             Some(p) => {
                 let s = runcast::io::read_text(p, SMALL_FILE)
                     .with_context(|| format!("reading camera {}", p.display()))?;
-                let mut c: Camera =
-                    serde_json::from_str(&s).with_context(|| format!("camera {}", p.display()))?;
-                if let Some((w, h)) = size {
-                    (c.width, c.height) = (w, h);
-                }
-                c
+                serde_json::from_str(&s).with_context(|| format!("camera {}", p.display()))?
             }
             None => Camera {
-                projection: if self.perspective.is_some() {
-                    Projection::Perspective
-                } else {
-                    Projection::Orthographic
-                },
-                azimuth: self.azimuth,
-                elevation: self.elevation,
-                zoom: self.zoom,
-                fov: self.perspective.unwrap_or(30.0),
-                up: self
-                    .up
-                    .as_ref()
-                    .map_or([0.0, 0.0, 1.0], |u| [u[0], u[1], u[2]]),
                 width,
                 height,
+                ..Camera::default()
             },
         };
+        // The flags given, over the file's fields or the defaults.
+        if let Some((w, h)) = size {
+            (cam.width, cam.height) = (w, h);
+        }
+        if let Some(fov) = self.perspective {
+            (cam.projection, cam.fov) = (Projection::Perspective, fov);
+        }
+        cam.azimuth = self.azimuth.unwrap_or(cam.azimuth);
+        cam.elevation = self.elevation.unwrap_or(cam.elevation);
+        cam.zoom = self.zoom.unwrap_or(cam.zoom);
+        if let Some(u) = &self.up {
+            cam.up = [u[0], u[1], u[2]];
+        }
         cam.validate()?;
         Ok(cam)
     }

@@ -48,6 +48,26 @@ fn renders_the_phantom() {
     assert_eq!(&bytes[1..4], b"PNG");
 }
 
+/// Camera flags given beside a camera file replace its fields: the file's zoom with the
+/// flag's azimuth is the image of both as flags.
+#[test]
+fn camera_flags_replace_the_camera_files_fields() {
+    let cam = tmp("cam.json");
+    std::fs::write(&cam, r#"{"azimuth": 30, "zoom": 2}"#).unwrap();
+    let png = |extra: &[&str]| {
+        let out = tmp("cam.png");
+        let mut args = vec!["render", "phantom:shepp-logan:32", "--size", "40x24"];
+        args.extend(extra);
+        args.extend(["-o", out.to_str().unwrap()]);
+        let (ok, _, err) = runcast(&args);
+        assert!(ok, "{err}");
+        std::fs::read(&out).unwrap()
+    };
+    let file = png(&["--camera", cam.to_str().unwrap(), "--azimuth", "90"]);
+    assert_eq!(file, png(&["--zoom", "2", "--azimuth", "90"]));
+    assert_ne!(file, png(&["--camera", cam.to_str().unwrap()]));
+}
+
 /// Every mode samples the volume by default, or renders from a lossless run image with
 /// `--strategy exact`: the same samples, so the same picture.
 #[test]
