@@ -785,10 +785,20 @@ async fn page(app: Arc<App>, socket: WebSocket, slot: Arc<Slot>) {
     let ping_w = ping_out.clone();
     // Ends when the page goes, or when one message has not gone out in `silent_after`: the
     // page stopped reading, and the reader below closes it.
+    let outbox = Arc::new(session::Outbox::default());
+    let out_w = outbox.clone();
     let mut writer = tokio::spawn(async move {
         while let Some(m) = rx.recv().await {
             let ping = matches!(m, Message::Ping(_));
-            match tokio::time::timeout(silent_after, sink.send(m)).await {
+            let frame = match &m {
+                Message::Binary(b) => b.len(),
+                _ => 0,
+            };
+            let sent = tokio::time::timeout(silent_after, sink.send(m)).await;
+            if frame > 0 {
+                out_w.written(frame);
+            }
+            match sent {
                 Ok(Ok(())) if ping => {
                     let ms = opened.elapsed().as_millis().min(NO_PING as u128 - 1) as u64;
                     let _ =
@@ -836,6 +846,7 @@ async fn page(app: Arc<App>, socket: WebSocket, slot: Arc<Slot>) {
         cache_use,
         out: tx.clone(),
         hold: slot,
+        outbox,
     };
     let mb = match session::start(init) {
         Ok(mb) => mb,

@@ -93,6 +93,53 @@ pub struct SessionInit {
     /// build have ended: a build goes on after its page closes, and it counts against the
     /// page limit and the memory shared out until it does.
     pub hold: Arc<dyn std::any::Any + Send + Sync>,
+    /// The bytes of frames queued for the page's socket.
+    pub outbox: Arc<Outbox>,
+}
+
+/// The bytes of frames queued for a page's socket and not yet written. The queue holds a
+/// number of messages; frames of a large image are megabytes each, so the worker also waits
+/// while their bytes pass [`Outbox::BUDGET`]: a page that reads slowly holds a couple of
+/// frames, not sixteen messages of them.
+#[derive(Default)]
+pub struct Outbox {
+    bytes: Mutex<usize>,
+    drained: Condvar,
+}
+
+impl Outbox {
+    /// Two frames of the largest image (2048², RGBA) and some.
+    pub const BUDGET: usize = 40 << 20;
+
+    /// Waits until `n` more bytes fit, or nothing is queued (a frame larger than the budget
+    /// goes alone); false if `gone()` says the socket closed meanwhile.
+    pub fn reserve(&self, n: usize, gone: impl Fn() -> bool) -> bool {
+        let mut b = self.bytes.lock().unwrap_or_else(|e| e.into_inner());
+        while *b > 0 && b.saturating_add(n) > Self::BUDGET {
+            if gone() {
+                return false;
+            }
+            b = self
+                .drained
+                .wait_timeout(b, Duration::from_millis(50))
+                .unwrap_or_else(|e| e.into_inner())
+                .0;
+        }
+        *b += n;
+        true
+    }
+
+    /// `n` bytes have left the queue (written, or dropped with the socket).
+    pub fn written(&self, n: usize) {
+        let mut b = self.bytes.lock().unwrap_or_else(|e| e.into_inner());
+        *b = b.saturating_sub(n);
+        self.drained.notify_all();
+    }
+
+    /// Bytes queued now.
+    pub fn queued(&self) -> usize {
+        *self.bytes.lock().unwrap_or_else(|e| e.into_inner())
+    }
 }
 
 /// Starts a page's worker thread; it ends when the mailbox is closed or the page goes away.
@@ -123,6 +170,7 @@ struct Worker {
     cache_use: Arc<std::sync::atomic::AtomicUsize>,
     cache_room: runcast::runimage::MemoryRoom,
     hold: Arc<dyn std::any::Any + Send + Sync>,
+    outbox: Arc<Outbox>,
     tf: TransferFunction,
     tf2: TransferFunction,
     settings: ViewSettings,
@@ -156,6 +204,7 @@ impl Worker {
             cache_use: i.cache_use,
             cache_room: i.cache_room,
             hold: i.hold,
+            outbox: i.outbox,
             tf: i.tf,
             tf2: i.tf2,
             settings: i.settings,
@@ -209,6 +258,9 @@ impl Worker {
             if let Some((v, s)) = taken.settings {
                 self.settings = s;
                 self.version = self.version.max(v);
+                // The page may have cleared its canvas (a size changed and changed back
+                // between two frames): the next frame is whole, not a rectangle over it.
+                self.shown_rgba = None;
             }
             if let Some((v, c, interactive)) = taken.camera {
                 self.camera = c;
@@ -373,9 +425,9 @@ impl Worker {
                 }));
                 let res = match res {
                     Ok(Ok(mut s)) => {
-                        if s.build_ms == 0.0 {
-                            s.build_ms = t.elapsed().as_secs_f64() * 1e3;
-                        }
+                        // Until the view is ready: the run image and what its first frame
+                        // needs (the exact cache), as the page waits for both.
+                        s.build_ms = t.elapsed().as_secs_f64() * 1e3;
                         Ok(s)
                     }
                     Ok(Err(e)) => Err(e),
@@ -512,9 +564,17 @@ impl Worker {
         let n_bytes = e.bytes.len();
         self.shown = Some((self.version, !is_preview));
         self.shown_rgba = e.keep;
-        self.out
+        if !self.outbox.reserve(n_bytes, || self.out.is_closed()) {
+            return Err(());
+        }
+        if self
+            .out
             .blocking_send(Message::Binary(e.bytes.into()))
-            .map_err(|_| ())?;
+            .is_err()
+        {
+            self.outbox.written(n_bytes);
+            return Err(());
+        }
         let server_ms = self.taken_at.elapsed().as_secs_f64() * 1e3;
         if let Some(o) = stats.as_object_mut() {
             o.insert("type".into(), "frame".into());
@@ -700,6 +760,7 @@ mod tests {
             max_cache_bytes: Arc::new(|| 1 << 30),
             cache_use: Default::default(),
             cache_room: crate::source::unshared(),
+            outbox: Default::default(),
             out,
             hold: Arc::new(()),
         })
@@ -722,6 +783,37 @@ mod tests {
         }
         assert!(frames >= 2, "{frames} frames");
         mb.close();
+    }
+
+    /// Frames past the outbox's budget wait for the socket to take the ones before them; a
+    /// frame larger than the budget goes alone; a socket that closes ends the wait.
+    #[test]
+    fn the_outbox_holds_frames_within_its_budget() {
+        let ob = Arc::new(Outbox::default());
+        let big = Outbox::BUDGET / 2 + 1;
+        assert!(ob.reserve(big, || false));
+        let (ob2, done) = (ob.clone(), Arc::new(AtomicUsize::new(0)));
+        let d2 = done.clone();
+        let second = std::thread::spawn(move || {
+            let ok = ob2.reserve(big, || false);
+            d2.store(1, Ordering::SeqCst);
+            ok
+        });
+        std::thread::sleep(Duration::from_millis(100));
+        assert_eq!(
+            done.load(Ordering::SeqCst),
+            0,
+            "the second frame did not wait"
+        );
+        ob.written(big);
+        assert!(second.join().unwrap());
+        assert_eq!(ob.queued(), big);
+        ob.written(big);
+        assert!(
+            ob.reserve(Outbox::BUDGET * 3, || false),
+            "a huge frame goes alone"
+        );
+        assert!(!ob.reserve(1, || true), "a closed socket ends the wait");
     }
 
     #[test]

@@ -67,14 +67,17 @@ pub struct BuildStats {
 }
 
 /// Why a view is decoded rather than drawn from the exact cache.
-const OVER_LIMIT: &str = "the exact cache of this view would pass the page's memory limit: \
-                          decoding every sample instead (slower; a smaller image or zoom brings \
-                          it back)";
+const OVER_LIMIT: &str = "the exact cache of this view would pass the memory this page may use \
+                          (its share of the server's cache memory among the pages open): \
+                          decoding every sample instead (slower; a smaller image or zoom, or \
+                          fewer pages open, brings it back)";
 
 /// Why a view is sampled from the volume every frame.
-const RUNS_OVER_LIMIT: &str = "the run image of this view would pass the page's memory limit: \
-                               sampling the volume for every frame instead (slow; a smaller \
-                               image or zoom, or runcast view --max-cache-mib, brings it back)";
+const RUNS_OVER_LIMIT: &str = "the run image of this view would pass the memory this page may \
+                               use (its share of the server's cache memory among the pages \
+                               open, at most runcast view --max-cache-mib): sampling the volume \
+                               for every frame instead (slow; a smaller image or zoom, or fewer \
+                               pages open, brings it back)";
 
 /// Why a two-level view walks the runs every frame.
 const STRETCHES_OVER_LIMIT: &str = "the stretches of this view's rays would pass the page's \
@@ -162,6 +165,8 @@ pub struct EngineSource {
     /// A view whose run image would pass the memory limit: sampled from the volume.
     fallback: Option<DirectSource>,
     max_bytes: usize,
+    /// The memory shared with the server's other pages, as the last build was given it.
+    room: MemoryRoom,
     /// The last frame of a mode other than DVR.
     frame: Option<Image>,
 }
@@ -169,6 +174,7 @@ pub struct EngineSource {
 impl EngineSource {
     pub fn new(vol: Arc<Volume>) -> Self {
         EngineSource {
+            room: unshared(),
             vol,
             engine: None,
             fallback: None,
@@ -258,6 +264,7 @@ impl FrameSource for EngineSource {
             samples: runs.stats.samples,
         };
         self.max_bytes = opts.max_bytes;
+        self.room = room.clone();
         let mut mr = ModeRenderer::new(runs);
         mr.engine_mut().attach_volume(self.vol.clone());
         // Its exact cache asks the other pages for room too, before it is built.
@@ -330,9 +337,19 @@ impl FrameSource for EngineSource {
             let need = (runs.stats.samples as u128 * per_sample
                 + (runs.pixel_count() as u128 + 1) * 8)
                 .min(usize::MAX as u128) as usize;
-            if (runs.stats.total_bytes() as usize).saturating_add(need) > self.max_bytes {
+            let total = (runs.stats.total_bytes() as usize)
+                .saturating_add(engine.cache_bytes())
+                .saturating_add(need);
+            if total > self.max_bytes {
                 bail!(
                     "the samples strategy would need {} MiB, over the cache limit",
+                    need >> 20
+                );
+            }
+            if !(self.room)(total as u64) {
+                bail!(
+                    "the samples strategy would need {} MiB, more than the server's other pages \
+                     leave of the cache memory they share",
                     need >> 20
                 );
             }
@@ -524,13 +541,21 @@ mod tests {
         let mut tight = source_within(runs as usize + 1);
         let (got, stats) = tight.render(&tf, &settings(Mode::Dvr)).expect("frame");
         assert_eq!(stats.strategy, Some(Strategy::Decode));
-        assert!(stats.note.is_some_and(|n| n.contains("memory limit")));
+        assert!(
+            stats
+                .note
+                .is_some_and(|n| n.contains("memory this page may use"))
+        );
         assert!(got.max_diff(&want) <= 1.0 / 255.0);
         // Merge and intermix draw their DVR images the same way.
         let mut merge = settings(Mode::Merge { weight: Some(0.5) });
         merge.tf2 = Some(tf.clone());
         let (got, stats) = tight.render(&tf, &merge).expect("merge frame");
-        assert!(stats.note.is_some_and(|n| n.contains("memory limit")));
+        assert!(
+            stats
+                .note
+                .is_some_and(|n| n.contains("memory this page may use"))
+        );
         assert!(got.max_diff(&want) <= 1.0 / 255.0);
     }
 

@@ -206,6 +206,20 @@ async fn rectangle_frames_rebuild_the_full_frames() {
         assert_eq!(canvas, want, "version {v}");
     }
     assert!(rects >= 4, "{rects} rectangle frames");
+    // Settings that change nothing the server sees (a size changed and changed back, which
+    // cleared the page's canvas): the next frame is whole.
+    let mut same = serde_json::to_value(ViewSettings {
+        width: SIDE,
+        height: SIDE,
+        partial_frames: true,
+        ..Default::default()
+    })
+    .unwrap();
+    same["type"] = "settings".into();
+    same["version"] = 7.into();
+    send(&mut a, same).await;
+    let (h, _, _) = full_frame(&mut a, 7).await;
+    assert_eq!(h.kind, KIND_RGBA, "a frame after settings is whole");
     s.stop();
 }
 
