@@ -710,6 +710,10 @@ test('stored state that does not fit this server, or is damaged, gives way to th
   await page.reload();
   await settled(page);
   assert.equal(await page.evaluate(() => window.runcast.settings.width), 2048);
+  // The size menu offers what the server takes, up to its limit (2048 by default).
+  const sizes = await page.evaluate(() => [...document.querySelector('select[name=size]').options].map((o) => Number(o.value)));
+  assert.deepEqual(sizes, [256, 384, 512, 768, 1024, 1536, 2048]);
+  assert.equal(await page.evaluate(() => document.querySelector('select[name=size]').value), '2048');
   await page.selectOption('select[name=size]', '512');
   await settled(page);
   // The server started with another TF than the stored one was made under: the server's wins,

@@ -867,9 +867,20 @@ function hello(h, fresh = false) {
   editor2.setVolume(v, h.histogram);
   if (views) { editor.view = views[0]; editor2.view = views[1]; }
   syncWindow();
-  // Image sizes the server takes.
+  // Image sizes the server takes: the menu's, larger ones up to its limit (--max-size), and
+  // the size it started with.
   const maxSide = h.limits.max_side || 2048;
-  for (const o of [...$('settings').elements.size.options]) if (parseInt(o.value, 10) > maxSide) o.remove();
+  const sizes = $('settings').elements.size;
+  for (const o of [...sizes.options]) if (parseInt(o.value, 10) > maxSide) o.remove();
+  const have = () => [...sizes.options].map((o) => parseInt(o.value, 10));
+  for (const n of [1536, 2048, 3072, 4096, 6144, 8192, h.settings.width]) {
+    if (n <= maxSide && !have().includes(n)) {
+      const o = document.createElement('option');
+      o.textContent = String(n);
+      const after = [...sizes.options].find((x) => parseInt(x.value, 10) > n);
+      sizes.insertBefore(o, after || null);
+    }
+  }
   // A reconnection goes on from what this page shows, not from storage (which another tab
   // may have written since).
   let saved = again

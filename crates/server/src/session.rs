@@ -171,6 +171,8 @@ struct Worker {
     cache_room: runcast::runimage::MemoryRoom,
     hold: Arc<dyn std::any::Any + Send + Sync>,
     outbox: Arc<Outbox>,
+    /// Set when the page has left the view being built, which stops that build.
+    build_stale: Arc<std::sync::atomic::AtomicBool>,
     tf: TransferFunction,
     tf2: TransferFunction,
     settings: ViewSettings,
@@ -205,6 +207,7 @@ impl Worker {
             cache_room: i.cache_room,
             hold: i.hold,
             outbox: i.outbox,
+            build_stale: Default::default(),
             tf: i.tf,
             tf2: i.tf2,
             settings: i.settings,
@@ -275,7 +278,10 @@ impl Worker {
             if let Some((src, res)) = taken.build_done {
                 self.source = Some(src);
                 let key = self.building.take();
+                let stale = self.build_stale.load(std::sync::atomic::Ordering::Relaxed);
                 match res {
+                    // Stopped for a view the page has left: the one it wants is built next.
+                    Err(_) if stale => self.built = None,
                     Ok(stats) => {
                         self.use_cache(stats.bytes);
                         self.built = key;
@@ -345,6 +351,12 @@ impl Worker {
     /// Renders whatever the current state calls for. Errs when the page has gone.
     fn step(&mut self) -> Result<(), ()> {
         let key = self.key();
+        // A build for a view the page has left is of no use: it stops, and the view wanted
+        // is built once it has.
+        if self.building.as_ref().is_some_and(|b| *b != key) {
+            self.build_stale
+                .store(true, std::sync::atomic::Ordering::Relaxed);
+        }
         if self.interactive {
             return self.send_preview();
         }
@@ -375,6 +387,8 @@ impl Worker {
 
     fn spawn_build(&mut self, mut src: Box<dyn FrameSource>, key: BuildKey) {
         self.building = Some(key.clone());
+        let stale = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        self.build_stale = stale.clone();
         // The build frees the old cache before it makes the new one.
         self.use_cache(0);
         // The source's cache is being replaced: nothing is built until this build reports.
@@ -414,7 +428,10 @@ impl Worker {
                 // place and the cores for pages that are still there.
                 let gone = {
                     let mb = mb.clone();
-                    move || mb.0.0.lock().map_or(true, |g| g.closed)
+                    move || {
+                        stale.load(std::sync::atomic::Ordering::Relaxed)
+                            || mb.0.0.lock().map_or(true, |g| g.closed)
+                    }
                 };
                 let res = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
                     let stats = src.rebuild(&key.camera, &opts, &progress, &gone, &room)?;

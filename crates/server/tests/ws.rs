@@ -421,6 +421,53 @@ async fn camera_drag_previews_then_rebuilds() {
     s.stop();
 }
 
+/// A build for a view the page has already left stops: the view the page went back to is
+/// built once, and no build of the abandoned one is reported.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_build_the_page_has_left_stops() {
+    let s = runcast_server::start(config("phantom:shepp-logan:128"))
+        .await
+        .unwrap();
+    let mut ws = connect(&s).await;
+    hello_and_first(&mut ws).await;
+    let settings = |version: u32, side: u32| {
+        let mut m = serde_json::to_value(ViewSettings {
+            width: side,
+            height: side,
+            error_threshold: 0,
+            ..Default::default()
+        })
+        .unwrap();
+        m["type"] = "settings".into();
+        m["version"] = version.into();
+        m
+    };
+    // A large lossless view, long to build: once it is under way, back to the first size.
+    send(&mut ws, settings(1, 2048)).await;
+    loop {
+        match next(&mut ws).await {
+            In::Json(v) if v["type"] == "progress" && v["version"] == 1 => break,
+            In::Json(v) => assert_ne!(v["type"], "error", "{v}"),
+            In::Frame(..) => {}
+        }
+    }
+    send(&mut ws, settings(2, SIDE)).await;
+    let mut built = Vec::new();
+    loop {
+        match next(&mut ws).await {
+            In::Json(v) if v["type"] == "built" => built.push(v["stats"]["samples"].clone()),
+            In::Json(v) => assert_ne!(v["type"], "error", "{v}"),
+            In::Frame(h, _) if h.version == 2 && h.flags & FLAG_PREVIEW == 0 => {
+                assert_eq!((h.width, h.height), (SIDE, SIDE));
+                break;
+            }
+            In::Frame(..) => {}
+        }
+    }
+    assert_eq!(built.len(), 1, "builds reported: {built:?}");
+    s.stop();
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn imports_slicer_and_paraview() {
     let s = server().await;
