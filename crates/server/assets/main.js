@@ -137,7 +137,9 @@ function readSettings() {
         : 'light x,y,z needs three numbers, not all zero; the headlight is used until then');
     }
   }
-  const threshold = clamped('error_threshold', 0, 64, d.error_threshold);
+  // A whole number of domain units: the field shows the one sent.
+  const threshold = Math.round(clamped('error_threshold', 0, 64, d.error_threshold));
+  if (String(threshold) !== f.error_threshold.value) f.error_threshold.value = String(threshold);
   const weight = f.merge_weight.value.trim();
   const mergeWeight = optNum(weight, (w) => w >= 0 && w <= 1);
   if (weight !== '' && mergeWeight === null) {
@@ -151,7 +153,7 @@ function readSettings() {
   return {
     mode: f.mode.value, strategy: f.strategy.value,
     width: size, height: size,
-    error_threshold: Math.round(threshold),
+    error_threshold: threshold,
     encoder: f.encoder.value, smoothing: f.smoothing.value,
     ambient: clamped('ambient', 0, 4, d.ambient), diffuse: clamped('diffuse', 0, 4, d.diffuse),
     specular: clamped('specular', 0, 4, d.specular), shininess: clamped('shininess', 0, 1000, d.shininess),
@@ -266,7 +268,7 @@ function writeSettings(s) {
   f.ambient.value = r3(s.ambient); f.diffuse.value = r3(s.diffuse); f.specular.value = r3(s.specular);
   f.shininess.value = r3(s.shininess);
   f.headlight.checked = !s.light;
-  if (s.light) f.light.value = s.light.join(',');
+  if (s.light) f.light.value = s.light.map((x) => +Number(x).toPrecision(6)).join(',');
   f.png.checked = !!s.png;
   f.background.value = rgbToHex(s.background || [0, 0, 0]);
   f.attenuated.checked = !!s.attenuated;
@@ -531,7 +533,7 @@ function writeCoefficients(c) {
   f.ambient.value = r3(c.ambient); f.diffuse.value = r3(c.diffuse);
   f.specular.value = r3(c.specular); f.shininess.value = r3(c.shininess);
   f.headlight.checked = !c.light;
-  if (c.light) f.light.value = c.light.join(',');
+  if (c.light) f.light.value = c.light.map((x) => +Number(x).toPrecision(6)).join(',');
   sendSettings();
 }
 
@@ -587,7 +589,7 @@ $('save').addEventListener('click', () => {
   const st = state.settings;
   if (st) {
     tf.shading = { ambient: st.ambient, diffuse: st.diffuse, specular: st.specular, shininess: st.shininess };
-    if (st.light) tf.shading.light = st.light;
+    if (st.light) tf.shading.light = st.light.map((x) => +Number(x).toPrecision(6));
   }
   download(new Blob([JSON.stringify(tf, null, 2)], { type: 'application/json' }), `${slug(tf.name || 'transfer-function')}.json`);
 });
