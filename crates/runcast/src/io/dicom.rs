@@ -656,7 +656,7 @@ fn place_unpositioned(slices: &mut [Slice]) -> Option<String> {
     }
     let normal = cross([iop[0], iop[1], iop[2]], [iop[3], iop[4], iop[5]]);
     let len = dot(normal, normal).sqrt();
-    if !(len > 0.5) {
+    if len.is_nan() || len <= 0.5 {
         return None;
     }
     let normal = normal.map(|x| x / len);
@@ -671,7 +671,7 @@ fn place_unpositioned(slices: &mut [Slice]) -> Option<String> {
         .fold((0.0, 0.0), |(a, b), &(x, y)| (a + x / n, b + y / n));
     let sxx: f64 = known.iter().map(|&(x, _)| (x - mx) * (x - mx)).sum();
     let sxy: f64 = known.iter().map(|&(x, y)| (x - mx) * (y - my)).sum();
-    if known.len() < 2 || !(sxx > 0.0) {
+    if known.len() < 2 || sxx.is_nan() || sxx <= 0.0 {
         return None;
     }
     let slope = sxy / sxx;
