@@ -685,7 +685,12 @@ pub fn info(a: InfoArgs) -> Result<()> {
     );
     if v.hounsfield {
         let _ = writeln!(o, "units:    Hounsfield");
-    } else if v.hu_offset() != 0.0 {
+    } else if v.hu_offset() != 0.0
+        && !v
+            .metadata
+            .iter()
+            .any(|(k, m)| k == "modality" && matches!(m.as_str(), "MR" | "MET_MOD_MR"))
+    {
         let _ = writeln!(
             o,
             "units:    data; TFs in HU (the CT presets) are applied with +{}, as to unsigned CT numbers",
@@ -902,12 +907,15 @@ pub fn render(a: RenderArgs) -> Result<()> {
             }
             s => s,
         };
+        // Shaded frames have no 2D table: they walk the runs, as decode does.
+        let shaded = engine.runs().shade.is_some() || engine.runs().lazy.is_some();
+        let name = if shaded && strategy == Strategy::Table {
+            "table (shaded: the runs walked, no table)"
+        } else {
+            strategy.name()
+        };
         let (img, stats) = engine.render(&lut, strategy, None)?;
-        note!(
-            "{} first frame: {:.1} ms",
-            strategy.name(),
-            stats.seconds * 1e3
-        );
+        note!("{name} first frame: {:.1} ms", stats.seconds * 1e3);
         img
     } else {
         let r = DirectRenderer::new(&vol, &cam, &settings)?;

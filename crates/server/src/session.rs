@@ -345,6 +345,11 @@ impl Worker {
                 }
                 None => false,
             };
+            // Idle work grows caches (filtered copies, X-ray states, stretches): the other
+            // pages see them now, not after the next frame.
+            if let Some(b) = self.source.as_ref().and_then(|s| s.cache_bytes()) {
+                self.use_cache(b);
+            }
         }
     }
 
@@ -738,6 +743,9 @@ mod tests {
             }
             false
         }
+        fn cache_bytes(&self) -> Option<usize> {
+            Some(777)
+        }
     }
 
     fn until(what: &str, f: impl Fn() -> bool) {
@@ -767,6 +775,7 @@ mod tests {
         };
         let (out, mut rx) = mpsc::channel(64);
         let tf = runcast::transfer::preset("grey").expect("preset");
+        let cache_use = Arc::new(AtomicUsize::new(0));
         let mb = start(SessionInit {
             vol,
             source: Box::new(source),
@@ -775,7 +784,7 @@ mod tests {
             settings,
             camera: Camera::default(),
             max_cache_bytes: Arc::new(|| 1 << 30),
-            cache_use: Default::default(),
+            cache_use: cache_use.clone(),
             cache_room: crate::source::unshared(),
             outbox: Default::default(),
             out,
@@ -789,6 +798,10 @@ mod tests {
         mb.tf(1, tf.clone());
         until("the edit stops the idle work", || {
             stopped.load(Ordering::SeqCst) == 1
+        });
+        // What the idle work left in the caches is reported at once.
+        until("the caches reported after idle work", || {
+            cache_use.load(Ordering::SeqCst) == 777
         });
         until("idle work again after the edit's frame", || {
             calls.load(Ordering::SeqCst) == 2

@@ -142,6 +142,11 @@ pub trait FrameSource: Send {
     fn idle(&mut self, _stop: &(dyn Fn() -> bool + Sync)) -> bool {
         false
     }
+    /// Bytes the source's caches hold now, where it keeps count (reported after idle work,
+    /// which may have grown them).
+    fn cache_bytes(&self) -> Option<usize> {
+        None
+    }
 }
 
 /// Makes a page's source for the server's volume.
@@ -205,6 +210,12 @@ impl FrameSource for EngineSource {
         self.engine
             .as_mut()
             .is_some_and(|mr| mr.idle(stop).unwrap_or(false))
+    }
+
+    fn cache_bytes(&self) -> Option<usize> {
+        self.engine.as_ref().map(|mr| {
+            mr.runs().stats.total_bytes() as usize + mr.engine().cache_bytes() + mr.cache_bytes()
+        })
     }
 
     fn rebuild(
