@@ -685,12 +685,7 @@ pub fn info(a: InfoArgs) -> Result<()> {
     );
     if v.hounsfield {
         let _ = writeln!(o, "units:    Hounsfield");
-    } else if v.hu_offset() != 0.0
-        && !v
-            .metadata
-            .iter()
-            .any(|(k, m)| k == "modality" && matches!(m.as_str(), "MR" | "MET_MOD_MR"))
-    {
+    } else if v.hu_offset() != 0.0 && !v.is_mr() {
         let _ = writeln!(
             o,
             "units:    data; TFs in HU (the CT presets) are applied with +{}, as to unsigned CT numbers",

@@ -386,6 +386,13 @@ impl Volume {
         self
     }
 
+    /// Whether the reader found the volume marked as MR (DICOM's or MetaImage's modality).
+    pub fn is_mr(&self) -> bool {
+        self.metadata
+            .iter()
+            .any(|(k, v)| k == "modality" && matches!(v.as_str(), "MR" | "MET_MOD_MR"))
+    }
+
     /// Offset to add to Hounsfield units to get this volume's values: 0 for volumes in HU,
     /// 1024 for unsigned CT numbers (the usual stored form, as in the UNC/Stanford head).
     pub fn hu_offset(&self) -> f64 {

@@ -475,16 +475,10 @@ fn random_token() -> Result<String> {
 /// modality to tell it apart, and no values far below zero).
 fn looks_like_ct(vol: &Volume) -> bool {
     vol.hounsfield
-        || (!is_mr(vol)
+        || (!vol.is_mr()
             && vol.scalar_type() != runcast::ScalarType::U8
             && vol.value_range().1 > 1500.0
             && (!vol.real_world || vol.value_range().0 < -500.0))
-}
-
-fn is_mr(vol: &Volume) -> bool {
-    vol.metadata
-        .iter()
-        .any(|(k, v)| k == "modality" && matches!(v.as_str(), "MR" | "MET_MOD_MR"))
 }
 
 /// A volume whose file is named after a preset made for it (neghip, bonsai) starts with that
@@ -494,7 +488,7 @@ fn default_tf(vol: &Volume, file: &str) -> TransferFunction {
     let stem = std::path::Path::new(file)
         .file_name()
         .map_or(String::new(), |s| s.to_string_lossy().to_ascii_lowercase());
-    let mr = is_mr(vol);
+    let mr = vol.is_mr();
     let name = if let Some(p) = ["neghip", "bonsai"].into_iter().find(|p| stem.contains(p)) {
         p
     } else if looks_like_ct(vol) {
