@@ -100,6 +100,11 @@ pub struct FrameStats {
     pub note: Option<String>,
 }
 
+/// Everything a page's renderer holds: its run image, the engine's caches and the modes'.
+fn held(mr: &ModeRenderer) -> usize {
+    mr.runs().stats.total_bytes() as usize + mr.engine().cache_bytes() + mr.cache_bytes()
+}
+
 /// Room for whatever a build asks: memory shared with no other page.
 pub fn unshared() -> MemoryRoom {
     Arc::new(|_| true)
@@ -213,9 +218,7 @@ impl FrameSource for EngineSource {
     }
 
     fn cache_bytes(&self) -> Option<usize> {
-        self.engine.as_ref().map(|mr| {
-            mr.runs().stats.total_bytes() as usize + mr.engine().cache_bytes() + mr.cache_bytes()
-        })
+        self.engine.as_ref().map(held)
     }
 
     fn rebuild(
@@ -311,9 +314,7 @@ impl FrameSource for EngineSource {
             let lut2 = settings.tf2.as_ref().map(|b| Lut::new(b, &ctx));
             let img = mr.render(&settings.mode, &lut, lut2.as_ref())?;
             let img = &*self.frame.insert(img);
-            let cache = mr.runs().stats.total_bytes() as usize
-                + mr.engine().cache_bytes()
-                + mr.cache_bytes();
+            let cache = held(mr);
             let decoded = mr.over_limit();
             let note = if decoded {
                 Some(match settings.mode {
