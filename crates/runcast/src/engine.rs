@@ -500,6 +500,11 @@ impl Engine {
         self.room = room;
     }
 
+    /// The memory shared with other caches, if it is ([`Engine::share_memory`]).
+    pub(crate) fn shared_room(&self) -> Option<&crate::runimage::MemoryRoom> {
+        self.room.as_ref()
+    }
+
     /// Whether the memory shared with other caches leaves room for the exact cache (always,
     /// without [`Engine::share_memory`]).
     fn room_for_exact(&self) -> bool {
@@ -540,12 +545,25 @@ impl Engine {
     }
     /// Does the work deferred frames left (see [`Engine::set_deferred_filters`]), asking
     /// `stop` every few milliseconds whether to give up (a new edit came). Returns whether
-    /// work is left.
+    /// work is left that can be done now: none where the memory shared with other caches
+    /// ([`Engine::share_memory`]) leaves no room for it; the next frame asks again.
     pub fn idle(&mut self, stop: &dyn Fn() -> bool) -> Result<bool> {
+        let held = self.runs.stats.total_bytes() + self.cache_bytes() as u64;
         let Some(e) = &mut self.exact else {
             return Ok(false);
         };
         if !e.has_idle_work() {
+            return Ok(false);
+        }
+        // The room is asked for the most the work may add before it starts, so that other
+        // caches sharing the memory count it while it runs; where there is none, what was
+        // asked is given back.
+        if let Some(room) = &self.room
+            && !room(
+                held.saturating_add(ExactCache::filter_bound(&self.runs, self.dictionary_budget)),
+            )
+        {
+            room(held);
             return Ok(false);
         }
         let r = &self.runs;

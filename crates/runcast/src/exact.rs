@@ -385,7 +385,7 @@ impl ExactCache {
 
     /// An upper bound of the bytes filtered streams add: one kept while the next is made, in
     /// rows and then joined; each id's flag; the zero sets.
-    fn filter_bound(runs: &RunImage, budget: usize) -> u64 {
+    pub(crate) fn filter_bound(runs: &RunImage, budget: usize) -> u64 {
         let b = Self::stream_bound(runs, budget);
         // A lazily shaded cache's filtered copy has its own shades.
         let lazy = if runs.lazy.is_some() {
@@ -1344,6 +1344,50 @@ mod tests {
             assert!(!e.idle(&|| false).unwrap(), "{kind}");
             assert_eq!(frame(&mut e, 0.6, 0.3, "after idle"), (true, 2), "{kind}");
         }
+    }
+
+    /// Idle work asks the memory it shares for the most its filtered copy may take before it
+    /// starts, so that other caches count it while it runs; refused, it makes none, gives
+    /// back what it asked, and the work waits for a later idle time.
+    #[test]
+    fn idle_filters_ask_the_memory_they_share() {
+        let (mut e, ctx, coef) = noise_engine("unshaded");
+        e.set_deferred_filters(true);
+        let asked = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let yes = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let (log, ok) = (asked.clone(), yes.clone());
+        e.share_memory(Some(std::sync::Arc::new(move |b| {
+            log.lock().unwrap().push(b);
+            ok.load(std::sync::atomic::Ordering::Relaxed)
+        })));
+        let lut = Lut::new(&banded_tf(0.7, 0.3), &ctx);
+        yes.store(true, std::sync::atomic::Ordering::Relaxed);
+        exact_frame(&mut e, &lut, coef, "first");
+        yes.store(false, std::sync::atomic::Ordering::Relaxed);
+        let held = e.runs().stats.total_bytes() + e.cache_bytes() as u64;
+        asked.lock().unwrap().clear();
+        assert!(!e.idle(&|| false).unwrap(), "refused: nothing to do now");
+        assert!(e.has_idle_work(), "the copy is still wanted");
+        assert_eq!(e.cache_bytes() as u64 + e.runs().stats.total_bytes(), held);
+        {
+            let a = asked.lock().unwrap();
+            assert_eq!(a.len(), 2, "{a:?}");
+            assert!(a[0] > held, "asked for more than is held: {a:?}");
+            assert_eq!(a[1], held, "gives back what it asked");
+        }
+        yes.store(true, std::sync::atomic::Ordering::Relaxed);
+        asked.lock().unwrap().clear();
+        assert!(!e.idle(&|| false).unwrap());
+        assert!(!e.has_idle_work());
+        let grown = e.runs().stats.total_bytes() + e.cache_bytes() as u64;
+        let a = asked.lock().unwrap();
+        assert!(
+            grown > held && a.first().is_some_and(|&b| b >= grown),
+            "{a:?}, {grown}"
+        );
+        drop(a);
+        let info = exact_frame(&mut e, &Lut::new(&banded_tf(0.7, 0.4), &ctx), coef, "after");
+        assert!(info.filtered);
     }
 
     /// Rays through bands of values that end at many places, under random edits of one or two

@@ -914,10 +914,17 @@ impl ModeRenderer {
     }
     /// What the run image's memory limit leaves beside the run image and every cache.
     fn room(&self) -> u64 {
-        let runs = self.engine.runs();
-        runs.options.max_bytes.saturating_sub(
-            runs.stats.total_bytes() + (self.engine.cache_bytes() + self.cache_bytes()) as u64,
-        )
+        self.engine
+            .runs()
+            .options
+            .max_bytes
+            .saturating_sub(self.held())
+    }
+
+    /// Bytes of the run image and every cache built over it.
+    pub fn held(&self) -> u64 {
+        self.engine.runs().stats.total_bytes()
+            + (self.engine.cache_bytes() + self.cache_bytes()) as u64
     }
 
     /// Frames that would find two-level stretches or an X-ray page's exact cache leave them
@@ -1004,7 +1011,18 @@ impl ModeRenderer {
         self.stretches = None;
         let room = self.room();
         let levels = levels.to_vec();
-        match Stretches::build(self.engine.runs(), &levels, room, stop)? {
+        let held = self.held();
+        let shared = |more: u64| {
+            self.engine
+                .shared_room()
+                .is_none_or(|r| r(held.saturating_add(more)))
+        };
+        let found = Stretches::build(self.engine.runs(), &levels, room, &shared, stop)?;
+        if !matches!(found, Found::Built(_)) {
+            // What the shared memory was told the stretches held is given back.
+            shared(0);
+        }
+        match found {
             Found::Built(s) => self.stretches = Some(s),
             Found::NoRoom => self.no_room = Some(levels),
             Found::Stopped => {}
@@ -1783,6 +1801,44 @@ mod tests {
                 );
             }
             assert!(mt.stretches.is_none() && mt.over_limit());
+            // Memory shared with other caches is told what the stretches hold as they grow,
+            // a block of rows at a time; where it has no room they stop, frames walk, and
+            // what was asked is given back.
+            for cap in [u64::MAX, 0] {
+                let mut ms = ModeRenderer::new(r.clone());
+                let asked = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+                let log = asked.clone();
+                let base = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(u64::MAX));
+                let at = base.clone();
+                ms.engine_mut()
+                    .share_memory(Some(std::sync::Arc::new(move |b| {
+                        log.lock().unwrap().push(b);
+                        b <= at
+                            .load(std::sync::atomic::Ordering::Relaxed)
+                            .saturating_add(cap)
+                    })));
+                ms.render(&mode, &a, None).unwrap();
+                base.store(ms.held(), std::sync::atomic::Ordering::Relaxed);
+                asked.lock().unwrap().clear();
+                let img = ms.render(&mode, &b, None).unwrap();
+                assert_eq!(
+                    img.pixels,
+                    render_two_level(&r, &b, &sets[0]).unwrap().pixels
+                );
+                let a = asked.lock().unwrap();
+                let held = base.load(std::sync::atomic::Ordering::Relaxed);
+                if cap == 0 {
+                    assert!(ms.stretches.is_none() && ms.over_limit(), "{a:?}");
+                    assert_eq!(a.last(), Some(&held), "given back: {a:?}");
+                } else {
+                    // (The exact cache's fit is asked too, with its own larger need.)
+                    let grew: Vec<u64> = a.iter().copied().filter(|&b| b > held).collect();
+                    let last = *a.last().unwrap();
+                    assert!(ms.stretches.is_some(), "{a:?}");
+                    assert!(grew.len() > 2 && last > held && last <= ms.held(), "{a:?}");
+                    assert!(a.windows(2).rev().take(2).all(|w| w[0] < w[1]), "{a:?}");
+                }
+            }
             // Nor the ray statistics: MIP says why it cannot draw.
             let err = mt.render(&Mode::Mip { attenuated: false }, &a, None);
             assert!(matches!(err, Err(Error::MemoryLimit(_))), "{err:?}");

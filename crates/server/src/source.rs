@@ -102,7 +102,7 @@ pub struct FrameStats {
 
 /// Everything a page's renderer holds: its run image, the engine's caches and the modes'.
 fn held(mr: &ModeRenderer) -> usize {
-    mr.runs().stats.total_bytes() as usize + mr.engine().cache_bytes() + mr.cache_bytes()
+    usize::try_from(mr.held()).unwrap_or(usize::MAX)
 }
 
 /// Room for whatever a build asks: memory shared with no other page.

@@ -90,11 +90,14 @@ const BLOCKS: usize = 16;
 
 impl Stretches {
     /// The stretches of every ray of `runs` for `levels`, within `room` bytes, asking `stop`
-    /// between blocks of rows whether to give up.
+    /// between blocks of rows whether to give up, and `shared` whether the memory shared
+    /// with other caches leaves room for the bytes found so far (so that those count them as
+    /// they grow, a block at a time).
     pub(super) fn build(
         runs: &RunImage,
         levels: &[Level],
         room: u64,
+        shared: &dyn Fn(u64) -> bool,
         stop: &dyn Fn() -> bool,
     ) -> Result<Found> {
         Mode::TwoLevel {
@@ -175,6 +178,9 @@ impl Stretches {
                 return Ok(Found::NoRoom);
             };
             rows.extend(found);
+            if !shared(used.load(Relaxed)) {
+                return Ok(Found::NoRoom);
+            }
         }
         Ok(Found::Built(Stretches {
             levels: levels.to_vec(),
