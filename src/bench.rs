@@ -1,7 +1,7 @@
 //! `runcast bench`: the paper's Table 1, measured in one run on this machine.
 
 use crate::cli::{CameraArgs, parse_size};
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use clap::Args;
 use runcast::codec::Encoder;
 use runcast::engine::{Coefficients, Engine, Strategy};
@@ -62,6 +62,7 @@ struct Row {
     tf: String,
     shaded: bool,
     smoothed: bool,
+    #[serde(serialize_with = "as_given")]
     threshold: f32,
     direct_ms: f64,
     samples_ms: f64,
@@ -71,7 +72,9 @@ struct Row {
     table_ms: Option<f64>,
     exact_ms: f64,
     exact_local_ms: f64,
+    #[serde(serialize_with = "decibels")]
     psnr_db: f64,
+    #[serde(serialize_with = "maybe_decibels")]
     table_psnr_db: Option<f64>,
     table_max_err: Option<f32>,
     exact_max_err: f32,
@@ -82,6 +85,30 @@ struct Row {
     /// Pair entries of the exact strategy.
     dictionary_pairs: usize,
     paper: Option<[f64; 4]>,
+}
+
+/// A threshold as it was given (0.3, not the f32's 0.30000001192092896).
+fn as_given<S: serde::Serializer>(t: &f32, s: S) -> std::result::Result<S::Ok, S::Error> {
+    s.serialize_f64(t.to_string().parse().unwrap_or(*t as f64))
+}
+
+/// PSNR in dB, `"inf"` for identical images (JSON has no infinity; `null` is "not measured").
+fn decibels<S: serde::Serializer>(v: &f64, s: S) -> std::result::Result<S::Ok, S::Error> {
+    if v.is_infinite() {
+        s.serialize_str("inf")
+    } else {
+        s.serialize_f64(*v)
+    }
+}
+
+fn maybe_decibels<S: serde::Serializer>(
+    v: &Option<f64>,
+    s: S,
+) -> std::result::Result<S::Ok, S::Error> {
+    match v {
+        Some(v) => decibels(v, s),
+        None => s.serialize_none(),
+    }
 }
 
 /// The paper's Table 1: (no compr. ms, ratio, with compr. ms, w/tables ms), per row.
@@ -163,7 +190,8 @@ fn generated_tfs() -> Vec<TransferFunction> {
 fn global_change(tf: &TransferFunction, i: usize) -> TransferFunction {
     let mut t = tf.clone();
     let f = 0.8 + 0.4 * ((i * 7919) % 97) as f64 / 97.0;
-    let skip = usize::from(t.opacity.len() > 1);
+    // The first point (air, as a rule) stays, unless the others are all transparent.
+    let skip = usize::from(t.opacity.iter().skip(1).any(|p| p[1] > 0.0));
     for p in t.opacity.iter_mut().skip(skip) {
         p[1] = (p[1] * f).min(1.0);
     }
@@ -172,7 +200,7 @@ fn global_change(tf: &TransferFunction, i: usize) -> TransferFunction {
 
 /// The i-th local edit: one interior control point (the third, or the last interior one)
 /// moves along x by a small amount and its opacity changes. TFs of one or two points have no
-/// interior point; their last point's opacity changes.
+/// interior point; their most opaque point's opacity changes.
 fn local_edit(tf: &TransferFunction, i: usize) -> TransferFunction {
     let mut t = tf.clone();
     let scale = |p: &mut [f64; 2]| p[1] = (p[1] * (1.0 + 0.05 * (i % 3) as f64)).min(1.0);
@@ -183,12 +211,37 @@ fn local_edit(tf: &TransferFunction, i: usize) -> TransferFunction {
         let w = (hi - lo) * 0.1;
         t.opacity[k][0] += w * (((i % 5) as f64) - 2.0) / 2.0;
         scale(&mut t.opacity[k]);
-    } else if let Some(p) = t.opacity.last_mut() {
+    } else if let Some(p) = t.opacity.iter_mut().max_by(|a, b| a[1].total_cmp(&b[1])) {
         scale(p);
         // Without an x move, the opacity alone must change from edit to edit.
         p[1] = (p[1] * (0.9 + 0.02 * (i % 5) as f64)).min(1.0);
     }
     t
+}
+
+/// Times of TF changes that change nothing would be of frames served from the cache: said,
+/// as is a TF that hides the whole volume.
+fn warn_about_edits(tf: &TransferFunction, vol: &Volume, ctx: &LutContext) {
+    let name = if tf.name.is_empty() { "the TF" } else { &tf.name };
+    if crate::cli::hides_everything(tf, vol) {
+        note!(
+            "warning: {name} is transparent over every value of this volume: its frames show \
+             nothing and take no time"
+        );
+        return;
+    }
+    for (what, edit) in [
+        ("TF changes", global_change as fn(&TransferFunction, usize) -> TransferFunction),
+        ("local edits", local_edit),
+    ] {
+        let lut = |i| Lut::new(&edit(tf, i), ctx).entries;
+        if (1..4).any(|i| lut(i) == lut(i + 1)) {
+            note!(
+                "warning: the bench's {what} leave {name} as it was (they scale opacities, and \
+                 these are 0 where they act): those frames are served from the cache"
+            );
+        }
+    }
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -233,6 +286,11 @@ pub fn run(a: BenchArgs) -> Result<()> {
     if let Some(s) = &a.size {
         parse_size(s)?;
     }
+    if let Some(t) = &a.thresholds
+        && let Some(d) = t.iter().enumerate().find_map(|(i, x)| t[..i].contains(x).then_some(x))
+    {
+        bail!("--thresholds lists {d} twice");
+    }
     let camera = CameraArgs {
         size: a.size.clone(),
         camera: a.camera.clone(),
@@ -253,10 +311,12 @@ pub fn run(a: BenchArgs) -> Result<()> {
         keep_going: a.json.is_some(),
         closed: false,
     };
-    out.print(&format!(
-        "runcast bench — {machine}; image {w}x{h}; median of {} TF changes per cell\n",
-        a.reps
-    ))?;
+    // Printed once the first volume has opened: a wrong path prints no table header.
+    let mut header = Some(format!(
+        "runcast bench — {machine}; image {w}x{h}; median of {} TF change{} per cell\n",
+        a.reps,
+        if a.reps == 1 { "" } else { "s" }
+    ));
     let mut all = Vec::new();
     let mut all_modes = Vec::new();
     let mut all_startup = Vec::new();
@@ -264,9 +324,12 @@ pub fn run(a: BenchArgs) -> Result<()> {
         let vol = a
             .read
             .load(name)
-            .with_context(|| format!("opening {name}"))?;
+            .map_err(|e| crate::cli::doing("opening", name, e))?;
         if let Some(p) = &a.json {
             crate::cli::check_not_source(p, &vol, "bench report")?;
+        }
+        if let Some(h) = header.take() {
+            out.print(&h)?;
         }
         crate::cli::warn_about(&vol);
         let short = std::path::Path::new(name)
@@ -427,11 +490,14 @@ fn bench_dataset(
         // The direct ray caster: samples, classifies and composites from the volume each frame.
         let direct = DirectRenderer::new(vol, camera, &settings)?;
         let ctx = LutContext::new(vol, direct.sampler().step_ratio());
-        let direct_ms = time_changes(a.reps.min(7), |i| {
+        let direct_ms = time_changes(a.reps, |i| {
             direct.render(&Lut::new(&global_change(tf, i), &ctx));
             Ok(())
         })?;
         let base_lut = Lut::new(tf, &ctx);
+        if !shading {
+            warn_about_edits(tf, vol, &ctx);
+        }
         for smooth in [Smoothing::None, Smoothing::Median3] {
             // Reference: threshold 0, no smoothing.
             let reference = {
@@ -720,11 +786,10 @@ fn print_table(
             } else {
                 format!("{:.1}", r.psnr_db)
             },
-            opt(
-                r.table_psnr_db
-                    .map(|v| if v.is_infinite() { 99.0 } else { v }),
-                1
-            ),
+            match r.table_psnr_db {
+                Some(v) if v.is_infinite() => "∞".into(),
+                v => opt(v, 1),
+            },
             r.build_s,
             r.run_bytes as f64 / (1 << 20) as f64,
         )?;

@@ -271,6 +271,24 @@ pub fn warn_about(vol: &Volume) {
 }
 
 /// Whether `p` starts with the PNG signature.
+/// An error of `what` on the file `name`, named once: the library's own messages begin
+/// with the path already.
+pub fn doing(what: &str, name: &str, e: impl std::fmt::Display) -> anyhow::Error {
+    let m = e.to_string();
+    let m = m.strip_prefix(&format!("{name}: ")).unwrap_or(&m);
+    let name = if name.is_empty() { "''" } else { name };
+    anyhow::anyhow!("{what} {name}: {m}")
+}
+
+/// Whether `tf` is transparent over every value of `vol`: its image would show only the
+/// background, which is said, not left to look like a failed render.
+pub fn hides_everything(tf: &runcast::TransferFunction, vol: &Volume) -> bool {
+    Lut::new(tf, &LutContext::new(vol, 1.0))
+        .entries
+        .iter()
+        .all(|e| e[3] <= 0.0)
+}
+
 pub fn is_png(p: &std::path::Path) -> bool {
     use std::io::Read;
     let mut head = [0u8; 8];
@@ -290,7 +308,8 @@ impl CameraArgs {
             Some(p) => {
                 let s = runcast::io::read_text(p, SMALL_FILE)
                     .with_context(|| format!("reading camera {}", p.display()))?;
-                serde_json::from_str(&s).with_context(|| format!("camera {}", p.display()))?
+                runcast::io::json_object(&s, "a camera")
+                    .map_err(|e| anyhow::anyhow!("camera {}: {e}", p.display()))?
             }
             None => Camera {
                 width,
@@ -393,9 +412,10 @@ impl ShadeArgs {
 pub struct InfoArgs {
     #[command(flatten)]
     pub vol: VolumeArgs,
-    /// Histogram bins to print.
-    #[arg(long, default_value_t = 16)]
-    pub bins: usize,
+    /// Histogram bins to print, 1..65536: at most this many, each of as many whole values
+    /// as it takes for integer data (so fewer where the range does not divide evenly).
+    #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u32).range(1..=65536))]
+    pub bins: u32,
 }
 
 #[derive(ClapArgs, Debug)]
@@ -504,7 +524,7 @@ pub struct RunArgs {
     #[arg(value_parser = finite_f32, long, allow_negative_numbers = true)]
     pub shade_threshold: Option<f32>,
     /// Shade samples when rays first reach them, instead of all of them up front (with
-    /// --shade).
+    /// --shade; the shades are exact, so --shade-threshold does not apply).
     #[arg(long)]
     pub lazy_shading: bool,
 }
@@ -529,6 +549,12 @@ impl RunArgs {
             if self.lazy_shading {
                 bail!("--lazy-shading is for shaded run images: add --shade");
             }
+        }
+        if self.lazy_shading && self.shade_threshold.is_some() {
+            bail!(
+                "--shade-threshold is for shades kept in runs: --lazy-shading computes each \
+                 sample's shade exactly when a ray first reaches it"
+            );
         }
         Ok(runcast::runimage::BuildOptions {
             threshold: self.threshold.unwrap_or(0),
@@ -695,7 +721,7 @@ pub fn info(a: InfoArgs) -> Result<()> {
     for (k, val) in &v.metadata {
         let _ = writeln!(o, "{k}: {val}");
     }
-    let h = v.histogram(a.bins.max(1));
+    let h = v.histogram(a.bins as usize);
     let total: u64 = h.counts.iter().sum();
     let max = h.counts.iter().copied().max().unwrap_or(1).max(1);
     let _ = writeln!(
@@ -768,7 +794,7 @@ pub fn render(a: RenderArgs) -> Result<()> {
                 p.clone()
             } else {
                 runcast::io::read_text(std::path::Path::new(p), SMALL_FILE)
-                    .with_context(|| format!("reading mode parameters {p}"))?
+                    .map_err(|e| doing("reading mode parameters", p, e))?
             };
             Mode::from_json(&s).with_context(|| format!("mode parameters {p}"))?
         }
@@ -834,14 +860,7 @@ pub fn render(a: RenderArgs) -> Result<()> {
             vol.hu_offset()
         );
     }
-    // A TF that hides every value of the volume makes an empty image: said, not left to
-    // look like a failed render.
-    if !matches!(mode, Mode::Average { .. })
-        && Lut::new(&tf, &LutContext::new(&vol, 1.0))
-            .entries
-            .iter()
-            .all(|e| e[3] <= 0.0)
-    {
+    if !matches!(mode, Mode::Average { .. }) && hides_everything(&tf, &vol) {
         note!(
             "warning: the TF is transparent over every value of this volume, so the image shows \
              only the background (`runcast info` gives the volume's range)"
@@ -920,7 +939,7 @@ pub fn render(a: RenderArgs) -> Result<()> {
     log_slow(start, "render");
     let bg = [a.background[0], a.background[1], a.background[2]];
     img.save_png(&a.output, bg)
-        .with_context(|| format!("writing {}", a.output.display()))?;
+        .map_err(|e| doing("writing", &a.output.display().to_string(), e))?;
     note!(
         "wrote {} ({}x{}, {:.0} ms)",
         a.output.display(),

@@ -98,7 +98,10 @@ impl Camera {
         if !(self.zoom.is_finite() && (1e-3..=1e3).contains(&self.zoom)) {
             return bad(format!("zoom {} must be within 0.001..1000", self.zoom));
         }
-        if !(self.fov.is_finite() && (0.5..=170.0).contains(&self.fov)) {
+        // Orthographic views have no field of view: theirs is not looked at.
+        if self.projection == Projection::Perspective
+            && !(self.fov.is_finite() && (0.5..=170.0).contains(&self.fov))
+        {
             return bad(format!(
                 "field of view {} must be within 0.5..170 degrees",
                 self.fov

@@ -108,12 +108,18 @@ impl SampleImage {
     /// smoothing) and keeps the samples uncompressed.
     pub fn build(vol: &crate::volume::Volume, runs: &RunImage) -> Result<Self> {
         let opts = &runs.options;
+        // Shades are kept where the run image has runs of them; a lazily shaded one shades
+        // its samples as rays reach them, so these need none.
+        let mut settings = opts.settings.clone();
+        if runs.shade.is_none() {
+            settings.shading = None;
+        }
         type Row = (Vec<i32>, Vec<u8>, Vec<u8>);
         let (mut values, mut d, mut sp) = (Vec::new(), Vec::new(), Vec::new());
         let (segments, _, _) = crate::runimage::sample_rows(
             vol,
             &runs.camera,
-            &opts.settings,
+            &settings,
             opts.smooth,
             &crate::runimage::no_progress,
             |row: &mut Row, _span, q, shades| {
@@ -134,13 +140,7 @@ impl SampleImage {
         if segments != runs.segments {
             return Err(Error::Invalid("volume does not match the run image".into()));
         }
-        let mut offsets = Vec::with_capacity(segments.len() + 1);
-        offsets.push(0);
-        let mut acc = 0u64;
-        for s in &segments {
-            acc += s.count as u64;
-            offsets.push(acc);
-        }
+        let offsets = crate::runimage::sample_offsets(&segments);
         let shades = runs.shade.is_some().then_some((d, sp));
         Ok(SampleImage {
             values,
@@ -152,13 +152,7 @@ impl SampleImage {
     /// Expands a RunImage: the original samples when it is lossless.
     pub fn from_runs(runs: &RunImage) -> Result<Self> {
         let n = runs.pixel_count();
-        let mut offsets = Vec::with_capacity(n + 1);
-        offsets.push(0);
-        let mut acc = 0u64;
-        for s in &runs.segments {
-            acc += s.count as u64;
-            offsets.push(acc);
-        }
+        let offsets = crate::runimage::sample_offsets(&runs.segments);
         let per: Vec<Vec<i32>> = (0..n)
             .into_par_iter()
             .map(|i| runs.decode_ray(i))

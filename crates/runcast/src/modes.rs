@@ -125,9 +125,6 @@ pub enum Mode {
     },
 }
 
-/// What [`render_mode`] takes.
-pub type ModeParams = Mode;
-
 impl Mode {
     pub const NAMES: [&'static str; 8] = [
         "dvr",
@@ -145,7 +142,7 @@ impl Mode {
     /// parameters, which would take any field.
     pub fn from_json(s: &str) -> Result<Self> {
         let bad = Error::Invalid;
-        let v: serde_json::Value = serde_json::from_str(s).map_err(|e| bad(e.to_string()))?;
+        let v: serde_json::Value = crate::io::json_object(s, "mode parameters").map_err(bad)?;
         let m = <Mode as serde::Deserialize>::deserialize(&v).map_err(|e| bad(e.to_string()))?;
         if matches!(m, Mode::Dvr | Mode::Xray | Mode::Intermix)
             && let Some(k) = v
@@ -1170,7 +1167,7 @@ pub fn render_mode(
     r: &mut ModeRenderer,
     lut: &Lut,
     second: Option<&Lut>,
-    params: &ModeParams,
+    params: &Mode,
 ) -> Result<Image> {
     r.render(params, lut, second)
 }

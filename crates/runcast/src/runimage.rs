@@ -397,8 +397,12 @@ impl RunImage {
         let pixels = camera.width as u64 * camera.height as u64;
         // Eagerly shaded: the shade factors are runs of their own.
         let shaded = opts.settings.shading.is_some() && !lazy;
-        let index =
-            pixels * (std::mem::size_of::<RaySegment>() as u64 + if shaded { 24 } else { 8 });
+        // Each ray's segment and stream offsets (three streams shaded), and a lazily shaded
+        // image's offsets of its shade slots.
+        let per_ray = std::mem::size_of::<RaySegment>() as u64
+            + if shaded { 24 } else { 8 }
+            + if lazy { 8 } else { 0 };
+        let index = pixels * per_ray;
         let fixed = index + if lazy { est * 2 } else { 0 };
         if est.saturating_mul(w.bytes() as u64) > opts.max_bytes.saturating_mul(4) {
             return Err(over(est.saturating_mul(w.bytes() as u64) / 4));
@@ -502,6 +506,10 @@ impl RunImage {
             return Err(shared_out(used.into_inner()));
         }
         let n = segments.len();
+        // A `cancel` that said yes for a while and then no again skipped rows.
+        if n != camera.width as usize * camera.height as usize {
+            return Err(Error::Cancelled);
+        }
         let density = density.finish();
         let shade = shade.map(|s| ShadeRuns {
             diffuse: s.diffuse.finish(),
@@ -509,13 +517,7 @@ impl RunImage {
         });
         let samples: u64 = segments.iter().map(|s| s.count as u64).sum();
         let lazy = lazy.then(|| {
-            let mut offsets = Vec::with_capacity(n + 1);
-            let mut at = 0u64;
-            offsets.push(0);
-            for s in &segments {
-                at += s.count as u64;
-                offsets.push(at);
-            }
+            let offsets = sample_offsets(&segments);
             let slots = (0..samples)
                 .map(|_| std::sync::atomic::AtomicU16::new(LazyShades::EMPTY))
                 .collect();
@@ -529,8 +531,7 @@ impl RunImage {
             raw_bytes: samples * (w.bytes() as u64 + if shaded || lazy.is_some() { 2 } else { 0 }),
             density_bytes: density.bytes.len() as u64,
             shade_bytes,
-            index_bytes: (n * (std::mem::size_of::<RaySegment>() + 8 * if shaded { 3 } else { 1 }))
-                as u64,
+            index_bytes: n as u64 * per_ray,
             build_seconds: start.elapsed().as_secs_f64(),
         };
         if stats.total_bytes() > opts.max_bytes {
@@ -605,6 +606,18 @@ impl RunImage {
 
 /// No progress reporting.
 pub fn no_progress(_: usize, _: usize) {}
+
+/// Where each ray's samples start among all rays' samples, one past the last at the end.
+pub(crate) fn sample_offsets(segments: &[RaySegment]) -> Vec<u64> {
+    let mut offsets = Vec::with_capacity(segments.len() + 1);
+    let mut at = 0u64;
+    offsets.push(0);
+    for s in segments {
+        at += s.count as u64;
+        offsets.push(at);
+    }
+    offsets
+}
 
 #[cfg(test)]
 mod tests {
@@ -717,6 +730,20 @@ mod tests {
         });
         assert!(matches!(r, Err(Error::Cancelled)));
         assert!(rows.load(Ordering::Relaxed) < 64);
+    }
+
+    /// A cancel that says yes for a few asks and then no again: rows were skipped, so the
+    /// build is cancelled, not a run image with rays missing.
+    #[test]
+    fn a_build_cancelled_for_a_moment_is_cancelled() {
+        let vol = phantom();
+        let asks = AtomicUsize::new(0);
+        let cancel = || (3..6).contains(&asks.fetch_add(1, Ordering::Relaxed));
+        let r = two_threads(|| {
+            RunImage::build_cancellable(&vol, &cam(64), &BuildOptions::default(), &no_progress, &cancel)
+        });
+        assert!(matches!(r, Err(Error::Cancelled)), "{:?}", r.map(|r| r.pixel_count()));
+        assert!(asks.load(Ordering::Relaxed) > 6);
     }
 
     #[test]

@@ -171,13 +171,6 @@ impl<'a> Sampler<'a> {
         }
     }
 
-    /// Appends the span's samples quantised to domain integers.
-    pub fn quantised(&self, ray: &Ray, span: Span, out: &mut Vec<i32>) {
-        let mut tmp = Vec::with_capacity(span.count as usize);
-        self.samples(ray, span, &mut tmp);
-        out.extend(tmp.iter().map(|&v| self.domain.quantise(v)));
-    }
-
     #[inline(always)]
     fn fill<T: Copy + Into<f32>>(
         &self,

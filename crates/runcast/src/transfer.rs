@@ -72,7 +72,7 @@ fn points<'de, D: serde::Deserializer<'de>, const N: usize>(
 impl TransferFunction {
     pub fn from_json(s: &str) -> Result<Self> {
         let tf: TransferFunction =
-            serde_json::from_str(s).map_err(|e| Error::TransferFunction(e.to_string()))?;
+            crate::io::json_object(s, "a TF").map_err(Error::TransferFunction)?;
         tf.validate()?;
         Ok(tf)
     }

@@ -831,10 +831,14 @@ async fn page(app: Arc<App>, socket: WebSocket, slot: Arc<Slot>) {
             Arc::new(move |bytes: u64| {
                 let bytes = usize::try_from(bytes).unwrap_or(usize::MAX);
                 // Stored before the others are read, as theirs are: of two pages asking at
-                // once, one sees the other's bytes.
-                mine.store(bytes, Ordering::SeqCst);
-                others_cache_use(&app, &mine).saturating_add(bytes)
-                    <= app.limits.max_total_cache_bytes
+                // once, one sees the other's bytes. Refused, the page holds what it held.
+                let before = mine.swap(bytes, Ordering::SeqCst);
+                let fits = others_cache_use(&app, &mine).saturating_add(bytes)
+                    <= app.limits.max_total_cache_bytes;
+                if !fits {
+                    mine.store(before, Ordering::SeqCst);
+                }
+                fits
             })
         },
         cache_use,

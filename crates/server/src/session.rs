@@ -279,11 +279,18 @@ impl Worker {
                 self.source = Some(src);
                 let key = self.building.take();
                 let stale = self.build_stale.load(std::sync::atomic::Ordering::Relaxed);
+                // What the source holds now: the run image and the exact cache its first
+                // frame needs once built, nothing once a build failed or stopped (it frees
+                // its old cache first). What the build told the shared memory it held goes.
+                let held = self.source.as_ref().and_then(|s| s.cache_bytes());
+                match &res {
+                    Ok(stats) => self.use_cache(held.unwrap_or(stats.bytes)),
+                    Err(_) => self.use_cache(held.unwrap_or(0)),
+                }
                 match res {
                     // Stopped for a view the page has left: the one it wants is built next.
                     Err(_) if stale => self.built = None,
                     Ok(stats) => {
-                        self.use_cache(stats.bytes);
                         self.built = key;
                         self.send_json(json!({"type": "built", "stats": stats}));
                     }
@@ -390,7 +397,7 @@ impl Worker {
             .store(bytes, std::sync::atomic::Ordering::SeqCst);
     }
 
-    fn spawn_build(&mut self, mut src: Box<dyn FrameSource>, key: BuildKey) {
+    fn spawn_build(&mut self, src: Box<dyn FrameSource>, key: BuildKey) {
         self.building = Some(key.clone());
         let stale = Arc::new(std::sync::atomic::AtomicBool::new(false));
         self.build_stale = stale.clone();
@@ -409,10 +416,16 @@ impl Worker {
         let last = Mutex::new(Instant::now() - Duration::from_secs(1));
         let hold = self.hold.clone();
         let room = self.cache_room.clone();
+        // Handed over through a slot, so that the page keeps its source if no thread starts.
+        let slot = Arc::new(Mutex::new(Some(src)));
+        let handed = slot.clone();
         let spawned = std::thread::Builder::new()
             .name("runcast-build".into())
             .spawn(move || {
                 let _hold = hold;
+                let Some(mut src) = handed.lock().ok().and_then(|mut s| s.take()) else {
+                    return;
+                };
                 let progress = |f: f32| {
                     // At most ~20 progress messages a second; dropped when the page is behind.
                     if let Ok(mut l) = last.lock()
@@ -459,6 +472,7 @@ impl Worker {
             });
         if spawned.is_err() {
             self.building = None;
+            self.source = slot.lock().ok().and_then(|mut s| s.take());
             self.send_json(json!({"type": "error", "message": "could not start a build thread"}));
         }
     }

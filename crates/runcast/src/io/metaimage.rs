@@ -249,7 +249,7 @@ fn read_stream(
     let mut read_at = |offset: u64, len: u64| -> Result<Vec<u8>> {
         f.seek(SeekFrom::Start(offset))
             .map_err(|e| Error::io(path, e))?;
-        let mut buf = Vec::with_capacity(len as usize);
+        let mut buf = super::room_for(usize::try_from(len).unwrap_or(usize::MAX), what)?;
         (&mut f)
             .take(len)
             .read_to_end(&mut buf)

@@ -289,6 +289,39 @@ pub(crate) fn read_file_limited(path: &Path, max_bytes: u64) -> Result<Vec<u8>> 
     })
 }
 
+/// Parses a small JSON document (a TF, a camera, mode parameters) that must be an object:
+/// serde would take a struct's fields as an array too, which is a mistake, not a format. A
+/// byte order mark is skipped, and the common non-JSON numbers are named in the error.
+pub fn json_object<T: serde::de::DeserializeOwned>(
+    text: &str,
+    what: &str,
+) -> std::result::Result<T, String> {
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
+    match text.trim_start().chars().next() {
+        Some('{') => {}
+        None => return Err(format!("{what} must be a JSON object {{...}}: the text is empty")),
+        Some(_) => {
+            return Err(format!(
+                "{what} must be a JSON object {{...}} (see docs/formats.md), not {}",
+                match serde_json::from_str::<serde_json::Value>(text) {
+                    Ok(serde_json::Value::Array(_)) => "an array",
+                    Ok(_) => "a single value",
+                    Err(_) => "other text",
+                }
+            ));
+        }
+    }
+    serde_json::from_str(text).map_err(|e| {
+        let hint = ["NaN", "Infinity"]
+            .iter()
+            .find(|w| text.contains(*w))
+            .map_or(String::new(), |w| {
+                format!(" (JSON has no {w}: numbers must be finite)")
+            });
+        format!("{e}{hint}")
+    })
+}
+
 /// Reads a small text file (a TF, a camera, mode parameters) of at most `max_bytes`.
 pub fn read_text(path: &Path, max_bytes: u64) -> Result<String> {
     let buf = read_bounded(path, max_bytes)?.ok_or_else(|| {

@@ -68,11 +68,18 @@ pub fn read_raw(path: &Path, spec: Option<&RawSpec>, max_voxels: u64) -> Result<
         )));
     }
     let bytes = super::read_file_limited(path, len)?;
-    let scalars = Scalars::from_bytes(
-        spec.scalar_type,
-        &bytes[spec.header_bytes as usize..],
-        spec.big_endian,
-    )?;
+    // The file may have shrunk since its length was read.
+    let data = usize::try_from(spec.header_bytes)
+        .ok()
+        .and_then(|skip| bytes.get(skip..))
+        .ok_or_else(|| {
+            Error::format(format!(
+                "{}: the file shrank to {} bytes while it was read",
+                path.display(),
+                bytes.len()
+            ))
+        })?;
+    let scalars = Scalars::from_bytes(spec.scalar_type, data, spec.big_endian)?;
     let dims = spec.dims.map(|d| d as usize);
     Volume::new(dims, spec.spacing, scalars).map_err(|e| prefix(path, e))
 }
