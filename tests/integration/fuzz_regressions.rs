@@ -64,6 +64,8 @@ fn replay(root: &Path) -> usize {
 #[test]
 fn fuzz_regressions_replay() {
     let n = replay(&fuzz_dir("regressions"));
+    // The inputs are in the repository: none found means they were lost, not that all passed.
+    assert!(n > 0, "no fuzz regression inputs under fuzz/regressions");
     eprintln!("replayed {n} fuzz regression input(s)");
 }
 

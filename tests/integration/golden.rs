@@ -1,7 +1,9 @@
+use runcast::engine::{Coefficients, Engine, Strategy};
+use runcast::runimage::{BuildOptions, RunImage, no_progress};
 use runcast::transfer::Units;
 use runcast::{
-    Camera, DirectRenderer, Image, Lut, LutContext, RenderSettings, Scalars, TransferFunction,
-    Volume,
+    Camera, DirectRenderer, Image, Lighting, Lut, LutContext, RenderSettings, Scalars,
+    TransferFunction, Volume,
 };
 use std::path::PathBuf;
 
@@ -79,11 +81,13 @@ fn closed_form_compositing() {
     assert!(checked > 500, "{checked}");
 }
 
-fn golden_path() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/golden/phantom-128.png")
+fn golden_path(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(format!("tests/golden/{name}.png"))
 }
 
-fn render_phantom() -> Image {
+/// The Shepp-Logan phantom at 128², by the direct ray caster, or from a run image (density
+/// error 5, shade error 0.1) by one of the engine's strategies; shaded or not.
+fn render_phantom(strategy: Option<Strategy>, shaded: bool) -> Image {
     let v = runcast::io::open("phantom:shepp-logan:96", &Default::default()).unwrap();
     let tf = runcast::transfer::preset("grey").unwrap();
     let cam = Camera {
@@ -94,14 +98,32 @@ fn render_phantom() -> Image {
         ..Default::default()
     };
     let settings = RenderSettings {
-        shading: Some(Default::default()),
+        shading: shaded.then(Default::default),
         ..Default::default()
     };
-    let r = DirectRenderer::new(&v, &cam, &settings).unwrap();
-    r.render(&Lut::new(
-        &tf,
-        &LutContext::new(&v, r.sampler().step_ratio()),
-    ))
+    let Some(strategy) = strategy else {
+        let r = DirectRenderer::new(&v, &cam, &settings).unwrap();
+        return r.render(&Lut::new(
+            &tf,
+            &LutContext::new(&v, r.sampler().step_ratio()),
+        ));
+    };
+    let opts = BuildOptions {
+        threshold: 5,
+        shade_threshold: 0.1,
+        settings: settings.clone(),
+        ..Default::default()
+    };
+    let runs = RunImage::build(&v, &cam, &opts, &no_progress).unwrap();
+    let lut = Lut::new(&tf, &LutContext::new(&v, runs.step_ratio));
+    let l = Lighting::default();
+    let coef = Coefficients {
+        ambient: l.ambient,
+        diffuse: l.diffuse,
+        specular: l.specular,
+    };
+    let mut e = Engine::new(runs);
+    e.render(&lut, strategy, shaded.then_some(coef)).unwrap().0
 }
 
 fn read_png(p: &std::path::Path) -> Image {
@@ -121,31 +143,39 @@ fn read_png(p: &std::path::Path) -> Image {
     img
 }
 
-/// The phantom against a stored golden image (set RUNCAST_BLESS=1 to rewrite it), and against
-/// itself across runs: threads must not change a pixel.
+/// Each renderer's phantom against its stored golden image (set RUNCAST_BLESS=1 to rewrite
+/// them), and against itself across runs: threads must not change a pixel. The engine's
+/// images come from a lossy run image, so a change to the codec, the shading or a strategy's
+/// compositing shows here too.
 #[test]
-fn phantom_golden_image() {
-    let a = render_phantom();
-    let b = render_phantom();
-    assert!(a.psnr(&b) >= 50.0, "nondeterministic: {} dB", a.psnr(&b));
-    let p = golden_path();
-    if std::env::var_os("RUNCAST_BLESS").is_some() {
-        a.save_png(&p, [0.0; 3]).unwrap();
+fn phantom_golden_images() {
+    for (name, strategy, shaded) in [
+        ("phantom-128", None, true),
+        ("phantom-128-exact", Some(Strategy::Exact), true),
+        ("phantom-128-table", Some(Strategy::Table), false),
+    ] {
+        let a = render_phantom(strategy, shaded);
+        let b = render_phantom(strategy, shaded);
+        assert_eq!(a.max_diff(&b), 0.0, "{name}: not the same twice");
+        let p = golden_path(name);
+        if std::env::var_os("RUNCAST_BLESS").is_some() {
+            a.save_png(&p, [0.0; 3]).unwrap();
+        }
+        let golden = read_png(&p);
+        let mut opaque = a.clone();
+        let rgba = a.to_rgba8([0.0; 3]);
+        for (px, c) in opaque.pixels.iter_mut().zip(rgba.chunks_exact(4)) {
+            *px = [
+                c[0] as f32 / 255.0,
+                c[1] as f32 / 255.0,
+                c[2] as f32 / 255.0,
+                1.0,
+            ];
+        }
+        let psnr = opaque.psnr(&golden);
+        assert!(
+            psnr >= 50.0,
+            "{name}: golden image differs: {psnr} dB (RUNCAST_BLESS=1 rewrites it)"
+        );
     }
-    let golden = read_png(&p);
-    let mut opaque = a.clone();
-    let rgba = a.to_rgba8([0.0; 3]);
-    for (px, c) in opaque.pixels.iter_mut().zip(rgba.chunks_exact(4)) {
-        *px = [
-            c[0] as f32 / 255.0,
-            c[1] as f32 / 255.0,
-            c[2] as f32 / 255.0,
-            1.0,
-        ];
-    }
-    let psnr = opaque.psnr(&golden);
-    assert!(
-        psnr >= 50.0,
-        "golden image differs: {psnr} dB (RUNCAST_BLESS=1 rewrites it)"
-    );
 }

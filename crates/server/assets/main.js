@@ -141,10 +141,15 @@ function readSettings() {
   const threshold = Math.round(clamped('error_threshold', 0, 64, d.error_threshold));
   if (String(threshold) !== f.error_threshold.value) f.error_threshold.value = String(threshold);
   const weight = f.merge_weight.value.trim();
-  const mergeWeight = optNum(weight, (w) => w >= 0 && w <= 1);
+  let mergeWeight = optNum(weight);
   if (weight !== '' && mergeWeight === null) {
-    problems.push('merge weight must be within 0..1 (blank adds the two images); the images are added');
+    problems.push('merge weight must be a number within 0..1 (blank adds the two images); the images are added');
     f.merge_weight.value = '';
+  } else if (mergeWeight !== null && (mergeWeight < 0 || mergeWeight > 1)) {
+    // Like the other fields: out of range is brought to the nearest end.
+    mergeWeight = Math.min(1, Math.max(0, mergeWeight));
+    problems.push(`merge weight must be within 0..1; ${mergeWeight} is used`);
+    f.merge_weight.value = String(mergeWeight);
   }
   if (f.win_width.value.trim() !== '' && optNum(f.win_width.value, (x) => x > 0) === null) {
     problems.push('window width must be positive; the whole value range is shown');
@@ -563,8 +568,22 @@ function applyTF(tf, t, shading = true) {
 }
 // The TF's name, where its preset menu resets to its prompt.
 function showTFName() {
-  $('tfname').textContent = state.tf && state.tf.name ? state.tf.name : '';
+  $('tfname').value = state.tf && state.tf.name ? state.tf.name : '';
 }
+// A TF renamed: an edit like any other (Undo takes the name back), and Save names its file
+// after it.
+$('tfname').addEventListener('change', (e) => {
+  if (!state.tf) return;
+  const name = $('tfname').value.trim().slice(0, 100);
+  $('tfname').value = name;
+  if (name === (state.tf.name || '')) return;
+  edited(histA);
+  state.tf.name = name;
+  sendTF(e.timeStamp);
+  persist();
+  settleHistory(histA);
+  showHistory();
+});
 
 $('presets').addEventListener('change', (e) => {
   const v = e.target.value;
@@ -636,11 +655,12 @@ $('loghist').addEventListener('change', (e) => {
 $('logopacity').addEventListener('change', (e) => {
   editor.logOpacity = editor2.logOpacity = e.target.checked; editor.draw(); editor2.draw(); persist();
 });
-$('resetview').addEventListener('click', () => { editor.setView(...editor.range); syncWindow(); });
+$('resetview').addEventListener('click', () => { editor.setView(...editor.fullView()); syncWindow(); });
 for (const id of ['vlo', 'vhi']) {
   $(id).addEventListener('change', () => {
     const lo = parseFloat($('vlo').value), hi = parseFloat($('vhi').value);
     if (Number.isFinite(lo) && Number.isFinite(hi) && hi > lo) editor.setView(lo, hi);
+    else log('the window needs two numbers, the first below the second; it stays as it was', true);
     syncWindow();
   });
 }
@@ -660,6 +680,7 @@ const frame = $('frame');
 let orbit = null;
 let wheelTimer = 0;
 function sendCamera(interactive, t, remember = true) {
+  showUp();
   send({ type: 'camera', version: next(), camera: state.camera, interactive }, t);
   if (!interactive && remember) persist();
 }
@@ -692,6 +713,18 @@ $('flipview').addEventListener('click', (e) => {
   c.up = c.up.map((x) => (x === 0 ? 0 : -x));
   c.azimuth = c.azimuth === 0 ? 0 : -c.azimuth;
   c.elevation = c.elevation === 0 ? 0 : -c.elevation;
+  sendCamera(false, e.timeStamp);
+});
+// The up axis menu shows the camera's up where it is an axis of the volume.
+function showUp() {
+  const u = state.camera && state.camera.up;
+  const axis = Array.isArray(u) && u.filter((x) => x !== 0).length === 1;
+  $('upaxis').value = axis ? u.map((x) => Math.sign(x)).join(',') : '';
+}
+$('upaxis').addEventListener('change', (e) => {
+  const v = $('upaxis').value;
+  if (!v || !state.camera) return;
+  state.camera.up = v.split(',').map(Number);
   sendCamera(false, e.timeStamp);
 });
 // The view runcast view started with.
@@ -932,7 +965,10 @@ function hello(h, fresh = false) {
   state.settings = readSettings();
   state.tf = toDataUnits(keepTF ? saved.tf : h.tf, v);
   editor.setTF(state.tf);
+  // The window starts over the data and the TF's points (a preset's may lie past the data).
+  if (!again) { editor.setView(...editor.fullView()); syncWindow(); }
   showTFName();
+  showUp();
   state.tf2 = toDataUnits(isTF(saved.tf2) ? saved.tf2 : (h.tf2 || h.tf), v);
   editor2.setTF(state.tf2);
   settleHistory(histA);

@@ -55,6 +55,7 @@ export class TFEditor {
     this.huOffset = vol.hu_offset;
     this.hounsfield = vol.hounsfield;
     this.ct = !!vol.ct;
+    this.integer = vol.scalar_type !== 'float32';
   }
 
   // A TF from elsewhere (undo, a preset, a file): the points the keys and the highlight were on
@@ -114,6 +115,23 @@ export class TFEditor {
     return [a, b];
   }
 
+  // The window Reset zoom shows: the data, and the TF's points up to half the data's span
+  // beyond it (an HU preset on other data would otherwise shrink the data to a sliver).
+  fullView() {
+    const [a, b] = this.bounds(), [lo, hi] = this.range, span = hi - lo;
+    const pad = 0.02 * span;
+    return [Math.max(lo - span / 2, Math.min(lo, a - pad)), Math.min(hi + span / 2, Math.max(hi, b + pad))];
+  }
+
+  // A value picked with the pointer, to the finest step a pixel can show (whole units on
+  // integer data), and an opacity to four digits: what is saved stays readable.
+  snapX(x, w) {
+    const perPx = (this.view[1] - this.view[0]) / Math.max(1, w - PAD.l - PAD.r);
+    let q = 10 ** Math.floor(Math.log10(perPx));
+    if (this.integer) q = Math.max(1, q);
+    return Number.isFinite(q) && q > 0 ? +(Math.round(x / q) * q).toPrecision(12) : x;
+  }
+
   setView(lo, hi) {
     const [a, b] = this.bounds();
     const span = this.range[1] - this.range[0];
@@ -144,7 +162,7 @@ export class TFEditor {
   }
   yToA(y, h) {
     const t = Math.min(1, Math.max(0, 1 - (y - PAD.t) / (h - PAD.t - PAD.b)));
-    return this.logOpacity ? Math.expm1(t * Math.log1p(K)) / K : t;
+    return +(this.logOpacity ? Math.expm1(t * Math.log1p(K)) / K : t).toPrecision(4);
   }
   pos(ev, cv) {
     const r = cv.getBoundingClientRect();
@@ -192,13 +210,16 @@ export class TFEditor {
     let max = 1;
     for (let i = 0; i < n; i++) max = Math.max(max, c[i]);
     const ph = h - PAD.t - PAD.b;
+    // Bars on whole pixels in opaque colours (the old translucent ones over the background):
+    // bars of fractional width overlapped or left gaps, a comb that read as empty bins.
+    const bg = [21, 24, 29];
     for (let i = 0; i < n; i++) {
       if (c[i] === 0) continue;
-      const x0 = this.xToPx(h0 + i * bw, w), x1 = this.xToPx(h0 + (i + 1) * bw, w);
+      const x0 = Math.round(this.xToPx(h0 + i * bw, w)), x1 = Math.round(this.xToPx(h0 + (i + 1) * bw, w));
       if (x1 < PAD.l || x0 > w - PAD.r) continue;
       const v = this.logHist ? Math.log1p(c[i]) / Math.log1p(max) : c[i] / max;
       const rgb = interpColor(this.tf, h0 + (i + 0.5) * bw);
-      ctx.fillStyle = `rgba(${rgb.map((q) => Math.round(60 + q * 90)).join(',')},0.75)`;
+      ctx.fillStyle = `rgb(${rgb.map((q, k) => Math.round(0.75 * (60 + q * 90) + 0.25 * bg[k])).join(',')})`;
       const l = Math.max(PAD.l, x0), r = Math.min(w - PAD.r, Math.max(x1, x0 + 1));
       ctx.fillRect(l, PAD.t + ph * (1 - v), r - l, ph * v);
     }
@@ -360,7 +381,7 @@ export class TFEditor {
         this.selected = i;
       } else if (px >= PAD.l && px <= w - PAD.r && py >= PAD.t && py <= h - PAD.b) {
         // Click to add (in the plot, not its axis labels): the new point is dragged straight away.
-        const p = [this.clampX(this.pxToX(px, w)), this.yToA(py, h)];
+        const p = [this.clampX(this.snapX(this.pxToX(px, w), w)), this.yToA(py, h)];
         this.tf.opacity.push(p);
         this.tf.opacity.sort((a, b) => a[0] - b[0]);
         this.drag = { kind: 'o', i: this.tf.opacity.indexOf(p), moved: true };
@@ -375,7 +396,7 @@ export class TFEditor {
       const [a, b] = this.bounds();
       const lo = d.i > 0 ? o[d.i - 1][0] : a;
       const hi = d.i < o.length - 1 ? o[d.i + 1][0] : b;
-      const p = [Math.min(hi, Math.max(lo, this.pxToX(px, w))), this.yToA(py, h)];
+      const p = [Math.min(hi, Math.max(lo, this.snapX(this.pxToX(px, w), w))), this.yToA(py, h)];
       if (p[0] === o[d.i][0] && p[1] === o[d.i][1]) return; // a raw update already sent it
       o[d.i] = p;
       d.moved = true;
@@ -486,8 +507,8 @@ export class TFEditor {
         this.drag = { kind: 'c', i, moved: false, x0: px };
         this.stop = i;
       } else if (px >= PAD.l && px <= w - PAD.r) {
-        const x = this.clampX(this.pxToX(px, w));
-        const p = [x, ...interpColor(this.tf, x)];
+        const x = this.clampX(this.snapX(this.pxToX(px, w), w));
+        const p = [x, ...interpColor(this.tf, x).map((v) => Math.round(v * 1e4) / 1e4)];
         this.tf.color.push(p);
         this.tf.color.sort((a, b) => a[0] - b[0]);
         this.drag = { kind: 'c', i: this.tf.color.indexOf(p), moved: false, x0: px };
@@ -507,7 +528,7 @@ export class TFEditor {
       const [a, b] = this.bounds();
       const lo = d.i > 0 ? c[d.i - 1][0] : a;
       const hi = d.i < c.length - 1 ? c[d.i + 1][0] : b;
-      c[d.i][0] = Math.min(hi, Math.max(lo, this.pxToX(px, w)));
+      c[d.i][0] = Math.min(hi, Math.max(lo, this.snapX(this.pxToX(px, w), w)));
       d.moved = true;
       this.changed(e);
     });
