@@ -367,8 +367,73 @@ test('Flip view turns the image upside down, and back', async () => {
   assert.deepEqual(await page.evaluate(() => window.runcast.errors), []);
 });
 
+test('the up menu turns the view about another axis, and follows Flip view', async () => {
+  await settled(page);
+  const cam0 = await page.evaluate(() => JSON.parse(JSON.stringify(window.runcast.camera)));
+  const axis0 = cam0.up.map(Math.sign).join(',');
+  assert.equal(await page.inputValue('#upaxis'), axis0);
+  const pixels = await framePixels(page);
+  const before = await frameDigest(page);
+  const other = axis0 === '0,1,0' ? '1,0,0' : '0,1,0';
+  await page.selectOption('#upaxis', other);
+  await settled(page);
+  assert.deepEqual(await page.evaluate(() => window.runcast.camera.up), other.split(',').map(Number));
+  assert.notEqual((await frameDigest(page)).hash, before.hash, 'another up axis shows the same image');
+  await page.click('#flipview');
+  await settled(page);
+  assert.equal(await page.inputValue('#upaxis'), other.split(',').map((x) => String(-Number(x) || 0)).join(','));
+  // Back to the first view.
+  await page.evaluate((c) => { Object.assign(window.runcast.camera, c); }, cam0);
+  await page.selectOption('#upaxis', axis0);
+  await settled(page);
+  const off = await pixelsOff(page, pixels, false);
+  assert.ok(off <= before.w * before.h / 1000, `${off} pixels differ from the first view`);
+  assert.deepEqual(await page.evaluate(() => window.runcast.errors), []);
+});
+
+test('the name field renames the TF: Save names the file after it, and Undo takes it back', async () => {
+  await settled(page);
+  const name0 = await page.evaluate(() => window.runcast.tf.name || '');
+  await page.fill('#tfname', '  my phantom  ');
+  await page.press('#tfname', 'Tab');
+  await settled(page);
+  assert.equal(await page.inputValue('#tfname'), 'my phantom');
+  assert.equal(await page.evaluate(() => window.runcast.forWire().name), 'my phantom');
+  const [download] = await Promise.all([page.waitForEvent('download'), page.click('#save')]);
+  assert.equal(download.suggestedFilename(), 'my_phantom.json');
+  await page.click('#undo');
+  await settled(page);
+  assert.equal(await page.inputValue('#tfname'), name0);
+  assert.equal(await page.evaluate(() => window.runcast.forWire().name), name0);
+});
+
+test('Reset zoom shows every point of the TF, and a reversed window is refused aloud', async () => {
+  await settled(page);
+  const [lo, hi] = await page.evaluate(() => window.runcast.editor.range);
+  const far = hi + 0.3 * (hi - lo);
+  const file = path.join(artifacts, 'past-the-data.json');
+  fs.writeFileSync(file, JSON.stringify({ name: 'past the data', opacity: [[lo, 0], [far, 0.8]], color: [] }));
+  const [chooser] = await Promise.all([page.waitForEvent('filechooser'), page.click('#load')]);
+  await chooser.setFiles(file);
+  await page.waitForFunction(() => window.runcast.tf.name === 'past the data', null, { timeout: 30000 });
+  await settled(page);
+  await page.click('#resetview');
+  const view = await page.evaluate(() => window.runcast.editor.view);
+  assert.ok(view[0] <= lo && view[1] >= far, `window ${view} leaves out a point at ${far}`);
+  await page.fill('#vlo', String(view[1] + 10));
+  await page.press('#vlo', 'Tab');
+  assert.deepEqual(await page.evaluate(() => window.runcast.editor.view), view);
+  const errors = await page.evaluate(() => window.runcast.errors.splice(0));
+  assert.equal(errors.length, 1, JSON.stringify(errors));
+  assert.match(errors[0], /first below the second/);
+  await page.click('#undo');
+  await settled(page);
+});
+
 test('the frame stays square and the page fits in narrow windows', async () => {
   await settled(page);
+  // A long error in the status line is cut short, not a wider page.
+  await page.evaluate(() => { document.getElementById('st-error').textContent = 'a long error '.repeat(40); });
   try {
     for (const [w, h] of [[1024, 768], [800, 600], [600, 900]]) {
       await page.setViewportSize({ width: w, height: h });
@@ -383,6 +448,7 @@ test('the frame stays square and the page fits in narrow windows', async () => {
     }
     await page.screenshot({ path: path.join(artifacts, 'narrow.png') });
   } finally {
+    await page.evaluate(() => { document.getElementById('st-error').textContent = ''; });
     await page.setViewportSize({ width: 1400, height: 860 });
   }
 });

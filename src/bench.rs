@@ -222,7 +222,11 @@ fn local_edit(tf: &TransferFunction, i: usize) -> TransferFunction {
 /// Times of TF changes that change nothing would be of frames served from the cache: said,
 /// as is a TF that hides the whole volume.
 fn warn_about_edits(tf: &TransferFunction, vol: &Volume, ctx: &LutContext) {
-    let name = if tf.name.is_empty() { "the TF" } else { &tf.name };
+    let name = if tf.name.is_empty() {
+        "the TF"
+    } else {
+        &tf.name
+    };
     if crate::cli::hides_everything(tf, vol) {
         note!(
             "warning: {name} is transparent over every value of this volume: its frames show \
@@ -231,7 +235,10 @@ fn warn_about_edits(tf: &TransferFunction, vol: &Volume, ctx: &LutContext) {
         return;
     }
     for (what, edit) in [
-        ("TF changes", global_change as fn(&TransferFunction, usize) -> TransferFunction),
+        (
+            "TF changes",
+            global_change as fn(&TransferFunction, usize) -> TransferFunction,
+        ),
         ("local edits", local_edit),
     ] {
         let lut = |i| Lut::new(&edit(tf, i), ctx).entries;
@@ -287,7 +294,10 @@ pub fn run(a: BenchArgs) -> Result<()> {
         parse_size(s)?;
     }
     if let Some(t) = &a.thresholds
-        && let Some(d) = t.iter().enumerate().find_map(|(i, x)| t[..i].contains(x).then_some(x))
+        && let Some(d) = t
+            .iter()
+            .enumerate()
+            .find_map(|(i, x)| t[..i].contains(x).then_some(x))
     {
         bail!("--thresholds lists {d} twice");
     }
@@ -350,7 +360,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
     }
     if let Some(p) = &a.json {
         let doc = serde_json::json!({ "machine": machine, "width": w, "height": h, "reps": a.reps, "rows": all, "modes": all_modes, "start_up": all_startup });
-        runcast::image::write_atomic(p, serde_json::to_string_pretty(&doc)?.as_bytes())?;
+        runcast::io::write_atomic(p, serde_json::to_string_pretty(&doc)?.as_bytes())?;
         note!("wrote {}", p.display());
     }
     Ok(())

@@ -993,7 +993,7 @@ pub fn view(a: ViewArgs) -> Result<()> {
         ..Camera::default()
     };
     config.camera.validate()?;
-    runcast_server::serve(config)
+    Ok(runcast_server::serve(config)?)
 }
 
 fn log_slow(start: Instant, what: &str) {

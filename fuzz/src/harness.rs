@@ -1,7 +1,8 @@
 //! One function per fuzz target, each taking the raw fuzzer input. Errors from the library are
 //! fine; a panic, a hang or a large allocation is a bug.
 //!
-//! This file uses only `std` and the public API of `runcast`, because the main workspace's
+//! This file uses only `std` and the public APIs of `runcast` and `runcast-server`, because the
+//! main workspace's
 //! `tests/integration/fuzz_regressions.rs` includes it with `#[path]` to replay saved inputs
 //! through exactly the same code as the fuzzer.
 
@@ -30,6 +31,7 @@ pub const TARGETS: &[Target] = &[
     ("vti", vti),
     ("raw", raw),
     ("dicom", dicom),
+    ("ws_message", ws_message),
 ];
 
 // ---------------------------------------------------------------------------------------------
@@ -378,4 +380,38 @@ pub fn dicom(data: &[u8]) {
     std::fs::create_dir_all(&dir).expect("creating the DICOM scratch directory");
     std::fs::write(dir.join("slice.dcm"), data).expect("writing the fuzz input");
     open_and_check(&dir);
+}
+
+// ---------------------------------------------------------------------------------------------
+// The editor's WebSocket
+
+/// The largest image side the target's server allows.
+const WS_MAX_SIDE: u32 = 2048;
+
+/// `protocol::parse` of the bytes as one text message (a hostile page's). A message that parses
+/// is one the worker can act on: its settings validate again and give build and frame settings,
+/// its camera a view of a unit volume, its TF a LUT.
+pub fn ws_message(data: &[u8]) {
+    use runcast_server::protocol::{ClientMsg, parse};
+    let Ok(text) = std::str::from_utf8(data) else {
+        return;
+    };
+    let Ok(msg) = parse(text, WS_MAX_SIDE) else {
+        return;
+    };
+    match msg {
+        ClientMsg::Tf { tf, .. } | ClientMsg::Tf2 { tf, .. } => exercise_tf(&tf),
+        ClientMsg::Settings { settings, .. } => {
+            settings
+                .validate(WS_MAX_SIDE)
+                .expect("parsed settings validate again");
+            let _ = settings.build(1 << 30);
+            let _ = settings.frame(None);
+        }
+        ClientMsg::Camera { camera, .. } => {
+            camera.validate().expect("a parsed camera validates again");
+            let _ = camera.view([1.0; 3]);
+        }
+        _ => {}
+    }
 }

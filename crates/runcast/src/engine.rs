@@ -592,17 +592,17 @@ impl Engine {
     pub fn dictionary_pairs(&self) -> Option<usize> {
         self.exact.as_ref().map(|e| e.pieces().pair_count())
     }
-    /// The pieces the exact strategy's last frame walked, and whether it left out those
-    /// transparent under the TF.
-    /// Whether the exact strategy's cache of pieces is built.
     /// Bytes of the exact cache's TF state in use and of its second one (merge's TF B,
     /// X-ray's), zero without the cache.
     pub fn exact_states_bytes(&self) -> [usize; 2] {
         self.exact.as_ref().map_or([0, 0], |e| e.states_bytes())
     }
+    /// Whether the exact strategy's cache of pieces is built.
     pub fn has_exact_cache(&self) -> bool {
         self.exact.is_some()
     }
+    /// The pieces the exact strategy's last frame walked, and whether it left out those
+    /// transparent under the TF.
     pub fn exact_stream(&self) -> Option<StreamInfo> {
         self.exact.as_ref().map(|e| e.stream_info())
     }
@@ -627,12 +627,12 @@ impl Engine {
         self.table = None;
     }
 
-    /// Keeps the view's samples uncompressed, for [`Strategy::Samples`].
     /// Whether the uncompressed samples are in memory (see [`Engine::attach_samples`]).
     pub fn has_samples(&self) -> bool {
         self.samples.is_some()
     }
 
+    /// Keeps the view's samples uncompressed, for [`Strategy::Samples`].
     pub fn attach_samples(&mut self, vol: &crate::volume::Volume) -> Result<()> {
         self.samples = Some(SampleImage::build(vol, &self.runs)?);
         Ok(())

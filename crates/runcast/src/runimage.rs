@@ -1,9 +1,10 @@
 //! The per-view cache: every ray's samples, quantised and stored as compressed runs.
 //!
 //! For a fixed camera a [`RunImage`] holds, per pixel, a [`RaySegment`]: where the ray's
-//! samples start on its lattice, how many there are, and the byte range of its run stream in
-//! one contiguous buffer. A segment has its own start and end, so a brick of a larger volume can
-//! later cache its own stretch of every ray and composite partial rays.
+//! samples start on its lattice and how many there are; the ray's run stream is its range of
+//! one contiguous buffer, found by the [`Streams`] offsets. A segment has its own start and
+//! end, so a brick of a larger volume can later cache its own stretch of every ray and
+//! composite partial rays.
 //!
 //! In shaded mode the pre-shaded diffuse and specular factors (8-bit, 0..1) are kept in their
 //! own run streams with their own threshold, traversed in step with the densities.
@@ -740,9 +741,19 @@ mod tests {
         let asks = AtomicUsize::new(0);
         let cancel = || (3..6).contains(&asks.fetch_add(1, Ordering::Relaxed));
         let r = two_threads(|| {
-            RunImage::build_cancellable(&vol, &cam(64), &BuildOptions::default(), &no_progress, &cancel)
+            RunImage::build_cancellable(
+                &vol,
+                &cam(64),
+                &BuildOptions::default(),
+                &no_progress,
+                &cancel,
+            )
         });
-        assert!(matches!(r, Err(Error::Cancelled)), "{:?}", r.map(|r| r.pixel_count()));
+        assert!(
+            matches!(r, Err(Error::Cancelled)),
+            "{:?}",
+            r.map(|r| r.pixel_count())
+        );
         assert!(asks.load(Ordering::Relaxed) > 6);
     }
 

@@ -80,8 +80,8 @@ impl TransferFunction {
         serde_json::to_string_pretty(self).expect("a transfer function always serialises")
     }
 
-    /// Checks ranges and sorts the points by value (stable, so equal values keep their order and
-    /// make a step).
+    /// Checks the points' count and ranges. (Points need not be sorted: the rasteriser sorts
+    /// a copy, stably, so that equal values keep their order and make a step.)
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(Error::TransferFunction(m));
         if self.opacity.is_empty() {

@@ -14,6 +14,7 @@
 //! capped (past the cap a new one closes the one idle longest), and one that does not send a
 //! whole request head within a few seconds is closed.
 
+mod error;
 pub mod protocol;
 pub mod session;
 pub mod source;
@@ -23,7 +24,8 @@ pub use source::{
     FrameStats, Smoothing, SourceFactory, Strategy, direct_factory, engine_factory,
 };
 
-use anyhow::{Context, Result, bail};
+pub use error::{Error, Result};
+
 use axum::Router;
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::extract::{Path, RawQuery, State};
@@ -154,7 +156,9 @@ impl Server {
     }
     /// Runs until the process ends.
     pub async fn wait(self) -> Result<()> {
-        self.task.await.context("server task")
+        self.task
+            .await
+            .map_err(|e| Error::io("server task", std::io::Error::other(e)))
     }
     pub fn stop(&self) {
         self.task.abort();
@@ -167,7 +171,7 @@ pub fn serve(config: ServerConfig) -> Result<()> {
         .worker_threads(2)
         .enable_all()
         .build()
-        .context("starting the async runtime")?;
+        .map_err(|e| Error::io("starting the async runtime", e))?;
     rt.block_on(async move {
         let open = config.open_browser;
         let server = start(config).await?;
@@ -236,10 +240,10 @@ fn others_cache_use(app: &App, mine: &Arc<AtomicUsize>) -> usize {
 pub async fn start(config: ServerConfig) -> Result<Server> {
     let loopback = config.bind.is_loopback();
     if !loopback && !config.allow_remote {
-        bail!(
+        return Err(Error::Invalid(format!(
             "refusing to listen on {} without the explicit remote flag (--bind)",
             config.bind
-        );
+        )));
     }
     if !loopback {
         warn(&format!(
@@ -272,9 +276,11 @@ pub async fn start(config: ServerConfig) -> Result<Server> {
         Some(l) => l,
         None => tokio::net::TcpListener::bind((config.bind, config.port))
             .await
-            .with_context(|| format!("listening on {}:{}", config.bind, config.port))?,
+            .map_err(|e| Error::io(format!("listening on {}:{}", config.bind, config.port), e))?,
     };
-    let addr = listener.local_addr()?;
+    let addr = listener
+        .local_addr()
+        .map_err(|e| Error::io("the listening address", e))?;
     let token = random_token()?;
     let initial_tf = match config.initial_tf {
         Some(tf) => tf,
@@ -283,11 +289,11 @@ pub async fn start(config: ServerConfig) -> Result<Server> {
     config
         .settings
         .validate(config.limits.max_side)
-        .map_err(|e| anyhow::anyhow!("initial settings: {e}"))?;
+        .map_err(|e| Error::Invalid(format!("initial settings: {e}")))?;
     config
         .camera
         .validate()
-        .map_err(|e| anyhow::anyhow!("initial camera: {e}"))?;
+        .map_err(|e| Error::Invalid(format!("initial camera: {e}")))?;
     let initial_tf2 = default_tf2(&config.volume);
     let hello = hello(
         &config.volume,
@@ -466,7 +472,8 @@ async fn accept_loop(listener: tokio::net::TcpListener, router: Router, max: usi
 
 fn random_token() -> Result<String> {
     let mut b = [0u8; 16];
-    getrandom::fill(&mut b).map_err(|e| anyhow::anyhow!("no randomness for the token: {e}"))?;
+    getrandom::fill(&mut b)
+        .map_err(|e| Error::io("no randomness for the token", std::io::Error::other(e)))?;
     Ok(b.iter().map(|x| format!("{x:02x}")).collect())
 }
 
@@ -675,7 +682,10 @@ async fn ws_handler(
     State(app): State<Arc<App>>,
     headers: HeaderMap,
     RawQuery(query): RawQuery,
-    ws: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
+    ws: std::result::Result<
+        WebSocketUpgrade,
+        axum::extract::ws::rejection::WebSocketUpgradeRejection,
+    >,
 ) -> Response {
     let token = query
         .as_deref()

@@ -118,7 +118,7 @@ impl ViewSettings {
         }
         if self.error_threshold > 64 {
             return Err(format!(
-                "error_threshold {} must be within 0..64",
+                "error_threshold {} must be within 0..=64",
                 self.error_threshold
             ));
         }

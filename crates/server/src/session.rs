@@ -28,7 +28,7 @@ struct Inbox {
     tf2: Option<(u32, TransferFunction)>,
     settings: Option<(u32, ViewSettings)>,
     camera: Option<(u32, Camera, bool)>,
-    build_done: Option<(Box<dyn FrameSource>, anyhow::Result<BuildStats>)>,
+    build_done: Option<(Box<dyn FrameSource>, crate::Result<BuildStats>)>,
     closed: bool,
 }
 
@@ -108,7 +108,8 @@ pub struct Outbox {
 }
 
 impl Outbox {
-    /// Two frames of the largest image (2048², RGBA) and some.
+    /// Two frames of a 2048² image (RGBA) and some; a larger frame (`--max-size` up to 8192)
+    /// goes alone, once the queue is empty.
     pub const BUDGET: usize = 40 << 20;
 
     /// Waits until `n` more bytes fit, or nothing is queued (a frame larger than the budget
@@ -298,8 +299,8 @@ impl Worker {
                         self.built = None;
                         self.failed = key;
                         // Past the page's memory limit, say which option raises it.
-                        let hint = match e.downcast_ref::<runcast::Error>() {
-                            Some(runcast::Error::MemoryLimit(_)) => {
+                        let hint = match &e {
+                            crate::Error::Runcast(runcast::Error::MemoryLimit(_)) => {
                                 "; runcast view --max-cache-mib raises the limit"
                             }
                             _ => "",
@@ -466,7 +467,7 @@ impl Worker {
                         Ok(s)
                     }
                     Ok(Err(e)) => Err(e),
-                    Err(_) => Err(anyhow::anyhow!("the renderer panicked while building")),
+                    Err(_) => Err(crate::Error::Panicked("building")),
                 };
                 mb.with(|i| i.build_done = Some((src, res)));
             });
@@ -735,14 +736,14 @@ mod tests {
             _progress: &(dyn Fn(f32) + Sync),
             _cancel: &(dyn Fn() -> bool + Sync),
             _room: &runcast::runimage::MemoryRoom,
-        ) -> anyhow::Result<BuildStats> {
+        ) -> crate::Result<BuildStats> {
             Ok(BuildStats::default())
         }
         fn render(
             &mut self,
             _tf: &TransferFunction,
             _settings: &FrameSettings,
-        ) -> anyhow::Result<(&Image, FrameStats)> {
+        ) -> crate::Result<(&Image, FrameStats)> {
             Ok((&self.image, FrameStats::default()))
         }
         fn idle(&mut self, stop: &(dyn Fn() -> bool + Sync)) -> bool {

@@ -6,7 +6,7 @@
 //! meanwhile), and [`FrameSource::render`] for every TF or frame-setting change after that.
 //! Previews do not go through the source: they must run while a rebuild holds it.
 
-use anyhow::{Result, bail};
+use crate::error::{Error, Result};
 use runcast::engine::Coefficients;
 use runcast::modes::{DirectModes, Mode, ModeRenderer};
 use runcast::runimage::{BuildOptions, MemoryRoom, RunImage};
@@ -305,7 +305,7 @@ impl FrameSource for EngineSource {
             return Ok((img, stats));
         }
         let Some(mr) = self.engine.as_mut() else {
-            bail!("render before rebuild")
+            return Err(Error::Invalid("render before rebuild".into()));
         };
         let t = Instant::now();
         let ctx = LutContext::new(&self.vol, mr.runs().step_ratio);
@@ -353,17 +353,19 @@ impl FrameSource for EngineSource {
                 .saturating_add(engine.cache_bytes())
                 .saturating_add(need);
             if total > self.max_bytes {
-                bail!(
+                return Err(runcast::Error::MemoryLimit(format!(
                     "the samples strategy would need {} MiB, over the cache limit",
                     need >> 20
-                );
+                ))
+                .into());
             }
             if !(self.room)(total as u64) {
-                bail!(
+                return Err(runcast::Error::MemoryLimit(format!(
                     "the samples strategy would need {} MiB, more than the server's other pages \
                      leave of the cache memory they share",
                     need >> 20
-                );
+                ))
+                .into());
             }
             if lossy {
                 engine.attach_samples(&self.vol)?;
@@ -446,7 +448,7 @@ impl FrameSource for DirectSource {
         settings: &FrameSettings,
     ) -> Result<(&Image, FrameStats)> {
         let (Some(cam), Some(_)) = (&self.cam, &self.build) else {
-            bail!("render before rebuild")
+            return Err(Error::Invalid("render before rebuild".into()));
         };
         let t = Instant::now();
         let rs = RenderSettings {

@@ -10,8 +10,10 @@ mod raw;
 #[cfg(test)]
 mod scratch;
 mod vti;
+mod write;
 
 pub use self::nifti::read_nifti;
+pub use self::write::write_atomic;
 pub use dicom::read_dicom;
 pub use metaimage::read_metaimage;
 pub use nrrd::read_nrrd;
@@ -199,8 +201,6 @@ fn gunzipped_head(head: &[u8]) -> Vec<u8> {
     out
 }
 
-/// The whole file if it holds at most `max_bytes`, else `None`. The bound is on what is
-/// read, not only on what the file's metadata says: a device or a pipe reports no length.
 /// Whether `path` is one of the system's, under `/dev` or `/proc` (`/dev/stdin`,
 /// `/dev/stdout`, a process substitution's `/dev/fd/N`): the shell's pipes and redirections,
 /// read and written as they are.
@@ -299,7 +299,11 @@ pub fn json_object<T: serde::de::DeserializeOwned>(
     let text = text.strip_prefix('\u{feff}').unwrap_or(text);
     match text.trim_start().chars().next() {
         Some('{') => {}
-        None => return Err(format!("{what} must be a JSON object {{...}}: the text is empty")),
+        None => {
+            return Err(format!(
+                "{what} must be a JSON object {{...}}: the text is empty"
+            ));
+        }
         Some(_) => {
             return Err(format!(
                 "{what} must be a JSON object {{...}} (see docs/formats.md), not {}",

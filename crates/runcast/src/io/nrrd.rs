@@ -69,7 +69,10 @@ fn read_within(path: &Path, max_voxels: u64) -> Result<Vec<u8>> {
         if known && h.byte_skip == -1 && h.encoding == "raw" && h.line_skip == 0 && attached > 0 {
             // The data is the file's last bytes, whatever comes between: only those are read.
             let mut bytes = head[..end as usize].to_vec();
-            bytes.extend(super::read_tail(path, attached.min(len.saturating_sub(end)))?);
+            bytes.extend(super::read_tail(
+                path,
+                attached.min(len.saturating_sub(end)),
+            )?);
             return Ok(bytes);
         }
         if known && h.byte_skip != -1 {
