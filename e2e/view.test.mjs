@@ -430,6 +430,41 @@ test('Reset zoom shows every point of the TF, and a reversed window is refused a
   await settled(page);
 });
 
+test('a clicked point takes typed values, within its neighbours, and Undo takes them back', async () => {
+  await settled(page);
+  const tf0 = await page.evaluate(() => JSON.stringify(window.runcast.tf.opacity));
+  const n = (await pointPos(page, 0)).n;
+  assert.ok(n >= 3, `the TF has ${n} points`);
+  const q = await pointPos(page, 1);
+  await page.mouse.click(q.x, q.y);
+  await page.mouse.move(5, 5);
+  assert.equal(await page.textContent('#ptn'), `2 of ${n}`);
+  const [x0, x2] = await page.evaluate(() => [window.runcast.tf.opacity[0][0], window.runcast.tf.opacity[2][0]]);
+  const before = await frameDigest(page);
+  await page.fill('#pta', '0.5');
+  await page.press('#pta', 'Enter');
+  await settled(page);
+  assert.equal(await page.evaluate(() => window.runcast.tf.opacity[1][1]), 0.5);
+  assert.notEqual((await frameDigest(page)).hash, before.hash, 'a typed opacity left the image as it was');
+  // Past the next point: held at it, as a drag would be.
+  await page.fill('#ptx', String(x2 + 1000));
+  await page.press('#ptx', 'Enter');
+  await settled(page);
+  assert.equal(await page.evaluate(() => window.runcast.tf.opacity[1][0]), x2);
+  assert.equal(await page.inputValue('#ptx'), String(+x2.toPrecision(6)));
+  const mid = (x0 + x2) / 2;
+  await page.fill('#ptx', String(mid));
+  await page.press('#ptx', 'Enter');
+  await settled(page);
+  assert.equal(await page.evaluate(() => window.runcast.tf.opacity[1][0]), mid);
+  for (let k = 0; k < 3; k++) {
+    await page.click('#undo');
+    await settled(page);
+  }
+  assert.equal(await page.evaluate(() => JSON.stringify(window.runcast.tf.opacity)), tf0);
+  assert.deepEqual(await page.evaluate(() => window.runcast.errors), []);
+});
+
 test('the frame stays square and the page fits in narrow windows', async () => {
   await settled(page);
   // A long error in the status line is cut short, not a wider page.

@@ -159,7 +159,7 @@ pub struct CameraArgs {
     /// 0.5..170 degrees.
     #[arg(value_parser = finite_f32, long, allow_negative_numbers = true)]
     pub perspective: Option<f32>,
-    /// Up vector X,Y,Z (default 0,0,1; 0,0,-1 for volumes whose first slice is the top).
+    /// Up vector X,Y,Z (default 0,0,1; give 0,0,-1 for volumes whose first slice is the top).
     #[arg(value_parser = finite_f32, long, value_delimiter = ',', allow_hyphen_values = true)]
     pub up: Option<Vec<f32>>,
 }
@@ -270,7 +270,6 @@ pub fn warn_about(vol: &Volume) {
     }
 }
 
-/// Whether `p` starts with the PNG signature.
 /// An error of `what` on the file `name`, named once: the library's own messages begin
 /// with the path already.
 pub fn doing(what: &str, name: &str, e: impl std::fmt::Display) -> anyhow::Error {
@@ -289,6 +288,7 @@ pub fn hides_everything(tf: &runcast::TransferFunction, vol: &Volume) -> bool {
         .all(|e| e[3] <= 0.0)
 }
 
+/// Whether `p` starts with the PNG signature.
 pub fn is_png(p: &std::path::Path) -> bool {
     use std::io::Read;
     let mut head = [0u8; 8];
@@ -438,7 +438,7 @@ pub struct RenderArgs {
         allow_hyphen_values = true
     )]
     pub background: Vec<f32>,
-    /// Output PNG.
+    /// Output PNG (`-` writes it to standard output).
     #[arg(short, long)]
     pub output: PathBuf,
     /// How dvr renders: direct (sample the volume), or from a run image of the view: exact,
@@ -673,11 +673,12 @@ pub struct ViewArgs {
     /// Degrees around the up axis the view starts at (the page orbits from there).
     #[arg(value_parser = finite_f32, long, default_value_t = 0.0, allow_negative_numbers = true)]
     pub azimuth: f32,
-    /// Degrees above the horizontal plane the view starts at.
+    /// Degrees above the horizontal plane the view starts at, -89..89 (clamped).
     #[arg(value_parser = finite_f32, long, default_value_t = 0.0, allow_negative_numbers = true)]
     pub elevation: f32,
-    /// Up vector X,Y,Z the view starts with (default 0,0,1; 0,0,-1 for volumes whose first
-    /// slice is the top, such as the UNC CT head). The page's Flip button turns it over.
+    /// Up vector X,Y,Z the view starts with (default 0,0,1; give 0,0,-1 for volumes whose
+    /// first slice is the top, such as the UNC CT head). The page's up menu and Flip button
+    /// change it.
     #[arg(value_parser = finite_f32, long, value_delimiter = ',', allow_hyphen_values = true)]
     pub up: Option<Vec<f32>>,
 }
@@ -764,7 +765,22 @@ fn short(x: f64) -> String {
     }
 }
 
-pub fn render(a: RenderArgs) -> Result<()> {
+pub fn render(mut a: RenderArgs) -> Result<()> {
+    if a.output.as_os_str() == "-" {
+        a.output = PathBuf::from("/dev/stdout");
+    }
+    // A name of another image format would get a PNG under it.
+    if let Some(ext) = a.output.extension().and_then(|e| e.to_str())
+        && [
+            "jpg", "jpeg", "gif", "bmp", "tif", "tiff", "webp", "ppm", "exr", "avif",
+        ]
+        .contains(&ext.to_ascii_lowercase().as_str())
+    {
+        bail!(
+            "{}: runcast writes PNG images only; give the output a .png name",
+            a.output.display()
+        );
+    }
     let camera = a.cam.camera.as_ref().and_then(|p| p.to_str());
     let inputs = [
         Some(a.vol.volume.as_str()),

@@ -69,13 +69,13 @@ impl<'a> Sampler<'a> {
                 while diagonal / least > MAX_RAY_SAMPLES {
                     least = f32::from_bits(least.to_bits() + 1);
                 }
-                format!("give the spacing with --spacing, or a step of at least {least}")
+                format!("correct the spacing with --spacing, or take a step of at least {least}")
             } else {
-                "give the spacing with --spacing (no step is large enough)".to_string()
+                "correct the spacing with --spacing (no step is large enough)".to_string()
             };
             return Err(Error::Invalid(format!(
-                "rays through this volume would take up to {:.0} samples at step {step} (at most \
-                 {MAX_RAY_SAMPLES}): its spacing {sp:?} makes it {:.0} steps of the smallest \
+                "rays through this volume would take up to {:.3e} samples at step {step} (at most \
+                 {MAX_RAY_SAMPLES}): its spacing {sp:?} makes it {:.3e} steps of the smallest \
                  side across; {fix}",
                 diagonal / step,
                 diagonal / min_sp

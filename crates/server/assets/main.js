@@ -545,6 +545,10 @@ function writeCoefficients(c) {
 // `shading`: whether the TF's shading block sets the coefficients (a preset, a file), or not
 // (a swap of A and B).
 function applyTF(tf, t, shading = true) {
+  // HU mean tissue on a CT only; elsewhere the values are taken as the volume's own.
+  if (tf.units === 'hu' && !state.hello.volume.ct) {
+    log(`${tf.name || 'this TF'} is in Hounsfield units, and this volume is not a CT: its values are read as the volume's own`);
+  }
   const made = newStep(histA, shading && !!tf.shading);
   state.tf = toDataUnits(tf, state.hello.volume);
   // A TF's shading fills the coefficients and the light (none: the headlight); the mode
@@ -656,6 +660,35 @@ $('logopacity').addEventListener('change', (e) => {
   editor.logOpacity = editor2.logOpacity = e.target.checked; editor.draw(); editor2.draw(); persist();
 });
 $('resetview').addEventListener('click', () => { editor.setView(...editor.fullView()); syncWindow(); });
+// Typed values for the opacity point the editor points at.
+let typed = -1;
+function showPoint() {
+  const i = editor.typedPoint();
+  if (document.activeElement === $('ptx') || document.activeElement === $('pta')) return;
+  typed = i;
+  const p = i >= 0 ? editor.tf.opacity[i] : null;
+  for (const id of ['ptx', 'pta']) $(id).disabled = !p;
+  $('ptx').value = p ? +p[0].toPrecision(6) : '';
+  $('pta').value = p ? +p[1].toPrecision(4) : '';
+  $('ptn').textContent = p ? `${i + 1} of ${editor.tf.opacity.length}` : 'click a point';
+}
+editor.onDraw = showPoint;
+for (const id of ['ptx', 'pta']) {
+  $(id).addEventListener('change', (e) => {
+    const v = parseFloat($(id).value);
+    if (typed < 0 || !editor.tf.opacity[typed]) return;
+    if (!Number.isFinite(v)) {
+      log(`the point's ${id === 'ptx' ? 'value' : 'opacity'} needs a number; it stays as it was`, true);
+    } else {
+      editor.setPoint(typed, id === 'ptx' ? v : null, id === 'pta' ? v : null, e);
+      // Each typed value is a step of its own, not part of a gesture.
+      settleHistory(histA);
+      showHistory();
+    }
+    $(id).blur();
+    showPoint();
+  });
+}
 for (const id of ['vlo', 'vhi']) {
   $(id).addEventListener('change', () => {
     const lo = parseFloat($('vlo').value), hi = parseFloat($('vhi').value);

@@ -199,6 +199,30 @@ export class TFEditor {
     ctx.drawImage(this.histCanvas, 0, 0);
     ctx.restore();
     this.drawCurve(ctx, w, h);
+    if (this.onDraw) this.onDraw();
+  }
+
+  // The opacity point typed values go to: the one the keys act on, else the last one clicked.
+  typedPoint() {
+    if (!this.tf) return -1;
+    const k = this.keyTarget();
+    return k >= 0 ? k : (this.selected >= 0 && this.selected < this.tf.opacity.length ? this.selected : -1);
+  }
+
+  // Sets opacity point i to value x and opacity a (either null: kept), between its
+  // neighbours and within 0..1, as a drag would.
+  setPoint(i, x, a, e) {
+    const o = this.tf.opacity, p = o[i];
+    if (!p) return;
+    const [lo0, hi0] = this.bounds();
+    const span = this.range[1] - this.range[0];
+    const lo = i > 0 ? o[i - 1][0] : lo0 - 0.5 * span, hi = i < o.length - 1 ? o[i + 1][0] : hi0 + 0.5 * span;
+    const q = [x === null ? p[0] : Math.min(hi, Math.max(lo, x)), a === null ? p[1] : Math.min(1, Math.max(0, a))];
+    this.selected = i;
+    if (q[0] === p[0] && q[1] === p[1]) { this.draw(); return; }
+    o[i] = q;
+    this.say(this.pointText(i));
+    this.changed(e);
   }
 
   drawHistogram(ctx, w, h) {
