@@ -890,7 +890,8 @@ impl ModeRenderer {
         self.engine.runs()
     }
     /// The ray statistics, built on first use, within what the run image's memory limit
-    /// leaves beside the engine's caches.
+    /// leaves beside the engine's caches, and the room the memory shared with other caches
+    /// leaves ([`Engine::share_memory`]).
     pub fn stats(&mut self) -> Result<&RayStats> {
         if self.stats.is_none() {
             let need = self.engine.runs().pixel_count() as u64 * RayStats::PER_PIXEL;
@@ -901,6 +902,16 @@ impl ModeRenderer {
                      the memory limit leaves",
                     need >> 20,
                     room >> 20
+                )));
+            }
+            if let Some(shared) = self.engine.shared_room()
+                && !shared(self.held().saturating_add(need))
+            {
+                shared(self.held());
+                return Err(Error::MemoryLimit(format!(
+                    "the ray statistics of MIP, MinIP and average need {} MiB, more than the \
+                     other caches sharing the memory leave",
+                    need >> 20
                 )));
             }
             self.stats = Some(RayStats::build(self.engine.runs())?);
