@@ -392,10 +392,14 @@ impl Worker {
         Ok(())
     }
 
-    /// Records the bytes this page's cache holds.
+    /// Records the bytes this page's cache holds, with the copy of the frame shown that the
+    /// next frame is told apart from (a quarter of a GiB at 8192²).
     fn use_cache(&self, bytes: usize) {
-        self.cache_use
-            .store(bytes, std::sync::atomic::Ordering::SeqCst);
+        let shown = self.shown_rgba.as_ref().map_or(0, |s| s.2.capacity());
+        self.cache_use.store(
+            bytes.saturating_add(shown),
+            std::sync::atomic::Ordering::SeqCst,
+        );
     }
 
     fn spawn_build(&mut self, src: Box<dyn FrameSource>, key: BuildKey) {
@@ -828,6 +832,104 @@ mod tests {
         }
         assert!(frames >= 2, "{frames} frames");
         mb.close();
+    }
+
+    /// A source whose build asks the shared memory for `asks` bytes, then fails or holds
+    /// `holds` bytes (its run image and the exact cache its first frame needed).
+    struct Builder {
+        image: Image,
+        asks: u64,
+        fails: bool,
+        holds: Option<usize>,
+    }
+
+    impl FrameSource for Builder {
+        fn rebuild(
+            &mut self,
+            _cam: &Camera,
+            _opts: &BuildSettings,
+            _progress: &(dyn Fn(f32) + Sync),
+            _cancel: &(dyn Fn() -> bool + Sync),
+            room: &runcast::runimage::MemoryRoom,
+        ) -> crate::Result<BuildStats> {
+            assert!(room(self.asks));
+            if self.fails {
+                self.holds = None;
+                return Err(crate::Error::Invalid("a build that fails".into()));
+            }
+            Ok(BuildStats {
+                bytes: 100,
+                ..Default::default()
+            })
+        }
+        fn render(
+            &mut self,
+            _tf: &TransferFunction,
+            _settings: &FrameSettings,
+        ) -> crate::Result<(&Image, FrameStats)> {
+            Ok((&self.image, FrameStats::default()))
+        }
+        fn cache_bytes(&self) -> Option<usize> {
+            self.holds
+        }
+    }
+
+    /// After a build the page counts what its source holds: all of it once built (not only
+    /// the run image the build reports), nothing once the build failed, whatever the build
+    /// had asked the shared memory for meanwhile.
+    #[test]
+    fn a_page_counts_what_its_source_holds_after_a_build() {
+        for fails in [false, true] {
+            let vol = Arc::new(
+                runcast::io::open("phantom:shepp-logan:16", &Default::default()).expect("volume"),
+            );
+            let settings = ViewSettings::default();
+            let source = Builder {
+                image: Image::new(settings.width, settings.height),
+                asks: 5000,
+                fails,
+                holds: Some(900),
+            };
+            let (out, mut rx) = mpsc::channel(64);
+            let tf = runcast::transfer::preset("grey").expect("preset");
+            let cache_use = Arc::new(AtomicUsize::new(0));
+            let mine = cache_use.clone();
+            let mb = start(SessionInit {
+                vol,
+                source: Box::new(source),
+                tf: tf.clone(),
+                tf2: tf,
+                settings,
+                camera: Camera::default(),
+                max_cache_bytes: Arc::new(|| 1 << 30),
+                cache_use: cache_use.clone(),
+                cache_room: Arc::new(move |b| {
+                    mine.store(b as usize, Ordering::SeqCst);
+                    true
+                }),
+                outbox: Default::default(),
+                out,
+                hold: Arc::new(()),
+            })
+            .expect("worker");
+            let want = if fails { "error" } else { "built" };
+            let t = Instant::now();
+            'wait: loop {
+                while let Ok(m) = rx.try_recv() {
+                    if let Message::Text(t) = m
+                        && t.contains(&format!("\"type\":\"{want}\""))
+                    {
+                        break 'wait;
+                    }
+                }
+                assert!(t.elapsed() < Duration::from_secs(10), "no {want} message");
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            let have = cache_use.load(Ordering::SeqCst);
+            let want = if fails { 0 } else { 900 };
+            assert_eq!(have, want, "fails {fails}: counted {have}");
+            mb.close();
+        }
     }
 
     /// Frames past the outbox's budget wait for the socket to take the ones before them; a
