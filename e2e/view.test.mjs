@@ -405,6 +405,17 @@ test('the name field renames the TF: Save names the file after it, and Undo take
   await settled(page);
   assert.equal(await page.inputValue('#tfname'), name0);
   assert.equal(await page.evaluate(() => window.runcast.forWire().name), name0);
+  // Long names are cut at 100 whole characters: an emoji at the cut goes whole or not at all.
+  await page.evaluate(() => { document.getElementById('tfname').removeAttribute('maxlength'); });
+  await page.fill('#tfname', `${'a'.repeat(99)}\u{1F9B4}bc`);
+  await page.press('#tfname', 'Tab');
+  await settled(page);
+  const cut = await page.evaluate(() => window.runcast.forWire().name);
+  assert.equal(Array.from(cut).length, 100);
+  assert.ok(cut.endsWith('\u{1F9B4}'), JSON.stringify(cut.slice(-4)));
+  await page.click('#undo');
+  await settled(page);
+  assert.deepEqual(await page.evaluate(() => window.runcast.errors), []);
 });
 
 test('Reset zoom shows every point of the TF, and a reversed window is refused aloud', async () => {
@@ -458,6 +469,38 @@ test('a clicked point takes typed values, within its neighbours, and Undo takes 
   await settled(page);
   assert.equal(await page.evaluate(() => window.runcast.tf.opacity[1][0]), mid);
   for (let k = 0; k < 3; k++) {
+    await page.click('#undo');
+    await settled(page);
+  }
+  assert.equal(await page.evaluate(() => JSON.stringify(window.runcast.tf.opacity)), tf0);
+  assert.deepEqual(await page.evaluate(() => window.runcast.errors), []);
+});
+
+test('a value typed for a point goes to that point, though a click adds another before it', async () => {
+  await settled(page);
+  const tf0 = await page.evaluate(() => JSON.stringify(window.runcast.tf.opacity));
+  const q = await pointPos(page, 2);
+  await page.mouse.click(q.x, q.y);
+  await page.mouse.move(5, 5);
+  const p2 = await page.evaluate(() => window.runcast.tf.opacity[2].slice());
+  const p1 = await page.evaluate(() => window.runcast.tf.opacity[1].slice());
+  await page.fill('#pta', '0.77');
+  // A click on the plot left of the point adds one there, then the field's change comes.
+  const box = await page.locator('#tf').boundingBox();
+  const at = await page.evaluate(([a, b]) => {
+    const e = window.runcast.editor, r = e.cv.getBoundingClientRect();
+    return { x: r.left + e.xToPx((a + b) / 2, r.width), y: r.top + e.aToY(0.02, r.height) };
+  }, [p1[0], p2[0]]);
+  assert.ok(at.x > box.x && at.x < box.x + box.width);
+  await page.mouse.click(at.x, at.y);
+  await page.mouse.move(5, 5);
+  await settled(page);
+  const now = await page.evaluate(() => window.runcast.tf.opacity);
+  const moved = now.find((p) => p[0] === p2[0]);
+  assert.ok(moved, `the point at ${p2[0]} is gone: ${JSON.stringify(now)}`);
+  assert.equal(moved[1], 0.77, `the typed opacity went elsewhere: ${JSON.stringify(now)}`);
+  assert.deepEqual(now.find((p) => p[0] === p1[0]), p1, 'the point before it changed');
+  for (let k = 0; k < 4 && await page.evaluate(() => JSON.stringify(window.runcast.tf.opacity)) !== tf0; k++) {
     await page.click('#undo');
     await settled(page);
   }

@@ -727,7 +727,7 @@ fn print_modes(out: &mut Out, name: &str, rows: &[ModeRow]) -> Result<()> {
     for r in rows {
         writeln!(
             o,
-            "| {} | {} | {:.1} | {:.1} |",
+            "| {} | {} | {:.1} | {:.2} |",
             r.tf, r.mode, r.first_ms, r.change_ms
         )?;
     }

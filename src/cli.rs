@@ -167,11 +167,17 @@ pub struct CameraArgs {
 /// A number option's value: finite and within f32's range, so that a value too large for it
 /// is refused as written instead of becoming infinity in a later message.
 pub fn finite_f32(s: &str) -> std::result::Result<f32, String> {
-    let v: f32 = s.trim().parse().map_err(|e| format!("{e}"))?;
-    if v.is_finite() {
-        Ok(v)
-    } else {
+    let wide: f64 = s.trim().parse().map_err(|e| format!("{e}"))?;
+    let v = wide as f32;
+    if !v.is_finite() {
         Err(format!("{s} is not a finite number within ±3.4e38"))
+    } else if v == 0.0 && wide != 0.0 {
+        // It would be 0 in every later message and check.
+        Err(format!(
+            "{s} is too small for single precision, whose smallest is 1.4e-45"
+        ))
+    } else {
+        Ok(v)
     }
 }
 
@@ -445,6 +451,11 @@ pub struct RenderArgs {
     /// table, decode, samples. The other modes take direct or exact.
     #[arg(long, value_enum, default_value_t = StrategyArg::Direct)]
     pub strategy: StrategyArg,
+    /// With --strategy table: POLY runs longer than this many times the average length of
+    /// their (start, end) pair are split and composited from several entries (the paper's
+    /// eq. 12), at least 1 (default 3).
+    #[arg(long, value_parser = finite_f32, allow_negative_numbers = true)]
+    pub table_ratio: Option<f32>,
     /// Compositing mode: dvr, mip, minip, average, xray, merge, intermix or two-level.
     /// Every mode samples the volume with --strategy direct, or renders from a run image of
     /// the view with --strategy exact.
@@ -781,6 +792,9 @@ pub fn render(mut a: RenderArgs) -> Result<()> {
             a.output.display()
         );
     }
+    if a.table_ratio.is_some() && a.strategy != StrategyArg::Table {
+        bail!("--table-ratio is for --strategy table");
+    }
     let camera = a.cam.camera.as_ref().and_then(|p| p.to_str());
     let inputs = [
         Some(a.vol.volume.as_str()),
@@ -916,6 +930,9 @@ pub fn render(mut a: RenderArgs) -> Result<()> {
         let runs = build_runs(&vol, &cam, &a.runs.options(settings.clone())?)?;
         let lut = Lut::new(&tf, &LutContext::new(&vol, runs.step_ratio));
         let mut engine = runcast::engine::Engine::new(runs);
+        if let Some(r) = a.table_ratio {
+            engine.set_table_ratio(r)?;
+        }
         // One frame: a copy of the exact cache without its transparent pieces, which serves
         // the frames after the one that makes it, would only cost this one time.
         engine.set_deferred_filters(true);

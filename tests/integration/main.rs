@@ -1,5 +1,6 @@
 //! End-to-end tests of the `runcast` binary and the library on real and analytic volumes.
-//! Tests that need `../shared/data` skip with a message where it is absent.
+//! Tests that need `../shared/data` skip with a message where it is absent (scripts/test-all
+//! says so up front); `RUNCAST_REQUIRE_SHARED_DATA=1` makes its absence a failure instead.
 
 mod cli;
 mod docs;
@@ -16,7 +17,13 @@ pub fn shared_data(name: &str) -> Option<PathBuf> {
         .join(name);
     if p.exists() {
         Some(p)
+    } else if std::env::var_os("RUNCAST_REQUIRE_SHARED_DATA").is_some() {
+        panic!(
+            "{} not found, and RUNCAST_REQUIRE_SHARED_DATA asks for the shared data",
+            p.display()
+        );
     } else {
+        // (Shown with --nocapture; scripts/test-all says so before the tests run.)
         eprintln!("skipping: {} not found (shared data absent)", p.display());
         None
     }

@@ -83,22 +83,31 @@ fn exact_equals_decode_on_real_data() {
                     .wrapping_add(1442695040888963407);
                 (seed >> 33) as f64 / (1u64 << 31) as f64
             };
-            for _ in 0..6 {
-                let mut pts: Vec<[f64; 2]> = (0..5).map(|_| [rnd(), rnd() * 0.5]).collect();
-                pts.sort_by(|a, b| a[0].total_cmp(&b[0]));
-                let tf = TransferFunction {
-                    name: String::new(),
-                    units: runcast::transfer::Units::Relative,
-                    opacity: pts,
-                    color: vec![[0.0, rnd(), rnd(), rnd()], [1.0, rnd(), rnd(), rnd()]],
-                    shading: None,
-                };
+            let mut tf = TransferFunction {
+                name: String::new(),
+                units: runcast::transfer::Units::Relative,
+                opacity: vec![],
+                color: vec![[0.0, rnd(), rnd(), rnd()], [1.0, rnd(), rnd(), rnd()]],
+                shading: None,
+            };
+            // Six random TFs, then twelve local edits of the last: one point moved within
+            // its neighbours, as a drag does.
+            for k in 0..18 {
+                if k < 6 {
+                    let mut pts: Vec<[f64; 2]> = (0..5).map(|_| [rnd(), rnd() * 0.5]).collect();
+                    pts.sort_by(|a, b| a[0].total_cmp(&b[0]));
+                    tf.opacity = pts;
+                } else {
+                    let i = 1 + k % 3;
+                    let (lo, hi) = (tf.opacity[i - 1][0], tf.opacity[i + 1][0]);
+                    tf.opacity[i] = [lo + (hi - lo) * rnd(), rnd() * 0.6];
+                }
                 let lut = Lut::new(&tf, &ctx);
                 let (x, _) = e.render(&lut, Strategy::Exact, None).unwrap();
                 let (d, _) = e.render(&lut, Strategy::Decode, None).unwrap();
                 assert!(
                     x.max_diff(&d) <= 1.0 / 255.0,
-                    "{name} t={threshold}: {}",
+                    "{name} t={threshold}, TF {k}: {}",
                     x.max_diff(&d)
                 );
             }

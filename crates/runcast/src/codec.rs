@@ -498,6 +498,19 @@ mod tests {
         assert_eq!(decode(&out, Width::U8, (0, 255), 100).unwrap(), d);
     }
 
+    /// §3.1: the line from the current end point grows only until its first failure. Here
+    /// the fit to sample 2 fails (0, 1 would put 1 at sample 1), so sample 1 goes to a LIST
+    /// and the search restarts from it, although the line to sample 3 would fit every sample
+    /// (a search for the longest fit anywhere would make one POLY of three).
+    #[test]
+    fn greedy_stops_at_the_first_failure() {
+        let d = [0, 0, 1, 1];
+        let mut out = Vec::new();
+        encode(&d, 0, Width::U8, Encoder::Greedy, &mut out);
+        assert_eq!(out, vec![0, 0, 0, POLY | 1, 1]);
+        assert_eq!(decode(&out, Width::U8, (0, 255), 100).unwrap(), d);
+    }
+
     #[test]
     fn poly_rounding() {
         assert_eq!(

@@ -329,15 +329,18 @@ struct Table {
     /// Average POLY length of each (start bin, end bin) pair; 0 = never seen.
     lavg: Vec<f32>,
     entries: Vec<[f32; 4]>,
+    /// Runs longer than this many times their pair's average length are split (eq. 12).
+    ratio: f32,
 }
 
 /// Table side for wide domains.
 pub const TABLE_BINS_WIDE: u32 = 1024;
-/// Runs longer than this many times the table length are split (eq. 12).
+/// Runs longer than this many times the table length are split (eq. 12), by default
+/// ([`Engine::set_table_ratio`]).
 pub const TABLE_SPLIT_RATIO: f32 = 3.0;
 
 impl Table {
-    fn build(runs: &RunImage) -> Result<Self> {
+    fn build(runs: &RunImage, ratio: f32) -> Result<Self> {
         let dlen = runs.domain.len() as u32;
         let div = if dlen <= 256 {
             1
@@ -388,6 +391,7 @@ impl Table {
             shift_div: div,
             lavg,
             entries: vec![[0.0; 4]; nb],
+            ratio,
         })
     }
 
@@ -443,7 +447,7 @@ impl Table {
             return;
         }
         let ratio = len as f32 / l.round().max(1.0);
-        if ratio > TABLE_SPLIT_RATIO && depth < 6 {
+        if ratio > self.ratio && depth < 6 {
             let h = len / 2;
             let mid = poly_value(s, e, h, len);
             self.poly(lut, acc, s, mid, h, depth + 1);
@@ -463,6 +467,7 @@ pub struct Engine {
     samples: Option<SampleImage>,
     exact: Option<ExactCache>,
     dictionary_budget: usize,
+    table_ratio: f32,
     /// The last frame of a strategy that renders afresh each time.
     frame: Option<Image>,
     table: Option<(Table, Lut)>,
@@ -479,6 +484,7 @@ impl Engine {
             samples: None,
             exact: None,
             dictionary_budget: DICTIONARY_BUDGET,
+            table_ratio: TABLE_SPLIT_RATIO,
             frame: None,
             table: None,
             volume: None,
@@ -619,6 +625,21 @@ impl Engine {
             self.exact = None;
         }
     }
+    /// The ratio of a POLY's length to its pair's average length above which the table
+    /// strategy splits it (eq. 12; [`TABLE_SPLIT_RATIO`] by default), at least 1; takes effect
+    /// when the table is next built.
+    pub fn set_table_ratio(&mut self, ratio: f32) -> Result<()> {
+        if !(ratio.is_finite() && ratio >= 1.0) {
+            return Err(Error::Invalid(format!(
+                "table split ratio {ratio} must be at least 1"
+            )));
+        }
+        if ratio != self.table_ratio {
+            self.table_ratio = ratio;
+            self.table = None;
+        }
+        Ok(())
+    }
     /// Forgets cached frames, so the next render starts from scratch.
     pub fn invalidate(&mut self) {
         if let Some(e) = &mut self.exact {
@@ -658,7 +679,7 @@ impl Engine {
                 self.exact = Some(self.build_exact(&|| false)?)
             }
             Strategy::Table if self.table.is_none() => {
-                let t = Table::build(&self.runs)?;
+                let t = Table::build(&self.runs, self.table_ratio)?;
                 let lut = Lut {
                     domain: self.runs.domain,
                     entries: vec![[f32::NAN; 4]; self.runs.domain.len()],
@@ -1628,6 +1649,168 @@ mod tests {
                 got.max_diff(&want)
             );
         }
+    }
+
+    /// A 16-bit volume of smooth values over 0..3000, for the table's value bins.
+    fn vol16() -> Volume {
+        let n = 32usize;
+        let mut d = Vec::with_capacity(n * n * n);
+        for z in 0..n {
+            for y in 0..n {
+                for x in 0..n {
+                    let r = ((x as f64 - 16.0).powi(2) + (y as f64 - 16.0).powi(2)).sqrt();
+                    let v = 1500.0 + 1400.0 * (r * 0.4 + z as f64 * 0.15).sin();
+                    d.push(v.round() as u16);
+                }
+            }
+        }
+        Volume::new([n, n, n], [1.0; 3], crate::volume::Scalars::U16(d)).unwrap()
+    }
+
+    /// The table through its two equations, on a hand-made table: a run as long as its
+    /// pair's average takes the entry as it is; one twice as long scales it by 2 (eq. 11);
+    /// one past the split ratio is split in two halves (eq. 12), each evaluated on its own
+    /// (here directly, as their pairs have no entry); a run of two samples is evaluated
+    /// directly.
+    #[test]
+    fn table_runs_follow_equations_11_and_12() {
+        let v = vol();
+        let lut = Lut::new(
+            &tf(&[(0.0, 0.0), (60.0, 0.05), (255.0, 0.3)]),
+            &LutContext::new(&v, 1.0),
+        );
+        let (s, e) = (40, 200);
+        let k = (s * 256 + e) as usize;
+        let mut t = Table {
+            bins: 256,
+            shift_div: 1,
+            lavg: vec![0.0; 256 * 256],
+            entries: vec![[0.0; 4]; 256 * 256],
+            ratio: 3.0,
+        };
+        t.lavg[k] = 4.0;
+        let entry = composite_poly(&lut, s, e, 4);
+        t.entries[k] = entry;
+        let run = |t: &Table, len: i32| {
+            let mut a = Accum::default();
+            t.poly(&lut, &mut a, s, e, len, 0);
+            a.rgba()
+        };
+        let close = |a: [f32; 4], b: [f32; 4], what: &str| {
+            for c in 0..4 {
+                assert!((a[c] - b[c]).abs() < 1e-6, "{what}: {a:?} vs {b:?}");
+            }
+        };
+        close(run(&t, 4), entry, "L = L_avg");
+        let a2 = (entry[3] * 2.0).min(1.0);
+        let scaled = [0, 1, 2].map(|c| (entry[c] * 2.0).min(a2));
+        close(
+            run(&t, 8),
+            [scaled[0], scaled[1], scaled[2], a2],
+            "eq. 11 at L = 2 L_avg",
+        );
+        let mid = poly_value(s, e, 8, 16);
+        let mut want = Accum::default();
+        want.add(composite_poly(&lut, s, mid, 8));
+        want.add(composite_poly(&lut, mid, e, 8));
+        close(run(&t, 16), want.rgba(), "eq. 12 at L = 4 L_avg");
+        close(run(&t, 2), composite_poly(&lut, s, e, 2), "a short run");
+        // A ratio of 5 keeps L = 4 L_avg in one piece, scaled.
+        t.ratio = 5.0;
+        let a4 = (entry[3] * 4.0).min(1.0);
+        let scaled = [0, 1, 2].map(|c| (entry[c] * 4.0).min(a4));
+        close(
+            run(&t, 16),
+            [scaled[0], scaled[1], scaled[2], a4],
+            "no split under ratio 5",
+        );
+    }
+
+    /// The table's partial updates: after any sequence of local edits, a table engine that
+    /// recomputed only the entries the edits reached gives, to the bit, the image of a table
+    /// built afresh for the last TF; on 8-bit data and on 16-bit data in value bins. And a
+    /// narrow edit recomputes fewer entries than a global change.
+    #[test]
+    fn table_partial_updates_match_a_fresh_table() {
+        for (v, top) in [(vol(), 255.0), (vol16(), 3000.0)] {
+            let mut live = engine(&v, 3, false);
+            let ctx = LutContext::new(&v, live.runs().step_ratio);
+            let mut pts = vec![(0.0, 0.0), (0.3 * top, 0.05), (0.6 * top, 0.4), (top, 0.8)];
+            let (_, first) = live
+                .render(&Lut::new(&tf(&pts), &ctx), Strategy::Table, None)
+                .unwrap();
+            let mut rng = 12345u64;
+            let mut next = || {
+                rng = rng
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                (rng >> 33) as f64 / (1u64 << 31) as f64
+            };
+            for k in 0..10 {
+                let i = 1 + (k % 2);
+                let (lo, hi) = (pts[i - 1].0, pts[i + 1].0);
+                pts[i] = (lo + (hi - lo) * (0.2 + 0.6 * next()), next());
+                let lut = Lut::new(&tf(&pts), &ctx);
+                let (img, st) = live.render(&lut, Strategy::Table, None).unwrap();
+                let mut fresh = engine(&v, 3, false);
+                let (want, _) = fresh.render(&lut, Strategy::Table, None).unwrap();
+                assert_eq!(img.max_diff(&want), 0.0, "edit {k}, top {top}");
+                assert!(
+                    st.entries_recomputed < first.entries_recomputed,
+                    "edit {k}: {} of {} entries",
+                    st.entries_recomputed,
+                    first.entries_recomputed
+                );
+            }
+        }
+    }
+
+    /// The exact strategy's partial updates do less work than a change of the whole TF: a
+    /// narrow edit recomputes a part of the entries and recomposites a part of the pixels.
+    #[test]
+    fn a_narrow_edit_recomputes_part_of_the_exact_cache() {
+        let v = vol();
+        let mut e = engine(&v, 2, false);
+        let ctx = LutContext::new(&v, e.runs().step_ratio);
+        let pts = [
+            (0.0, 0.0),
+            (50.0, 0.05),
+            (120.0, 0.3),
+            (200.0, 0.35),
+            (255.0, 0.8),
+        ];
+        e.render(&Lut::new(&tf(&pts), &ctx), Strategy::Exact, None)
+            .unwrap();
+        let mut global = pts;
+        for p in &mut global {
+            p.1 *= 0.9;
+        }
+        let (_, all) = e
+            .render(&Lut::new(&tf(&global), &ctx), Strategy::Exact, None)
+            .unwrap();
+        let mut narrow = global;
+        narrow[3].1 = 0.5;
+        let (img, part) = e
+            .render(&Lut::new(&tf(&narrow), &ctx), Strategy::Exact, None)
+            .unwrap();
+        let pixels = e.runs().pixel_count();
+        assert!(all.entries_recomputed > 0 && all.pixels_recomposited > 0);
+        assert!(
+            part.entries_recomputed < all.entries_recomputed,
+            "{} of {} entries",
+            part.entries_recomputed,
+            all.entries_recomputed
+        );
+        assert!(
+            part.pixels_recomposited < all.pixels_recomposited.min(pixels),
+            "{} of {} pixels",
+            part.pixels_recomposited,
+            all.pixels_recomposited
+        );
+        let (want, _) = e
+            .render(&Lut::new(&tf(&narrow), &ctx), Strategy::Decode, None)
+            .unwrap();
+        assert!(img.max_diff(&want) <= 1.0 / 255.0);
     }
 
     proptest! {

@@ -131,6 +131,79 @@ mod tests {
     use super::*;
     use crate::camera::Camera;
 
+    /// Blinn-Phong from the geometry alone, in the default view (looking along +y, +z up,
+    /// +x right): a surface facing the eye is fully lit under the headlight, one seen edge on
+    /// is dark, one turned by 60° takes cos 60° diffuse and cos⁶⁰ of its half-vector angle
+    /// specular; faces away from the eye are lit as their other side; a light given in camera
+    /// space (x right, y up) lights the surfaces facing world +x and +z.
+    #[test]
+    fn factors_follow_the_geometry() {
+        let view = Camera::default().view([10.0, 10.0, 10.0]).unwrap();
+        let close = |(d, s): (f32, f32), (wd, ws): (f32, f32), what: &str| {
+            assert!(
+                (d - wd).abs() < 1e-5 && (s - ws).abs() < 1e-5,
+                "{what}: ({d}, {s}) against ({wd}, {ws})"
+            );
+        };
+        let head = Shader::new(
+            &Lighting {
+                shininess: 8.0,
+                ..Default::default()
+            },
+            &view,
+        );
+        // Density grows away from the eye: the surface's normal faces it.
+        close(head.factors(Vec3::Y), (1.0, 1.0), "facing the headlight");
+        close(
+            head.factors(-Vec3::Y),
+            (1.0, 1.0),
+            "the other side, two-sided",
+        );
+        close(head.factors(Vec3::X), (0.0, 0.0), "edge on");
+        let t = 60f32.to_radians();
+        close(
+            head.factors(Vec3::new(-t.sin(), t.cos(), 0.0)),
+            (0.5, 0.5f32.powi(8)),
+            "turned by 60°",
+        );
+        close(
+            head.factors(Vec3::ZERO),
+            (1.0, 0.0),
+            "no gradient: unshaded",
+        );
+        let right = Shader::new(
+            &Lighting {
+                shininess: 8.0,
+                light: Some([1.0, 0.0, 0.0]),
+                ..Default::default()
+            },
+            &view,
+        );
+        // Normal +x: the light's full diffuse; the half vector between +x and the eye (−y) is
+        // 45° off the normal.
+        close(
+            right.factors(-Vec3::X),
+            (1.0, std::f32::consts::FRAC_1_SQRT_2.powi(8)),
+            "lit from the right",
+        );
+        close(
+            right.factors(Vec3::Y),
+            (0.0, 0.0),
+            "facing the eye, lit edge on",
+        );
+        let up = Shader::new(
+            &Lighting {
+                light: Some([0.0, 1.0, 0.0]),
+                ..Default::default()
+            },
+            &view,
+        );
+        assert!(
+            (up.factors(-Vec3::Z).0 - 1.0).abs() < 1e-5,
+            "lit from above"
+        );
+    }
+
     #[test]
     fn whole_shininess_agrees_with_powf() {
         let view = Camera {

@@ -2,7 +2,7 @@
 // they show back. The server renders the latest state only, so the page sends every edit.
 
 import { TFEditor } from './tfeditor.js';
-import { toDataUnits, clone, forWire, store, load, hexToRgb, rgbToHex } from './tfmodel.js';
+import { toDataUnits, cleanName, clone, forWire, store, load, hexToRgb, rgbToHex } from './tfmodel.js';
 
 const $ = (id) => document.getElementById(id);
 const token = new URLSearchParams(location.search).get('token') || '';
@@ -331,6 +331,7 @@ function fillPresets() {
 }
 
 function applyTF2(tf, t) {
+  huNote(tf);
   newStep(histB);
   state.tf2 = toDataUnits(tf, state.hello.volume);
   editor2.setTF(state.tf2);
@@ -544,11 +545,14 @@ function writeCoefficients(c) {
 
 // `shading`: whether the TF's shading block sets the coefficients (a preset, a file), or not
 // (a swap of A and B).
-function applyTF(tf, t, shading = true) {
-  // HU mean tissue on a CT only; elsewhere the values are taken as the volume's own.
+// HU mean tissue on a CT only; elsewhere the values are taken as the volume's own.
+function huNote(tf) {
   if (tf.units === 'hu' && !state.hello.volume.ct) {
-    log(`${tf.name || 'this TF'} is in Hounsfield units, and this volume is not a CT: its values are read as the volume's own`);
+    log(`note: ${tf.name || 'this TF'} is in Hounsfield units, and this volume is not a CT: its values are read as the volume's own`);
   }
+}
+function applyTF(tf, t, shading = true) {
+  huNote(tf);
   const made = newStep(histA, shading && !!tf.shading);
   state.tf = toDataUnits(tf, state.hello.volume);
   // A TF's shading fills the coefficients and the light (none: the headlight); the mode
@@ -578,7 +582,7 @@ function showTFName() {
 // after it.
 $('tfname').addEventListener('change', (e) => {
   if (!state.tf) return;
-  const name = $('tfname').value.trim().slice(0, 100);
+  const name = cleanName($('tfname').value);
   $('tfname').value = name;
   if (name === (state.tf.name || '')) return;
   edited(histA);
@@ -614,7 +618,10 @@ $('save').addEventListener('click', () => {
     tf.shading = { ambient: st.ambient, diffuse: st.diffuse, specular: st.specular, shininess: st.shininess };
     if (st.light) tf.shading.light = st.light.map((x) => +Number(x).toPrecision(6));
   }
-  download(new Blob([JSON.stringify(tf, null, 2)], { type: 'application/json' }), `${slug(tf.name || 'transfer-function')}.json`);
+  // A point per line: innermost arrays of numbers on one line each (a string holds no raw
+  // line break, so none is touched).
+  const text = JSON.stringify(tf, null, 2).replace(/\[\n\s+([^[\]{}"]*?)\n\s*\]/g, (m, inner) => `[${inner.split(/,\s*/).join(', ')}]`);
+  download(new Blob([text], { type: 'application/json' }), `${slug(tf.name || 'transfer-function')}.json`);
 });
 $('load').addEventListener('click', () => { fileMode = 'load'; $('file').click(); });
 $('import').addEventListener('click', () => { fileMode = 'import'; $('file').click(); });
@@ -650,7 +657,8 @@ function download(blob, name) {
   a.remove();
   setTimeout(() => URL.revokeObjectURL(a.href), 5000);
 }
-const slug = (s) => s.replace(/[^A-Za-z0-9._-]+/g, '_').slice(0, 60);
+// A file name from a TF's name: letters and digits of any script kept, the rest one '_'.
+const slug = (s) => Array.from(s.replace(/[^\p{L}\p{N}._-]+/gu, '_').replace(/^[._]+/, '')).slice(0, 60).join('') || 'transfer-function';
 
 // Editor view controls ------------------------------------------------------------------------
 $('loghist').addEventListener('change', (e) => {
@@ -660,29 +668,39 @@ $('logopacity').addEventListener('change', (e) => {
   editor.logOpacity = editor2.logOpacity = e.target.checked; editor.draw(); editor2.draw(); persist();
 });
 $('resetview').addEventListener('click', () => { editor.setView(...editor.fullView()); syncWindow(); });
-// Typed values for the opacity point the editor points at.
-let typed = -1;
+// Typed values for the opacity point in hand, of the TF whose plot was last pressed. The
+// point is held by reference: a click that adds or removes points while a value is being
+// typed moves the indices, not the point the value is for.
+let pointEditor = editor, typed = null;
+for (const [ed, id] of [[editor, 'tf'], [editor2, 'tf2']]) {
+  $(id).addEventListener('pointerdown', () => { pointEditor = ed; }, { capture: true });
+}
 function showPoint() {
-  const i = editor.typedPoint();
   if (document.activeElement === $('ptx') || document.activeElement === $('pta')) return;
-  typed = i;
-  const p = i >= 0 ? editor.tf.opacity[i] : null;
+  const ed = pointEditor, i = ed.typedPoint();
+  const p = i >= 0 ? ed.tf.opacity[i] : null;
+  typed = p ? { ed, p } : null;
   for (const id of ['ptx', 'pta']) $(id).disabled = !p;
   $('ptx').value = p ? +p[0].toPrecision(6) : '';
   $('pta').value = p ? +p[1].toPrecision(4) : '';
-  $('ptn').textContent = p ? `${i + 1} of ${editor.tf.opacity.length}` : 'click a point';
+  const which = ed === editor2 ? 'B ' : '';
+  $('ptn').textContent = p ? `${which}${i + 1} of ${ed.tf.opacity.length}` : 'click a point';
 }
-editor.onDraw = showPoint;
+editor.onDraw = () => { if (pointEditor === editor) showPoint(); };
+editor2.onDraw = () => { if (pointEditor === editor2) showPoint(); };
 for (const id of ['ptx', 'pta']) {
   $(id).addEventListener('change', (e) => {
     const v = parseFloat($(id).value);
-    if (typed < 0 || !editor.tf.opacity[typed]) return;
-    if (!Number.isFinite(v)) {
+    const t = typed, i = t ? t.ed.tf.opacity.indexOf(t.p) : -1;
+    if (!t) return;
+    if (i < 0) {
+      log('the point this value was typed for has moved or gone; type it again', true);
+    } else if (!Number.isFinite(v)) {
       log(`the point's ${id === 'ptx' ? 'value' : 'opacity'} needs a number; it stays as it was`, true);
     } else {
-      editor.setPoint(typed, id === 'ptx' ? v : null, id === 'pta' ? v : null, e);
+      t.ed.setPoint(i, id === 'ptx' ? v : null, id === 'pta' ? v : null, e);
       // Each typed value is a step of its own, not part of a gesture.
-      settleHistory(histA);
+      settleHistory(t.ed === editor2 ? histB : histA);
       showHistory();
     }
     $(id).blur();
@@ -692,8 +710,11 @@ for (const id of ['ptx', 'pta']) {
 for (const id of ['vlo', 'vhi']) {
   $(id).addEventListener('change', () => {
     const lo = parseFloat($('vlo').value), hi = parseFloat($('vhi').value);
-    if (Number.isFinite(lo) && Number.isFinite(hi) && hi > lo) editor.setView(lo, hi);
-    else log('the window needs two numbers, the first below the second; it stays as it was', true);
+    if (!(Number.isFinite(lo) && Number.isFinite(hi) && hi > lo)) {
+      log('the window needs two numbers, the first below the second; it stays as it was', true);
+    } else if (!editor.setView(lo, hi)) {
+      log('the window must span at least a thousandth of the data\'s range; it stays as it was', true);
+    }
     syncWindow();
   });
 }

@@ -137,9 +137,10 @@ export class TFEditor {
     const span = this.range[1] - this.range[0];
     lo = Math.max(a - 0.05 * span, lo);
     hi = Math.min(b + 0.05 * span, hi);
-    if (hi - lo < span * 1e-3) return;
+    if (hi - lo < span * 1e-3) return false;
     this.view = [lo, hi];
     this.draw();
+    return true;
   }
 
   // Geometry ---------------------------------------------------------------------------------
@@ -214,9 +215,10 @@ export class TFEditor {
   setPoint(i, x, a, e) {
     const o = this.tf.opacity, p = o[i];
     if (!p) return;
-    const [lo0, hi0] = this.bounds();
+    // The end points go no further than half the data's span past it (what Reset zoom shows).
     const span = this.range[1] - this.range[0];
-    const lo = i > 0 ? o[i - 1][0] : lo0 - 0.5 * span, hi = i < o.length - 1 ? o[i + 1][0] : hi0 + 0.5 * span;
+    const lo = i > 0 ? o[i - 1][0] : this.range[0] - 0.5 * span;
+    const hi = i < o.length - 1 ? o[i + 1][0] : this.range[1] + 0.5 * span;
     const q = [x === null ? p[0] : Math.min(hi, Math.max(lo, x)), a === null ? p[1] : Math.min(1, Math.max(0, a))];
     this.selected = i;
     if (q[0] === p[0] && q[1] === p[1]) { this.draw(); return; }
@@ -234,17 +236,18 @@ export class TFEditor {
     let max = 1;
     for (let i = 0; i < n; i++) max = Math.max(max, c[i]);
     const ph = h - PAD.t - PAD.b;
-    // Bars on whole pixels in opaque colours (the old translucent ones over the background):
-    // bars of fractional width overlapped or left gaps, a comb that read as empty bins.
-    const bg = [21, 24, 29];
+    // Bars on whole device pixels in opaque colours (the old translucent ones over the
+    // background): bars of fractional width overlapped or left gaps, a comb that read as
+    // empty bins.
+    const bg = [21, 24, 29], dpr = window.devicePixelRatio || 1;
     for (let i = 0; i < n; i++) {
       if (c[i] === 0) continue;
-      const x0 = Math.round(this.xToPx(h0 + i * bw, w)), x1 = Math.round(this.xToPx(h0 + (i + 1) * bw, w));
+      const x0 = Math.round(this.xToPx(h0 + i * bw, w) * dpr) / dpr, x1 = Math.round(this.xToPx(h0 + (i + 1) * bw, w) * dpr) / dpr;
       if (x1 < PAD.l || x0 > w - PAD.r) continue;
       const v = this.logHist ? Math.log1p(c[i]) / Math.log1p(max) : c[i] / max;
       const rgb = interpColor(this.tf, h0 + (i + 0.5) * bw);
       ctx.fillStyle = `rgb(${rgb.map((q, k) => Math.round(0.75 * (60 + q * 90) + 0.25 * bg[k])).join(',')})`;
-      const l = Math.max(PAD.l, x0), r = Math.min(w - PAD.r, Math.max(x1, x0 + 1));
+      const l = Math.max(PAD.l, x0), r = Math.min(w - PAD.r, Math.max(x1, x0 + 1 / dpr));
       ctx.fillRect(l, PAD.t + ph * (1 - v), r - l, ph * v);
     }
   }
@@ -487,7 +490,7 @@ export class TFEditor {
     if (!p) return;
     const [a, b] = this.bounds();
     const lo = i > 0 ? o[i - 1][0] : a, hi = i < o.length - 1 ? o[i + 1][0] : b;
-    const q = [Math.min(hi, Math.max(lo, p[0] + dx)), Math.min(1, Math.max(0, p[1] + da))];
+    const q = [Math.min(hi, Math.max(lo, roundTo(p[0] + dx, dx))), Math.min(1, Math.max(0, roundTo(p[1] + da, da)))];
     this.keyPoint = i;
     this.selected = i;
     if (q[0] === p[0] && q[1] === p[1]) return;
@@ -612,7 +615,7 @@ export class TFEditor {
       const dx = (e.key === 'ArrowRight' ? 1 : -1) * (e.shiftKey ? 0.001 : 0.01) * (this.view[1] - this.view[0]);
       const [a, b] = this.bounds();
       const lo = i > 0 ? c[i - 1][0] : a, hi = i < n - 1 ? c[i + 1][0] : b;
-      const x = Math.min(hi, Math.max(lo, c[i][0] + dx));
+      const x = Math.min(hi, Math.max(lo, roundTo(c[i][0] + dx, dx)));
       if (x === c[i][0]) return true;
       c[i][0] = x;
       this.say(this.stopText(i));
@@ -670,6 +673,14 @@ export class TFEditor {
     this.onChange(e ? e.timeStamp : performance.now());
     this.draw();
   }
+}
+
+// x to the power of ten just below a step's size: a nudge by a hundredth of 3272 lands on
+// tenths, not on 616.2588.
+function roundTo(x, step) {
+  if (!step) return x;
+  const q = 10 ** Math.floor(Math.log10(Math.abs(step)));
+  return Number.isFinite(q) && q > 0 ? +(Math.round(x / q) * q).toPrecision(12) : x;
 }
 
 function ticks(lo, hi, n) {

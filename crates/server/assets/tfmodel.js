@@ -8,7 +8,7 @@ export function toDataUnits(tf, vol) {
     : (x) => x;
   const opacity = (tf.opacity || []).map((p) => [map(p[0]), p[1]]);
   const color = (tf.color || []).map((p) => [map(p[0]), p[1], p[2], p[3]]);
-  const out = { name: tf.name || '', units: 'data', opacity, color };
+  const out = { name: cleanName(tf.name), units: 'data', opacity, color };
   if (tf.shading) out.shading = cleanShading(tf.shading);
   return normalise(out);
 }
@@ -21,6 +21,13 @@ function cleanShading(s) {
   for (const k of ['ambient', 'diffuse', 'specular', 'shininess']) if (Number.isFinite(s[k])) out[k] = r(s[k]);
   if (Array.isArray(s.light)) out.light = s.light.map(r);
   return out;
+}
+
+// A TF's name as the page keeps it: text, at most 100 characters (whole ones: an emoji is not
+// cut in half), without the lone halves of surrogate pairs that JSON cannot carry.
+export function cleanName(name) {
+  const s = typeof name === 'string' ? name : '';
+  return Array.from(s.replace(/\p{Surrogate}/gu, '').trim()).slice(0, 100).join('');
 }
 
 export function normalise(tf) {
