@@ -1025,6 +1025,7 @@ function hello(h, fresh = false) {
   showUp();
   state.tf2 = toDataUnits(isTF(saved.tf2) ? saved.tf2 : (h.tf2 || h.tf), v);
   editor2.setTF(state.tf2);
+  if (!again) editor2.setView(...editor2.fullView());
   settleHistory(histA);
   settleHistory(histB);
   if (isTF(saved.tf) && !keepTF) {
