@@ -17,7 +17,7 @@ pub fn shared_data(name: &str) -> Option<PathBuf> {
         .join(name);
     if p.exists() {
         Some(p)
-    } else if std::env::var_os("RUNCAST_REQUIRE_SHARED_DATA").is_some() {
+    } else if std::env::var("RUNCAST_REQUIRE_SHARED_DATA").is_ok_and(|v| v == "1") {
         panic!(
             "{} not found, and RUNCAST_REQUIRE_SHARED_DATA asks for the shared data",
             p.display()

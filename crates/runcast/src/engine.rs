@@ -548,7 +548,15 @@ impl Engine {
     /// work is left that can be done now: none where the memory shared with other caches
     /// ([`Engine::share_memory`]) leaves no room for it; the next frame asks again.
     pub fn idle(&mut self, stop: &dyn Fn() -> bool) -> Result<bool> {
-        let held = self.runs.stats.total_bytes() + self.cache_bytes() as u64;
+        self.idle_beside(stop, 0)
+    }
+
+    /// [`Engine::idle`] for an owner that holds `beside` bytes of caches of its own over the
+    /// same run image (the modes' ray statistics and stretches): what the shared memory is
+    /// asked for counts them too.
+    pub fn idle_beside(&mut self, stop: &dyn Fn() -> bool, beside: u64) -> Result<bool> {
+        let held =
+            (self.runs.stats.total_bytes() + self.cache_bytes() as u64).saturating_add(beside);
         let Some(e) = &mut self.exact else {
             return Ok(false);
         };

@@ -1033,6 +1033,9 @@ impl ModeRenderer {
         match found {
             Found::Built(s) => self.stretches = Some(s),
             Found::NoRoom => self.no_room = Some(levels),
+            // Other pages may free memory: idle time tries again, frames after another
+            // EAGER_AFTER walks.
+            Found::NoSharedRoom => self.walks = 0,
             Found::Stopped => {}
         }
         Ok(self.stretches.is_some())
@@ -1043,7 +1046,7 @@ impl ModeRenderer {
     /// of the ranges of the last frame, if it was a two-level one. Returns whether work is
     /// left.
     pub fn idle(&mut self, stop: &(dyn Fn() -> bool + Sync)) -> Result<bool> {
-        if self.engine.idle(stop)? {
+        if self.engine.idle_beside(stop, self.cache_bytes() as u64)? {
             return Ok(true);
         }
         // An X-ray page's exact cache (see `xray`), given up row by row for an edit.
@@ -1818,12 +1821,14 @@ mod tests {
                 let log = asked.clone();
                 let base = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(u64::MAX));
                 let at = base.clone();
+                let room = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(cap));
+                let left = room.clone();
                 ms.engine_mut()
                     .share_memory(Some(std::sync::Arc::new(move |b| {
                         log.lock().unwrap().push(b);
                         b <= at
                             .load(std::sync::atomic::Ordering::Relaxed)
-                            .saturating_add(cap)
+                            .saturating_add(left.load(std::sync::atomic::Ordering::Relaxed))
                     })));
                 ms.render(&mode, &a, None).unwrap();
                 base.store(ms.held(), std::sync::atomic::Ordering::Relaxed);
@@ -1836,8 +1841,14 @@ mod tests {
                 let a = asked.lock().unwrap();
                 let held = base.load(std::sync::atomic::Ordering::Relaxed);
                 if cap == 0 {
-                    assert!(ms.stretches.is_none() && ms.over_limit(), "{a:?}");
+                    // Not past the page's own limit: once other caches leave room, idle time
+                    // finds them.
+                    assert!(ms.stretches.is_none() && !ms.over_limit(), "{a:?}");
                     assert_eq!(a.last(), Some(&held), "given back: {a:?}");
+                    drop(a);
+                    room.store(u64::MAX, std::sync::atomic::Ordering::Relaxed);
+                    ms.idle(&|| false).unwrap();
+                    assert!(ms.stretches.is_some());
                 } else {
                     // (The exact cache's fit is asked too, with its own larger need.)
                     let grew: Vec<u64> = a.iter().copied().filter(|&b| b > held).collect();

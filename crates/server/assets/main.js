@@ -547,8 +547,10 @@ function writeCoefficients(c) {
 // (a swap of A and B).
 // HU mean tissue on a CT only; elsewhere the values are taken as the volume's own.
 function huNote(tf) {
-  if (tf.units === 'hu' && !state.hello.volume.ct) {
-    log(`note: ${tf.name || 'this TF'} is in Hounsfield units, and this volume is not a CT: its values are read as the volume's own`);
+  const v = state.hello.volume;
+  if (tf.units === 'hu' && !v.ct) {
+    const how = v.hu_offset ? `its HU are taken as CT numbers, ${v.hu_offset} higher` : 'its values are read as the volume\'s own';
+    log(`note: ${tf.name || 'this TF'} is in Hounsfield units, and this volume is not a CT: ${how}`);
   }
 }
 function applyTF(tf, t, shading = true) {
@@ -585,6 +587,7 @@ $('tfname').addEventListener('change', (e) => {
   const name = cleanName($('tfname').value);
   $('tfname').value = name;
   if (name === (state.tf.name || '')) return;
+  settleHistory(histA);
   edited(histA);
   state.tf.name = name;
   sendTF(e.timeStamp);
@@ -658,7 +661,7 @@ function download(blob, name) {
   setTimeout(() => URL.revokeObjectURL(a.href), 5000);
 }
 // A file name from a TF's name: letters and digits of any script kept, the rest one '_'.
-const slug = (s) => Array.from(s.replace(/[^\p{L}\p{N}._-]+/gu, '_').replace(/^[._]+/, '')).slice(0, 60).join('') || 'transfer-function';
+const slug = (s) => Array.from(s.replace(/[^\p{L}\p{M}\p{N}._-]+/gu, '_').replace(/^[._]+/, '')).slice(0, 60).join('') || 'transfer-function';
 
 // Editor view controls ------------------------------------------------------------------------
 $('loghist').addEventListener('change', (e) => {
@@ -673,7 +676,10 @@ $('resetview').addEventListener('click', () => { editor.setView(...editor.fullVi
 // typed moves the indices, not the point the value is for.
 let pointEditor = editor, typed = null;
 for (const [ed, id] of [[editor, 'tf'], [editor2, 'tf2']]) {
-  $(id).addEventListener('pointerdown', () => { pointEditor = ed; }, { capture: true });
+  // Pressed, or focused for [ and ].
+  for (const ev of ['pointerdown', 'focus']) {
+    $(id).addEventListener(ev, () => { pointEditor = ed; }, { capture: true });
+  }
 }
 function showPoint() {
   if (document.activeElement === $('ptx') || document.activeElement === $('pta')) return;
@@ -698,9 +704,11 @@ for (const id of ['ptx', 'pta']) {
     } else if (!Number.isFinite(v)) {
       log(`the point's ${id === 'ptx' ? 'value' : 'opacity'} needs a number; it stays as it was`, true);
     } else {
+      // Each typed value is a step of its own, not part of a gesture before or after it.
+      const h = t.ed === editor2 ? histB : histA;
+      settleHistory(h);
       t.ed.setPoint(i, id === 'ptx' ? v : null, id === 'pta' ? v : null, e);
-      // Each typed value is a step of its own, not part of a gesture.
-      settleHistory(t.ed === editor2 ? histB : histA);
+      settleHistory(h);
       showHistory();
     }
     $(id).blur();
@@ -713,7 +721,7 @@ for (const id of ['vlo', 'vhi']) {
     if (!(Number.isFinite(lo) && Number.isFinite(hi) && hi > lo)) {
       log('the window needs two numbers, the first below the second; it stays as it was', true);
     } else if (!editor.setView(lo, hi)) {
-      log('the window must span at least a thousandth of the data\'s range; it stays as it was', true);
+      log('the window must span at least a thousandth of the data\'s range and meet the data or the TF\'s points; it stays as it was', true);
     }
     syncWindow();
   });

@@ -490,7 +490,7 @@ export class TFEditor {
     if (!p) return;
     const [a, b] = this.bounds();
     const lo = i > 0 ? o[i - 1][0] : a, hi = i < o.length - 1 ? o[i + 1][0] : b;
-    const q = [Math.min(hi, Math.max(lo, roundTo(p[0] + dx, dx))), Math.min(1, Math.max(0, roundTo(p[1] + da, da)))];
+    const q = [Math.min(hi, Math.max(lo, nudged(p[0], dx, this.integer))), Math.min(1, Math.max(0, roundTo(p[1] + da, da)))];
     this.keyPoint = i;
     this.selected = i;
     if (q[0] === p[0] && q[1] === p[1]) return;
@@ -615,7 +615,7 @@ export class TFEditor {
       const dx = (e.key === 'ArrowRight' ? 1 : -1) * (e.shiftKey ? 0.001 : 0.01) * (this.view[1] - this.view[0]);
       const [a, b] = this.bounds();
       const lo = i > 0 ? c[i - 1][0] : a, hi = i < n - 1 ? c[i + 1][0] : b;
-      const x = Math.min(hi, Math.max(lo, roundTo(c[i][0] + dx, dx)));
+      const x = Math.min(hi, Math.max(lo, nudged(c[i][0], dx, this.integer)));
       if (x === c[i][0]) return true;
       c[i][0] = x;
       this.say(this.stopText(i));
@@ -675,12 +675,19 @@ export class TFEditor {
   }
 }
 
-// x to the power of ten just below a step's size: a nudge by a hundredth of 3272 lands on
-// tenths, not on 616.2588.
-function roundTo(x, step) {
+// x to the power of ten just below a step's size (a nudge by a hundredth of 3272 lands on
+// tens, not on 616.2588), and to whole units at least where `whole`.
+function roundTo(x, step, whole = false) {
   if (!step) return x;
-  const q = 10 ** Math.floor(Math.log10(Math.abs(step)));
+  let q = 10 ** Math.floor(Math.log10(Math.abs(step)));
+  if (whole) q = Math.max(1, q);
   return Number.isFinite(q) && q > 0 ? +(Math.round(x / q) * q).toPrecision(12) : x;
+}
+
+// A nudge of a value: on integer data at least one whole unit, landing on whole units.
+function nudged(x, dx, whole) {
+  if (whole && dx) dx = Math.sign(dx) * Math.max(1, Math.abs(dx));
+  return roundTo(x + dx, dx, whole);
 }
 
 function ticks(lo, hi, n) {

@@ -816,6 +816,7 @@ async fn page(app: Arc<App>, socket: WebSocket, slot: Arc<Slot>) {
     });
     let _ = tx.send(text(app.hello.clone())).await;
     let cache_use = Arc::new(AtomicUsize::new(0));
+    let shown_use = Arc::new(AtomicUsize::new(0));
     if let Ok(mut v) = app.cache_use.lock() {
         v.retain(|u| u.strong_count() > 0);
         v.push(Arc::downgrade(&cache_use));
@@ -838,8 +839,12 @@ async fn page(app: Arc<App>, socket: WebSocket, slot: Arc<Slot>) {
         cache_room: {
             let app = app.clone();
             let mine = cache_use.clone();
+            let shown = shown_use.clone();
             Arc::new(move |bytes: u64| {
-                let bytes = usize::try_from(bytes).unwrap_or(usize::MAX);
+                // With the copy of the last frame the page keeps beside its caches.
+                let bytes = usize::try_from(bytes)
+                    .unwrap_or(usize::MAX)
+                    .saturating_add(shown.load(Ordering::SeqCst));
                 // Stored before the others are read, as theirs are: of two pages asking at
                 // once, one sees the other's bytes. Refused, the page holds what it held.
                 let before = mine.swap(bytes, Ordering::SeqCst);
@@ -852,6 +857,7 @@ async fn page(app: Arc<App>, socket: WebSocket, slot: Arc<Slot>) {
             })
         },
         cache_use,
+        shown_use,
         out: tx.clone(),
         hold: slot,
         outbox,

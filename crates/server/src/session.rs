@@ -86,8 +86,12 @@ pub struct SessionInit {
     /// Where the worker keeps the bytes its cache holds, for other pages' limits.
     pub cache_use: Arc<std::sync::atomic::AtomicUsize>,
     /// Asked as a build grows: records the bytes it holds in `cache_use` and says whether the
-    /// other pages' caches leave it that much of the memory all pages share.
+    /// other pages' caches leave it that much of the memory all pages share. It adds
+    /// `shown_use` to what it is asked.
     pub cache_room: runcast::runimage::MemoryRoom,
+    /// Bytes of the copy of the last frame the worker keeps (to send the next as a changed
+    /// rectangle), which count with its caches in `cache_use`.
+    pub shown_use: Arc<std::sync::atomic::AtomicUsize>,
     pub out: mpsc::Sender<Message>,
     /// The page's place among the server's pages, held until the page's worker and its last
     /// build have ended: a build goes on after its page closes, and it counts against the
@@ -170,6 +174,7 @@ struct Worker {
     max_cache_bytes: Arc<dyn Fn() -> usize + Send + Sync>,
     cache_use: Arc<std::sync::atomic::AtomicUsize>,
     cache_room: runcast::runimage::MemoryRoom,
+    shown_use: Arc<std::sync::atomic::AtomicUsize>,
     hold: Arc<dyn std::any::Any + Send + Sync>,
     outbox: Arc<Outbox>,
     /// Set when the page has left the view being built, which stops that build.
@@ -206,6 +211,7 @@ impl Worker {
             max_cache_bytes: i.max_cache_bytes,
             cache_use: i.cache_use,
             cache_room: i.cache_room,
+            shown_use: i.shown_use,
             hold: i.hold,
             outbox: i.outbox,
             build_stale: Default::default(),
@@ -264,7 +270,7 @@ impl Worker {
                 self.version = self.version.max(v);
                 // The page may have cleared its canvas (a size changed and changed back
                 // between two frames): the next frame is whole, not a rectangle over it.
-                self.shown_rgba = None;
+                self.keep_shown(None);
             }
             if let Some((v, c, interactive)) = taken.camera {
                 self.camera = c;
@@ -395,11 +401,23 @@ impl Worker {
     /// Records the bytes this page's cache holds, with the copy of the frame shown that the
     /// next frame is told apart from (a quarter of a GiB at 8192²).
     fn use_cache(&self, bytes: usize) {
-        let shown = self.shown_rgba.as_ref().map_or(0, |s| s.2.capacity());
+        let shown = self.shown_use.load(std::sync::atomic::Ordering::SeqCst);
         self.cache_use.store(
             bytes.saturating_add(shown),
             std::sync::atomic::Ordering::SeqCst,
         );
+    }
+
+    /// Keeps `keep` as the copy of the frame shown, and moves the page's count by what it
+    /// takes more or less than the one before.
+    fn keep_shown(&mut self, keep: Option<(u32, u32, Vec<u8>)>) {
+        use std::sync::atomic::Ordering::SeqCst;
+        let new = keep.as_ref().map_or(0, |s| s.2.capacity());
+        self.shown_rgba = keep;
+        let old = self.shown_use.swap(new, SeqCst);
+        let _ = self.cache_use.fetch_update(SeqCst, SeqCst, |c| {
+            Some(c.saturating_sub(old).saturating_add(new))
+        });
     }
 
     fn spawn_build(&mut self, src: Box<dyn FrameSource>, key: BuildKey) {
@@ -424,6 +442,7 @@ impl Worker {
         // Handed over through a slot, so that the page keeps its source if no thread starts.
         let slot = Arc::new(Mutex::new(Some(src)));
         let handed = slot.clone();
+        let wanted = key.clone();
         let spawned = std::thread::Builder::new()
             .name("runcast-build".into())
             .spawn(move || {
@@ -478,6 +497,14 @@ impl Worker {
         if spawned.is_err() {
             self.building = None;
             self.source = slot.lock().ok().and_then(|mut s| s.take());
+            // The source still holds its old cache; the view is not retried until it changes.
+            self.use_cache(
+                self.source
+                    .as_ref()
+                    .and_then(|s| s.cache_bytes())
+                    .unwrap_or(0),
+            );
+            self.failed = Some(wanted);
             self.send_json(json!({"type": "error", "message": "could not start a build thread"}));
         }
     }
@@ -604,7 +631,7 @@ impl Worker {
     ) -> Result<(), ()> {
         let n_bytes = e.bytes.len();
         self.shown = Some((self.version, !is_preview));
-        self.shown_rgba = e.keep;
+        self.keep_shown(e.keep);
         if !self.outbox.reserve(n_bytes, || self.out.is_closed()) {
             return Err(());
         }
@@ -805,6 +832,7 @@ mod tests {
             max_cache_bytes: Arc::new(|| 1 << 30),
             cache_use: cache_use.clone(),
             cache_room: crate::source::unshared(),
+            shown_use: Default::default(),
             outbox: Default::default(),
             out,
             hold: Arc::new(()),
@@ -883,7 +911,12 @@ mod tests {
             let vol = Arc::new(
                 runcast::io::open("phantom:shepp-logan:16", &Default::default()).expect("volume"),
             );
-            let settings = ViewSettings::default();
+            let settings = ViewSettings {
+                partial_frames: true,
+                png: false,
+                ..ViewSettings::default()
+            };
+            let (settings_w, settings_h) = (settings.width, settings.height);
             let source = Builder {
                 image: Image::new(settings.width, settings.height),
                 asks: 5000,
@@ -907,6 +940,7 @@ mod tests {
                     mine.store(b as usize, Ordering::SeqCst);
                     true
                 }),
+                shown_use: Default::default(),
                 outbox: Default::default(),
                 out,
                 hold: Arc::new(()),
@@ -928,6 +962,21 @@ mod tests {
             let have = cache_use.load(Ordering::SeqCst);
             let want = if fails { 0 } else { 900 };
             assert_eq!(have, want, "fails {fails}: counted {have}");
+            if !fails {
+                // The first whole frame: its copy (for the next frame's changed rectangle)
+                // counts with the caches.
+                let frame = (settings_w * settings_h * 4) as usize;
+                let t = Instant::now();
+                while cache_use.load(Ordering::SeqCst) < 900 + frame {
+                    assert!(
+                        t.elapsed() < Duration::from_secs(10),
+                        "the frame's copy is not counted: {}",
+                        cache_use.load(Ordering::SeqCst)
+                    );
+                    std::thread::sleep(Duration::from_millis(5));
+                }
+                assert!(cache_use.load(Ordering::SeqCst) <= 900 + 2 * frame);
+            }
             mb.close();
         }
     }

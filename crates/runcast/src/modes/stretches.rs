@@ -81,6 +81,8 @@ pub(super) enum Found {
     /// They would take more than the room given (or the domain has more values than 16-bit
     /// indices hold).
     NoRoom,
+    /// The memory shared with other caches had no room for them now; it may later.
+    NoSharedRoom,
     /// Asked to stop before they were all found.
     Stopped,
 }
@@ -179,7 +181,7 @@ impl Stretches {
             };
             rows.extend(found);
             if !shared(used.load(Relaxed)) {
-                return Ok(Found::NoRoom);
+                return Ok(Found::NoSharedRoom);
             }
         }
         Ok(Found::Built(Stretches {
