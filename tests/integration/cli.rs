@@ -150,7 +150,8 @@ fn bad_inputs_are_clear_errors() {
             "--type",
             "uint8",
         ],
-        "too large",
+        // The file's size is what is wrong first, whatever the voxel limit says.
+        "needs 1000000000000000 bytes, the file has 8",
     );
     fails_cleanly(&["info", &p("missing.nrrd")], "missing.nrrd");
     std::fs::write(

@@ -36,6 +36,7 @@ struct Slice {
     thickness: Option<f64>,
     spacing_between: Option<f64>,
     instance: Option<i64>,
+    photometric: Option<String>,
 }
 
 /// Reads the DICOM series in `path` (a folder, or one file of the series). Where the folder holds
@@ -264,6 +265,7 @@ fn read_header(p: &Path, max_voxels: u64) -> std::result::Result<Slice, String> 
             .and_then(|v| v.first().copied())
             .filter(|&t| t > 0.0),
         instance: int(tags::INSTANCE_NUMBER),
+        photometric: text(tags::PHOTOMETRIC_INTERPRETATION),
     })
 }
 
@@ -817,6 +819,24 @@ fn build(
             median
         };
         axes = Some([row, col, normal]);
+        // Positions that slide within the image plane from slice to slice (a CT gantry tilt)
+        // make a sheared stack, which the index grid draws unsheared.
+        if let (Some(p0), Some(p1)) = (slices[0].position, slices[slices.len() - 1].position) {
+            let delta = [p1[0] - p0[0], p1[1] - p0[1], p1[2] - p0[2]];
+            let along = dot(delta, normal);
+            let slide = [0, 1, 2].map(|k| delta[k] - along * normal[k]);
+            let slide = dot(slide, slide).sqrt();
+            let pixel = first.pixel_spacing.map_or(1.0, |[r, c]| r.min(c));
+            if slices.len() > 1 && slide > 0.5 * pixel {
+                warnings.push(format!(
+                    "the slices slide {:.3} mm a slice within their planes ({:.1}° off the \
+                     normal, as from a gantry tilt): drawn on the index grid, the volume is \
+                     sheared by {slide:.1} mm from first slice to last",
+                    slide / (slices.len() - 1) as f64,
+                    slide.atan2(along.abs()).to_degrees()
+                ));
+            }
+        }
         if let (Some(p0), Some(p1)) = (slices[0].position, slices[slices.len() - 1].position) {
             notes.push((
                 "origin".into(),
@@ -854,10 +874,19 @@ fn build(
     let mut values: Vec<f32> =
         super::room_for(per_slice.saturating_mul(slices.len()), "the series' voxels")?;
     let mut rescaled = false;
+    let mut zero_slopes = 0;
     for s in &slices {
-        let (v, r) = read_pixels(s, per_slice)?;
+        let (v, r, zero) = read_pixels(s, per_slice)?;
         rescaled |= r;
+        zero_slopes += usize::from(zero);
         values.extend(v);
+    }
+    if zero_slopes > 0 {
+        warnings.push(format!(
+            "RescaleSlope is 0 in {zero_slopes} of {} images (every value would be the \
+             intercept): taken as 1",
+            slices.len()
+        ));
     }
     let scalars = super::elements::narrow_f32(values);
 
@@ -891,6 +920,17 @@ fn build(
         vol = vol.with_metadata("DICOM series number", n.to_string());
     }
     vol = vol.with_metadata("images", slices.len().to_string());
+    if first
+        .photometric
+        .as_deref()
+        .is_some_and(|p| p.eq_ignore_ascii_case("MONOCHROME1"))
+    {
+        vol = vol.with_metadata(
+            "photometric",
+            "MONOCHROME1: values kept as stored, so higher values are darker in a DICOM viewer \
+             and brighter under a grey TF",
+        );
+    }
     if rescaled {
         vol = vol.with_metadata("rescale", "RescaleSlope/RescaleIntercept applied");
     }
@@ -941,9 +981,9 @@ fn gap_warning(gaps: &[f64], d: &[f64], median: f64) -> Option<String> {
     Some(msg)
 }
 
-/// Decodes one slice to modality values (RescaleSlope/Intercept applied), and whether they were
-/// rescaled.
-fn read_pixels(s: &Slice, per_slice: usize) -> Result<(Vec<f32>, bool)> {
+/// Decodes one slice to modality values (RescaleSlope/Intercept applied), whether they were
+/// rescaled, and whether a slope of 0 (which the standard forbids) was taken as 1.
+fn read_pixels(s: &Slice, per_slice: usize) -> Result<(Vec<f32>, bool, bool)> {
     let bad = |e: String| Error::format(format!("{}: pixel data: {e}", name(&s.path)));
     // The parser is third-party code fed untrusted bytes: a panic in it becomes an error.
     super::quietly(|| {
@@ -982,14 +1022,26 @@ fn read_pixels(s: &Slice, per_slice: usize) -> Result<(Vec<f32>, bool)> {
                 px.bits_allocated()
             )));
         }
-        let rescaled = px
-            .rescale()
-            .is_ok_and(|r| r.iter().any(|r| r.slope != 1.0 || r.intercept != 0.0));
-        let v: Vec<f32> = px.to_vec_frame(0).map_err(|e| bad(e.to_string()))?;
+        let rescale = px.rescale().ok().and_then(|r| r.first().copied());
+        let rescaled = rescale.is_some_and(|r| r.slope != 1.0 || r.intercept != 0.0);
+        let zero_slope = rescale.is_some_and(|r| r.slope == 0.0);
+        let v: Vec<f32> = match rescale.filter(|_| zero_slope) {
+            Some(r) => {
+                let opts = dicom_pixeldata::ConvertOptions::new().with_modality_lut(
+                    dicom_pixeldata::ModalityLutOption::Override(dicom_pixeldata::Rescale::new(
+                        1.0,
+                        r.intercept,
+                    )),
+                );
+                px.to_vec_frame_with_options(0, &opts)
+            }
+            None => px.to_vec_frame(0),
+        }
+        .map_err(|e| bad(e.to_string()))?;
         if v.len() != per_slice {
             return Err(bad(format!("{} values, {per_slice} expected", v.len())));
         }
-        Ok((v, rescaled))
+        Ok((v, rescaled, zero_slope))
     })
     .map_err(|_| bad("the DICOM decoder failed".into()))?
 }
@@ -1058,7 +1110,7 @@ fn pixel_element(path: &Path) -> std::result::Result<InMemElement, String> {
             _ => {}
         }
     }
-    Err("the file has no Pixel Data".into())
+    Err("the file has no Pixel Data (Float and Double Float Pixel Data are not read)".into())
 }
 
 #[cfg(test)]
@@ -1286,6 +1338,43 @@ pub(crate) mod tests {
             read_dicom(&d, None, 10),
             Err(Error::TooLarge { .. })
         ));
+    }
+
+    /// A RescaleSlope of 0 (which the standard forbids) would make every voxel the intercept:
+    /// it is taken as 1, with a warning. Positions that slide within the image plane from
+    /// slice to slice (a gantry tilt) are warned of as a shear.
+    #[test]
+    fn a_zero_slope_is_one_and_a_tilted_stack_is_called_sheared() {
+        let d = dir("slope");
+        for (i, z) in [0.0, 2.0, 4.0].into_iter().enumerate() {
+            let mut sp = spec("1.9.5", z, i as i32 + 1, 100 * (i as i16 + 1));
+            sp.slope = 0.0;
+            write_slice(&d.join(format!("s{i}.dcm")), &sp);
+        }
+        let v = read_dicom(&d, None, 1000).unwrap();
+        let Scalars::I16(s) = v.scalars() else {
+            panic!("{:?}", v.scalar_type())
+        };
+        assert_eq!(&s[..2], &[100 - 1024, 101 - 1024]);
+        assert!(
+            meta(&v, "warning").is_some_and(|w| w.contains("RescaleSlope is 0 in 3 of 3")),
+            "{:?}",
+            meta(&v, "warning")
+        );
+        assert!(!meta(&v, "warning").unwrap().contains("shear"));
+        // Slices 2 mm apart along z that move 0.5 mm in y each: a shear of 1 mm.
+        let d = dir("tilt");
+        for (i, z) in [0.0, 2.0, 4.0].into_iter().enumerate() {
+            let mut sp = spec("1.9.6", z, i as i32 + 1, 100);
+            sp.pos = Some([-10.0, -20.0 + 0.5 * i as f64, z]);
+            write_slice(&d.join(format!("t{i}.dcm")), &sp);
+        }
+        let v = read_dicom(&d, None, 1000).unwrap();
+        let w = meta(&v, "warning").unwrap_or_default();
+        assert!(
+            w.contains("slide 0.500 mm a slice") && w.contains("sheared by 1.0 mm"),
+            "{w}"
+        );
     }
 
     #[test]

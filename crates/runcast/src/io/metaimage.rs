@@ -205,7 +205,7 @@ fn looks_like_hu(elem: Elem, modality: Option<&str>, min: f64) -> bool {
         return false;
     }
     match modality.map(|m| m.trim().to_ascii_uppercase()) {
-        Some(m) if m == "MET_MOD_CT" => true,
+        Some(m) if m == "MET_MOD_CT" || m == "CT" => true,
         Some(m) if m != "MET_MOD_UNKNOWN" => false,
         _ => min < 0.0,
     }

@@ -91,8 +91,15 @@ fn read_from<R: Read>(mut src: R, max_voxels: u64, gzipped: bool) -> Result<Volu
     let dim = h.dim.map(|d| d as i16);
     let rank = dim[0];
     if !(1..=7).contains(&rank) {
+        // As stored, in the byte order the header size gives (the crate guesses the order
+        // from dim[0] itself, and a bad one reads swapped).
+        let stored = if size_le == 348 {
+            i16::from_le_bytes([raw[40], raw[41]])
+        } else {
+            i16::from_be_bytes([raw[40], raw[41]])
+        };
         return Err(Error::format(format!(
-            "dim[0] = {rank}: the rank must be 1..7"
+            "dim[0] = {stored}: the rank must be 1..7"
         )));
     }
     let rank = rank as usize;
@@ -120,12 +127,14 @@ fn read_from<R: Read>(mut src: R, max_voxels: u64, gzipped: bool) -> Result<Volu
         .data_type()
         .map_err(|_| Error::Unsupported(format!("NIfTI datatype code {} (unknown)", h.datatype)))?;
     let size_of = match ty {
-        NiftiType::Uint8 => 1,
+        NiftiType::Uint8 | NiftiType::Int8 => 1,
         NiftiType::Int16 | NiftiType::Uint16 => 2,
-        NiftiType::Float32 => 4,
+        NiftiType::Float32 | NiftiType::Int32 | NiftiType::Uint32 => 4,
+        NiftiType::Float64 => 8,
         other => {
             return Err(Error::Unsupported(format!(
-                "NIfTI datatype {other:?} (code {}); supported: uint8, int16, uint16, float32",
+                "NIfTI datatype {other:?} (code {}); supported: uint8, int8, int16, uint16, \
+                 int32, uint32, float32, float64",
                 h.datatype
             )));
         }
@@ -140,9 +149,15 @@ fn read_from<R: Read>(mut src: R, max_voxels: u64, gzipped: bool) -> Result<Volu
 
     // Skip the extensions (and the 4-byte extender) to the data.
     let vox_offset = h.vox_offset;
-    if !vox_offset.is_finite() || vox_offset < 352.0 || vox_offset as u64 > MAX_EXTENSION_BYTES {
+    if !vox_offset.is_finite() || vox_offset < 352.0 {
         return Err(Error::format(format!(
             "vox_offset {vox_offset} must be at least 352 in a .nii file"
+        )));
+    }
+    if vox_offset as u64 > MAX_EXTENSION_BYTES {
+        return Err(Error::format(format!(
+            "vox_offset {vox_offset} puts the data past {} MiB of header extensions",
+            MAX_EXTENSION_BYTES >> 20
         )));
     }
     let skip = vox_offset as u64 - HEADER_BYTES as u64;
@@ -179,10 +194,40 @@ fn read_from<R: Read>(mut src: R, max_voxels: u64, gzipped: bool) -> Result<Volu
         .map_err(corrupt)?;
         unchecked = read > GZIP_TAIL_BYTES;
     }
+    // Types the engine does not keep become the narrowest that holds them, as in the other
+    // container formats (see `elements`).
     let scalars = match ty {
         NiftiType::Uint8 => Scalars::U8(data.into_nifti_typed_data().map_err(crate_error)?),
         NiftiType::Int16 => Scalars::I16(data.into_nifti_typed_data().map_err(crate_error)?),
         NiftiType::Uint16 => Scalars::U16(data.into_nifti_typed_data().map_err(crate_error)?),
+        NiftiType::Int8 => Scalars::I16(
+            data.into_nifti_typed_data::<i8>()
+                .map_err(crate_error)?
+                .into_iter()
+                .map(i16::from)
+                .collect(),
+        ),
+        NiftiType::Int32 => super::elements::narrow_ints(
+            data.into_nifti_typed_data::<i32>()
+                .map_err(crate_error)?
+                .into_iter()
+                .map(i64::from)
+                .collect(),
+        ),
+        NiftiType::Uint32 => super::elements::narrow_ints(
+            data.into_nifti_typed_data::<u32>()
+                .map_err(crate_error)?
+                .into_iter()
+                .map(i64::from)
+                .collect(),
+        ),
+        NiftiType::Float64 => Scalars::F32(
+            data.into_nifti_typed_data::<f64>()
+                .map_err(crate_error)?
+                .into_iter()
+                .map(|x| x as f32)
+                .collect(),
+        ),
         _ => Scalars::F32(data.into_nifti_typed_data().map_err(crate_error)?),
     };
     debug_assert_eq!(scalars.len(), n);
@@ -208,6 +253,25 @@ fn read_from<R: Read>(mut src: R, max_voxels: u64, gzipped: bool) -> Result<Volu
     let mut dims = dims.map(|d| d as usize);
     let mut spacing = spacing;
     let mut scalars = scalars;
+    // The sform's columns carry the voxel sizes too; where they disagree with pixdim, pixdim
+    // is used (as ITK does), and said.
+    if let Some((a, "sform", _)) = axes(&h) {
+        let sizes = a.map(|v| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt());
+        let off = (0..3).any(|i| {
+            let p = spacing[i] as f64;
+            (sizes[i] - p).abs() > 0.01 * p.max(sizes[i])
+        });
+        if off {
+            notes.push((
+                "warning".to_string(),
+                format!(
+                    "the sform's voxel sizes {:.4} {:.4} {:.4} differ from pixdim {:?}; pixdim \
+                     is used",
+                    sizes[0], sizes[1], sizes[2], spacing
+                ),
+            ));
+        }
+    }
     match axes(&h) {
         Some((axes, which, origin)) => {
             notes.push((
@@ -485,6 +549,55 @@ mod tests {
         );
     }
 
+    /// Types the engine does not keep are read as the other container formats read them;
+    /// an sform whose voxel sizes disagree with pixdim is warned of; a bad rank is named as
+    /// stored.
+    #[test]
+    fn wider_types_sform_sizes_and_rank() {
+        let n = Nii::new([2, 1, 1], 256, 8); // int8
+        let v = read_bytes("i8.nii", &n.bytes(&[0xff, 5])).unwrap();
+        assert!(matches!(v.scalars(), Scalars::I16(d) if d == &[-1, 5]));
+        let n = Nii::new([2, 1, 1], 8, 32); // int32
+        let d: Vec<u8> = [70000i32, -3]
+            .iter()
+            .flat_map(|x| x.to_le_bytes())
+            .collect();
+        let v = read_bytes("i32.nii", &n.bytes(&d)).unwrap();
+        assert!(matches!(v.scalars(), Scalars::F32(d) if d == &[70000.0, -3.0]));
+        let n = Nii::new([2, 1, 1], 768, 32); // uint32, small values
+        let d: Vec<u8> = [200u32, 3].iter().flat_map(|x| x.to_le_bytes()).collect();
+        let v = read_bytes("u32.nii", &n.bytes(&d)).unwrap();
+        assert!(matches!(v.scalars(), Scalars::U8(d) if d == &[200, 3]));
+        let n = Nii::new([2, 1, 1], 64, 64); // float64
+        let d: Vec<u8> = [0.5f64, 2.25]
+            .iter()
+            .flat_map(|x| x.to_le_bytes())
+            .collect();
+        let v = read_bytes("f64.nii", &n.bytes(&d)).unwrap();
+        assert!(matches!(v.scalars(), Scalars::F32(d) if d == &[0.5, 2.25]));
+        let mut n = Nii::new([2, 1, 1], 2, 8);
+        n.sform = Some([
+            [3.0, 0.0, 0.0, 0.0],
+            [0.0, 3.0, 0.0, 0.0],
+            [0.0, 0.0, 3.0, 0.0],
+        ]);
+        let v = read_bytes("sf.nii", &n.bytes(&[1, 2])).unwrap();
+        assert_eq!(v.spacing(), [1.0; 3]);
+        assert!(
+            v.metadata
+                .iter()
+                .any(|(k, t)| k == "warning" && t.contains("differ from pixdim")),
+            "{:?}",
+            v.metadata
+        );
+        let mut n = Nii::new([2, 1, 1], 2, 8);
+        n.dim[0] = 8;
+        let e = read_bytes("r8.nii", &n.bytes(&[1, 2]))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("dim[0] = 8"), "{e}");
+    }
+
     #[test]
     fn scaling() {
         let mut n = Nii::new([2, 1, 1], 2, 8);
@@ -587,8 +700,8 @@ mod tests {
         assert!(matches!(e, Error::TooLarge { .. }));
         check(
             "m7.nii",
-            &Nii::new([2, 2, 2], 64, 64).bytes(&[0; 64]),
-            "Float64",
+            &Nii::new([2, 2, 2], 32, 64).bytes(&[0; 64]),
+            "Complex",
         );
         check(
             "m8.nii",

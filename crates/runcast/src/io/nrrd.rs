@@ -1,14 +1,17 @@
 //! NRRD (`.nrrd` attached, `.nhdr` detached): the header is a few `key: value` lines.
 
+use super::elements::Elem;
 use super::orient;
 use super::raw::prefix;
 use crate::error::{Error, Result};
-use crate::volume::{ScalarType, Scalars, Volume, check_voxels};
+use crate::volume::{Volume, check_voxels};
 use std::path::{Path, PathBuf};
 
 #[derive(Default)]
 struct Header {
-    ty: Option<ScalarType>,
+    ty: Option<Elem>,
+    /// The `kinds` field, one per axis, lower case.
+    kinds: Option<Vec<String>>,
     dimension: Option<usize>,
     sizes: Vec<u64>,
     spacings: Option<Vec<f32>>,
@@ -37,7 +40,7 @@ const HEADER_MAX: u64 = 1 << 20;
 /// Within the voxel limit a volume needs at most four bytes a voxel; gzip data at most a
 /// little more than its inflated size.
 fn read_within(path: &Path, max_voxels: u64) -> Result<Vec<u8>> {
-    let mut limit = max_voxels.saturating_mul(4).saturating_add(HEADER_MAX);
+    let mut limit = max_voxels.saturating_mul(8).saturating_add(HEADER_MAX);
     let head = super::read_prefix(path, HEADER_MAX)?;
     let len = std::fs::metadata(path)
         .map_err(|e| Error::io(path, e))?
@@ -143,6 +146,7 @@ fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume>
             d.len()
         )));
     }
+    let stacked = check_kinds(h.kinds.as_deref())?;
     let dims = [h.sizes[0], h.sizes[1], h.sizes[2]];
     let n = check_voxels(dims, max_voxels)?;
     let need = n * ty.size();
@@ -253,7 +257,7 @@ fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume>
         }
         other => return Err(Error::Unsupported(format!("NRRD encoding '{other}'"))),
     };
-    let scalars = Scalars::from_bytes(ty, &raw, h.big_endian)?;
+    let scalars = ty.decode(&raw, h.big_endian)?;
     let spacing = spacing_of(&h)?;
     let (mut dims, mut spacing, mut scalars) = (dims.map(|d| d as usize), spacing, scalars);
     let orientation = match (&h.directions, lps_signs(h.space.as_deref())) {
@@ -306,7 +310,42 @@ fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume>
     if let Some(o) = &h.origin {
         vol = vol.with_metadata("origin", o.clone());
     }
+    for (i, k) in &stacked {
+        vol = vol.with_metadata(
+            "warning",
+            format!("axis {i} is of kind '{k}': its images are drawn as slices of a volume"),
+        );
+    }
     Ok(vol)
+}
+
+/// Refuses axes that are not spatial (colour channels, vector components): their samples are
+/// not places in a volume. Returns the axes that stack images (`list`, `stack`, `time`),
+/// which are drawn as a spatial axis with a warning.
+fn check_kinds(kinds: Option<&[String]>) -> Result<Vec<(usize, String)>> {
+    let Some(kinds) = kinds else {
+        return Ok(Vec::new());
+    };
+    if kinds.len() != 3 {
+        return Err(Error::format(format!(
+            "'kinds' has {} entries, dimension is 3",
+            kinds.len()
+        )));
+    }
+    let mut stacked = Vec::new();
+    for (i, k) in kinds.iter().enumerate() {
+        match k.as_str() {
+            "domain" | "space" | "???" | "none" => {}
+            "list" | "stack" | "time" => stacked.push((i, k.clone())),
+            other => {
+                return Err(Error::Unsupported(format!(
+                    "NRRD axis {i} of kind '{other}' (channels or components, not a place in \
+                     space): runcast renders scalar volumes"
+                )));
+            }
+        }
+    }
+    Ok(stacked)
 }
 
 fn truncated(have: usize, need: usize) -> Error {
@@ -357,15 +396,32 @@ fn parse_header(lines: &[String]) -> Result<Header> {
         match key.as_str() {
             "type" => {
                 h.ty = Some(match value.to_ascii_lowercase().as_str() {
-                    "uchar" | "unsigned char" | "uint8" | "uint8_t" => ScalarType::U8,
+                    "uchar" | "unsigned char" | "uint8" | "uint8_t" => Elem::U8,
+                    "signed char" | "int8" | "int8_t" => Elem::I8,
                     "ushort" | "unsigned short" | "unsigned short int" | "uint16" | "uint16_t" => {
-                        ScalarType::U16
+                        Elem::U16
                     }
                     "short" | "short int" | "signed short" | "signed short int" | "int16"
-                    | "int16_t" => ScalarType::I16,
-                    "float" => ScalarType::F32,
-                    other => return Err(Error::Unsupported(format!("NRRD type '{other}'"))),
+                    | "int16_t" => Elem::I16,
+                    "int" | "signed int" | "int32" | "int32_t" => Elem::I32,
+                    "uint" | "unsigned int" | "uint32" | "uint32_t" => Elem::U32,
+                    "float" => Elem::F32,
+                    "double" => Elem::F64,
+                    other => {
+                        return Err(Error::Unsupported(format!(
+                            "NRRD type '{other}' (read: 8-, 16- and 32-bit integers, float, \
+                             double)"
+                        )));
+                    }
                 })
+            }
+            "kinds" => {
+                h.kinds = Some(
+                    value
+                        .split_whitespace()
+                        .map(|k| k.to_ascii_lowercase())
+                        .collect(),
+                )
             }
             "dimension" => {
                 h.dimension = Some(
@@ -497,6 +553,7 @@ fn spacing_of(h: &Header) -> Result<[f32; 3]> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::volume::Scalars;
 
     fn nrrd(header: &str, data: &[u8]) -> Vec<u8> {
         let mut v = header.as_bytes().to_vec();
@@ -637,6 +694,47 @@ mod tests {
         let h2 = h.replace("sizes: 2 2 2", "sizes: 3 2 2");
         let e = read_nrrd_bytes(&nrrd(&h2, &gz), Path::new("x.nrrd"), 1000).unwrap_err();
         assert!(e.to_string().contains("expected 12"), "{e}");
+    }
+
+    /// Wider and other types are read as the container formats read them: double and 32-bit
+    /// integers to the narrowest type that holds them, signed chars to int16. Axes of channels
+    /// (colour, vectors) are refused; a list of images is drawn as slices, with a warning.
+    #[test]
+    fn other_types_and_kinds() {
+        let p = Path::new("x.nrrd");
+        let h =
+            "NRRD0004\ntype: double\ndimension: 3\nsizes: 2 1 1\nendian: little\nencoding: raw\n\n";
+        let data: Vec<u8> = [1.5f64, -2.0]
+            .iter()
+            .flat_map(|x| x.to_le_bytes())
+            .collect();
+        let v = read_nrrd_bytes(&nrrd(h, &data), p, 1000).unwrap();
+        let Scalars::F32(d) = v.scalars() else {
+            panic!("{:?}", v.scalar_type())
+        };
+        assert_eq!(d, &[1.5, -2.0]);
+        let h = h.replace("double", "int");
+        let data: Vec<u8> = [70000i32, 3].iter().flat_map(|x| x.to_le_bytes()).collect();
+        let v = read_nrrd_bytes(&nrrd(&h, &data), p, 1000).unwrap();
+        assert!(matches!(v.scalars(), Scalars::F32(d) if d == &[70000.0, 3.0]));
+        let h = "NRRD0004\ntype: signed char\ndimension: 3\nsizes: 2 1 1\nencoding: raw\n\n";
+        let v = read_nrrd_bytes(&nrrd(h, &[0xff, 5]), p, 1000).unwrap();
+        assert!(matches!(v.scalars(), Scalars::I16(d) if d == &[-1, 5]));
+        let rgb = "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 3 2 1\nkinds: RGB-color domain domain\nencoding: raw\n\n";
+        let e = read_nrrd_bytes(&nrrd(rgb, &[0; 6]), p, 1000).unwrap_err();
+        assert!(
+            matches!(e, Error::Unsupported(ref m) if m.contains("rgb-color")),
+            "{e}"
+        );
+        let list = rgb.replace("RGB-color domain domain", "domain domain list");
+        let v = read_nrrd_bytes(&nrrd(&list, &[0; 6]), p, 1000).unwrap();
+        assert!(
+            v.metadata
+                .iter()
+                .any(|(k, m)| k == "warning" && m.contains("'list'"))
+        );
+        let short = rgb.replace("RGB-color domain domain", "domain domain");
+        assert!(read_nrrd_bytes(&nrrd(&short, &[0; 6]), p, 1000).is_err());
     }
 
     #[test]

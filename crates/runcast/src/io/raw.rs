@@ -33,19 +33,52 @@ pub fn parse_raw_name(path: &Path) -> Option<RawSpec> {
     })
 }
 
+/// What keeps a name that looks like `NAME_XxYxZ_TYPE.raw` from giving a layout.
+fn name_problem(path: &Path) -> Option<String> {
+    let stem = path.file_stem()?.to_str()?;
+    let mut parts = stem.rsplit('_');
+    let (ty, dims) = (parts.next()?, parts.next()?);
+    let three = |sep: char| {
+        let d: Vec<&str> = dims.split(sep).collect();
+        d.len() == 3
+            && d.iter()
+                .all(|x| !x.is_empty() && x.bytes().all(|b| b.is_ascii_digit()))
+    };
+    if three('x') && ScalarType::parse(ty).is_none() {
+        return Some(format!(
+            "the type '{ty}' in the name is not one of uint8, uint16, int16, float32: give \
+             --dims and --type"
+        ));
+    }
+    if three('X') {
+        return Some(format!(
+            "the dimensions '{dims}' in the name take a small x (NAME_64x64x64_uint8.raw)"
+        ));
+    }
+    None
+}
+
 /// Reads a raw volume with the given layout, or the layout in its file name.
 pub fn read_raw(path: &Path, spec: Option<&RawSpec>, max_voxels: u64) -> Result<Volume> {
     let spec = match spec {
         Some(s) => s.clone(),
         None => parse_raw_name(path).ok_or_else(|| {
             Error::format(format!(
-                "{}: a raw file needs --dims X,Y,Z and --type, or a name like NAME_64x64x64_uint8.raw",
-                path.display()
+                "{}: {}",
+                path.display(),
+                name_problem(path).unwrap_or_else(|| {
+                    "a raw file needs --dims X,Y,Z and --type, or a name like \
+                     NAME_64x64x64_uint8.raw"
+                        .into()
+                })
             ))
         })?,
     };
-    let n = check_voxels(spec.dims, max_voxels)?;
-    let need = n as u64 * spec.scalar_type.size() as u64;
+    // The size the layout needs against the file's first: a file of the wrong size is that,
+    // whatever the voxel limit says of its dimensions.
+    let need = (spec.dims.iter().map(|&d| d as u128).product::<u128>()
+        * spec.scalar_type.size() as u128)
+        .min(u64::MAX as u128) as u64;
     // Opened first, so that a named pipe is refused as one rather than as a file too short.
     let len = super::open_file(path)
         .and_then(|f| f.metadata())
@@ -67,6 +100,7 @@ pub fn read_raw(path: &Path, spec: Option<&RawSpec>, max_voxels: u64) -> Result<
             },
         )));
     }
+    check_voxels(spec.dims, max_voxels).map_err(|e| prefix(path, e))?;
     let bytes = super::read_file_limited(path, len)?;
     // The file may have shrunk since its length was read.
     let data = usize::try_from(spec.header_bytes)
@@ -84,9 +118,14 @@ pub fn read_raw(path: &Path, spec: Option<&RawSpec>, max_voxels: u64) -> Result<
     Volume::new(dims, spec.spacing, scalars).map_err(|e| prefix(path, e))
 }
 
+/// `e` naming the file it is about (several volumes may be read in one run).
 pub(crate) fn prefix(path: &Path, e: Error) -> Error {
+    let named = |m: &str| m.starts_with(&format!("{}:", path.display()));
     match e {
-        Error::Format(m) => Error::Format(format!("{}: {m}", path.display())),
+        Error::Format(m) if !named(&m) => Error::Format(format!("{}: {m}", path.display())),
+        Error::Unsupported(m) if !named(&m) => {
+            Error::Unsupported(format!("{}: {m}", path.display()))
+        }
         other => other,
     }
 }
