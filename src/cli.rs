@@ -447,8 +447,9 @@ pub struct RenderArgs {
     /// Output PNG (`-` writes it to standard output).
     #[arg(short, long)]
     pub output: PathBuf,
-    /// How dvr renders: direct (sample the volume), or from a run image of the view: exact,
-    /// table, decode, samples. The other modes take direct or exact.
+    /// How dvr renders: direct (sample the volume; the default here, as one image needs no
+    /// run cache), or from a run image of the view: exact (the run strategies' default, which
+    /// `view` and `bench` use), table, decode, samples. The other modes take direct or exact.
     #[arg(long, value_enum, default_value_t = StrategyArg::Direct)]
     pub strategy: StrategyArg,
     /// With --strategy table: POLY runs longer than this many times the average length of

@@ -475,6 +475,8 @@ pub struct Engine {
     defer_filters: bool,
     /// Memory shared with other caches, asked before the exact cache is built.
     room: Option<crate::runimage::MemoryRoom>,
+    /// What the owner holds beside the engine's caches ([`Engine::hold_beside`]).
+    beside: u64,
 }
 
 impl Engine {
@@ -490,6 +492,7 @@ impl Engine {
             volume: None,
             defer_filters: false,
             room: None,
+            beside: 0,
         }
     }
     /// Shares the memory limit with other caches: before the exact cache is built, `room` is
@@ -498,6 +501,17 @@ impl Engine {
     /// renders by decoding), as past the run image's own limit.
     pub fn share_memory(&mut self, room: Option<crate::runimage::MemoryRoom>) {
         self.room = room;
+    }
+
+    /// Bytes an owner holds in caches of its own over the same run image (the modes' ray
+    /// statistics and stretches), which the engine's asks of the shared memory count too.
+    pub fn hold_beside(&mut self, bytes: u64) {
+        self.beside = bytes;
+    }
+
+    /// The run image, the engine's caches and what its owner holds beside them.
+    fn held_all(&self) -> u64 {
+        (self.runs.stats.total_bytes() + self.cache_bytes() as u64).saturating_add(self.beside)
     }
 
     /// The memory shared with other caches, if it is ([`Engine::share_memory`]).
@@ -510,7 +524,7 @@ impl Engine {
     fn room_for_exact(&self) -> bool {
         self.room.as_ref().is_none_or(|room| {
             let (need, _) = ExactCache::need_and_free(&self.runs, self.dictionary_budget);
-            room((self.runs.stats.total_bytes() + self.cache_bytes() as u64).saturating_add(need))
+            room(self.held_all().saturating_add(need))
         })
     }
 
@@ -548,15 +562,7 @@ impl Engine {
     /// work is left that can be done now: none where the memory shared with other caches
     /// ([`Engine::share_memory`]) leaves no room for it; the next frame asks again.
     pub fn idle(&mut self, stop: &dyn Fn() -> bool) -> Result<bool> {
-        self.idle_beside(stop, 0)
-    }
-
-    /// [`Engine::idle`] for an owner that holds `beside` bytes of caches of its own over the
-    /// same run image (the modes' ray statistics and stretches): what the shared memory is
-    /// asked for counts them too.
-    pub fn idle_beside(&mut self, stop: &dyn Fn() -> bool, beside: u64) -> Result<bool> {
-        let held =
-            (self.runs.stats.total_bytes() + self.cache_bytes() as u64).saturating_add(beside);
+        let held = self.held_all();
         let Some(e) = &mut self.exact else {
             return Ok(false);
         };

@@ -915,6 +915,7 @@ impl ModeRenderer {
                 )));
             }
             self.stats = Some(RayStats::build(self.engine.runs())?);
+            self.sync_beside();
         }
         self.stats
             .as_ref()
@@ -947,6 +948,7 @@ impl ModeRenderer {
     /// the engine's are sized without them.
     pub fn engine_for_dvr(&mut self) -> &mut Engine {
         self.leave(&Mode::Dvr);
+        self.sync_beside();
         &mut self.engine
     }
 
@@ -973,6 +975,12 @@ impl ModeRenderer {
     pub fn cache_bytes(&self) -> usize {
         self.stats.as_ref().map_or(0, |s| s.bytes())
             + self.stretches.as_ref().map_or(0, |s| s.bytes())
+    }
+
+    /// Tells the engine what the modes' caches hold, for its asks of the shared memory.
+    fn sync_beside(&mut self) {
+        let b = self.cache_bytes() as u64;
+        self.engine.hold_beside(b);
     }
 
     /// Two-level from the rays' stretches where they are found and fit, else walking the runs.
@@ -1031,7 +1039,10 @@ impl ModeRenderer {
             shared(0);
         }
         match found {
-            Found::Built(s) => self.stretches = Some(s),
+            Found::Built(s) => {
+                self.stretches = Some(s);
+                self.sync_beside();
+            }
             Found::NoRoom => self.no_room = Some(levels),
             // Other pages may free memory: idle time tries again, frames after another
             // EAGER_AFTER walks.
@@ -1046,7 +1057,8 @@ impl ModeRenderer {
     /// of the ranges of the last frame, if it was a two-level one. Returns whether work is
     /// left.
     pub fn idle(&mut self, stop: &(dyn Fn() -> bool + Sync)) -> Result<bool> {
-        if self.engine.idle_beside(stop, self.cache_bytes() as u64)? {
+        self.sync_beside();
+        if self.engine.idle(stop)? {
             return Ok(true);
         }
         // An X-ray page's exact cache (see `xray`), given up row by row for an edit.
@@ -1124,6 +1136,7 @@ impl ModeRenderer {
         let again = self.last_xray && *mode == Mode::Xray;
         // The engine's caches are sized without the modes' own: those go with their modes.
         self.leave(mode);
+        self.sync_beside();
         self.last_xray = *mode == Mode::Xray;
         self.over_limit = false;
         check_domain(self.engine.runs(), lut)?;
@@ -1857,6 +1870,31 @@ mod tests {
                     assert!(grew.len() > 2 && last > held && last <= ms.held(), "{a:?}");
                     assert!(a.windows(2).rev().take(2).all(|w| w[0] < w[1]), "{a:?}");
                 }
+            }
+            // The engine's own asks count what the modes hold beside it: the exact cache's
+            // fit asked while the ray statistics are held asks for them too.
+            {
+                let ask = |mr: &mut ModeRenderer| {
+                    let asked = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+                    let log = asked.clone();
+                    mr.engine_mut()
+                        .share_memory(Some(std::sync::Arc::new(move |b| {
+                            log.lock().unwrap().push(b);
+                            true
+                        })));
+                    mr.sync_beside();
+                    assert!(mr.engine().exact_fits());
+                    let last = *asked.lock().unwrap().last().unwrap();
+                    last
+                };
+                let mut held = ModeRenderer::new(r.clone());
+                held.render(&Mode::Mip { attenuated: false }, &a, None)
+                    .unwrap();
+                let stats = held.cache_bytes() as u64;
+                assert!(stats > 0);
+                let with = ask(&mut held);
+                let without = ask(&mut ModeRenderer::new(r.clone()));
+                assert_eq!(with - without, stats, "{with} against {without}");
             }
             // Nor the ray statistics: MIP says why it cannot draw.
             let err = mt.render(&Mode::Mip { attenuated: false }, &a, None);
