@@ -1884,8 +1884,7 @@ mod tests {
                         })));
                     mr.sync_beside();
                     assert!(mr.engine().exact_fits());
-                    let last = *asked.lock().unwrap().last().unwrap();
-                    last
+                    *asked.lock().unwrap().last().unwrap()
                 };
                 let mut held = ModeRenderer::new(r.clone());
                 held.render(&Mode::Mip { attenuated: false }, &a, None)
