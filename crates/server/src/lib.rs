@@ -881,6 +881,18 @@ async fn page(app: Arc<App>, socket: WebSocket, slot: Arc<Slot>) {
         dropped: 0,
         last_warned: None,
     };
+    // WebSocket pings from the page: the protocol answers each with a pong, which waits in the
+    // socket's write buffer while the page does not read, so a flood of them would grow it
+    // without bound. Pages never send them (browsers give scripts no way to); a few are let
+    // through, more close the socket.
+    let mut their_pings = Bucket {
+        tokens: 10.0,
+        last: Instant::now(),
+        rate: 2.0,
+        burst: 10.0,
+        dropped: 0,
+        last_warned: None,
+    };
     let importing = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let mut pings = tokio::time::interval(app.limits.ping_every.max(Duration::from_millis(10)));
     pings.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
@@ -916,6 +928,7 @@ async fn page(app: Arc<App>, socket: WebSocket, slot: Arc<Slot>) {
                 ping_out.store(NO_PING, Ordering::Relaxed);
                 continue;
             }
+            Message::Ping(_) if !their_pings.take() => break,
             _ => continue,
         };
         if !bucket.take() {

@@ -699,6 +699,37 @@ async fn rate_limit_drops_excess_without_blocking() {
     s.stop();
 }
 
+/// WebSocket pings from the page (which browsers never send) are each answered with a pong
+/// that waits in the server's write buffer while the page does not read: a flood of them is
+/// closed after a few, and the server serves the next page.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_flood_of_websocket_pings_is_closed() {
+    let s = server().await;
+    let mut ws = connect(&s).await;
+    let mut refused = false;
+    for _ in 0..5000 {
+        if ws.send(Message::Ping(vec![7u8; 125].into())).await.is_err() {
+            refused = true;
+            break;
+        }
+    }
+    // The server closes its end: reading ends (after what it sent before) within a while.
+    let closed = tokio::time::timeout(Duration::from_secs(10), async {
+        loop {
+            match ws.next().await {
+                None | Some(Err(_)) | Some(Ok(Message::Close(_))) => return true,
+                Some(Ok(_)) => {}
+            }
+        }
+    })
+    .await
+    .unwrap_or(false);
+    assert!(refused || closed, "the flood went on unanswered by a close");
+    let mut again = connect(&s).await;
+    hello_and_first(&mut again).await;
+    s.stop();
+}
+
 /// Sends a valid upgrade request and resets the connection at once: the handshake fails
 /// inside the server, after the page's place was taken.
 async fn aborted_handshake(s: &Server) {
