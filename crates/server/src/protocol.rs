@@ -112,7 +112,7 @@ impl ViewSettings {
     pub fn validate(&self, max_side: u32) -> Result<(), String> {
         if !(16..=max_side).contains(&self.width) || !(16..=max_side).contains(&self.height) {
             return Err(format!(
-                "image size {}x{} must be within 16..={max_side} per side",
+                "image size {}x{} must be within 16 to {max_side} per side",
                 self.width, self.height
             ));
         }
@@ -351,9 +351,22 @@ pub fn parse(text: &str, max_side: u32) -> Result<ClientMsg, ParseError> {
                 text: b.text,
             })
         }
-        "ping" => Ok(ClientMsg::Ping {
-            id: obj.remove("id").unwrap_or(Value::Null),
-        }),
+        "ping" => {
+            // The id is echoed: a number or a short string, not a document to copy back.
+            let id = obj.remove("id").unwrap_or(Value::Null);
+            let small = match &id {
+                Value::Null | Value::Bool(_) | Value::Number(_) => true,
+                Value::String(s) => s.len() <= 256,
+                _ => false,
+            };
+            if !small {
+                return Err(perr(
+                    "a ping's id must be a number or a string of at most 256 bytes".into(),
+                    version,
+                ));
+            }
+            Ok(ClientMsg::Ping { id })
+        }
         other => Err(perr(
             format!(
                 "unknown message type '{}'",

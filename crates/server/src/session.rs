@@ -256,6 +256,22 @@ impl Worker {
                 || taken.tf2.is_some()
                 || taken.settings.is_some()
                 || taken.camera.is_some();
+            // A change whose version is not above the frame shown (a page that sent one twice,
+            // or went back) is still a change: it gets a frame, tagged with the newest version
+            // seen.
+            let shown_version = self.shown.map(|(v, _)| v);
+            let stale = [
+                taken.tf.as_ref().map(|t| t.0),
+                taken.tf2.as_ref().map(|t| t.0),
+                taken.settings.as_ref().map(|t| t.0),
+                taken.camera.as_ref().map(|t| t.0),
+            ]
+            .into_iter()
+            .flatten()
+            .any(|v| shown_version.is_some_and(|s| v <= s));
+            if stale {
+                self.shown = None;
+            }
             if let Some((v, tf)) = taken.tf {
                 self.tf = tf;
                 self.version = self.version.max(v);
@@ -911,9 +927,12 @@ mod tests {
             let vol = Arc::new(
                 runcast::io::open("phantom:shepp-logan:16", &Default::default()).expect("volume"),
             );
+            // A small image: the copy of a frame (1 KiB) tells apart none of the counts below.
             let settings = ViewSettings {
                 partial_frames: true,
                 png: false,
+                width: 16,
+                height: 16,
                 ..ViewSettings::default()
             };
             let (settings_w, settings_h) = (settings.width, settings.height);
@@ -961,11 +980,15 @@ mod tests {
             }
             let have = cache_use.load(Ordering::SeqCst);
             let want = if fails { 0 } else { 900 };
-            assert_eq!(have, want, "fails {fails}: counted {have}");
+            let frame = (settings_w * settings_h * 4) as usize;
+            // With the copy of a preview or frame shown, if one went out already.
+            assert!(
+                (want..=want + 2 * frame).contains(&have),
+                "fails {fails}: counted {have}"
+            );
             if !fails {
                 // The first whole frame: its copy (for the next frame's changed rectangle)
                 // counts with the caches.
-                let frame = (settings_w * settings_h * 4) as usize;
                 let t = Instant::now();
                 while cache_use.load(Ordering::SeqCst) < 900 + frame {
                     assert!(

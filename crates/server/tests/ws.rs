@@ -132,6 +132,19 @@ async fn hello_first_frame_and_versions() {
         assert_ne!(p, last, "a different TF must change the image");
         last = p;
     }
+    // A change sent again under a version already shown is still answered, with a frame of
+    // the newest version.
+    send(&mut ws, tf(2, 0.9)).await;
+    let (h, p, _) = tokio::time::timeout(Duration::from_secs(20), full_frame(&mut ws, 3))
+        .await
+        .expect("no frame for a change under an old version");
+    assert_eq!(h.version, 3);
+    assert_ne!(p, last);
+    send(&mut ws, tf(3, 0.6)).await;
+    let (_, p3, _) = tokio::time::timeout(Duration::from_secs(20), full_frame(&mut ws, 3))
+        .await
+        .expect("no frame for a change under the same version");
+    assert_eq!(p3, last, "back to the third TF");
     // PNG on request.
     let mut st = ViewSettings {
         width: SIDE,
