@@ -727,13 +727,14 @@ fn build(
         )));
     }
     // The pixel decoders size their output from BitsAllocated: an absurd value (RLE with
-    // 1024 bits a sample) would make them allocate gigabytes for a small image.
+    // 1024 bits a sample) would make them allocate gigabytes for a small image. The decoder
+    // reads 8 and 16 bits a sample (it refuses 32 in words of its own).
     if let Some(s) = slices
         .iter()
-        .find(|s| !matches!(s.bits_allocated, Some(8 | 16 | 32 | 64)))
+        .find(|s| !matches!(s.bits_allocated, Some(8 | 16)))
     {
         return Err(Error::Unsupported(format!(
-            "DICOM BitsAllocated {} in {} (8, 16, 32 or 64 only)",
+            "DICOM BitsAllocated {} in {} (8 and 16 bits a sample are read)",
             s.bits_allocated
                 .map_or("missing".to_string(), |b| b.to_string()),
             name(&s.path)
