@@ -110,6 +110,16 @@ pub const TILE: u32 = 16;
 
 /// Calls `f(x, y)` for every pixel in parallel over tiles and gathers the results in an image.
 pub fn render_tiles(width: u32, height: u32, f: impl Fn(u32, u32) -> [f32; 4] + Sync) -> Image {
+    render_tiles_until(width, height, &|| false, f)
+}
+
+/// [`render_tiles`], leaving the tiles that start after `stop()` says so transparent.
+pub fn render_tiles_until(
+    width: u32,
+    height: u32,
+    stop: &(dyn Fn() -> bool + Sync),
+    f: impl Fn(u32, u32) -> [f32; 4] + Sync,
+) -> Image {
     let tx = width.div_ceil(TILE);
     let ty = height.div_ceil(TILE);
     let tiles: Vec<(u32, u32, Vec<[f32; 4]>)> = (0..tx * ty)
@@ -117,7 +127,11 @@ pub fn render_tiles(width: u32, height: u32, f: impl Fn(u32, u32) -> [f32; 4] + 
         .map(|t| {
             let (x0, y0) = ((t % tx) * TILE, (t / tx) * TILE);
             let (x1, y1) = ((x0 + TILE).min(width), (y0 + TILE).min(height));
-            let mut buf = Vec::with_capacity(((x1 - x0) * (y1 - y0)) as usize);
+            let n = ((x1 - x0) * (y1 - y0)) as usize;
+            if stop() {
+                return (x0, y0, vec![[0.0; 4]; n]);
+            }
+            let mut buf = Vec::with_capacity(n);
             for y in y0..y1 {
                 for x in x0..x1 {
                     buf.push(f(x, y));
@@ -152,12 +166,16 @@ pub(crate) fn per_pixel(w: u32, h: u32, f: impl Fn(usize) -> [f32; 4] + Sync) ->
     img
 }
 
+/// Asked while a long frame runs whether to give it up: the caller wants the frame no more.
+pub type Stop = std::sync::Arc<dyn Fn() -> bool + Send + Sync>;
+
 /// Samples, classifies and composites from the volume for every frame.
 pub struct DirectRenderer<'a> {
     sampler: Sampler<'a>,
     view: View,
     settings: RenderSettings,
     shader: Option<Shader>,
+    stop: Option<Stop>,
 }
 
 impl<'a> DirectRenderer<'a> {
@@ -171,7 +189,22 @@ impl<'a> DirectRenderer<'a> {
             view,
             settings: settings.clone(),
             shader,
+            stop: None,
         })
+    }
+
+    /// Gives frames up once `stop()` says so, which it is asked before each tile of the image
+    /// (and each ray of the other modes): a frame of a large image takes seconds, and a server
+    /// has no use for it once its page has gone or sent a newer state. A frame given up is
+    /// not all drawn; [`DirectRenderer::stopped`] tells it apart.
+    pub fn stop_when(mut self, stop: Stop) -> Self {
+        self.stop = Some(stop);
+        self
+    }
+
+    /// Whether frames are being given up (see [`DirectRenderer::stop_when`]).
+    pub fn stopped(&self) -> bool {
+        self.stop.as_ref().is_some_and(|s| s())
     }
 
     pub fn sampler(&self) -> &Sampler<'a> {
@@ -188,9 +221,19 @@ impl<'a> DirectRenderer<'a> {
 
     pub fn render(&self, lut: &Lut) -> Image {
         let empty = self.empty_blocks(lut);
-        render_tiles(self.view.width, self.view.height, |x, y| {
+        let stop = || self.stopped();
+        render_tiles_until(self.view.width, self.view.height, &stop, |x, y| {
             self.pixel(lut, &empty, x, y)
         })
+    }
+
+    /// [`DirectRenderer::render`], or [`Error::Cancelled`] if the frame was given up.
+    pub fn try_render(&self, lut: &Lut) -> Result<Image> {
+        let img = self.render(lut);
+        if self.stopped() {
+            return Err(crate::Error::Cancelled);
+        }
+        Ok(img)
     }
 
     /// Which blocks of the volume are fully transparent under `lut`: their samples need no

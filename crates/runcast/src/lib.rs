@@ -37,7 +37,7 @@ pub mod transfer;
 pub mod volume;
 
 pub use camera::{Camera, Projection, Ray, View};
-pub use compositor::{Accum, DirectRenderer, RenderSettings};
+pub use compositor::{Accum, DirectRenderer, RenderSettings, Stop};
 pub use error::{Error, Result};
 pub use image::Image;
 pub use sampler::{Sampler, Span};

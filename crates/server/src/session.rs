@@ -11,6 +11,7 @@ use crate::source::{BuildSettings, BuildStats, FrameSource, preview};
 use axum::extract::ws::Message;
 use runcast::{Camera, Image, TransferFunction, Volume};
 use serde_json::json;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 use tokio::sync::mpsc;
@@ -44,7 +45,43 @@ impl Inbox {
 
 /// The reader's handle on a page's worker.
 #[derive(Clone)]
-pub struct Mailbox(Arc<(Mutex<Inbox>, Condvar)>);
+pub struct Mailbox(Arc<(Mutex<Inbox>, Condvar, FrameStop)>);
+
+/// Whether the frame being drawn is still wanted, asked by sources whose frames take long
+/// (the direct renderer at large sizes takes seconds): not once the page has gone, nor once
+/// it has sent something newer and the frame has run for [`FrameStop::AFTER`]. Shorter
+/// frames end, so that a page dragging a control still sees whole frames of the states it
+/// passes through; a longer one is given up, and the newest state gets a preview at once and
+/// its own frame next. Atomics, as sources ask for every tile.
+#[derive(Default)]
+struct FrameStop {
+    /// Something came that the worker has not taken yet.
+    news: AtomicBool,
+    closed: AtomicBool,
+    /// When the frame being drawn started, in nanoseconds after `base`.
+    started: AtomicU64,
+    base: std::sync::OnceLock<Instant>,
+}
+
+impl FrameStop {
+    const AFTER: Duration = Duration::from_millis(250);
+
+    fn now(&self) -> u64 {
+        let base = self.base.get_or_init(Instant::now);
+        u64::try_from(base.elapsed().as_nanos()).unwrap_or(u64::MAX)
+    }
+    fn start_frame(&self) {
+        self.started.store(self.now(), Ordering::Relaxed);
+    }
+    fn stop(&self) -> bool {
+        self.closed.load(Ordering::Relaxed)
+            || (self.news.load(Ordering::Relaxed)
+                && self
+                    .now()
+                    .saturating_sub(self.started.load(Ordering::Relaxed))
+                    >= Self::AFTER.as_nanos() as u64)
+    }
+}
 
 impl Mailbox {
     fn with(&self, f: impl FnOnce(&mut Inbox)) {
@@ -55,20 +92,26 @@ impl Mailbox {
             self.0.1.notify_one();
         }
     }
+    /// As [`Mailbox::with`], for what the page sent: a frame of an older state may stop.
+    fn news(&self, f: impl FnOnce(&mut Inbox)) {
+        self.with(f);
+        self.0.2.news.store(true, Ordering::Relaxed);
+    }
     pub fn tf(&self, version: u32, tf: TransferFunction) {
-        self.with(|i| i.tf = Some((version, tf)));
+        self.news(|i| i.tf = Some((version, tf)));
     }
     pub fn tf2(&self, version: u32, tf: TransferFunction) {
-        self.with(|i| i.tf2 = Some((version, tf)));
+        self.news(|i| i.tf2 = Some((version, tf)));
     }
     pub fn settings(&self, version: u32, s: ViewSettings) {
-        self.with(|i| i.settings = Some((version, s)));
+        self.news(|i| i.settings = Some((version, s)));
     }
     pub fn camera(&self, version: u32, c: Camera, interactive: bool) {
-        self.with(|i| i.camera = Some((version, c, interactive)));
+        self.news(|i| i.camera = Some((version, c, interactive)));
     }
     pub fn close(&self) {
         self.with(|i| i.closed = true);
+        self.0.2.closed.store(true, Ordering::Relaxed);
     }
 }
 
@@ -149,12 +192,20 @@ impl Outbox {
 
 /// Starts a page's worker thread; it ends when the mailbox is closed or the page goes away.
 pub fn start(init: SessionInit) -> std::io::Result<Mailbox> {
-    let mb = Mailbox(Arc::new((Mutex::new(Inbox::default()), Condvar::new())));
+    let mb = Mailbox(Arc::new((
+        Mutex::new(Inbox::default()),
+        Condvar::new(),
+        FrameStop::default(),
+    )));
     let worker_mb = mb.clone();
     std::thread::Builder::new()
         .name("runcast-view".into())
         .spawn(move || {
             let mut w = Worker::new(init, worker_mb);
+            if let Some(src) = w.source.as_mut() {
+                let mb = w.mb.clone();
+                src.stop_frames_when(Arc::new(move || mb.0.2.stop()));
+            }
             w.run();
         })?;
     Ok(mb)
@@ -200,6 +251,8 @@ struct Worker {
     shown_rgba: Option<(u32, u32, Vec<u8>)>,
     /// A frame was rendered since the source last said it had no deferred work.
     idle_work: bool,
+    /// The last frame was given up for a newer state, which is previewed before its own.
+    gave_up: bool,
 }
 
 impl Worker {
@@ -229,6 +282,7 @@ impl Worker {
             taken_at: Instant::now(),
             shown_rgba: None,
             idle_work: false,
+            gave_up: false,
         }
     }
 
@@ -363,6 +417,8 @@ impl Worker {
                     return None;
                 }
                 if !g.is_empty() {
+                    // Under the lock: what comes after this is news again.
+                    self.mb.0.2.news.store(false, Ordering::Relaxed);
                     return Some(std::mem::take(&mut *g));
                 }
             }
@@ -398,6 +454,9 @@ impl Worker {
         if self.built.as_ref() == Some(&key) {
             if self.shown == Some((self.version, true)) {
                 return Ok(());
+            }
+            if std::mem::take(&mut self.gave_up) {
+                self.send_preview()?;
             }
             return self.send_full();
         }
@@ -551,6 +610,7 @@ impl Worker {
             return Ok(());
         };
         let fs = self.settings.frame(Some(&self.tf2));
+        self.mb.0.2.start_frame();
         let res = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
             src.render(&self.tf, &fs)
                 .map(|(img, stats)| (self.encode_frame(img, false), stats))
@@ -564,6 +624,11 @@ impl Worker {
                 }
                 let extra = serde_json::to_value(&stats).unwrap_or_default();
                 self.send_encoded(encoded, false, extra)
+            }
+            // Given up for a newer state, which the next step draws, or for a page gone.
+            Ok(Err(crate::Error::Runcast(runcast::Error::Cancelled))) => {
+                self.gave_up = true;
+                Ok(())
             }
             Ok(Err(e)) => {
                 self.shown = Some((self.version, true));
@@ -876,6 +941,128 @@ mod tests {
         }
         assert!(frames >= 2, "{frames} frames");
         mb.close();
+    }
+
+    /// A source whose frames of a TF named "slow" last until `stop` says they are not wanted
+    /// (at most 10 s), counting those given up.
+    struct Slow {
+        image: Image,
+        stop: Option<runcast::Stop>,
+        given_up: Arc<AtomicUsize>,
+    }
+
+    impl FrameSource for Slow {
+        fn rebuild(
+            &mut self,
+            _cam: &Camera,
+            _opts: &BuildSettings,
+            _progress: &(dyn Fn(f32) + Sync),
+            _cancel: &(dyn Fn() -> bool + Sync),
+            _room: &runcast::runimage::MemoryRoom,
+        ) -> crate::Result<BuildStats> {
+            Ok(BuildStats::default())
+        }
+        fn render(
+            &mut self,
+            tf: &TransferFunction,
+            _settings: &FrameSettings,
+        ) -> crate::Result<(&Image, FrameStats)> {
+            let t = Instant::now();
+            while tf.name == "slow" && t.elapsed() < Duration::from_secs(10) {
+                if self.stop.as_ref().is_some_and(|s| s()) {
+                    self.given_up.fetch_add(1, Ordering::SeqCst);
+                    return Err(runcast::Error::Cancelled.into());
+                }
+                std::thread::sleep(Duration::from_millis(2));
+            }
+            Ok((&self.image, FrameStats::default()))
+        }
+        fn stop_frames_when(&mut self, stop: runcast::Stop) {
+            self.stop = Some(stop);
+        }
+    }
+
+    /// A long frame is given up once a newer state has come (after a while) or the page has
+    /// gone: the newer state gets a preview and then its own frame, never the old one's.
+    #[test]
+    fn a_long_frame_gives_way_to_a_newer_state_and_to_a_page_gone() {
+        let vol = Arc::new(
+            runcast::io::open("phantom:shepp-logan:16", &Default::default()).expect("volume"),
+        );
+        let settings = ViewSettings {
+            width: 32,
+            height: 32,
+            png: false,
+            partial_frames: false,
+            ..Default::default()
+        };
+        let given_up = Arc::new(AtomicUsize::new(0));
+        let source = Slow {
+            image: Image::new(settings.width, settings.height),
+            stop: None,
+            given_up: given_up.clone(),
+        };
+        let (out, mut rx) = mpsc::channel(64);
+        let tf = runcast::transfer::preset("grey").expect("preset");
+        let slow = TransferFunction {
+            name: "slow".into(),
+            ..tf.clone()
+        };
+        let mb = start(SessionInit {
+            vol,
+            source: Box::new(source),
+            tf: tf.clone(),
+            tf2: tf.clone(),
+            settings,
+            camera: Camera::default(),
+            max_cache_bytes: Arc::new(|| 1 << 30),
+            cache_use: Default::default(),
+            cache_room: crate::source::unshared(),
+            shown_use: Default::default(),
+            outbox: Default::default(),
+            out,
+            hold: Arc::new(()),
+        })
+        .expect("worker");
+        // Frames as (version, preview) in the order sent.
+        let frames = Arc::new(Mutex::new(Vec::new()));
+        let seen = frames.clone();
+        let reader = std::thread::spawn(move || {
+            while let Some(m) = rx.blocking_recv() {
+                if let Message::Binary(b) = m
+                    && let Some(h) = FrameHeader::decode(&b)
+                {
+                    seen.lock()
+                        .unwrap()
+                        .push((h.version, h.flags & FLAG_PREVIEW != 0));
+                }
+            }
+        });
+        let has = |f: &dyn Fn(&[(u32, bool)]) -> bool| f(&frames.lock().unwrap());
+        until("the first frame", || has(&|v| v.contains(&(0, false))));
+        mb.tf(1, slow.clone());
+        // The slow frame is under way, then a newer TF comes.
+        std::thread::sleep(Duration::from_millis(50));
+        mb.tf(2, tf.clone());
+        until("the newer TF's frame", || has(&|v| v.contains(&(2, false))));
+        assert_eq!(given_up.load(Ordering::SeqCst), 1);
+        let v = frames.lock().unwrap().clone();
+        assert!(
+            !v.contains(&(1, false)),
+            "the old state's frame went out: {v:?}"
+        );
+        let at = |f| v.iter().position(|&x| x == f);
+        assert!(at((2, true)) < at((2, false)), "no preview first: {v:?}");
+        // A slow frame for a page that goes stops at once.
+        mb.tf(3, slow);
+        std::thread::sleep(Duration::from_millis(50));
+        let t = Instant::now();
+        mb.close();
+        until("the frame of a page gone given up", || {
+            given_up.load(Ordering::SeqCst) == 2
+        });
+        assert!(t.elapsed() < Duration::from_secs(5));
+        reader.join().unwrap();
     }
 
     /// A source whose build asks the shared memory for `asks` bytes, then fails or holds

@@ -11,8 +11,8 @@ use runcast::engine::Coefficients;
 use runcast::modes::{DirectModes, Mode, ModeRenderer};
 use runcast::runimage::{BuildOptions, MemoryRoom, RunImage};
 use runcast::{
-    Camera, DirectRenderer, Image, Lighting, Lut, LutContext, RenderSettings, TransferFunction,
-    Volume,
+    Camera, DirectRenderer, Image, Lighting, Lut, LutContext, RenderSettings, Stop,
+    TransferFunction, Volume,
 };
 use serde::Serialize;
 use std::sync::Arc;
@@ -152,6 +152,10 @@ pub trait FrameSource: Send {
     fn cache_bytes(&self) -> Option<usize> {
         None
     }
+    /// Frames that take long may ask `stop` as they go whether they are still wanted, and
+    /// end with [`runcast::Error::Cancelled`] once it says no. Called once, before the first
+    /// frame.
+    fn stop_frames_when(&mut self, _stop: Stop) {}
 }
 
 /// Makes a page's source for the server's volume.
@@ -179,6 +183,8 @@ pub struct EngineSource {
     room: MemoryRoom,
     /// The last frame of a mode other than DVR.
     frame: Option<Image>,
+    /// Handed to the fallback's frames, which take long (the engine's take milliseconds).
+    stop: Option<Stop>,
 }
 
 impl EngineSource {
@@ -190,11 +196,19 @@ impl EngineSource {
             fallback: None,
             max_bytes: usize::MAX,
             frame: None,
+            stop: None,
         }
     }
 }
 
 impl FrameSource for EngineSource {
+    fn stop_frames_when(&mut self, stop: Stop) {
+        if let Some(d) = self.fallback.as_mut() {
+            d.stop = Some(stop.clone());
+        }
+        self.stop = Some(stop);
+    }
+
     fn prepare(&mut self, tf: &TransferFunction, settings: &FrameSettings) {
         // A DVR frame under `tf` builds what the strategy needs (the exact cache takes about as
         // long as the run image); under the exact strategy, the idle work then makes the
@@ -264,6 +278,7 @@ impl FrameSource for EngineSource {
             // The view is still drawn, sampled from the volume every frame (see `render`).
             Err(runcast::Error::MemoryLimit(_)) if !cancel() => {
                 let mut direct = DirectSource::new(self.vol.clone());
+                direct.stop = self.stop.clone();
                 let stats = direct.rebuild(cam, opts, progress, cancel, room)?;
                 self.fallback = Some(direct);
                 return Ok(stats);
@@ -405,6 +420,7 @@ pub struct DirectSource {
     build: Option<BuildSettings>,
     modes: DirectModes,
     frame: Option<Image>,
+    stop: Option<Stop>,
 }
 
 impl DirectSource {
@@ -415,11 +431,16 @@ impl DirectSource {
             build: None,
             modes: DirectModes::default(),
             frame: None,
+            stop: None,
         }
     }
 }
 
 impl FrameSource for DirectSource {
+    fn stop_frames_when(&mut self, stop: Stop) {
+        self.stop = Some(stop);
+    }
+
     fn rebuild(
         &mut self,
         cam: &Camera,
@@ -455,7 +476,10 @@ impl FrameSource for DirectSource {
             shading: settings.shading.clone(),
             ..Default::default()
         };
-        let r = DirectRenderer::new(&self.vol, cam, &rs)?;
+        let mut r = DirectRenderer::new(&self.vol, cam, &rs)?;
+        if let Some(stop) = &self.stop {
+            r = r.stop_when(stop.clone());
+        }
         let ctx = LutContext::new(&self.vol, r.sampler().step_ratio());
         let lut = Lut::new(tf, &ctx);
         let lut2 = settings.tf2.as_ref().map(|b| Lut::new(b, &ctx));

@@ -61,7 +61,7 @@ impl DirectModes {
         ) {
             self.stats = None;
         }
-        match mode {
+        let img = match mode {
             Mode::Dvr => Ok(r.render(lut)),
             Mode::Mip { .. } | Mode::MinIp { .. } | Mode::Average { .. } => {
                 let ratio = r.sampler().step_ratio();
@@ -72,6 +72,10 @@ impl DirectModes {
                     _ if need > self.max_bytes => stats_of_each(&rays, lut, mode, ratio),
                     _ => {
                         let s = RayStats::of(&rays);
+                        // Statistics of a frame given up are not all there: not kept.
+                        if r.stopped() {
+                            return Err(Error::Cancelled);
+                        }
                         let img = render_stats(&s, lut, mode, ratio);
                         self.stats = Some(s);
                         img
@@ -87,7 +91,11 @@ impl DirectModes {
             }
             Mode::Intermix => Ok(r.render(&intermix(lut, need_second()?)?)),
             Mode::TwoLevel { levels } => two_level_of(&rays, lut, levels),
+        };
+        if r.stopped() {
+            return Err(Error::Cancelled);
         }
+        img
     }
 }
 
@@ -108,6 +116,10 @@ impl Rays for VolumeRays<'_, '_> {
         self.0.settings().ert
     }
     fn each(&self, i: usize, mut f: impl FnMut(i32) -> bool) {
+        // A frame given up walks no more rays (its image is not used).
+        if self.0.stopped() {
+            return;
+        }
         let (s, v) = (self.0.sampler(), self.0.view());
         let w = v.width.max(1) as usize;
         let ray = v.ray((i % w) as u32, (i / w) as u32);
@@ -235,5 +247,54 @@ mod tests {
         let mut short = a.clone();
         short.entries.pop();
         assert!(direct.render(&r, &Mode::Xray, &short, None).is_err());
+    }
+
+    /// A frame given up part way is an error in every mode, keeps no statistics, and leaves
+    /// the next frame as it would have been.
+    #[test]
+    fn a_frame_given_up_is_cancelled_and_keeps_nothing() {
+        use std::sync::Arc;
+        use std::sync::atomic::{AtomicUsize, Ordering};
+        let vol = crate::phantom::from_spec("shepp-logan:32", 1 << 24).unwrap();
+        let cam = Camera {
+            width: 40,
+            height: 36,
+            ..Default::default()
+        };
+        let ctx = LutContext::new(&vol, 1.0);
+        let a = Lut::new(&tf(&[(0.0, 0.0), (20.0, 0.0), (255.0, 0.5)], 0.3), &ctx);
+        let settings = RenderSettings::default();
+        let whole = DirectRenderer::new(&vol, &cam, &settings).unwrap();
+        for m in [
+            Mode::Dvr,
+            Mode::Mip { attenuated: false },
+            Mode::Xray,
+            Mode::Merge { weight: None },
+        ] {
+            // Answers "go on" a few times, then "stop": the frame is given up part way.
+            let asked = Arc::new(AtomicUsize::new(0));
+            let n = asked.clone();
+            let r = DirectRenderer::new(&vol, &cam, &settings)
+                .unwrap()
+                .stop_when(Arc::new(move || n.fetch_add(1, Ordering::Relaxed) >= 3));
+            let mut modes = DirectModes::new(u64::MAX);
+            let got = modes.render(&r, &m, &a, Some(&a));
+            assert!(matches!(got, Err(Error::Cancelled)), "{m:?}: {got:?}");
+            assert!(
+                asked.load(Ordering::Relaxed) > 3,
+                "{m:?}: stop was not asked"
+            );
+            assert_eq!(
+                modes.bytes(),
+                0,
+                "{m:?}: kept statistics of a frame given up"
+            );
+            let want = DirectModes::new(u64::MAX)
+                .render(&whole, &m, &a, Some(&a))
+                .unwrap();
+            let again = modes.render(&whole, &m, &a, Some(&a)).unwrap();
+            assert_eq!(again.pixels, want.pixels, "{m:?}");
+        }
+        assert!(whole.try_render(&a).is_ok());
     }
 }
