@@ -875,6 +875,32 @@ mod tests {
         }
     }
 
+    /// A page of the 16³ phantom with `source`, `settings` and the grey preset, its frames
+    /// sent to `out`, unlimited in memory.
+    fn init(
+        source: impl FrameSource + 'static,
+        settings: ViewSettings,
+        out: mpsc::Sender<Message>,
+    ) -> SessionInit {
+        let vol = runcast::io::open("phantom:shepp-logan:16", &Default::default()).expect("volume");
+        let tf = runcast::transfer::preset("grey").expect("preset");
+        SessionInit {
+            vol: Arc::new(vol),
+            source: Box::new(source),
+            tf: tf.clone(),
+            tf2: tf,
+            settings,
+            camera: Camera::default(),
+            max_cache_bytes: Arc::new(|| 1 << 30),
+            cache_use: Default::default(),
+            cache_room: crate::source::unshared(),
+            shown_use: Default::default(),
+            outbox: Default::default(),
+            out,
+            hold: Arc::new(()),
+        }
+    }
+
     fn until(what: &str, f: impl Fn() -> bool) {
         let t = Instant::now();
         while !f() {
@@ -890,9 +916,6 @@ mod tests {
     /// an edit stops it, is answered, and the work is taken up again after that frame.
     #[test]
     fn idle_work_runs_while_the_page_is_quiet_and_gives_way_to_edits() {
-        let vol = Arc::new(
-            runcast::io::open("phantom:shepp-logan:16", &Default::default()).expect("volume"),
-        );
         let (calls, stopped) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
         let settings = ViewSettings::default();
         let source = Idler {
@@ -904,19 +927,8 @@ mod tests {
         let tf = runcast::transfer::preset("grey").expect("preset");
         let cache_use = Arc::new(AtomicUsize::new(0));
         let mb = start(SessionInit {
-            vol,
-            source: Box::new(source),
-            tf: tf.clone(),
-            tf2: tf.clone(),
-            settings,
-            camera: Camera::default(),
-            max_cache_bytes: Arc::new(|| 1 << 30),
             cache_use: cache_use.clone(),
-            cache_room: crate::source::unshared(),
-            shown_use: Default::default(),
-            outbox: Default::default(),
-            out,
-            hold: Arc::new(()),
+            ..init(source, settings, out)
         })
         .expect("worker");
         until("idle work after the first frame", || {
@@ -986,9 +998,6 @@ mod tests {
     /// gone: the newer state gets a preview and then its own frame, never the old one's.
     #[test]
     fn a_long_frame_gives_way_to_a_newer_state_and_to_a_page_gone() {
-        let vol = Arc::new(
-            runcast::io::open("phantom:shepp-logan:16", &Default::default()).expect("volume"),
-        );
         let settings = ViewSettings {
             width: 32,
             height: 32,
@@ -1008,22 +1017,7 @@ mod tests {
             name: "slow".into(),
             ..tf.clone()
         };
-        let mb = start(SessionInit {
-            vol,
-            source: Box::new(source),
-            tf: tf.clone(),
-            tf2: tf.clone(),
-            settings,
-            camera: Camera::default(),
-            max_cache_bytes: Arc::new(|| 1 << 30),
-            cache_use: Default::default(),
-            cache_room: crate::source::unshared(),
-            shown_use: Default::default(),
-            outbox: Default::default(),
-            out,
-            hold: Arc::new(()),
-        })
-        .expect("worker");
+        let mb = start(init(source, settings, out)).expect("worker");
         // Frames as (version, preview) in the order sent.
         let frames = Arc::new(Mutex::new(Vec::new()));
         let seen = frames.clone();
@@ -1111,9 +1105,6 @@ mod tests {
     #[test]
     fn a_page_counts_what_its_source_holds_after_a_build() {
         for fails in [false, true] {
-            let vol = Arc::new(
-                runcast::io::open("phantom:shepp-logan:16", &Default::default()).expect("volume"),
-            );
             // A small image: the copy of a frame (1 KiB) tells apart none of the counts below.
             let settings = ViewSettings {
                 partial_frames: true,
@@ -1130,26 +1121,15 @@ mod tests {
                 holds: Some(900),
             };
             let (out, mut rx) = mpsc::channel(64);
-            let tf = runcast::transfer::preset("grey").expect("preset");
             let cache_use = Arc::new(AtomicUsize::new(0));
             let mine = cache_use.clone();
             let mb = start(SessionInit {
-                vol,
-                source: Box::new(source),
-                tf: tf.clone(),
-                tf2: tf,
-                settings,
-                camera: Camera::default(),
-                max_cache_bytes: Arc::new(|| 1 << 30),
                 cache_use: cache_use.clone(),
                 cache_room: Arc::new(move |b| {
                     mine.store(b as usize, Ordering::SeqCst);
                     true
                 }),
-                shown_use: Default::default(),
-                outbox: Default::default(),
-                out,
-                hold: Arc::new(()),
+                ..init(source, settings, out)
             })
             .expect("worker");
             let want = if fails { "error" } else { "built" };
