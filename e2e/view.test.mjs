@@ -616,6 +616,65 @@ test('a loaded TF brings back its light, and the view survives a reload', async 
     'the reload lost the imported presets');
 });
 
+test('Copy command gives a runcast render command that draws the frame shown', async () => {
+  await settled(page);
+  await page.selectOption('select[name=mode]', 'shaded');
+  await page.check('#persp');
+  await page.fill('#fov', '40');
+  await page.locator('#fov').dispatchEvent('change');
+  await page.evaluate(() => { Object.assign(window.runcast.camera, { azimuth: -25, elevation: 12.5, zoom: 1.3 }); });
+  await page.click('#flipview');
+  await settled(page);
+  // (Flip view turns the view over, and the angles with it.)
+  const cam = await page.evaluate(() => window.runcast.camera);
+  assert.equal(await page.textContent('#camnums'),
+    `az ${cam.azimuth.toFixed(1)}° · el ${cam.elevation.toFixed(1)}° · zoom 1.30`);
+  await page.click('#command');
+  const c = await page.evaluate(() => window.runcast.renderCommand());
+  assert.ok(c.text.startsWith('runcast render phantom:shepp-logan:96 --shade --lazy-shading --tf '), c.text);
+  assert.ok(c.args.includes('--perspective') && c.args.includes('40'), c.text);
+  const logged = await page.textContent('#messages');
+  assert.ok(logged.includes(c.text), 'the command is not in the messages');
+  // The TF as Save TF writes it, beside the command's image.
+  const dir = fs.mkdtempSync(path.join(os.tmpdir(), 'runcast-cmd-'));
+  const [download] = await Promise.all([page.waitForEvent('download'), page.click('#save')]);
+  await download.saveAs(path.join(dir, c.files[0]));
+  const { execFileSync } = await import('node:child_process');
+  execFileSync(binary(), ['render', ...c.args], { cwd: dir, stdio: 'pipe' });
+  const png = fs.readFileSync(path.join(dir, c.args[c.args.indexOf('-o') + 1]));
+  const diff = await page.evaluate(async (b64) => {
+    const img = new Image();
+    img.src = `data:image/png;base64,${b64}`;
+    await img.decode();
+    const fr = document.getElementById('frame');
+    const cv = document.createElement('canvas');
+    cv.width = img.width; cv.height = img.height;
+    const g = cv.getContext('2d');
+    g.drawImage(img, 0, 0);
+    const a = g.getImageData(0, 0, cv.width, cv.height).data;
+    const b = fr.getContext('2d').getImageData(0, 0, fr.width, fr.height).data;
+    if (a.length !== b.length) return { size: [img.width, img.height, fr.width, fr.height] };
+    let max = 0, lit = 0;
+    for (let i = 0; i < a.length; i += 4) {
+      for (let k = 0; k < 3; k++) max = Math.max(max, Math.abs(a[i + k] - b[i + k]));
+      if (b[i] | b[i + 1] | b[i + 2]) lit++;
+    }
+    return { max, lit };
+  }, png.toString('base64'));
+  fs.rmSync(dir, { recursive: true, force: true });
+  assert.ok(!diff.size, `sizes differ: ${JSON.stringify(diff.size)}`);
+  assert.ok(diff.lit > 1000, `the frame is (nearly) empty: ${diff.lit}`);
+  // The page's exact cache has been through edits, the command's is new: each within 1/255
+  // of decoding, so within a level of each other.
+  assert.ok(diff.max <= 1, `the command draws another image (off by up to ${diff.max})`);
+  // Back to where the other tests expect the page.
+  await page.uncheck('#persp');
+  await page.click('#flipview');
+  await page.selectOption('select[name=mode]', 'dvr');
+  await page.click('#resetcamera');
+  await settled(page);
+});
+
 test('Add range splits the last range instead of adding an empty one', async () => {
   await settled(page);
   await page.selectOption('select[name=mode]', 'two-level');

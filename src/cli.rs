@@ -78,6 +78,34 @@ pub struct ReadArgs {
 }
 
 impl ReadArgs {
+    /// These options as command-line arguments, those left at their defaults left out.
+    pub fn flags(&self) -> Vec<String> {
+        let list = |v: &[String]| v.join(",");
+        let mut a = Vec::new();
+        if let Some(d) = &self.dims {
+            a.extend(["--dims".into(), list(&d.iter().map(u64::to_string).collect::<Vec<_>>())]);
+        }
+        if let Some(t) = &self.scalar_type {
+            a.extend(["--type".into(), t.clone()]);
+        }
+        if let Some(sp) = &self.spacing {
+            a.extend(["--spacing".into(), list(&sp.iter().map(f32::to_string).collect::<Vec<_>>())]);
+        }
+        if self.endian == EndianArg::Big {
+            a.extend(["--endian".into(), "big".into()]);
+        }
+        if self.header_bytes != 0 {
+            a.extend(["--header-bytes".into(), self.header_bytes.to_string()]);
+        }
+        if self.max_voxels != runcast::volume::DEFAULT_MAX_VOXELS {
+            a.extend(["--max-voxels".into(), self.max_voxels.to_string()]);
+        }
+        if let Some(k) = self.series {
+            a.extend(["--series".into(), k.to_string()]);
+        }
+        a
+    }
+
     /// Whether any option is about one particular volume rather than all of them.
     pub fn names_one_volume(&self) -> bool {
         self.dims.is_some()
@@ -693,6 +721,13 @@ pub struct ViewArgs {
     /// change it.
     #[arg(value_parser = finite_f32, long, value_delimiter = ',', allow_hyphen_values = true)]
     pub up: Option<Vec<f32>>,
+    /// Magnification the view starts at, 0.1..50 (default 1, which fits the volume).
+    #[arg(value_parser = finite_f32, long, default_value_t = 1.0, allow_negative_numbers = true)]
+    pub zoom: f32,
+    /// Start in perspective with this field of view across the image's shorter side,
+    /// 0.5..170 degrees (the page's perspective setting changes it).
+    #[arg(value_parser = finite_f32, long, allow_negative_numbers = true)]
+    pub perspective: Option<f32>,
 }
 
 pub fn info(a: InfoArgs) -> Result<()> {
@@ -728,6 +763,12 @@ pub fn info(a: InfoArgs) -> Result<()> {
         let _ = writeln!(
             o,
             "units:    data; TFs in HU (the CT presets) are applied with +{}, as to unsigned CT numbers",
+            v.hu_offset()
+        );
+    } else if v.hu_offset() != 0.0 {
+        let _ = writeln!(
+            o,
+            "units:    data (MR, not HU); a TF in HU (the CT presets) is applied with +{}, as to unsigned CT numbers, which means little here",
             v.hu_offset()
         );
     }
@@ -884,7 +925,13 @@ pub fn render(mut a: RenderArgs) -> Result<()> {
             mode.name()
         );
     }
-    if tf.units == runcast::transfer::Units::Hu && vol.hu_offset() != 0.0 {
+    if tf.units == runcast::transfer::Units::Hu && vol.is_mr() {
+        note!(
+            "note: the TF is in HU, which an MR volume's values are not; its points are applied \
+             +{} higher, as to unsigned CT numbers (see `runcast info`)",
+            vol.hu_offset()
+        );
+    } else if tf.units == runcast::transfer::Units::Hu && vol.hu_offset() != 0.0 {
         note!(
             "note: the TF's HU are applied +{} higher, to values taken for unsigned CT \
              numbers (see `runcast info`)",
@@ -994,6 +1041,9 @@ pub fn view(a: ViewArgs) -> Result<()> {
         .unwrap_or_else(|| "phantom:shepp-logan:256".to_string());
     let vol = a.read.load(&name)?;
     let mut config = runcast_server::ServerConfig::new(vol, &name);
+    config.volume_args = std::iter::once(name.clone())
+        .chain(a.read.flags())
+        .collect();
     if let Some(ip) = a.bind {
         config.bind = ip;
         config.allow_remote = true;
@@ -1024,8 +1074,19 @@ pub fn view(a: ViewArgs) -> Result<()> {
             .up
             .as_ref()
             .map_or([0.0, 0.0, 1.0], |u| [u[0], u[1], u[2]]),
+        zoom: a.zoom,
+        projection: if a.perspective.is_some() {
+            Projection::Perspective
+        } else {
+            Projection::Orthographic
+        },
+        fov: a.perspective.unwrap_or(Camera::default().fov),
         ..Camera::default()
     };
+    // The page's own limit (its wheel keeps the zoom within it).
+    if !(0.1..=50.0).contains(&a.zoom) {
+        bail!("--zoom {} must be within 0.1..50", a.zoom);
+    }
     config.camera.validate()?;
     Ok(runcast_server::serve(config)?)
 }

@@ -169,8 +169,11 @@ fn counted_list(s: &str, group: usize, what: &str) -> Result<Vec<f64>> {
 /// Parses a ParaView colour-map JSON file: an array of presets (or one preset object) with
 /// `Name`, `RGBPoints` (`x r g b` …) and optionally `Points` (`x opacity midpoint sharpness` …).
 ///
-/// ParaView rescales a preset to the data range when it is applied, so the points are mapped to
-/// [`Units::Relative`] over the range they span. Without `Points` the opacity is ParaView's
+/// ParaView's own presets span -1..1 or 0..1 and are rescaled to the data range when applied:
+/// points that all lie within -1..1 are mapped to [`Units::Relative`] over the range they span.
+/// Points beyond it are a TF made for some data (exported from ParaView's colour map editor,
+/// say, in a CT's HU) and are kept as they are, in [`Units::Data`]. Without `Points` the
+/// opacity is ParaView's
 /// default linear ramp. Entries without `RGBPoints` (indexed or annotation-only maps) are skipped;
 /// a file with none is an error.
 pub fn from_paraview_json(s: &str) -> Result<Vec<TransferFunction>> {
@@ -237,18 +240,34 @@ fn paraview_entry(
     let (lo, hi) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &x| {
         (lo.min(x), hi.max(x))
     });
-    let rel = |x: f64| if hi > lo { (x - lo) / (hi - lo) } else { 0.0 };
+    // A normalised preset, rescaled as ParaView applies it; else data values, kept.
+    // (A single point has no span to keep: rescaled too.)
+    let normalised = (lo >= -1.0 && hi <= 1.0) || hi <= lo;
+    let rel = |x: f64| {
+        if !normalised {
+            x
+        } else if hi > lo {
+            (x - lo) / (hi - lo)
+        } else {
+            0.0
+        }
+    };
     let color = rgb
         .chunks_exact(4)
         .map(|c| [rel(c[0]), c[1], c[2], c[3]])
         .collect();
     let opacity = match pts {
         Some(p) => p.chunks_exact(4).map(|c| [rel(c[0]), c[1]]).collect(),
-        None => vec![[0.0, 0.0], [1.0, 1.0]],
+        None if normalised => vec![[0.0, 0.0], [1.0, 1.0]],
+        None => vec![[lo, 0.0], [hi, 1.0]],
     };
     let tf = TransferFunction {
         name,
-        units: Units::Relative,
+        units: if normalised {
+            Units::Relative
+        } else {
+            Units::Data
+        },
         opacity,
         color,
         shading: None,
@@ -367,7 +386,18 @@ mod tests {
         assert_eq!(tfs[0].color[0], [0.0, 0.23, 0.299, 0.754]);
         assert_eq!(tfs[0].color[1][0], 1.0);
         assert_eq!(tfs[0].opacity, vec![[0.0, 0.0], [1.0, 1.0]]);
-        assert_eq!(tfs[1].opacity, vec![[0.0, 0.0], [0.5, 0.2], [1.0, 1.0]]);
+        // Beyond -1..1: a TF of some data's values, kept as they are.
+        assert_eq!(tfs[1].units, Units::Data);
+        assert_eq!(tfs[1].opacity, vec![[0.0, 0.0], [50.0, 0.2], [100.0, 1.0]]);
+        assert_eq!(tfs[1].color[1], [100.0, 1.0, 1.0, 1.0]);
+        let hu = from_paraview_json(
+            r#"{"Name":"bone","RGBPoints":[-1000,0,0,0, 2000,1,1,1],"Points":[200,0,0.5,0, 400,0.8,0.5,0]}"#,
+        )
+        .unwrap();
+        assert_eq!(hu[0].units, Units::Data);
+        assert_eq!(hu[0].opacity, vec![[200.0, 0.0], [400.0, 0.8]]);
+        let ramp = from_paraview_json(r#"{"Name":"r","RGBPoints":[10,0,0,0, 30,1,1,1]}"#).unwrap();
+        assert_eq!(ramp[0].opacity, vec![[10.0, 0.0], [30.0, 1.0]]);
         let single = from_paraview_json(r#"{"Name":"x","RGBPoints":[5,1,0,0]}"#).unwrap();
         assert_eq!(single[0].color, vec![[0.0, 1.0, 0.0, 0.0]]);
     }

@@ -611,11 +611,15 @@ $('save').addEventListener('click', () => {
   const tf = forWire(state.tf);
   // In HU on CT, so that the file means the same on a CT stored as HU and one stored as
   // unsigned CT numbers; with the shading now set, which loading it sets again.
+  // A relative TF (a preset or file in relative units) stays relative. Values are written to
+  // 10 significant digits: the conversions leave float noise (50.800000000000004).
   const v = state.hello.volume;
-  if (v.ct) {
-    const hu = (p) => [p[0] - v.hu_offset, ...p.slice(1)];
-    Object.assign(tf, { units: 'hu', opacity: tf.opacity.map(hu), color: tf.color.map(hu) });
-  }
+  const [lo, hi] = v.value_range;
+  const tidy = (x) => +x.toPrecision(10);
+  const to = state.tf.saveAs === 'relative' && hi > lo ? ['relative', (x) => (x - lo) / (hi - lo)]
+    : v.ct ? ['hu', (x) => x - v.hu_offset] : ['data', (x) => x];
+  const at = (p) => [tidy(to[1](p[0])), ...p.slice(1)];
+  Object.assign(tf, { units: to[0], opacity: tf.opacity.map(at), color: tf.color.map(at) });
   const st = state.settings;
   if (st) {
     tf.shading = { ambient: st.ambient, diffuse: st.diffuse, specular: st.specular, shininess: st.shininess };
@@ -639,13 +643,39 @@ $('file').addEventListener('change', async (e) => {
   else {
     try {
       const j = JSON.parse(text);
-      if (Array.isArray(j) || (j && j.RGBPoints)) format = 'paraview';
+      // ParaView's colour maps: a preset object, or an array of them (a runcast TF is an
+      // object without RGBPoints; an array of anything else is refused as a runcast file).
+      const pv = (x) => !!x && typeof x === 'object' && 'RGBPoints' in x;
+      if (pv(j) || (Array.isArray(j) && j.some(pv))) format = 'paraview';
     } catch { /* the server reports the error */ }
   }
-  pendingImport = { name: file.name, load: fileMode === 'load' || format === 'runcast' };
+  pendingImport = { name: file.name, format, load: fileMode === 'load' || format === 'runcast' };
   send({ type: 'import', format, text });
 });
 let pendingImport = null;
+
+// The `runcast render` command that draws the frame shown: the server's options for it, the
+// volume's arguments, and the files Save TF writes (TF B's as Save TF would after a swap).
+const shellWord = (w) => (/^[\p{L}\p{N}_./:,=+@%^-]+$/u.test(w) ? w : `'${w.replace(/'/g, "'\\''")}'`);
+function renderCommand() {
+  const c = state.command;
+  if (!c || !state.hello) return null;
+  const a = slug(state.tf.name || 'transfer-function');
+  let b = slug(state.tf2.name || 'transfer-function');
+  if (b === a) b = `${b}-b`;
+  const fill = { '{tf}': `${a}.json`, '{tf2}': `${b}.json`, '{png}': `${a}.png` };
+  const args = [...(state.hello.volume.args || [state.hello.volume.name]), ...c.args.map((x) => fill[x] || x)];
+  return { args, text: ['runcast', 'render', ...args].map(shellWord).join(' '), files: c.args.includes('{tf2}') ? [fill['{tf}'], fill['{tf2}']] : c.args.includes('{tf}') ? [fill['{tf}']] : [] };
+}
+state.renderCommand = renderCommand;
+$('command').addEventListener('click', async () => {
+  const c = renderCommand();
+  if (!c) { log('no frame yet: the command comes with the first full frame', true); return; }
+  const files = c.files.length ? ` It reads ${c.files.join(' and ')}: Save TF writes ${c.files.length > 1 ? 'them (TF B after Swap A ↔ B)' : 'it'}.` : '';
+  log(`the command for this frame: ${c.text}${files}`);
+  // Logged first: a browser may hold the clipboard behind a prompt.
+  try { await navigator.clipboard.writeText(c.text); log('copied to the clipboard'); } catch { /* not allowed here */ }
+});
 
 $('png').addEventListener('click', () => {
   $('frame').toBlob((b) => b && download(b, `runcast-${slug(state.tf.name || 'frame')}.png`), 'image/png');
@@ -779,10 +809,35 @@ $('flipview').addEventListener('click', (e) => {
 });
 // The up axis menu shows the camera's up where it is an axis of the volume.
 function showUp() {
-  const u = state.camera && state.camera.up;
+  const c = state.camera;
+  const u = c && c.up;
   const axis = Array.isArray(u) && u.filter((x) => x !== 0).length === 1;
   $('upaxis').value = axis ? u.map((x) => Math.sign(x)).join(',') : '';
+  if (!c) return;
+  const persp = c.projection === 'perspective';
+  $('persp').checked = persp;
+  $('fov').disabled = !persp;
+  if (document.activeElement !== $('fov')) $('fov').value = String(+(c.fov || 30).toFixed(2));
+  const deg = (x) => `${(+x).toFixed(1)}°`;
+  $('camnums').textContent = `az ${deg(c.azimuth)} · el ${deg(c.elevation)} · zoom ${(+c.zoom).toFixed(2)}`;
 }
+$('persp').addEventListener('change', (e) => {
+  if (!state.camera) return;
+  state.camera.projection = e.target.checked ? 'perspective' : 'orthographic';
+  if (!Number.isFinite(state.camera.fov)) state.camera.fov = 30;
+  sendCamera(false, e.timeStamp);
+});
+$('fov').addEventListener('change', (e) => {
+  const f = parseFloat(e.target.value);
+  if (!state.camera) return;
+  if (!(f >= 0.5 && f <= 170)) {
+    log(`field of view ${e.target.value || '(empty)'}: give 0.5 to 170 degrees`, true);
+    e.target.value = String(state.camera.fov || 30);
+    return;
+  }
+  state.camera.fov = f;
+  sendCamera(false, e.timeStamp);
+});
 $('upaxis').addEventListener('change', (e) => {
   const v = $('upaxis').value;
   if (!v || !state.camera) return;
@@ -879,6 +934,7 @@ function onText(m) {
         Object.assign(state.latencies[state.latencies.length - 1], { render_ms: m.render_ms, server_ms: m.server_ms });
       }
       if (!m.preview) {
+        if (Array.isArray(m.command)) state.command = { version: m.version, args: m.command };
         $('st-render').textContent = `render ${m.render_ms.toFixed(1)} ms (${m.strategy || (state.settings && state.settings.mode) || '?'})`;
         if (m.cache_bytes != null) $('st-mem').textContent = `memory ${mib(m.cache_bytes)}`;
       } else {
@@ -906,12 +962,20 @@ function onText(m) {
       const tfs = m.tfs || [];
       const imp = pendingImport || { name: 'file', load: false };
       pendingImport = null;
+      // A file read well takes the last error off the status line.
+      clearTimeout(log.timer);
+      $('st-error').textContent = '';
+      // Normalised presets (ParaView's own, within -1..1) are stretched over the volume's
+      // range, as ParaView applies them; other points are kept as data values.
+      const rel = tfs.filter((t) => t.units === 'relative').length;
+      const how = imp.format === 'paraview' && rel
+        ? ` (${rel === tfs.length ? '' : `${rel} of them `}normalised, so stretched over the volume's range as ParaView does)` : '';
       if (!imp.load) {
         addImported(tfs);
         fillPresets();
-        log(`imported ${tfs.length} transfer function${tfs.length === 1 ? '' : 's'} from ${imp.name}`);
+        log(`imported ${tfs.length} transfer function${tfs.length === 1 ? '' : 's'} from ${imp.name}${how}`);
       } else {
-        log(`loaded ${imp.name}`);
+        log(`loaded ${imp.name}${how}`);
       }
       if (tfs[0]) applyTF(tfs[0]);
       return;
@@ -919,8 +983,12 @@ function onText(m) {
     case 'error':
       if (m.version != null) answered(m.version);
       $('progress').classList.add('hidden');
-      log(m.message, true);
-      if (pendingImport && m.message.startsWith('import')) pendingImport = null;
+      if (pendingImport && m.message.startsWith('import')) {
+        log(`${pendingImport.name}: ${m.message}`, true);
+        pendingImport = null;
+      } else {
+        log(m.message, true);
+      }
       return;
     default: return;
   }
@@ -1003,6 +1071,9 @@ function hello(h, fresh = false) {
   state.camera = { ...serverCam };
   if (keepCam) {
     for (const k of ['azimuth', 'elevation', 'zoom', 'up']) state.camera[k] = saved.camera[k];
+    const sc = saved.camera;
+    if (['orthographic', 'perspective'].includes(sc.projection)) state.camera.projection = sc.projection;
+    if (finite(sc.fov) && sc.fov >= 0.5 && sc.fov <= 170) state.camera.fov = sc.fov;
   }
   // Settings: the stored ones over the server's, the size within its limit. Without stored
   // ones, the starting TF's shading sets the coefficients, as choosing it would.
@@ -1073,7 +1144,10 @@ function loadImported() {
   }
 }
 function addImported(tfs) {
-  const all = [...loadImported().filter(isTF), ...tfs].slice(-MAX_IMPORTED);
+  // A TF imported again replaces its earlier copy (same content), which would show twice.
+  const fresh = new Set(tfs.map((t) => JSON.stringify(t)));
+  const kept = loadImported().filter((t) => isTF(t) && !fresh.has(JSON.stringify(t)));
+  const all = [...kept, ...tfs].slice(-MAX_IMPORTED);
   state.imported = all;
   try {
     localStorage.setItem(importedKey(), JSON.stringify(all));

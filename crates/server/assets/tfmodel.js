@@ -9,6 +9,8 @@ export function toDataUnits(tf, vol) {
   const opacity = (tf.opacity || []).map((p) => [map(p[0]), p[1]]);
   const color = (tf.color || []).map((p) => [map(p[0]), p[1], p[2], p[3]]);
   const out = { name: cleanName(tf.name), units: 'data', opacity, color };
+  // A relative TF is saved relative again, so that it still fits volumes of other ranges.
+  if (tf.units === 'relative' || tf.saveAs === 'relative') out.saveAs = 'relative';
   if (tf.shading) out.shading = cleanShading(tf.shading);
   return normalise(out);
 }

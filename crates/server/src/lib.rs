@@ -98,6 +98,9 @@ pub struct ServerConfig {
     pub volume: Arc<Volume>,
     /// Shown in the page.
     pub volume_name: String,
+    /// The arguments of `runcast render` that read the same volume (its path and the options
+    /// it was read with), for the command the page offers; empty: `volume_name` alone.
+    pub volume_args: Vec<String>,
     /// Address to listen on; anything but loopback needs `allow_remote`.
     pub bind: IpAddr,
     /// 0 picks a free port: the first of `preferred_ports` that is free, else any.
@@ -123,6 +126,7 @@ impl ServerConfig {
         ServerConfig {
             volume: Arc::new(volume),
             volume_name: volume_name.into(),
+            volume_args: Vec::new(),
             bind: IpAddr::V4(Ipv4Addr::LOCALHOST),
             port: 0,
             preferred_ports: Vec::new(),
@@ -295,9 +299,15 @@ pub async fn start(config: ServerConfig) -> Result<Server> {
         .validate()
         .map_err(|e| Error::Invalid(format!("initial camera: {e}")))?;
     let initial_tf2 = default_tf2(&config.volume);
+    let volume_args = if config.volume_args.is_empty() {
+        vec![config.volume_name.clone()]
+    } else {
+        config.volume_args.clone()
+    };
     let hello = hello(
         &config.volume,
         &config.volume_name,
+        &volume_args,
         &initial_tf,
         &initial_tf2,
         &config.settings,
@@ -533,6 +543,7 @@ fn default_tf2(vol: &Volume) -> TransferFunction {
 fn hello(
     vol: &Volume,
     name: &str,
+    args: &[String],
     tf: &TransferFunction,
     tf2: &TransferFunction,
     settings: &ViewSettings,
@@ -550,6 +561,7 @@ fn hello(
         "server": env!("CARGO_PKG_VERSION"),
         "volume": {
             "name": name,
+            "args": args,
             "dims": vol.dims(),
             "spacing": vol.spacing(),
             "scalar_type": vol.scalar_type().name(),

@@ -193,6 +193,71 @@ impl ViewSettings {
         }
     }
 
+    /// The `runcast render` options that draw what a frame of these settings shows from
+    /// `cam` (whose size is the settings'), to follow the volume's own arguments. `{tf}` and
+    /// `{tf2}` stand for the files TF A and TF B are saved to, `{png}` for the image: the
+    /// page fills them in. Shaded frames are lazily shaded, as the page's are.
+    pub fn render_args(&self, cam: &Camera) -> Vec<String> {
+        let name = |v: serde_json::Value| v.as_str().unwrap_or_default().to_string();
+        let three = |v: [f32; 3]| format!("{},{},{}", v[0], v[1], v[2]);
+        let mut a: Vec<String> = Vec::new();
+        let mut flag = |k: &str, v: String| {
+            a.push(k.to_string());
+            a.push(v);
+        };
+        let mode = self.composite();
+        // Average shows a grey window of the values, through no TF.
+        if !matches!(mode, runcast::modes::Mode::Average { .. }) {
+            flag("--tf", "{tf}".into());
+        }
+        if mode.needs_two() {
+            flag("--tf2", "{tf2}".into());
+        }
+        flag("--size", format!("{}x{}", self.width, self.height));
+        flag("--azimuth", cam.azimuth.to_string());
+        flag("--elevation", cam.elevation.to_string());
+        flag("--zoom", cam.zoom.to_string());
+        flag("--up", three(cam.up));
+        if cam.projection == runcast::Projection::Perspective {
+            flag("--perspective", cam.fov.to_string());
+        }
+        let strategy = match self.mode {
+            Mode::Dvr | Mode::Shaded => name(serde_json::to_value(self.strategy).unwrap_or_default()),
+            _ => "exact".into(),
+        };
+        flag("--strategy", strategy);
+        if mode != runcast::modes::Mode::Dvr {
+            flag(
+                "--mode-params",
+                serde_json::to_string(&mode).unwrap_or_default(),
+            );
+        }
+        flag("--threshold", self.error_threshold.to_string());
+        if self.encoder != Encoder::Greedy {
+            flag("--encoder", name(serde_json::to_value(self.encoder).unwrap_or_default()));
+        }
+        if self.smoothing != Smoothing::None {
+            flag("--smooth", name(serde_json::to_value(self.smoothing).unwrap_or_default()));
+        }
+        if self.mode == Mode::Shaded {
+            flag("--ambient", self.ambient.to_string());
+            flag("--diffuse", self.diffuse.to_string());
+            flag("--specular", self.specular.to_string());
+            flag("--shininess", self.shininess.to_string());
+            if let Some(l) = self.light {
+                flag("--light", three(l));
+            }
+        }
+        if self.background != [0.0; 3] {
+            flag("--background", three(self.background));
+        }
+        flag("-o", "{png}".into());
+        if self.mode == Mode::Shaded {
+            a.splice(0..0, ["--shade".to_string(), "--lazy-shading".to_string()]);
+        }
+        a
+    }
+
     /// `tf2` is TF B, used by the merge and intermix modes only.
     pub fn frame(&self, tf2: Option<&TransferFunction>) -> FrameSettings {
         let mode = self.composite();

@@ -622,7 +622,10 @@ impl Worker {
                 if let Some(b) = stats.cache_bytes {
                     self.use_cache(b);
                 }
-                let extra = serde_json::to_value(&stats).unwrap_or_default();
+                let mut extra = serde_json::to_value(&stats).unwrap_or_default();
+                // How `runcast render` draws this frame (the page offers it as a command).
+                let key = self.key();
+                extra["command"] = json!(self.settings.render_args(&key.camera));
                 self.send_encoded(encoded, false, extra)
             }
             // Given up for a newer state, which the next step draws, or for a page gone.
