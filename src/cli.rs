@@ -83,13 +83,19 @@ impl ReadArgs {
         let list = |v: &[String]| v.join(",");
         let mut a = Vec::new();
         if let Some(d) = &self.dims {
-            a.extend(["--dims".into(), list(&d.iter().map(u64::to_string).collect::<Vec<_>>())]);
+            a.extend([
+                "--dims".into(),
+                list(&d.iter().map(u64::to_string).collect::<Vec<_>>()),
+            ]);
         }
         if let Some(t) = &self.scalar_type {
             a.extend(["--type".into(), t.clone()]);
         }
         if let Some(sp) = &self.spacing {
-            a.extend(["--spacing".into(), list(&sp.iter().map(f32::to_string).collect::<Vec<_>>())]);
+            a.extend([
+                "--spacing".into(),
+                list(&sp.iter().map(f32::to_string).collect::<Vec<_>>()),
+            ]);
         }
         if self.endian == EndianArg::Big {
             a.extend(["--endian".into(), "big".into()]);
@@ -213,7 +219,15 @@ pub fn finite_f32(s: &str) -> std::result::Result<f32, String> {
 pub fn three<T>(flag: &str, v: Option<&[T]>) -> Result<()> {
     match v {
         Some(v) if v.len() != 3 => {
-            bail!("{flag} takes three comma-separated values, got {}", v.len())
+            let twice = if v.len() > 3 && v.len() % 3 == 0 {
+                " (was it given more than once?)"
+            } else {
+                ""
+            };
+            bail!(
+                "{flag} takes three comma-separated values, got {}{twice}",
+                v.len()
+            )
         }
         _ => Ok(()),
     }
@@ -621,7 +635,14 @@ impl RunArgs {
 
     /// The first option given that the samples strategy does not use.
     fn unused_by_samples(&self) -> Option<&'static str> {
-        first_given(self.flags().iter().filter(|f| !f.2).map(|f| (f.0, f.1)))
+        // Threshold 0 is lossless: what the samples strategy keeps anyway.
+        let lossless = self.threshold == Some(0);
+        first_given(
+            self.flags()
+                .iter()
+                .filter(|f| !f.2 && !(lossless && f.0 == "--threshold"))
+                .map(|f| (f.0, f.1)),
+        )
     }
 
     /// The first run option given, for a render that builds no run image.
@@ -848,6 +869,14 @@ pub fn render(mut a: RenderArgs) -> Result<()> {
     check_output(&a.output, &inputs, "PNG image", is_png)?;
     let vol = a.vol.load()?;
     check_not_source(&a.output, &vol, "PNG image")?;
+    let dlen = vol.domain().len();
+    if a.strategy == StrategyArg::Table && dlen > 256 {
+        let per = dlen.div_ceil((runcast::engine::TABLE_BINS_WIDE as usize).min(dlen));
+        note!(
+            "note: --strategy table composites POLY runs of this volume's {dlen} values in bins \
+             of {per}: a TF that changes within a bin is approximated (--strategy exact is not)"
+        );
+    }
     warn_about(&vol);
     let tf = runcast::transfer::load(a.tf.as_deref().unwrap_or("grey"))?;
     let cam = a.cam.camera()?;

@@ -108,12 +108,10 @@ impl SampleImage {
     /// smoothing) and keeps the samples uncompressed.
     pub fn build(vol: &crate::volume::Volume, runs: &RunImage) -> Result<Self> {
         let opts = &runs.options;
-        // Shades are kept where the run image has runs of them; a lazily shaded one shades
-        // its samples as rays reach them, so these need none.
-        let mut settings = opts.settings.clone();
-        if runs.shade.is_none() {
-            settings.shading = None;
-        }
+        // Shaded run images, eager or lazy, get every sample's shades: the samples strategy
+        // composites from these alone.
+        let settings = opts.settings.clone();
+        let shaded = settings.shading.is_some();
         type Row = (Vec<i32>, Vec<u8>, Vec<u8>);
         let (mut values, mut d, mut sp) = (Vec::new(), Vec::new(), Vec::new());
         let (segments, _, _) = crate::runimage::sample_rows(
@@ -141,7 +139,7 @@ impl SampleImage {
             return Err(Error::Invalid("volume does not match the run image".into()));
         }
         let offsets = crate::runimage::sample_offsets(&segments);
-        let shades = runs.shade.is_some().then_some((d, sp));
+        let shades = shaded.then_some((d, sp));
         Ok(SampleImage {
             values,
             offsets,
@@ -679,15 +677,21 @@ impl Engine {
         match strategy {
             Strategy::Samples if self.samples.is_none() => {
                 let o = &self.runs.options;
-                if o.threshold != 0
+                if let Some(v) = self.volume.clone() {
+                    self.samples = Some(SampleImage::build(&v, &self.runs)?);
+                } else if o.threshold != 0
                     || (self.runs.shade.is_some() && o.shade_threshold * 255.0 >= 1.0)
+                    || self.runs.lazy.is_some()
                 {
+                    // Lazily shaded runs hold no shades to expand.
                     return Err(Error::Invalid(
-                        "the samples strategy on lossy runs needs the volume (attach_samples)"
+                        "the samples strategy on lossy or lazily shaded runs needs the volume \
+                         (attach_samples)"
                             .into(),
                     ));
+                } else {
+                    self.samples = Some(SampleImage::from_runs(&self.runs)?)
                 }
-                self.samples = Some(SampleImage::from_runs(&self.runs)?)
             }
             Strategy::Exact if self.exact.is_none() => {
                 self.exact = Some(self.build_exact(&|| false)?)
@@ -963,7 +967,7 @@ impl Engine {
                         r.density.get(i),
                         r.value_width,
                         ert,
-                        &mut Tabled(lut, table),
+                        &mut Tabled(lut, table, ert),
                     )
                 })
             }
@@ -1084,8 +1088,8 @@ impl RunVisitor for Decode<'_> {
     }
 }
 
-/// POLYs through the paper's table.
-struct Tabled<'a>(&'a Lut, &'a Table);
+/// POLYs through the paper's table, at the early-termination opacity given.
+struct Tabled<'a>(&'a Lut, &'a Table, f32);
 
 impl RunVisitor for Tabled<'_> {
     #[inline(always)]
@@ -1094,7 +1098,15 @@ impl RunVisitor for Tabled<'_> {
     }
     #[inline(always)]
     fn poly(&mut self, acc: &mut Accum, s: i32, e: i32, len: i32) -> bool {
-        self.1.poly(self.0, acc, s, e, len, 0);
+        // A run in which the ray becomes opaque goes sample by sample, so that the ray stops
+        // where decoding stops it: its entry would add the samples behind that too (with a
+        // low --ert, most of a run).
+        let mut a = *acc;
+        self.1.poly(self.0, &mut a, s, e, len, 0);
+        if a.alpha() >= self.2 {
+            return false;
+        }
+        *acc = a;
         true
     }
 }
@@ -1427,6 +1439,7 @@ mod tests {
             ..eager.clone()
         };
         let mut a = Engine::new(RunImage::build(&v, &cam(), &eager, &no_progress).unwrap());
+        a.attach_volume(std::sync::Arc::new(v.clone()));
         let runs = RunImage::build(&v, &cam(), &lazy, &no_progress).unwrap();
         assert!(runs.shade.is_none() && runs.lazy.is_some());
         let mut b = Engine::new(runs);
@@ -1445,6 +1458,30 @@ mod tests {
             for _ in 0..2 {
                 let (y, _) = b.render(&lut, Strategy::Exact, None).unwrap();
                 assert!(x.max_diff(&y) < 1e-6, "{}", x.max_diff(&y));
+            }
+            // Every strategy shades: the same image from lazily shaded runs as from eager
+            // ones (the table's within its own error).
+            // (As the CLI keeps them: from the volume.)
+            b.attach_samples(&v).unwrap();
+            for s in [Strategy::Samples, Strategy::Decode, Strategy::Table] {
+                let (want, _) = a.render(&lut, s, None).unwrap();
+                let (got, _) = b.render(&lut, s, None).unwrap();
+                assert!(want.max_diff(&got) < 1e-6, "{s:?}: {}", want.max_diff(&got));
+                let (unlit, _) = a
+                    .render(
+                        &lut,
+                        s,
+                        Some(Coefficients {
+                            ambient: 1.0,
+                            diffuse: 0.0,
+                            specular: 0.0,
+                        }),
+                    )
+                    .unwrap();
+                assert!(
+                    unlit.max_diff(&got) > 0.05,
+                    "{s:?}: the image is not shaded"
+                );
             }
             b = Engine::new(b.runs().clone());
         }
@@ -1686,6 +1723,34 @@ mod tests {
     /// one past the split ratio is split in two halves (eq. 12), each evaluated on its own
     /// (here directly, as their pairs have no entry); a run of two samples is evaluated
     /// directly.
+    /// The table stops a ray where decoding does, also inside a run: with a low early
+    /// termination opacity and fine steps (long POLYs) its entries would add what lies behind.
+    #[test]
+    fn the_table_stops_rays_inside_runs() {
+        let v = vol();
+        let opts = BuildOptions {
+            threshold: 8,
+            settings: RenderSettings {
+                ert: 0.2,
+                step: Some(0.25),
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let mut e = Engine::new(RunImage::build(&v, &cam(), &opts, &no_progress).unwrap());
+        let ctx = LutContext::new(&v, e.runs().step_ratio);
+        let lut = Lut::new(
+            &tf(&[(0.0, 0.0), (20.0, 0.0), (60.0, 0.3), (255.0, 0.6)]),
+            &ctx,
+        );
+        let (dec, _) = e.render(&lut, Strategy::Decode, None).unwrap();
+        let (tab, _) = e.render(&lut, Strategy::Table, None).unwrap();
+        assert!(dec.pixels.iter().filter(|p| p[3] > 0.1).count() > 100);
+        // Every ray stops at the same opacity, give or take the table's approximation of
+        // the runs before the last.
+        assert!(tab.psnr(&dec) > 40.0, "table psnr {}", tab.psnr(&dec));
+    }
+
     #[test]
     fn table_runs_follow_equations_11_and_12() {
         let v = vol();

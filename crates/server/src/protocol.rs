@@ -222,7 +222,9 @@ impl ViewSettings {
             flag("--perspective", cam.fov.to_string());
         }
         let strategy = match self.mode {
-            Mode::Dvr | Mode::Shaded => name(serde_json::to_value(self.strategy).unwrap_or_default()),
+            Mode::Dvr | Mode::Shaded => {
+                name(serde_json::to_value(self.strategy).unwrap_or_default())
+            }
             _ => "exact".into(),
         };
         flag("--strategy", strategy);
@@ -234,10 +236,16 @@ impl ViewSettings {
         }
         flag("--threshold", self.error_threshold.to_string());
         if self.encoder != Encoder::Greedy {
-            flag("--encoder", name(serde_json::to_value(self.encoder).unwrap_or_default()));
+            flag(
+                "--encoder",
+                name(serde_json::to_value(self.encoder).unwrap_or_default()),
+            );
         }
         if self.smoothing != Smoothing::None {
-            flag("--smooth", name(serde_json::to_value(self.smoothing).unwrap_or_default()));
+            flag(
+                "--smooth",
+                name(serde_json::to_value(self.smoothing).unwrap_or_default()),
+            );
         }
         if self.mode == Mode::Shaded {
             flag("--ambient", self.ambient.to_string());

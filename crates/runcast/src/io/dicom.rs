@@ -147,7 +147,10 @@ fn read_series(
                     .map(|(i, g)| format!("{}: {}", i + 1, describe_series(g)))
                     .collect();
                 let ask = match c {
-                    Some(k) => format!("series {k} does not exist; choose 1..={n}"),
+                    Some(k) => format!(
+                        "--series {k} is not one of them; give the place in this list, 1..={n} \
+                         (not the series number)"
+                    ),
                     None => "choose one with the series option (--series N)".to_string(),
                 };
                 // One line, like every other error: "1: ...; 2: ...".
@@ -1412,7 +1415,7 @@ pub(crate) mod tests {
         let v = read_dicom(&d, Some(1), 1000).unwrap();
         assert_eq!(v.dims(), [3, 2, 2]);
         let e = read_dicom(&d, Some(3), 1000).unwrap_err().to_string();
-        assert!(e.contains("series 3 does not exist"), "{e}");
+        assert!(e.contains("--series 3 is not one of them"), "{e}");
         // Opening one file picks its series.
         let v = read_dicom(&d.join("3.dcm"), None, 1000).unwrap();
         assert_eq!(v.dims(), [3, 2, 1]);
