@@ -418,7 +418,7 @@ test('the name field renames the TF: Save names the file after it, and Undo take
   assert.deepEqual(await page.evaluate(() => window.runcast.errors), []);
 });
 
-test('Reset zoom shows every point of the TF, and a reversed window is refused aloud', async () => {
+test('Reset zoom shows every point of the TF; a start typed past the end slides the window, and a blank is refused aloud', async () => {
   await settled(page);
   const [lo, hi] = await page.evaluate(() => window.runcast.editor.range);
   const far = hi + 0.3 * (hi - lo);
@@ -431,14 +431,26 @@ test('Reset zoom shows every point of the TF, and a reversed window is refused a
   await page.click('#resetview');
   const view = await page.evaluate(() => window.runcast.editor.view);
   assert.ok(view[0] <= lo && view[1] >= far, `window ${view} leaves out a point at ${far}`);
-  await page.fill('#vlo', String(view[1] + 10));
+  // A start typed past the end slides the window, keeping its width.
+  const q = (hi - lo) / 4;
+  await page.fill('#vlo', String(lo));
   await page.press('#vlo', 'Tab');
-  assert.deepEqual(await page.evaluate(() => window.runcast.editor.view), view);
+  await page.fill('#vhi', String(lo + q));
+  await page.press('#vhi', 'Tab');
+  await page.fill('#vlo', String(lo + 2 * q));
+  await page.press('#vlo', 'Tab');
+  const slid = await page.evaluate(() => window.runcast.editor.view);
+  assert.ok(Math.abs(slid[0] - (lo + 2 * q)) < 1e-6 * q && Math.abs(slid[1] - (lo + 3 * q)) < 1e-6 * q, `window ${slid}`);
+  // A field that is not a number is refused aloud.
+  await page.fill('#vlo', '');
+  await page.press('#vlo', 'Tab');
+  assert.deepEqual(await page.evaluate(() => window.runcast.editor.view), slid);
   const errors = await page.evaluate(() => window.runcast.errors.splice(0));
   assert.equal(errors.length, 1, JSON.stringify(errors));
   assert.match(errors[0], /first below the second/);
   await page.click('#undo');
   await settled(page);
+  await page.click('#resetview');
 });
 
 test('a clicked point takes typed values, within its neighbours, and Undo takes them back', async () => {
@@ -463,6 +475,10 @@ test('a clicked point takes typed values, within its neighbours, and Undo takes 
   await settled(page);
   assert.equal(await page.evaluate(() => window.runcast.tf.opacity[1][0]), x2);
   assert.equal(await page.inputValue('#ptx'), String(+x2.toPrecision(6)));
+  // And says so.
+  const said = await page.evaluate(() => window.runcast.errors.splice(0));
+  assert.equal(said.length, 1, JSON.stringify(said));
+  assert.match(said[0], /would pass a neighbouring point: it stopped at/);
   const mid = (x0 + x2) / 2;
   await page.fill('#ptx', String(mid));
   await page.press('#ptx', 'Enter');
@@ -673,6 +689,73 @@ test('Copy command gives a runcast render command that draws the frame shown', a
   await page.selectOption('select[name=mode]', 'dvr');
   await page.click('#resetcamera');
   await settled(page);
+});
+
+test('the keyboard adds opacity points, and orbits and zooms the focused image', async () => {
+  await settled(page);
+  const before = await page.evaluate(() => window.runcast.tf.opacity.map((p) => p.slice()));
+  await page.mouse.move(5, 5);
+  await page.focus('#tf');
+  await page.keyboard.press(']');
+  await page.keyboard.press('Insert');
+  await settled(page);
+  const after = await page.evaluate(() => window.runcast.tf.opacity);
+  assert.equal(after.length, before.length + 1);
+  // Halfway between the first point and the second, on the curve.
+  const added = after[1];
+  assert.equal(added[0], Math.round((before[0][0] + before[1][0]) / 2));
+  assert.equal(await page.evaluate(() => window.runcast.editor.selected), 1);
+  await page.click('#undo');
+  await settled(page);
+  assert.deepEqual(await page.evaluate(() => window.runcast.tf.opacity), before);
+  const cam = await page.evaluate(() => ({ ...window.runcast.camera }));
+  await page.focus('#frame');
+  await page.keyboard.press('ArrowRight');
+  await page.keyboard.press('ArrowUp');
+  await page.keyboard.press('+');
+  await page.waitForTimeout(400);
+  await settled(page);
+  const now = await page.evaluate(() => window.runcast.camera);
+  assert.ok(Math.abs(now.azimuth - (cam.azimuth + 5)) < 1e-6 && Math.abs(now.elevation - (cam.elevation + 5)) < 1e-6, JSON.stringify(now));
+  assert.ok(Math.abs(now.zoom - cam.zoom * 1.1) < 1e-6, JSON.stringify(now));
+  // The TF's points did not move with the arrows.
+  assert.deepEqual(await page.evaluate(() => window.runcast.tf.opacity), before);
+  await page.click('#resetcamera');
+  await settled(page);
+});
+
+test('a relative TF is saved relative, with its points as they were', async () => {
+  await settled(page);
+  await page.selectOption('#presets', { label: 'mr-default' });
+  await settled(page);
+  const preset = await page.evaluate(() => window.runcast.presets.find((t) => t.name === 'mr-default'));
+  assert.equal(preset.units, 'relative');
+  const [download] = await Promise.all([page.waitForEvent('download'), page.click('#save')]);
+  const file = path.join(artifacts, 'relative-tf.json');
+  await download.saveAs(file);
+  const saved = JSON.parse(fs.readFileSync(file, 'utf8'));
+  assert.equal(saved.units, 'relative');
+  const near = (a, b) => a.length === b.length && a.every((p, i) => p.every((x, k) => Math.abs(x - b[i][k]) < 1e-9));
+  assert.ok(near(saved.opacity, preset.opacity), JSON.stringify(saved.opacity));
+  assert.ok(near(saved.color, preset.color), JSON.stringify(saved.color));
+  await page.click('#undo');
+  await settled(page);
+});
+
+test('the image is marked while the server has not answered the latest edit', async () => {
+  await settled(page);
+  assert.ok(await page.locator('#stale').isHidden());
+  // The edits go nowhere, as to a stalled server.
+  await page.evaluate(() => { const ws = window.runcast.socket(); ws.realSend = ws.send; ws.send = () => {}; });
+  await page.selectOption('#presets', { label: 'grey' });
+  await page.waitForFunction(() => !document.getElementById('stale').classList.contains('hidden'), null, { timeout: 5000 });
+  assert.match(await page.textContent('#stale'), /waiting for the server/);
+  assert.ok(await page.evaluate(() => document.getElementById('frame').classList.contains('stale')));
+  await page.evaluate(() => { const ws = window.runcast.socket(); ws.send = ws.realSend; });
+  await page.click('#undo');
+  await settled(page);
+  await page.waitForFunction(() => document.getElementById('stale').classList.contains('hidden'), null, { timeout: 5000 });
+  assert.ok(!(await page.evaluate(() => document.getElementById('frame').classList.contains('stale'))));
 });
 
 test('Add range splits the last range instead of adding an empty one', async () => {

@@ -273,6 +273,7 @@ function writeSettings(s) {
   f.ambient.value = r3(s.ambient); f.diffuse.value = r3(s.diffuse); f.specular.value = r3(s.specular);
   f.shininess.value = r3(s.shininess);
   f.headlight.checked = !s.light;
+  f.light.disabled = f.headlight.checked;
   if (s.light) f.light.value = s.light.map((x) => +Number(x).toPrecision(6)).join(',');
   f.png.checked = !!s.png;
   f.background.value = rgbToHex(s.background || [0, 0, 0]);
@@ -335,6 +336,7 @@ function applyTF2(tf, t) {
   newStep(histB);
   state.tf2 = toDataUnits(tf, state.hello.volume);
   editor2.setTF(state.tf2);
+  showAll(editor2);
   sendTF2(t);
   persist();
   settleHistory(histB);
@@ -520,6 +522,11 @@ document.addEventListener('keydown', (e) => {
     ed.select(e.key === ']' ? 1 : -1);
     return;
   }
+  if ((e.key === 'Insert' || e.key === '+') && document.activeElement === ed.cv) {
+    e.preventDefault();
+    ed.insertOpacity(ed.keyTarget(), e);
+    return;
+  }
   const i = ed.keyTarget();
   if (i < 0) return;
   if (e.key === 'Delete' || e.key === 'Backspace') {
@@ -534,11 +541,16 @@ document.addEventListener('keydown', (e) => {
   }
 });
 
+// The light's direction is used only without the headlight: its field says so.
+$('settings').elements.headlight.addEventListener('change', (e) => {
+  $('settings').elements.light.disabled = e.target.checked;
+});
 function writeCoefficients(c) {
   const f = $('settings').elements;
   f.ambient.value = r3(c.ambient); f.diffuse.value = r3(c.diffuse);
   f.specular.value = r3(c.specular); f.shininess.value = r3(c.shininess);
   f.headlight.checked = !c.light;
+  f.light.disabled = f.headlight.checked;
   if (c.light) f.light.value = c.light.map((x) => +Number(x).toPrecision(6)).join(',');
   sendSettings();
 }
@@ -570,11 +582,23 @@ function applyTF(tf, t, shading = true) {
     if (made && made.coef) made.set = coefficients();
   }
   editor.setTF(state.tf);
+  showAll(editor);
   sendTF(t);
   persist();
   settleHistory(histA);
   showHistory();
   showTFName();
+}
+// A TF chosen or loaded with fewer than two of its opacity points in the plot's window
+// (another volume's preset, a window zoomed elsewhere) widens it as Reset zoom does; a window
+// that shows the TF is left as the user set it.
+function showAll(ed) {
+  const [lo, hi] = ed.view;
+  const inView = ed.tf.opacity.filter((p) => p[0] >= lo && p[0] <= hi).length;
+  if (inView < Math.min(2, ed.tf.opacity.length)) {
+    ed.setView(...ed.fullView());
+    if (ed === editor) syncWindow();
+  }
 }
 // The TF's name, where its preset menu resets to its prompt.
 function showTFName() {
@@ -740,14 +764,29 @@ for (const id of ['ptx', 'pta']) {
       t.ed.setPoint(i, id === 'ptx' ? v : null, id === 'pta' ? v : null, e);
       settleHistory(h);
       showHistory();
+      // Points keep their order, and opacities stay in 0..1: say where a typed value stopped.
+      const got = t.ed.tf.opacity[i];
+      if (got && id === 'ptx' && got[0] !== v) {
+        log(`value ${v} would pass a neighbouring point: it stopped at ${+got[0].toPrecision(6)} (points keep their order; move the neighbour first, or add a point there)`, true);
+      } else if (got && id === 'pta' && got[1] !== v) {
+        log(`opacity ${v} is outside 0..1: it stopped at ${got[1]}`, true);
+      }
     }
-    $(id).blur();
+    // Back to the plot the point is on, so that the keys go on from it (the field shows the
+    // value it took once it is not focused).
+    t.ed.cv.focus();
     showPoint();
   });
 }
 for (const id of ['vlo', 'vhi']) {
   $(id).addEventListener('change', () => {
-    const lo = parseFloat($('vlo').value), hi = parseFloat($('vhi').value);
+    let lo = parseFloat($('vlo').value), hi = parseFloat($('vhi').value);
+    // A start typed past the end (or an end before the start) moves the window, keeping its
+    // width: typing a new start is how one slides it up.
+    const width = editor.view[1] - editor.view[0];
+    if (Number.isFinite(lo) && Number.isFinite(hi) && hi <= lo) {
+      if (id === 'vlo') hi = lo + width; else lo = hi - width;
+    }
     if (!(Number.isFinite(lo) && Number.isFinite(hi) && hi > lo)) {
       log('the window needs two numbers, the first below the second; it stays as it was', true);
     } else if (!editor.setView(lo, hi)) {
@@ -789,6 +828,28 @@ frame.addEventListener('pointermove', (e) => {
   state.camera.azimuth = ((orbit.az - dx * 0.5) % 360 + 540) % 360 - 180;
   state.camera.elevation = Math.max(-89, Math.min(89, orbit.el + dy * 0.5));
   sendCamera(true, e.timeStamp);
+});
+// The keyboard orbits the focused image too: arrows turn it by 5° (Shift: 1°), + and -
+// zoom; previews while keys repeat, the full frame once they stop.
+let keyOrbitTimer = 0;
+frame.addEventListener('keydown', (e) => {
+  if (!state.camera || e.ctrlKey || e.metaKey || e.altKey) return;
+  const c = state.camera, d = e.shiftKey ? 1 : 5;
+  const turn = { ArrowLeft: [-d, 0], ArrowRight: [d, 0], ArrowUp: [0, d], ArrowDown: [0, -d] }[e.key];
+  if (turn) {
+    c.azimuth = ((c.azimuth + turn[0]) % 360 + 540) % 360 - 180;
+    c.elevation = Math.max(-89, Math.min(89, c.elevation + turn[1]));
+  } else if (e.key === '+' || e.key === '=' || e.key === '-') {
+    c.zoom = Math.max(0.1, Math.min(50, c.zoom * (e.key === '-' ? 1 / 1.1 : 1.1)));
+  } else {
+    return;
+  }
+  // The page's keys for TF points do not act on this one.
+  e.preventDefault();
+  e.stopPropagation();
+  sendCamera(true, e.timeStamp);
+  clearTimeout(keyOrbitTimer);
+  keyOrbitTimer = setTimeout(() => sendCamera(false), 300);
 });
 const release = (e) => {
   if (!orbit) return;
@@ -861,6 +922,20 @@ frame.addEventListener('wheel', (e) => {
 }, { passive: false });
 
 // Frames --------------------------------------------------------------------------------------
+// The frame is marked when it is not of the page's latest state: an edit the server has not
+// answered for a second (a stalled or busy server), or edits made while offline.
+function markStale() {
+  const f = state.lastFrame;
+  const behind = !!f && state.version > f.version;
+  const offline = !ws || ws.readyState !== WebSocket.OPEN;
+  const t = sentAt.get(state.version);
+  const late = behind && (offline || (t !== undefined && performance.now() - t > 1000));
+  const b = $('stale');
+  b.classList.toggle('hidden', !late);
+  if (late) b.textContent = offline ? 'offline: this image is of an earlier state' : 'waiting for the server…';
+  frame.classList.toggle('stale', late);
+}
+setInterval(markStale, 250);
 const scratch = document.createElement('canvas');
 async function paint(buf) {
   const received = performance.now();

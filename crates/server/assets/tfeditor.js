@@ -100,6 +100,30 @@ export class TFEditor {
     this.drawOpacity();
   }
 
+  // Adds an opacity point on the curve halfway between point `i` and the next (from the last
+  // point, the one before; with none picked, the window's middle), and picks it: the
+  // keyboard's way to add one.
+  insertOpacity(i, e) {
+    if (!this.tf) return;
+    const o = this.tf.opacity, n = o.length;
+    const [v0, v1] = this.view;
+    let from = v0, to = v1;
+    if (i >= 0 && i < n - 1) [from, to] = [o[i][0], o[i + 1][0]];
+    else if (i > 0) [from, to] = [o[i - 1][0], o[i][0]];
+    else if (i === 0) [from, to] = [o[0][0], o[0][0] < (v0 + v1) / 2 ? v1 : v0];
+    let x = this.clampX((from + to) / 2);
+    if (this.integer) x = Math.round(x);
+    if (o.some((q) => q[0] === x)) { this.say('no room for a point there: move one apart first'); return; }
+    const p = [x, +interpOpacity(this.tf, x).toFixed(4)];
+    o.push(p);
+    o.sort((u, v) => u[0] - v[0]);
+    this.selected = o.indexOf(p);
+    this.keyPoint = -1;
+    this.keyFocus = true;
+    this.say(`added ${this.pointText(this.selected)}`);
+    this.changed(e);
+  }
+
   pointText(i) {
     const o = this.tf.opacity, p = o[i];
     return p ? `opacity point ${i + 1} of ${o.length} at ${fmt(p[0])}, opacity ${p[1].toFixed(3)}` : '';
@@ -271,7 +295,9 @@ export class TFEditor {
     for (const x of ticks(this.view[0], this.view[1], Math.max(2, Math.floor(w / 70)))) {
       const px = this.xToPx(x, w);
       ctx.beginPath(); ctx.moveTo(px + 0.5, PAD.t); ctx.lineTo(px + 0.5, h - PAD.b); ctx.stroke();
-      ctx.fillText(fmt(x), px, h - PAD.b + 4);
+      // Kept whole inside the plot's width (the last label was cut at the edge).
+      const label = fmt(x), half = ctx.measureText(label).width / 2;
+      ctx.fillText(label, Math.min(w - half - 1, Math.max(half + 1, px)), h - PAD.b + 4);
     }
     // Opacity curve, filled under with the TF colours.
     const o = this.tf.opacity;
@@ -344,6 +370,10 @@ export class TFEditor {
       t += `  TF opacity ${interpOpacity(this.tf, x).toFixed(3)}  pointer ${a.toFixed(3)}`;
       ctx.textAlign = 'right';
       ctx.textBaseline = 'top';
+      // On a dark plate: points and the curve pass under it.
+      const tw = ctx.measureText(t).width;
+      ctx.fillStyle = 'rgba(21, 24, 29, 0.8)';
+      ctx.fillRect(w - PAD.r - tw - 8, PAD.t + 1, tw + 8, 15);
       ctx.fillStyle = '#c9d1dc';
       ctx.fillText(t, w - PAD.r - 4, PAD.t + 4);
     }
