@@ -891,7 +891,8 @@ pub fn render(mut a: RenderArgs) -> Result<()> {
     use runcast::modes::{Mode, ModeRenderer, render_mode};
     let mode = match &a.mode_params {
         Some(p) => {
-            let s = if p.trim_start().starts_with('{') {
+            // Inline JSON (an array too: refused below as not an object), else a file.
+            let s = if p.trim_start().starts_with(['{', '[']) {
                 p.clone()
             } else {
                 runcast::io::read_text(std::path::Path::new(p), SMALL_FILE)

@@ -28,9 +28,9 @@ pub const MAX_TF_BYTES: u64 = 16 << 20;
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TransferFunction {
-    #[serde(default)]
+    #[serde(default, deserialize_with = "name")]
     pub name: String,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "units")]
     pub units: Units,
     /// `[value, opacity]`, opacity in 0..1.
     #[serde(deserialize_with = "points::<_, 2>")]
@@ -41,6 +41,26 @@ pub struct TransferFunction {
     /// Shading coefficients suggested by the preset.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shading: Option<Lighting>,
+}
+
+/// A name, with `null` read as none (as `shading: null` is).
+fn name<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<String, D::Error> {
+    use serde::Deserialize;
+    Ok(Option::<String>::deserialize(d)?.unwrap_or_default())
+}
+
+/// The units by name; anything else is named as such (serde's own message for a number
+/// here, "expected value", said nothing of units).
+fn units<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Units, D::Error> {
+    use serde::Deserialize;
+    match serde_json::Value::deserialize(d)? {
+        serde_json::Value::String(s) if s == "data" => Ok(Units::Data),
+        serde_json::Value::String(s) if s == "hu" => Ok(Units::Hu),
+        serde_json::Value::String(s) if s == "relative" => Ok(Units::Relative),
+        other => Err(serde::de::Error::custom(format!(
+            "units are \"data\", \"hu\" or \"relative\", not {other}"
+        ))),
+    }
 }
 
 /// Control points of `N` numbers each, read as lists so that a point of the wrong length is
@@ -501,6 +521,19 @@ mod tests {
         );
         assert!(TransferFunction::from_json("[").is_err());
         assert!(preset("nope").is_err());
+        // Units are named; a name may be null.
+        for (u, want) in [("data", Units::Data), ("hu", Units::Hu), ("relative", Units::Relative)] {
+            let t = TransferFunction::from_json(&format!(r#"{{"units": "{u}", "opacity": [[0, 1]]}}"#));
+            assert_eq!(t.unwrap().units, want);
+        }
+        for bad in ["5", "null", "\"HU\"", "[]"] {
+            let e = TransferFunction::from_json(&format!(r#"{{"units": {bad}, "opacity": [[0, 1]]}}"#))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(r#"units are "data", "hu" or "relative""#), "{bad}: {e}");
+        }
+        let t = TransferFunction::from_json(r#"{"name": null, "opacity": [[0, 1]]}"#).unwrap();
+        assert_eq!(t.name, "");
     }
 
     #[test]

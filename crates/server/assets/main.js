@@ -745,6 +745,10 @@ function showPoint() {
   $('pta').value = p ? +p[1].toPrecision(4) : '';
   const which = ed === editor2 ? 'B ' : '';
   $('ptn').textContent = p ? `${which}${i + 1} of ${ed.tf.opacity.length}` : 'click a point';
+  // On a CT stored as unsigned CT numbers the field's values are not HU: the HU beside it.
+  const v = state.hello && state.hello.volume;
+  $('ptunit').textContent = !v || !v.ct ? '' : v.hu_offset && !v.hounsfield
+    ? (p ? `= ${+(p[0] - v.hu_offset).toPrecision(6)} HU` : 'CT numbers') : 'HU';
 }
 editor.onDraw = () => { if (pointEditor === editor) showPoint(); };
 editor2.onDraw = () => { if (pointEditor === editor2) showPoint(); };
