@@ -742,6 +742,36 @@ test('a relative TF is saved relative, with its points as they were', async () =
   await settled(page);
 });
 
+test('a reload keeps the tab\'s undo history', async () => {
+  await settled(page);
+  const tf = () => page.evaluate(() => JSON.stringify(window.runcast.tf.opacity));
+  const t0 = await tf();
+  await page.selectOption('#presets', { label: 'grey' });
+  await settled(page);
+  const t1 = await tf();
+  await page.selectOption('#presets', { label: 'neghip' });
+  await settled(page);
+  const t2 = await tf();
+  assert.ok(t0 !== t1 && t1 !== t2);
+  await page.waitForTimeout(400); // stored
+  await page.reload();
+  await settled(page);
+  assert.equal(await tf(), t2);
+  assert.ok(!(await page.locator('#undo').isDisabled()), 'the reload lost the undo history');
+  await page.click('#undo');
+  await settled(page);
+  assert.equal(await tf(), t1);
+  await page.click('#undo');
+  await settled(page);
+  assert.equal(await tf(), t0);
+  await page.click('#redo');
+  await settled(page);
+  assert.equal(await tf(), t1);
+  await page.click('#undo');
+  await settled(page);
+  assert.deepEqual(await page.evaluate(() => window.runcast.errors), []);
+});
+
 test('the image is marked while the server has not answered the latest edit', async () => {
   await settled(page);
   assert.ok(await page.locator('#stale').isHidden());

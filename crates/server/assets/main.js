@@ -101,6 +101,45 @@ function flushPersist() {
     flushPersist.warned = true;
     log('the browser refused to keep this page\'s work (storage full or blocked): save the TF to a file', true);
   }
+  storeHistory();
+}
+
+// The undo history is this tab's (sessionStorage): a reload keeps it, a new tab starts its
+// own. Past 2 MB (200 steps of large TFs) it is not kept, as the browser's quota is shared.
+const historyKey = () => `${storeKey}:history`;
+function storeHistory() {
+  const strip = (e) => ({ tf: e.tf, coef: e.coef || null, set: e.set || null, joint: e.joint || 0 });
+  const h = {
+    a: { past: histA.past.map(strip), future: histA.future.map(strip) },
+    b: { past: histB.past.map(strip), future: histB.future.map(strip) },
+    done: done.map((x) => x.which), undone: undone.map((x) => x.which),
+  };
+  try {
+    const text = JSON.stringify(h);
+    if (text.length > 2e6) sessionStorage.removeItem(historyKey());
+    else sessionStorage.setItem(historyKey(), text);
+  } catch { /* blocked or full: the history lasts until the page closes */ }
+}
+// Puts back the stored history, if it leads to the TFs shown and holds together; else none.
+function restoreHistory() {
+  let h = null;
+  try { h = JSON.parse(sessionStorage.getItem(historyKey()) || 'null'); } catch { return; }
+  if (!h || typeof h !== 'object') return;
+  const steps = (l) => Array.isArray(l) && l.length <= 200 && l.every((e) => e && isTF(e.tf)
+    && (e.coef === null || typeof e.coef === 'object') && (e.set === null || typeof e.set === 'object')
+    && Number.isInteger(e.joint));
+  const whiches = (l) => Array.isArray(l) && l.every((w) => w === 'tf' || w === 'tf2');
+  if (!h.a || !h.b || ![h.a.past, h.a.future, h.b.past, h.b.future].every(steps) || !whiches(h.done) || !whiches(h.undone)) return;
+  const count = (l, w) => l.filter((x) => x === w).length;
+  if (count(h.done, 'tf') !== h.a.past.length || count(h.done, 'tf2') !== h.b.past.length
+    || count(h.undone, 'tf') !== h.a.future.length || count(h.undone, 'tf2') !== h.b.future.length) return;
+  const of = (w) => (w === 'tf' ? histA : histB);
+  histA.past = h.a.past; histA.future = h.a.future;
+  histB.past = h.b.past; histB.future = h.b.future;
+  done.length = 0; undone.length = 0;
+  done.push(...h.done.map(of));
+  undone.push(...h.undone.map(of));
+  joints = Math.max(0, ...[...h.a.past, ...h.a.future, ...h.b.past, ...h.b.future].map((e) => e.joint));
 }
 window.addEventListener('pagehide', flushPersist);
 document.addEventListener('visibilitychange', () => { if (document.visibilityState === 'hidden') flushPersist(); });
@@ -1186,6 +1225,9 @@ function hello(h, fresh = false) {
   if (!again) editor2.setView(...editor2.fullView());
   settleHistory(histA);
   settleHistory(histB);
+  // A reload of this tab keeps its undo history, where the TFs it leads to are the ones
+  // shown (a reconnection keeps the page's own).
+  if (!again && keepTF && isTF(saved.tf2)) restoreHistory();
   if (isTF(saved.tf) && !keepTF) {
     // Undo brings back the stored TF.
     histA.past.push({ tf: toDataUnits(saved.tf, v), coef: null });
