@@ -640,7 +640,7 @@ impl RunArgs {
         first_given(
             self.flags()
                 .iter()
-                .filter(|f| !f.2 && !(lossless && f.0 == "--threshold"))
+                .filter(|f| !(f.2 || (lossless && f.0 == "--threshold")))
                 .map(|f| (f.0, f.1)),
         )
     }

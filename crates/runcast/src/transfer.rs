@@ -522,15 +522,24 @@ mod tests {
         assert!(TransferFunction::from_json("[").is_err());
         assert!(preset("nope").is_err());
         // Units are named; a name may be null.
-        for (u, want) in [("data", Units::Data), ("hu", Units::Hu), ("relative", Units::Relative)] {
-            let t = TransferFunction::from_json(&format!(r#"{{"units": "{u}", "opacity": [[0, 1]]}}"#));
+        for (u, want) in [
+            ("data", Units::Data),
+            ("hu", Units::Hu),
+            ("relative", Units::Relative),
+        ] {
+            let t =
+                TransferFunction::from_json(&format!(r#"{{"units": "{u}", "opacity": [[0, 1]]}}"#));
             assert_eq!(t.unwrap().units, want);
         }
         for bad in ["5", "null", "\"HU\"", "[]"] {
-            let e = TransferFunction::from_json(&format!(r#"{{"units": {bad}, "opacity": [[0, 1]]}}"#))
-                .unwrap_err()
-                .to_string();
-            assert!(e.contains(r#"units are "data", "hu" or "relative""#), "{bad}: {e}");
+            let e =
+                TransferFunction::from_json(&format!(r#"{{"units": {bad}, "opacity": [[0, 1]]}}"#))
+                    .unwrap_err()
+                    .to_string();
+            assert!(
+                e.contains(r#"units are "data", "hu" or "relative""#),
+                "{bad}: {e}"
+            );
         }
         let t = TransferFunction::from_json(r#"{"name": null, "opacity": [[0, 1]]}"#).unwrap();
         assert_eq!(t.name, "");

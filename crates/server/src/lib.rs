@@ -241,7 +241,7 @@ fn others_cache_use(app: &App, mine: &Arc<AtomicUsize>) -> usize {
 }
 
 /// Listens and serves in the current tokio runtime; returns once the port is bound.
-pub async fn start(config: ServerConfig) -> Result<Server> {
+pub async fn start(mut config: ServerConfig) -> Result<Server> {
     let loopback = config.bind.is_loopback();
     if !loopback && !config.allow_remote {
         return Err(Error::Invalid(format!(
@@ -286,7 +286,7 @@ pub async fn start(config: ServerConfig) -> Result<Server> {
         .local_addr()
         .map_err(|e| Error::io("the listening address", e))?;
     let token = random_token()?;
-    let initial_tf = match config.initial_tf {
+    let initial_tf = match config.initial_tf.take() {
         Some(tf) => tf,
         None => default_tf(&config.volume, &config.volume_name),
     };
@@ -299,21 +299,7 @@ pub async fn start(config: ServerConfig) -> Result<Server> {
         .validate()
         .map_err(|e| Error::Invalid(format!("initial camera: {e}")))?;
     let initial_tf2 = default_tf2(&config.volume);
-    let volume_args = if config.volume_args.is_empty() {
-        vec![config.volume_name.clone()]
-    } else {
-        config.volume_args.clone()
-    };
-    let hello = hello(
-        &config.volume,
-        &config.volume_name,
-        &volume_args,
-        &initial_tf,
-        &initial_tf2,
-        &config.settings,
-        &config.camera,
-        &config.limits,
-    );
+    let hello = hello(&config, &initial_tf, &initial_tf2);
     let max_connections = config.limits.max_connections;
     let app = Arc::new(App {
         vol: config.volume,
@@ -540,16 +526,21 @@ fn default_tf2(vol: &Volume) -> TransferFunction {
     }
 }
 
+/// The first message to every page: the volume, its histogram, the presets, the starting TFs,
+/// settings and view, and the server's limits.
 fn hello(
-    vol: &Volume,
-    name: &str,
-    args: &[String],
+    config: &ServerConfig,
     tf: &TransferFunction,
     tf2: &TransferFunction,
-    settings: &ViewSettings,
-    camera: &Camera,
-    limits: &Limits,
 ) -> serde_json::Value {
+    let (vol, name) = (&*config.volume, &config.volume_name);
+    let (settings, camera, limits) = (&config.settings, &config.camera, &config.limits);
+    // How `runcast render` reads the same volume, for the page's command.
+    let args = if config.volume_args.is_empty() {
+        std::slice::from_ref(name)
+    } else {
+        &config.volume_args[..]
+    };
     let d = vol.domain();
     let hist = vol.histogram(d.len().clamp(1, 1024));
     let presets: Vec<TransferFunction> = runcast::transfer::PRESETS

@@ -1035,13 +1035,13 @@ mod tests {
                 }
             }
         });
-        let has = |f: &dyn Fn(&[(u32, bool)]) -> bool| f(&frames.lock().unwrap());
-        until("the first frame", || has(&|v| v.contains(&(0, false))));
+        let has = |f: (u32, bool)| frames.lock().unwrap().contains(&f);
+        until("the first frame", || has((0, false)));
         mb.tf(1, slow.clone());
         // The slow frame is under way, then a newer TF comes.
         std::thread::sleep(Duration::from_millis(50));
         mb.tf(2, tf.clone());
-        until("the newer TF's frame", || has(&|v| v.contains(&(2, false))));
+        until("the newer TF's frame", || has((2, false)));
         assert_eq!(given_up.load(Ordering::SeqCst), 1);
         let v = frames.lock().unwrap().clone();
         assert!(
