@@ -499,6 +499,96 @@ mod tests {
     use super::*;
     use serde_json::json;
 
+    /// The command's options name each mode's TFs and parameters as `runcast render` reads
+    /// them: its --mode-params JSON is the mode the frame was drawn in.
+    #[test]
+    fn render_args_follow_the_settings() {
+        let cam = Camera {
+            azimuth: -30.5,
+            up: [0.0, 0.0, -1.0],
+            projection: runcast::Projection::Perspective,
+            fov: 40.0,
+            ..Default::default()
+        };
+        let value = |a: &[String], k: &str| {
+            a.iter()
+                .position(|x| x == k)
+                .and_then(|i| a.get(i + 1))
+                .cloned()
+        };
+        let s = ViewSettings {
+            width: 300,
+            height: 200,
+            mode: Mode::Shaded,
+            light: Some([1.0, 0.0, 0.5]),
+            encoder: Encoder::Knots,
+            smoothing: Smoothing::Median3,
+            background: [0.0, 0.5, 1.0],
+            ..Default::default()
+        };
+        let a = s.render_args(&cam);
+        assert_eq!(&a[..2], ["--shade", "--lazy-shading"]);
+        for (k, v) in [
+            ("--tf", "{tf}"),
+            ("--size", "300x200"),
+            ("--azimuth", "-30.5"),
+            ("--up", "0,0,-1"),
+            ("--perspective", "40"),
+            ("--strategy", "exact"),
+            ("--threshold", "5"),
+            ("--encoder", "knots"),
+            ("--smooth", "median3"),
+            ("--light", "1,0,0.5"),
+            ("--background", "0,0.5,1"),
+            ("-o", "{png}"),
+        ] {
+            assert_eq!(value(&a, k).as_deref(), Some(v), "{k}: {a:?}");
+        }
+        assert!(value(&a, "--mode-params").is_none() && value(&a, "--tf2").is_none());
+        for mode in [
+            Mode::Mip,
+            Mode::Average,
+            Mode::Merge,
+            Mode::Intermix,
+            Mode::TwoLevel,
+        ] {
+            let s = ViewSettings {
+                mode,
+                strategy: Strategy::Table,
+                merge_weight: Some(0.25),
+                window: Some(runcast::modes::Window {
+                    center: 100.0,
+                    width: 50.0,
+                }),
+                levels: vec![runcast::modes::Level {
+                    min: 0.0,
+                    max: 80.0,
+                    mode: runcast::modes::LocalMode::Xray,
+                }],
+                ..Default::default()
+            };
+            let a = s.render_args(&Camera::default());
+            let params = value(&a, "--mode-params").expect("mode params");
+            assert_eq!(
+                runcast::modes::Mode::from_json(&params).unwrap(),
+                s.composite()
+            );
+            // The modes other than DVR draw from the run image's exact cache.
+            assert_eq!(value(&a, "--strategy").as_deref(), Some("exact"));
+            assert_eq!(
+                value(&a, "--tf").is_some(),
+                mode != Mode::Average,
+                "{mode:?}"
+            );
+            assert_eq!(
+                value(&a, "--tf2").is_some(),
+                matches!(mode, Mode::Merge | Mode::Intermix),
+                "{mode:?}"
+            );
+            assert!(!a.iter().any(|x| x == "--shade"));
+        }
+    }
+
     #[test]
     fn parses_and_rejects() {
         let ok = r#"{"type":"tf","version":3,"tf":{"opacity":[[0,0],[1,1]]}}"#;
