@@ -870,7 +870,7 @@ pub fn render(mut a: RenderArgs) -> Result<()> {
     let vol = a.vol.load()?;
     check_not_source(&a.output, &vol, "PNG image")?;
     let dlen = vol.domain().len();
-    if a.strategy == StrategyArg::Table && dlen > 256 {
+    if a.strategy == StrategyArg::Table && dlen > 256 && !a.shade.shade {
         let per = dlen.div_ceil((runcast::engine::TABLE_BINS_WIDE as usize).min(dlen));
         note!(
             "note: --strategy table composites POLY runs of this volume's {dlen} values in bins \
@@ -1071,9 +1071,12 @@ pub fn view(a: ViewArgs) -> Result<()> {
         .unwrap_or_else(|| "phantom:shepp-logan:256".to_string());
     let vol = a.read.load(&name)?;
     let mut config = runcast_server::ServerConfig::new(vol, &name);
-    config.volume_args = std::iter::once(name.clone())
-        .chain(a.read.flags())
-        .collect();
+    // The page's render command runs from anywhere: a file's path in full.
+    let path = std::fs::canonicalize(&name)
+        .ok()
+        .and_then(|p| p.to_str().map(str::to_string))
+        .unwrap_or_else(|| name.clone());
+    config.volume_args = std::iter::once(path).chain(a.read.flags()).collect();
     if let Some(ip) = a.bind {
         config.bind = ip;
         config.allow_remote = true;

@@ -120,7 +120,8 @@ function storeHistory() {
     else sessionStorage.setItem(historyKey(), text);
   } catch { /* blocked or full: the history lasts until the page closes */ }
 }
-// Puts back the stored history, if it leads to the TFs shown and holds together; else none.
+// Puts back the stored history where it holds together (its counts match its timeline; it is
+// written with the TFs shown, and read only where those are the ones restored); else none.
 function restoreHistory() {
   let h = null;
   try { h = JSON.parse(sessionStorage.getItem(historyKey()) || 'null'); } catch { return; }
@@ -134,8 +135,11 @@ function restoreHistory() {
   if (count(h.done, 'tf') !== h.a.past.length || count(h.done, 'tf2') !== h.b.past.length
     || count(h.undone, 'tf') !== h.a.future.length || count(h.undone, 'tf2') !== h.b.future.length) return;
   const of = (w) => (w === 'tf' ? histA : histB);
-  histA.past = h.a.past; histA.future = h.a.future;
-  histB.past = h.b.past; histB.future = h.b.future;
+  // Each TF as a loaded one is made (points sorted, a missing colour list empty).
+  const v = state.hello.volume;
+  const norm = (l) => l.map((e) => ({ ...e, tf: toDataUnits(e.tf, v) }));
+  histA.past = norm(h.a.past); histA.future = norm(h.a.future);
+  histB.past = norm(h.b.past); histB.future = norm(h.b.future);
   done.length = 0; undone.length = 0;
   done.push(...h.done.map(of));
   undone.push(...h.undone.map(of));
@@ -561,7 +565,7 @@ document.addEventListener('keydown', (e) => {
     ed.select(e.key === ']' ? 1 : -1);
     return;
   }
-  if ((e.key === 'Insert' || e.key === '+') && document.activeElement === ed.cv) {
+  if ((e.key === 'Insert' || e.key === '+') && document.activeElement === ed.cv && !ed.drag) {
     e.preventDefault();
     ed.insertOpacity(ed.keyTarget(), e);
     return;
@@ -719,23 +723,32 @@ let pendingImport = null;
 
 // The `runcast render` command that draws the frame shown: the server's options for it, the
 // volume's arguments, and the files Save TF writes (TF B's as Save TF would after a swap).
-const shellWord = (w) => (/^[\p{L}\p{N}_./:,=+@%^-]+$/u.test(w) ? w : `'${w.replace(/'/g, "'\\''")}'`);
+const shellWord = (w) => (/^[\p{L}\p{N}_./:,+@%^-][\p{L}\p{N}_./:,=+@%^-]*$/u.test(w) ? w : `'${w.replace(/'/g, "'\\''")}'`);
 function renderCommand() {
   const c = state.command;
   if (!c || !state.hello) return null;
   const a = slug(state.tf.name || 'transfer-function');
   let b = slug(state.tf2.name || 'transfer-function');
-  if (b === a) b = `${b}-b`;
+  // Two TFs of one name: one file where they are the same, else B's is renamed.
+  const twin = b === a && JSON.stringify(forWire(state.tf)) !== JSON.stringify(forWire(state.tf2));
+  if (twin) b = `${b}-b`;
   const fill = { '{tf}': `${a}.json`, '{tf2}': `${b}.json`, '{png}': `${a}.png` };
   const args = [...(state.hello.volume.args || [state.hello.volume.name]), ...c.args.map((x) => fill[x] || x)];
-  return { args, text: ['runcast', 'render', ...args].map(shellWord).join(' '), files: c.args.includes('{tf2}') ? [fill['{tf}'], fill['{tf2}']] : c.args.includes('{tf}') ? [fill['{tf}']] : [] };
+  return { args, twin, version: c.version, text: ['runcast', 'render', ...args].map(shellWord).join(' '), files: c.args.includes('{tf2}') ? [fill['{tf}'], fill['{tf2}']] : c.args.includes('{tf}') ? [fill['{tf}']] : [] };
 }
 state.renderCommand = renderCommand;
 $('command').addEventListener('click', async () => {
   const c = renderCommand();
   if (!c) { log('no frame yet: the command comes with the first full frame', true); return; }
-  const files = c.files.length ? ` It reads ${c.files.join(' and ')}: Save TF writes ${c.files.length > 1 ? 'them (TF B after Swap A ↔ B)' : 'it'}.` : '';
-  log(`the command for this frame: ${c.text}${files}`);
+  if (c.version !== state.version || !state.lastFrame || state.lastFrame.preview) {
+    log('the image is not yet of the latest edit: Copy command once its frame is shown', true);
+    return;
+  }
+  const files = [...new Set(c.files)];
+  const how = files.length > 1
+    ? ` It reads ${files.join(' and ')}: Save TF writes the first, and TF B's after Swap A ↔ B${c.twin ? ` (save it as ${files[1]})` : ''}.`
+    : files.length ? ` It reads ${files[0]}: Save TF writes it.` : '';
+  log(`the command for this frame (run it beside the TF files): ${c.text}${how}`);
   // Logged first: a browser may hold the clipboard behind a prompt.
   try { await navigator.clipboard.writeText(c.text); log('copied to the clipboard'); } catch { /* not allowed here */ }
 });
@@ -754,7 +767,8 @@ function download(blob, name) {
   setTimeout(() => URL.revokeObjectURL(a.href), 5000);
 }
 // A file name from a TF's name: letters and digits of any script kept, the rest one '_'.
-const slug = (s) => Array.from(s.replace(/[^\p{L}\p{M}\p{N}._-]+/gu, '_').replace(/^[._]+/, '')).slice(0, 60).join('') || 'transfer-function';
+// No leading '.', '_' or '-': a hidden file, or a name the command would read as an option.
+const slug = (s) => Array.from(s.replace(/[^\p{L}\p{M}\p{N}._-]+/gu, '_').replace(/^[._-]+/, '')).slice(0, 60).join('') || 'transfer-function';
 
 // Editor view controls ------------------------------------------------------------------------
 $('loghist').addEventListener('change', (e) => {
@@ -790,6 +804,7 @@ function showPoint() {
     ? (p ? `= ${+(p[0] - v.hu_offset).toPrecision(6)} HU` : 'CT numbers') : 'HU';
 }
 editor.onDraw = () => { if (pointEditor === editor) showPoint(); };
+editor.onRefused = editor2.onRefused = (m) => log(m, true);
 editor2.onDraw = () => { if (pointEditor === editor2) showPoint(); };
 for (const id of ['ptx', 'pta']) {
   $(id).addEventListener('change', (e) => {
@@ -809,15 +824,20 @@ for (const id of ['ptx', 'pta']) {
       showHistory();
       // Points keep their order, and opacities stay in 0..1: say where a typed value stopped.
       const got = t.ed.tf.opacity[i];
-      if (got && id === 'ptx' && got[0] !== v) {
+      const last = t.ed.tf.opacity.length - 1;
+      const past = (i === 0 && v < got[0]) || (i === last && v > got[0]);
+      if (got && id === 'ptx' && got[0] !== v && past) {
+        log(`value ${v} is beyond what the plot takes (half the data's span past it): it stopped at ${+got[0].toPrecision(6)}`, true);
+      } else if (got && id === 'ptx' && got[0] !== v) {
         log(`value ${v} would pass a neighbouring point: it stopped at ${+got[0].toPrecision(6)} (points keep their order; move the neighbour first, or add a point there)`, true);
       } else if (got && id === 'pta' && got[1] !== v) {
         log(`opacity ${v} is outside 0..1: it stopped at ${got[1]}`, true);
       }
     }
-    // Back to the plot the point is on, so that the keys go on from it (the field shows the
-    // value it took once it is not focused).
-    t.ed.cv.focus();
+    // After Enter, back to the plot the point is on, so that the keys go on from it (the
+    // field shows the value it took once it is not focused); a change made by leaving the
+    // field (Tab, a click) leaves the focus where it went.
+    if (document.activeElement === $(id)) t.ed.cv.focus();
     showPoint();
   });
 }
@@ -969,7 +989,7 @@ frame.addEventListener('wheel', (e) => {
 // answered for a second (a stalled or busy server), or edits made while offline.
 function markStale() {
   const f = state.lastFrame;
-  const behind = !!f && state.version > f.version;
+  const behind = !!f && state.version > Math.max(f.version, state.errorVersion || 0);
   const offline = !ws || ws.readyState !== WebSocket.OPEN;
   const t = sentAt.get(state.version);
   const late = behind && (offline || (t !== undefined && performance.now() - t > 1000));
@@ -1086,8 +1106,11 @@ function onText(m) {
       // Normalised presets (ParaView's own, within -1..1) are stretched over the volume's
       // range, as ParaView applies them; other points are kept as data values.
       const rel = tfs.filter((t) => t.units === 'relative').length;
-      const how = imp.format === 'paraview' && rel
-        ? ` (${rel === tfs.length ? '' : `${rel} of them `}normalised, so stretched over the volume's range as ParaView does)` : '';
+      const kept = tfs.length - rel;
+      const how = imp.format !== 'paraview' ? ''
+        : rel && !kept ? ' (normalised, so stretched over the volume\'s range as ParaView does)'
+          : !rel ? ' (their values kept as this volume\'s own; a map in HU on a CT of unsigned CT numbers sits 1024 low)'
+            : ` (${rel} normalised, stretched over the volume's range; ${kept} kept as this volume's own values)`;
       if (!imp.load) {
         addImported(tfs);
         fillPresets();
@@ -1100,6 +1123,8 @@ function onText(m) {
     }
     case 'error':
       if (m.version != null) answered(m.version);
+      // An error is the server's answer to its version: the image is not waiting for one.
+      if (m.version != null) state.errorVersion = Math.max(state.errorVersion || 0, m.version);
       $('progress').classList.add('hidden');
       if (pendingImport && m.message.startsWith('import')) {
         log(`${pendingImport.name}: ${m.message}`, true);

@@ -111,9 +111,15 @@ export class TFEditor {
     if (i >= 0 && i < n - 1) [from, to] = [o[i][0], o[i + 1][0]];
     else if (i > 0) [from, to] = [o[i - 1][0], o[i][0]];
     else if (i === 0) [from, to] = [o[0][0], o[0][0] < (v0 + v1) / 2 ? v1 : v0];
-    let x = this.clampX((from + to) / 2);
+    // Within what a drag allows: the data, and half its span past either end.
+    const span = this.range[1] - this.range[0];
+    let x = Math.min(this.range[1] + span / 2, Math.max(this.range[0] - span / 2, (from + to) / 2));
     if (this.integer) x = Math.round(x);
-    if (o.some((q) => q[0] === x)) { this.say('no room for a point there: move one apart first'); return; }
+    if (o.some((q) => q[0] === x)) {
+      this.say('no room for a point there: move one apart first');
+      if (this.onRefused) this.onRefused('no room for an opacity point there: move one apart first');
+      return;
+    }
     const p = [x, +interpOpacity(this.tf, x).toFixed(4)];
     o.push(p);
     o.sort((u, v) => u[0] - v[0]);

@@ -196,8 +196,9 @@ impl ViewSettings {
     /// The `runcast render` options that draw what a frame of these settings shows from
     /// `cam` (whose size is the settings'), to follow the volume's own arguments. `{tf}` and
     /// `{tf2}` stand for the files TF A and TF B are saved to, `{png}` for the image: the
-    /// page fills them in. Shaded frames are lazily shaded, as the page's are.
-    pub fn render_args(&self, cam: &Camera) -> Vec<String> {
+    /// page fills them in. Shaded frames are lazily shaded, as the page's are. A frame drawn
+    /// by sampling the volume (`direct`) is drawn so again, without run options.
+    pub fn render_args(&self, cam: &Camera, direct: bool) -> Vec<String> {
         let name = |v: serde_json::Value| v.as_str().unwrap_or_default().to_string();
         let three = |v: [f32; 3]| format!("{},{},{}", v[0], v[1], v[2]);
         let mut a: Vec<String> = Vec::new();
@@ -222,11 +223,15 @@ impl ViewSettings {
             flag("--perspective", cam.fov.to_string());
         }
         let strategy = match self.mode {
+            _ if direct => "direct".into(),
             Mode::Dvr | Mode::Shaded => {
                 name(serde_json::to_value(self.strategy).unwrap_or_default())
             }
             _ => "exact".into(),
         };
+        // Samples keep every sample as sampled (and smoothed): the options that shape runs do
+        // not apply, and `render` refuses them.
+        let runs = !direct && strategy != "samples";
         flag("--strategy", strategy);
         if mode != runcast::modes::Mode::Dvr {
             flag(
@@ -234,14 +239,16 @@ impl ViewSettings {
                 serde_json::to_string(&mode).unwrap_or_default(),
             );
         }
-        flag("--threshold", self.error_threshold.to_string());
-        if self.encoder != Encoder::Greedy {
+        if runs {
+            flag("--threshold", self.error_threshold.to_string());
+        }
+        if runs && self.encoder != Encoder::Greedy {
             flag(
                 "--encoder",
                 name(serde_json::to_value(self.encoder).unwrap_or_default()),
             );
         }
-        if self.smoothing != Smoothing::None {
+        if !direct && self.smoothing != Smoothing::None {
             flag(
                 "--smooth",
                 name(serde_json::to_value(self.smoothing).unwrap_or_default()),
@@ -261,7 +268,8 @@ impl ViewSettings {
         }
         flag("-o", "{png}".into());
         if self.mode == Mode::Shaded {
-            a.splice(0..0, ["--shade".to_string(), "--lazy-shading".to_string()]);
+            let lazy = (!direct).then(|| "--lazy-shading".to_string());
+            a.splice(0..0, std::iter::once("--shade".to_string()).chain(lazy));
         }
         a
     }
@@ -526,7 +534,7 @@ mod tests {
             background: [0.0, 0.5, 1.0],
             ..Default::default()
         };
-        let a = s.render_args(&cam);
+        let a = s.render_args(&cam, false);
         assert_eq!(&a[..2], ["--shade", "--lazy-shading"]);
         for (k, v) in [
             ("--tf", "{tf}"),
@@ -545,6 +553,24 @@ mod tests {
             assert_eq!(value(&a, k).as_deref(), Some(v), "{k}: {a:?}");
         }
         assert!(value(&a, "--mode-params").is_none() && value(&a, "--tf2").is_none());
+        // Drawn from the volume: drawn so again, without the options of a run image.
+        let d = s.render_args(&cam, true);
+        assert_eq!(value(&d, "--strategy").as_deref(), Some("direct"));
+        assert_eq!(d[0], "--shade");
+        for k in ["--lazy-shading", "--threshold", "--encoder", "--smooth"] {
+            assert!(!d.iter().any(|x| x == k), "{k}: {d:?}");
+        }
+        // Samples: no options that shape runs, smoothing kept.
+        let smp = ViewSettings {
+            strategy: Strategy::Samples,
+            ..s.clone()
+        }
+        .render_args(&cam, false);
+        assert!(
+            !smp.iter().any(|x| x == "--threshold" || x == "--encoder"),
+            "{smp:?}"
+        );
+        assert_eq!(value(&smp, "--smooth").as_deref(), Some("median3"));
         for mode in [
             Mode::Mip,
             Mode::Average,
@@ -567,7 +593,7 @@ mod tests {
                 }],
                 ..Default::default()
             };
-            let a = s.render_args(&Camera::default());
+            let a = s.render_args(&Camera::default(), false);
             let params = value(&a, "--mode-params").expect("mode params");
             assert_eq!(
                 runcast::modes::Mode::from_json(&params).unwrap(),

@@ -92,10 +92,14 @@ impl Mailbox {
             self.0.1.notify_one();
         }
     }
-    /// As [`Mailbox::with`], for what the page sent: a frame of an older state may stop.
+    /// As [`Mailbox::with`], for what the page sent: a frame of an older state may stop. The
+    /// flag is raised under the lock, so that the worker, which takes the inbox and lowers it
+    /// under the same lock, never sees it raised for changes it has already taken.
     fn news(&self, f: impl FnOnce(&mut Inbox)) {
-        self.with(f);
-        self.0.2.news.store(true, Ordering::Relaxed);
+        self.with(|i| {
+            f(i);
+            self.0.2.news.store(true, Ordering::Relaxed);
+        });
     }
     pub fn tf(&self, version: u32, tf: TransferFunction) {
         self.news(|i| i.tf = Some((version, tf)));
@@ -625,7 +629,7 @@ impl Worker {
                 let mut extra = serde_json::to_value(&stats).unwrap_or_default();
                 // How `runcast render` draws this frame (the page offers it as a command).
                 let key = self.key();
-                extra["command"] = json!(self.settings.render_args(&key.camera));
+                extra["command"] = json!(self.settings.render_args(&key.camera, stats.direct));
                 self.send_encoded(encoded, false, extra)
             }
             // Given up for a newer state, which the next step draws, or for a page gone.

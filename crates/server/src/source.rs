@@ -88,6 +88,10 @@ const STRETCHES_OVER_LIMIT: &str = "the stretches of this view's rays would pass
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct FrameStats {
     pub render_ms: f64,
+    /// Drawn by sampling the volume (a direct source, or a view over its memory limit), not
+    /// from a run image.
+    #[serde(skip)]
+    pub direct: bool,
     /// The strategy actually used (a source may fall back).
     pub strategy: Option<Strategy>,
     /// Cache or table entries recomputed for this TF (engine only).
@@ -356,11 +360,13 @@ impl FrameSource for EngineSource {
         let runs = engine.runs();
         if settings.strategy == Strategy::Samples && !engine.has_samples() {
             // The uncompressed samples: a 32-bit value each (twice that while lossless runs
-            // are expanded), two shade bytes each when shaded, and an offset per pixel. Checked
-            // against the cap before anything is allocated, lossless runs or not.
+            // are expanded, which only happens without the volume), two shade bytes each when
+            // shaded, and an offset per pixel. Checked against the cap before anything is
+            // allocated, lossless runs or not.
             let lossy = runs.options.threshold != 0 || runs.shade.is_some();
             let shaded = runs.shade.is_some() || runs.lazy.is_some();
-            let per_sample = if lossy { 4 } else { 8 } + if shaded { 2 } else { 0 };
+            let expanded = !lossy && !engine.has_volume();
+            let per_sample = if expanded { 8 } else { 4 } + if shaded { 2 } else { 0 };
             let need = (runs.stats.samples as u128 * per_sample
                 + (runs.pixel_count() as u128 + 1) * 8)
                 .min(usize::MAX as u128) as usize;
@@ -406,6 +412,7 @@ impl FrameSource for EngineSource {
                 pixels_recomposited: Some(st.pixels_recomposited),
                 cache_bytes: Some(cache + st.cache_bytes),
                 note,
+                direct: false,
             },
         ))
     }
@@ -493,6 +500,7 @@ impl FrameSource for DirectSource {
                 render_ms: t.elapsed().as_secs_f64() * 1e3,
                 // Sampled from the volume: no strategy of the engine's.
                 strategy: None,
+                direct: true,
                 cache_bytes: Some(self.modes.bytes()),
                 note,
                 ..Default::default()

@@ -54,7 +54,12 @@ async fn full_frame(ws: &mut Ws, version: u32) -> (FrameHeader, Vec<u8>, usize) 
 }
 
 async fn next_error(ws: &mut Ws) -> Value {
+    let t = std::time::Instant::now();
     loop {
+        assert!(
+            t.elapsed() < Duration::from_secs(120),
+            "no error in two minutes"
+        );
         if let In::Json(v) = next(ws).await
             && v["type"] == "error"
         {
@@ -893,8 +898,9 @@ async fn connections_that_never_finish_a_request_are_closed() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_samples_strategy_stays_within_the_cache_limit() {
     let mut c = config("phantom:shepp-logan:64");
-    // Room for the run image, not for its samples uncompressed; decode needs no more.
-    c.limits.max_cache_bytes = 8 << 20;
+    // Room for the run image (0.3 MiB at 256², lossless), not for its samples uncompressed
+    // (5.3 MiB of values and 0.5 MiB of offsets); decode needs no more.
+    c.limits.max_cache_bytes = 4 << 20;
     c.settings.strategy = runcast::engine::Strategy::Decode;
     let s = runcast_server::start(c).await.unwrap();
     let mut ws = connect(&s).await;

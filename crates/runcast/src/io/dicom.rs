@@ -42,6 +42,21 @@ struct Slice {
 /// Reads the DICOM series in `path` (a folder, or one file of the series). Where the folder holds
 /// several series, `series` (1-based, in the order the error message lists them) picks one.
 pub fn read_dicom(path: &Path, series: Option<usize>, max_voxels: u64) -> Result<Volume> {
+    // A file named that is no DICOM image is said so, not taken for its folder's series.
+    if !path.is_dir() {
+        let why = if has_dicom_magic(path) {
+            read_header(path, max_voxels).err()
+        } else {
+            Some(
+                "no DICM magic at byte 128: not a DICOM Part 10 file (data sets without its \
+                 preamble and file meta group, such as ACR-NEMA files, are not read)"
+                    .to_string(),
+            )
+        };
+        if let Some(why) = why {
+            return Err(Error::format(format!("{}: {why}", path.display())));
+        }
+    }
     let (dir, only) = if path.is_dir() {
         (path.to_path_buf(), None)
     } else {
@@ -301,7 +316,11 @@ fn check_element_lengths<R: Read + std::io::Seek>(
     };
     s.skip(128)?;
     if s.bytes::<4>() != Some(*b"DICM") {
-        return Err("no DICM magic at byte 128".into());
+        return Err(
+            "no DICM magic at byte 128: not a DICOM Part 10 file (data sets without \
+                    its preamble and file meta group, such as ACR-NEMA files, are not read)"
+                .into(),
+        );
     }
 
     // File meta group: always explicit VR little endian. dicom-rs reads it as (0002,0000), the

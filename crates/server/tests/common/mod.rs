@@ -55,8 +55,11 @@ pub async fn next<S>(rx: &mut S) -> In
 where
     S: StreamExt<Item = Result<Message, tokio_tungstenite::tungstenite::Error>> + Unpin,
 {
+    // One deadline for the message, however many pings come before it (a wait per message
+    // read never ends while the server pings).
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(60);
     loop {
-        let m = tokio::time::timeout(Duration::from_secs(60), rx.next())
+        let m = tokio::time::timeout_at(deadline, rx.next())
             .await
             .expect("timed out waiting for the server")
             .expect("socket closed")
