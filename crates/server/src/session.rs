@@ -839,6 +839,22 @@ mod tests {
     use crate::source::{FrameSettings, FrameStats};
     use std::sync::atomic::{AtomicUsize, Ordering};
 
+    /// The build of a test source that has nothing to build.
+    macro_rules! builds_nothing {
+        () => {
+            fn rebuild(
+                &mut self,
+                _cam: &Camera,
+                _opts: &BuildSettings,
+                _progress: &(dyn Fn(f32) + Sync),
+                _cancel: &(dyn Fn() -> bool + Sync),
+                _room: &runcast::runimage::MemoryRoom,
+            ) -> crate::Result<BuildStats> {
+                Ok(BuildStats::default())
+            }
+        };
+    }
+
     /// A source whose idle work lasts until `stop` says an edit came, counting its calls and
     /// how many of them were stopped.
     struct Idler {
@@ -848,16 +864,7 @@ mod tests {
     }
 
     impl FrameSource for Idler {
-        fn rebuild(
-            &mut self,
-            _cam: &Camera,
-            _opts: &BuildSettings,
-            _progress: &(dyn Fn(f32) + Sync),
-            _cancel: &(dyn Fn() -> bool + Sync),
-            _room: &runcast::runimage::MemoryRoom,
-        ) -> crate::Result<BuildStats> {
-            Ok(BuildStats::default())
-        }
+        builds_nothing!();
         fn render(
             &mut self,
             _tf: &TransferFunction,
@@ -971,16 +978,7 @@ mod tests {
     }
 
     impl FrameSource for Slow {
-        fn rebuild(
-            &mut self,
-            _cam: &Camera,
-            _opts: &BuildSettings,
-            _progress: &(dyn Fn(f32) + Sync),
-            _cancel: &(dyn Fn() -> bool + Sync),
-            _room: &runcast::runimage::MemoryRoom,
-        ) -> crate::Result<BuildStats> {
-            Ok(BuildStats::default())
-        }
+        builds_nothing!();
         fn render(
             &mut self,
             tf: &TransferFunction,
