@@ -1400,6 +1400,28 @@ pub(crate) mod tests {
         );
     }
 
+    /// A file named that is no DICOM image is said so by name, not taken for its folder's
+    /// series (whose other files would then be counted in the error).
+    #[test]
+    fn a_file_that_is_not_dicom_is_named() {
+        let d = dir("not-dicom");
+        write_slice(&d.join("1.dcm"), &spec("1.9.1", 0.0, 1, 0));
+        std::fs::write(d.join("x.dcm"), [7u8; 300]).unwrap();
+        let e = read_dicom(&d.join("x.dcm"), None, 1000)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("x.dcm: no DICM magic") && e.contains("Part 10"),
+            "{e}"
+        );
+        assert!(!e.contains("in the folder"), "{e}");
+        // A DICOM file of the folder still opens its series.
+        assert_eq!(
+            read_dicom(&d.join("1.dcm"), None, 1000).unwrap().dims(),
+            [3, 2, 1]
+        );
+    }
+
     #[test]
     fn several_series_ask_for_a_choice() {
         let d = dir("series");
