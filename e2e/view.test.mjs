@@ -772,6 +772,22 @@ test('a reload keeps the tab\'s undo history', async () => {
   assert.deepEqual(await page.evaluate(() => window.runcast.errors), []);
 });
 
+test('a double-click on empty plot space leaves the TF and its history as they were', async () => {
+  await settled(page);
+  const before = await page.evaluate(() => [JSON.stringify(window.runcast.tf.opacity), window.runcast.timeline()]);
+  // Between the first two points, well above the curve.
+  const at = await page.evaluate(() => {
+    const e = window.runcast.editor, r = e.cv.getBoundingClientRect(), o = e.tf.opacity;
+    return { x: r.left + e.xToPx((o[0][0] + o[1][0]) / 2, r.width), y: r.top + e.aToY(0.97, r.height) };
+  });
+  await page.mouse.dblclick(at.x, at.y);
+  await page.mouse.move(5, 5);
+  await page.waitForTimeout(300);
+  await settled(page);
+  const after = await page.evaluate(() => [JSON.stringify(window.runcast.tf.opacity), window.runcast.timeline()]);
+  assert.deepEqual(after, before);
+});
+
 test('the image is marked while the server has not answered the latest edit', async () => {
   await settled(page);
   assert.ok(await page.locator('#stale').isHidden());

@@ -429,11 +429,15 @@ function coefficients() {
   return s ? { ambient: s.ambient, diffuse: s.diffuse, specular: s.specular, shininess: s.shininess, light: s.light } : null;
 }
 const snapshot = (h, coef = false) => ({ tf: clone(tfOf(h)), coef: coef ? coefficients() : null });
+// What the latest step cleared to redo, so that a step taken back at once (a double-click's
+// first click) can give it back.
+let cleared = null;
 function pushStep(h, entry) {
   const e = joint ? { ...entry, joint } : entry;
   h.past.push(e);
   done.push(h);
   if (h.past.length > 200) dropOldest(h);
+  cleared = { entry: e, a: histA.future, b: histB.future, undone: undone.slice() };
   histA.future = []; histB.future = []; undone.length = 0;
   return e;
 }
@@ -532,6 +536,24 @@ function travel(from, to, back) {
 }
 const undo = () => travel(done, undone, true);
 const redo = () => travel(undone, done, false);
+// A double-click on empty plot space: its first click's point goes, with its step, and
+// leaves nothing to redo.
+for (const h of [histA, histB]) {
+  h.ed.onCancelAdd = () => {
+    settleHistory(h);
+    if (done[done.length - 1] !== h) return;
+    const last = h.past[h.past.length - 1], c = cleared;
+    undo();
+    const r = undone.pop();
+    if (r) r.future.pop();
+    // What was there to redo before the click, back.
+    if (c && c.entry === last) {
+      histA.future = c.a; histB.future = c.b;
+      undone.length = 0; undone.push(...c.undone);
+    }
+    showHistory();
+  };
+}
 $('undo').addEventListener('click', undo);
 $('redo').addEventListener('click', redo);
 // The editor whose opacity points the keys act on: the one with a point under the pointer,

@@ -445,6 +445,8 @@ export class TFEditor {
       } else if (px >= PAD.l && px <= w - PAD.r && py >= PAD.t && py <= h - PAD.b) {
         // Click to add (in the plot, not its axis labels): the new point is dragged straight away.
         const p = [this.clampX(this.snapX(this.pxToX(px, w), w)), this.yToA(py, h)];
+        // A double-click here takes this point away again with its step (see dblclick).
+        this.justAdded = { p, t: e.timeStamp };
         this.tf.opacity.push(p);
         this.tf.opacity.sort((a, b) => a[0] - b[0]);
         this.drag = { kind: 'o', i: this.tf.opacity.indexOf(p), moved: true };
@@ -507,7 +509,16 @@ export class TFEditor {
     cv.addEventListener('dblclick', (e) => {
       const [px, py, w, h] = this.pos(e, cv);
       const i = this.hitOpacity(px, py, w, h);
-      if (i >= 0) this.removeOpacity(i, e);
+      if (i < 0) return;
+      // The double-click's first click added this point: the page takes back that step
+      // instead of making a second one that removes it.
+      const a = this.justAdded;
+      this.justAdded = null;
+      if (a && this.tf.opacity[i] === a.p && e.timeStamp - a.t < 1000 && this.onCancelAdd) {
+        this.onCancelAdd();
+        return;
+      }
+      this.removeOpacity(i, e);
     });
     const zoom = (e) => {
       e.preventDefault();
