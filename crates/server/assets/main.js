@@ -536,12 +536,13 @@ function travel(from, to, back) {
 }
 const undo = () => travel(done, undone, true);
 const redo = () => travel(undone, done, false);
-// A double-click on empty plot space: its first click's point goes, with its step, and
-// leaves nothing to redo.
+// A double-click on empty plot space: its first click's point goes, with its step, and what
+// there was to redo comes back. False where that step is not the latest (the editor then
+// removes the point as a step of its own).
 for (const h of [histA, histB]) {
   h.ed.onCancelAdd = () => {
     settleHistory(h);
-    if (done[done.length - 1] !== h) return;
+    if (done[done.length - 1] !== h || busy()) return false;
     const last = h.past[h.past.length - 1], c = cleared;
     undo();
     const r = undone.pop();
@@ -552,6 +553,7 @@ for (const h of [histA, histB]) {
       undone.length = 0; undone.push(...c.undone);
     }
     showHistory();
+    return true;
   };
 }
 $('undo').addEventListener('click', undo);

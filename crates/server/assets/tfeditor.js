@@ -514,8 +514,7 @@ export class TFEditor {
       // instead of making a second one that removes it.
       const a = this.justAdded;
       this.justAdded = null;
-      if (a && this.tf.opacity[i] === a.p && e.timeStamp - a.t < 1000 && this.onCancelAdd) {
-        this.onCancelAdd();
+      if (a && this.tf.opacity[i] === a.p && e.timeStamp - a.t < 1000 && this.onCancelAdd && this.onCancelAdd()) {
         return;
       }
       this.removeOpacity(i, e);
