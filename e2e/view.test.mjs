@@ -963,6 +963,58 @@ test('the colour stops can be edited from the keyboard', async () => {
   await page.evaluate(() => document.activeElement.blur());
 });
 
+test('the stop in hand takes a typed value and colour, within its neighbours, and Undo takes them back', async () => {
+  await settled(page);
+  // A TF of four stops.
+  await page.selectOption('#presets', { label: 'neghip' });
+  await settled(page);
+  await page.mouse.move(5, 5);
+  const start = await page.evaluate(() => JSON.stringify(window.runcast.tf.color));
+  const c0 = JSON.parse(start);
+  assert.ok(c0.length >= 3, `the TF has ${c0.length} colour stops`);
+  await page.focus('#colors');
+  await page.keyboard.press(']');
+  await page.keyboard.press(']');
+  assert.equal(await page.textContent('#csn'), `2 of ${c0.length}`);
+  assert.equal(await page.inputValue('#csx'), String(+c0[1][0].toPrecision(6)));
+  const before = await frameDigest(page);
+  await page.fill('#csh', '#00ff00');
+  await page.press('#csh', 'Enter');
+  await settled(page);
+  assert.deepEqual(await page.evaluate(() => window.runcast.tf.color[1].slice(1)), [0, 1, 0]);
+  assert.notEqual((await frameDigest(page)).hash, before.hash, 'a typed colour left the image as it was');
+  // Enter gives the keys back to the bar.
+  assert.equal(await page.evaluate(() => document.activeElement.id), 'colors');
+  // Past the next stop: held at it, and said so.
+  const x2 = c0[2][0];
+  await page.fill('#csx', String(x2 + 1e5));
+  await page.press('#csx', 'Enter');
+  await settled(page);
+  assert.equal(await page.evaluate(() => window.runcast.tf.color[1][0]), x2);
+  let said = await page.evaluate(() => window.runcast.errors.splice(0));
+  assert.equal(said.length, 1, JSON.stringify(said));
+  assert.match(said[0], /would pass a neighbouring colour stop: it stopped at/);
+  // A colour that is not #rrggbb is refused aloud, and changes nothing.
+  const steps = await page.evaluate(() => window.runcast.timeline().done.length);
+  await page.fill('#csh', 'green');
+  await page.press('#csh', 'Enter');
+  said = await page.evaluate(() => window.runcast.errors.splice(0));
+  assert.match(said.join('\n'), /not of the form #rrggbb/);
+  assert.equal(await page.evaluate(() => window.runcast.timeline().done.length), steps);
+  const mid = (c0[0][0] + x2) / 2;
+  await page.fill('#csx', String(mid));
+  await page.press('#csx', 'Enter');
+  await settled(page);
+  assert.equal(await page.evaluate(() => window.runcast.tf.color[1][0]), mid);
+  for (let k = 0; k < 3; k++) {
+    await page.click('#undo');
+    await settled(page);
+  }
+  assert.equal(await page.evaluate(() => JSON.stringify(window.runcast.tf.color)), start);
+  assert.deepEqual(await page.evaluate(() => window.runcast.errors), []);
+  await page.evaluate(() => document.activeElement.blur());
+});
+
 test('undoing a preset puts back the coefficients it set, and keeps those changed since', async () => {
   await settled(page);
   await page.selectOption('select[name=mode]', 'shaded');

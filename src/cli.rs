@@ -374,6 +374,14 @@ impl CameraArgs {
         }
         cam.azimuth = self.azimuth.unwrap_or(cam.azimuth);
         cam.elevation = self.elevation.unwrap_or(cam.elevation);
+        if cam.elevation.abs() > 89.0 {
+            note!(
+                "note: elevation {} is held at {}°: straight along the up axis a view has no \
+                 up; to look along that axis, give another --up (the view looks across it)",
+                cam.elevation,
+                89f32.copysign(cam.elevation)
+            );
+        }
         cam.zoom = self.zoom.unwrap_or(cam.zoom);
         if let Some(u) = &self.up {
             cam.up = [u[0], u[1], u[2]];
@@ -402,8 +410,8 @@ pub struct ShadeArgs {
     /// Specular exponent, 0..1000, with --shade (default: the TF's, else 24).
     #[arg(value_parser = finite_f32, long, allow_negative_numbers = true)]
     pub shininess: Option<f32>,
-    /// Light direction X,Y,Z in camera space (x right, y up, z towards the viewer), with
-    /// --shade.
+    /// Direction towards the light X,Y,Z in camera space (x right, y up, z towards the
+    /// viewer: 0,0,1 is the headlight; 0,0,-1 lights the far side), with --shade.
     #[arg(value_parser = finite_f32, long, value_delimiter = ',', allow_hyphen_values = true)]
     pub light: Option<Vec<f32>>,
     /// Sampling step in world units, 0.05..64 times the smallest spacing (default: one voxel
@@ -470,7 +478,10 @@ pub struct InfoArgs {
 pub struct RenderArgs {
     #[command(flatten)]
     pub vol: VolumeArgs,
-    /// Transfer function: a preset name or a JSON file (default grey).
+    /// Transfer function: a preset name, a JSON file, or the JSON itself ('{...}'). Default:
+    /// the one `runcast view` starts with for this volume (a preset made for it, skin and bone
+    /// on a CT, the MR preset on an MR, else a grey ramp over the values above the
+    /// background; `runcast info` names it).
     #[arg(long)]
     pub tf: Option<String>,
     #[command(flatten)]
@@ -780,6 +791,8 @@ pub fn info(a: InfoArgs) -> Result<()> {
     );
     if v.hounsfield {
         let _ = writeln!(o, "units:    Hounsfield");
+    } else if v.scalar_type() == runcast::ScalarType::U8 {
+        // Eight bits hold no CT numbers: a note on HU TFs would be noise here.
     } else if v.hu_offset() != 0.0 && !v.is_mr() {
         let _ = writeln!(
             o,
@@ -796,6 +809,18 @@ pub fn info(a: InfoArgs) -> Result<()> {
     for (k, val) in &v.metadata {
         let _ = writeln!(o, "{k}: {val}");
     }
+    if !v.metadata.iter().any(|(k, _)| k == "orientation") {
+        let _ = writeln!(
+            o,
+            "orientation: none in the file; drawn in index order (+z up, seen along +y at \
+             azimuth 0): --up and --azimuth turn the view"
+        );
+    }
+    let _ = writeln!(
+        o,
+        "default TF: {} (what render and view use without --tf)",
+        runcast::transfer::default_for(&v, &a.vol.volume).name
+    );
     let h = v.histogram(a.bins as usize);
     let total: u64 = h.counts.iter().sum();
     let max = h.counts.iter().copied().max().unwrap_or(1).max(1);
@@ -878,7 +903,11 @@ pub fn render(mut a: RenderArgs) -> Result<()> {
         );
     }
     warn_about(&vol);
-    let tf = runcast::transfer::load(a.tf.as_deref().unwrap_or("grey"))?;
+    let tf = match a.tf.as_deref() {
+        Some(t) => runcast::transfer::load(t)?,
+        None => runcast::transfer::default_for(&vol, &a.vol.volume),
+    };
+
     let cam = a.cam.camera()?;
     let settings = a.shade.settings(tf.shading.as_ref())?;
     three("--background", Some(&a.background))?;
@@ -1052,11 +1081,19 @@ pub fn render(mut a: RenderArgs) -> Result<()> {
     img.save_png(&a.output, bg)
         .map_err(|e| doing("writing", &a.output.display().to_string(), e))?;
     note!(
-        "wrote {} ({}x{}, {:.0} ms)",
+        "wrote {} ({}x{}, {:.0} ms{})",
         a.output.display(),
         cam.width,
         cam.height,
-        start.elapsed().as_secs_f64() * 1e3
+        start.elapsed().as_secs_f64() * 1e3,
+        if a.tf.is_none() && !matches!(mode, Mode::Average { .. }) {
+            format!(
+                "; TF {}, the default for this volume: --tf chooses another",
+                tf.name
+            )
+        } else {
+            String::new()
+        }
     );
     Ok(())
 }

@@ -183,7 +183,10 @@ impl<'a> DirectRenderer<'a> {
         settings.validate()?;
         let sampler = Sampler::new(vol, settings.step)?;
         let view = camera.view(vol.extent())?;
-        let shader = settings.shading.as_ref().map(|l| Shader::new(l, &view));
+        let shader = settings
+            .shading
+            .as_ref()
+            .map(|l| Shader::for_volume(l, &view, vol));
         Ok(DirectRenderer {
             sampler,
             view,

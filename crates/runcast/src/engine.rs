@@ -348,8 +348,12 @@ impl Table {
         let bins = dlen.div_ceil(div);
         let nb = (bins * bins) as usize;
         let dmin = runs.domain.min;
+        // Each part of the fold has tables of its own (12 MiB on wide domains): two parts a
+        // thread, not one for every split rayon makes.
+        let parts = 2 * rayon::current_num_threads().max(1);
         let sums = (0..runs.pixel_count())
             .into_par_iter()
+            .with_min_len(runs.pixel_count().div_ceil(parts).max(1))
             .try_fold(
                 || (vec![0u64; nb], vec![0u32; nb]),
                 |(mut sum, mut cnt), i| -> Result<_> {
@@ -1014,7 +1018,7 @@ fn lazy_shader<'v>(
     let sampler = crate::sampler::Sampler::new(vol, runs.options.settings.step)?;
     let view = runs.camera.view(vol.extent())?;
     let lighting = runs.options.settings.shading.clone().unwrap_or_default();
-    let shader = crate::shading::Shader::new(&lighting, &view);
+    let shader = crate::shading::Shader::for_volume(&lighting, &view, vol);
     Ok((sampler, view, shader))
 }
 

@@ -227,7 +227,10 @@ pub(crate) fn sample_rows<R: Send>(
     settings.validate()?;
     let sampler = Sampler::new(vol, settings.step)?;
     let view = camera.view(vol.extent())?;
-    let shader = settings.shading.as_ref().map(|l| Shader::new(l, &view));
+    let shader = settings
+        .shading
+        .as_ref()
+        .map(|l| Shader::for_volume(l, &view, vol));
     let h = view.height as usize;
     let done = AtomicUsize::new(0);
     let sample_row = |y: u32| {

@@ -63,6 +63,8 @@ pub struct Shader {
     /// cheaper than `powf`, and within 2e-5 of it up to shininess 1000, far below the 8-bit
     /// resolution the factors are stored at.
     whole: Option<i32>,
+    /// Gradients no longer than this are taken for none (see [`Self::for_volume`]).
+    flat: f32,
 }
 
 impl Shader {
@@ -81,7 +83,24 @@ impl Shader {
             shininess: lighting.shininess,
             whole: (lighting.shininess.fract() == 0.0 && lighting.shininess <= 1000.0)
                 .then_some(lighting.shininess as i32),
+            flat: 1e-6,
         }
+    }
+
+    /// A shader for samples of `vol`. Trilinear interpolation of equal values is exact only
+    /// to a few units in the last place of those values, so in a region of constant value the
+    /// central differences are rounding noise (about 1e-5 on 8-bit data), whose directions
+    /// are random. Gradients below 1e-5 of the data's largest magnitude are taken for none:
+    /// far below any difference the data can hold (one unit of 8-bit data over two steps is
+    /// 0.5, against 0.00255).
+    pub fn for_volume(lighting: &Lighting, view: &View, vol: &crate::Volume) -> Self {
+        let (lo, hi) = vol.value_range();
+        let big = lo.abs().max(hi.abs()) as f32;
+        let mut s = Self::new(lighting, view);
+        if big.is_finite() {
+            s.flat = s.flat.max(big * 1e-5);
+        }
+        s
     }
 
     /// Diffuse and specular factors in 0..1 for a density gradient. Surfaces are lit two-sided
@@ -92,7 +111,7 @@ impl Shader {
         let len = gradient.length();
         // Negated so that a NaN gradient is unlit too.
         #[allow(clippy::neg_cmp_op_on_partial_ord)]
-        if !(len > 1e-6) {
+        if !(len > self.flat) {
             return (1.0, 0.0);
         }
         let mut n = -gradient / len;

@@ -54,9 +54,10 @@ fn name<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<String, D
 fn units<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Units, D::Error> {
     use serde::Deserialize;
     match serde_json::Value::deserialize(d)? {
-        serde_json::Value::String(s) if s == "data" => Ok(Units::Data),
-        serde_json::Value::String(s) if s == "hu" => Ok(Units::Hu),
-        serde_json::Value::String(s) if s == "relative" => Ok(Units::Relative),
+        // "HU" is how the unit is written everywhere else.
+        serde_json::Value::String(s) if s.eq_ignore_ascii_case("data") => Ok(Units::Data),
+        serde_json::Value::String(s) if s.eq_ignore_ascii_case("hu") => Ok(Units::Hu),
+        serde_json::Value::String(s) if s.eq_ignore_ascii_case("relative") => Ok(Units::Relative),
         other => Err(serde::de::Error::custom(format!(
             "units are \"data\", \"hu\" or \"relative\", not {other}"
         ))),
@@ -306,7 +307,114 @@ pub const PRESETS: &[&str] = &[
     "mr-default",
     "neghip",
     "bonsai",
+    "shepp-logan",
 ];
+
+/// The preset a mistyped name was likely meant for: the same but for case and `_` or ` `
+/// for `-`, or within two edits of it.
+fn nearest_preset(name: &str) -> Option<&'static str> {
+    let norm = name.to_ascii_lowercase().replace(['_', ' '], "-");
+    let edits = |a: &str, b: &str| {
+        let b: Vec<char> = b.chars().collect();
+        let mut row: Vec<usize> = (0..=b.len()).collect();
+        for (i, ca) in a.chars().enumerate() {
+            let mut prev = row[0];
+            row[0] = i + 1;
+            for j in 0..b.len() {
+                let cur = row[j + 1];
+                row[j + 1] = (prev + usize::from(ca != b[j]))
+                    .min(row[j] + 1)
+                    .min(cur + 1);
+                prev = cur;
+            }
+        }
+        row[b.len()]
+    };
+    if norm.len() > 40 {
+        return None;
+    }
+    PRESETS
+        .iter()
+        .map(|p| (edits(&norm, p), *p))
+        .filter(|&(d, _)| d <= 2)
+        .min()
+        .map(|(_, p)| p)
+}
+
+/// The TF a volume starts with when none is given, in `runcast render` and `runcast view`
+/// alike: the preset made for it where its source is named after one (neghip, bonsai, the
+/// Shepp-Logan phantom), skin and bone on a CT, the MR preset on an MR (marked so by its
+/// file, or named T1, T2, FLAIR, PD or MR(I)), and otherwise a grey ramp over the values
+/// above the background (see [`background_ramp`]).
+pub fn default_for(vol: &Volume, source: &str) -> TransferFunction {
+    let file = std::path::Path::new(source)
+        .file_name()
+        .map_or(String::new(), |s| s.to_string_lossy().to_ascii_lowercase());
+    let words: Vec<&str> = file
+        .split(|c: char| !c.is_ascii_alphanumeric())
+        .filter(|w| !w.is_empty())
+        .collect();
+    let mr_named = words.iter().any(|w| {
+        matches!(
+            *w,
+            "t1" | "t1w" | "t2" | "t2w" | "flair" | "pd" | "pdw" | "mr" | "mri"
+        )
+    });
+    let name = if let Some(p) = ["neghip", "bonsai", "shepp-logan"]
+        .into_iter()
+        .find(|p| file.contains(p))
+    {
+        p
+    } else if vol.looks_like_ct() {
+        "ct-skin-bone"
+    } else if vol.is_mr() || mr_named {
+        "mr-default"
+    } else {
+        return background_ramp(vol).unwrap_or_else(|| preset("grey").expect("a preset"));
+    };
+    preset(name).expect("a preset")
+}
+
+/// A grey ramp from just above the volume's background to its brightest thousandth: where
+/// the most common values are the lowest tenth or so (air around a scan), the ramp starts
+/// where their counts fall below a fiftieth of the peak's, so the background's noise does not
+/// fog the image as a ramp over the whole range does. None where the data has no such
+/// background.
+pub fn background_ramp(vol: &Volume) -> Option<TransferFunction> {
+    let h = vol.histogram(256);
+    let c = &h.counts;
+    let n = c.len();
+    let total: u64 = c.iter().sum();
+    let (peak, &top) = c
+        .iter()
+        .enumerate()
+        .max_by_key(|&(i, &k)| (k, std::cmp::Reverse(i)))?;
+    if n < 8 || total == 0 || peak > n / 4 {
+        return None;
+    }
+    let lo = (peak + 1..n).find(|&i| c[i] < top / 50)?;
+    let mut above = 0;
+    let hi = (0..n)
+        .rev()
+        .find(|&i| {
+            above += c[i];
+            above > total / 1000
+        })
+        .unwrap_or(n - 1)
+        .max(lo + 2);
+    if hi >= n {
+        return None;
+    }
+    let x = |b: usize| h.data_min + b as f64 * (h.data_max - h.data_min) / n as f64;
+    let (a, b) = (x(lo), x(hi + 1));
+    Some(TransferFunction {
+        name: "grey-ramp".into(),
+        units: Units::Data,
+        opacity: vec![[a, 0.0], [b, 0.6]],
+        color: vec![[a, 0.2, 0.2, 0.2], [b, 1.0, 1.0, 1.0]],
+        shading: None,
+    })
+}
 
 /// A built-in transfer function by name.
 pub fn preset(name: &str) -> Result<TransferFunction> {
@@ -440,6 +548,35 @@ pub fn preset(name: &str) -> Result<TransferFunction> {
             ],
             None,
         ),
+        // For `phantom:shepp-logan`: the brain faint blue with its ventricles dark, the
+        // small ellipsoids (0.3) orange, the skull (1.0) a thin shell. The skull's inner edge
+        // ramps through the orange values too, so it shows a thin orange rim.
+        "shepp-logan" => tf(
+            Units::Data,
+            &[
+                [0.0, 0.0],
+                [20.0, 0.0],
+                [51.0, 0.004],
+                [60.0, 0.004],
+                [68.0, 0.0],
+                [72.0, 0.0],
+                [76.0, 0.4],
+                [80.0, 0.4],
+                [86.0, 0.0],
+                [200.0, 0.0],
+                [255.0, 0.03],
+            ],
+            &[
+                [0.0, 0.15, 0.25, 0.5],
+                [51.0, 0.4, 0.55, 0.85],
+                [64.0, 0.55, 0.65, 0.9],
+                [76.0, 1.0, 0.55, 0.15],
+                [86.0, 1.0, 0.8, 0.4],
+                [200.0, 0.9, 0.9, 0.85],
+                [255.0, 1.0, 1.0, 1.0],
+            ],
+            None,
+        ),
         other => {
             return Err(Error::TransferFunction(format!(
                 "unknown preset '{other}' (presets: {})",
@@ -449,15 +586,24 @@ pub fn preset(name: &str) -> Result<TransferFunction> {
     })
 }
 
-/// A preset name or a path to a JSON file.
+/// A preset name, a path to a JSON file, or the JSON itself (text starting with `{`).
 pub fn load(name_or_path: &str) -> Result<TransferFunction> {
     if PRESETS.contains(&name_or_path) {
         return preset(name_or_path);
     }
+    if name_or_path.trim_start().starts_with('{') {
+        return TransferFunction::from_json(name_or_path).map_err(|e| match e {
+            Error::TransferFunction(m) => Error::TransferFunction(format!("the TF given: {m}")),
+            e => Error::TransferFunction(format!("the TF given: {e}")),
+        });
+    }
     let path = std::path::Path::new(name_or_path);
     std::fs::metadata(path).map_err(|e| {
+        let near = nearest_preset(name_or_path)
+            .map(|p| format!(" (did you mean the preset {p}?)"))
+            .unwrap_or_default();
         Error::TransferFunction(format!(
-            "'{name_or_path}' is neither a preset ({}) nor a readable file: {e}",
+            "'{name_or_path}' is neither a preset ({}) nor a readable file: {e}{near}",
             PRESETS.join(", ")
         ))
     })?;
@@ -472,6 +618,62 @@ pub fn load(name_or_path: &str) -> Result<TransferFunction> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_volume_starts_with_the_preset_that_suits_it() {
+        let u8s = |n| Volume::new([2, 1, 1], [1.0; 3], crate::volume::Scalars::U8(n)).unwrap();
+        let ct = Volume::new(
+            [2, 1, 1],
+            [1.0; 3],
+            crate::volume::Scalars::U16(vec![0, 3000]),
+        )
+        .unwrap();
+        let name = |v: &Volume, f: &str| default_for(v, f).name;
+        assert_eq!(
+            name(&u8s(vec![0, 9]), "data/neghip_64x64x64_uint8.raw"),
+            "neghip"
+        );
+        assert_eq!(name(&u8s(vec![0, 9]), "Bonsai.nrrd"), "bonsai");
+        assert_eq!(name(&u8s(vec![0, 9]), "phantom:shepp-logan"), "shepp-logan");
+        assert_eq!(
+            name(&u8s(vec![0, 9]), "data/colin27_t1.nii.gz"),
+            "mr-default"
+        );
+        // Two values are no background to ramp over: the plain grey ramp.
+        assert_eq!(name(&u8s(vec![0, 9]), "scan.raw"), "grey");
+        assert_eq!(name(&ct, "cthead.nhdr"), "ct-skin-bone");
+        let mr = u8s(vec![0, 9]).with_metadata("modality", "MR");
+        assert_eq!(name(&mr, "series"), "mr-default");
+        // Wide unsigned values make a CT, unless the file says MR.
+        let mr = ct.clone().with_metadata("modality", "MET_MOD_MR");
+        assert_eq!(name(&mr, "t1.mha"), "mr-default");
+        assert!(!mr.looks_like_ct());
+        // Real-world values (NIfTI) with no air far below zero: not a CT, and no offset.
+        let mut nifti = ct.clone();
+        nifti.real_world = true;
+        assert!(!nifti.looks_like_ct());
+        assert_eq!(nifti.hu_offset(), 0.0);
+        let mut hu = Volume::new(
+            [2, 1, 1],
+            [1.0; 3],
+            crate::volume::Scalars::I16(vec![-1000, 2000]),
+        )
+        .unwrap();
+        hu.real_world = true;
+        assert!(hu.looks_like_ct());
+        // Most voxels dark, some bright: the ramp starts above the background.
+        let mut v = vec![3u8; 900];
+        v.extend((0..100).map(|i| 100 + i as u8));
+        let scan = Volume::new([1000, 1, 1], [1.0; 3], crate::volume::Scalars::U8(v)).unwrap();
+        let tf = default_for(&scan, "scan.raw");
+        assert_eq!(tf.name, "grey-ramp");
+        assert!(
+            tf.opacity[0][0] > 3.0 && tf.opacity[0][0] <= 100.0,
+            "{:?}",
+            tf.opacity
+        );
+        assert!(tf.opacity[1][0] > 190.0, "{:?}", tf.opacity);
+    }
 
     fn ctx(min: i32, max: i32, ratio: f32) -> LutContext {
         LutContext {
@@ -506,6 +708,21 @@ mod tests {
     }
 
     #[test]
+    fn tfs_load_from_json_text_and_mistyped_presets_are_named() {
+        let tf = load(r#" {"opacity": [[0, 0], [1, 1]], "units": "relative"}"#).unwrap();
+        assert_eq!(tf.units, Units::Relative);
+        let e = load(r#"{"opacity": 3}"#).unwrap_err().to_string();
+        assert!(e.contains("the TF given"), "{e}");
+        for typo in ["ct_bone", "CT-Bone", "ct-bnoe", "bonzai"] {
+            let e = load(typo).unwrap_err().to_string();
+            assert!(e.contains("did you mean the preset"), "{typo}: {e}");
+        }
+        assert_eq!(nearest_preset("ct_skin_bone"), Some("ct-skin-bone"));
+        let e = load("no-such-tf-file.json").unwrap_err().to_string();
+        assert!(!e.contains("did you mean"), "{e}");
+    }
+
+    #[test]
     fn json_and_presets() {
         for p in PRESETS {
             let tf = preset(p).unwrap();
@@ -531,7 +748,10 @@ mod tests {
                 TransferFunction::from_json(&format!(r#"{{"units": "{u}", "opacity": [[0, 1]]}}"#));
             assert_eq!(t.unwrap().units, want);
         }
-        for bad in ["5", "null", "\"HU\"", "[]"] {
+        // Units read in any case, as HU is written.
+        let t = TransferFunction::from_json(r#"{"units": "HU", "opacity": [[0, 1]]}"#);
+        assert_eq!(t.unwrap().units, Units::Hu);
+        for bad in ["5", "null", "\"hounsfield\"", "[]"] {
             let e =
                 TransferFunction::from_json(&format!(r#"{{"units": {bad}, "opacity": [[0, 1]]}}"#))
                     .unwrap_err()

@@ -296,7 +296,7 @@ impl Volume {
                 scalars.len()
             )));
         }
-        check_spacing(spacing)?;
+        check_spacing(dims, spacing)?;
         let range = value_range(&scalars)?;
         let domain = match scalars {
             Scalars::F32(_) => {
@@ -364,7 +364,7 @@ impl Volume {
     /// The same volume with another voxel spacing (no copy of the data); what the reader
     /// found stays.
     pub fn with_spacing(mut self, spacing: [f32; 3]) -> Result<Self> {
-        check_spacing(spacing)?;
+        check_spacing(self.dims, spacing)?;
         self.spacing = spacing;
         // Block ranges are in voxels and do not depend on the spacing.
         Ok(self)
@@ -384,6 +384,17 @@ impl Volume {
     pub fn with_metadata(mut self, key: &str, value: impl Into<String>) -> Self {
         self.metadata.push((key.to_string(), value.into()));
         self
+    }
+
+    /// In HU, or values spanning more than 8 bits and not marked as MR: unsigned CT numbers,
+    /// or HU with air in them where the format stores real-world values (an MRI in NIfTI has
+    /// no modality to tell it apart, and no values far below zero).
+    pub fn looks_like_ct(&self) -> bool {
+        self.hounsfield
+            || (!self.is_mr()
+                && self.scalar_type() != ScalarType::U8
+                && self.range.1 > 1500.0
+                && (!self.real_world || self.range.0 < -500.0))
     }
 
     /// Whether the reader found the volume marked as MR (DICOM's or MetaImage's modality).
@@ -454,10 +465,26 @@ pub struct Histogram {
     pub counts: Vec<u64>,
 }
 
-fn check_spacing(spacing: [f32; 3]) -> Result<()> {
-    if spacing.iter().any(|s| !s.is_finite() || *s <= 0.0) {
+fn check_spacing(dims: [usize; 3], spacing: [f32; 3]) -> Result<()> {
+    // Subnormal spacings have no finite inverse, and the camera's distances (a few times the
+    // box's diagonal) must stay finite in f32.
+    if spacing
+        .iter()
+        .any(|s| !s.is_finite() || *s < f32::MIN_POSITIVE)
+    {
         return Err(Error::format(format!(
-            "spacing {spacing:?} must be positive and finite"
+            "spacing {spacing:?} must be positive and finite (at least {:e})",
+            f32::MIN_POSITIVE
+        )));
+    }
+    let diagonal = (0..3)
+        .map(|i| ((dims[i].max(2) - 1) as f64 * spacing[i] as f64).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    if diagonal * 16.0 > f32::MAX as f64 {
+        return Err(Error::format(format!(
+            "spacing {spacing:?} makes the volume {diagonal:e} across, too large to place a \
+             camera around in single precision"
         )));
     }
     Ok(())
@@ -573,6 +600,15 @@ mod tests {
         assert!(Volume::new([1, 1, 1], [0.0, 1.0, 1.0], Scalars::U8(vec![0])).is_err());
         assert!(Volume::new([1, 1, 1], [1.0; 3], Scalars::F32(vec![f32::NAN])).is_err());
         assert!(check_voxels([1 << 20, 1 << 20, 1 << 20], DEFAULT_MAX_VOXELS).is_err());
+        // Spacings whose inverse or whose camera distances are not finite in f32 (they drew
+        // empty images).
+        let v = |s: f32| Volume::new([16, 16, 16], [s; 3], Scalars::U8(vec![0; 4096]));
+        let e = v(1e-44).unwrap_err().to_string();
+        assert!(e.contains("at least"), "{e}");
+        let e = v(2e37).unwrap_err().to_string();
+        assert!(e.contains("too large"), "{e}");
+        assert!(v(1e-30).is_ok() && v(1e30).is_ok());
+        assert!(v(1.0).unwrap().with_spacing([3e37; 3]).is_err());
     }
 
     #[test]

@@ -822,14 +822,72 @@ function showPoint() {
   $('pta').value = p ? +p[1].toPrecision(4) : '';
   const which = ed === editor2 ? 'B ' : '';
   $('ptn').textContent = p ? `${which}${i + 1} of ${ed.tf.opacity.length}` : 'click a point';
-  // On a CT stored as unsigned CT numbers the field's values are not HU: the HU beside it.
+  $('ptunit').textContent = unitText(p);
+}
+// On a CT stored as unsigned CT numbers the fields' values are not HU: the HU beside them.
+function unitText(p) {
   const v = state.hello && state.hello.volume;
-  $('ptunit').textContent = !v || !v.ct ? '' : v.hu_offset && !v.hounsfield
+  return !v || !v.ct ? '' : v.hu_offset && !v.hounsfield
     ? (p ? `= ${+(p[0] - v.hu_offset).toPrecision(6)} HU` : 'CT numbers') : 'HU';
 }
 editor.onDraw = () => { if (pointEditor === editor) showPoint(); };
 editor.onRefused = editor2.onRefused = (m) => log(m, true);
 editor2.onDraw = () => { if (pointEditor === editor2) showPoint(); };
+
+// Typed values for the colour stop in hand (the one last clicked, added or picked with [ and
+// ]), of the TF whose bar was last pressed; held by reference, as the point is.
+let stopEditor = editor, typedStop = null;
+for (const [ed, id] of [[editor, 'colors'], [editor2, 'colors2']]) {
+  for (const ev of ['pointerdown', 'focus']) {
+    $(id).addEventListener(ev, () => { stopEditor = ed; }, { capture: true });
+  }
+}
+function showStop() {
+  if (document.activeElement === $('csx') || document.activeElement === $('csh')) return;
+  const ed = stopEditor, c = ed.tf ? ed.tf.color : [];
+  const i = ed.stop >= 0 && ed.stop < c.length ? ed.stop : -1;
+  const p = i >= 0 ? c[i] : null;
+  typedStop = p ? { ed, p } : null;
+  for (const id of ['csx', 'csh']) $(id).disabled = !p;
+  $('csx').value = p ? +p[0].toPrecision(6) : '';
+  $('csh').value = p ? rgbToHex(p.slice(1)) : '';
+  $('csw').style.background = p ? rgbToHex(p.slice(1)) : 'transparent';
+  $('csn').textContent = p ? `${ed === editor2 ? 'B ' : ''}${i + 1} of ${c.length}` : 'click a stop';
+  $('csunit').textContent = unitText(p);
+}
+editor.onColorDraw = () => { if (stopEditor === editor) showStop(); };
+editor2.onColorDraw = () => { if (stopEditor === editor2) showStop(); };
+for (const id of ['csx', 'csh']) {
+  $(id).addEventListener('change', (e) => {
+    const t = typedStop, i = t ? t.ed.tf.color.indexOf(t.p) : -1;
+    if (!t) return;
+    const text = $(id).value.trim();
+    const v = parseFloat(text);
+    const hex = /^#?[0-9a-fA-F]{6}$/.test(text) ? (text[0] === '#' ? text : `#${text}`) : null;
+    if (i < 0) {
+      log('the colour stop this value was typed for has moved or gone; type it again', true);
+    } else if (id === 'csx' && !Number.isFinite(v)) {
+      log('the colour stop\'s value needs a number; it stays as it was', true);
+    } else if (id === 'csh' && !hex) {
+      log(`colour "${text}" is not of the form #rrggbb (six hexadecimal digits); it stays as it was`, true);
+    } else {
+      const h = t.ed === editor2 ? histB : histA;
+      settleHistory(h);
+      const got = t.ed.setStop(i, id === 'csx' ? v : null, id === 'csh' ? hexToRgb(hex) : null, e);
+      settleHistory(h);
+      showHistory();
+      if (got && id === 'csx' && got[0] !== v) {
+        const c = t.ed.tf.color, last = c.length - 1;
+        const past = (i === 0 && v < got[0]) || (i === last && v > got[0]);
+        log(past
+          ? `value ${v} is beyond what the plot takes (half the data's span past it): the stop went to ${+got[0].toPrecision(6)}`
+          : `value ${v} would pass a neighbouring colour stop: it stopped at ${+got[0].toPrecision(6)} (stops keep their order; move the neighbour first, or add a stop there)`, true);
+      }
+    }
+    if (document.activeElement === $(id)) t.ed.cc.focus();
+    showStop();
+  });
+}
 for (const id of ['ptx', 'pta']) {
   $(id).addEventListener('change', (e) => {
     const v = parseFloat($(id).value);

@@ -404,11 +404,13 @@ export class TFEditor {
       ctx.moveTo(X, barH - 5); ctx.lineTo(X - 6, h - 1); ctx.lineTo(X + 6, h - 1); ctx.closePath();
       ctx.fillStyle = rgbToHex(p.slice(1));
       ctx.fill();
+      // The stop in hand (the keys' and the typed fields'): orange while the bar has the keys.
       const keyed = i === this.stop && document.activeElement === this.cc;
-      ctx.lineWidth = keyed ? 2 : 1.2;
+      ctx.lineWidth = i === this.stop ? 2 : 1.2;
       ctx.strokeStyle = keyed || (this.drag && this.drag.kind === 'c' && this.drag.i === i) ? '#ffb347' : '#f4f6f9';
       ctx.stroke();
     });
+    if (this.onColorDraw) this.onColorDraw();
   }
 
   // Interaction ------------------------------------------------------------------------------
@@ -635,6 +637,24 @@ export class TFEditor {
     if (this.stop === i) this.stop = -1;
     else if (this.stop > i) this.stop -= 1;
     this.changed(e);
+  }
+
+  // Sets colour stop i to value x and colour rgb (0..1 each; either null: kept), between its
+  // neighbours and within the plot's reach, as a drag would. Returns the stop as it is now.
+  setStop(i, x, rgb, e) {
+    const c = this.tf.color, p = c[i];
+    if (!p) return null;
+    const span = this.range[1] - this.range[0];
+    const lo = i > 0 ? c[i - 1][0] : Math.min(this.bounds()[0], this.range[0] - 0.5 * span);
+    const hi = i < c.length - 1 ? c[i + 1][0] : Math.max(this.bounds()[1], this.range[1] + 0.5 * span);
+    const q = [x === null ? p[0] : Math.min(hi, Math.max(lo, x)), ...(rgb || p.slice(1))];
+    this.stop = i;
+    if (q.every((v, k) => v === p[k])) { this.drawColor(); return p; }
+    // The stop keeps its identity (the picker and the typed fields hold it by reference).
+    for (let k = 0; k < 4; k++) p[k] = q[k];
+    this.say(this.stopText(i));
+    this.changed(e);
+    return p;
   }
 
   stopText(i) {

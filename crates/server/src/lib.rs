@@ -288,7 +288,7 @@ pub async fn start(mut config: ServerConfig) -> Result<Server> {
     let token = random_token()?;
     let initial_tf = match config.initial_tf.take() {
         Some(tf) => tf,
-        None => default_tf(&config.volume, &config.volume_name),
+        None => runcast::transfer::default_for(&config.volume, &config.volume_name),
     };
     config
         .settings
@@ -473,46 +473,9 @@ fn random_token() -> Result<String> {
     Ok(b.iter().map(|x| format!("{x:02x}")).collect())
 }
 
-/// In HU, or values spanning more than 8 bits and not marked as MR: unsigned CT numbers, or
-/// HU with air in them where the format stores real-world values (an MRI in NIfTI has no
-/// modality to tell it apart, and no values far below zero).
-fn looks_like_ct(vol: &Volume) -> bool {
-    vol.hounsfield
-        || (!vol.is_mr()
-            && vol.scalar_type() != runcast::ScalarType::U8
-            && vol.value_range().1 > 1500.0
-            && (!vol.real_world || vol.value_range().0 < -500.0))
-}
-
-/// A volume whose file is named after a preset made for it (neghip, bonsai) starts with that
-/// preset, CT-like volumes with skin and bone, MR (by its modality) with the MR preset;
-/// everything else with a grey ramp.
-fn default_tf(vol: &Volume, file: &str) -> TransferFunction {
-    let stem = std::path::Path::new(file)
-        .file_name()
-        .map_or(String::new(), |s| s.to_string_lossy().to_ascii_lowercase());
-    let mr = vol.is_mr();
-    let name = if let Some(p) = ["neghip", "bonsai"].into_iter().find(|p| stem.contains(p)) {
-        p
-    } else if looks_like_ct(vol) {
-        "ct-skin-bone"
-    } else if mr {
-        "mr-default"
-    } else {
-        "grey"
-    };
-    runcast::transfer::preset(name).unwrap_or_else(|_| TransferFunction {
-        name: "ramp".into(),
-        units: runcast::transfer::Units::Relative,
-        opacity: vec![[0.0, 0.0], [1.0, 0.5]],
-        color: vec![],
-        shading: None,
-    })
-}
-
 /// TF B of the two-TF modes: bone for CT-like volumes, else a warm ramp over the upper half.
 fn default_tf2(vol: &Volume) -> TransferFunction {
-    if looks_like_ct(vol)
+    if vol.looks_like_ct()
         && let Ok(tf) = runcast::transfer::preset("ct-bone")
     {
         return tf;
@@ -561,7 +524,7 @@ fn hello(
             "hu_offset": vol.hu_offset(),
             "hounsfield": vol.hounsfield,
             // Whether values mean anything in HU: the page shows HU only then.
-            "ct": looks_like_ct(vol),
+            "ct": vol.looks_like_ct(),
         },
         "histogram": hist,
         "presets": presets,
@@ -1022,43 +985,5 @@ mod tests {
         // Pages that joined earlier hold 3.5 GiB: half a GiB is left, whatever the share.
         assert_eq!(page_cache_limit(&limits, 2, 3 * gib + gib / 2), gib / 2);
         assert_eq!(page_cache_limit(&limits, 3, 5 * gib), 0);
-    }
-
-    #[test]
-    fn a_page_starts_with_the_preset_that_suits_its_volume() {
-        let u8s = |n| Volume::new([2, 1, 1], [1.0; 3], runcast::volume::Scalars::U8(n)).unwrap();
-        let ct = Volume::new(
-            [2, 1, 1],
-            [1.0; 3],
-            runcast::volume::Scalars::U16(vec![0, 3000]),
-        )
-        .unwrap();
-        let name = |v: &Volume, f: &str| default_tf(v, f).name;
-        assert_eq!(
-            name(&u8s(vec![0, 9]), "data/neghip_64x64x64_uint8.raw"),
-            "neghip"
-        );
-        assert_eq!(name(&u8s(vec![0, 9]), "Bonsai.nrrd"), "bonsai");
-        assert_eq!(name(&u8s(vec![0, 9]), "phantom:shepp-logan"), "grey");
-        assert_eq!(name(&ct, "cthead.nhdr"), "ct-skin-bone");
-        let mr = u8s(vec![0, 9]).with_metadata("modality", "MR");
-        assert_eq!(name(&mr, "series"), "mr-default");
-        // Wide unsigned values make a CT, unless the file says MR.
-        let mr = ct.clone().with_metadata("modality", "MET_MOD_MR");
-        assert_eq!(name(&mr, "t1.mha"), "mr-default");
-        assert!(!looks_like_ct(&mr));
-        // Real-world values (NIfTI) with no air far below zero: not a CT, and no offset.
-        let mut nifti = ct.clone();
-        nifti.real_world = true;
-        assert!(!looks_like_ct(&nifti));
-        assert_eq!(nifti.hu_offset(), 0.0);
-        let mut hu = Volume::new(
-            [2, 1, 1],
-            [1.0; 3],
-            runcast::volume::Scalars::I16(vec![-1000, 2000]),
-        )
-        .unwrap();
-        hu.real_world = true;
-        assert!(looks_like_ct(&hu));
     }
 }

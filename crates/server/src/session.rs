@@ -593,8 +593,8 @@ impl Worker {
         cam.width = self.settings.width;
         cam.height = self.settings.height;
         let t = Instant::now();
-        let shading = self.settings.frame(None).shading;
-        match preview(&self.vol, &cam, &self.tf, shading.as_ref(), PREVIEW_SIDE) {
+        let fs = self.settings.frame(Some(&self.tf2));
+        match preview(&self.vol, &cam, &self.tf, &fs, PREVIEW_SIDE) {
             Ok(img) => {
                 let ms = t.elapsed().as_secs_f64() * 1e3;
                 self.send_frame(&img, true, json!({"render_ms": ms, "strategy": "preview"}))

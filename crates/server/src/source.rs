@@ -524,13 +524,14 @@ fn direct(
     Ok(r.render(&lut))
 }
 
-/// A direct ray cast at reduced resolution (longest side at most `max_side`, never above the
-/// camera's own), for camera drags and for TF edits while a rebuild runs.
+/// A frame sampled from the volume at reduced resolution (longest side at most `max_side`,
+/// never above the camera's own), in the frame's mode, for camera drags and for TF edits
+/// while a rebuild runs.
 pub fn preview(
     vol: &Volume,
     cam: &Camera,
     tf: &TransferFunction,
-    shading: Option<&Lighting>,
+    settings: &FrameSettings,
     max_side: u32,
 ) -> Result<Image> {
     let side = cam.width.max(cam.height);
@@ -538,7 +539,17 @@ pub fn preview(
     let mut c = cam.clone();
     c.width = ((cam.width as f32 * scale).round() as u32).max(1);
     c.height = ((cam.height as f32 * scale).round() as u32).max(1);
-    direct(vol, &c, tf, shading)
+    if settings.mode == Mode::Dvr {
+        return direct(vol, &c, tf, settings.shading.as_ref());
+    }
+    let rs = RenderSettings {
+        shading: settings.shading.clone(),
+        ..Default::default()
+    };
+    let r = DirectRenderer::new(vol, &c, &rs)?;
+    let ctx = LutContext::new(vol, r.sampler().step_ratio());
+    let lut2 = settings.tf2.as_ref().map(|b| Lut::new(b, &ctx));
+    Ok(DirectModes::new(0).render(&r, &settings.mode, &Lut::new(tf, &ctx), lut2.as_ref())?)
 }
 
 #[cfg(test)]
@@ -639,6 +650,37 @@ mod tests {
                 .is_some_and(|n| n.contains("sampling the volume"))
         );
         assert!(got.psnr(&want) > 35.0, "{} dB", got.psnr(&want));
+    }
+
+    /// A preview is drawn in the frame's mode (it was always DVR), at its reduced size.
+    #[test]
+    fn previews_follow_the_mode() {
+        let vol = runcast::io::open("phantom:shepp-logan:32", &Default::default()).unwrap();
+        let cam = Camera {
+            width: 96,
+            height: 80,
+            ..Default::default()
+        };
+        let tf = runcast::transfer::preset("grey").unwrap();
+        let mip = Mode::parse("mip").unwrap();
+        let dvr = preview(&vol, &cam, &tf, &settings(Mode::Dvr), 48).unwrap();
+        let got = preview(&vol, &cam, &tf, &settings(mip.clone()), 48).unwrap();
+        assert_eq!((got.width, got.height), (48, 40));
+        let small = Camera {
+            width: 48,
+            height: 40,
+            ..cam
+        };
+        let r = DirectRenderer::new(&vol, &small, &RenderSettings::default()).unwrap();
+        let ctx = LutContext::new(&vol, r.sampler().step_ratio());
+        let want = DirectModes::new(0)
+            .render(&r, &mip, &Lut::new(&tf, &ctx), None)
+            .unwrap();
+        assert!(
+            got.pixels == want.pixels,
+            "the preview is not the mode's image"
+        );
+        assert!(got.pixels != dvr.pixels, "MIP and DVR previews alike");
     }
 
     fn settings(mode: Mode) -> FrameSettings {

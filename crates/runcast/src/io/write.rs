@@ -33,11 +33,6 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let name = path
         .file_name()
         .ok_or_else(|| Error::Invalid(format!("{} is not a file name", path.display())))?;
-    let tmp = dir.join(format!(
-        ".{}.{}.tmp",
-        name.to_string_lossy(),
-        std::process::id()
-    ));
     // A file written over keeps its permissions (a private image stays private), and a
     // read-only one is not replaced.
     let existing = std::fs::metadata(path).ok().map(|m| m.permissions());
@@ -47,8 +42,9 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
             path.display()
         )));
     }
+    let mut tmp = std::path::PathBuf::new();
     let res = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
+        let mut f = create_temp(dir, &name.to_string_lossy(), &mut tmp)?;
         if let Some(p) = existing {
             f.set_permissions(p)?;
         }
@@ -57,10 +53,46 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         std::fs::rename(&tmp, path)
     })();
     if let Err(e) = res {
-        let _ = std::fs::remove_file(&tmp);
+        if !tmp.as_os_str().is_empty() {
+            let _ = std::fs::remove_file(&tmp);
+        }
         return Err(Error::io(path, e));
     }
     Ok(())
+}
+
+/// A new file beside the output, under a name no one can have planted a link at: it is
+/// created only if nothing is there (O_EXCL, which does not follow a link), under a name
+/// that changes on every try.
+fn create_temp(
+    dir: &Path,
+    name: &str,
+    tmp: &mut std::path::PathBuf,
+) -> std::io::Result<std::fs::File> {
+    use std::hash::{BuildHasher, Hasher};
+    for _ in 0..100 {
+        // The standard library's hasher keys are random per process and per hasher.
+        let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+        h.write_u32(std::process::id());
+        *tmp = dir.join(format!(".{name}.{:016x}.tmp", h.finish()));
+        match std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&*tmp)
+        {
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+            Err(e) => {
+                tmp.clear();
+                return Err(e);
+            }
+            Ok(f) => return Ok(f),
+        }
+    }
+    tmp.clear();
+    Err(std::io::Error::new(
+        std::io::ErrorKind::AlreadyExists,
+        "no free name for a temporary file beside it",
+    ))
 }
 
 /// The path a chain of symbolic links at `path` ends at (`path` itself if it is no link; the
@@ -110,6 +142,40 @@ mod tests {
         let e = write_atomic(&file, b"newer").unwrap_err();
         assert!(e.to_string().contains("read-only"), "{e}");
         assert_eq!(std::fs::read(&file).unwrap(), b"new");
+    }
+
+    /// A link planted where the temporary file would go is neither written through nor left
+    /// in the output's place.
+    #[cfg(unix)]
+    #[test]
+    fn a_planted_link_is_not_followed() {
+        let d = tempfile::tempdir().unwrap();
+        let victim = d.path().join("victim.txt");
+        std::fs::write(&victim, b"precious").unwrap();
+        let out = d.path().join("out.png");
+        std::os::unix::fs::symlink(
+            &victim,
+            d.path()
+                .join(format!(".out.png.{}.tmp", std::process::id())),
+        )
+        .unwrap();
+        write_atomic(&out, b"image").unwrap();
+        assert_eq!(std::fs::read(&victim).unwrap(), b"precious");
+        assert!(
+            !std::fs::symlink_metadata(&out)
+                .unwrap()
+                .file_type()
+                .is_symlink()
+        );
+        assert_eq!(std::fs::read(&out).unwrap(), b"image");
+        // No temporary file is left behind.
+        let left: Vec<_> = std::fs::read_dir(d.path())
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| n.ends_with(".tmp") && !n.contains(&std::process::id().to_string()))
+            .collect();
+        assert!(left.is_empty(), "{left:?}");
     }
 
     #[cfg(unix)]
