@@ -973,7 +973,8 @@ test('the stop in hand takes a typed value and colour, within its neighbours, an
   const c0 = JSON.parse(start);
   assert.ok(c0.length >= 3, `the TF has ${c0.length} colour stops`);
   await page.focus('#colors');
-  await page.keyboard.press(']');
+  // The second stop, from wherever the keys' stop was.
+  for (let k = 0; k < c0.length; k++) await page.keyboard.press('[');
   await page.keyboard.press(']');
   assert.equal(await page.textContent('#csn'), `2 of ${c0.length}`);
   assert.equal(await page.inputValue('#csx'), String(+c0[1][0].toPrecision(6)));

@@ -293,6 +293,11 @@ pub fn run(a: BenchArgs) -> Result<()> {
     if let Some(s) = &a.size {
         parse_size(s)?;
     }
+    // A wrong path among several is found before the first volume's minutes of work, which
+    // an error at the second would throw away.
+    for name in a.volumes.iter().filter(|n| !n.starts_with("phantom:")) {
+        std::fs::metadata(name).map_err(|e| crate::cli::doing("opening", name, e))?;
+    }
     if let Some(t) = &a.thresholds
         && let Some(d) = t
             .iter()

@@ -1047,6 +1047,21 @@ pub fn render(mut a: RenderArgs) -> Result<()> {
             engine.attach_volume(std::sync::Arc::new(vol.clone()));
         }
         if strategy == Strategy::Samples {
+            // Within the memory limit the run image was built under, with the run image.
+            let limit = runcast::runimage::BuildOptions::default().max_bytes;
+            let need = engine.samples_bytes_needed() as u64;
+            let have = engine.runs().stats.total_bytes();
+            if need.saturating_add(have) > limit {
+                bail!(
+                    "the samples strategy would need {} MiB for this view's {} samples, besides \
+                     the run image's {} MiB: over a render's memory limit of {} MiB \
+                     (--strategy decode gives the same image from the runs)",
+                    need >> 20,
+                    engine.runs().stats.samples,
+                    have >> 20,
+                    limit >> 20
+                );
+            }
             engine.attach_samples(&vol)?;
         }
         // An exact cache past the memory limit: decoding every sample gives the same image

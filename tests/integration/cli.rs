@@ -516,6 +516,22 @@ fn values_out_of_range_are_clear_errors() {
         fails_cleanly(&a, needle);
     };
     r(&["--background", "nan,0,0"], "--background");
+    r(&["--tf", "ct_bone"], "did you mean the preset ct-bone");
+    r(&["--spacing", "1e-44,1,1"], "at least");
+    // A wrong second volume is found before the first one's work: no table is printed.
+    let bench = [
+        "bench",
+        "phantom:shepp-logan:8",
+        "/no/such/volume.nrrd",
+        "--size",
+        "8",
+    ];
+    fails_cleanly(&bench, "opening /no/such/volume.nrrd");
+    let (_, table, _) = runcast(&bench);
+    assert!(
+        table.is_empty(),
+        "the first volume was benched first: {table}"
+    );
     r(&["--zoom", "1e300"], "1e300 is not a finite number");
     r(&["--mode", "average", "--tf", "grey"], "leave out --tf");
     r(

@@ -337,6 +337,51 @@ mod tests {
         assert_eq!(a.alpha(), 1.0);
     }
 
+    /// Scaling the spacing uniformly moves nothing in the image, shaded too: gradients are
+    /// per world unit, and a fixed bound on their length flattened every surface of a volume
+    /// 1e6 apart (a review's find).
+    #[test]
+    fn shading_does_not_depend_on_the_units_of_the_spacing() {
+        let vol = crate::phantom::shepp_logan(32).unwrap();
+        let tf = crate::transfer::preset("shepp-logan").unwrap();
+        let cam = Camera {
+            width: 40,
+            height: 40,
+            azimuth: 30.0,
+            elevation: 20.0,
+            ..Default::default()
+        };
+        let settings = RenderSettings {
+            shading: Some(Default::default()),
+            ..Default::default()
+        };
+        let image = |s: f32| {
+            let v = vol.clone().with_spacing([s; 3]).unwrap();
+            let r = DirectRenderer::new(&v, &cam, &settings).unwrap();
+            let lut =
+                crate::transfer::Lut::new(&tf, &LutContext::new(&v, r.sampler().step_ratio()));
+            r.render(&lut)
+        };
+        let one = image(1.0);
+        for s in [1e-6, 1e3, 1e6, 1e9] {
+            let other = image(s);
+            let d: Vec<f32> = one
+                .pixels
+                .iter()
+                .zip(&other.pixels)
+                .flat_map(|(a, b)| (0..4).map(move |c| (a[c] - b[c]).abs()))
+                .collect();
+            // Rounding moves a sample across a one-voxel edge here and there: a few levels
+            // in an odd pixel, nothing on average.
+            let worst = d.iter().copied().fold(0.0f32, f32::max);
+            let mean = d.iter().sum::<f32>() / d.len() as f32;
+            assert!(
+                worst <= 8.0 / 255.0 && mean <= 0.1 / 255.0,
+                "spacing {s}: worst {worst}, mean {mean}"
+            );
+        }
+    }
+
     #[test]
     fn tiles_cover_odd_sizes() {
         let img = render_tiles(37, 19, |x, y| [x as f32, y as f32, 0.0, 1.0]);

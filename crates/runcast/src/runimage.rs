@@ -102,12 +102,22 @@ impl Streams {
     /// Empty streams for `n` pixels whose bytes are expected to take at most `room` bytes:
     /// that much is reserved where it can be, as capacity never written takes no memory, so
     /// that appending rows seldom moves what is already there.
-    fn with_room(n: usize, room: u64) -> Self {
+    /// The offsets are needed in full: where there is no memory for them, an error, not an
+    /// abort.
+    fn with_room(n: usize, room: u64) -> Result<Self> {
         let mut bytes = Vec::new();
         let _ = bytes.try_reserve_exact(usize::try_from(room).unwrap_or(usize::MAX));
-        let mut offsets = Vec::with_capacity(n + 1);
+        let mut offsets = Vec::new();
+        offsets
+            .try_reserve_exact(n.saturating_add(1))
+            .map_err(|_| {
+                Error::MemoryLimit(format!(
+                    "no memory for the stream offsets of {n} rays ({} MiB)",
+                    (n as u64 * 8) >> 20
+                ))
+            })?;
         offsets.push(0);
-        Streams { bytes, offsets }
+        Ok(Streams { bytes, offsets })
     }
 
     /// Appends a row's streams: their bytes, and each ray's length in them.
@@ -454,11 +464,14 @@ impl RunImage {
             est.saturating_mul(per_sample)
                 .min(opts.max_bytes.saturating_sub(fixed))
         };
-        let mut density = Streams::with_room(n, expected(w.bytes() as u64 + 1));
-        let mut shade = shaded.then(|| ShadeRuns {
-            diffuse: Streams::with_room(n, expected(2)),
-            specular: Streams::with_room(n, expected(2)),
-        });
+        let mut density = Streams::with_room(n, expected(w.bytes() as u64 + 1))?;
+        let mut shade = match shaded {
+            true => Some(ShadeRuns {
+                diffuse: Streams::with_room(n, expected(2))?,
+                specular: Streams::with_room(n, expected(2))?,
+            }),
+            false => None,
+        };
         let (segments, _view, step_ratio) = sample_rows(
             vol,
             camera,

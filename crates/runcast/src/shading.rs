@@ -83,22 +83,25 @@ impl Shader {
             shininess: lighting.shininess,
             whole: (lighting.shininess.fract() == 0.0 && lighting.shininess <= 1000.0)
                 .then_some(lighting.shininess as i32),
-            flat: 1e-6,
+            flat: 0.0,
         }
     }
 
     /// A shader for samples of `vol`. Trilinear interpolation of equal values is exact only
     /// to a few units in the last place of those values, so in a region of constant value the
     /// central differences are rounding noise (about 1e-5 on 8-bit data), whose directions
-    /// are random. Gradients below 1e-5 of the data's largest magnitude are taken for none:
-    /// far below any difference the data can hold (one unit of 8-bit data over two steps is
-    /// 0.5, against 0.00255).
+    /// are random. Differences below 1e-5 of the data's largest magnitude are taken for none:
+    /// far below any the data can hold (one unit of 8-bit data over two voxels is 0.5,
+    /// against 0.00255). Gradients are per world unit, so the bound is too: a fixed one
+    /// flattened every surface of a volume with a spacing of 1e6.
     pub fn for_volume(lighting: &Lighting, view: &View, vol: &crate::Volume) -> Self {
         let (lo, hi) = vol.value_range();
         let big = lo.abs().max(hi.abs()) as f32;
+        let finest = vol.spacing().into_iter().fold(f32::INFINITY, f32::min);
         let mut s = Self::new(lighting, view);
-        if big.is_finite() {
-            s.flat = s.flat.max(big * 1e-5);
+        let flat = big * 1e-5 / (2.0 * finest);
+        if flat.is_finite() {
+            s.flat = flat;
         }
         s
     }

@@ -359,17 +359,9 @@ impl FrameSource for EngineSource {
         let engine = mr.engine_for_dvr();
         let runs = engine.runs();
         if settings.strategy == Strategy::Samples && !engine.has_samples() {
-            // The uncompressed samples: a 32-bit value each (twice that while lossless runs
-            // are expanded, which only happens without the volume), two shade bytes each when
-            // shaded, and an offset per pixel. Checked against the cap before anything is
-            // allocated, lossless runs or not.
+            // Checked against the cap before anything is allocated, lossless runs or not.
             let lossy = runs.options.threshold != 0 || runs.shade.is_some();
-            let shaded = runs.shade.is_some() || runs.lazy.is_some();
-            let expanded = !lossy && !engine.has_volume();
-            let per_sample = if expanded { 8 } else { 4 } + if shaded { 2 } else { 0 };
-            let need = (runs.stats.samples as u128 * per_sample
-                + (runs.pixel_count() as u128 + 1) * 8)
-                .min(usize::MAX as u128) as usize;
+            let need = engine.samples_bytes_needed();
             let total = (runs.stats.total_bytes() as usize)
                 .saturating_add(engine.cache_bytes())
                 .saturating_add(need);

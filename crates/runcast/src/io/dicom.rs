@@ -291,6 +291,8 @@ fn read_header(p: &Path, max_voxels: u64) -> std::result::Result<Slice, String> 
 /// so a file of thousands of nested sequences could overflow the stack; real files nest a few
 /// levels.
 const MAX_DEPTH: usize = 64;
+/// The largest element before the pixel data (vendors' private blocks run to a few MiB).
+const MAX_ELEMENT_BYTES: u64 = 128 << 20;
 
 /// The largest single DICOM file read for a series within `max_voxels`: one slice of 8-byte
 /// samples plus generous room for headers, private tags and icons.
@@ -446,6 +448,15 @@ fn check_element_lengths<R: Read + std::io::Seek>(
                     push(&mut stack, Kind::Sequence, Some(s.pos + len))?;
                 } else if pixel_data && stack.is_empty() {
                     return Ok(());
+                } else if len > MAX_ELEMENT_BYTES {
+                    // dicom-rs keeps every value before the pixels in memory, twice over
+                    // while it reads: a private tag of gigabytes would cost twice that.
+                    return Err(format!(
+                        "{} has {len} bytes, more than the {} MiB of any element before the \
+                         pixel data that runcast reads",
+                        h.tag_str(),
+                        MAX_ELEMENT_BYTES >> 20
+                    ));
                 } else {
                     s.skip(len)?;
                 }
@@ -890,6 +901,24 @@ fn build(
         warnings.push("no PixelSpacing: 1 mm assumed".into());
         [1.0, 1.0]
     });
+    // Images of one series have one spacing; one that differs is drawn at the first's.
+    let odd = slices.iter().filter(|s| {
+        s.pixel_spacing.is_some_and(|[r, c]| {
+            (r - row_spacing).abs() > 1e-4 * row_spacing
+                || (c - col_spacing).abs() > 1e-4 * col_spacing
+        })
+    });
+    if let Some(s) = odd.clone().next() {
+        let [r, c] = s.pixel_spacing.unwrap_or_default();
+        warnings.push(format!(
+            "PixelSpacing differs in {} of {} images (first {}: {r}\\{c} against {}'s \
+             {row_spacing}\\{col_spacing}): all are drawn at the latter",
+            odd.count(),
+            slices.len(),
+            name(&s.path),
+            name(&first.path)
+        ));
+    }
     // PixelSpacing is (between rows, between columns): y first.
     let spacing = [col_spacing as f32, row_spacing as f32, z_spacing as f32];
 
@@ -1014,7 +1043,7 @@ fn read_pixels(s: &Slice, per_slice: usize) -> Result<(Vec<f32>, bool, bool)> {
             .read_until(tags::PIXEL_DATA)
             .open_file(&s.path)
             .map_err(|e| bad(e.to_string()))?;
-        obj.put(pixel_element(&s.path).map_err(bad)?);
+        obj.put(pixel_element(&s.path, s.rows as usize * s.cols as usize).map_err(bad)?);
         let px = obj.decode_pixel_data().map_err(|e| bad(e.to_string()))?;
         if px.rows() != s.rows || px.columns() != s.cols {
             return Err(bad(format!(
@@ -1069,10 +1098,55 @@ fn read_pixels(s: &Slice, per_slice: usize) -> Result<(Vec<f32>, bool, bool)> {
     .map_err(|_| bad("the DICOM decoder failed".into()))?
 }
 
+const RLE_LOSSLESS: &str = "1.2.840.10008.1.2.5";
+
+/// An RLE frame's header (PS3.5 G.5) before the decoder sees it: it sizes a table by the
+/// segment count without a check (17 GB from a 574-byte file, an abort rather than an
+/// error), and expands a segment in full before taking the image's bytes of it (a PackBits
+/// run turns 2 bytes into 128). So: 1 to 15 segments, offsets in order within the fragment,
+/// and no segment longer than the worst case of PackBits for one image's bytes (a literal
+/// run of 128 takes 129 bytes).
+fn check_rle_fragment(f: &[u8], pixels: usize) -> std::result::Result<(), String> {
+    let word = |i: usize| {
+        f.get(4 * i..4 * i + 4)
+            .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
+    };
+    let n = word(0).ok_or("shorter than its 64-byte header")?;
+    if !(1..=15).contains(&n) || f.len() < 64 {
+        return Err(format!(
+            "{n} segments in {} bytes (an RLE frame has 1 to 15, after a 64-byte header)",
+            f.len()
+        ));
+    }
+    let most = pixels.saturating_mul(129).div_ceil(128).saturating_add(16);
+    for i in 1..=n {
+        let start = word(i).unwrap_or(0);
+        let end = if i < n {
+            word(i + 1).unwrap_or(0)
+        } else {
+            f.len()
+        };
+        if start < 64 || start > end || end > f.len() {
+            return Err(format!(
+                "segment {i} runs from byte {start} to {end} of {}",
+                f.len()
+            ));
+        }
+        if end - start > most {
+            return Err(format!(
+                "segment {i} has {} bytes, more than the {most} an image of {pixels} pixels \
+                 can take",
+                end - start
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// The top-level Pixel Data element alone. Reading stops right after it, because some files
 /// carry bytes after the data set (the shared GE series pads with 2.4 MB of zeros) that a
-/// whole-file parse rejects.
-fn pixel_element(path: &Path) -> std::result::Result<InMemElement, String> {
+/// whole-file parse rejects. RLE fragments are checked first (see [`check_rle_fragment`]).
+fn pixel_element(path: &Path, pixels: usize) -> std::result::Result<InMemElement, String> {
     use dicom_core::value::{PixelFragmentSequence, Value};
     use dicom_core::{DataElement, VR};
     use dicom_parser::dataset::{DataSetReader, DataToken};
@@ -1119,6 +1193,12 @@ fn pixel_element(path: &Path) -> std::result::Result<InMemElement, String> {
                         _ => return Err("encapsulated pixel data ends early".into()),
                     }
                 }
+                if meta.transfer_syntax().trim_end_matches('\0') == RLE_LOSSLESS {
+                    for (k, f) in fragments.iter().enumerate() {
+                        check_rle_fragment(f, pixels)
+                            .map_err(|e| format!("RLE fragment {}: {e}", k + 1))?;
+                    }
+                }
                 let seq = PixelFragmentSequence::new(table, fragments);
                 return Ok(DataElement::new(
                     tags::PIXEL_DATA,
@@ -1154,6 +1234,7 @@ pub(crate) mod tests {
         intercept: f64,
         pixels: Vec<i16>,
         size: (u16, u16),
+        pixel_spacing: &'a str,
     }
 
     pub(crate) fn spec(series: &str, z: f64, instance: i32, fill: i16) -> Spec<'_> {
@@ -1168,6 +1249,7 @@ pub(crate) mod tests {
             intercept: -1024.0,
             pixels: (0..6).map(|i| fill + i).collect(),
             size: (3, 2),
+            pixel_spacing: "0.5\\0.25",
         }
     }
 
@@ -1268,7 +1350,7 @@ pub(crate) mod tests {
             &mut obj,
             tags::PIXEL_SPACING,
             VR::DS,
-            PrimitiveValue::from("0.5\\0.25"),
+            PrimitiveValue::from(s.pixel_spacing),
         );
         put(
             &mut obj,
@@ -1675,6 +1757,10 @@ pub(crate) mod tests {
         assert!(e.contains("not a multiple of its 4-byte"), "{e}");
         let e = scan(&dcm(IM_LE, &im(0x0028, 0x0010, 3, &[2, 0, 0]))).unwrap_err();
         assert!(e.contains("(0028,0010) has 3 bytes"), "{e}");
+        // A private block of 200 MiB in a file that holds it (as a sparse file would).
+        let big = dcm(EX_LE, &ex(0x0009, 0x1010, b"OB", 200 << 20, &[0; 8]));
+        let e = check_element_lengths(std::io::Cursor::new(&big), 1 << 31).unwrap_err();
+        assert!(e.contains("more than the 128 MiB"), "{e}");
         // Top-level Pixel Data is checked too.
         let e = scan(&dcm(EX_LE, &ex(0x7FE0, 0x0010, b"OW", 1 << 30, &[0; 8]))).unwrap_err();
         assert!(e.contains("(7FE0,0010)"), "{e}");
@@ -1828,6 +1914,23 @@ pub(crate) mod tests {
         assert!(max_file_bytes(1 << 20) < 100 << 20);
     }
 
+    /// An image whose PixelSpacing is not the others' is drawn at theirs, and said so.
+    #[test]
+    fn a_spacing_that_differs_is_said() {
+        let d = dir("mixed-spacing");
+        for k in 0..3 {
+            let mut sp = spec("1.9.9", k as f64, k + 1, 0);
+            if k == 2 {
+                sp.pixel_spacing = "5\\5";
+            }
+            write_slice(&d.join(format!("{k}.dcm")), &sp);
+        }
+        let v = read_dicom(&d, None, 1000).unwrap();
+        let w = meta(&v, "warning").unwrap_or_default();
+        assert!(w.contains("PixelSpacing differs in 1 of 3 images"), "{w}");
+        assert_eq!(v.spacing()[0], 0.25);
+    }
+
     /// Pixel data longer than its rows, columns and bits need: a wrong header, garbage
     /// values.
     #[test]
@@ -1891,6 +1994,30 @@ pub(crate) mod tests {
             quieted() > before,
             "the decoder's panic was not kept off stderr"
         );
+    }
+
+    #[test]
+    fn rle_headers_are_checked_before_decoding() {
+        let frame = |n: u32, offsets: &[u32], body: usize| {
+            let mut f = Vec::new();
+            f.extend(n.to_le_bytes());
+            offsets.iter().for_each(|o| f.extend(o.to_le_bytes()));
+            f.resize(64 + body, 0);
+            f
+        };
+        assert!(check_rle_fragment(&frame(1, &[64], 100), 4096).is_ok());
+        assert!(check_rle_fragment(&frame(2, &[64, 100], 100), 4096).is_ok());
+        // The review's 574-byte file: a segment count of 2^32 - 1.
+        let e = check_rle_fragment(&frame(u32::MAX, &[64], 400), 4096).unwrap_err();
+        assert!(e.contains("1 to 15"), "{e}");
+        assert!(check_rle_fragment(&frame(0, &[], 10), 4096).is_err());
+        assert!(check_rle_fragment(&[1, 0, 0], 4096).is_err());
+        // Offsets out of order or past the end.
+        assert!(check_rle_fragment(&frame(2, &[64, 40], 100), 4096).is_err());
+        assert!(check_rle_fragment(&frame(2, &[64, 900], 100), 4096).is_err());
+        // A 50 MB segment for a 64x64 image (64 times that once expanded).
+        let e = check_rle_fragment(&frame(1, &[64], 50_000), 4096).unwrap_err();
+        assert!(e.contains("more than the"), "{e}");
     }
 
     #[test]

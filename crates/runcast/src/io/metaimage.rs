@@ -115,6 +115,9 @@ fn read(path: &Path, max_voxels: u64) -> Result<Volume> {
         Source::Slices(files) => files.clone(),
         Source::Local(_) => Vec::new(),
     };
+    for f in &data_files {
+        super::check_named_data_file(f)?;
+    }
     let bytes = match source {
         Source::Local(start) => {
             read_stream(path, start, file_len, need, &h, "the data after the header")?

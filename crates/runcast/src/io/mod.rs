@@ -208,6 +208,25 @@ pub(crate) fn shell_path(path: &Path) -> bool {
     path.starts_with("/dev") || path.starts_with("/proc")
 }
 
+/// A data file a header names must be a regular file: the shell's paths that a file given
+/// on the command line may be (`/dev/stdin`) would wait on a terminal, and a device or a
+/// folder holds no volume.
+pub(crate) fn check_named_data_file(path: &Path) -> Result<()> {
+    match std::fs::metadata(path) {
+        Ok(m) if !m.is_file() => Err(Error::format(format!(
+            "data file {} that the header names is not a regular file (a {})",
+            path.display(),
+            if m.is_dir() {
+                "folder"
+            } else {
+                "device, pipe or socket"
+            }
+        ))),
+        // A missing file is reported where it is read, with what the reader knows.
+        _ => Ok(()),
+    }
+}
+
 /// Opens `path` to read, refusing a named pipe or a socket: opening a pipe waits until
 /// something writes to it, which may be never. (The pipes under `/dev` and `/proc` are the
 /// shell's, `/dev/stdin` and a process substitution's `/dev/fd/N`, and have their writers.)

@@ -164,6 +164,7 @@ fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume>
                 ));
             }
             let dp = data_path(path, f);
+            super::check_named_data_file(&dp)?;
             data_file = Some(dp.clone());
             let unreadable = |e: Error| match e {
                 Error::Io { source, .. } => Error::format(format!(
@@ -679,6 +680,24 @@ mod tests {
         assert!(long.to_string().contains("data has 9 bytes"), "{long}");
         let past = read_nrrd(&header(&format!("{}", 4 << 20)), 1000).unwrap_err();
         assert!(past.to_string().contains("fewer than the"), "{past}");
+    }
+
+    /// A header that names the shell's stdin, a device or a folder as its data is refused:
+    /// `/dev/stdin` waited on the terminal (a review's find).
+    #[cfg(unix)]
+    #[test]
+    fn a_data_file_must_be_a_regular_file() {
+        let dir = crate::io::scratch::dir();
+        for (name, file) in [("stdin", "/dev/stdin"), ("null", "/dev/null"), ("dir", ".")] {
+            let p = dir.join(format!("named-{name}.nhdr"));
+            let h = format!(
+                "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 2 2 2\nencoding: gzip\n\
+                 data file: {file}\n"
+            );
+            std::fs::write(&p, h).unwrap();
+            let e = read_nrrd(&p, 1000).unwrap_err().to_string();
+            assert!(e.contains("not a regular file"), "{file}: {e}");
+        }
     }
 
     #[test]
