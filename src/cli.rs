@@ -497,6 +497,10 @@ pub struct RenderArgs {
         allow_hyphen_values = true
     )]
     pub background: Vec<f32>,
+    /// A PNG whose alpha is the image's opacity, with no background: where rays pass
+    /// through, it lets through what it is laid over.
+    #[arg(long, conflicts_with = "background")]
+    pub transparent: bool,
     /// Output PNG (`-` writes it to standard output).
     #[arg(short, long)]
     pub output: PathBuf,
@@ -895,13 +899,6 @@ pub fn render(mut a: RenderArgs) -> Result<()> {
     let vol = a.vol.load()?;
     check_not_source(&a.output, &vol, "PNG image")?;
     let dlen = vol.domain().len();
-    if a.strategy == StrategyArg::Table && dlen > 256 && !a.shade.shade {
-        let per = dlen.div_ceil((runcast::engine::TABLE_BINS_WIDE as usize).min(dlen));
-        note!(
-            "note: --strategy table composites POLY runs of this volume's {dlen} values in bins \
-             of {per}: a TF that changes within a bin is approximated (--strategy exact is not)"
-        );
-    }
     warn_about(&vol);
     let tf = match a.tf.as_deref() {
         Some(t) => runcast::transfer::load(t)?,
@@ -947,6 +944,13 @@ pub fn render(mut a: RenderArgs) -> Result<()> {
             "--strategy table, decode and samples are for dvr: --mode {} samples the volume \
              (--strategy direct) or renders from a run image of the view (--strategy exact)",
             mode.name()
+        );
+    }
+    if a.strategy == StrategyArg::Table && dlen > 256 && !a.shade.shade {
+        let per = dlen.div_ceil((runcast::engine::TABLE_BINS_WIDE as usize).min(dlen));
+        note!(
+            "note: --strategy table composites POLY runs of this volume's {dlen} values in bins \
+             of {per}: a TF that changes within a bin is approximated (--strategy exact is not)"
         );
     }
     if let Some(flag) = a.runs.given().filter(|_| a.strategy == StrategyArg::Direct) {
@@ -1093,8 +1097,12 @@ pub fn render(mut a: RenderArgs) -> Result<()> {
     };
     log_slow(start, "render");
     let bg = [a.background[0], a.background[1], a.background[2]];
-    img.save_png(&a.output, bg)
-        .map_err(|e| doing("writing", &a.output.display().to_string(), e))?;
+    if a.transparent {
+        img.save_png_transparent(&a.output)
+    } else {
+        img.save_png(&a.output, bg)
+    }
+    .map_err(|e| doing("writing", &a.output.display().to_string(), e))?;
     note!(
         "wrote {} ({}x{}, {:.0} ms{})",
         a.output.display(),

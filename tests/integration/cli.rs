@@ -29,6 +29,35 @@ fn fails_cleanly(args: &[&str], needle: &str) {
     );
 }
 
+/// `--transparent`: the PNG's alpha is the image's opacity, clear around the volume.
+#[test]
+fn renders_with_a_transparent_background() {
+    let out = tmp("transparent.png");
+    let (ok, _, err) = runcast(&[
+        "render",
+        "phantom:shepp-logan:32",
+        "--size",
+        "24",
+        "--tf",
+        "grey",
+        "--transparent",
+        "-o",
+        out.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let dec = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&out).unwrap()));
+    let mut r = dec.read_info().unwrap();
+    let mut buf = vec![0; r.output_buffer_size().unwrap()];
+    r.next_frame(&mut buf).unwrap();
+    let alpha: Vec<u8> = buf.chunks_exact(4).map(|c| c[3]).collect();
+    assert_eq!(alpha[0], 0, "the corner is not clear");
+    assert!(
+        alpha[12 * 24 + 12] > 100,
+        "the centre is clear: {}",
+        alpha[12 * 24 + 12]
+    );
+}
+
 #[test]
 fn renders_the_phantom() {
     let out = tmp("phantom.png");

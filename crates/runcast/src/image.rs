@@ -33,6 +33,20 @@ impl Image {
         out
     }
 
+    /// 8-bit RGBA with the image's own opacity as alpha (straight, not premultiplied, as PNG
+    /// keeps it): for pictures to lay over something else.
+    pub fn to_rgba8_transparent(&self) -> Vec<u8> {
+        let mut out = Vec::with_capacity(self.pixels.len() * 4);
+        for p in &self.pixels {
+            let a = p[3].clamp(0.0, 1.0);
+            for c in 0..3 {
+                out.push(if a > 0.0 { to_u8(p[c] / a) } else { 0 });
+            }
+            out.push(to_u8(a));
+        }
+        out
+    }
+
     /// PNG bytes; `fast` picks the quickest compression (for live frames).
     pub fn encode_png(&self, background: [f32; 3], fast: bool) -> Result<Vec<u8>> {
         encode_png_rgba8(&self.to_rgba8(background), self.width, self.height, fast)
@@ -42,6 +56,12 @@ impl Image {
     /// half-written file or destroys the previous one.
     pub fn save_png(&self, path: &Path, background: [f32; 3]) -> Result<()> {
         let bytes = self.encode_png(background, false)?;
+        crate::io::write_atomic(path, &bytes)
+    }
+
+    /// As [`Self::save_png`], with the image's opacity as the PNG's alpha and no background.
+    pub fn save_png_transparent(&self, path: &Path) -> Result<()> {
+        let bytes = encode_png_rgba8(&self.to_rgba8_transparent(), self.width, self.height, false)?;
         crate::io::write_atomic(path, &bytes)
     }
 
@@ -102,6 +122,21 @@ pub fn encode_png_rgba8(rgba: &[u8], width: u32, height: u32, fast: bool) -> Res
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Straight alpha: a pixel half covered by red is red at alpha 128; over black it
+    /// gives the premultiplied image back.
+    #[test]
+    fn transparent_pixels_keep_their_colour_and_opacity() {
+        let img = Image {
+            width: 3,
+            height: 1,
+            pixels: vec![[0.5, 0.0, 0.0, 0.5], [0.0; 4], [0.2, 0.4, 0.6, 1.0]],
+        };
+        let t = img.to_rgba8_transparent();
+        assert_eq!(&t[0..4], &[255, 0, 0, 128]);
+        assert_eq!(&t[4..8], &[0, 0, 0, 0]);
+        assert_eq!(&t[8..12], &img.to_rgba8([0.0; 3])[8..12]);
+    }
 
     #[test]
     fn png_round_trip_and_metrics() {
