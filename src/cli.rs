@@ -516,11 +516,12 @@ pub struct RenderArgs {
     pub table_ratio: Option<f32>,
     /// Compositing mode: dvr, mip, minip, average, xray, merge, intermix or two-level.
     /// Every mode samples the volume with --strategy direct, or renders from a run image of
-    /// the view with --strategy exact.
-    #[arg(long, default_value = "dvr")]
-    pub mode: String,
+    /// the view with --strategy exact. Default dvr.
+    #[arg(long)]
+    pub mode: Option<String>,
     /// Mode parameters as JSON, inline or a file path, e.g. '{"mode":"mip","attenuated":true}' or
-    /// '{"mode":"two-level","levels":[{"min":0,"max":80,"mode":"xray"}]}'. Overrides --mode.
+    /// '{"mode":"two-level","levels":[{"min":0,"max":80,"mode":"xray"}]}'; --mode, if given,
+    /// must name the same mode.
     #[arg(long)]
     pub mode_params: Option<String>,
     /// Second transfer function for merge and intermix (preset or JSON file).
@@ -924,10 +925,25 @@ pub fn render(mut a: RenderArgs) -> Result<()> {
                 runcast::io::read_text(std::path::Path::new(p), SMALL_FILE)
                     .map_err(|e| doing("reading mode parameters", p, e))?
             };
-            Mode::from_json(&s).with_context(|| format!("mode parameters {p}"))?
+            let m = Mode::from_json(&s).with_context(|| format!("mode parameters {p}"))?;
+            if let Some(named) = &a.mode {
+                let n = Mode::parse(named).with_context(|| {
+                    format!("unknown --mode '{named}' ({})", Mode::NAMES.join(", "))
+                })?;
+                if n.name() != m.name() {
+                    bail!(
+                        "--mode {named} and --mode-params' mode {} disagree: give one of them",
+                        m.name()
+                    );
+                }
+            }
+            m
         }
-        None => Mode::parse(&a.mode)
-            .with_context(|| format!("unknown --mode '{}' ({})", a.mode, Mode::NAMES.join(", ")))?,
+        None => {
+            let named = a.mode.as_deref().unwrap_or("dvr");
+            Mode::parse(named)
+                .with_context(|| format!("unknown --mode '{named}' ({})", Mode::NAMES.join(", ")))?
+        }
     };
     mode.validate()?;
     if mode.needs_two() && a.tf2.is_none() {

@@ -546,6 +546,10 @@ fn values_out_of_range_are_clear_errors() {
     };
     r(&["--background", "nan,0,0"], "--background");
     r(&["--tf", "ct_bone"], "did you mean the preset ct-bone");
+    r(
+        &["--mode", "mip", "--mode-params", r#"{"mode":"minip"}"#],
+        "disagree",
+    );
     r(&["--spacing", "1e-44,1,1"], "at least");
     // A wrong second volume is found before the first one's work: no table is printed.
     let bench = [
