@@ -778,11 +778,17 @@ fn build(
             "colour DICOM images (SamplesPerPixel > 1)".into(),
         ));
     }
-    if slices.iter().any(|s| s.frames != 1) {
-        return Err(Error::Unsupported(
-            "multi-frame DICOM (NumberOfFrames > 1); only series of single-frame slices are read"
-                .into(),
-        ));
+    if let Some(s) = slices.iter().find(|s| s.frames != 1) {
+        return Err(if s.frames == 0 {
+            Error::format(format!("{}: NumberOfFrames is 0", name(&s.path)))
+        } else {
+            Error::Unsupported(format!(
+                "multi-frame DICOM ({} has {} frames); only series of single-frame slices are \
+                 read",
+                name(&s.path),
+                s.frames
+            ))
+        });
     }
     let dims = [first.cols as u64, first.rows as u64, slices.len() as u64];
     check_voxels(dims, max_voxels)?;
@@ -848,7 +854,7 @@ fn build(
             let hi = gaps.iter().copied().fold(f64::MIN, f64::max);
             notes.push((
                 "slice gaps".into(),
-                format!("{lo:.3} to {hi:.3} mm, median {median:.3} mm"),
+                format!("{} to {} mm, median {} mm", mm(lo), mm(hi), mm(median)),
             ));
             median
         };
@@ -1003,6 +1009,16 @@ fn name(p: &Path) -> String {
     )
 }
 
+/// Millimetres to three places, and in exponent form where that would run to many digits (a
+/// position of 1e300 in a damaged file).
+fn mm(x: f64) -> String {
+    if x.abs() < 1e7 {
+        format!("{x:.3}")
+    } else {
+        format!("{x:.3e}")
+    }
+}
+
 /// Describes uneven gaps and likely missing slices, with the numbers, or `None` if even.
 fn gap_warning(gaps: &[f64], d: &[f64], median: f64) -> Option<String> {
     // Scanners round positions (DS strings) to 0.1 mm or so: jitter below this is not reported.
@@ -1013,7 +1029,10 @@ fn gap_warning(gaps: &[f64], d: &[f64], median: f64) -> Option<String> {
     let lo = gaps.iter().copied().fold(f64::MAX, f64::min);
     let hi = gaps.iter().copied().fold(f64::MIN, f64::max);
     let mut msg = format!(
-        "uneven slice gaps: {lo:.3} to {hi:.3} mm (median {median:.3} mm, used as the spacing)"
+        "uneven slice gaps: {} to {} mm (median {} mm, used as the spacing)",
+        mm(lo),
+        mm(hi),
+        mm(median)
     );
     let mut missing = 0i64;
     let mut first_hole = None;
@@ -1026,8 +1045,10 @@ fn gap_warning(gaps: &[f64], d: &[f64], median: f64) -> Option<String> {
     }
     if let Some((a, b)) = first_hole {
         msg.push_str(&format!(
-            "; about {missing} slice{} missing (first gap between {a:.3} and {b:.3} mm)",
-            if missing == 1 { "" } else { "s" }
+            "; about {missing} slice{} missing (first gap between {} and {} mm)",
+            if missing == 1 { "" } else { "s" },
+            mm(a),
+            mm(b)
         ));
     }
     Some(msg)
