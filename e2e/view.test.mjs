@@ -1001,6 +1001,7 @@ test('the stop in hand takes a typed value and colour, within its neighbours, an
   await page.press('#csh', 'Enter');
   said = await page.evaluate(() => window.runcast.errors.splice(0));
   assert.match(said.join('\n'), /not of the form #rrggbb/);
+  assert.equal(await page.evaluate(() => document.activeElement.id), 'csh', 'a refused colour took the focus away');
   assert.equal(await page.evaluate(() => window.runcast.timeline().done.length), steps);
   const mid = (c0[0][0] + x2) / 2;
   await page.fill('#csx', String(mid));

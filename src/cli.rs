@@ -524,7 +524,7 @@ pub struct RenderArgs {
     /// must name the same mode.
     #[arg(long)]
     pub mode_params: Option<String>,
-    /// Second transfer function for merge and intermix (preset or JSON file).
+    /// Second transfer function for merge and intermix (a preset, a JSON file or JSON text).
     #[arg(long)]
     pub tf2: Option<String>,
     #[command(flatten)]
@@ -1010,6 +1010,14 @@ pub fn render(mut a: RenderArgs) -> Result<()> {
              +{} higher, as to unsigned CT numbers (see `runcast info`)",
             vol.hu_offset()
         );
+    } else if tf.units == runcast::transfer::Units::Hu
+        && vol.scalar_type() == runcast::ScalarType::U8
+    {
+        note!(
+            "note: the TF is in HU, which 8-bit data does not hold: its points are applied +{} \
+             higher, as to unsigned CT numbers, past most of these values",
+            vol.hu_offset()
+        );
     } else if tf.units == runcast::transfer::Units::Hu && vol.hu_offset() != 0.0 {
         note!(
             "note: the TF's HU are applied +{} higher, to values taken for unsigned CT \
@@ -1069,7 +1077,7 @@ pub fn render(mut a: RenderArgs) -> Result<()> {
         if strategy == Strategy::Samples {
             // Within the memory limit the run image was built under, with the run image.
             let limit = runcast::runimage::BuildOptions::default().max_bytes;
-            let need = engine.samples_bytes_needed() as u64;
+            let need = engine.samples_bytes_needed(false) as u64;
             let have = engine.runs().stats.total_bytes();
             if need.saturating_add(have) > limit {
                 bail!(

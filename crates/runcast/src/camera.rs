@@ -153,12 +153,26 @@ impl Camera {
         let aspect = self.width as f32 / self.height as f32;
         // `half` is the image's shorter half-side: at zoom 1 the sphere fits it, in a portrait
         // image as in a landscape one (the field of view is the shorter side's).
-        let (eye, half) = match self.projection {
-            Projection::Orthographic => (centre + to_eye * (radius * 2.0), radius / self.zoom),
+        // `reach`: how far from the eye, in world units, a ray travels sideways and ahead
+        // to cross the volume.
+        let (eye, half, reach) = match self.projection {
+            Projection::Orthographic => {
+                let half = radius / self.zoom;
+                (
+                    centre + to_eye * (radius * 2.0),
+                    half,
+                    2.0 * half + 4.0 * radius,
+                )
+            }
             Projection::Perspective => {
                 let t = (self.fov.to_radians() * 0.5).tan();
                 let dist = radius / (self.fov.to_radians() * 0.5).sin();
-                (centre + to_eye * dist, t / self.zoom)
+                let half = t / self.zoom;
+                (
+                    centre + to_eye * dist,
+                    half,
+                    (dist + radius) * (2.0 + 2.0 * half),
+                )
             }
         };
         let (half_w, half_h) = if aspect >= 1.0 {
@@ -166,6 +180,17 @@ impl Camera {
         } else {
             (half, half / aspect)
         };
+        // A volume near f32's limits, seen from far off or zoomed far out, puts the eye or the
+        // image plane's corners past them: every ray would miss.
+        let far = eye.abs().max_element() + reach * aspect.max(1.0 / aspect);
+        if !(eye.is_finite() && far.is_finite() && half_w.is_finite() && half_h.is_finite()) {
+            return Err(Error::Invalid(format!(
+                "this camera places the eye or the image's corners beyond single precision for \
+                 a volume {:e} across: a smaller spacing (or more zoom, a wider field of view) \
+                 keeps them finite",
+                2.0 * radius
+            )));
+        }
         Ok(View {
             width: self.width,
             height: self.height,
@@ -216,6 +241,28 @@ mod tests {
 
     /// At zoom 1 the bounding sphere fits the image's shorter side, portrait or landscape,
     /// orthographic or perspective, and volumes of any size fill the image alike.
+    /// A camera whose eye or far rays would pass f32's range is refused, not left to draw an
+    /// empty image: a huge volume seen through a narrow lens, or zoomed far out.
+    #[test]
+    fn cameras_beyond_single_precision_are_refused() {
+        let huge = [6.3e36; 3];
+        let narrow = Camera {
+            projection: Projection::Perspective,
+            fov: 0.5,
+            ..Default::default()
+        };
+        let far_out = Camera {
+            zoom: 0.001,
+            ..Default::default()
+        };
+        for c in [narrow, far_out] {
+            let e = c.view(huge).unwrap_err().to_string();
+            assert!(e.contains("beyond single precision"), "{e}");
+            assert!(c.view([64.0; 3]).is_ok());
+        }
+        assert!(Camera::default().view(huge).is_ok());
+    }
+
     #[test]
     fn the_volume_fits_the_shorter_side() {
         let extent = [3.0, 4.0, 12.0];

@@ -363,7 +363,7 @@ mod tests {
             r.render(&lut)
         };
         let one = image(1.0);
-        for s in [1e-6, 1e3, 1e6, 1e9] {
+        for s in [1e-20, 1e-6, 1e3, 1e6, 1e9, 1e25] {
             let other = image(s);
             let d: Vec<f32> = one
                 .pixels

@@ -669,21 +669,19 @@ impl Engine {
         self.samples.is_some()
     }
 
-    /// Keeps the view's samples uncompressed, for [`Strategy::Samples`].
     /// Bytes the samples strategy's uncompressed samples would take: a 32-bit value each
-    /// (twice that while lossless runs are expanded, which only happens without the volume),
-    /// two shade bytes each when shaded, and an offset per pixel. Known before anything is
-    /// allocated, to check against a memory limit.
-    pub fn samples_bytes_needed(&self) -> usize {
+    /// (twice that while lossless runs are `expanded`, rather than the volume sampled again
+    /// by [`Engine::attach_samples`]), two shade bytes each when shaded, and an offset per
+    /// pixel. Known before anything is allocated, to check against a memory limit.
+    pub fn samples_bytes_needed(&self, expanded: bool) -> usize {
         let runs = &self.runs;
-        let lossy = runs.options.threshold != 0 || runs.shade.is_some();
         let shaded = runs.shade.is_some() || runs.lazy.is_some();
-        let expanded = !lossy && !self.has_volume();
         let per_sample = if expanded { 8 } else { 4 } + if shaded { 2 } else { 0 };
         (runs.stats.samples as u128 * per_sample + (runs.pixel_count() as u128 + 1) * 8)
             .min(usize::MAX as u128) as usize
     }
 
+    /// Keeps the view's samples uncompressed, for [`Strategy::Samples`], sampled from `vol`.
     pub fn attach_samples(&mut self, vol: &crate::volume::Volume) -> Result<()> {
         self.samples = Some(SampleImage::build(vol, &self.runs)?);
         Ok(())

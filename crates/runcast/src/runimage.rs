@@ -436,6 +436,38 @@ impl RunImage {
         if !room(fixed) {
             return Err(shared_out(fixed));
         }
+        // A large view whose samples would not fit uncompressed may not fit compressed either,
+        // which the build would find only at the limit (a minute and gigabytes in at 8192²).
+        // A run image of every eighth ray each way, 1/64 of the work, says first.
+        let raw = est.saturating_mul(w.bytes() as u64 + if shaded { 2 } else { 0 });
+        if pixels >= 1 << 20 && raw.saturating_add(fixed) > opts.max_bytes {
+            let mut small = camera.clone();
+            small.width = camera.width.div_ceil(8);
+            small.height = camera.height.div_ceil(8);
+            let probe = RunImage::build_cancellable(vol, &small, opts, &|_, _| {}, cancel)?;
+            let streams = probe
+                .stats
+                .total_bytes()
+                .saturating_sub(probe.stats.index_bytes);
+            let expect = streams
+                .saturating_mul(pixels)
+                .checked_div(small.width as u64 * small.height as u64)
+                .unwrap_or(0)
+                .saturating_add(fixed);
+            // A margin for what a sample of rays can miss (their bytes a ray are within 1-2%
+            // of the whole image's here): only a clear excess is refused.
+            if expect > opts.max_bytes.saturating_add(opts.max_bytes / 20) {
+                return Err(Error::MemoryLimit(format!(
+                    "a {}x{} run image of this view would take about {:.0} MiB (from a run image \
+                     of every eighth ray), over the memory limit of {:.1} MiB (a smaller image \
+                     or zoom, or a larger step, takes less)",
+                    camera.width,
+                    camera.height,
+                    expect as f64 / 1048576.0,
+                    opts.max_bytes as f64 / 1048576.0
+                )));
+            }
+        }
         // The encoded bytes so far: the build stops once they pass the limit, instead of
         // finishing a run image it must then refuse.
         let used = std::sync::atomic::AtomicU64::new(fixed);
@@ -642,6 +674,38 @@ mod tests {
 
     fn phantom() -> Volume {
         crate::phantom::from_spec("shepp-logan:64", 1 << 20).unwrap()
+    }
+
+    /// A large view whose runs clearly pass the limit is refused from a run image of every
+    /// eighth ray, before the build: noise, whose runs are as large as its samples.
+    #[test]
+    fn a_view_far_over_the_limit_is_refused_before_it_is_built() {
+        let mut x = 12345u32;
+        let data = (0..64 * 64 * 64)
+            .map(|_| {
+                x = x.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                (x >> 24) as u8
+            })
+            .collect();
+        let vol = Volume::new([64; 3], [1.0; 3], crate::volume::Scalars::U8(data)).unwrap();
+        let cam = Camera {
+            width: 1024,
+            height: 1024,
+            ..Default::default()
+        };
+        let opts = BuildOptions {
+            max_bytes: 40 << 20,
+            ..Default::default()
+        };
+        let rows = std::sync::atomic::AtomicUsize::new(0);
+        let progress = |_: usize, _: usize| {
+            rows.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        };
+        let e = RunImage::build(&vol, &cam, &opts, &progress)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("from a run image of every eighth ray"), "{e}");
+        assert_eq!(rows.into_inner(), 0, "the build began");
     }
 
     /// Runs `f` on two threads: rows are checked as they start, and on a machine with as many

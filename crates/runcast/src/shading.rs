@@ -63,7 +63,10 @@ pub struct Shader {
     /// cheaper than `powf`, and within 2e-5 of it up to shininess 1000, far below the 8-bit
     /// resolution the factors are stored at.
     whole: Option<i32>,
-    /// Gradients no longer than this are taken for none (see [`Self::for_volume`]).
+    /// Gradients (per world unit) times this are per step of the finest spacing, where
+    /// their length can neither overflow nor underflow (see [`Self::for_volume`]).
+    scale: f32,
+    /// Gradients, so scaled, no longer than this are taken for none.
     flat: f32,
 }
 
@@ -83,6 +86,7 @@ impl Shader {
             shininess: lighting.shininess,
             whole: (lighting.shininess.fract() == 0.0 && lighting.shininess <= 1000.0)
                 .then_some(lighting.shininess as i32),
+            scale: 1.0,
             flat: 0.0,
         }
     }
@@ -90,18 +94,21 @@ impl Shader {
     /// A shader for samples of `vol`. Trilinear interpolation of equal values is exact only
     /// to a few units in the last place of those values, so in a region of constant value the
     /// central differences are rounding noise (about 1e-5 on 8-bit data), whose directions
-    /// are random. Differences below 1e-5 of the data's largest magnitude are taken for none:
-    /// far below any the data can hold (one unit of 8-bit data over two voxels is 0.5,
-    /// against 0.00255). Gradients are per world unit, so the bound is too: a fixed one
-    /// flattened every surface of a volume with a spacing of 1e6.
+    /// are random. Gradients below 16 units in the last place of the data's largest
+    /// magnitude a voxel are taken for none: rounding, not data (a unit of 8-bit data over
+    /// two voxels is 0.5 a voxel, against 0.00024). Gradients come per world unit, and are
+    /// measured per finest voxel instead: in world units, a fixed bound flattened every
+    /// surface of a volume with a spacing of 1e6, and lengths overflowed at 1e-18.
     pub fn for_volume(lighting: &Lighting, view: &View, vol: &crate::Volume) -> Self {
         let (lo, hi) = vol.value_range();
         let big = lo.abs().max(hi.abs()) as f32;
         let finest = vol.spacing().into_iter().fold(f32::INFINITY, f32::min);
         let mut s = Self::new(lighting, view);
-        let flat = big * 1e-5 / (2.0 * finest);
-        if flat.is_finite() {
-            s.flat = flat;
+        if finest.is_finite() && finest > 0.0 {
+            s.scale = finest;
+        }
+        if big.is_finite() {
+            s.flat = 8.0 * f32::EPSILON * big;
         }
         s
     }
@@ -111,6 +118,7 @@ impl Shader {
     /// treated as unshaded (diffuse 1, specular 0).
     #[inline]
     pub fn factors(&self, gradient: Vec3) -> (f32, f32) {
+        let gradient = gradient * self.scale;
         let len = gradient.length();
         // Negated so that a NaN gradient is unlit too.
         #[allow(clippy::neg_cmp_op_on_partial_ord)]

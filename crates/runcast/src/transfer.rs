@@ -343,9 +343,10 @@ fn nearest_preset(name: &str) -> Option<&'static str> {
 
 /// The TF a volume starts with when none is given, in `runcast render` and `runcast view`
 /// alike: the preset made for it where its source is named after one (neghip, bonsai, the
-/// Shepp-Logan phantom), skin and bone on a CT, the MR preset on an MR (marked so by its
-/// file, or named T1, T2, FLAIR, PD or MR(I)), and otherwise a grey ramp over the values
-/// above the background (see [`background_ramp`]).
+/// Shepp-Logan phantom) and its values are 8-bit ones as the preset's are, skin and bone on
+/// a volume in HU, the MR preset on an MR (marked so by its file, or named T1, T2, FLAIR, PD
+/// or MR(I)), skin and bone on other CT-like data ([`Volume::looks_like_ct`]), and otherwise
+/// a grey ramp over the values above the background (see [`background_ramp`]).
 pub fn default_for(vol: &Volume, source: &str) -> TransferFunction {
     let file = std::path::Path::new(source)
         .file_name()
@@ -360,15 +361,19 @@ pub fn default_for(vol: &Volume, source: &str) -> TransferFunction {
             "t1" | "t1w" | "t2" | "t2w" | "flair" | "pd" | "pdw" | "mr" | "mri"
         )
     });
+    let (lo, hi) = vol.value_range();
+    let eight_bit = lo >= 0.0 && hi <= 255.0 && hi >= 64.0;
     let name = if let Some(p) = ["neghip", "bonsai", "shepp-logan"]
         .into_iter()
-        .find(|p| file.contains(p))
+        .find(|p| eight_bit && file.contains(p))
     {
         p
-    } else if vol.looks_like_ct() {
+    } else if vol.hounsfield {
         "ct-skin-bone"
     } else if vol.is_mr() || mr_named {
         "mr-default"
+    } else if vol.looks_like_ct() {
+        "ct-skin-bone"
     } else {
         return background_ramp(vol).unwrap_or_else(|| preset("grey").expect("a preset"));
     };
@@ -376,7 +381,7 @@ pub fn default_for(vol: &Volume, source: &str) -> TransferFunction {
 }
 
 /// A grey ramp from just above the volume's background to its brightest thousandth: where
-/// the most common values are the lowest tenth or so (air around a scan), the ramp starts
+/// the most common values are in the lowest quarter (air around a scan), the ramp starts
 /// where their counts fall below a fiftieth of the peak's, so the background's noise does not
 /// fog the image as a ramp over the whole range does. None where the data has no such
 /// background.
@@ -389,7 +394,8 @@ pub fn background_ramp(vol: &Volume) -> Option<TransferFunction> {
         .iter()
         .enumerate()
         .max_by_key(|&(i, &k)| (k, std::cmp::Reverse(i)))?;
-    if n < 8 || total == 0 || peak > n / 4 {
+    let (lo, hi) = vol.value_range();
+    if n < 8 || total == 0 || peak > n / 4 || lo >= hi {
         return None;
     }
     let lo = (peak + 1..n).find(|&i| c[i] < top / 50)?;
@@ -630,11 +636,14 @@ mod tests {
         .unwrap();
         let name = |v: &Volume, f: &str| default_for(v, f).name;
         assert_eq!(
-            name(&u8s(vec![0, 9]), "data/neghip_64x64x64_uint8.raw"),
+            name(&u8s(vec![0, 200]), "data/neghip_64x64x64_uint8.raw"),
             "neghip"
         );
-        assert_eq!(name(&u8s(vec![0, 9]), "Bonsai.nrrd"), "bonsai");
-        assert_eq!(name(&u8s(vec![0, 9]), "phantom:shepp-logan"), "shepp-logan");
+        assert_eq!(name(&u8s(vec![0, 200]), "Bonsai.nrrd"), "bonsai");
+        assert_eq!(
+            name(&u8s(vec![0, 255]), "phantom:shepp-logan"),
+            "shepp-logan"
+        );
         assert_eq!(
             name(&u8s(vec![0, 9]), "data/colin27_t1.nii.gz"),
             "mr-default"
@@ -667,6 +676,29 @@ mod tests {
         let scan = Volume::new([1000, 1, 1], [1.0; 3], crate::volume::Scalars::U8(v)).unwrap();
         let tf = default_for(&scan, "scan.raw");
         assert_eq!(tf.name, "grey-ramp");
+        // A named preset's values are 8-bit: a float phantom in 0..1 is not drawn with it.
+        let f = Volume::new(
+            [2, 1, 1],
+            [1.0; 3],
+            crate::volume::Scalars::F32(vec![0.0, 1.0]),
+        );
+        assert_eq!(name(&f.unwrap(), "shepp-logan_2x1x1_float32.raw"), "grey");
+        // An MR named so wins over the CT-like look of its 16-bit values.
+        assert_eq!(name(&ct, "brain_t1_256x256x113_uint16.raw"), "mr-default");
+        // Float data without values far below zero is no CT (a simulation's).
+        let sim = Volume::new(
+            [2, 1, 1],
+            [1.0; 3],
+            crate::volume::Scalars::F32(vec![0.0, 1e6]),
+        );
+        assert!(!sim.unwrap().looks_like_ct());
+        // A flat volume has no background to ramp over.
+        let flat = Volume::new(
+            [2, 1, 1],
+            [1.0; 3],
+            crate::volume::Scalars::F32(vec![7.0, 7.0]),
+        );
+        assert!(background_ramp(&flat.unwrap()).is_none());
         assert!(
             tf.opacity[0][0] > 3.0 && tf.opacity[0][0] <= 100.0,
             "{:?}",

@@ -387,14 +387,16 @@ impl Volume {
     }
 
     /// In HU, or values spanning more than 8 bits and not marked as MR: unsigned CT numbers,
-    /// or HU with air in them where the format stores real-world values (an MRI in NIfTI has
-    /// no modality to tell it apart, and no values far below zero).
+    /// or HU with air in them where the format stores real-world values or floats (an MRI in
+    /// NIfTI has no modality to tell it apart, nor a simulation, and neither has values far
+    /// below zero).
     pub fn looks_like_ct(&self) -> bool {
+        let real = self.real_world || self.scalar_type() == ScalarType::F32;
         self.hounsfield
             || (!self.is_mr()
                 && self.scalar_type() != ScalarType::U8
                 && self.range.1 > 1500.0
-                && (!self.real_world || self.range.0 < -500.0))
+                && (!real || self.range.0 < -500.0))
     }
 
     /// Whether the reader found the volume marked as MR (DICOM's or MetaImage's modality).

@@ -856,6 +856,12 @@ function showStop() {
   $('csunit').textContent = unitText(p);
 }
 editor.onColorDraw = () => { if (stopEditor === editor) showStop(); };
+// Typed values go to TF A again once TF B's box is closed: not to a TF out of sight.
+$('tf2box').addEventListener('toggle', () => {
+  if ($('tf2box').open) return;
+  if (pointEditor === editor2) { pointEditor = editor; showPoint(); }
+  if (stopEditor === editor2) { stopEditor = editor; showStop(); }
+});
 editor2.onColorDraw = () => { if (stopEditor === editor2) showStop(); };
 for (const id of ['csx', 'csh']) {
   $(id).addEventListener('change', (e) => {
@@ -864,6 +870,7 @@ for (const id of ['csx', 'csh']) {
     const text = $(id).value.trim();
     const v = parseFloat(text);
     const hex = /^#?[0-9a-fA-F]{6}$/.test(text) ? (text[0] === '#' ? text : `#${text}`) : null;
+    let applied = false;
     if (i < 0) {
       log('the colour stop this value was typed for has moved or gone; type it again', true);
     } else if (id === 'csx' && !Number.isFinite(v)) {
@@ -876,6 +883,7 @@ for (const id of ['csx', 'csh']) {
       const got = t.ed.setStop(i, id === 'csx' ? v : null, id === 'csh' ? hexToRgb(hex) : null, e);
       settleHistory(h);
       showHistory();
+      applied = true;
       if (got && id === 'csx' && got[0] !== v) {
         const c = t.ed.tf.color, last = c.length - 1;
         const past = (i === 0 && v < got[0]) || (i === last && v > got[0]);
@@ -884,7 +892,7 @@ for (const id of ['csx', 'csh']) {
           : `value ${v} would pass a neighbouring colour stop: it stopped at ${+got[0].toPrecision(6)} (stops keep their order; move the neighbour first, or add a stop there)`, true);
       }
     }
-    if (document.activeElement === $(id)) t.ed.cc.focus();
+    if (applied && document.activeElement === $(id)) t.ed.cc.focus();
     showStop();
   });
 }
@@ -893,6 +901,7 @@ for (const id of ['ptx', 'pta']) {
     const v = parseFloat($(id).value);
     const t = typed, i = t ? t.ed.tf.opacity.indexOf(t.p) : -1;
     if (!t) return;
+    let applied = false;
     if (i < 0) {
       log('the point this value was typed for has moved or gone; type it again', true);
     } else if (!Number.isFinite(v)) {
@@ -904,6 +913,7 @@ for (const id of ['ptx', 'pta']) {
       t.ed.setPoint(i, id === 'ptx' ? v : null, id === 'pta' ? v : null, e);
       settleHistory(h);
       showHistory();
+      applied = true;
       // Points keep their order, and opacities stay in 0..1: say where a typed value stopped.
       const got = t.ed.tf.opacity[i];
       const last = t.ed.tf.opacity.length - 1;
@@ -918,8 +928,9 @@ for (const id of ['ptx', 'pta']) {
     }
     // After Enter, back to the plot the point is on, so that the keys go on from it (the
     // field shows the value it took once it is not focused); a change made by leaving the
-    // field (Tab, a click) leaves the focus where it went.
-    if (document.activeElement === $(id)) t.ed.cv.focus();
+    // field (Tab, a click) leaves the focus where it went. A value refused stays to be
+    // put right.
+    if (applied && document.activeElement === $(id)) t.ed.cv.focus();
     showPoint();
   });
 }

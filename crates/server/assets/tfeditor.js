@@ -648,7 +648,8 @@ export class TFEditor {
     const lo = i > 0 ? c[i - 1][0] : Math.min(this.bounds()[0], this.range[0] - 0.5 * span);
     const hi = i < c.length - 1 ? c[i + 1][0] : Math.max(this.bounds()[1], this.range[1] + 0.5 * span);
     const q = [x === null ? p[0] : Math.min(hi, Math.max(lo, x)), ...(rgb || p.slice(1))];
-    this.stop = i;
+    // The stop in hand stays the caller's: a click on another stop, whose press came before
+    // the field's change (on blur), has already taken it.
     if (q.every((v, k) => v === p[k])) { this.drawColor(); return p; }
     // The stop keeps its identity (the picker and the typed fields hold it by reference).
     for (let k = 0; k < 4; k++) p[k] = q[k];

@@ -361,7 +361,8 @@ impl FrameSource for EngineSource {
         if settings.strategy == Strategy::Samples && !engine.has_samples() {
             // Checked against the cap before anything is allocated, lossless runs or not.
             let lossy = runs.options.threshold != 0 || runs.shade.is_some();
-            let need = engine.samples_bytes_needed();
+            // Lossless runs are expanded where there is no volume to sample again.
+            let need = engine.samples_bytes_needed(!lossy && !engine.has_volume());
             let total = (runs.stats.total_bytes() as usize)
                 .saturating_add(engine.cache_bytes())
                 .saturating_add(need);

@@ -1125,8 +1125,9 @@ const RLE_LOSSLESS: &str = "1.2.840.10008.1.2.5";
 /// segment count without a check (17 GB from a 574-byte file, an abort rather than an
 /// error), and expands a segment in full before taking the image's bytes of it (a PackBits
 /// run turns 2 bytes into 128). So: 1 to 15 segments, offsets in order within the fragment,
-/// and no segment longer than the worst case of PackBits for one image's bytes (a literal
-/// run of 128 takes 129 bytes).
+/// and no segment longer than twice the image's bytes and a pad (encoders write each row on
+/// its own and two equal bytes as a run, so noisy rows take a few per cent more than the
+/// bytes; no valid PackBits takes more than twice).
 fn check_rle_fragment(f: &[u8], pixels: usize) -> std::result::Result<(), String> {
     let word = |i: usize| {
         f.get(4 * i..4 * i + 4)
@@ -1139,7 +1140,7 @@ fn check_rle_fragment(f: &[u8], pixels: usize) -> std::result::Result<(), String
             f.len()
         ));
     }
-    let most = pixels.saturating_mul(129).div_ceil(128).saturating_add(16);
+    let most = pixels.saturating_mul(2).saturating_add(2);
     for i in 1..=n {
         let start = word(i).unwrap_or(0);
         let end = if i < n {
@@ -2028,6 +2029,8 @@ pub(crate) mod tests {
         };
         assert!(check_rle_fragment(&frame(1, &[64], 100), 4096).is_ok());
         assert!(check_rle_fragment(&frame(2, &[64, 100], 100), 4096).is_ok());
+        // Noisy 64-column rows, each a run of its own (a review's pydicom files): 4160 bytes.
+        assert!(check_rle_fragment(&frame(1, &[64], 4234), 4096).is_ok());
         // The review's 574-byte file: a segment count of 2^32 - 1.
         let e = check_rle_fragment(&frame(u32::MAX, &[64], 400), 4096).unwrap_err();
         assert!(e.contains("1 to 15"), "{e}");
