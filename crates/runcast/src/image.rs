@@ -39,8 +39,8 @@ impl Image {
         let mut out = Vec::with_capacity(self.pixels.len() * 4);
         for p in &self.pixels {
             let a = p[3].clamp(0.0, 1.0);
-            for c in 0..3 {
-                out.push(if a > 0.0 { to_u8(p[c] / a) } else { 0 });
+            for &c in &p[..3] {
+                out.push(if a > 0.0 { to_u8(c / a) } else { 0 });
             }
             out.push(to_u8(a));
         }

@@ -362,7 +362,7 @@ pub fn default_for(vol: &Volume, source: &str) -> TransferFunction {
         )
     });
     let (lo, hi) = vol.value_range();
-    let eight_bit = lo >= 0.0 && hi <= 255.0 && hi >= 64.0;
+    let eight_bit = lo >= 0.0 && (64.0..=255.0).contains(&hi);
     let name = if let Some(p) = ["neghip", "bonsai", "shepp-logan"]
         .into_iter()
         .find(|p| eight_bit && file.contains(p))
