@@ -788,6 +788,24 @@ test('a double-click on empty plot space leaves the TF and its history as they w
   assert.deepEqual(after, before);
 });
 
+test('a double-click on empty colour-bar space leaves the stops and their history as they were', async () => {
+  await settled(page);
+  const before = await page.evaluate(() => [JSON.stringify(window.runcast.tf.color), window.runcast.timeline()]);
+  // Between the first two stops.
+  const at = await page.evaluate(() => {
+    const e = window.runcast.editor, r = e.cc.getBoundingClientRect(), c = e.tf.color;
+    return { x: r.left + e.xToPx((c[0][0] + c[1][0]) / 2, r.width), y: r.top + r.height / 3 };
+  });
+  await page.evaluate(() => { document.getElementById('picker').click = () => {}; });
+  await page.mouse.dblclick(at.x, at.y);
+  await page.mouse.move(5, 5);
+  await page.waitForTimeout(600);
+  await settled(page);
+  await page.evaluate(() => { delete document.getElementById('picker').click; });
+  const after = await page.evaluate(() => [JSON.stringify(window.runcast.tf.color), window.runcast.timeline()]);
+  assert.deepEqual(after, before);
+});
+
 test('the image is marked while the server has not answered the latest edit', async () => {
   await settled(page);
   assert.ok(await page.locator('#stale').isHidden());
@@ -954,6 +972,8 @@ test('the colour stops can be edited from the keyboard', async () => {
   now = await tf();
   assert.equal(now.color.length, m, 'Delete removed no stop');
   assert.ok(!now.color.some((c) => c[1] === 1 && c[2] === 0 && c[3] === 0), 'Delete removed another stop');
+  // The stop in hand is the next one, in the typed fields too.
+  assert.equal(await page.textContent('#csn'), `${m} of ${m}`);
   // Undo takes the keyboard's edits back, the first of them last.
   for (let k = 0; k < 8 && JSON.stringify(await tf()) !== JSON.stringify(start); k++) {
     await page.keyboard.press('Control+Z');
@@ -1003,6 +1023,9 @@ test('the stop in hand takes a typed value and colour, within its neighbours, an
   assert.match(said.join('\n'), /not of the form #rrggbb/);
   assert.equal(await page.evaluate(() => document.activeElement.id), 'csh', 'a refused colour took the focus away');
   assert.equal(await page.evaluate(() => window.runcast.timeline().done.length), steps);
+  // Leaving a refused colour shows the stop's own again.
+  await page.focus('#colors');
+  await page.waitForFunction(() => document.getElementById('csh').value === '#00ff00', null, { timeout: 5000 });
   const mid = (c0[0][0] + x2) / 2;
   await page.fill('#csx', String(mid));
   await page.press('#csx', 'Enter');

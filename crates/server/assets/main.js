@@ -863,20 +863,34 @@ $('tf2box').addEventListener('toggle', () => {
   if (stopEditor === editor2) { stopEditor = editor; showStop(); }
 });
 editor2.onColorDraw = () => { if (stopEditor === editor2) showStop(); };
+// #rrggbb from six hexadecimal digits or three (#fff), with or without '#'; else null.
+function hexColour(text) {
+  const m = /^#?([0-9a-fA-F]{3}|[0-9a-fA-F]{6})$/.exec(text);
+  if (!m) return null;
+  const d = m[1].length === 3 ? [...m[1]].map((c) => c + c).join('') : m[1];
+  return `#${d.toLowerCase()}`;
+}
 for (const id of ['csx', 'csh']) {
+  // A value left refused shows the stop's own again once the field is left.
+  $(id).addEventListener('blur', () => setTimeout(showStop, 0));
   $(id).addEventListener('change', (e) => {
     const t = typedStop, i = t ? t.ed.tf.color.indexOf(t.p) : -1;
     if (!t) return;
     const text = $(id).value.trim();
     const v = parseFloat(text);
-    const hex = /^#?[0-9a-fA-F]{6}$/.test(text) ? (text[0] === '#' ? text : `#${text}`) : null;
+    const hex = hexColour(text);
     let applied = false;
-    if (i < 0) {
+    // A drag of this very stop would take it straight back (a drag of another, begun by the
+    // click that ended the typing, leaves it be).
+    const d = t.ed.drag;
+    if (d && d.kind === 'c' && d.i === i) {
+      log('the stop is being dragged: type its value once the drag is over', true);
+    } else if (i < 0) {
       log('the colour stop this value was typed for has moved or gone; type it again', true);
     } else if (id === 'csx' && !Number.isFinite(v)) {
       log('the colour stop\'s value needs a number; it stays as it was', true);
     } else if (id === 'csh' && !hex) {
-      log(`colour "${text}" is not of the form #rrggbb (six hexadecimal digits); it stays as it was`, true);
+      log(`colour "${text.slice(0, 40)}" is not of the form #rrggbb (six hexadecimal digits, or three); it stays as it was`, true);
     } else {
       const h = t.ed === editor2 ? histB : histA;
       settleHistory(h);
@@ -897,12 +911,16 @@ for (const id of ['csx', 'csh']) {
   });
 }
 for (const id of ['ptx', 'pta']) {
+  $(id).addEventListener('blur', () => setTimeout(showPoint, 0));
   $(id).addEventListener('change', (e) => {
     const v = parseFloat($(id).value);
     const t = typed, i = t ? t.ed.tf.opacity.indexOf(t.p) : -1;
     if (!t) return;
     let applied = false;
-    if (i < 0) {
+    const d = t.ed.drag;
+    if (d && d.kind === 'o' && d.i === i) {
+      log('the point is being dragged: type its value once the drag is over', true);
+    } else if (i < 0) {
       log('the point this value was typed for has moved or gone; type it again', true);
     } else if (!Number.isFinite(v)) {
       log(`the point's ${id === 'ptx' ? 'value' : 'opacity'} needs a number; it stays as it was`, true);

@@ -61,12 +61,14 @@ export class TFEditor {
   // A TF from elsewhere (undo, a preset, a file): the points the keys and the highlight were on
   // may be gone or moved, so the highlight is found again under the pointer.
   setTF(tf) {
+    // The keys' colour stop is the one at the same value in the new TF (an undo of another
+    // stop's removal keeps it in hand), else none: not whichever stop now has its index. A
+    // screen reader hears which stop that is.
+    const held = this.tf && this.stop >= 0 ? this.tf.color[this.stop] : null;
+    this.stop = held ? tf.color.findIndex((q) => q[0] === held[0]) : -1;
     this.tf = tf;
     this.selected = -1;
     this.keyPoint = -1;
-    // The keys' colour stop stays where it was, if the TF still has one there, and a
-    // screen reader hears which stop that now is.
-    if (this.stop >= tf.color.length) this.stop = -1;
     if (document.activeElement === this.cc) {
       this.say(this.stop >= 0 ? this.stopText(this.stop) : 'no colour stop picked: [ and ] pick one');
     }
@@ -584,6 +586,8 @@ export class TFEditor {
       } else if (px >= PAD.l && px <= w - PAD.r) {
         const x = this.clampX(this.snapX(this.pxToX(px, w), w));
         const p = [x, ...interpColor(this.tf, x).map((v) => Math.round(v * 1e4) / 1e4)];
+        // A double-click here takes this stop away again with its step (see dblclick).
+        this.justAddedStop = { p, t: e.timeStamp };
         this.tf.color.push(p);
         this.tf.color.sort((a, b) => a[0] - b[0]);
         this.drag = { kind: 'c', i: this.tf.color.indexOf(p), moved: false, x0: px };
@@ -623,7 +627,18 @@ export class TFEditor {
     cc.addEventListener('dblclick', (e) => {
       clearTimeout(this.pickTimer);
       const [px, , w] = this.pos(e, cc);
-      this.removeStop(this.hitColor(px, w), e);
+      const i = this.hitColor(px, w);
+      // The double-click's first click added this stop: the page takes back that step
+      // instead of making a second one that removes it, as on the opacity plot.
+      const a = this.justAddedStop;
+      this.justAddedStop = null;
+      if (i >= 0 && a && this.tf.color[i] === a.p && e.timeStamp - a.t < 1000
+        && this.onCancelAdd && this.onCancelAdd()) {
+        if (this.stop >= this.tf.color.length) this.stop = -1;
+        this.drawColor();
+        return;
+      }
+      this.removeStop(i, e);
     });
     cc.addEventListener('focus', () => this.drawColor());
     cc.addEventListener('blur', () => this.drawColor());
@@ -698,6 +713,8 @@ export class TFEditor {
       this.removeStop(i, e);
       this.stop = Math.min(i, n - 2);
       this.say(`removed; ${this.stopText(this.stop)}`);
+      // removeStop drew the bar before the stop in hand moved on to the next one.
+      this.drawColor();
     } else if (e.key === 'Insert' || e.key === '+') {
       // Halfway between the picked stop and the next (from the last stop, the one before; from
       // the only one, the far end of the window; with none picked, the window's middle), in
@@ -707,9 +724,15 @@ export class TFEditor {
       if (i >= 0 && i < n - 1) [from, to] = [c[i][0], c[i + 1][0]];
       else if (i > 0) [from, to] = [c[i - 1][0], c[i][0]];
       else if (i === 0) [from, to] = [c[0][0], c[0][0] < (v0 + v1) / 2 ? v1 : v0];
-      const x = this.clampX((from + to) / 2);
-      if (c.some((q) => q[0] === x)) return true;
-      const p = [x, ...interpColor(this.tf, x)];
+      // On integer data a whole value, and the colour to four places, as a click makes them.
+      const mid = this.clampX((from + to) / 2);
+      const x = this.integer ? Math.round(mid) : mid;
+      if (c.some((q) => q[0] === x)) {
+        this.say('no room for a stop there: move one apart first');
+        if (this.onRefused) this.onRefused('no room for a colour stop there: move one apart first');
+        return true;
+      }
+      const p = [x, ...interpColor(this.tf, x).map((v) => Math.round(v * 1e4) / 1e4)];
       c.push(p);
       c.sort((u, v) => u[0] - v[0]);
       this.stop = c.indexOf(p);
