@@ -555,8 +555,9 @@ pub fn preset(name: &str) -> Result<TransferFunction> {
             None,
         ),
         // For `phantom:shepp-logan`: the brain faint blue with its ventricles dark, the
-        // small ellipsoids (0.3) orange, the skull (1.0) a thin shell. The skull's inner edge
-        // ramps through the orange values too, so it shows a thin orange rim.
+        // small ellipsoids (0.3: 76 or 77) orange, the skull (1.0) a thin shell. The skull's
+        // edges ramp through the orange values too, in a voxel: the orange band is kept as
+        // narrow as the ellipsoids' values, so that few edge samples land in it (rings).
         "shepp-logan" => tf(
             Units::Data,
             &[
@@ -565,10 +566,10 @@ pub fn preset(name: &str) -> Result<TransferFunction> {
                 [51.0, 0.004],
                 [60.0, 0.004],
                 [68.0, 0.0],
-                [72.0, 0.0],
+                [74.0, 0.0],
                 [76.0, 0.4],
-                [80.0, 0.4],
-                [86.0, 0.0],
+                [77.0, 0.4],
+                [79.0, 0.0],
                 [200.0, 0.0],
                 [255.0, 0.03],
             ],
