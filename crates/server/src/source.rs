@@ -502,21 +502,6 @@ impl FrameSource for DirectSource {
     }
 }
 
-fn direct(
-    vol: &Volume,
-    cam: &Camera,
-    tf: &TransferFunction,
-    shading: Option<&Lighting>,
-) -> Result<Image> {
-    let settings = RenderSettings {
-        shading: shading.cloned(),
-        ..Default::default()
-    };
-    let r = DirectRenderer::new(vol, cam, &settings)?;
-    let lut = Lut::new(tf, &LutContext::new(vol, r.sampler().step_ratio()));
-    Ok(r.render(&lut))
-}
-
 /// A frame sampled from the volume at reduced resolution (longest side at most `max_side`,
 /// never above the camera's own), in the frame's mode, for camera drags and for TF edits
 /// while a rebuild runs.
@@ -532,9 +517,6 @@ pub fn preview(
     let mut c = cam.clone();
     c.width = ((cam.width as f32 * scale).round() as u32).max(1);
     c.height = ((cam.height as f32 * scale).round() as u32).max(1);
-    if settings.mode == Mode::Dvr {
-        return direct(vol, &c, tf, settings.shading.as_ref());
-    }
     let rs = RenderSettings {
         shading: settings.shading.clone(),
         ..Default::default()
