@@ -676,18 +676,24 @@ mod tests {
         crate::phantom::from_spec("shepp-logan:64", 1 << 20).unwrap()
     }
 
-    /// A large view whose runs clearly pass the limit is refused from a run image of every
-    /// eighth ray, before the build: noise, whose runs are as large as its samples.
-    #[test]
-    fn a_view_far_over_the_limit_is_refused_before_it_is_built() {
-        let mut x = 12345u32;
-        let data = (0..64 * 64 * 64)
+    /// An 8-bit noise volume `side` voxels a side (a linear congruential sequence from
+    /// `seed`): its lossless runs are about as large as its samples.
+    fn noise(side: usize, seed: u32) -> Volume {
+        let mut x = seed;
+        let data = (0..side * side * side)
             .map(|_| {
                 x = x.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
                 (x >> 24) as u8
             })
             .collect();
-        let vol = Volume::new([64; 3], [1.0; 3], crate::volume::Scalars::U8(data)).unwrap();
+        Volume::new([side; 3], [1.0; 3], crate::volume::Scalars::U8(data)).unwrap()
+    }
+
+    /// A large view whose runs clearly pass the limit is refused from a run image of every
+    /// eighth ray, before the build: noise, whose runs are as large as its samples.
+    #[test]
+    fn a_view_far_over_the_limit_is_refused_before_it_is_built() {
+        let vol = noise(64, 12345);
         let cam = Camera {
             width: 1024,
             height: 1024,
@@ -730,14 +736,7 @@ mod tests {
     fn a_build_past_its_memory_limit_stops_early() {
         // Noise: lossless runs are about as large as the samples, so the bound before
         // sampling lets the view through and the running count must stop it.
-        let mut x = 1u32;
-        let noise = (0..32 * 32 * 32)
-            .map(|_| {
-                x = x.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-                (x >> 24) as u8
-            })
-            .collect();
-        let vol = Volume::new([32; 3], [1.0; 3], crate::volume::Scalars::U8(noise)).unwrap();
+        let vol = noise(32, 1);
         let lossless = BuildOptions {
             threshold: 0,
             ..Default::default()
