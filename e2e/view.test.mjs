@@ -1149,6 +1149,14 @@ test('stored state that does not fit this server, or is damaged, gives way to th
   await page.reload();
   await settled(page);
   assert.doesNotMatch(await page.locator('#messages').textContent(), /view runcast view was given/);
+  // The same for the settings: the server's, when it started with others than the stored
+  // ones were made under.
+  await page.waitForTimeout(400);
+  await edit('v.server.settings = { ...v.server.settings, mode: "mip" }; v.settings.mode = "average";');
+  await page.reload();
+  await settled(page);
+  assert.equal(await page.evaluate(() => window.runcast.settings.mode), await page.evaluate(() => window.runcast.hello.settings.mode));
+  assert.match(await page.locator('#messages').textContent(), /settings runcast view was given/);
   // Damaged parts are left out; the page still renders.
   await page.waitForTimeout(400);
   await edit('v.tf.opacity = [null]; v.tf2.color = null; v.camera.up = [1e-50, 0, 0]; v.settings.mode = "bogus"; v.settings.levels = "abc";');
@@ -1160,6 +1168,28 @@ test('stored state that does not fit this server, or is damaged, gives way to th
   assert.equal(await page.evaluate(() => window.runcast.settings.mode), 'dvr');
   assert.deepEqual(await page.evaluate(() => window.runcast.imported), []);
   assert.deepEqual(await page.evaluate(() => window.runcast.errors), []);
+});
+
+test('the page starts in the mode, size and run options runcast view was given', async () => {
+  const own = await startServer(['phantom:shepp-logan:32', '--mode', 'shaded', '--size', '256',
+    '--threshold', '2', '--smooth', 'median3', '--background', '0.2,0.2,0.2']);
+  const b = await launch();
+  try {
+    const p = b.ctx.pages()[0] || await b.ctx.newPage();
+    await p.goto(own.url);
+    await settled(p);
+    const s = await p.evaluate(() => window.runcast.settings);
+    assert.equal(s.mode, 'shaded');
+    assert.equal(s.width, 256);
+    assert.equal(s.error_threshold, 2);
+    assert.equal(s.smoothing, 'median3');
+    assert.deepEqual(s.background, [0.2, 0.2, 0.2]);
+    assert.equal(await p.evaluate(() => document.querySelector('select[name=mode]').value), 'shaded');
+    assert.equal((await frameDigest(p)).w, 256);
+  } finally {
+    await b.ctx.close();
+    own.proc.kill();
+  }
 });
 
 test('median input-to-frame latency over 50 edits at 512x512 on the CT head', async (t) => {

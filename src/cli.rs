@@ -765,6 +765,43 @@ pub struct ViewArgs {
     /// 0.5..170 degrees (the page's perspective setting changes it).
     #[arg(value_parser = finite_f32, long, allow_negative_numbers = true)]
     pub perspective: Option<f32>,
+    /// Mode the page starts in (default dvr; shaded is dvr with Blinn-Phong shading, its
+    /// coefficients the TF's). The page's mode menu changes it.
+    #[arg(long, value_enum)]
+    pub mode: Option<ViewModeArg>,
+    /// TF B of merge and intermix to start with: a preset name, a JSON file or JSON text
+    /// (default: ct-bone on CT data, else a warm ramp over the upper half).
+    #[arg(long)]
+    pub tf2: Option<String>,
+    /// Image side the page starts at, 16..=--max-size (default 512, or --max-size if less).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(16..=8192))]
+    pub size: Option<u32>,
+    /// Density error threshold of the run cache the page starts with, 0..=65535 (default 5).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(0..=65535), allow_negative_numbers = true)]
+    pub threshold: Option<u32>,
+    /// Run encoder the page starts with: greedy (the paper's; default) or knots.
+    #[arg(long, value_enum)]
+    pub encoder: Option<EncoderArg>,
+    /// Smoothing of the samples before they are encoded (default none).
+    #[arg(long, value_enum)]
+    pub smooth: Option<SmoothArg>,
+    /// Background colour R,G,B in 0..1 (default 0,0,0).
+    #[arg(value_parser = finite_f32, long, value_delimiter = ',', allow_hyphen_values = true)]
+    pub background: Option<Vec<f32>>,
+}
+
+/// `runcast view --mode`: the page's modes.
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+pub enum ViewModeArg {
+    Dvr,
+    Shaded,
+    Mip,
+    Minip,
+    Average,
+    Xray,
+    Merge,
+    Intermix,
+    TwoLevel,
 }
 
 pub fn info(a: InfoArgs) -> Result<()> {
@@ -1175,6 +1212,19 @@ pub fn view(a: ViewArgs) -> Result<()> {
     // A page's first view must be one it may ask for.
     config.settings.width = config.settings.width.min(config.limits.max_side);
     config.settings.height = config.settings.height.min(config.limits.max_side);
+    if let Some(side) = a.size {
+        if side > config.limits.max_side {
+            bail!(
+                "--size {side} is above the largest image a page may ask for ({}): raise \
+                 --max-size",
+                config.limits.max_side
+            );
+        }
+        config.settings.width = side;
+        config.settings.height = side;
+    }
+    view_settings(&a, &mut config.settings)?;
+    config.initial_tf2 = a.tf2.as_deref().map(runcast::transfer::load).transpose()?;
     config.limits.max_cache_bytes = a.max_cache_mib.saturating_mul(1 << 20);
     config.limits.max_total_cache_bytes = config
         .limits
@@ -1206,6 +1256,51 @@ pub fn view(a: ViewArgs) -> Result<()> {
     }
     config.camera.validate()?;
     Ok(runcast_server::serve(config)?)
+}
+
+/// The page's starting mode and run options from `view`'s flags.
+fn view_settings(a: &ViewArgs, s: &mut runcast_server::protocol::ViewSettings) -> Result<()> {
+    use runcast_server::protocol::Mode;
+    if let Some(m) = a.mode {
+        s.mode = match m {
+            ViewModeArg::Dvr => Mode::Dvr,
+            ViewModeArg::Shaded => Mode::Shaded,
+            ViewModeArg::Mip => Mode::Mip,
+            ViewModeArg::Minip => Mode::Minip,
+            ViewModeArg::Average => Mode::Average,
+            ViewModeArg::Xray => Mode::Xray,
+            ViewModeArg::Merge => Mode::Merge,
+            ViewModeArg::Intermix => Mode::Intermix,
+            ViewModeArg::TwoLevel => Mode::TwoLevel,
+        };
+    }
+    if let Some(t) = a.threshold {
+        s.error_threshold = t;
+    }
+    if let Some(e) = a.encoder {
+        s.encoder = match e {
+            EncoderArg::Greedy => runcast::codec::Encoder::Greedy,
+            EncoderArg::Knots => runcast::codec::Encoder::Knots,
+        };
+    }
+    if let Some(m) = a.smooth {
+        s.smoothing = match m {
+            SmoothArg::None => runcast::runimage::Smoothing::None,
+            SmoothArg::Median3 => runcast::runimage::Smoothing::Median3,
+            SmoothArg::Box3 => runcast::runimage::Smoothing::Box3,
+        };
+    }
+    if let Some(b) = &a.background {
+        three("--background", Some(b))?;
+        if b.iter().any(|c| !(0.0..=1.0).contains(c)) {
+            bail!("--background takes three values in 0..1, got {b:?}");
+        }
+        s.background = [b[0], b[1], b[2]];
+    }
+    if a.direct && (a.threshold.is_some() || a.encoder.is_some() || a.smooth.is_some()) {
+        bail!("--threshold, --encoder and --smooth set the run cache, which --direct does not use");
+    }
+    Ok(())
 }
 
 fn log_slow(start: Instant, what: &str) {

@@ -209,6 +209,13 @@ fn bad_inputs_are_clear_errors() {
     fails_cleanly(&["info", &p("o.nrrd")], "too large");
     fails_cleanly(&["view", "phantom:shepp-logan:8", "--up", "0,0"], "three");
     fails_cleanly(&["view", "phantom:shepp-logan:8", "--up", "0,0,0"], "up");
+    fails_cleanly(&["view", "phantom:shepp-logan:8", "--size", "4096"], "--max-size");
+    fails_cleanly(
+        &["view", "phantom:shepp-logan:8", "--direct", "--threshold", "2"],
+        "--direct",
+    );
+    fails_cleanly(&["view", "phantom:shepp-logan:8", "--background", "2,0,0"], "0..1");
+    fails_cleanly(&["view", "phantom:shepp-logan:8", "--tf2", "nonesuch"], "nonesuch");
     std::fs::write(p("bad.json"), b"{\"opacity\": [[0, 7]]}").unwrap();
     fails_cleanly(
         &[

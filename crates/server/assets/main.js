@@ -1321,7 +1321,10 @@ function hello(h, fresh = false) {
   const serverCam = { ...h.camera }; delete serverCam.width; delete serverCam.height;
   const keepTF = isTF(saved.tf) && (!server.tf || same(server.tf, h.tf));
   const keepCam = goodCamera(saved.camera) && (!server.camera || same(server.camera, serverCam));
-  state.server = { tf: h.tf, camera: serverCam };
+  const keepTF2 = isTF(saved.tf2) && (!server.tf2 || same(server.tf2, h.tf2));
+  const hasSettings = !!saved.settings && typeof saved.settings === 'object';
+  const keepSettings = hasSettings && (!server.settings || same(server.settings, h.settings));
+  state.server = { tf: h.tf, tf2: h.tf2, settings: h.settings, camera: serverCam };
   state.camera = { ...serverCam };
   if (keepCam) {
     for (const k of ['azimuth', 'elevation', 'zoom', 'up']) state.camera[k] = saved.camera[k];
@@ -1332,8 +1335,8 @@ function hello(h, fresh = false) {
   // Settings: the stored ones over the server's, the size within its limit. Without stored
   // ones, the starting TF's shading sets the coefficients, as choosing it would.
   let settings = { ...h.settings };
-  if (saved.settings && typeof saved.settings === 'object') settings = { ...settings, ...saved.settings };
-  if ((!saved.settings || !keepTF) && h.tf.shading) {
+  if (keepSettings) settings = { ...settings, ...saved.settings };
+  if ((!keepSettings || !keepTF) && h.tf.shading) {
     for (const k of ['ambient', 'diffuse', 'specular', 'shininess']) if (finite(h.tf.shading[k])) settings[k] = h.tf.shading[k];
     if (Array.isArray(h.tf.shading.light)) settings.light = h.tf.shading.light;
   }
@@ -1356,14 +1359,14 @@ function hello(h, fresh = false) {
   if (!again) { editor.setView(...editor.fullView()); syncWindow(); }
   showTFName();
   showUp();
-  state.tf2 = toDataUnits(isTF(saved.tf2) ? saved.tf2 : (h.tf2 || h.tf), v);
+  state.tf2 = toDataUnits(keepTF2 ? saved.tf2 : (h.tf2 || h.tf), v);
   editor2.setTF(state.tf2);
   if (!again) editor2.setView(...editor2.fullView());
   settleHistory(histA);
   settleHistory(histB);
   // A reload of this tab keeps its undo history, where the TFs it leads to are the ones
   // shown (a reconnection keeps the page's own).
-  if (!again && keepTF && isTF(saved.tf2)) restoreHistory();
+  if (!again && keepTF && keepTF2) restoreHistory();
   if (isTF(saved.tf) && !keepTF) {
     // Undo brings back the stored TF.
     histA.past.push({ tf: toDataUnits(saved.tf, v), coef: null });
@@ -1383,9 +1386,15 @@ function hello(h, fresh = false) {
   if (yieldedCam) {
     log('started from the view runcast view was given (its camera options), not the last session\'s');
   }
+  const yieldedSettings = !again && hasSettings && !keepSettings;
+  if (yieldedSettings) {
+    log('started with the settings runcast view was given (mode, size, run options), not the last session\'s');
+  }
+  const yieldedTF2 = !again && isTF(saved.tf2) && !keepTF2;
+  if (yieldedTF2) log('started with the TF B runcast view was given (--tf2), not the last session\'s');
   // What the server now starts with is stored, so that a reload does not yield (and say so)
   // again.
-  if (!again && (yieldedCam || (isTF(saved.tf) && !keepTF))) persist();
+  if (!again && (yieldedCam || yieldedSettings || yieldedTF2 || (isTF(saved.tf) && !keepTF))) persist();
 }
 
 // Imported presets are kept apart from each tab's state, for every tab of the volume: a tab

@@ -111,6 +111,8 @@ pub struct ServerConfig {
     pub allow_remote: bool,
     /// The TF a new page starts with (default: a preset that suits the volume).
     pub initial_tf: Option<TransferFunction>,
+    /// TF B of merge and intermix a new page starts with (default: one that suits the volume).
+    pub initial_tf2: Option<TransferFunction>,
     pub limits: Limits,
     pub source: SourceFactory,
     /// Run `xdg-open` on the URL once listening (ignoring failure).
@@ -132,6 +134,7 @@ impl ServerConfig {
             preferred_ports: Vec::new(),
             allow_remote: false,
             initial_tf: None,
+            initial_tf2: None,
             limits: Limits::default(),
             source: engine_factory(),
             open_browser: false,
@@ -298,7 +301,10 @@ pub async fn start(mut config: ServerConfig) -> Result<Server> {
         .camera
         .validate()
         .map_err(|e| Error::Invalid(format!("initial camera: {e}")))?;
-    let initial_tf2 = default_tf2(&config.volume);
+    let initial_tf2 = match config.initial_tf2.take() {
+        Some(tf) => tf,
+        None => default_tf2(&config.volume),
+    };
     let hello = hello(&config, &initial_tf, &initial_tf2);
     let max_connections = config.limits.max_connections;
     let app = Arc::new(App {

@@ -22,6 +22,8 @@ pub const PREVIEW_SIDE: u32 = 256;
 /// How long the page must send nothing before the source does its deferred work: longer than
 /// the gaps between the edits of a drag.
 const IDLE_AFTER: Duration = Duration::from_millis(50);
+/// How long a new page's worker waits for the page's own state before it builds the defaults.
+const FIRST_WORD: Duration = Duration::from_millis(500);
 
 #[derive(Default)]
 struct Inbox {
@@ -302,12 +304,33 @@ impl Worker {
     }
 
     fn run(&mut self) {
-        if self.step().is_err() {
-            return;
-        }
-        loop {
-            let Some(taken) = self.wait() else {
+        // A page answers the hello with the TF, settings and view it shows (stored ones after
+        // a reload), at once: building the server's defaults before they come would often be
+        // a build thrown away. A client that sends nothing gets its frame after the wait.
+        let first = {
+            let Ok(g) = self.mb.0.0.lock() else { return };
+            let Ok((mut g, _)) = self
+                .mb
+                .0
+                .1
+                .wait_timeout_while(g, FIRST_WORD, |i| i.is_empty() && !i.closed)
+            else {
                 return;
+            };
+            if g.closed {
+                return;
+            }
+            self.mb.0.2.news.store(false, Ordering::Relaxed);
+            std::mem::take(&mut *g)
+        };
+        let mut first = Some(first);
+        loop {
+            let taken = match first.take() {
+                Some(t) => t,
+                None => match self.wait() {
+                    Some(t) => t,
+                    None => return,
+                },
             };
             self.taken_at = Instant::now();
             let had_change = taken.tf.is_some()
