@@ -201,6 +201,31 @@ test('choosing a preset changes the image', async () => {
   await page.screenshot({ path: path.join(artifacts, 'preset.png') });
 });
 
+test('the arrow keys walk the preset menu, which keeps the pointer\'s point as it was', async () => {
+  await settled(page);
+  // The pointer resting on a point must not take the menu's keys.
+  const q = await pointPos(page, 1);
+  await page.mouse.move(q.x, q.y);
+  const names = await page.evaluate(() => [...document.querySelectorAll('#presets option')].map((o) => o.text));
+  await page.focus('#presets');
+  const at = names.indexOf(await page.evaluate(() => window.runcast.tf.name));
+  const seen = [];
+  for (let k = 0; k < 2; k++) {
+    await page.keyboard.press('ArrowDown');
+    await settled(page);
+    seen.push(await page.evaluate(() => window.runcast.tf.name));
+  }
+  assert.deepEqual(seen, names.slice(at + 1, at + 3), 'the arrows did not walk the menu');
+  assert.equal(await page.evaluate(() => document.getElementById('presets').selectedOptions[0].text), seen[1]);
+  await page.mouse.move(5, 5);
+  // An edit puts the menu back to its prompt, so that the preset can be chosen again.
+  await page.focus('#tf');
+  await page.keyboard.press(']');
+  await page.keyboard.press('ArrowUp');
+  await settled(page);
+  assert.equal(await page.evaluate(() => document.getElementById('presets').value), '');
+});
+
 test('an orbit drag shows a preview, then a full frame', async () => {
   await settled(page);
   const before = await frameDigest(page);
@@ -529,7 +554,7 @@ test('the frame stays square and the page fits in narrow windows', async () => {
   // A long error in the status line is cut short, not a wider page.
   await page.evaluate(() => { document.getElementById('st-error').textContent = 'a long error '.repeat(40); });
   try {
-    for (const [w, h] of [[1024, 768], [800, 600], [600, 900]]) {
+    for (const [w, h] of [[1024, 768], [800, 600], [600, 900], [400, 800]]) {
       await page.setViewportSize({ width: w, height: h });
       // The layout follows the new size within a few frames; on a busy machine, more.
       await page.waitForFunction((w) => document.documentElement.scrollWidth <= w, w, { timeout: 5000 }).catch(() => {});
@@ -539,6 +564,23 @@ test('the frame stays square and the page fits in narrow windows', async () => {
       assert.ok(box.width >= 200, `${w}x${h}: the frame is only ${box.width} px wide`);
       const wide = await page.evaluate(() => document.documentElement.scrollWidth);
       assert.ok(wide <= w, `${w}x${h}: the page is ${wide} px wide`);
+      const panel = await page.evaluate(() => { const e = document.getElementById('panel'); return [e.scrollWidth, e.clientWidth]; });
+      assert.ok(panel[0] <= panel[1], `${w}x${h}: the panel's content is ${panel[0]} px in ${panel[1]}`);
+      // The image and the opacity plot are on screen together, beside each other down to
+      // 700 px; below, the image stays at the top while the page scrolls to the plot.
+      const plot = await page.locator('#tf').boundingBox();
+      if (w > 700) {
+        assert.ok(plot.x >= box.x + box.width && plot.y + plot.height <= h, `${w}x${h}: the plot is at ${JSON.stringify(plot)}`);
+      } else {
+        await page.evaluate(() => {
+          const vp = document.getElementById('viewport').getBoundingClientRect().height;
+          window.scrollTo(0, document.getElementById('tf').getBoundingClientRect().top + scrollY - vp - 4);
+        });
+        await page.waitForTimeout(100);
+        const [f, t] = await page.evaluate(() => ['frame', 'tf'].map((id) => document.getElementById(id).getBoundingClientRect().toJSON()));
+        assert.ok(f.top >= 0 && f.bottom <= t.top && t.bottom <= h, `${w}x${h}: frame ${JSON.stringify(f)}, plot ${JSON.stringify(t)}`);
+        await page.evaluate(() => window.scrollTo(0, 0));
+      }
     }
     await page.screenshot({ path: path.join(artifacts, 'narrow.png') });
   } finally {

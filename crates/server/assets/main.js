@@ -360,14 +360,17 @@ $('settings').addEventListener('submit', (e) => e.preventDefault());
 function fillPresets() {
   const sel = $('presets');
   sel.replaceChildren(new Option('Presets…', ''));
-  const group = (label, list, prefix) => {
-    if (!list.length) return;
+  const group = (label, list, prefix, keep = () => true) => {
     const g = document.createElement('optgroup');
     g.label = label;
-    list.forEach((p, i) => g.append(new Option(p.name || `#${i + 1}`, `${prefix}${i}`)));
-    sel.append(g);
+    list.forEach((p, i) => { if (keep(p)) g.append(new Option(p.name || `#${i + 1}`, `${prefix}${i}`)); });
+    if (g.children.length) sel.append(g);
   };
-  group('Built-in', state.presets, 'b');
+  // Presets in HU mean nothing on a volume that is not a CT: apart, and said so.
+  const ct = !!(state.hello && state.hello.volume.ct);
+  const hu = (p) => p.units === 'hu' && !ct;
+  group('Built-in', state.presets, 'b', (p) => !hu(p));
+  group('In HU, for CT (not this volume)', state.presets, 'b', hu);
   group('Imported', state.imported, 'i');
   // TF B picks from the same lists.
   $('presets2').replaceChildren(...[...sel.childNodes].map((n) => n.cloneNode(true)));
@@ -376,6 +379,7 @@ function fillPresets() {
 
 function applyTF2(tf, t) {
   huNote(tf);
+  $('presets2').value = '';
   newStep(histB);
   state.tf2 = toDataUnits(tf, state.hello.volume);
   editor2.setTF(state.tf2);
@@ -390,7 +394,8 @@ $('presets2').addEventListener('change', (e) => {
   if (!v) return;
   const tf = (v[0] === 'b' ? state.presets : state.imported)[parseInt(v.slice(1), 10)];
   if (tf) applyTF2(clone(tf), e.timeStamp);
-  e.target.value = '';
+  // The menu keeps showing it (the arrow keys walk the presets from there) until an edit.
+  e.target.value = v;
 });
 $('copyab').addEventListener('click', (e) => applyTF2(clone(state.tf), e.timeStamp));
 // Swapping is how TF B is saved to a file or edited with TF A's tools: a step of each TF,
@@ -452,7 +457,10 @@ function dropOldest(h) {
   if (first && first.joint && next && next.joint === first.joint) cut += 1;
   for (const x of done.splice(0, cut)) x.past.shift();
 }
+// The preset menu of a TF shows the preset chosen until the TF changes otherwise.
+const presetMenu = (h) => $(h === histA ? 'presets' : 'presets2');
 function edited(h) {
+  presetMenu(h).value = '';
   if (!h.open && h.stable) pushStep(h, h.stable);
   h.open = true;
   clearTimeout(h.timer);
@@ -505,6 +513,7 @@ function step(h, from, to) {
   // Stepping back the other way restores what this step changed, from what it puts.
   to.push({ tf: clone(tfOf(h)), coef: put ? c : null, set: put, joint: s.joint || 0 });
   const tf = clone(s.tf);
+  presetMenu(h).value = '';
   if (h.which === 'tf') state.tf = tf; else state.tf2 = tf;
   h.ed.setTF(tf);
   sendEdit(h.which);
@@ -573,6 +582,10 @@ document.addEventListener('keydown', (e) => {
   const typing = t instanceof HTMLTextAreaElement
     || (t instanceof HTMLInputElement && !['checkbox', 'radio', 'button', 'color', 'file'].includes(t.type));
   if (typing) return;
+  // A focused menu keeps its keys (its arrows choose), and a focused control its Space and
+  // Enter, though the pointer rests on a point.
+  if (t instanceof HTMLSelectElement) return;
+  if ((e.key === ' ' || e.key === 'Enter') && (t instanceof HTMLInputElement || t instanceof HTMLButtonElement)) return;
   const mod = e.ctrlKey || e.metaKey;
   if (mod && e.key.toLowerCase() === 'z') { e.preventDefault(); (e.shiftKey ? redo : undo)(); return; }
   if (mod && e.key.toLowerCase() === 'y') { e.preventDefault(); redo(); return; }
@@ -634,6 +647,7 @@ function huNote(tf) {
 }
 function applyTF(tf, t, shading = true) {
   huNote(tf);
+  $('presets').value = '';
   const made = newStep(histA, shading && !!tf.shading);
   state.tf = toDataUnits(tf, state.hello.volume);
   // A TF's shading fills the coefficients and the light (none: the headlight); the mode
@@ -693,8 +707,9 @@ $('presets').addEventListener('change', (e) => {
   const list = v[0] === 'b' ? state.presets : state.imported;
   const tf = list[parseInt(v.slice(1), 10)];
   if (tf) applyTF(clone(tf), e.timeStamp);
-  // Back to the prompt, so that the same preset can be chosen again after edits.
-  e.target.value = '';
+  // The menu keeps showing it (the arrow keys walk the presets from there); an edit puts it
+  // back to its prompt, so that the same preset can be chosen again.
+  e.target.value = v;
 });
 
 let fileMode = 'import';
@@ -1382,6 +1397,9 @@ function hello(h, fresh = false) {
   if (again) log('connected again: the page\'s TF, settings and view were sent to the server');
   else if (isTF(saved.tf) && !keepTF) log(`started with ${h.tf.name || 'the TF'} runcast view was given; Undo brings back the last session's`);
   else log(keepTF ? 'restored the transfer function from the last session' : `started with ${h.tf.name || 'the default TF'}`);
+  if (!again && !keepCam && v.oriented === false && !/^phantom:/.test(v.name)) {
+    log('the file gives no orientation: it is drawn in index order (+z up). If it stands on its head or its side, Flip view and the up menu turn it');
+  }
   const yieldedCam = !again && goodCamera(saved.camera) && !keepCam;
   if (yieldedCam) {
     log('started from the view runcast view was given (its camera options), not the last session\'s');

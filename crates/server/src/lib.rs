@@ -531,6 +531,8 @@ fn hello(
             "hounsfield": vol.hounsfield,
             // Whether values mean anything in HU: the page shows HU only then.
             "ct": vol.looks_like_ct(),
+            // A file without orientation is drawn in index order, which may be upside down.
+            "oriented": vol.metadata.iter().any(|(k, _)| k == "orientation"),
         },
         "histogram": hist,
         "presets": presets,
