@@ -5,8 +5,18 @@ set -euo pipefail
 cd "$(dirname "$0")"
 if [ ! -x "${CHROMIUM:-/usr/bin/chromium}" ]; then
   export DEBIAN_FRONTEND=noninteractive
-  apt-get update -qq
-  apt-get install -y -qq chromium >/dev/null
+  # Root installs it; others through sudo where they may.
+  as_root=()
+  if [ "$(id -u)" -ne 0 ] && command -v sudo >/dev/null; then as_root=(sudo -E); fi
+  if ! { "${as_root[@]}" apt-get update -qq && "${as_root[@]}" apt-get install -y -qq chromium >/dev/null; }; then
+    echo "e2e: Chromium is missing and could not be installed: install Debian's chromium package" \
+      "(apt-get install chromium) or set CHROMIUM to a Chromium binary" >&2
+    exit 1
+  fi
+fi
+if ! command -v npm >/dev/null; then
+  echo "e2e: the browser tests need Node.js 18 or newer with npm (Debian: apt-get install nodejs npm)" >&2
+  exit 1
 fi
 if [ -z "${RUNCAST_BIN:-}" ]; then
   (cd .. && cargo build --release --bin runcast)

@@ -27,7 +27,7 @@ pub struct BenchArgs {
     pub camera: Option<PathBuf>,
     #[command(flatten)]
     pub read: crate::cli::ReadArgs,
-    /// Use this TF (preset or file) instead of the two generated ones.
+    /// Use this TF (a preset name, a JSON file or JSON text) instead of the two generated ones.
     #[arg(long)]
     pub tf: Option<String>,
     /// TF changes timed per cell (the median is reported), 1 to 10000.

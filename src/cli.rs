@@ -30,7 +30,8 @@ pub enum Command {
     Render(RenderArgs),
     /// Measure the engine the way the paper's Table 1 does.
     Bench(crate::bench::BenchArgs),
-    /// Start the live transfer-function editor in the browser.
+    /// Serve the live transfer-function editor to a browser on this machine (prints its URL;
+    /// --open opens it).
     View(ViewArgs),
 }
 
@@ -355,7 +356,7 @@ impl CameraArgs {
         let mut cam = match &self.camera {
             Some(p) => {
                 let s = runcast::io::read_text(p, SMALL_FILE)
-                    .with_context(|| format!("reading camera {}", p.display()))?;
+                    .map_err(|e| doing("reading camera", &p.display().to_string(), e))?;
                 runcast::io::json_object(&s, "a camera")
                     .map_err(|e| anyhow::anyhow!("camera {}: {e}", p.display()))?
             }
@@ -478,7 +479,7 @@ pub struct InfoArgs {
 pub struct RenderArgs {
     #[command(flatten)]
     pub vol: VolumeArgs,
-    /// Transfer function: a preset name, a JSON file, or the JSON itself ('{...}'). Default:
+    /// Transfer function: a preset name, grey-ramp, a JSON file, or the JSON itself ('{...}'). Default:
     /// the one `runcast view` starts with for this volume (a preset made for it, skin and bone
     /// on a CT, the MR preset on an MR, else a grey ramp over the values above the
     /// background; `runcast info` names it).
@@ -731,7 +732,8 @@ pub struct ViewArgs {
     /// the network (token-protected, unencrypted) and prints a warning.
     #[arg(long)]
     pub bind: Option<std::net::IpAddr>,
-    /// Transfer function to start with: a preset name or a JSON file.
+    /// Transfer function to start with: a preset name, grey-ramp (made from the volume), a JSON
+    /// file or JSON text (default: the one `runcast info` names).
     #[arg(long)]
     pub tf: Option<String>,
     /// Largest image side a page may ask for, 16..=8192; pages start at 512 or this, if less.
@@ -866,14 +868,21 @@ pub fn info(a: InfoArgs) -> Result<()> {
     let h = v.histogram(a.bins as usize);
     let total: u64 = h.counts.iter().sum();
     let max = h.counts.iter().copied().max().unwrap_or(1).max(1);
+    let w = (h.data_max - h.data_min) / h.counts.len() as f64;
+    // The values' range, not the last bin's end, which may reach past the largest.
+    let integer = v.scalar_type() != runcast::ScalarType::F32 && d.scale == 1.0;
     let _ = writeln!(
         o,
-        "histogram ({} bins over {} .. {}):",
+        "histogram ({} bins{} over {} .. {}, each labelled with its first value):",
         h.counts.len(),
-        short(h.data_min),
-        short(h.data_max)
+        if integer {
+            format!(" of {} values", short(w))
+        } else {
+            String::new()
+        },
+        short(lo),
+        short(hi)
     );
-    let w = (h.data_max - h.data_min) / h.counts.len() as f64;
     // As many decimals as tell neighbouring bins apart (none for integer data's bins).
     let decimals = if w > 0.0 && w.is_finite() {
         (-w.log10()).ceil().clamp(0.0, 12.0) as usize
@@ -925,6 +934,10 @@ pub fn render(mut a: RenderArgs) -> Result<()> {
     if a.table_ratio.is_some() && a.strategy != StrategyArg::Table {
         bail!("--table-ratio is for --strategy table");
     }
+    // Checked before the run image is built, not after.
+    if let Some(r) = a.table_ratio.filter(|r| !(*r >= 1.0)) {
+        bail!("--table-ratio {r} must be at least 1");
+    }
     let camera = a.cam.camera.as_ref().and_then(|p| p.to_str());
     let inputs = [
         Some(a.vol.volume.as_str()),
@@ -939,7 +952,7 @@ pub fn render(mut a: RenderArgs) -> Result<()> {
     let dlen = vol.domain().len();
     warn_about(&vol);
     let tf = match a.tf.as_deref() {
-        Some(t) => runcast::transfer::load(t)?,
+        Some(t) => runcast::transfer::load_for(t, &vol)?,
         None => runcast::transfer::default_for(&vol, &a.vol.volume),
     };
 
@@ -983,6 +996,14 @@ pub fn render(mut a: RenderArgs) -> Result<()> {
         }
     };
     mode.validate()?;
+    if let Mode::TwoLevel { levels } = &mode
+        && levels.is_empty()
+    {
+        bail!(
+            "--mode two-level needs its levels (without them it is dvr): \
+             --mode-params '{{\"mode\":\"two-level\",\"levels\":[{{\"min\":0,\"max\":80,\"mode\":\"xray\"}}]}}'"
+        );
+    }
     if mode.needs_two() && a.tf2.is_none() {
         bail!("--mode {} needs --tf2", mode.name());
     }
@@ -1041,28 +1062,32 @@ pub fn render(mut a: RenderArgs) -> Result<()> {
             mode.name()
         );
     }
-    if tf.units == runcast::transfer::Units::Hu && vol.is_mr() {
-        note!(
-            "note: the TF is in HU, which an MR volume's values are not; its points are applied \
-             +{} higher, as to unsigned CT numbers (see `runcast info`)",
-            vol.hu_offset()
-        );
-    } else if tf.units == runcast::transfer::Units::Hu
-        && vol.scalar_type() == runcast::ScalarType::U8
-    {
-        note!(
-            "note: the TF is in HU, which 8-bit data does not hold: its points are applied +{} \
-             higher, as to unsigned CT numbers, past most of these values",
-            vol.hu_offset()
-        );
-    } else if tf.units == runcast::transfer::Units::Hu && vol.hu_offset() != 0.0 {
-        note!(
-            "note: the TF's HU are applied +{} higher, to values taken for unsigned CT \
-             numbers (see `runcast info`)",
-            vol.hu_offset()
-        );
+    // Average draws a grey window, not the TF: a note on the TF's units would be noise.
+    let tf_used = !matches!(mode, Mode::Average { .. });
+    if tf_used {
+        if tf.units == runcast::transfer::Units::Hu && vol.is_mr() {
+            note!(
+                "note: the TF is in HU, which an MR volume's values are not; its points are applied \
+                 +{} higher, as to unsigned CT numbers (see `runcast info`)",
+                vol.hu_offset()
+            );
+        } else if tf.units == runcast::transfer::Units::Hu
+            && vol.scalar_type() == runcast::ScalarType::U8
+        {
+            note!(
+                "note: the TF is in HU, which 8-bit data does not hold: its points are applied +{} \
+                 higher, as to unsigned CT numbers, past most of these values",
+                vol.hu_offset()
+            );
+        } else if tf.units == runcast::transfer::Units::Hu && vol.hu_offset() != 0.0 {
+            note!(
+                "note: the TF's HU are applied +{} higher, to values taken for unsigned CT \
+                 numbers (see `runcast info`)",
+                vol.hu_offset()
+            );
+        }
     }
-    if !matches!(mode, Mode::Average { .. }) && hides_everything(&tf, &vol) {
+    if tf_used && hides_everything(&tf, &vol) {
         note!(
             "warning: the TF is transparent over every value of this volume, so the image shows \
              only the background (`runcast info` gives the volume's range)"
@@ -1073,7 +1098,7 @@ pub fn render(mut a: RenderArgs) -> Result<()> {
         let r = DirectRenderer::new(&vol, &cam, &settings)?;
         let ctx = LutContext::new(&vol, r.sampler().step_ratio());
         let lut2 = match &a.tf2 {
-            Some(t) => Some(Lut::new(&runcast::transfer::load(t)?, &ctx)),
+            Some(t) => Some(Lut::new(&runcast::transfer::load_for(t, &vol)?, &ctx)),
             None => None,
         };
         let mut modes = runcast::modes::DirectModes::new(0);
@@ -1083,10 +1108,14 @@ pub fn render(mut a: RenderArgs) -> Result<()> {
         let ctx = LutContext::new(&vol, runs.step_ratio);
         let lut = Lut::new(&tf, &ctx);
         let lut2 = match &a.tf2 {
-            Some(t) => Some(Lut::new(&runcast::transfer::load(t)?, &ctx)),
+            Some(t) => Some(Lut::new(&runcast::transfer::load_for(t, &vol)?, &ctx)),
             None => None,
         };
         let mut r = ModeRenderer::new(runs);
+        if r.runs().lazy.is_some() {
+            r.engine_mut()
+                .attach_volume(std::sync::Arc::new(vol.clone()));
+        }
         render_mode(&mut r, &lut, lut2.as_ref(), &mode)?
     } else if let Some(strategy) = a.strategy.cached() {
         if let Some(flag) = a
@@ -1207,7 +1236,8 @@ pub fn view(a: ViewArgs) -> Result<()> {
         config.preferred_ports = (8765..=8774).collect();
     }
     config.open_browser = a.open;
-    config.initial_tf = a.tf.as_deref().map(runcast::transfer::load).transpose()?;
+    let load = |t: &str| runcast::transfer::load_for(t, &config.volume);
+    config.initial_tf = a.tf.as_deref().map(load).transpose()?;
     config.limits.max_side = a.max_size.clamp(16, runcast::camera::MAX_IMAGE_SIDE);
     // A page's first view must be one it may ask for.
     config.settings.width = config.settings.width.min(config.limits.max_side);
@@ -1224,7 +1254,11 @@ pub fn view(a: ViewArgs) -> Result<()> {
         config.settings.height = side;
     }
     view_settings(&a, &mut config.settings)?;
-    config.initial_tf2 = a.tf2.as_deref().map(runcast::transfer::load).transpose()?;
+    config.initial_tf2 = a
+        .tf2
+        .as_deref()
+        .map(|t| runcast::transfer::load_for(t, &config.volume))
+        .transpose()?;
     config.limits.max_cache_bytes = a.max_cache_mib.saturating_mul(1 << 20);
     config.limits.max_total_cache_bytes = config
         .limits

@@ -29,6 +29,53 @@ fn fails_cleanly(args: &[&str], needle: &str) {
     );
 }
 
+/// Lazy shading in the two-TF modes: the same image as shades kept exactly in runs.
+#[test]
+fn merge_and_intermix_take_lazy_shading() {
+    for mode in ["merge", "intermix"] {
+        let (lazy, kept) = (
+            tmp(&format!("{mode}-lazy.png")),
+            tmp(&format!("{mode}-kept.png")),
+        );
+        for (flag, out) in [
+            (["--lazy-shading", "--shade"], &lazy),
+            (["--shade-threshold=0", "--shade"], &kept),
+        ] {
+            let (ok, _, err) = runcast(&[
+                "render",
+                "phantom:shepp-logan:24",
+                "--size",
+                "24",
+                "--mode",
+                mode,
+                "--tf2",
+                "grey",
+                "--strategy",
+                "exact",
+                flag[0],
+                flag[1],
+                "-o",
+                out.to_str().unwrap(),
+            ]);
+            assert!(ok, "{mode} {}: {err}", flag[0]);
+        }
+        let pixels = |p: &std::path::Path| {
+            let dec = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(p).unwrap()));
+            let mut r = dec.read_info().unwrap();
+            let mut buf = vec![0; r.output_buffer_size().unwrap()];
+            r.next_frame(&mut buf).unwrap();
+            buf
+        };
+        let (a, b) = (pixels(&lazy), pixels(&kept));
+        assert!(a.iter().any(|&x| x > 0), "{mode}: a black image");
+        let worst = a.iter().zip(&b).map(|(x, y)| x.abs_diff(*y)).max();
+        assert!(
+            worst <= Some(1),
+            "{mode}: lazy and kept shades differ by {worst:?}"
+        );
+    }
+}
+
 /// `--transparent`: the PNG's alpha is the image's opacity, clear around the volume.
 #[test]
 fn renders_with_a_transparent_background() {
@@ -122,6 +169,13 @@ fn modes_render_from_the_volume_or_a_run_image_alike() {
             if matches!(mode, "merge" | "intermix") {
                 args.extend(["--tf2", "ct-bone"]);
             }
+            // Two-level without its levels is refused (it would be dvr).
+            if mode == "two-level" {
+                args.extend([
+                    "--mode-params",
+                    r#"{"mode":"two-level","levels":[{"min":0,"max":40,"mode":"mip"}]}"#,
+                ]);
+            }
             // Average shows the mean through its window, and refuses a TF.
             if mode != "average" {
                 args.extend(["--tf", "grey"]);
@@ -209,13 +263,48 @@ fn bad_inputs_are_clear_errors() {
     fails_cleanly(&["info", &p("o.nrrd")], "too large");
     fails_cleanly(&["view", "phantom:shepp-logan:8", "--up", "0,0"], "three");
     fails_cleanly(&["view", "phantom:shepp-logan:8", "--up", "0,0,0"], "up");
-    fails_cleanly(&["view", "phantom:shepp-logan:8", "--size", "4096"], "--max-size");
+    std::fs::write(
+        p("hdr.nrrd"),
+        b"NRRD0004\ntype: uchar\ndimension: 3\nsizes: 2 2 2\nencoding: raw\n\n01234567",
+    )
+    .unwrap();
     fails_cleanly(
-        &["view", "phantom:shepp-logan:8", "--direct", "--threshold", "2"],
+        &["info", &p("hdr.nrrd"), "--dims", "2,2,2", "--type", "uint8"],
+        "gives its own dimensions",
+    );
+    fails_cleanly(
+        &[
+            "render",
+            "phantom:shepp-logan:8",
+            "--mode",
+            "two-level",
+            "-o",
+            &p("tl.png"),
+        ],
+        "needs its levels",
+    );
+    fails_cleanly(
+        &["view", "phantom:shepp-logan:8", "--size", "4096"],
+        "--max-size",
+    );
+    fails_cleanly(
+        &[
+            "view",
+            "phantom:shepp-logan:8",
+            "--direct",
+            "--threshold",
+            "2",
+        ],
         "--direct",
     );
-    fails_cleanly(&["view", "phantom:shepp-logan:8", "--background", "2,0,0"], "0..1");
-    fails_cleanly(&["view", "phantom:shepp-logan:8", "--tf2", "nonesuch"], "nonesuch");
+    fails_cleanly(
+        &["view", "phantom:shepp-logan:8", "--background", "2,0,0"],
+        "0..1",
+    );
+    fails_cleanly(
+        &["view", "phantom:shepp-logan:8", "--tf2", "nonesuch"],
+        "nonesuch",
+    );
     std::fs::write(p("bad.json"), b"{\"opacity\": [[0, 7]]}").unwrap();
     fails_cleanly(
         &[

@@ -593,6 +593,15 @@ pub fn preset(name: &str) -> Result<TransferFunction> {
     })
 }
 
+/// As [`load`], for `vol`: also `grey-ramp`, the ramp [`default_for`] makes from the volume
+/// (`grey` where it has no background to start the ramp above).
+pub fn load_for(name_or_path: &str, vol: &Volume) -> Result<TransferFunction> {
+    if name_or_path == "grey-ramp" {
+        return Ok(background_ramp(vol).unwrap_or_else(|| preset("grey").expect("a preset")));
+    }
+    load(name_or_path)
+}
+
 /// A preset name, a path to a JSON file, or the JSON itself (text starting with `{`).
 pub fn load(name_or_path: &str) -> Result<TransferFunction> {
     if PRESETS.contains(&name_or_path) {
@@ -625,6 +634,20 @@ pub fn load(name_or_path: &str) -> Result<TransferFunction> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn grey_ramp_is_asked_for_by_the_name_info_gives_it() {
+        let mut v = vec![0u8; 4096];
+        for (i, x) in v.iter_mut().enumerate().skip(3000) {
+            *x = (i % 200) as u8 + 40;
+        }
+        let vol = Volume::new([16, 16, 16], [1.0; 3], crate::volume::Scalars::U8(v)).unwrap();
+        let ramp = load_for("grey-ramp", &vol).unwrap();
+        assert_eq!(ramp.name, default_for(&vol, "scan.raw").name);
+        assert_eq!(ramp.name, "grey-ramp");
+        assert_eq!(load_for("grey", &vol).unwrap().name, "grey");
+        assert!(load("grey-ramp").is_err(), "a ramp needs its volume");
+    }
 
     #[test]
     fn a_volume_starts_with_the_preset_that_suits_it() {

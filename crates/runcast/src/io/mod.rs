@@ -100,7 +100,20 @@ fn format_of(name: &str, opts: &ReadOptions) -> Result<Option<Format>> {
     if name.starts_with("phantom:") {
         return Ok(Some(Format::Phantom));
     }
-    if opts.raw.is_some() {
+    if let Some(raw) = &opts.raw {
+        // A header read as voxels is a mistake, unless its bytes are skipped on purpose.
+        if raw.header_bytes == 0
+            && let Some(kind) = content_of(Path::new(name))
+                .ok()
+                .flatten()
+                .and_then(|f| f.header_name())
+        {
+            return Err(Error::Invalid(format!(
+                "{name} is a {kind} file, which gives its own dimensions and type: --dims, \
+                 --type, --endian and --header-bytes are for raw files (--spacing replaces \
+                 its spacing)"
+            )));
+        }
         return Ok(Some(Format::Raw));
     }
     let lower = name.to_ascii_lowercase();
@@ -117,7 +130,11 @@ fn format_of(name: &str, opts: &ReadOptions) -> Result<Option<Format>> {
             return Ok(Some(f));
         }
     }
-    let path = Path::new(name);
+    content_of(Path::new(name))
+}
+
+/// What a file's first bytes say it is; a folder is DICOM.
+fn content_of(path: &Path) -> Result<Option<Format>> {
     let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
     if meta.is_dir() {
         return Ok(Some(Format::Dicom));
@@ -136,8 +153,23 @@ fn unknown_format(name: &str) -> Error {
     Error::Unsupported(format!(
         "{name}: unknown volume format (known: .nrrd, .nhdr, .mha, .mhd, .nii, .nii.gz, \
          .vti, a DICOM folder or .dcm file, \
-         NAME_XxYxZ_TYPE.raw, raw with --dims/--type, phantom:shepp-logan, phantom:marschner-lobb)"
+         NAME_XxYxZ_TYPE.raw (or .bin, .dat), raw with --dims/--type, phantom:shepp-logan, \
+         phantom:marschner-lobb)"
     ))
+}
+
+impl Format {
+    /// The name of a format whose files describe their own layout.
+    fn header_name(&self) -> Option<&'static str> {
+        match self {
+            Format::Nrrd => Some("NRRD"),
+            Format::MetaImage => Some("MetaImage"),
+            Format::Nifti => Some("NIfTI"),
+            Format::Vti => Some("VTK ImageData"),
+            Format::Dicom => Some("DICOM"),
+            Format::Phantom | Format::Raw => None,
+        }
+    }
 }
 
 #[derive(Debug, PartialEq)]

@@ -86,7 +86,7 @@ pub fn read_raw(path: &Path, spec: Option<&RawSpec>, max_voxels: u64) -> Result<
         .len();
     if need.checked_add(spec.header_bytes) != Some(len) {
         return Err(Error::format(format!(
-            "{}: {}x{}x{} {} needs {} bytes{}, the file has {len}",
+            "{}: {}x{}x{} {} needs {} bytes{}, the file has {len}{}",
             path.display(),
             spec.dims[0],
             spec.dims[1],
@@ -97,6 +97,11 @@ pub fn read_raw(path: &Path, spec: Option<&RawSpec>, max_voxels: u64) -> Result<
                 format!(" after {} header bytes", spec.header_bytes)
             } else {
                 String::new()
+            },
+            match len.checked_sub(spec.header_bytes) {
+                Some(after) if spec.header_bytes > 0 => format!(" ({after} after them)"),
+                None => " (fewer than the header bytes)".to_string(),
+                _ => String::new(),
             },
         )));
     }
