@@ -935,7 +935,7 @@ pub fn render(mut a: RenderArgs) -> Result<()> {
         bail!("--table-ratio is for --strategy table");
     }
     // Checked before the run image is built, not after.
-    if let Some(r) = a.table_ratio.filter(|r| !(*r >= 1.0)) {
+    if let Some(r) = a.table_ratio.filter(|r| *r < 1.0) {
         bail!("--table-ratio {r} must be at least 1");
     }
     let camera = a.cam.camera.as_ref().and_then(|p| p.to_str());
