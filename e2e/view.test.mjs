@@ -665,10 +665,17 @@ test('a loaded TF brings back its light, and the view survives a reload', async 
   await settled(page);
   const cam = await page.evaluate(() => window.runcast.camera);
   const shown = await frameDigest(page);
+  // The plot's window too.
+  const win = await page.evaluate(() => {
+    const e = window.runcast.editor, [lo, hi] = e.view;
+    e.setView(lo + (hi - lo) / 8, hi - (hi - lo) / 4);
+    return e.view.slice();
+  });
   await page.waitForTimeout(400); // stored
   await page.reload();
   await settled(page);
   assert.deepEqual(await page.evaluate(() => window.runcast.camera), cam, 'the reload lost the view');
+  assert.deepEqual(await page.evaluate(() => window.runcast.editor.view), win, 'the reload lost the plot\'s window');
   assert.equal((await frameDigest(page)).hash, shown.hash, 'the reloaded view shows another image');
   assert.deepEqual(await page.evaluate(() => window.runcast.imported.map((t) => t.name)), ['Test-Slicer'],
     'the reload lost the imported presets');

@@ -1289,6 +1289,29 @@ pub fn view(a: ViewArgs) -> Result<()> {
         bail!("--zoom {} must be within 0.1..50", a.zoom);
     }
     config.camera.validate()?;
+    // Where lossless runs cost about what lossy ones do (piecewise-constant data, such as the
+    // phantom), the page starts lossless: the error would buy nothing but artefacts.
+    if a.threshold.is_none() && !a.direct && config.settings.error_threshold > 0 {
+        let mut cam = config.camera.clone();
+        cam.width = config.settings.width;
+        cam.height = config.settings.height;
+        let opts = runcast::runimage::BuildOptions {
+            threshold: config.settings.error_threshold,
+            encoder: config.settings.encoder,
+            smooth: config.settings.smoothing,
+            ..Default::default()
+        };
+        if runcast::runimage::RunImage::lossless_costs_little(&config.volume, &cam, &opts)
+            .unwrap_or(false)
+        {
+            note!(
+                "lossless runs of this view take little more memory than at error {}: the page \
+                 starts at error threshold 0 (--threshold sets another)",
+                config.settings.error_threshold
+            );
+            config.settings.error_threshold = 0;
+        }
+    }
     Ok(runcast_server::serve(config)?)
 }
 

@@ -360,6 +360,33 @@ impl RunImage {
 
     /// As [`RunImage::build`], but rows not begun once `cancel()` says so are skipped and the
     /// build ends with [`Error::Cancelled`]: a server stops building for a page that has gone.
+    /// Whether lossless runs of this view would take little more memory than runs at
+    /// `opts.threshold` (at most a quarter more, as on piecewise-constant data such as a
+    /// phantom): then the lossy error buys nothing. Judged from run images of every eighth
+    /// ray each way, 1/64 of a build's work.
+    pub fn lossless_costs_little(
+        vol: &Volume,
+        camera: &Camera,
+        opts: &BuildOptions,
+    ) -> Result<bool> {
+        if opts.threshold == 0 {
+            return Ok(true);
+        }
+        let mut small = camera.clone();
+        small.width = camera.width.div_ceil(8);
+        small.height = camera.height.div_ceil(8);
+        let bytes = |threshold: u32| -> Result<u64> {
+            let o = BuildOptions {
+                threshold,
+                ..opts.clone()
+            };
+            let r = RunImage::build(vol, &small, &o, &|_, _| {})?;
+            Ok(r.stats.density_bytes)
+        };
+        let (lossy, lossless) = (bytes(opts.threshold)?, bytes(0)?);
+        Ok(lossless <= lossy.saturating_add(lossy / 4))
+    }
+
     pub fn build_cancellable(
         vol: &Volume,
         camera: &Camera,

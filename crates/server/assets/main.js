@@ -19,6 +19,8 @@ let storeKey = 'runcast.tf';
 
 const editor = new TFEditor($('tf'), $('colors'), $('picker'), (t) => { edited(histA); sendTF(t); persist(); });
 const editor2 = new TFEditor($('tf2'), $('colors2'), $('picker2'), (t) => { edited(histB); sendTF2(t); persist(); });
+// The plots' windows are kept with the page's work.
+editor.onView = editor2.onView = () => { if (state.hello) persist(); };
 // What the keys picked or changed, for screen readers.
 editor.say = editor2.say = (m) => { $('announce').textContent = m; };
 state.editor = editor;
@@ -95,7 +97,7 @@ function flushPersist() {
   persistTimer = 0;
   const ok = store(storeKey, {
     tf: state.tf, tf2: state.tf2, settings: state.settings, camera: state.camera, server: state.server,
-    ui: { logHist: editor.logHist, logOpacity: editor.logOpacity },
+    ui: { logHist: editor.logHist, logOpacity: editor.logOpacity, views: [editor.view, editor2.view] },
   });
   if (!ok && !flushPersist.warned) {
     flushPersist.warned = true;
@@ -1253,7 +1255,9 @@ function onText(m) {
       if (m.version != null) state.errorVersion = Math.max(state.errorVersion || 0, m.version);
       $('progress').classList.add('hidden');
       if (pendingImport && m.message.startsWith('import')) {
-        log(`${pendingImport.name}: ${m.message}`, true);
+        const as = { runcast: 'a runcast TF', slicer: '3D Slicer presets', paraview: 'a ParaView colour map' }[pendingImport.format] || 'a TF';
+        const why = m.message.replace(/^import: /, '');
+        log(`${pendingImport.name} could not be ${pendingImport.load ? 'loaded' : 'imported'} as ${as}: ${why}`, true);
         pendingImport = null;
       } else {
         log(m.message, true);
@@ -1289,11 +1293,14 @@ function onHello(h) {
 }
 
 function hello(h, fresh = false) {
-  const again = !fresh && !!state.hello && storeKey === `runcast.v1:${h.volume.name}:${h.volume.dims.join('x')}`;
+  // Work is kept per volume: its file's full path (the same file named another way finds it),
+  // and its dimensions.
+  const keyOf = (vol) => `runcast.v1:${(Array.isArray(vol.args) && vol.args[0]) || vol.name}:${vol.dims.join('x')}`;
+  const again = !fresh && !!state.hello && storeKey === keyOf(h.volume);
   state.hello = h;
   state.presets = h.presets;
   const v = h.volume;
-  storeKey = `runcast.v1:${v.name}:${v.dims.join('x')}`;
+  storeKey = keyOf(v);
   $('volinfo').textContent = `${v.name} · ${v.dims.join('×')} ${v.scalar_type} · values ${v.value_range[0]} … ${v.value_range[1]}`;
   // A reconnection keeps the plots' value windows.
   const views = again ? [editor.view, editor2.view] : null;
@@ -1372,11 +1379,16 @@ function hello(h, fresh = false) {
   editor.setTF(state.tf);
   // The window starts over the data and the TF's points (a preset's may lie past the data).
   if (!again) { editor.setView(...editor.fullView()); syncWindow(); }
+  // A reload keeps the plots' windows (each within what the plot allows).
+  const goodView = (w) => Array.isArray(w) && w.length === 2 && w.every(finite) && w[0] < w[1];
+  const storedViews = Array.isArray(ui.views) ? ui.views : [];
   showTFName();
   showUp();
   state.tf2 = toDataUnits(keepTF2 ? saved.tf2 : (h.tf2 || h.tf), v);
   editor2.setTF(state.tf2);
   if (!again) editor2.setView(...editor2.fullView());
+  if (!again && keepTF && goodView(storedViews[0])) { editor.setView(...storedViews[0]); syncWindow(); }
+  if (!again && keepTF2 && goodView(storedViews[1])) editor2.setView(...storedViews[1]);
   settleHistory(histA);
   settleHistory(histB);
   // A reload of this tab keeps its undo history, where the TFs it leads to are the ones

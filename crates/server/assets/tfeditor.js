@@ -152,7 +152,9 @@ export class TFEditor {
   fullView() {
     const [a, b] = this.bounds(), [lo, hi] = this.range, span = hi - lo;
     const pad = 0.02 * span;
-    return [Math.max(lo - span / 2, Math.min(lo, a - pad)), Math.min(hi + span / 2, Math.max(hi, b + pad))];
+    const v = [Math.max(lo - span / 2, Math.min(lo, a - pad)), Math.min(hi + span / 2, Math.max(hi, b + pad))];
+    // Whole values on integer data: a window of -65.44 … 4160.44 reads as noise.
+    return this.integer ? [Math.floor(v[0]), Math.ceil(v[1])] : v;
   }
 
   // A value picked with the pointer, to the finest step a pixel can show (whole units on
@@ -172,6 +174,7 @@ export class TFEditor {
     if (hi - lo < span * 1e-3) return false;
     this.view = [lo, hi];
     this.draw();
+    if (this.onView) this.onView();
     return true;
   }
 
@@ -307,6 +310,11 @@ export class TFEditor {
       const label = fmt(x), half = ctx.measureText(label).width / 2;
       ctx.fillText(label, Math.min(w - half - 1, Math.max(half + 1, px)), h - PAD.b + 4);
     }
+    // What the axis counts: a CT's values are CT numbers (HU + offset) unless stored as HU.
+    const unit = this.hounsfield ? 'HU' : this.ct ? (this.huOffset ? `CT numbers (HU + ${this.huOffset})` : 'HU') : 'data values';
+    ctx.textAlign = 'left';
+    ctx.fillStyle = '#6f7785';
+    ctx.fillText(unit, PAD.l + 4, PAD.t + 4);
     // Opacity curve, filled under with the TF colours.
     const o = this.tf.opacity;
     const y0 = this.aToY(0, h);
@@ -556,6 +564,7 @@ export class TFEditor {
     this.keyPoint = -1;
     this.selected = Math.min(i, this.tf.opacity.length - 1);
     this.changed(e);
+    this.say(`removed; ${this.pointText(this.selected)}`);
   }
 
   hitColor(px, w) {
