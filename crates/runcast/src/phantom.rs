@@ -53,7 +53,8 @@ const SHEPP_LOGAN: [[f64; 10]; 10] = [
 pub fn shepp_logan(n: usize) -> Result<Volume> {
     // Precompute each ellipsoid's rotation (z-x-z Euler angles) scaled by its inverse axes.
     // Per ellipsoid: rotation scaled by inverse axes, centre, density, and edge ramp width.
-    type Ellipsoid = ([[f64; 3]; 3], [f64; 3], f64, f64);
+    // And the half-extents, along the world axes, of where it is not zero.
+    type Ellipsoid = ([[f64; 3]; 3], [f64; 3], f64, f64, [f64; 3]);
     let ells: Vec<Ellipsoid> = SHEPP_LOGAN
         .iter()
         .map(|e| {
@@ -74,7 +75,17 @@ pub fn shepp_logan(n: usize) -> Result<Volume> {
             let axes = [e[1], e[2], e[3]];
             let m = std::array::from_fn(|i| std::array::from_fn(|j| r[i][j] / axes[i]));
             let w = 2.0 / n as f64 / axes.iter().copied().fold(f64::INFINITY, f64::min);
-            (m, [e[4], e[5], e[6]], e[0], w)
+            // Its cover is zero past 1 + w/2 of its normalised radius: a voxel further out
+            // along any axis adds exactly nothing, so it is skipped (the same values, faster).
+            let reach = 1.0 + 0.5 * w + 1e-9;
+            let ext = std::array::from_fn(|k| {
+                reach
+                    * (0..3)
+                        .map(|i| (r[i][k] * axes[i]).powi(2))
+                        .sum::<f64>()
+                        .sqrt()
+            });
+            (m, [e[4], e[5], e[6]], e[0], w, ext)
         })
         .collect();
     let coord = |i: usize| (2.0 * i as f64 + 1.0) / n as f64 - 1.0;
@@ -83,12 +94,24 @@ pub fn shepp_logan(n: usize) -> Result<Volume> {
         .enumerate()
         .for_each(|(z, slab)| {
             let pz = coord(z);
+            let mut row = Vec::with_capacity(ells.len());
             for y in 0..n {
                 let py = coord(y);
+                row.clear();
+                row.extend(
+                    ells.iter()
+                        .filter(|e| (pz - e.1[2]).abs() <= e.4[2] && (py - e.1[1]).abs() <= e.4[1]),
+                );
+                if row.is_empty() {
+                    continue;
+                }
                 for x in 0..n {
                     let px = coord(x);
                     let mut v = 0.0;
-                    for (m, c, a, w) in &ells {
+                    for (m, c, a, w, ext) in row.iter().copied() {
+                        if (px - c[0]).abs() > ext[0] {
+                            continue;
+                        }
                         let d = [px - c[0], py - c[1], pz - c[2]];
                         let s: f64 = (0..3)
                             .map(|i| {
