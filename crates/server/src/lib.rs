@@ -69,6 +69,9 @@ pub struct Limits {
     /// go out, as long as each takes less than this (a 16 MiB frame, 2048² RGBA, needs about
     /// 140 KB/s at the default).
     pub silent_after: Duration,
+    /// Memory the full frames being drawn may take together, all pages' (their images, tiles
+    /// and bytes for the socket: [`session::FrameMemory`]); a frame waits for its turn.
+    pub max_total_frame_bytes: usize,
     /// HTTP connections open at once (pages' WebSockets are counted as pages). Past it, a new
     /// connection closes the one idle longest. Far above what the pages of one browser open,
     /// far below the process's file limit.
@@ -90,6 +93,8 @@ impl Default for Limits {
             ping_every: Duration::from_secs(15),
             silent_after: Duration::from_secs(120),
             max_connections: 512,
+            // One 8192² frame at a time (2.7 GB); two dozen 2048² ones.
+            max_total_frame_bytes: 4 << 30,
         }
     }
 }
@@ -214,6 +219,8 @@ struct App {
     sessions: AtomicUsize,
     /// Every page's cache bytes now, as its worker last reported them.
     cache_use: std::sync::Mutex<Vec<std::sync::Weak<AtomicUsize>>>,
+    /// The frames being drawn, all pages together.
+    frame_memory: Arc<session::FrameMemory>,
 }
 
 /// The cache memory a page's next build may use: its own limit, its share of the total among
@@ -307,6 +314,9 @@ pub async fn start(mut config: ServerConfig) -> Result<Server> {
     };
     let hello = hello(&config, &initial_tf, &initial_tf2);
     let max_connections = config.limits.max_connections;
+    let frame_memory = Arc::new(session::FrameMemory::new(
+        config.limits.max_total_frame_bytes,
+    ));
     let app = Arc::new(App {
         vol: config.volume,
         token: token.clone(),
@@ -321,6 +331,7 @@ pub async fn start(mut config: ServerConfig) -> Result<Server> {
         camera: config.camera,
         sessions: AtomicUsize::new(0),
         cache_use: std::sync::Mutex::new(Vec::new()),
+        frame_memory,
     });
     let router = Router::new()
         .route("/", get(index))
@@ -835,6 +846,7 @@ async fn page(app: Arc<App>, socket: WebSocket, slot: Arc<Slot>) {
         out: tx.clone(),
         hold: slot,
         outbox,
+        frame_memory: app.frame_memory.clone(),
     };
     let mb = match session::start(init) {
         Ok(mb) => mb,

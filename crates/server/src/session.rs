@@ -148,6 +148,65 @@ pub struct SessionInit {
     pub hold: Arc<dyn std::any::Any + Send + Sync>,
     /// The bytes of frames queued for the page's socket.
     pub outbox: Arc<Outbox>,
+    /// What the frames all pages are drawing at once may take, shared by the server's pages.
+    pub frame_memory: Arc<FrameMemory>,
+}
+
+/// The memory of the frames being drawn, shared by all pages: a full frame takes its image,
+/// its tiles, its bytes for the socket and the copy the page keeps, about
+/// [`FrameMemory::PER_PIXEL`] bytes a pixel, and waits until that fits. (Twelve pages drawing
+/// 8192² frames at once took 13 GB and ended the server.) A frame larger than the whole
+/// budget is drawn alone.
+pub struct FrameMemory {
+    max: usize,
+    used: Mutex<usize>,
+    freed: Condvar,
+}
+
+impl FrameMemory {
+    pub const PER_PIXEL: usize = 40;
+
+    pub fn new(max: usize) -> Self {
+        FrameMemory {
+            max,
+            used: Mutex::new(0),
+            freed: Condvar::new(),
+        }
+    }
+
+    /// Waits until `n` bytes fit (or no other frame is being drawn); `None` once `gone()`
+    /// says the frame is no longer wanted. The bytes are given back when the ticket drops.
+    pub fn take(self: &Arc<Self>, n: usize, gone: impl Fn() -> bool) -> Option<FrameTicket> {
+        let mut u = self.used.lock().unwrap_or_else(|e| e.into_inner());
+        while *u > 0 && u.saturating_add(n) > self.max {
+            if gone() {
+                return None;
+            }
+            u = self
+                .freed
+                .wait_timeout(u, Duration::from_millis(20))
+                .unwrap_or_else(|e| e.into_inner())
+                .0;
+        }
+        *u += n;
+        Some(FrameTicket(self.clone(), n))
+    }
+
+    /// Bytes taken now.
+    pub fn used(&self) -> usize {
+        *self.used.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+/// Bytes of [`FrameMemory`] held while a frame is drawn.
+pub struct FrameTicket(Arc<FrameMemory>, usize);
+
+impl Drop for FrameTicket {
+    fn drop(&mut self) {
+        let mut u = self.0.used.lock().unwrap_or_else(|e| e.into_inner());
+        *u = u.saturating_sub(self.1);
+        self.0.freed.notify_all();
+    }
 }
 
 /// The bytes of frames queued for a page's socket and not yet written. The queue holds a
@@ -234,6 +293,7 @@ struct Worker {
     shown_use: Arc<std::sync::atomic::AtomicUsize>,
     hold: Arc<dyn std::any::Any + Send + Sync>,
     outbox: Arc<Outbox>,
+    frame_memory: Arc<FrameMemory>,
     /// Set when the page has left the view being built, which stops that build.
     build_stale: Arc<std::sync::atomic::AtomicBool>,
     tf: TransferFunction,
@@ -273,6 +333,7 @@ impl Worker {
             shown_use: i.shown_use,
             hold: i.hold,
             outbox: i.outbox,
+            frame_memory: i.frame_memory,
             build_stale: Default::default(),
             tf: i.tf,
             tf2: i.tf2,
@@ -633,16 +694,32 @@ impl Worker {
     fn send_full(&mut self) -> Result<(), ()> {
         // The source is taken out while it renders so its frame can be encoded straight from
         // its own buffer, without a copy.
+        let pixels = self.settings.width as usize * self.settings.height as usize;
+        self.mb.0.2.start_frame();
+        // Other pages' frames may hold the memory a frame takes: this one waits its turn,
+        // unless the page moves on meanwhile.
+        let mb = self.mb.clone();
+        let Some(ticket) = self
+            .frame_memory
+            .take(pixels.saturating_mul(FrameMemory::PER_PIXEL), || {
+                mb.0.2.stop()
+            })
+        else {
+            self.gave_up = true;
+            return Ok(());
+        };
         let Some(mut src) = self.source.take() else {
             return Ok(());
         };
         let fs = self.settings.frame(Some(&self.tf2));
-        self.mb.0.2.start_frame();
         let res = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
             src.render(&self.tf, &fs)
                 .map(|(img, stats)| (self.encode_frame(img, false), stats))
         }));
+        // A frame drawn anew each time is not kept between frames: the page keeps its copy.
+        src.release_frame();
         self.source = Some(src);
+        drop(ticket);
         self.idle_work = true;
         match res {
             Ok(Ok((encoded, stats))) => {
@@ -935,7 +1012,31 @@ mod tests {
             outbox: Default::default(),
             out,
             hold: Arc::new(()),
+            frame_memory: Arc::new(FrameMemory::new(usize::MAX)),
         }
+    }
+
+    #[test]
+    fn frames_wait_for_the_memory_other_frames_hold() {
+        let m = Arc::new(FrameMemory::new(100));
+        let a = m.take(60, || false).expect("the first fits");
+        // A second that does not fit waits, and gives up once it is not wanted.
+        assert!(m.take(60, || true).is_none());
+        let (m2, t) = (m.clone(), Instant::now());
+        let waiter = std::thread::spawn(move || m2.take(60, || false).map(|_| t.elapsed()));
+        std::thread::sleep(Duration::from_millis(100));
+        assert_eq!(m.used(), 60, "the second frame went ahead");
+        drop(a);
+        let waited = waiter
+            .join()
+            .unwrap()
+            .expect("it fits once the first is done");
+        assert!(waited >= Duration::from_millis(100));
+        assert_eq!(m.used(), 0, "a ticket gives its bytes back");
+        // A frame larger than the whole budget is drawn alone.
+        let big = m.take(500, || false).expect("alone, it goes");
+        assert!(m.take(1, || true).is_none());
+        drop(big);
     }
 
     fn until(what: &str, f: impl Fn() -> bool) {

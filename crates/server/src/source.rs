@@ -160,6 +160,9 @@ pub trait FrameSource: Send {
     /// end with [`runcast::Error::Cancelled`] once it says no. Called once, before the first
     /// frame.
     fn stop_frames_when(&mut self, _stop: Stop) {}
+    /// The frame just rendered has been sent: a source that draws each frame anew frees it
+    /// (an 8192² image is 1 GiB) rather than hold it until the next.
+    fn release_frame(&mut self) {}
 }
 
 /// Makes a page's source for the server's volume.
@@ -211,6 +214,13 @@ impl FrameSource for EngineSource {
             d.stop = Some(stop.clone());
         }
         self.stop = Some(stop);
+    }
+
+    fn release_frame(&mut self) {
+        // The engine's image is its cache (the next frame edits it); the fallback's is not.
+        if let Some(d) = self.fallback.as_mut() {
+            d.release_frame();
+        }
     }
 
     fn prepare(&mut self, tf: &TransferFunction, settings: &FrameSettings) {
@@ -439,6 +449,10 @@ impl DirectSource {
 impl FrameSource for DirectSource {
     fn stop_frames_when(&mut self, stop: Stop) {
         self.stop = Some(stop);
+    }
+
+    fn release_frame(&mut self) {
+        self.frame = None;
     }
 
     fn rebuild(
