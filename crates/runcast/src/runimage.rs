@@ -463,14 +463,23 @@ impl RunImage {
         if !room(fixed) {
             return Err(shared_out(fixed));
         }
-        // A large view whose samples would not fit uncompressed may not fit compressed either,
-        // which the build would find only at the limit (a minute and gigabytes in at 8192²).
-        // A run image of every eighth ray each way, 1/64 of the work, says first.
+        // A view whose samples would not fit uncompressed may not fit compressed either, which
+        // the build would find only at the limit (a minute and gigabytes in at 8192², or at
+        // 1023² with long rays). A run image of every eighth ray each way, 1/64 of the work,
+        // says first; of every fourth or every other one on smaller images, so that it still
+        // holds thousands of rays.
         let raw = est.saturating_mul(w.bytes() as u64 + if shaded { 2 } else { 0 });
-        if pixels >= 1 << 20 && raw.saturating_add(fixed) > opts.max_bytes {
+        if raw.saturating_add(fixed) > opts.max_bytes && pixels >= 64 {
+            let every = if pixels >= 1 << 18 {
+                8
+            } else if pixels >= 1 << 14 {
+                4
+            } else {
+                2
+            };
             let mut small = camera.clone();
-            small.width = camera.width.div_ceil(8);
-            small.height = camera.height.div_ceil(8);
+            small.width = camera.width.div_ceil(every);
+            small.height = camera.height.div_ceil(every);
             let probe = RunImage::build_cancellable(vol, &small, opts, &|_, _| {}, cancel)?;
             let streams = probe
                 .stats
@@ -486,11 +495,12 @@ impl RunImage {
             if expect > opts.max_bytes.saturating_add(opts.max_bytes / 20) {
                 return Err(Error::MemoryLimit(format!(
                     "a {}x{} run image of this view would take about {:.0} MiB (from a run image \
-                     of every eighth ray), over the memory limit of {:.1} MiB (a smaller image \
-                     or zoom, or a larger step, takes less)",
+                     of every {} ray each way), over the memory limit of {:.1} MiB (a smaller \
+                     image or zoom, or a larger step, takes less)",
                     camera.width,
                     camera.height,
                     expect as f64 / 1048576.0,
+                    ["", "", "other", "", "fourth", "", "", "", "eighth"][every as usize],
                     opts.max_bytes as f64 / 1048576.0
                 )));
             }
@@ -762,33 +772,40 @@ mod tests {
     #[test]
     fn a_build_past_its_memory_limit_stops_early() {
         // Noise: lossless runs are about as large as the samples, so the bound before
-        // sampling lets the view through and the running count must stop it.
+        // sampling lets the view through and the running count must stop it (on an image too
+        // small to probe first), or the probe refuses it before a row is sampled.
         let vol = noise(32, 1);
         let lossless = BuildOptions {
             threshold: 0,
             ..Default::default()
         };
-        let fits = RunImage::build(&vol, &cam(64), &lossless, &no_progress).unwrap();
-        let rows = AtomicUsize::new(0);
-        let count = |_: usize, _: usize| {
-            rows.fetch_add(1, Ordering::Relaxed);
-        };
-        let opts = BuildOptions {
-            max_bytes: fits.stats.index_bytes + fits.stats.density_bytes / 2,
-            ..lossless
-        };
-        let e = two_threads(|| RunImage::build(&vol, &cam(64), &opts, &count))
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("over the"), "{e}");
-        // Sampling started (the bound before it let the view through); rows already started
-        // finish, the others are skipped.
-        let n = rows.load(Ordering::Relaxed);
-        assert!(
-            n > 0 && n < 64,
-            "{n} rows: {e} (whole: {} bytes)",
-            fits.stats.total_bytes()
-        );
+        for side in [7, 64] {
+            let fits = RunImage::build(&vol, &cam(side), &lossless, &no_progress).unwrap();
+            let rows = AtomicUsize::new(0);
+            let count = |_: usize, _: usize| {
+                rows.fetch_add(1, Ordering::Relaxed);
+            };
+            let opts = BuildOptions {
+                max_bytes: fits.stats.index_bytes + fits.stats.density_bytes / 2,
+                ..lossless.clone()
+            };
+            let e = two_threads(|| RunImage::build(&vol, &cam(side), &opts, &count))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("over the"), "{e}");
+            let n = rows.load(Ordering::Relaxed);
+            if side == 7 {
+                // Sampling started; rows already started finish, the others are skipped.
+                assert!(
+                    n > 0 && n < 7,
+                    "{n} rows: {e} (whole: {} bytes)",
+                    fits.stats.total_bytes()
+                );
+            } else {
+                assert_eq!(n, 0, "the probe let it start: {e}");
+                assert!(e.contains("from a run image of every"), "{e}");
+            }
+        }
     }
 
     /// A build sharing its memory stops once the room it is given runs out, having told
