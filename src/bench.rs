@@ -417,17 +417,21 @@ fn bench_startup(
             let ctx = LutContext::new(vol, runs.step_ratio);
             let mut e = Engine::new(runs);
             e.attach_volume(vol_arc.clone());
+            // Decoding where the exact cache would not fit, as the editor does.
+            let strategy = e.fitting(Strategy::Exact);
+            if strategy != Strategy::Exact {
+                note!(
+                    "  {name} start-up ({shading}): the exact cache would not fit within the \
+                     memory limit at this size: measured decoding"
+                );
+            }
             let first = e
-                .render(&Lut::new(tf, &ctx), Strategy::Exact, None)?
+                .render(&Lut::new(tf, &ctx), strategy, None)?
                 .1
                 .seconds
                 * 1e3;
             let second = e
-                .render(
-                    &Lut::new(&global_change(tf, 3), &ctx),
-                    Strategy::Exact,
-                    None,
-                )?
+                .render(&Lut::new(&global_change(tf, 3), &ctx), strategy, None)?
                 .1
                 .seconds
                 * 1e3;
@@ -502,6 +506,16 @@ fn bench_dataset(
             diffuse: l.diffuse,
             specular: l.specular,
         });
+        // Reference: threshold 0, no smoothing. The largest run image of the rows, built
+        // first: a view too large for it is refused before minutes of direct frames.
+        let reference_runs = {
+            let opts = BuildOptions {
+                settings: settings.clone(),
+                shade_threshold: 0.0,
+                ..Default::default()
+            };
+            RunImage::build(vol, camera, &opts, &no_progress)?
+        };
         // The direct ray caster: samples, classifies and composites from the volume each frame.
         let direct = DirectRenderer::new(vol, camera, &settings)?;
         let ctx = LutContext::new(vol, direct.sampler().step_ratio());
@@ -510,21 +524,16 @@ fn bench_dataset(
             Ok(())
         })?;
         let base_lut = Lut::new(tf, &ctx);
+        let reference = {
+            let mut e = Engine::new(reference_runs);
+            e.render(&base_lut, Strategy::Decode, coef)?.0
+        };
         if !shading {
             warn_about_edits(tf, vol, &ctx);
         }
         for smooth in [Smoothing::None, Smoothing::Median3] {
-            // Reference: threshold 0, no smoothing.
-            let reference = {
-                let opts = BuildOptions {
-                    settings: settings.clone(),
-                    shade_threshold: 0.0,
-                    ..Default::default()
-                };
-                let mut e = Engine::new(RunImage::build(vol, camera, &opts, &no_progress)?);
-                e.render(&base_lut, Strategy::Decode, coef)?.0
-            };
             let mut samples_ms = f64::NAN;
+            let mut samples_tried = false;
             let thresholds: Vec<f32> = if shading {
                 shaded.clone()
             } else {
@@ -571,7 +580,20 @@ fn bench_dataset(
                 };
                 drop(knots);
                 let mut e = Engine::new(runs);
-                if samples_ms.is_nan() {
+                // The samples kept uncompressed, within the memory limit a render keeps (else
+                // the column says –).
+                let limit = BuildOptions::default().max_bytes;
+                let need = e.samples_bytes_needed(false) as u64;
+                let fits = need.saturating_add(e.runs().stats.total_bytes()) <= limit;
+                if !samples_tried && !fits {
+                    note!(
+                        "  {name}: samples skipped: this view's samples need {} MiB, past the \
+                         memory limit of {} MiB",
+                        need >> 20,
+                        limit >> 20
+                    );
+                }
+                if !samples_tried && fits {
                     e.attach_samples(vol)?;
                     samples_ms = time_changes(a.reps, |i| {
                         e.render_frame(
@@ -582,6 +604,7 @@ fn bench_dataset(
                         Ok(())
                     })?;
                 }
+                samples_tried = true;
                 row.samples_ms = samples_ms;
                 let (decode_img, _) = e.render(&base_lut, Strategy::Decode, coef)?;
                 row.psnr_db = decode_img.psnr(&reference);
@@ -608,22 +631,36 @@ fn bench_dataset(
                     })?);
                 }
                 e.invalidate();
-                let (ximg, _) = e.render(&base_lut, Strategy::Exact, coef)?;
-                row.exact_max_err = ximg.max_diff(&decode_img);
-                row.exact_ms = time_changes(a.reps, |i| {
-                    e.render_frame(
-                        &Lut::new(&global_change(tf, i), &ctx),
-                        Strategy::Exact,
-                        coef,
-                    )?;
-                    Ok(())
-                })?;
-                // Local edits start from a rendered base TF so only the edit is new.
-                e.render(&base_lut, Strategy::Exact, coef)?;
-                row.exact_local_ms = time_changes(a.reps, |i| {
-                    e.render_frame(&Lut::new(&local_edit(tf, i), &ctx), Strategy::Exact, coef)?;
-                    Ok(())
-                })?;
+                if e.exact_fits() {
+                    let (ximg, _) = e.render(&base_lut, Strategy::Exact, coef)?;
+                    row.exact_max_err = ximg.max_diff(&decode_img);
+                    row.exact_ms = time_changes(a.reps, |i| {
+                        e.render_frame(
+                            &Lut::new(&global_change(tf, i), &ctx),
+                            Strategy::Exact,
+                            coef,
+                        )?;
+                        Ok(())
+                    })?;
+                    // Local edits start from a rendered base TF so only the edit is new.
+                    e.render(&base_lut, Strategy::Exact, coef)?;
+                    row.exact_local_ms = time_changes(a.reps, |i| {
+                        e.render_frame(
+                            &Lut::new(&local_edit(tf, i), &ctx),
+                            Strategy::Exact,
+                            coef,
+                        )?;
+                        Ok(())
+                    })?;
+                } else {
+                    // Reported as – rather than ending the bench: the other columns stand.
+                    note!(
+                        "  {name} t={t}: exact skipped: its cache would not fit within the memory \
+                         limit at this size"
+                    );
+                    row.exact_ms = f64::NAN;
+                    row.exact_local_ms = f64::NAN;
+                }
                 row.distinct_polys = e.distinct_polys().unwrap_or(0);
                 row.dictionary_pairs = e.dictionary_pairs().unwrap_or(0);
                 note!(
@@ -786,16 +823,16 @@ fn print_table(
         });
         writeln!(
             o,
-            "| {mode} | {} | {:.1} | {:.1} | {:.2} | {:.2} | {:.1} | {} | {:.2} | {:.2} | {} | {} | {:.2} | {:.1} | {paper} |",
+            "| {mode} | {} | {:.1} | {} | {:.2} | {:.2} | {:.1} | {} | {} | {} | {} | {} | {:.2} | {:.1} | {paper} |",
             r.threshold,
             r.direct_ms,
-            r.samples_ms,
+            opt((!r.samples_ms.is_nan()).then_some(r.samples_ms), 1),
             r.ratio_greedy,
             r.ratio_knots,
             r.decode_ms,
             opt(r.table_ms, 1),
-            r.exact_ms,
-            r.exact_local_ms,
+            opt((!r.exact_ms.is_nan()).then_some(r.exact_ms), 2),
+            opt((!r.exact_local_ms.is_nan()).then_some(r.exact_local_ms), 2),
             if r.psnr_db.is_infinite() {
                 "∞".into()
             } else {
