@@ -506,6 +506,9 @@ fn default_tf2(vol: &Volume) -> TransferFunction {
     }
 }
 
+/// Messages longer than this are parsed on a blocking thread.
+const LONG_MESSAGE: usize = 64 << 10;
+
 /// The first message to every page: the volume, its histogram, the presets, the starting TFs,
 /// settings and view, and the server's limits.
 fn hello(
@@ -931,7 +934,20 @@ async fn page(app: Arc<App>, socket: WebSocket, slot: Arc<Slot>) {
             }
             continue;
         }
-        match protocol::parse(t.as_str(), app.limits.max_side) {
+        // A long message (a TF of thousands of points, up to a MiB) is parsed off the async
+        // workers, which serve every page's socket: four pages sending them held a fifth's
+        // pings for most of a second.
+        let parsed = if t.len() > LONG_MESSAGE {
+            let max_side = app.limits.max_side;
+            match tokio::task::spawn_blocking(move || protocol::parse(t.as_str(), max_side)).await
+            {
+                Ok(p) => p,
+                Err(_) => break,
+            }
+        } else {
+            protocol::parse(t.as_str(), app.limits.max_side)
+        };
+        match parsed {
             Err(e) => {
                 let _ = tx.try_send(error_msg(e.message, e.version));
             }
