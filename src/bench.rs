@@ -425,11 +425,7 @@ fn bench_startup(
                      memory limit at this size: measured decoding"
                 );
             }
-            let first = e
-                .render(&Lut::new(tf, &ctx), strategy, None)?
-                .1
-                .seconds
-                * 1e3;
+            let first = e.render(&Lut::new(tf, &ctx), strategy, None)?.1.seconds * 1e3;
             let second = e
                 .render(&Lut::new(&global_change(tf, 3), &ctx), strategy, None)?
                 .1
@@ -645,11 +641,7 @@ fn bench_dataset(
                     // Local edits start from a rendered base TF so only the edit is new.
                     e.render(&base_lut, Strategy::Exact, coef)?;
                     row.exact_local_ms = time_changes(a.reps, |i| {
-                        e.render_frame(
-                            &Lut::new(&local_edit(tf, i), &ctx),
-                            Strategy::Exact,
-                            coef,
-                        )?;
+                        e.render_frame(&Lut::new(&local_edit(tf, i), &ctx), Strategy::Exact, coef)?;
                         Ok(())
                     })?;
                 } else {

@@ -577,12 +577,12 @@ pub enum SmoothArg {
     Box3,
 }
 
-/// How a run image is built.
+/// The run codec's options, in `render` and `view`.
 #[derive(ClapArgs, Debug, Clone)]
-pub struct RunArgs {
-    /// Density error threshold of the run codec, in TF-domain units, 0..=65535 (0 = lossless;
-    /// default 0). This and the run options below need a run image: a --strategy other than
-    /// direct.
+pub struct CodecArgs {
+    /// Density error threshold of the run codec, in TF-domain units, 0..=65535 (0 = lossless).
+    /// Default: 0 in render, which needs a run image for it (a --strategy other than direct);
+    /// 5 in view, or 0 where lossless runs of its first view cost little more.
     #[arg(long, value_parser = clap::value_parser!(u32).range(0..=65535), allow_negative_numbers = true)]
     pub threshold: Option<u32>,
     /// Run encoder: greedy (the paper's; default) or knots.
@@ -591,6 +591,30 @@ pub struct RunArgs {
     /// Smoothing of the samples before they are encoded (default none).
     #[arg(long, value_enum)]
     pub smooth: Option<SmoothArg>,
+}
+
+impl CodecArgs {
+    fn encoder(&self) -> Option<runcast::codec::Encoder> {
+        self.encoder.map(|e| match e {
+            EncoderArg::Greedy => runcast::codec::Encoder::Greedy,
+            EncoderArg::Knots => runcast::codec::Encoder::Knots,
+        })
+    }
+    fn smoothing(&self) -> Option<runcast::runimage::Smoothing> {
+        use runcast::runimage::Smoothing;
+        self.smooth.map(|m| match m {
+            SmoothArg::None => Smoothing::None,
+            SmoothArg::Median3 => Smoothing::Median3,
+            SmoothArg::Box3 => Smoothing::Box3,
+        })
+    }
+}
+
+/// How a run image is built.
+#[derive(ClapArgs, Debug, Clone)]
+pub struct RunArgs {
+    #[command(flatten)]
+    pub codec: CodecArgs,
     /// Error threshold of the pre-shaded factors, 0..1, with --shade (default 0.1).
     #[arg(value_parser = finite_f32, long, allow_negative_numbers = true)]
     pub shade_threshold: Option<f32>,
@@ -602,17 +626,8 @@ pub struct RunArgs {
 
 impl RunArgs {
     pub fn options(&self, settings: RenderSettings) -> Result<runcast::runimage::BuildOptions> {
-        use runcast::codec::Encoder;
-        use runcast::runimage::Smoothing;
-        let encoder = match self.encoder.unwrap_or(EncoderArg::Greedy) {
-            EncoderArg::Greedy => Encoder::Greedy,
-            EncoderArg::Knots => Encoder::Knots,
-        };
-        let smooth = match self.smooth.unwrap_or(SmoothArg::None) {
-            SmoothArg::None => Smoothing::None,
-            SmoothArg::Median3 => Smoothing::Median3,
-            SmoothArg::Box3 => Smoothing::Box3,
-        };
+        let encoder = self.codec.encoder().unwrap_or_default();
+        let smooth = self.codec.smoothing().unwrap_or_default();
         if settings.shading.is_none() {
             if self.shade_threshold.is_some() {
                 bail!("--shade-threshold is for shaded run images: add --shade");
@@ -628,7 +643,7 @@ impl RunArgs {
             );
         }
         Ok(runcast::runimage::BuildOptions {
-            threshold: self.threshold.unwrap_or(0),
+            threshold: self.codec.threshold.unwrap_or(0),
             encoder,
             smooth,
             settings,
@@ -642,9 +657,9 @@ impl RunArgs {
     /// it (it keeps every sample as sampled and smoothed, with exact shades).
     fn flags(&self) -> [(&'static str, bool, bool); 5] {
         [
-            ("--threshold", self.threshold.is_some(), false),
-            ("--encoder", self.encoder.is_some(), false),
-            ("--smooth", self.smooth.is_some(), true),
+            ("--threshold", self.codec.threshold.is_some(), false),
+            ("--encoder", self.codec.encoder.is_some(), false),
+            ("--smooth", self.codec.smooth.is_some(), true),
             ("--shade-threshold", self.shade_threshold.is_some(), false),
             ("--lazy-shading", self.lazy_shading, true),
         ]
@@ -653,7 +668,7 @@ impl RunArgs {
     /// The first option given that the samples strategy does not use.
     fn unused_by_samples(&self) -> Option<&'static str> {
         // Threshold 0 is lossless: what the samples strategy keeps anyway.
-        let lossless = self.threshold == Some(0);
+        let lossless = self.codec.threshold == Some(0);
         first_given(
             self.flags()
                 .iter()
@@ -769,8 +784,8 @@ pub struct ViewArgs {
     pub perspective: Option<f32>,
     /// Mode the page starts in (default dvr; shaded is dvr with Blinn-Phong shading, its
     /// coefficients the TF's). The page's mode menu changes it.
-    #[arg(long, value_enum)]
-    pub mode: Option<ViewModeArg>,
+    #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(runcast_server::protocol::Mode::NAMES))]
+    pub mode: Option<String>,
     /// TF B of merge and intermix to start with: a preset name, a JSON file or JSON text
     /// (default: ct-bone on CT data, else a warm ramp over the upper half).
     #[arg(long)]
@@ -778,32 +793,12 @@ pub struct ViewArgs {
     /// Image side the page starts at, 16..=--max-size (default 512, or --max-size if less).
     #[arg(long, value_parser = clap::value_parser!(u32).range(16..=8192))]
     pub size: Option<u32>,
-    /// Density error threshold of the run cache the page starts with, 0..=65535 (default 5).
-    #[arg(long, value_parser = clap::value_parser!(u32).range(0..=65535), allow_negative_numbers = true)]
-    pub threshold: Option<u32>,
-    /// Run encoder the page starts with: greedy (the paper's; default) or knots.
-    #[arg(long, value_enum)]
-    pub encoder: Option<EncoderArg>,
-    /// Smoothing of the samples before they are encoded (default none).
-    #[arg(long, value_enum)]
-    pub smooth: Option<SmoothArg>,
+    /// The run cache the page starts with.
+    #[command(flatten)]
+    pub codec: CodecArgs,
     /// Background colour R,G,B in 0..1 (default 0,0,0).
     #[arg(value_parser = finite_f32, long, value_delimiter = ',', allow_hyphen_values = true)]
     pub background: Option<Vec<f32>>,
-}
-
-/// `runcast view --mode`: the page's modes.
-#[derive(clap::ValueEnum, Clone, Copy, Debug)]
-pub enum ViewModeArg {
-    Dvr,
-    Shaded,
-    Mip,
-    Minip,
-    Average,
-    Xray,
-    Merge,
-    Intermix,
-    TwoLevel,
 }
 
 pub fn info(a: InfoArgs) -> Result<()> {
@@ -1291,7 +1286,7 @@ pub fn view(a: ViewArgs) -> Result<()> {
     config.camera.validate()?;
     // Where lossless runs cost about what lossy ones do (piecewise-constant data, such as the
     // phantom), the page starts lossless: the error would buy nothing but artefacts.
-    if a.threshold.is_none() && !a.direct && config.settings.error_threshold > 0 {
+    if a.codec.threshold.is_none() && !a.direct && config.settings.error_threshold > 0 {
         let mut cam = config.camera.clone();
         cam.width = config.settings.width;
         cam.height = config.settings.height;
@@ -1317,35 +1312,18 @@ pub fn view(a: ViewArgs) -> Result<()> {
 
 /// The page's starting mode and run options from `view`'s flags.
 fn view_settings(a: &ViewArgs, s: &mut runcast_server::protocol::ViewSettings) -> Result<()> {
-    use runcast_server::protocol::Mode;
-    if let Some(m) = a.mode {
-        s.mode = match m {
-            ViewModeArg::Dvr => Mode::Dvr,
-            ViewModeArg::Shaded => Mode::Shaded,
-            ViewModeArg::Mip => Mode::Mip,
-            ViewModeArg::Minip => Mode::Minip,
-            ViewModeArg::Average => Mode::Average,
-            ViewModeArg::Xray => Mode::Xray,
-            ViewModeArg::Merge => Mode::Merge,
-            ViewModeArg::Intermix => Mode::Intermix,
-            ViewModeArg::TwoLevel => Mode::TwoLevel,
-        };
+    if let Some(m) = &a.mode {
+        s.mode = runcast_server::protocol::Mode::parse(m)
+            .with_context(|| format!("unknown --mode '{m}'"))?;
     }
-    if let Some(t) = a.threshold {
+    if let Some(t) = a.codec.threshold {
         s.error_threshold = t;
     }
-    if let Some(e) = a.encoder {
-        s.encoder = match e {
-            EncoderArg::Greedy => runcast::codec::Encoder::Greedy,
-            EncoderArg::Knots => runcast::codec::Encoder::Knots,
-        };
+    if let Some(e) = a.codec.encoder() {
+        s.encoder = e;
     }
-    if let Some(m) = a.smooth {
-        s.smoothing = match m {
-            SmoothArg::None => runcast::runimage::Smoothing::None,
-            SmoothArg::Median3 => runcast::runimage::Smoothing::Median3,
-            SmoothArg::Box3 => runcast::runimage::Smoothing::Box3,
-        };
+    if let Some(m) = a.codec.smoothing() {
+        s.smoothing = m;
     }
     if let Some(b) = &a.background {
         three("--background", Some(b))?;
@@ -1354,7 +1332,8 @@ fn view_settings(a: &ViewArgs, s: &mut runcast_server::protocol::ViewSettings) -
         }
         s.background = [b[0], b[1], b[2]];
     }
-    if a.direct && (a.threshold.is_some() || a.encoder.is_some() || a.smooth.is_some()) {
+    let c = &a.codec;
+    if a.direct && (c.threshold.is_some() || c.encoder.is_some() || c.smooth.is_some()) {
         bail!("--threshold, --encoder and --smooth set the run cache, which --direct does not use");
     }
     Ok(())

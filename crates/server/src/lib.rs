@@ -552,7 +552,7 @@ fn hello(
         "presets": presets,
         "tf": tf,
         "tf2": tf2,
-        "modes": ["dvr", "shaded", "mip", "minip", "average", "xray", "merge", "intermix", "two-level"],
+        "modes": protocol::Mode::NAMES,
         "settings": settings,
         "camera": camera,
         "limits": {
@@ -939,8 +939,7 @@ async fn page(app: Arc<App>, socket: WebSocket, slot: Arc<Slot>) {
         // pings for most of a second.
         let parsed = if t.len() > LONG_MESSAGE {
             let max_side = app.limits.max_side;
-            match tokio::task::spawn_blocking(move || protocol::parse(t.as_str(), max_side)).await
-            {
+            match tokio::task::spawn_blocking(move || protocol::parse(t.as_str(), max_side)).await {
                 Ok(p) => p,
                 Err(_) => break,
             }

@@ -43,6 +43,26 @@ pub enum Mode {
     TwoLevel,
 }
 
+impl Mode {
+    /// The modes' names, as the page and `runcast view --mode` give them.
+    pub const NAMES: [&'static str; 9] = [
+        "dvr",
+        "shaded",
+        "mip",
+        "minip",
+        "average",
+        "xray",
+        "merge",
+        "intermix",
+        "two-level",
+    ];
+
+    /// The mode of a name of [`Mode::NAMES`].
+    pub fn parse(name: &str) -> Option<Mode> {
+        serde_json::from_value(serde_json::Value::String(name.to_string())).ok()
+    }
+}
+
 /// The page's settings, sent whole on every change.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -505,6 +525,15 @@ impl FrameHeader {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_mode_name_parses_to_its_mode() {
+        for name in Mode::NAMES {
+            let m = Mode::parse(name).expect(name);
+            assert_eq!(serde_json::to_value(m).unwrap(), name);
+        }
+        assert_eq!(Mode::parse("bogus"), None);
+    }
     use serde_json::json;
 
     /// The command's options name each mode's TFs and parameters as `runcast render` reads

@@ -157,7 +157,10 @@ fn read_scalars(path: &Path, spec: &RawSpec, need: u64) -> Result<Scalars> {
                 Error::io(path, e)
             }
         })?;
-        match (&mut scalars, Scalars::from_bytes(ty, &block[..take], spec.big_endian)?) {
+        match (
+            &mut scalars,
+            Scalars::from_bytes(ty, &block[..take], spec.big_endian)?,
+        ) {
             (Scalars::U8(v), Scalars::U8(b)) => v.extend_from_slice(&b),
             (Scalars::U16(v), Scalars::U16(b)) => v.extend_from_slice(&b),
             (Scalars::I16(v), Scalars::I16(b)) => v.extend_from_slice(&b),
