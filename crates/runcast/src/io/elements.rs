@@ -49,18 +49,18 @@ impl Elem {
             Elem::I16 => Scalars::from_bytes(T::I16, bytes, big_endian)?,
             Elem::F32 => Scalars::from_bytes(T::F32, bytes, big_endian)?,
             Elem::I8 => Scalars::I16(bytes.iter().map(|&b| b as i8 as i16).collect()),
-            Elem::U32 => narrow_ints(
+            // Straight from the bytes, twice (their range, then the values): a buffer of i64
+            // between took eight bytes a voxel beside the file's four.
+            Elem::U32 => narrow_iter(|| {
                 bytes
                     .chunks_exact(4)
                     .map(|c| u32::from_le_bytes(four(c, big_endian)) as i64)
-                    .collect(),
-            ),
-            Elem::I32 => narrow_ints(
+            }),
+            Elem::I32 => narrow_iter(|| {
                 bytes
                     .chunks_exact(4)
                     .map(|c| i32::from_le_bytes(four(c, big_endian)) as i64)
-                    .collect(),
-            ),
+            }),
             Elem::F64 => Scalars::F32(
                 bytes
                     .chunks_exact(8)
@@ -79,16 +79,24 @@ impl Elem {
 
 /// The narrowest stored type that holds every value exactly (float32 beyond 16 bits).
 pub(crate) fn narrow_ints(v: Vec<i64>) -> Scalars {
-    let lo = v.iter().copied().min().unwrap_or(0);
-    let hi = v.iter().copied().max().unwrap_or(0);
+    narrow_iter(|| v.iter().copied())
+}
+
+/// As [`narrow_ints`], for values that `vals` yields afresh each time it is called.
+fn narrow_iter<I: Iterator<Item = i64>>(vals: impl Fn() -> I) -> Scalars {
+    let (lo, hi) = vals()
+        .fold(None, |r: Option<(i64, i64)>, x| {
+            Some(r.map_or((x, x), |(l, h)| (l.min(x), h.max(x))))
+        })
+        .unwrap_or((0, 0));
     if lo >= 0 && hi <= u8::MAX as i64 {
-        Scalars::U8(v.into_iter().map(|x| x as u8).collect())
+        Scalars::U8(vals().map(|x| x as u8).collect())
     } else if lo >= i16::MIN as i64 && hi <= i16::MAX as i64 {
-        Scalars::I16(v.into_iter().map(|x| x as i16).collect())
+        Scalars::I16(vals().map(|x| x as i16).collect())
     } else if lo >= 0 && hi <= u16::MAX as i64 {
-        Scalars::U16(v.into_iter().map(|x| x as u16).collect())
+        Scalars::U16(vals().map(|x| x as u16).collect())
     } else {
-        Scalars::F32(v.into_iter().map(|x| x as f32).collect())
+        Scalars::F32(vals().map(|x| x as f32).collect())
     }
 }
 
@@ -130,6 +138,27 @@ pub(crate) fn narrow_f32(v: Vec<f32>) -> Scalars {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn wide_integers_narrow_to_the_smallest_type_that_holds_them() {
+        let le = |v: &[u32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+        let ty = |v: &[u32]| Elem::U32.decode(&le(v), false).unwrap().scalar_type();
+        use crate::volume::ScalarType as T;
+        assert_eq!(ty(&[1, 200]), T::U8);
+        assert_eq!(ty(&[1, 300]), T::I16);
+        assert_eq!(ty(&[1, 40_000]), T::U16);
+        assert_eq!(ty(&[1, 70_000]), T::F32);
+        assert_eq!(ty(&[]), T::U8);
+        let neg = (-5i32)
+            .to_le_bytes()
+            .into_iter()
+            .chain(300i32.to_le_bytes())
+            .collect::<Vec<u8>>();
+        let Scalars::I16(v) = Elem::I32.decode(&neg, false).unwrap() else {
+            panic!("not int16")
+        };
+        assert_eq!(v, [-5, 300]);
+    }
 
     #[test]
     fn decodes_and_narrows() {
