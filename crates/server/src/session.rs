@@ -22,6 +22,19 @@ pub const PREVIEW_SIDE: u32 = 256;
 /// How long the page must send nothing before the source does its deferred work: longer than
 /// the gaps between the edits of a drag.
 const IDLE_AFTER: Duration = Duration::from_millis(50);
+/// The threads previews are drawn on, apart from the pool full frames and builds share.
+fn preview_pool() -> Option<&'static rayon::ThreadPool> {
+    static POOL: std::sync::OnceLock<Option<rayon::ThreadPool>> = std::sync::OnceLock::new();
+    POOL.get_or_init(|| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(rayon::current_num_threads().clamp(1, 4))
+            .thread_name(|i| format!("runcast-preview-{i}"))
+            .build()
+            .ok()
+    })
+    .as_ref()
+}
+
 /// How long a new page's worker waits for the page's own state before it builds the defaults.
 const FIRST_WORD: Duration = Duration::from_millis(500);
 
@@ -678,7 +691,13 @@ impl Worker {
         cam.height = self.settings.height;
         let t = Instant::now();
         let fs = self.settings.frame(Some(&self.tf2));
-        match preview(&self.vol, &cam, &self.tf, &fs, PREVIEW_SIDE) {
+        // On threads of their own: in the shared pool, behind other pages' 8192² frames, a
+        // 256² preview waited 25-30 s; beside them, the system shares the cores.
+        let drawn = match preview_pool() {
+            Some(pool) => pool.install(|| preview(&self.vol, &cam, &self.tf, &fs, PREVIEW_SIDE)),
+            None => preview(&self.vol, &cam, &self.tf, &fs, PREVIEW_SIDE),
+        };
+        match drawn {
             Ok(img) => {
                 let ms = t.elapsed().as_secs_f64() * 1e3;
                 self.send_frame(&img, true, json!({"render_ms": ms, "strategy": "preview"}))
