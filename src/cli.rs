@@ -953,13 +953,7 @@ pub fn render(mut a: RenderArgs) -> Result<()> {
 
     let cam = a.cam.camera()?;
     let settings = a.shade.settings(tf.shading.as_ref())?;
-    three("--background", Some(&a.background))?;
-    if a.background.iter().any(|c| !(0.0..=1.0).contains(c)) {
-        bail!(
-            "--background takes three values in 0..1, got {:?}",
-            a.background
-        );
-    }
+    let bg = background(&a.background)?;
     use runcast::modes::{Mode, ModeRenderer, render_mode};
     let mode = match &a.mode_params {
         Some(p) => {
@@ -1181,7 +1175,6 @@ pub fn render(mut a: RenderArgs) -> Result<()> {
         r.render(&lut)
     };
     log_slow(start, "render");
-    let bg = [a.background[0], a.background[1], a.background[2]];
     if a.transparent {
         img.save_png_transparent(&a.output)
     } else {
@@ -1310,6 +1303,15 @@ pub fn view(a: ViewArgs) -> Result<()> {
     Ok(runcast_server::serve(config)?)
 }
 
+/// `--background`: three values in 0..1.
+fn background(b: &[f32]) -> Result<[f32; 3]> {
+    three("--background", Some(b))?;
+    if b.iter().any(|c| !(0.0..=1.0).contains(c)) {
+        bail!("--background takes three values in 0..1, got {b:?}");
+    }
+    Ok([b[0], b[1], b[2]])
+}
+
 /// The page's starting mode and run options from `view`'s flags.
 fn view_settings(a: &ViewArgs, s: &mut runcast_server::protocol::ViewSettings) -> Result<()> {
     if let Some(m) = &a.mode {
@@ -1326,11 +1328,7 @@ fn view_settings(a: &ViewArgs, s: &mut runcast_server::protocol::ViewSettings) -
         s.smoothing = m;
     }
     if let Some(b) = &a.background {
-        three("--background", Some(b))?;
-        if b.iter().any(|c| !(0.0..=1.0).contains(c)) {
-            bail!("--background takes three values in 0..1, got {b:?}");
-        }
-        s.background = [b[0], b[1], b[2]];
+        s.background = background(b)?;
     }
     let c = &a.codec;
     if a.direct && (c.threshold.is_some() || c.encoder.is_some() || c.smooth.is_some()) {

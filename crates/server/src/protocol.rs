@@ -533,6 +533,17 @@ mod tests {
             assert_eq!(serde_json::to_value(m).unwrap(), name);
         }
         assert_eq!(Mode::parse("bogus"), None);
+        // The page's modes are the library's compositing modes and shaded DVR.
+        let core: Vec<&str> = Mode::NAMES.into_iter().filter(|&n| n != "shaded").collect();
+        assert_eq!(core, runcast::modes::Mode::NAMES);
+        for name in core {
+            let m = ViewSettings {
+                mode: Mode::parse(name).expect(name),
+                ..Default::default()
+            }
+            .composite();
+            assert_eq!(m.name(), name);
+        }
     }
     use serde_json::json;
 
