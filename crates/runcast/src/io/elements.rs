@@ -6,6 +6,7 @@
 
 use crate::error::{Error, Result};
 use crate::volume::Scalars;
+use std::io::Read;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(crate) enum Elem {
@@ -20,6 +21,17 @@ pub(crate) enum Elem {
 }
 
 impl Elem {
+    /// The element that is stored as `ty`.
+    pub(crate) fn of(ty: crate::volume::ScalarType) -> Elem {
+        use crate::volume::ScalarType as T;
+        match ty {
+            T::U8 => Elem::U8,
+            T::U16 => Elem::U16,
+            T::I16 => Elem::I16,
+            T::F32 => Elem::F32,
+        }
+    }
+
     pub(crate) fn size(self) -> usize {
         match self {
             Elem::U8 | Elem::I8 => 1,
@@ -51,16 +63,24 @@ impl Elem {
             Elem::I8 => Scalars::I16(bytes.iter().map(|&b| b as i8 as i16).collect()),
             // Straight from the bytes, twice (their range, then the values): a buffer of i64
             // between took eight bytes a voxel beside the file's four.
-            Elem::U32 => narrow_iter(|| {
-                bytes
-                    .chunks_exact(4)
-                    .map(|c| u32::from_le_bytes(four(c, big_endian)) as i64)
-            }),
-            Elem::I32 => narrow_iter(|| {
-                bytes
-                    .chunks_exact(4)
-                    .map(|c| i32::from_le_bytes(four(c, big_endian)) as i64)
-            }),
+            Elem::U32 => narrow_iter(
+                bytes.len() / 4,
+                || {
+                    bytes
+                        .chunks_exact(4)
+                        .map(|c| u32::from_le_bytes(four(c, big_endian)) as i64)
+                },
+                "32-bit values",
+            )?,
+            Elem::I32 => narrow_iter(
+                bytes.len() / 4,
+                || {
+                    bytes
+                        .chunks_exact(4)
+                        .map(|c| i32::from_le_bytes(four(c, big_endian)) as i64)
+                },
+                "32-bit values",
+            )?,
             Elem::F64 => Scalars::F32(
                 bytes
                     .chunks_exact(8)
@@ -77,39 +97,171 @@ impl Elem {
     }
 }
 
-/// The narrowest stored type that holds every value exactly (float32 beyond 16 bits).
-pub(crate) fn narrow_ints(v: Vec<i64>) -> Scalars {
-    narrow_iter(|| v.iter().copied())
+/// Values of one element type read from a stream in blocks into memory reserved up front:
+/// a file's bytes are never held whole beside its values (a float volume would take twice
+/// its size at its peak), and memory the machine cannot give is an error, not an abort.
+/// Sources in several parts (slice files) are read one after another into the same values.
+pub(crate) struct ValueReader {
+    elem: Elem,
+    big_endian: bool,
+    out: Values,
+    block: Vec<u8>,
 }
 
-/// As [`narrow_ints`], for values that `vals` yields afresh each time it is called.
-fn narrow_iter<I: Iterator<Item = i64>>(vals: impl Fn() -> I) -> Scalars {
-    let (lo, hi) = vals()
-        .fold(None, |r: Option<(i64, i64)>, x| {
-            Some(r.map_or((x, x), |(l, h)| (l.min(x), h.max(x))))
+/// What a [`ValueReader`] holds: the stored types, and 32-bit integers as read, narrowed once
+/// their range is known.
+enum Values {
+    U8(Vec<u8>),
+    U16(Vec<u16>),
+    I16(Vec<i16>),
+    F32(Vec<f32>),
+    U32(Vec<u32>),
+    I32(Vec<i32>),
+}
+
+/// Bytes a [`ValueReader`] reads at a time.
+const BLOCK_BYTES: usize = 1 << 20;
+
+impl ValueReader {
+    /// Room for `n` values of `elem`; `what` names them in the error where there is none.
+    pub(crate) fn new(elem: Elem, n: usize, big_endian: bool, what: &str) -> Result<Self> {
+        let out = match elem {
+            Elem::U8 => Values::U8(super::room_for(n, what)?),
+            Elem::U16 => Values::U16(super::room_for(n, what)?),
+            Elem::I8 | Elem::I16 => Values::I16(super::room_for(n, what)?),
+            Elem::F32 | Elem::F64 => Values::F32(super::room_for(n, what)?),
+            Elem::U32 => Values::U32(super::room_for(n, what)?),
+            Elem::I32 => Values::I32(super::room_for(n, what)?),
+        };
+        Ok(ValueReader {
+            elem,
+            big_endian,
+            out,
+            block: vec![0; BLOCK_BYTES / elem.size() * elem.size()],
         })
-        .unwrap_or((0, 0));
-    if lo >= 0 && hi <= u8::MAX as i64 {
-        Scalars::U8(vals().map(|x| x as u8).collect())
-    } else if lo >= i16::MIN as i64 && hi <= i16::MAX as i64 {
-        Scalars::I16(vals().map(|x| x as i16).collect())
-    } else if lo >= 0 && hi <= u16::MAX as i64 {
-        Scalars::U16(vals().map(|x| x as u16).collect())
-    } else {
-        Scalars::F32(vals().map(|x| x as f32).collect())
     }
+
+    /// Bytes a value takes in the source.
+    pub(crate) fn elem_size(&self) -> usize {
+        self.elem.size()
+    }
+
+    /// Reads up to `count` values from `r`, fewer where it ends first, and returns the bytes
+    /// it read: less than `count` values' worth means the source was short.
+    pub(crate) fn read(&mut self, r: &mut dyn Read, count: usize) -> std::io::Result<u64> {
+        let size = self.elem.size();
+        let mut left = count;
+        let mut total = 0u64;
+        while left > 0 {
+            let want = (left * size).min(self.block.len());
+            let got = fill(r, &mut self.block[..want])?;
+            total += got as u64;
+            self.push(got / size);
+            if got < want {
+                break;
+            }
+            left -= got / size;
+        }
+        Ok(total)
+    }
+
+    /// Decodes the first `k` values of the block onto the values.
+    fn push(&mut self, k: usize) {
+        let (be, bytes) = (self.big_endian, &self.block[..k * self.elem.size()]);
+        macro_rules! words {
+            ($n:literal, $t:ty) => {
+                bytes.chunks_exact($n).map(|c| {
+                    let b: [u8; $n] = c.try_into().expect("chunks of $n");
+                    if be {
+                        <$t>::from_be_bytes(b)
+                    } else {
+                        <$t>::from_le_bytes(b)
+                    }
+                })
+            };
+        }
+        match &mut self.out {
+            Values::U8(v) => v.extend_from_slice(bytes),
+            Values::U16(v) => v.extend(words!(2, u16)),
+            Values::I16(v) if self.elem == Elem::I8 => {
+                v.extend(bytes.iter().map(|&b| i16::from(b as i8)))
+            }
+            Values::I16(v) => v.extend(words!(2, i16)),
+            Values::F32(v) if self.elem == Elem::F64 => v.extend(words!(8, f64).map(|x| x as f32)),
+            Values::F32(v) => v.extend(words!(4, f32)),
+            Values::U32(v) => v.extend(words!(4, u32)),
+            Values::I32(v) => v.extend(words!(4, i32)),
+        }
+    }
+
+    /// The values read, 32-bit integers in the narrowest stored type that holds them.
+    pub(crate) fn finish(self, what: &str) -> Result<Scalars> {
+        Ok(match self.out {
+            Values::U8(v) => Scalars::U8(v),
+            Values::U16(v) => Scalars::U16(v),
+            Values::I16(v) => Scalars::I16(v),
+            Values::F32(v) => Scalars::F32(v),
+            Values::U32(v) => narrow_iter(v.len(), || v.iter().map(|&x| i64::from(x)), what)?,
+            Values::I32(v) => narrow_iter(v.len(), || v.iter().map(|&x| i64::from(x)), what)?,
+        })
+    }
+}
+
+/// Fills `buf` from `r` as far as it goes; fewer bytes than asked means the end.
+fn fill(r: &mut dyn Read, buf: &mut [u8]) -> std::io::Result<usize> {
+    let mut got = 0;
+    while got < buf.len() {
+        match r.read(&mut buf[got..]) {
+            Ok(0) => break,
+            Ok(k) => got += k,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(got)
+}
+
+/// The `n` integers `vals` yields (afresh each time it is called) in the narrowest stored type
+/// that holds every one exactly (float32 beyond 16 bits), in memory reserved first.
+fn narrow_iter<I: Iterator<Item = i64>>(
+    n: usize,
+    vals: impl Fn() -> I,
+    what: &str,
+) -> Result<Scalars> {
+    fn into<T>(n: usize, it: impl Iterator<Item = T>, what: &str) -> Result<Vec<T>> {
+        let mut v = super::room_for(n, what)?;
+        v.extend(it);
+        Ok(v)
+    }
+    let (lo, hi) = range_of(vals());
+    Ok(if lo >= 0 && hi <= u8::MAX as i64 {
+        Scalars::U8(into(n, vals().map(|x| x as u8), what)?)
+    } else if lo >= i16::MIN as i64 && hi <= i16::MAX as i64 {
+        Scalars::I16(into(n, vals().map(|x| x as i16), what)?)
+    } else if lo >= 0 && hi <= u16::MAX as i64 {
+        Scalars::U16(into(n, vals().map(|x| x as u16), what)?)
+    } else {
+        Scalars::F32(into(n, vals().map(|x| x as f32), what)?)
+    })
+}
+
+fn range_of(vals: impl Iterator<Item = i64>) -> (i64, i64) {
+    vals.fold(None, |r: Option<(i64, i64)>, x| {
+        Some(r.map_or((x, x), |(l, h)| (l.min(x), h.max(x))))
+    })
+    .unwrap_or((0, 0))
 }
 
 /// Values of `f64` that are all integers are stored as the narrowest integer type, others as
 /// float32. Used where rescaling (slope and intercept) produced the values.
-pub(crate) fn narrow_floats(v: Vec<f64>) -> Scalars {
+pub(crate) fn narrow_floats(v: Vec<f64>) -> Result<Scalars> {
     let integral = v
         .iter()
         .all(|x| x.fract() == 0.0 && x.abs() < (1u64 << 53) as f64);
     if integral {
-        narrow_ints(v.into_iter().map(|x| x as i64).collect())
+        narrow_iter(v.len(), || v.iter().map(|&x| x as i64), "the values")
     } else {
-        Scalars::F32(v.into_iter().map(|x| x as f32).collect())
+        Ok(Scalars::F32(v.into_iter().map(|x| x as f32).collect()))
     }
 }
 
@@ -181,8 +333,8 @@ mod tests {
         assert!(Elem::U16.decode(&[1, 2, 3], false).is_err());
         assert!(matches!(
             narrow_floats(vec![-1024.0, 3000.0]),
-            Scalars::I16(_)
+            Ok(Scalars::I16(_))
         ));
-        assert!(matches!(narrow_floats(vec![0.5]), Scalars::F32(_)));
+        assert!(matches!(narrow_floats(vec![0.5]), Ok(Scalars::F32(_))));
     }
 }

@@ -4,7 +4,7 @@
 //! The header is `Key = Value` lines ending with `ElementDataFile`. Only the header is read
 //! before the declared size is checked against the voxel limit.
 
-use super::elements::Elem;
+use super::elements::{Elem, ValueReader};
 use super::orient;
 use super::raw::prefix;
 use crate::error::{Error, Result};
@@ -107,7 +107,6 @@ fn read(path: &Path, max_voxels: u64) -> Result<Volume> {
             "MetaImage text data (BinaryData = False)".into(),
         ));
     }
-    let need = n as u64 * elem.size() as u64;
 
     let source = source_of(path, &h, header_len)?;
     let data_files = match &source {
@@ -118,15 +117,30 @@ fn read(path: &Path, max_voxels: u64) -> Result<Volume> {
     for f in &data_files {
         super::check_named_data_file(f)?;
     }
-    let bytes = match source {
-        Source::Local(start) => {
-            read_stream(path, start, file_len, need, &h, "the data after the header")?
-        }
+    let mut values = ValueReader::new(elem, n, h.big_endian, "the voxels")?;
+    match source {
+        Source::Local(start) => read_stream(
+            path,
+            start,
+            file_len,
+            &mut values,
+            n as u64,
+            &h,
+            "the data after the header",
+        )?,
         Source::File(f) => {
             let len = std::fs::metadata(&f)
                 .map_err(|e| data_file_error(&f, e))?
                 .len();
-            read_stream(&f, 0, len, need, &h, &format!("data file {}", f.display()))?
+            read_stream(
+                &f,
+                0,
+                len,
+                &mut values,
+                n as u64,
+                &h,
+                &format!("data file {}", f.display()),
+            )?
         }
         Source::Slices(files) => {
             if files.len() as u64 != dims[2] {
@@ -136,26 +150,23 @@ fn read(path: &Path, max_voxels: u64) -> Result<Volume> {
                     dims[2]
                 )));
             }
-            let slice = dims[0] * dims[1] * elem.size() as u64;
-            let mut all = super::room_for(need as usize, "ElementDataFile LIST")?;
             for f in &files {
                 let len = std::fs::metadata(f)
                     .map_err(|e| data_file_error(f, e))?
                     .len();
-                all.extend(read_stream(
+                read_stream(
                     f,
                     0,
                     len,
-                    slice,
+                    &mut values,
+                    dims[0] * dims[1],
                     &h,
                     &format!("slice file {}", f.display()),
-                )?);
+                )?;
             }
-            all
         }
-    };
-    let scalars = elem.decode(&bytes, h.big_endian)?;
-    drop(bytes);
+    }
+    let scalars = values.finish("the voxels")?;
 
     let spacing = spacing_of(&h, ndims)?;
     let mut dims = dims.map(|d| d as usize);
@@ -237,33 +248,28 @@ fn data_file_error(f: &Path, e: std::io::Error) -> Error {
     Error::format(format!("data file {} cannot be read: {e}", f.display()))
 }
 
-/// Reads `need` bytes of element data (after inflating, if compressed) from `path` starting at
-/// `start`, honouring HeaderSize; every size disagreement is an error naming both numbers.
+/// Reads `count` values of element data (after inflating, if compressed) onto `values`, from
+/// `path` starting at `start`, honouring HeaderSize; every size disagreement is an error
+/// naming both numbers.
 fn read_stream(
     path: &Path,
     start: u64,
     file_len: u64,
-    need: u64,
+    values: &mut ValueReader,
+    count: u64,
     h: &Header,
     what: &str,
-) -> Result<Vec<u8>> {
+) -> Result<()> {
+    let elem_size = values.elem_size();
+    let need = count * elem_size as u64;
+    let count = count as usize;
     let avail = file_len.saturating_sub(start);
-    let mut f = super::open_file(path).map_err(|e| data_file_error(path, e))?;
-    let mut read_at = |offset: u64, len: u64| -> Result<Vec<u8>> {
+    let file = super::open_file(path).map_err(|e| data_file_error(path, e))?;
+    let mut f = BufReader::with_capacity(1 << 16, file);
+    let seek = |f: &mut BufReader<std::fs::File>, offset: u64| {
         f.seek(SeekFrom::Start(offset))
-            .map_err(|e| Error::io(path, e))?;
-        let mut buf = super::room_for(usize::try_from(len).unwrap_or(usize::MAX), what)?;
-        (&mut f)
-            .take(len)
-            .read_to_end(&mut buf)
-            .map_err(|e| Error::io(path, e))?;
-        if (buf.len() as u64) < len {
-            return Err(Error::format(format!(
-                "{what} is truncated: {} bytes, expected {len}",
-                buf.len()
-            )));
-        }
-        Ok(buf)
+            .map(drop)
+            .map_err(|e| Error::io(path, e))
     };
     if h.compressed {
         if h.header_size == -1 {
@@ -289,42 +295,56 @@ fn read_stream(
                 "{what} has {csize} compressed bytes, far more than {need} bytes of data can need"
             )));
         }
-        let data = read_at(start + skip, csize)?;
-        return super::inflate_exact(&data, need as usize, what);
+        seek(&mut f, start + skip)?;
+        return super::inflate_values(
+            BufReader::new(f.take(csize)),
+            values,
+            count,
+            elem_size,
+            what,
+        );
     }
-    if h.header_size == -1 {
+    let from = if h.header_size == -1 {
         // -1: the data is the last `need` bytes, after a header of unknown size.
         if avail < need {
             return Err(Error::format(format!(
                 "{what} is truncated: {avail} bytes, expected {need}"
             )));
         }
-        return read_at(file_len - need, need);
-    }
-    let skip = h.header_size as u64;
-    let expect = skip + need;
-    if avail < expect {
-        return Err(Error::format(format!(
-            "{what} is truncated: {avail} bytes, the header describes {need}{}",
+        file_len - need
+    } else {
+        let skip = h.header_size as u64;
+        let expect = skip + need;
+        let after = |skip: u64| {
             if skip > 0 {
                 format!(" after {skip} header bytes")
             } else {
                 String::new()
             }
-        )));
-    }
-    if avail > expect {
+        };
+        if avail < expect {
+            return Err(Error::format(format!(
+                "{what} is truncated: {avail} bytes, the header describes {need}{}",
+                after(skip)
+            )));
+        }
+        if avail > expect {
+            return Err(Error::format(format!(
+                "{what} has {avail} bytes but the header describes {need}{} (header/data size \
+                 mismatch; HeaderSize = -1 reads the last {need} bytes)",
+                after(skip)
+            )));
+        }
+        start + skip
+    };
+    seek(&mut f, from)?;
+    let got = values.read(&mut f, count).map_err(|e| Error::io(path, e))?;
+    if got < need {
         return Err(Error::format(format!(
-            "{what} has {avail} bytes but the header describes {need}{} (header/data size mismatch; \
-             HeaderSize = -1 reads the last {need} bytes)",
-            if skip > 0 {
-                format!(" after {skip} header bytes")
-            } else {
-                String::new()
-            }
+            "{what} is truncated: {got} bytes, expected {need}"
         )));
     }
-    read_at(start + skip, need)
+    Ok(())
 }
 
 fn parse_header<R: BufRead>(r: &mut R) -> Result<(Header, u64)> {

@@ -23,7 +23,7 @@ pub use vti::read_vti;
 use crate::error::{Error, Result};
 use crate::phantom;
 use crate::volume::{DEFAULT_MAX_VOXELS, Volume};
-use std::io::Read;
+use std::io::{BufRead, Read};
 use std::path::Path;
 
 /// Options every reader honours.
@@ -302,32 +302,6 @@ pub(crate) fn read_prefix(path: &Path, max_bytes: u64) -> Result<Vec<u8>> {
     Ok(buf)
 }
 
-/// The last `n` bytes of a file.
-pub(crate) fn read_tail(path: &Path, n: u64) -> Result<Vec<u8>> {
-    read_from(
-        path,
-        std::io::SeekFrom::End(-(n.min(i64::MAX as u64) as i64)),
-        n,
-    )
-}
-
-/// Reads `n` bytes of a file from `offset` on (fewer where the file ends first).
-pub(crate) fn read_range(path: &Path, offset: u64, n: u64) -> Result<Vec<u8>> {
-    read_from(path, std::io::SeekFrom::Start(offset), n)
-}
-
-/// Up to `n` bytes of a file from `at` on.
-fn read_from(path: &Path, at: std::io::SeekFrom, n: u64) -> Result<Vec<u8>> {
-    use std::io::Seek;
-    let mut f = open_file(path).map_err(|e| Error::io(path, e))?;
-    f.seek(at).map_err(|e| Error::io(path, e))?;
-    let mut buf = room_for(n as usize, &path.display().to_string())?;
-    f.take(n)
-        .read_to_end(&mut buf)
-        .map_err(|e| Error::io(path, e))?;
-    Ok(buf)
-}
-
 /// Reads a whole file, refusing files far larger than `max_bytes` so a wrong path to a huge
 /// file fails fast instead of filling memory.
 pub(crate) fn read_file_limited(path: &Path, max_bytes: u64) -> Result<Vec<u8>> {
@@ -391,32 +365,72 @@ pub fn read_text(path: &Path, max_bytes: u64) -> Result<String> {
 /// Inflates gzip or zlib data to exactly `expected` bytes; more or less is an error, and no
 /// more than `expected + 1` bytes are ever produced (a compression bomb stops there).
 pub(crate) fn inflate_exact(data: &[u8], expected: usize, what: &str) -> Result<Vec<u8>> {
-    use flate2::read::{GzDecoder, ZlibDecoder};
     // Deflate expands at most about 1032-fold: a header that declares far more than its data
     // could hold gets no reservation of that size (it would fail where memory is capped).
-    let mut out = Vec::with_capacity(expected.min(data.len().saturating_mul(1032)));
+    let mut out = room_for(expected.min(data.len().saturating_mul(1032)), what)?;
     let limit = expected as u64 + 1;
-    let res = if data.starts_with(&[0x1f, 0x8b]) {
-        flate2::read::MultiGzDecoder::new(data)
-            .take(limit)
-            .read_to_end(&mut out)
-    } else if data.len() >= 2 && (u16::from(data[0]) << 8 | u16::from(data[1])) % 31 == 0 {
-        ZlibDecoder::new(data).take(limit).read_to_end(&mut out)
-    } else {
-        GzDecoder::new(data).take(limit).read_to_end(&mut out)
-    };
-    res.map_err(|e| Error::format(format!("{what}: compressed data is corrupt: {e}")))?;
+    inflater(data)
+        .map_err(|e| corrupt(what, e))?
+        .take(limit)
+        .read_to_end(&mut out)
+        .map_err(|e| corrupt(what, e))?;
     if out.len() != expected {
-        return Err(Error::format(format!(
-            "{what}: compressed data holds {} bytes, expected {expected}",
-            if out.len() > expected {
-                format!("more than {expected}")
-            } else {
-                out.len().to_string()
-            }
-        )));
+        return Err(inflated_wrong(what, out.len() as u64, expected as u64));
     }
     Ok(out)
+}
+
+/// Inflates gzip or zlib data from `r` straight into `values`, which must come to exactly
+/// `n` values: more or less is an error, and no more than one byte past them is inflated.
+pub(crate) fn inflate_values<'a>(
+    r: impl BufRead + 'a,
+    values: &mut elements::ValueReader,
+    n: usize,
+    elem_size: usize,
+    what: &str,
+) -> Result<()> {
+    let mut z = inflater(r).map_err(|e| corrupt(what, e))?;
+    let need = n as u64 * elem_size as u64;
+    let got = values.read(&mut z, n).map_err(|e| corrupt(what, e))?;
+    let mut more = [0u8; 1];
+    let extra = if got == need {
+        z.read(&mut more).map_err(|e| corrupt(what, e))? as u64
+    } else {
+        0
+    };
+    if got + extra != need {
+        return Err(inflated_wrong(what, got + extra, need));
+    }
+    Ok(())
+}
+
+/// A reader of the inflated bytes of gzip (one member or several) or zlib data, told apart by
+/// their first bytes.
+fn inflater<'a>(mut r: impl BufRead + 'a) -> std::io::Result<Box<dyn Read + 'a>> {
+    use flate2::bufread::{GzDecoder, MultiGzDecoder, ZlibDecoder};
+    let head = r.fill_buf()?;
+    Ok(if head.starts_with(&[0x1f, 0x8b]) {
+        Box::new(MultiGzDecoder::new(r))
+    } else if head.len() >= 2 && (u16::from(head[0]) << 8 | u16::from(head[1])) % 31 == 0 {
+        Box::new(ZlibDecoder::new(r))
+    } else {
+        Box::new(GzDecoder::new(r))
+    })
+}
+
+fn corrupt(what: &str, e: std::io::Error) -> Error {
+    Error::format(format!("{what}: compressed data is corrupt: {e}"))
+}
+
+fn inflated_wrong(what: &str, got: u64, expected: u64) -> Error {
+    Error::format(format!(
+        "{what}: compressed data holds {} bytes, expected {expected}",
+        if got > expected {
+            format!("more than {expected}")
+        } else {
+            got.to_string()
+        }
+    ))
 }
 
 /// An empty vector with room for the `n` items a header declares, or a clear error where

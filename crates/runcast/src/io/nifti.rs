@@ -1,13 +1,16 @@
 //! NIfTI-1 (`.nii`, `.nii.gz`) through the `nifti` crate.
 //!
 //! The 348-byte header is read and checked here first, so that the crate never allocates for a
-//! size the voxel limit refuses; the crate then parses the header and decodes the data.
+//! size the voxel limit refuses; the crate then parses the header. The data, plain values in
+//! the header's byte order, is read here in blocks straight into the volume's values (see
+//! `elements::ValueReader`): the crate would hold its bytes and then a copy.
 
 use super::orient;
 use super::raw::prefix;
 use crate::error::{Error, Result};
 use crate::volume::{Scalars, Volume, check_voxels};
-use ::nifti::{InMemNiftiVolume, NiftiError, NiftiHeader, NiftiType};
+use super::elements::{Elem, ValueReader};
+use ::nifti::{NiftiError, NiftiHeader, NiftiType};
 use std::io::{BufRead, BufReader, Read};
 use std::path::Path;
 
@@ -170,19 +173,30 @@ fn read_from<R: Read>(mut src: R, max_voxels: u64, gzipped: bool) -> Result<Volu
         )));
     }
 
-    // Only the first 3D volume is read: a header describing just that one.
-    let mut first = h.clone();
-    first.dim = [
-        3,
-        dims[0] as u16,
-        dims[1] as u16,
-        dims[2] as u16,
-        1,
-        1,
-        1,
-        1,
-    ];
-    let data = InMemNiftiVolume::from_reader(&mut src, &first).map_err(crate_error)?;
+    // Only the first 3D volume is read, straight into its values. Types the engine does not
+    // keep become the narrowest that holds them, as in the other container formats.
+    let elem = match ty {
+        NiftiType::Uint8 => Elem::U8,
+        NiftiType::Int8 => Elem::I8,
+        NiftiType::Int16 => Elem::I16,
+        NiftiType::Uint16 => Elem::U16,
+        NiftiType::Int32 => Elem::I32,
+        NiftiType::Uint32 => Elem::U32,
+        NiftiType::Float64 => Elem::F64,
+        _ => Elem::F32,
+    };
+    let n = n as usize;
+    let big = h.endianness == ::nifti::Endianness::Big;
+    let mut values = ValueReader::new(elem, n, big, "the voxels")?;
+    let got = values
+        .read(&mut src, n)
+        .map_err(|e| Error::format(format!("cannot read the data: {e}")))?;
+    let need = n as u64 * elem.size() as u64;
+    if got < need {
+        return Err(Error::format(format!(
+            "data is truncated: {got} bytes, the header describes {need}"
+        )));
+    }
     // Read on to the end of the gzip stream, so that its checksum is checked.
     let mut unchecked = false;
     if gzipped {
@@ -194,42 +208,7 @@ fn read_from<R: Read>(mut src: R, max_voxels: u64, gzipped: bool) -> Result<Volu
         .map_err(corrupt)?;
         unchecked = read > GZIP_TAIL_BYTES;
     }
-    // Types the engine does not keep become the narrowest that holds them, as in the other
-    // container formats (see `elements`).
-    let scalars = match ty {
-        NiftiType::Uint8 => Scalars::U8(data.into_nifti_typed_data().map_err(crate_error)?),
-        NiftiType::Int16 => Scalars::I16(data.into_nifti_typed_data().map_err(crate_error)?),
-        NiftiType::Uint16 => Scalars::U16(data.into_nifti_typed_data().map_err(crate_error)?),
-        NiftiType::Int8 => Scalars::I16(
-            data.into_nifti_typed_data::<i8>()
-                .map_err(crate_error)?
-                .into_iter()
-                .map(i16::from)
-                .collect(),
-        ),
-        NiftiType::Int32 => super::elements::narrow_ints(
-            data.into_nifti_typed_data::<i32>()
-                .map_err(crate_error)?
-                .into_iter()
-                .map(i64::from)
-                .collect(),
-        ),
-        NiftiType::Uint32 => super::elements::narrow_ints(
-            data.into_nifti_typed_data::<u32>()
-                .map_err(crate_error)?
-                .into_iter()
-                .map(i64::from)
-                .collect(),
-        ),
-        NiftiType::Float64 => Scalars::F32(
-            data.into_nifti_typed_data::<f64>()
-                .map_err(crate_error)?
-                .into_iter()
-                .map(|x| x as f32)
-                .collect(),
-        ),
-        _ => Scalars::F32(data.into_nifti_typed_data().map_err(crate_error)?),
-    };
+    let scalars = values.finish("the voxels")?;
     debug_assert_eq!(scalars.len(), n);
     let (scalars, scaling) = rescale(scalars, h.scl_slope, h.scl_inter);
 

@@ -1,10 +1,11 @@
 //! NRRD (`.nrrd` attached, `.nhdr` detached): the header is a few `key: value` lines.
 
-use super::elements::Elem;
+use super::elements::{Elem, ValueReader};
 use super::orient;
 use super::raw::prefix;
 use crate::error::{Error, Result};
-use crate::volume::{Volume, check_voxels};
+use crate::volume::{Scalars, Volume, check_voxels};
+use std::io::BufRead;
 use std::path::{Path, PathBuf};
 
 #[derive(Default)]
@@ -28,68 +29,11 @@ struct Header {
 
 /// Reads an NRRD volume: types uint8/uint16/int16/float, encodings raw and gzip.
 pub fn read_nrrd(path: &Path, max_voxels: u64) -> Result<Volume> {
-    let bytes = read_within(path, max_voxels).map_err(|e| prefix(path, e))?;
-    read_nrrd_bytes(&bytes, path, max_voxels).map_err(|e| prefix(path, e))
+    read(path, max_voxels).map_err(|e| prefix(path, e))
 }
 
 /// Longest header read before its data (10,000 lines of 100 characters).
 const HEADER_MAX: u64 = 1 << 20;
-
-/// The file, read no further than its header says its attached data can reach: a huge file
-/// behind a small header (padding, a long comment) fails at once instead of after it is read.
-/// Within the voxel limit a volume needs at most four bytes a voxel; gzip data at most a
-/// little more than its inflated size.
-fn read_within(path: &Path, max_voxels: u64) -> Result<Vec<u8>> {
-    let mut limit = max_voxels.saturating_mul(8).saturating_add(HEADER_MAX);
-    let head = super::read_prefix(path, HEADER_MAX)?;
-    let len = std::fs::metadata(path)
-        .map_err(|e| Error::io(path, e))?
-        .len();
-    let (lines, end, ended) = header_lines(&head)?;
-    if !ended && len > head.len() as u64 {
-        return Err(Error::format(format!(
-            "header is implausibly long: no empty line ends it in its first {HEADER_MAX} bytes"
-        )));
-    }
-    if let Ok(h) = parse_header(lines.get(1..).unwrap_or(&[]))
-        && let (Some(ty), &[a, b, c]) = (h.ty, &h.sizes[..])
-    {
-        let need = (a as u128 * b as u128 * c as u128 * ty.size() as u128).min(u64::MAX as u128);
-        let attached = if h.data_file.is_some() {
-            0
-        } else {
-            need as u64
-        };
-        let skip = h.byte_skip.max(0) as u64;
-        // Skipped lines are text lines, each held to a header line's length.
-        let lines = (h.line_skip as u64).saturating_mul(HEADER_MAX);
-        let most = end
-            .saturating_add(skip)
-            .saturating_add(lines)
-            .saturating_add(attached.saturating_add(attached / 8))
-            .saturating_add(HEADER_MAX);
-        let known = matches!(h.encoding.as_str(), "raw" | "gzip" | "gz");
-        if known && h.byte_skip == -1 && h.encoding == "raw" && h.line_skip == 0 && attached > 0 {
-            // The data is the file's last bytes, whatever comes between: only those are read.
-            let mut bytes = head[..end as usize].to_vec();
-            bytes.extend(super::read_tail(
-                path,
-                attached.min(len.saturating_sub(end)),
-            )?);
-            return Ok(bytes);
-        }
-        if known && h.byte_skip != -1 {
-            limit = limit.min(most);
-        }
-        if len > limit {
-            return Err(Error::format(format!(
-                "data has {} bytes, the header describes {attached}",
-                len.saturating_sub(end)
-            )));
-        }
-    }
-    super::read_file_limited(path, limit)
-}
 
 /// The header's lines (the magic first), where they end, and whether an empty line ended
 /// them (attached data follows it) rather than the end of `bytes`.
@@ -121,10 +65,23 @@ fn header_lines(bytes: &[u8]) -> Result<(Vec<String>, u64, bool)> {
     }
 }
 
-fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume> {
-    // The header ends at the first empty line; attached data follows it.
-    let (lines, pos, _) = header_lines(bytes)?;
-    let pos = pos as usize;
+/// The header is read alone first; the data is then read from its file (this one or the
+/// one it names) no further than the header says, straight into the volume's values.
+fn read(path: &Path, max_voxels: u64) -> Result<Volume> {
+    let head = super::read_prefix(path, HEADER_MAX)?;
+    let (lines, end, ended) = header_lines(&head)?;
+    let (len, head_len) = (
+        std::fs::metadata(path)
+            .map_err(|e| Error::io(path, e))?
+            .len(),
+        head.len() as u64,
+    );
+    drop(head);
+    if !ended && len > head_len {
+        return Err(Error::format(format!(
+            "header is implausibly long: no empty line ends it in its first {HEADER_MAX} bytes"
+        )));
+    }
     let h = parse_header(&lines[1..])?;
     let ty =
         h.ty.ok_or_else(|| Error::format("header has no 'type' field"))?;
@@ -149,13 +106,15 @@ fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume>
     let stacked = check_kinds(h.kinds.as_deref())?;
     let dims = [h.sizes[0], h.sizes[1], h.sizes[2]];
     let n = check_voxels(dims, max_voxels)?;
-    let need = n * ty.size();
+    if !matches!(h.encoding.as_str(), "raw" | "gzip" | "gz") {
+        return Err(Error::Unsupported(format!(
+            "NRRD encoding '{}'",
+            h.encoding
+        )));
+    }
 
-    let detached;
     let mut data_file = None;
-    // Set to 0 once the data read is the data alone.
-    let mut byte_skip = h.byte_skip;
-    let payload: &[u8] = match &h.data_file {
+    let scalars = match &h.data_file {
         Some(f) => {
             let f = f.trim();
             if f.starts_with("LIST") || f.contains(' ') && f.contains('%') {
@@ -166,99 +125,16 @@ fn read_nrrd_bytes(bytes: &[u8], path: &Path, max_voxels: u64) -> Result<Volume>
             let dp = data_path(path, f);
             super::check_named_data_file(&dp)?;
             data_file = Some(dp.clone());
-            let unreadable = |e: Error| match e {
+            read_data(&h, &dp, 0, ty, n).map_err(|e| match e {
                 Error::Io { source, .. } => Error::format(format!(
                     "data file {} cannot be read: {source}",
                     dp.display()
                 )),
                 e => e,
-            };
-            detached = if h.encoding == "raw" && h.line_skip == 0 {
-                // Only the data's own bytes are read, however many the byte skip passes over
-                // (a header over a file with a long preamble of its own).
-                let len = std::fs::metadata(&dp)
-                    .map_err(|e| unreadable(Error::io(&dp, e)))?
-                    .len();
-                let need = need as u64;
-                let part = if byte_skip == -1 {
-                    if len < need {
-                        return Err(truncated(len as usize, need as usize));
-                    }
-                    super::read_tail(&dp, need)
-                } else {
-                    let skip = byte_skip.max(0) as u64;
-                    let have = len.checked_sub(skip).ok_or_else(|| {
-                        Error::format(format!(
-                            "data is truncated: {len} bytes, fewer than the {skip} the byte skip passes over"
-                        ))
-                    })?;
-                    if have != need {
-                        return Err(if have < need {
-                            truncated(have as usize, need as usize)
-                        } else {
-                            Error::format(format!(
-                                "data has {have} bytes, the header describes {need}"
-                            ))
-                        });
-                    }
-                    super::read_range(&dp, skip, need)
-                };
-                byte_skip = 0;
-                part.map_err(unreadable)?
-            } else {
-                super::read_file_limited(
-                    &dp,
-                    (need as u64).saturating_mul(2).saturating_add(1 << 20),
-                )
-                .map_err(unreadable)?
-            };
-            &detached
+            })?
         }
-        None => &bytes[pos..],
+        None => read_data(&h, path, end, ty, n)?,
     };
-    let payload = skip_lines(payload, h.line_skip)?;
-    let raw = match h.encoding.as_str() {
-        "raw" => {
-            let data = if byte_skip == -1 {
-                // -1 means the data is the last bytes of the file.
-                if payload.len() < need {
-                    return Err(truncated(payload.len(), need));
-                }
-                &payload[payload.len() - need..]
-            } else {
-                let skip = byte_skip.max(0) as usize;
-                if payload.len() < skip {
-                    return Err(Error::format(format!(
-                        "data is truncated: {} bytes, fewer than the {skip} the byte skip passes over",
-                        payload.len()
-                    )));
-                }
-                &payload[skip..]
-            };
-            if data.len() < need {
-                return Err(truncated(data.len(), need));
-            }
-            if data.len() > need {
-                return Err(Error::format(format!(
-                    "data has {} bytes, the header describes {need}",
-                    data.len()
-                )));
-            }
-            data.to_vec()
-        }
-        "gzip" | "gz" => {
-            let skip = byte_skip.max(0) as usize;
-            let data = payload.get(skip..).ok_or_else(|| {
-                Error::format(format!(
-                    "gzip data is truncated: {} bytes, fewer than the {skip} the byte skip passes over",
-                    payload.len()
-                ))
-            })?;
-            super::inflate_exact(data, need, "gzip data")?
-        }
-        other => return Err(Error::Unsupported(format!("NRRD encoding '{other}'"))),
-    };
-    let scalars = ty.decode(&raw, h.big_endian)?;
     let spacing = spacing_of(&h)?;
     let (mut dims, mut spacing, mut scalars) = (dims.map(|d| d as usize), spacing, scalars);
     let orientation = match (&h.directions, lps_signs(h.space.as_deref())) {
@@ -349,21 +225,94 @@ fn check_kinds(kinds: Option<&[String]>) -> Result<Vec<(usize, String)>> {
     Ok(stacked)
 }
 
-fn truncated(have: usize, need: usize) -> Error {
+fn truncated(have: u64, need: u64) -> Error {
     Error::format(format!(
         "data is truncated: {have} bytes, the header describes {need}"
     ))
 }
 
-fn skip_lines(mut data: &[u8], n: usize) -> Result<&[u8]> {
-    for _ in 0..n {
-        let nl = data
-            .iter()
-            .position(|&b| b == b'\n')
-            .ok_or_else(|| Error::format("'line skip' runs past the data"))?;
-        data = &data[nl + 1..];
+/// The `n` values of the data in `file` from `start` on, past its skipped lines and bytes,
+/// read as the encoding says; raw data must fill the file to its end exactly.
+fn read_data(h: &Header, file: &Path, start: u64, ty: Elem, n: usize) -> Result<Scalars> {
+    use std::io::{BufReader, Seek, SeekFrom};
+    let io = |e| Error::io(file, e);
+    let f = super::open_file(file).map_err(io)?;
+    let len = f.metadata().map_err(io)?.len();
+    let mut r = BufReader::with_capacity(1 << 16, f);
+    r.seek(SeekFrom::Start(start)).map_err(io)?;
+    let at = start + skip_lines(&mut r, h.line_skip).map_err(io)?;
+    let avail = len.saturating_sub(at);
+    let need = n as u64 * ty.size() as u64;
+    let mut values = ValueReader::new(ty, n, h.big_endian, "the data")?;
+    if h.encoding == "raw" {
+        let from = if h.byte_skip == -1 {
+            // -1 means the data is the last bytes of the file.
+            if avail < need {
+                return Err(truncated(avail, need));
+            }
+            len - need
+        } else {
+            let skip = h.byte_skip.max(0) as u64;
+            let have = avail.checked_sub(skip).ok_or_else(|| {
+                Error::format(format!(
+                    "data is truncated: {avail} bytes, fewer than the {skip} the byte skip \
+                     passes over"
+                ))
+            })?;
+            if have != need {
+                return Err(if have < need {
+                    truncated(have, need)
+                } else {
+                    Error::format(format!(
+                        "data has {have} bytes, the header describes {need}"
+                    ))
+                });
+            }
+            at + skip
+        };
+        r.seek(SeekFrom::Start(from)).map_err(io)?;
+        let got = values.read(&mut r, n).map_err(io)?;
+        if got < need {
+            return Err(truncated(got, need));
+        }
+    } else {
+        let skip = h.byte_skip.max(0) as u64;
+        if avail < skip {
+            return Err(Error::format(format!(
+                "gzip data is truncated: {avail} bytes, fewer than the {skip} the byte skip \
+                 passes over"
+            )));
+        }
+        r.seek(SeekFrom::Start(at + skip)).map_err(io)?;
+        super::inflate_values(r, &mut values, n, ty.size(), "gzip data")?;
     }
-    Ok(data)
+    values.finish("the data")
+}
+
+/// Passes over `n` lines; returns the bytes they took.
+fn skip_lines(r: &mut impl BufRead, n: usize) -> std::io::Result<u64> {
+    let mut used = 0u64;
+    for _ in 0..n {
+        loop {
+            let buf = r.fill_buf()?;
+            if buf.is_empty() {
+                return Err(std::io::Error::new(
+                    std::io::ErrorKind::UnexpectedEof,
+                    "'line skip' runs past the data",
+                ));
+            }
+            let (k, done) = match buf.iter().position(|&b| b == b'\n') {
+                Some(i) => (i + 1, true),
+                None => (buf.len(), false),
+            };
+            r.consume(k);
+            used += k as u64;
+            if done {
+                break;
+            }
+        }
+    }
+    Ok(used)
 }
 
 fn data_path(header: &Path, file: &str) -> PathBuf {
@@ -555,6 +504,13 @@ fn spacing_of(h: &Header) -> Result<[f32; 3]> {
 mod tests {
     use super::*;
     use crate::volume::Scalars;
+
+    /// `bytes` read as an NRRD file of their own.
+    fn read_nrrd_bytes(bytes: &[u8], name: &Path, max_voxels: u64) -> Result<Volume> {
+        let f = crate::io::scratch::file(&name.display().to_string());
+        std::fs::write(&f, bytes).unwrap();
+        read_nrrd(&f, max_voxels)
+    }
 
     fn nrrd(header: &str, data: &[u8]) -> Vec<u8> {
         let mut v = header.as_bytes().to_vec();

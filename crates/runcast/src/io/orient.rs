@@ -112,10 +112,10 @@ pub(crate) fn apply(
     let out_dims = plan.src_of.map(|a| dims[a]);
     let out_spacing = plan.src_of.map(|a| spacing[a]);
     let scalars = match scalars {
-        Scalars::U8(v) => Scalars::U8(rearrange(&v, dims, plan)),
-        Scalars::U16(v) => Scalars::U16(rearrange(&v, dims, plan)),
-        Scalars::I16(v) => Scalars::I16(rearrange(&v, dims, plan)),
-        Scalars::F32(v) => Scalars::F32(rearrange(&v, dims, plan)),
+        Scalars::U8(v) => Scalars::U8(rearrange(v, dims, plan)?),
+        Scalars::U16(v) => Scalars::U16(rearrange(v, dims, plan)?),
+        Scalars::I16(v) => Scalars::I16(rearrange(v, dims, plan)?),
+        Scalars::F32(v) => Scalars::F32(rearrange(v, dims, plan)?),
     };
     Ok((out_dims, out_spacing, scalars, describe(plan)))
 }
@@ -148,9 +148,11 @@ fn describe(plan: &Plan) -> String {
     s
 }
 
-fn rearrange<T: Copy>(v: &[T], d: [usize; 3], plan: &Plan) -> Vec<T> {
+/// `v` in the plan's order: as it is where the plan changes nothing, else a copy in memory
+/// reserved first (an error, not an abort, where there is none).
+fn rearrange<T: Copy>(v: Vec<T>, d: [usize; 3], plan: &Plan) -> Result<Vec<T>> {
     if plan.is_identity() {
-        return v.to_vec();
+        return Ok(v);
     }
     let stride = [1usize, d[0], d[0] * d[1]];
     let od = plan.src_of.map(|a| d[a]);
@@ -164,14 +166,14 @@ fn rearrange<T: Copy>(v: &[T], d: [usize; 3], plan: &Plan) -> Vec<T> {
             *s = stride[a] as isize;
         }
     }
-    let mut out = Vec::with_capacity(v.len());
+    let mut out = super::room_for(v.len(), "the volume turned to LPS")?;
     for z in 0..od[2] {
         for y in 0..od[1] {
             let base = start as isize + z as isize * step[2] + y as isize * step[1];
             out.extend((0..od[0]).map(|x| v[(base + x as isize * step[0]) as usize]));
         }
     }
-    out
+    Ok(out)
 }
 
 /// Direction cosines as written in RAS (NIfTI) turned into LPS.

@@ -1,4 +1,5 @@
 use crate::error::{Error, Result};
+use super::elements::{Elem, ValueReader};
 use crate::volume::{ScalarType, Scalars, Volume, check_voxels};
 use std::path::Path;
 
@@ -111,65 +112,26 @@ pub fn read_raw(path: &Path, spec: Option<&RawSpec>, max_voxels: u64) -> Result<
     Volume::new(dims, spec.spacing, scalars).map_err(|e| prefix(path, e))
 }
 
-/// The voxels of a raw file, read in blocks straight into their values: the file's bytes
-/// are never held whole beside them (a float volume would take twice its size), and memory
-/// that cannot be had is an error, not an abort.
+/// The voxels of a raw file, read in blocks straight into their values (see
+/// [`ValueReader`]).
 fn read_scalars(path: &Path, spec: &RawSpec, need: u64) -> Result<Scalars> {
-    use std::io::{Read, Seek};
-    let ty = spec.scalar_type;
-    let n = usize::try_from(need / ty.size() as u64)
+    use std::io::Seek;
+    let elem = Elem::of(spec.scalar_type);
+    let n = usize::try_from(need / elem.size() as u64)
         .map_err(|_| Error::format(format!("{}: too large for this machine", path.display())))?;
     let mut f = super::open_file(path).map_err(|e| Error::io(path, e))?;
     f.seek(std::io::SeekFrom::Start(spec.header_bytes))
         .map_err(|e| Error::io(path, e))?;
-    let no_room = |_| {
-        Error::MemoryLimit(format!(
-            "{}: no memory for its {} MiB of voxels",
-            path.display(),
-            need >> 20
-        ))
-    };
-    fn filled<T>(
-        n: usize,
-        no_room: impl Fn(std::collections::TryReserveError) -> Error,
-    ) -> Result<Vec<T>> {
-        let mut v = Vec::new();
-        v.try_reserve_exact(n).map_err(no_room)?;
-        Ok(v)
+    let what = format!("{}: the voxels", path.display());
+    let mut values = ValueReader::new(elem, n, spec.big_endian, &what)?;
+    let got = values.read(&mut f, n).map_err(|e| Error::io(path, e))?;
+    if got < need {
+        return Err(Error::format(format!(
+            "{}: the file shrank while it was read",
+            path.display()
+        )));
     }
-    let mut scalars = match ty {
-        ScalarType::U8 => Scalars::U8(filled(n, no_room)?),
-        ScalarType::U16 => Scalars::U16(filled(n, no_room)?),
-        ScalarType::I16 => Scalars::I16(filled(n, no_room)?),
-        ScalarType::F32 => Scalars::F32(filled(n, no_room)?),
-    };
-    let mut block = vec![0u8; (1 << 20) / ty.size() * ty.size()];
-    let mut left = need as usize;
-    while left > 0 {
-        let take = left.min(block.len());
-        f.read_exact(&mut block[..take]).map_err(|e| {
-            if e.kind() == std::io::ErrorKind::UnexpectedEof {
-                Error::format(format!(
-                    "{}: the file shrank while it was read",
-                    path.display()
-                ))
-            } else {
-                Error::io(path, e)
-            }
-        })?;
-        match (
-            &mut scalars,
-            Scalars::from_bytes(ty, &block[..take], spec.big_endian)?,
-        ) {
-            (Scalars::U8(v), Scalars::U8(b)) => v.extend_from_slice(&b),
-            (Scalars::U16(v), Scalars::U16(b)) => v.extend_from_slice(&b),
-            (Scalars::I16(v), Scalars::I16(b)) => v.extend_from_slice(&b),
-            (Scalars::F32(v), Scalars::F32(b)) => v.extend_from_slice(&b),
-            _ => return Err(Error::Invalid("a block decoded to another type".into())),
-        }
-        left -= take;
-    }
-    Ok(scalars)
+    values.finish(&what)
 }
 
 /// `e` naming the file it is about (several volumes may be read in one run).

@@ -805,11 +805,11 @@ fn ascii(text: &str, elem: Elem, n: usize) -> Result<Scalars> {
         }
         Elem::U32 => {
             range(0.0, u32::MAX as f64)?;
-            super::elements::narrow_floats(vals)
+            super::elements::narrow_floats(vals)?
         }
         Elem::I32 => {
             range(i32::MIN as f64, i32::MAX as f64)?;
-            super::elements::narrow_floats(vals)
+            super::elements::narrow_floats(vals)?
         }
         Elem::F32 | Elem::F64 => Scalars::F32(vals.into_iter().map(|v| v as f32).collect()),
     })

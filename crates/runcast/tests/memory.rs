@@ -1,7 +1,11 @@
-//! The exact cache checks its size against the build's memory limit before it is built. This
-//! test finds the smallest limit the check accepts and counts every allocation while the
-//! cache is built and renders: the peak must stay within that limit. It is a test binary of
-//! its own because it replaces the process's allocator and needs no other test running.
+//! Memory peaks, with every allocation counted by a replaced allocator: a test binary of its
+//! own, as it replaces the process's allocator and needs no other test running.
+//!
+//! - The exact cache checks its size against the build's memory limit before it is built:
+//!   the smallest limit the check accepts bounds the peak while the cache is built and
+//!   renders.
+//! - The readers read a volume's data straight into its values, never holding the file's
+//!   bytes beside them: a volume takes little more than its values at its peak.
 
 use runcast::engine::{Engine, Strategy};
 use runcast::runimage::{BuildOptions, RunImage, no_progress};
@@ -305,5 +309,103 @@ fn run_image_build_takes_little_more_than_the_run_image() {
             grew <= size + size / 4 + (4 << 20),
             "the build took {grew} B at its peak for a run image of {size} B"
         );
+    }
+}
+
+/// A float volume of `N`³ voxels in each format that can hold it, raw and compressed: each is
+/// read with a peak of little more than its values (the readers once held the file's bytes,
+/// and a copy of them, beside the values: 2-3 times as much).
+#[test]
+fn readers_peak_at_little_more_than_the_values() {
+    use std::io::Write;
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    const N: usize = 128;
+    let n = N * N * N;
+    let floats: Vec<u8> = (0..n)
+        .flat_map(|i| ((i % 977) as f32 * 0.25).to_le_bytes())
+        .collect();
+    let zipped = |gzip: bool| {
+        let mut out = Vec::new();
+        if gzip {
+            let mut e = flate2::write::GzEncoder::new(&mut out, flate2::Compression::fast());
+            e.write_all(&floats).unwrap();
+            e.finish().unwrap();
+        } else {
+            let mut e = flate2::write::ZlibEncoder::new(&mut out, flate2::Compression::fast());
+            e.write_all(&floats).unwrap();
+            e.finish().unwrap();
+        }
+        out
+    };
+    let nrrd = |encoding: &str| {
+        format!(
+            "NRRD0004\ntype: float\ndimension: 3\nsizes: {N} {N} {N}\nendian: little\n\
+             encoding: {encoding}\n\n"
+        )
+        .into_bytes()
+    };
+    let mha = |compressed: bool| {
+        format!(
+            "ObjectType = Image\nNDims = 3\nDimSize = {N} {N} {N}\nElementType = MET_FLOAT\n\
+             CompressedData = {}\nElementDataFile = LOCAL\n",
+            if compressed { "True" } else { "False" }
+        )
+        .into_bytes()
+    };
+    let nii = {
+        let mut h = vec![0u8; 352];
+        let put = |h: &mut Vec<u8>, at: usize, b: &[u8]| h[at..at + b.len()].copy_from_slice(b);
+        put(&mut h, 0, &348i32.to_le_bytes());
+        for (i, d) in [3i16, N as i16, N as i16, N as i16, 1, 1, 1, 1].iter().enumerate() {
+            put(&mut h, 40 + 2 * i, &d.to_le_bytes());
+        }
+        put(&mut h, 70, &16i16.to_le_bytes());
+        put(&mut h, 72, &32i16.to_le_bytes());
+        for i in 0..8 {
+            put(&mut h, 76 + 4 * i, &1f32.to_le_bytes());
+        }
+        put(&mut h, 108, &352f32.to_le_bytes());
+        put(&mut h, 344, b"n+1\0");
+        h
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let files = [
+        (format!("v_{N}x{N}x{N}_float32.raw"), Vec::new(), floats.clone()),
+        ("v.nrrd".to_string(), nrrd("raw"), floats.clone()),
+        ("vz.nrrd".to_string(), nrrd("gzip"), zipped(true)),
+        ("v.mha".to_string(), mha(false), floats.clone()),
+        ("vz.mha".to_string(), mha(true), zipped(false)),
+        ("v.nii".to_string(), nii.clone(), floats.clone()),
+        ("vz.nii.gz".to_string(), Vec::new(), {
+            let mut out = Vec::new();
+            let mut e = flate2::write::GzEncoder::new(&mut out, flate2::Compression::fast());
+            e.write_all(&nii).unwrap();
+            e.write_all(&floats).unwrap();
+            e.finish().unwrap();
+            out
+        }),
+    ];
+    drop(nii);
+    let values = (n * 4) as u64;
+    for (name, head, body) in &files {
+        let path = dir.path().join(name);
+        std::fs::write(&path, [&head[..], &body[..]].concat()).unwrap();
+        let base = CURRENT.load(SeqCst);
+        PEAK.store(base, SeqCst);
+        let vol = runcast::io::open(path.to_str().unwrap(), &Default::default()).unwrap();
+        let peak = PEAK.load(SeqCst).saturating_sub(base) as u64;
+        let Scalars::F32(v) = vol.scalars() else {
+            panic!("{name}: read as {:?}", vol.scalar_type())
+        };
+        assert_eq!(v.len(), n, "{name}");
+        assert_eq!(v[1000], (1000 % 977) as f32 * 0.25, "{name}");
+        // The values, a block of the file and a decompressor's state.
+        assert!(
+            peak <= values + values / 50 + (2 << 20),
+            "{name}: a peak of {:.1} MiB for {:.1} MiB of values",
+            peak as f64 / 1048576.0,
+            values as f64 / 1048576.0
+        );
+        drop(vol);
     }
 }
