@@ -189,6 +189,23 @@ test('undo and redo step through TF edits, and Delete removes the point under th
   await settled(page);
   const a1 = await page.evaluate((i) => window.runcast.tf.opacity[i][1], n - 1);
   assert.ok(Math.abs(a1 - Math.min(1, a0 + 0.02)) < 1e-9, `nudged from ${a0} to ${a1}`);
+  // On the log axis a nudge is a step of the axis: near zero a small one, not a tenfold jump.
+  await page.check('#logopacity');
+  await page.evaluate((i) => { const e = window.runcast.editor; e.tf.opacity[i][1] = 0.001; e.draw(); }, n - 1);
+  const s = await pointPos(page, n - 1);
+  await page.mouse.move(s.x, s.y);
+  await page.keyboard.press('ArrowUp');
+  await settled(page);
+  const low = await page.evaluate((i) => window.runcast.tf.opacity[i][1], n - 1);
+  assert.ok(low > 0.001 && low < 0.0013, `log nudge from 0.001 went to ${low}`);
+  await page.keyboard.press('ArrowDown');
+  await settled(page);
+  const back = await page.evaluate((i) => window.runcast.tf.opacity[i][1], n - 1);
+  assert.ok(Math.abs(back - 0.001) < 2e-6, `log nudge down came back to ${back}`);
+  await page.uncheck('#logopacity');
+  await page.keyboard.press('Control+Z');
+  await page.keyboard.press('Control+Z');
+  await settled(page);
 });
 
 test('choosing a preset changes the image', async () => {

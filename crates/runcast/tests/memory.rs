@@ -356,7 +356,10 @@ fn readers_peak_at_little_more_than_the_values() {
         let mut h = vec![0u8; 352];
         let put = |h: &mut Vec<u8>, at: usize, b: &[u8]| h[at..at + b.len()].copy_from_slice(b);
         put(&mut h, 0, &348i32.to_le_bytes());
-        for (i, d) in [3i16, N as i16, N as i16, N as i16, 1, 1, 1, 1].iter().enumerate() {
+        for (i, d) in [3i16, N as i16, N as i16, N as i16, 1, 1, 1, 1]
+            .iter()
+            .enumerate()
+        {
             put(&mut h, 40 + 2 * i, &d.to_le_bytes());
         }
         put(&mut h, 70, &16i16.to_le_bytes());
@@ -370,7 +373,11 @@ fn readers_peak_at_little_more_than_the_values() {
     };
     let dir = tempfile::tempdir().unwrap();
     let files = [
-        (format!("v_{N}x{N}x{N}_float32.raw"), Vec::new(), floats.clone()),
+        (
+            format!("v_{N}x{N}x{N}_float32.raw"),
+            Vec::new(),
+            floats.clone(),
+        ),
         ("v.nrrd".to_string(), nrrd("raw"), floats.clone()),
         ("vz.nrrd".to_string(), nrrd("gzip"), zipped(true)),
         ("v.mha".to_string(), mha(false), floats.clone()),

@@ -542,13 +542,19 @@ export class TFEditor {
     this.cc.addEventListener('wheel', zoom, { passive: false });
   }
 
-  // Moves opacity point i by dx in value and da in opacity, between its neighbours.
+  // Moves opacity point i by dx in value and da in opacity, between its neighbours. On the
+  // log opacity axis da is a step of the axis, as a drag's is: fine near zero, where a step of
+  // opacity would jump tenfold.
   nudge(i, dx, da, e) {
     const o = this.tf.opacity, p = o[i];
     if (!p) return;
     const [a, b] = this.bounds();
     const lo = i > 0 ? o[i - 1][0] : a, hi = i < o.length - 1 ? o[i + 1][0] : b;
-    const q = [Math.min(hi, Math.max(lo, nudged(p[0], dx, this.integer))), Math.min(1, Math.max(0, roundTo(p[1] + da, da)))];
+    const L = Math.log1p(K);
+    const up = this.logOpacity
+      ? +(Math.expm1(Math.min(1, Math.max(0, Math.log1p(K * p[1]) / L + da)) * L) / K).toPrecision(4)
+      : roundTo(p[1] + da, da);
+    const q = [Math.min(hi, Math.max(lo, nudged(p[0], dx, this.integer))), Math.min(1, Math.max(0, up))];
     this.keyPoint = i;
     this.selected = i;
     if (q[0] === p[0] && q[1] === p[1]) return;

@@ -285,8 +285,21 @@ pub fn start(init: SessionInit) -> std::io::Result<Mailbox> {
                 src.stop_frames_when(Arc::new(move || mb.0.2.stop()));
             }
             w.run();
+            drop(w);
+            give_back_memory();
         })?;
     Ok(mb)
+}
+
+/// Memory freed by a page that is gone, handed back to the system. glibc's allocator keeps
+/// what its arenas free for later use, so a server that drew a flood of large frames would
+/// otherwise hold a gigabyte of it after the pages closed.
+fn give_back_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim takes no pointers and only releases memory the allocator holds free.
+    unsafe {
+        libc::malloc_trim(0);
+    }
 }
 
 /// What the cache was built for.

@@ -5,11 +5,11 @@
 //! the header's byte order, is read here in blocks straight into the volume's values (see
 //! `elements::ValueReader`): the crate would hold its bytes and then a copy.
 
+use super::elements::{Elem, ValueReader};
 use super::orient;
 use super::raw::prefix;
 use crate::error::{Error, Result};
 use crate::volume::{Scalars, Volume, check_voxels};
-use super::elements::{Elem, ValueReader};
 use ::nifti::{NiftiError, NiftiHeader, NiftiType};
 use std::io::{BufRead, BufReader, Read};
 use std::path::Path;

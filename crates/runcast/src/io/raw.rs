@@ -1,5 +1,5 @@
-use crate::error::{Error, Result};
 use super::elements::{Elem, ValueReader};
+use crate::error::{Error, Result};
 use crate::volume::{ScalarType, Scalars, Volume, check_voxels};
 use std::path::Path;
 
