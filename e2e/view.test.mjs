@@ -197,7 +197,8 @@ test('undo and redo step through TF edits, and Delete removes the point under th
   await page.keyboard.press('ArrowUp');
   await settled(page);
   const low = await page.evaluate((i) => window.runcast.tf.opacity[i][1], n - 1);
-  assert.ok(low > 0.001 && low < 0.0013, `log nudge from 0.001 went to ${low}`);
+  // A hundredth of the axis up from 0.001 is 0.00152 (a step of opacity would give 0.011).
+  assert.ok(low > 0.0014 && low < 0.0016, `log nudge from 0.001 went to ${low}`);
   await page.keyboard.press('ArrowDown');
   await settled(page);
   const back = await page.evaluate((i) => window.runcast.tf.opacity[i][1], n - 1);
