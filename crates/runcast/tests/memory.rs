@@ -393,7 +393,42 @@ fn readers_peak_at_little_more_than_the_values() {
         }),
     ];
     drop(nii);
+    let vti = format!(
+        "<?xml version=\"1.0\"?>\n<VTKFile type=\"ImageData\" version=\"1.0\" \
+         byte_order=\"LittleEndian\" header_type=\"UInt64\">\n<ImageData WholeExtent=\"0 {m} 0 \
+         {m} 0 {m}\" Origin=\"0 0 0\" Spacing=\"1 1 1\">\n<Piece Extent=\"0 {m} 0 {m} 0 {m}\">\n\
+         <PointData Scalars=\"v\"><DataArray type=\"Float32\" Name=\"v\" format=\"appended\" \
+         offset=\"0\"/></PointData>\n</Piece>\n</ImageData>\n<AppendedData encoding=\"raw\">_",
+        m = N - 1
+    );
+    let vti = [
+        vti.as_bytes(),
+        &(n as u64 * 4).to_le_bytes()[..],
+        &floats[..],
+    ]
+    .concat();
     let values = (n * 4) as u64;
+    // VTK XML is read whole, as its XML parser needs, and then decoded from the file's bytes:
+    // twice the values (it was three times, with a copy of the array between).
+    let vti_path = dir.path().join("v.vti");
+    std::fs::write(
+        &vti_path,
+        [&vti[..], b"\n</AppendedData>\n</VTKFile>\n"].concat(),
+    )
+    .unwrap();
+    drop(vti);
+    let base = CURRENT.load(SeqCst);
+    PEAK.store(base, SeqCst);
+    let vol = runcast::io::open(vti_path.to_str().unwrap(), &Default::default()).unwrap();
+    let peak = PEAK.load(SeqCst).saturating_sub(base) as u64;
+    assert_eq!(vol.scalars().len(), n);
+    assert!(
+        peak <= 2 * values + values / 50 + (2 << 20),
+        "vti: a peak of {:.1} MiB for {:.1} MiB of values",
+        peak as f64 / 1048576.0,
+        values as f64 / 1048576.0
+    );
+    drop(vol);
     for (name, head, body) in &files {
         let path = dir.path().join(name);
         std::fs::write(&path, [&head[..], &body[..]].concat()).unwrap();

@@ -43,7 +43,6 @@ impl Elem {
 
     /// Decodes `bytes` (a whole number of elements; callers check the count against the header).
     pub(crate) fn decode(self, bytes: &[u8], big_endian: bool) -> Result<Scalars> {
-        use crate::volume::ScalarType as T;
         if !bytes.len().is_multiple_of(self.size()) {
             return Err(Error::format(format!(
                 "{} bytes is not a whole number of {}-byte values",
@@ -51,49 +50,42 @@ impl Elem {
                 self.size()
             )));
         }
-        fn four(c: &[u8], be: bool) -> [u8; 4] {
+        let n = bytes.len() / self.size();
+        let four = |c: &[u8]| {
             let b = [c[0], c[1], c[2], c[3]];
-            if be { [b[3], b[2], b[1], b[0]] } else { b }
-        }
-        Ok(match self {
-            Elem::U8 => Scalars::from_bytes(T::U8, bytes, big_endian)?,
-            Elem::U16 => Scalars::from_bytes(T::U16, bytes, big_endian)?,
-            Elem::I16 => Scalars::from_bytes(T::I16, bytes, big_endian)?,
-            Elem::F32 => Scalars::from_bytes(T::F32, bytes, big_endian)?,
-            Elem::I8 => Scalars::I16(bytes.iter().map(|&b| b as i8 as i16).collect()),
-            // Straight from the bytes, twice (their range, then the values): a buffer of i64
-            // between took eight bytes a voxel beside the file's four.
+            if big_endian {
+                [b[3], b[2], b[1], b[0]]
+            } else {
+                b
+            }
+        };
+        // 32-bit integers straight from the bytes, twice (their range, then the values),
+        // with no copy of them between.
+        match self {
             Elem::U32 => narrow_iter(
-                bytes.len() / 4,
+                n,
                 || {
                     bytes
                         .chunks_exact(4)
-                        .map(|c| u32::from_le_bytes(four(c, big_endian)) as i64)
+                        .map(|c| u32::from_le_bytes(four(c)) as i64)
                 },
                 "32-bit values",
-            )?,
-            Elem::I32 => narrow_iter(
-                bytes.len() / 4,
-                || {
-                    bytes
-                        .chunks_exact(4)
-                        .map(|c| i32::from_le_bytes(four(c, big_endian)) as i64)
-                },
-                "32-bit values",
-            )?,
-            Elem::F64 => Scalars::F32(
-                bytes
-                    .chunks_exact(8)
-                    .map(|c| {
-                        let mut b = [c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]];
-                        if big_endian {
-                            b.reverse();
-                        }
-                        f64::from_le_bytes(b) as f32
-                    })
-                    .collect(),
             ),
-        })
+            Elem::I32 => narrow_iter(
+                n,
+                || {
+                    bytes
+                        .chunks_exact(4)
+                        .map(|c| i32::from_le_bytes(four(c)) as i64)
+                },
+                "32-bit values",
+            ),
+            _ => {
+                let mut values = ValueReader::new(self, n, big_endian, "the values")?;
+                values.push(bytes);
+                values.finish("the values")
+            }
+        }
     }
 }
 
@@ -137,7 +129,8 @@ impl ValueReader {
             elem,
             big_endian,
             out,
-            block: vec![0; BLOCK_BYTES / elem.size() * elem.size()],
+            // Made on the first read: values decoded from memory need none.
+            block: Vec::new(),
         })
     }
 
@@ -150,24 +143,29 @@ impl ValueReader {
     /// it read: less than `count` values' worth means the source was short.
     pub(crate) fn read(&mut self, r: &mut dyn Read, count: usize) -> std::io::Result<u64> {
         let size = self.elem.size();
+        let mut block = std::mem::take(&mut self.block);
+        if block.is_empty() {
+            block = vec![0; BLOCK_BYTES / size * size];
+        }
         let mut left = count;
         let mut total = 0u64;
         while left > 0 {
-            let want = (left * size).min(self.block.len());
-            let got = fill(r, &mut self.block[..want])?;
+            let want = (left * size).min(block.len());
+            let got = fill(r, &mut block[..want])?;
             total += got as u64;
-            self.push(got / size);
+            self.push(&block[..got / size * size]);
             if got < want {
                 break;
             }
             left -= got / size;
         }
+        self.block = block;
         Ok(total)
     }
 
-    /// Decodes the first `k` values of the block onto the values.
-    fn push(&mut self, k: usize) {
-        let (be, bytes) = (self.big_endian, &self.block[..k * self.elem.size()]);
+    /// Decodes `bytes`, a whole number of values, onto the values.
+    pub(crate) fn push(&mut self, bytes: &[u8]) {
+        let be = self.big_endian;
         macro_rules! words {
             ($n:literal, $t:ty) => {
                 bytes.chunks_exact($n).map(|c| {

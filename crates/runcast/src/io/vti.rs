@@ -79,6 +79,7 @@ fn read(path: &Path, max_voxels: u64) -> Result<Volume> {
     let bytes = if len <= head.len() as u64 {
         head
     } else {
+        drop(head);
         super::read_file_limited(path, bound)?
     };
     parse(&bytes, max_voxels)
@@ -198,7 +199,7 @@ fn parse(bytes: &[u8], max_voxels: u64) -> Result<Volume> {
                     .take_while(|&b| b != b'<')
                     .filter(|b| !b.is_ascii_whitespace())
                     .collect();
-                from_base64(&doc, &text, need)?
+                from_base64(&doc, &text, need)?.into()
             };
             elem.decode(&bytes, doc.big_endian)?
         }
@@ -625,7 +626,8 @@ impl Blocks {
 }
 
 /// Raw appended data at its offset: a size header, then the bytes (or the compressed blocks).
-fn from_raw(doc: &Doc, data: &[u8], need: usize) -> Result<Vec<u8>> {
+/// The array's bytes: inflated, or where it is not compressed, the file's own.
+fn from_raw<'a>(doc: &Doc, data: &'a [u8], need: usize) -> Result<std::borrow::Cow<'a, [u8]>> {
     let ws = word_size(doc);
     let short = || {
         Error::format(format!(
@@ -639,7 +641,7 @@ fn from_raw(doc: &Doc, data: &[u8], need: usize) -> Result<Vec<u8>> {
         }
         let b = Blocks::parse(doc, data, need)?;
         let hl = Blocks::header_len(doc, b.sizes.len() as u64) as usize;
-        return b.inflate(&data[hl..]);
+        return b.inflate(&data[hl..]).map(Into::into);
     }
     if data.len() < ws {
         return Err(short());
@@ -657,7 +659,7 @@ fn from_raw(doc: &Doc, data: &[u8], need: usize) -> Result<Vec<u8>> {
             body.len()
         )));
     }
-    Ok(body[..need].to_vec())
+    Ok(body[..need].into())
 }
 
 fn b64(text: &[u8]) -> Result<Vec<u8>> {
