@@ -1207,7 +1207,11 @@ mod tests {
             "the old state's frame went out: {v:?}"
         );
         let at = |f| v.iter().position(|&x| x == f);
-        assert!(at((2, true)) < at((2, false)), "no preview first: {v:?}");
+        let preview = at((2, true)).unwrap_or_else(|| panic!("no preview: {v:?}"));
+        assert!(
+            preview < at((2, false)).expect("the frame waited for"),
+            "no preview first: {v:?}"
+        );
         // A slow frame for a page that goes stops at once.
         mb.tf(3, slow);
         std::thread::sleep(Duration::from_millis(50));
