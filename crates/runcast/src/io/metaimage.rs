@@ -4,6 +4,7 @@
 //! The header is `Key = Value` lines ending with `ElementDataFile`. Only the header is read
 //! before the declared size is checked against the voxel limit.
 
+use super::clip;
 use super::elements::{Elem, ValueReader};
 use super::orient;
 use super::raw::prefix;
@@ -299,7 +300,7 @@ fn read_stream(
         return super::inflate_values(
             BufReader::new(f.take(csize)),
             values,
-            count,
+            (0, count),
             elem_size,
             what,
         );
@@ -455,14 +456,6 @@ fn parse_header<R: BufRead>(r: &mut R) -> Result<(Header, u64)> {
         }
     }
     Ok((h, consumed))
-}
-
-fn clip(s: &str) -> String {
-    if s.chars().count() > 60 {
-        format!("{}…", s.chars().take(60).collect::<String>())
-    } else {
-        s.to_string()
-    }
 }
 
 fn numbers<T: std::str::FromStr>(v: &str) -> std::result::Result<Vec<T>, T::Err> {
@@ -748,6 +741,22 @@ mod tests {
         let h5 = format!("{BASE}CompressedData = True\nElementDataFile = LOCAL\n");
         write(&p, &mha(&h5, &[1, 2, 3, 4, 5, 6, 7, 8]));
         assert!(read_metaimage(&p, 1000).is_err());
+        // Bytes after the zlib stream, without a compressed size and within a declared one
+        // that is too large for the stream: the decoder alone stops at its end.
+        let junk = [&z[..], b"GARBAGE"].concat();
+        write(&p, &mha(&h5, &junk));
+        let e = error_of(&p);
+        assert!(
+            e.contains("bytes follow the end of the compressed data"),
+            "{e}"
+        );
+        let h6 = h.replace(&format!("= {}\n", z.len()), &format!("= {}\n", junk.len()));
+        write(&p, &mha(&h6, &junk));
+        let e = error_of(&p);
+        assert!(
+            e.contains("bytes follow the end of the compressed data"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -362,34 +362,44 @@ pub fn read_text(path: &Path, max_bytes: u64) -> Result<String> {
     String::from_utf8(buf).map_err(|_| Error::format(format!("{}: not UTF-8 text", path.display())))
 }
 
-/// Inflates gzip or zlib data to exactly `expected` bytes; more or less is an error, and no
-/// more than `expected + 1` bytes are ever produced (a compression bomb stops there).
+/// Inflates gzip or zlib data to exactly `expected` bytes; more or less is an error, as are
+/// bytes after the compressed stream, and no more than `expected + 1` bytes are ever produced
+/// (a compression bomb stops there).
 pub(crate) fn inflate_exact(data: &[u8], expected: usize, what: &str) -> Result<Vec<u8>> {
     // Deflate expands at most about 1032-fold: a header that declares far more than its data
     // could hold gets no reservation of that size (it would fail where memory is capped).
     let mut out = room_for(expected.min(data.len().saturating_mul(1032)), what)?;
-    let limit = expected as u64 + 1;
-    inflater(data)
-        .map_err(|e| corrupt(what, e))?
-        .take(limit)
+    let mut z = Inflater::new(data).map_err(|e| corrupt(what, e))?;
+    (&mut z)
+        .take(expected as u64 + 1)
         .read_to_end(&mut out)
         .map_err(|e| corrupt(what, e))?;
     if out.len() != expected {
         return Err(inflated_wrong(what, out.len() as u64, expected as u64));
     }
+    z.check_end(what)?;
     Ok(out)
 }
 
-/// Inflates gzip or zlib data from `r` straight into `values`, which must come to exactly
-/// `n` values: more or less is an error, and no more than one byte past them is inflated.
-pub(crate) fn inflate_values<'a>(
-    r: impl BufRead + 'a,
+/// Inflates gzip or zlib data from `r` straight into `values`: `skip` inflated bytes are
+/// passed over first, then `n` values must follow, and nothing after them, in the inflated
+/// data or after the compressed stream. No more than one byte past them is inflated.
+pub(crate) fn inflate_values(
+    r: impl BufRead,
     values: &mut elements::ValueReader,
-    n: usize,
+    (skip, n): (u64, usize),
     elem_size: usize,
     what: &str,
 ) -> Result<()> {
-    let mut z = inflater(r).map_err(|e| corrupt(what, e))?;
+    let mut z = Inflater::new(r).map_err(|e| corrupt(what, e))?;
+    let skipped = std::io::copy(&mut (&mut z).take(skip), &mut std::io::sink())
+        .map_err(|e| corrupt(what, e))?;
+    if skipped < skip {
+        return Err(Error::format(format!(
+            "{what}: compressed data holds {skipped} bytes, fewer than the {skip} the byte \
+             skip passes over"
+        )));
+    }
     let need = n as u64 * elem_size as u64;
     let got = values.read(&mut z, n).map_err(|e| corrupt(what, e))?;
     let mut more = [0u8; 1];
@@ -399,23 +409,59 @@ pub(crate) fn inflate_values<'a>(
         0
     };
     if got + extra != need {
-        return Err(inflated_wrong(what, got + extra, need));
+        return Err(inflated_wrong(what, skip + got + extra, skip + need));
     }
-    Ok(())
+    z.check_end(what)
 }
 
-/// A reader of the inflated bytes of gzip (one member or several) or zlib data, told apart by
-/// their first bytes.
-fn inflater<'a>(mut r: impl BufRead + 'a) -> std::io::Result<Box<dyn Read + 'a>> {
-    use flate2::bufread::{GzDecoder, MultiGzDecoder, ZlibDecoder};
-    let head = r.fill_buf()?;
-    Ok(if head.starts_with(&[0x1f, 0x8b]) {
-        Box::new(MultiGzDecoder::new(r))
-    } else if head.len() >= 2 && (u16::from(head[0]) << 8 | u16::from(head[1])) % 31 == 0 {
-        Box::new(ZlibDecoder::new(r))
-    } else {
-        Box::new(GzDecoder::new(r))
-    })
+/// The inflated bytes of gzip (one member or several) or zlib data, told apart by their first
+/// bytes.
+enum Inflater<R: BufRead> {
+    Gzip(flate2::bufread::MultiGzDecoder<R>),
+    Zlib(flate2::bufread::ZlibDecoder<R>),
+    /// Neither: read as gzip, whose header check then says what is wrong.
+    Other(flate2::bufread::GzDecoder<R>),
+}
+
+impl<R: BufRead> Inflater<R> {
+    fn new(mut r: R) -> std::io::Result<Self> {
+        use flate2::bufread::{GzDecoder, MultiGzDecoder, ZlibDecoder};
+        let head = r.fill_buf()?;
+        Ok(if head.starts_with(&[0x1f, 0x8b]) {
+            Inflater::Gzip(MultiGzDecoder::new(r))
+        } else if head.len() >= 2 && (u16::from(head[0]) << 8 | u16::from(head[1])) % 31 == 0 {
+            Inflater::Zlib(ZlibDecoder::new(r))
+        } else {
+            Inflater::Other(GzDecoder::new(r))
+        })
+    }
+
+    /// Once the inflated data has ended: an error if input is left after the compressed
+    /// stream (the decoders stop at its end and would leave it unread).
+    fn check_end(mut self, what: &str) -> Result<()> {
+        let inner = match &mut self {
+            Inflater::Gzip(d) => d.get_mut(),
+            Inflater::Zlib(d) => d.get_mut(),
+            Inflater::Other(d) => d.get_mut(),
+        };
+        if inner.fill_buf().map_err(|e| corrupt(what, e))?.is_empty() {
+            Ok(())
+        } else {
+            Err(Error::format(format!(
+                "{what}: bytes follow the end of the compressed data"
+            )))
+        }
+    }
+}
+
+impl<R: BufRead> Read for Inflater<R> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        match self {
+            Inflater::Gzip(d) => d.read(buf),
+            Inflater::Zlib(d) => d.read(buf),
+            Inflater::Other(d) => d.read(buf),
+        }
+    }
 }
 
 fn corrupt(what: &str, e: std::io::Error) -> Error {
@@ -431,6 +477,16 @@ fn inflated_wrong(what: &str, got: u64, expected: u64) -> Error {
             got.to_string()
         }
     ))
+}
+
+/// A header's text as an error shows it: at most 60 characters (a binary file taken for a
+/// header would fill the terminal).
+pub(crate) fn clip(s: &str) -> String {
+    if s.chars().count() > 60 {
+        format!("{}…", s.chars().take(60).collect::<String>())
+    } else {
+        s.to_string()
+    }
 }
 
 /// An empty vector with room for the `n` items a header declares, or a clear error where

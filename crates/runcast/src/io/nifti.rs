@@ -28,9 +28,14 @@ pub fn read_nifti(path: &Path, max_voxels: u64) -> Result<Volume> {
         .map_err(|e| Error::io(path, e))?
         .starts_with(&[0x1f, 0x8b]);
     let res = if gz {
-        read_from(flate2::read::MultiGzDecoder::new(br), max_voxels, true)
+        read_from(flate2::read::MultiGzDecoder::new(br), max_voxels, None)
     } else {
-        read_from(br, max_voxels, false)
+        let len = br
+            .get_ref()
+            .metadata()
+            .map_err(|e| Error::io(path, e))?
+            .len();
+        read_from(br, max_voxels, Some(len))
     };
     res.map_err(|e| prefix(path, e))
 }
@@ -65,7 +70,8 @@ fn read_full<R: Read>(src: &mut R, buf: &mut [u8]) -> Result<usize> {
 /// this much (about a second; a series longer than that goes unchecked, and says so).
 const GZIP_TAIL_BYTES: u64 = 512 << 20;
 
-fn read_from<R: Read>(mut src: R, max_voxels: u64, gzipped: bool) -> Result<Volume> {
+/// `file_len`: the length of an uncompressed file (`None`: `src` inflates gzip data).
+fn read_from<R: Read>(mut src: R, max_voxels: u64, file_len: Option<u64>) -> Result<Volume> {
     let mut raw = [0u8; HEADER_BYTES];
     let got = read_full(&mut src, &mut raw)?;
     if got < HEADER_BYTES {
@@ -157,9 +163,15 @@ fn read_from<R: Read>(mut src: R, max_voxels: u64, gzipped: bool) -> Result<Volu
             "vox_offset {vox_offset} must be at least 352 in a .nii file"
         )));
     }
+    if vox_offset.fract() != 0.0 {
+        return Err(Error::format(format!(
+            "vox_offset {vox_offset} is not a whole number of bytes"
+        )));
+    }
     if vox_offset as u64 > MAX_EXTENSION_BYTES {
         return Err(Error::format(format!(
-            "vox_offset {vox_offset} puts the data past {} MiB of header extensions",
+            "vox_offset {} puts the data past {} MiB of header extensions",
+            vox_offset as u64,
             MAX_EXTENSION_BYTES >> 20
         )));
     }
@@ -197,20 +209,36 @@ fn read_from<R: Read>(mut src: R, max_voxels: u64, gzipped: bool) -> Result<Volu
             "data is truncated: {got} bytes, the header describes {need}"
         )));
     }
-    // Read on to the end of the gzip stream, so that its checksum is checked.
+    // The rest of the series must be there too. A gzip stream is read on to its end, so that
+    // its checksum is checked.
     let mut unchecked = false;
-    if gzipped {
-        let corrupt = |e: std::io::Error| Error::format(format!("gzip data is corrupt: {e}"));
-        let read = std::io::copy(
-            &mut (&mut src).take(GZIP_TAIL_BYTES + 1),
-            &mut std::io::sink(),
-        )
-        .map_err(corrupt)?;
-        unchecked = read > GZIP_TAIL_BYTES;
+    let rest = match file_len {
+        Some(len) => Some(len.saturating_sub(vox_offset as u64 + need)),
+        None => {
+            let corrupt = |e: std::io::Error| Error::format(format!("gzip data is corrupt: {e}"));
+            let read = std::io::copy(
+                &mut (&mut src).take(GZIP_TAIL_BYTES + 1),
+                &mut std::io::sink(),
+            )
+            .map_err(corrupt)?;
+            unchecked = read > GZIP_TAIL_BYTES;
+            (!unchecked).then_some(read)
+        }
+    };
+    let others = (volumes - 1).saturating_mul(need);
+    let mut extra = 0;
+    if let Some(rest) = rest {
+        if rest < others {
+            return Err(Error::format(format!(
+                "the file holds {} of the {volumes} volumes its header declares",
+                1 + rest / need.max(1)
+            )));
+        }
+        extra = rest - others;
     }
     let scalars = values.finish("the voxels")?;
     debug_assert_eq!(scalars.len(), n);
-    let (scalars, scaling) = rescale(scalars, h.scl_slope, h.scl_inter);
+    let (scalars, scaling) = rescale(scalars, h.scl_slope, h.scl_inter)?;
 
     let mut notes = Vec::new();
     let spacing: [f32; 3] = std::array::from_fn(|i| {
@@ -286,6 +314,12 @@ fn read_from<R: Read>(mut src: R, max_voxels: u64, gzipped: bool) -> Result<Volu
             format!("{volumes} in the file; the first is shown"),
         );
     }
+    if extra > 0 {
+        vol = vol.with_metadata(
+            "warning",
+            format!("{extra} bytes after the data, which the header does not describe"),
+        );
+    }
     if unchecked {
         vol = vol.with_metadata(
             "warning",
@@ -303,13 +337,21 @@ fn read_from<R: Read>(mut src: R, max_voxels: u64, gzipped: bool) -> Result<Volu
 /// Applies `value * slope + inter` where the header asks for it (slope 0 or non-finite means no
 /// scaling). Integer slope and intercept whose results fit int16 keep the data int16; anything
 /// else becomes float32.
-fn rescale(s: Scalars, slope: f32, inter: f32) -> (Scalars, Option<String>) {
+/// `s` scaled by `scl_slope` and `scl_inter`, in memory reserved first; integer scaling of
+/// integers that stays within int16 stays int16, float data is scaled in place.
+fn rescale(s: Scalars, slope: f32, inter: f32) -> Result<(Scalars, Option<String>)> {
     let (m, b) = (slope as f64, inter as f64);
     if m == 0.0 || !m.is_finite() || !b.is_finite() || (m == 1.0 && b == 0.0) {
-        return (s, None);
+        return Ok((s, None));
     }
     let note = format!("scl_slope {slope}, scl_inter {inter} applied");
-    fn map<T: Copy + Into<f64>>(v: &[T], m: f64, b: f64) -> Scalars {
+    let what = "the scaled voxels";
+    fn into<T, U>(v: &[T], f: impl Fn(&T) -> U) -> Result<Vec<U>> {
+        let mut out = super::room_for(v.len(), "the scaled voxels")?;
+        out.extend(v.iter().map(f));
+        Ok(out)
+    }
+    fn map<T: Copy + Into<f64>>(v: &[T], m: f64, b: f64) -> Result<Scalars> {
         let integral = m.fract() == 0.0 && b.fract() == 0.0;
         if integral {
             let (lo, hi) = v.iter().fold((f64::MAX, f64::MIN), |(lo, hi), &x| {
@@ -317,18 +359,31 @@ fn rescale(s: Scalars, slope: f32, inter: f32) -> (Scalars, Option<String>) {
                 (lo.min(y), hi.max(y))
             });
             if lo >= i16::MIN as f64 && hi <= i16::MAX as f64 {
-                return Scalars::I16(v.iter().map(|&x| (x.into() * m + b) as i16).collect());
+                return Ok(Scalars::I16(into(v, |&x| (x.into() * m + b) as i16)?));
             }
         }
-        Scalars::F32(v.iter().map(|&x| (x.into() * m + b) as f32).collect())
+        Ok(Scalars::F32(into(v, |&x| (x.into() * m + b) as f32)?))
     }
-    let out = match &s {
-        Scalars::U8(v) => map(v, m, b),
-        Scalars::U16(v) => map(v, m, b),
-        Scalars::I16(v) => map(v, m, b),
-        Scalars::F32(v) => Scalars::F32(v.iter().map(|&x| (x as f64 * m + b) as f32).collect()),
+    let out = match s {
+        Scalars::U8(v) => map(&v, m, b)?,
+        Scalars::U16(v) => map(&v, m, b)?,
+        Scalars::I16(v) => map(&v, m, b)?,
+        Scalars::F32(mut v) => {
+            for x in &mut v {
+                *x = (*x as f64 * m + b) as f32;
+            }
+            Scalars::F32(v)
+        }
     };
-    (out, Some(note))
+    // Finite values that scaling took past float32's range are the scaling's doing.
+    if let Scalars::F32(v) = &out
+        && let Some(i) = v.iter().position(|x| !x.is_finite())
+    {
+        return Err(Error::format(format!(
+            "{what}: scl_slope {slope} and scl_inter {inter} take voxel {i} past float32's range"
+        )));
+    }
+    Ok((out, Some(note)))
 }
 
 /// Index-axis directions (RAS), which transform they came from, and the origin.
@@ -455,6 +510,49 @@ mod tests {
         let mut e = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
         e.write_all(b).unwrap();
         e.finish().unwrap()
+    }
+
+    /// A series must hold every volume its header declares, plain or gzip; bytes past them
+    /// are warned of; vox_offset is a whole number; scaling past float32 is named as such.
+    #[test]
+    fn series_sizes_offsets_and_scaling_overflow() {
+        let mut n = Nii::new([2, 2, 2], 2, 8);
+        n.dim[0] = 4;
+        n.dim[4] = 3;
+        let one = [7u8; 8];
+        for (name, b) in [("s.nii", n.bytes(&one)), ("s.nii.gz", gz(&n.bytes(&one)))] {
+            let e = read_bytes(name, &b).unwrap_err().to_string();
+            assert!(e.contains("holds 1 of the 3 volumes"), "{name}: {e}");
+        }
+        let all = [7u8; 24];
+        for (name, b) in [("t.nii", n.bytes(&all)), ("t.nii.gz", gz(&n.bytes(&all)))] {
+            let v = read_bytes(name, &b).unwrap();
+            assert!(
+                !v.metadata.iter().any(|(k, _)| k == "warning"),
+                "{name}: {v:?}"
+            );
+            let more = [&all[..], &[0; 5]].concat();
+            let b = if name.ends_with(".gz") {
+                gz(&n.bytes(&more))
+            } else {
+                n.bytes(&more)
+            };
+            let v = read_bytes(name, &b).unwrap();
+            assert!(
+                v.metadata
+                    .iter()
+                    .any(|(k, t)| k == "warning" && t.starts_with("5 bytes after the data")),
+                "{name}: {v:?}"
+            );
+        }
+        let mut n = Nii::new([2, 2, 2], 2, 8);
+        n.vox_offset = 352.5;
+        let e = read_bytes("o.nii", &n.bytes(&one)).unwrap_err().to_string();
+        assert!(e.contains("not a whole number"), "{e}");
+        let mut n = Nii::new([2, 2, 2], 2, 8);
+        n.slope = 3e38;
+        let e = read_bytes("f.nii", &n.bytes(&one)).unwrap_err().to_string();
+        assert!(e.contains("past float32's range"), "{e}");
     }
 
     #[test]

@@ -113,6 +113,12 @@ fn read(path: &Path, max_voxels: u64) -> Result<Volume> {
         )));
     }
 
+    if !ended && h.data_file.is_none() {
+        return Err(Error::format(
+            "no empty line ends the header, so no data follows it (attached data comes after \
+             an empty line; or name a data file)",
+        ));
+    }
     let mut data_file = None;
     let scalars = match &h.data_file {
         Some(f) => {
@@ -276,15 +282,16 @@ fn read_data(h: &Header, file: &Path, start: u64, ty: Elem, n: usize) -> Result<
             return Err(truncated(got, need));
         }
     } else {
-        let skip = h.byte_skip.max(0) as u64;
-        if avail < skip {
-            return Err(Error::format(format!(
-                "gzip data is truncated: {avail} bytes, fewer than the {skip} the byte skip \
-                 passes over"
-            )));
+        // As teem reads it: the byte skip passes over inflated bytes, and -1 (the data at the
+        // file's end) is for raw data only.
+        if h.byte_skip < 0 {
+            return Err(Error::format(
+                "byte skip -1 (the data is the file's last bytes) works only with raw encoding",
+            ));
         }
-        r.seek(SeekFrom::Start(at + skip)).map_err(io)?;
-        super::inflate_values(r, &mut values, n, ty.size(), "gzip data")?;
+        r.seek(SeekFrom::Start(at)).map_err(io)?;
+        let skip = h.byte_skip as u64;
+        super::inflate_values(r, &mut values, (skip, n), ty.size(), "gzip data")?;
     }
     values.finish("the data")
 }
@@ -339,7 +346,15 @@ fn parse_header(lines: &[String]) -> Result<Header> {
             continue;
         }
         let Some((key, value)) = line.split_once(':') else {
-            return Err(Error::format(format!("header line '{line}' has no ':'")));
+            return Err(Error::format(format!(
+                "header line '{}' has no ':'{}",
+                super::clip(line),
+                if line.contains('\0') {
+                    " (data right after the header? an empty line must come between)"
+                } else {
+                    ""
+                }
+            )));
         };
         let key = key.trim().to_ascii_lowercase();
         let value = value.trim();
@@ -669,6 +684,56 @@ mod tests {
         let h2 = h.replace("sizes: 2 2 2", "sizes: 3 2 2");
         let e = read_nrrd_bytes(&nrrd(&h2, &gz), Path::new("x.nrrd"), 1000).unwrap_err();
         assert!(e.to_string().contains("expected 12"), "{e}");
+    }
+
+    /// The byte skip of gzip data passes over inflated bytes, as teem reads it, and -1 is for
+    /// raw data only; bytes after the compressed data are refused, as is attached data with
+    /// no empty line before it.
+    #[test]
+    fn gzip_byte_skip_trailing_bytes_and_the_empty_line() {
+        use std::io::Write;
+        let data = [1u8, 2, 3, 4, 5, 6, 7, 8];
+        let gz = |b: &[u8]| {
+            let mut e = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
+            e.write_all(b).unwrap();
+            e.finish().unwrap()
+        };
+        let h = |extra: &str| {
+            format!("NRRD0004\ntype: uchar\ndimension: 3\nsizes: 2 2 2\nencoding: gzip\n{extra}\n")
+        };
+        let p = Path::new("x.nrrd");
+        let v = read_nrrd_bytes(
+            &nrrd(&h("byte skip: 5\n"), &gz(&[&b"XXXXX"[..], &data].concat())),
+            p,
+            1000,
+        )
+        .unwrap();
+        assert!(matches!(v.scalars(), Scalars::U8(d) if d == &data));
+        let e = read_nrrd_bytes(&nrrd(&h("byte skip: 9\n"), &gz(&data)), p, 1000).unwrap_err();
+        assert!(e.to_string().contains("fewer than the 9"), "{e}");
+        let e = read_nrrd_bytes(&nrrd(&h("byte skip: -1\n"), &gz(&data)), p, 1000).unwrap_err();
+        assert!(e.to_string().contains("only with raw"), "{e}");
+        for junk in [&b"GARBAGE"[..], &[0u8; 4]] {
+            let z = [&gz(&data)[..], junk].concat();
+            let e = read_nrrd_bytes(&nrrd(&h(""), &z), p, 1000).unwrap_err();
+            assert!(e.to_string().contains("gzip data"), "{e}");
+        }
+        let mut zl = flate2::write::ZlibEncoder::new(Vec::new(), flate2::Compression::default());
+        zl.write_all(&data).unwrap();
+        let z = [&zl.finish().unwrap()[..], b"GARBAGE"].concat();
+        let e = read_nrrd_bytes(&nrrd(&h(""), &z), p, 1000).unwrap_err();
+        assert!(e.to_string().contains("bytes follow the end"), "{e}");
+        let raw = "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 2 2 2\nencoding: raw\n";
+        let e = read_nrrd_bytes(&nrrd(raw, &[b'A'; 8]), p, 1000).unwrap_err();
+        assert!(
+            e.to_string().contains("no empty line ends the header"),
+            "{e}"
+        );
+        let e = read_nrrd_bytes(&nrrd(raw, &[0, 0, 0, b'\n', 0, 0, 0, 0]), p, 1000).unwrap_err();
+        assert!(
+            e.to_string().contains("an empty line must come between"),
+            "{e}"
+        );
     }
 
     /// Wider and other types are read as the container formats read them: double and 32-bit
