@@ -380,6 +380,18 @@ fn readers_peak_at_little_more_than_the_values() {
         ),
         ("v.nrrd".to_string(), nrrd("raw"), floats.clone()),
         ("vz.nrrd".to_string(), nrrd("gzip"), zipped(true)),
+        // RAS axes: flipped in x and y, in place.
+        (
+            "vras.nrrd".to_string(),
+            String::from_utf8(nrrd("raw"))
+                .unwrap()
+                .replace(
+                    "encoding",
+                    "space: RAS\nspace directions: (1,0,0) (0,1,0) (0,0,1)\nencoding",
+                )
+                .into_bytes(),
+            floats.clone(),
+        ),
         ("v.mha".to_string(), mha(false), floats.clone()),
         ("vz.mha".to_string(), mha(true), zipped(false)),
         ("v.nii".to_string(), nii.clone(), floats.clone()),
@@ -440,7 +452,13 @@ fn readers_peak_at_little_more_than_the_values() {
             panic!("{name}: read as {:?}", vol.scalar_type())
         };
         assert_eq!(v.len(), n, "{name}");
-        assert_eq!(v[1000], (1000 % 977) as f32 * 0.25, "{name}");
+        // Voxel 1000 is (104, 7, 0); flipped in x and y it was (23, 120, 0) in the file.
+        let at = if name.contains("ras") {
+            23 + 120 * N
+        } else {
+            1000
+        };
+        assert_eq!(v[1000], (at % 977) as f32 * 0.25, "{name}");
         // The values, a block of the file and a decompressor's state.
         assert!(
             peak <= values + values / 50 + (2 << 20),

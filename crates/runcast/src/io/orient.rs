@@ -148,12 +148,49 @@ fn describe(plan: &Plan) -> String {
     s
 }
 
-/// `v` in the plan's order: as it is where the plan changes nothing, else a copy in memory
-/// reserved first (an error, not an abort, where there is none).
-fn rearrange<T: Copy>(v: Vec<T>, d: [usize; 3], plan: &Plan) -> Result<Vec<T>> {
+/// Reverses `v`, of dimensions `d`, along the axes `flip` names.
+fn flip_in_place<T>(v: &mut [T], d: [usize; 3], flip: [bool; 3]) {
+    let (nx, ny, nz) = (d[0], d[1], d[2]);
+    let slice = nx * ny;
+    if slice == 0 || nz == 0 || v.len() != slice * nz {
+        return;
+    }
+    if flip[0] {
+        v.chunks_exact_mut(nx).for_each(<[T]>::reverse);
+    }
+    if flip[1] {
+        for s in v.chunks_exact_mut(slice) {
+            for y in 0..ny / 2 {
+                let (a, b) = s.split_at_mut((ny - 1 - y) * nx);
+                a[y * nx..(y + 1) * nx].swap_with_slice(&mut b[..nx]);
+            }
+        }
+    }
+    if flip[2] {
+        for z in 0..nz / 2 {
+            let (a, b) = v.split_at_mut((nz - 1 - z) * slice);
+            a[z * slice..(z + 1) * slice].swap_with_slice(&mut b[..slice]);
+        }
+    }
+}
+
+/// `v` in the plan's order: as it is where the plan changes nothing, flipped in place where
+/// it only flips, else a copy in memory reserved first (an error, not an abort, where there
+/// is none).
+fn rearrange<T: Copy>(mut v: Vec<T>, d: [usize; 3], plan: &Plan) -> Result<Vec<T>> {
     if plan.is_identity() {
         return Ok(v);
     }
+    if plan.src_of == [0, 1, 2] {
+        // Flips alone are swaps in place: most NIfTI files are RAS, flipped in x and y.
+        flip_in_place(&mut v, d, plan.flip);
+        return Ok(v);
+    }
+    copied(&v, d, plan)
+}
+
+/// `v` in the plan's order, as a copy.
+fn copied<T: Copy>(v: &[T], d: [usize; 3], plan: &Plan) -> Result<Vec<T>> {
     let stride = [1usize, d[0], d[0] * d[1]];
     let od = plan.src_of.map(|a| d[a]);
     let mut start = 0usize;
@@ -205,6 +242,21 @@ mod tests {
         let Scalars::U8(s) = s else { panic!() };
         assert_eq!(s, [3, 2, 1, 0, 7, 6, 5, 4]);
         assert!(text.contains("x and y flipped"), "{text}");
+    }
+
+    /// Flips done in place are the flips of a copy, for every combination of axes.
+    #[test]
+    fn flips_in_place_match_copies() {
+        let d = [3, 4, 5];
+        let v: Vec<u16> = (0..60).collect();
+        for k in 0..8 {
+            let mut p = plan([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]).unwrap();
+            p.flip = [k & 1 != 0, k & 2 != 0, k & 4 != 0];
+            let mut w = v.clone();
+            flip_in_place(&mut w, d, p.flip);
+            assert_eq!(w, copied(&v, d, &p).unwrap(), "flips {:?}", p.flip);
+            assert_eq!(rearrange(v.clone(), d, &p).unwrap(), w);
+        }
     }
 
     #[test]
