@@ -1261,7 +1261,12 @@ test('the page starts in the mode, size and run options runcast view was given',
 
 test('median input-to-frame latency over 50 edits at 512x512 on the CT head', async (t) => {
   const ct = path.resolve(root, '../shared/data/cthead.nhdr');
-  if (!fs.existsSync(ct)) { t.skip(`${ct} not found`); return; }
+  if (!fs.existsSync(ct)) {
+    // As in the Rust tests: missing shared data is a skip, said so, unless asked for.
+    assert.notEqual(process.env.RUNCAST_REQUIRE_SHARED_DATA, '1', `${ct} not found, and RUNCAST_REQUIRE_SHARED_DATA asks for it`);
+    t.skip(`${ct} not found`);
+    return;
+  }
   const srv = await startServer([ct]);
   const p2 = await browser.ctx.newPage();
   try {

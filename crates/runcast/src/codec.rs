@@ -558,6 +558,27 @@ mod tests {
         assert_eq!(out[130], 70);
     }
 
+    /// The knots encoder splits runs past 128 as greedy does, and the filters do what they
+    /// say: median of three removes a single spike, box of three averages, both keep the ends.
+    #[test]
+    fn knots_split_and_the_smoothing_filters() {
+        let d = vec![7; 300];
+        let mut out = Vec::new();
+        encode(&d, 0, Width::U8, Encoder::Knots, &mut out);
+        assert_eq!(out, vec![7, POLY | 127, 7, POLY | 127, 7, POLY | 42, 7]);
+        let mut s = vec![1, 9, 1, 1, 5];
+        median3(&mut s);
+        assert_eq!(s, [1, 1, 1, 1, 5]);
+        let mut s = vec![3, 0, 6, 9, 9, 0];
+        box3(&mut s);
+        // (3+0+6+1)/3 = 3, (0+6+9+1)/3 = 5, (6+9+9+1)/3 = 8, (9+9+0+1)/3 = 6; ends kept.
+        assert_eq!(s, [3, 3, 5, 8, 6, 0]);
+        let mut s = vec![4, -8];
+        median3(&mut s);
+        box3(&mut s);
+        assert_eq!(s, [4, -8]);
+    }
+
     #[test]
     fn wide_values() {
         let d = [-1024, -1000, -976, -952, 3000, 2999];
@@ -651,7 +672,69 @@ mod tests {
         })
     }
 
+    /// Profiles with long stretches: constant or linear ones of up to 400 samples (POLYs past
+    /// 128, which must be split) beside noise of up to 300 (LISTs past 128), in `lo..=hi`.
+    fn stretches(lo: i32, hi: i32) -> impl Strategy<Value = Vec<i32>> {
+        let stretch = (any::<bool>(), 1usize..400, lo..=hi, -3i32..=3);
+        proptest::collection::vec(stretch, 0..6).prop_map(move |parts| {
+            let mut x = 0x9e37u32;
+            let mut out = Vec::new();
+            for (noise, len, start, slope) in parts {
+                for k in 0..len {
+                    let v = if noise {
+                        x ^= x << 13;
+                        x ^= x >> 17;
+                        x ^= x << 5;
+                        lo + (x % (hi - lo + 1) as u32) as i32
+                    } else {
+                        start + slope * k as i32
+                    };
+                    out.push(v.clamp(lo, hi));
+                }
+            }
+            out
+        })
+    }
+
+    /// The headers of `out`: the first value, then POLY = header and end value, LIST = header
+    /// and L values, with lengths that add up to `n` samples.
+    fn check_format(out: &[u8], w: Width, n: usize) -> std::result::Result<(), TestCaseError> {
+        if n == 0 {
+            prop_assert!(out.is_empty());
+            return Ok(());
+        }
+        let v = w.bytes();
+        let (mut pos, mut samples) = (v, 1usize);
+        while pos < out.len() {
+            let h = out[pos];
+            let len = (h & 0x7f) as usize + 1;
+            samples += len;
+            pos += if h & POLY != 0 {
+                prop_assert!(len >= 2);
+                1 + v
+            } else {
+                1 + len * v
+            };
+        }
+        prop_assert_eq!(pos, out.len());
+        prop_assert_eq!(samples, n);
+        Ok(())
+    }
+
     proptest! {
+        #[test]
+        fn long_stretches_round_trip_and_follow_the_format(
+            d in stretches(0, 255), wide in stretches(-1024, 3071), t in 0u32..6, knots in any::<bool>(),
+        ) {
+            let enc = if knots { Encoder::Knots } else { Encoder::Greedy };
+            for (d, w) in [(&d, Width::U8), (&wide, Width::I16)] {
+                check_round_trip(d, t, w, enc)?;
+                let mut out = Vec::new();
+                encode(d, t, w, enc, &mut out);
+                check_format(&out, w, d.len())?;
+            }
+        }
+
         #[test]
         fn round_trips_u8(d in walk(), t in 0u32..10, knots in any::<bool>()) {
             check_round_trip(&d, t, Width::U8, if knots { Encoder::Knots } else { Encoder::Greedy })?;
@@ -673,18 +756,7 @@ mod tests {
         fn greedy_byte_count_follows_format(d in walk(), t in 0u32..8) {
             let mut out = Vec::new();
             encode(&d, t, Width::U8, Encoder::Greedy, &mut out);
-            // Walk the headers: first value, then POLY = 2 bytes, LIST = 1 + L bytes, and the
-            // lengths add up to the sample count.
-            if d.is_empty() { prop_assert!(out.is_empty()); return Ok(()); }
-            let (mut pos, mut samples) = (1usize, 1usize);
-            while pos < out.len() {
-                let h = out[pos];
-                let len = (h & 0x7f) as usize + 1;
-                samples += len;
-                pos += if h & POLY != 0 { prop_assert!(len >= 2); 2 } else { 1 + len };
-            }
-            prop_assert_eq!(pos, out.len());
-            prop_assert_eq!(samples, d.len());
+            check_format(&out, Width::U8, d.len())?;
         }
 
         #[test]

@@ -1415,7 +1415,17 @@ mod tests {
                 direct.max_diff(&smp)
             );
             let (tab, _) = e0.render(&lut, Strategy::Table, None).unwrap();
-            assert!(tab.psnr(&dec) > 20.0, "table psnr {}", tab.psnr(&dec));
+            if shading {
+                // Shaded runs have no table: the strategy only passes over POLYs that are
+                // wholly transparent, which must change nothing.
+                assert!(
+                    tab.max_diff(&dec) < 1e-6,
+                    "shaded table vs decode {}",
+                    tab.max_diff(&dec)
+                );
+            } else {
+                assert!(tab.psnr(&dec) > 35.0, "table psnr {}", tab.psnr(&dec));
+            }
         }
     }
 

@@ -224,6 +224,15 @@ mod tests {
                 assert!(d <= tol, "{m:?}, round {round}: differs by {d}");
             }
         }
+        // MinIP under a TF that shows the air too, so that the images are not empty.
+        let low = Lut::new(&tf(&[(0.0, 0.5), (255.0, 0.9)], 0.8), &ctx);
+        for attenuated in [false, true] {
+            let m = Mode::MinIp { attenuated };
+            let want = from_runs.render(&m, &low, None).unwrap();
+            assert!(want.pixels.iter().any(|p| p[3] > 0.05), "{m:?}: empty");
+            let got = direct.render(&r, &m, &low, None).unwrap();
+            assert_eq!(got.max_diff(&want), 0.0, "{m:?}");
+        }
         // Walking the runs is walking the same samples.
         let walked = render_xray(from_runs.runs(), &a).unwrap();
         assert_eq!(
