@@ -392,6 +392,17 @@ fn readers_peak_at_little_more_than_the_values() {
                 .into_bytes(),
             floats.clone(),
         ),
+        // 32-bit integers, narrowed to int16 (with the 32-bit values beside them a moment).
+        (
+            "vint.nrrd".to_string(),
+            String::from_utf8(nrrd("raw"))
+                .unwrap()
+                .replace("type: float", "type: int")
+                .into_bytes(),
+            (0..n)
+                .flat_map(|i| ((i % 977) as i32).to_le_bytes())
+                .collect(),
+        ),
         ("v.mha".to_string(), mha(false), floats.clone()),
         ("vz.mha".to_string(), mha(true), zipped(false)),
         ("v.nii".to_string(), nii.clone(), floats.clone()),
@@ -448,20 +459,32 @@ fn readers_peak_at_little_more_than_the_values() {
         PEAK.store(base, SeqCst);
         let vol = runcast::io::open(path.to_str().unwrap(), &Default::default()).unwrap();
         let peak = PEAK.load(SeqCst).saturating_sub(base) as u64;
-        let Scalars::F32(v) = vol.scalars() else {
-            panic!("{name}: read as {:?}", vol.scalar_type())
-        };
-        assert_eq!(v.len(), n, "{name}");
         // Voxel 1000 is (104, 7, 0); flipped in x and y it was (23, 120, 0) in the file.
         let at = if name.contains("ras") {
             23 + 120 * N
         } else {
             1000
         };
-        assert_eq!(v[1000], (at % 977) as f32 * 0.25, "{name}");
-        // The values, a block of the file and a decompressor's state.
+        match vol.scalars() {
+            Scalars::F32(v) => {
+                assert_eq!(v.len(), n, "{name}");
+                assert_eq!(v[1000], (at % 977) as f32 * 0.25, "{name}");
+            }
+            Scalars::I16(v) if name.contains("int") => {
+                assert_eq!(v.len(), n, "{name}");
+                assert_eq!(v[1000], (at % 977) as i16, "{name}");
+            }
+            _ => panic!("{name}: read as {:?}", vol.scalar_type()),
+        }
+        // The values, a block of the file and a decompressor's state; 32-bit integers their
+        // narrowed copy too.
+        let narrowed = if name.contains("int") {
+            n as u64 * 2
+        } else {
+            0
+        };
         assert!(
-            peak <= values + values / 50 + (2 << 20),
+            peak <= values + narrowed + values / 50 + (2 << 20),
             "{name}: a peak of {:.1} MiB for {:.1} MiB of values",
             peak as f64 / 1048576.0,
             values as f64 / 1048576.0

@@ -199,6 +199,8 @@ impl ValueReader {
             Values::U16(v) => Scalars::U16(v),
             Values::I16(v) => Scalars::I16(v),
             Values::F32(v) => Scalars::F32(v),
+            // Beside their narrowed copy while it is made: a 32-bit volume takes its file's
+            // size and its values' at its peak.
             Values::U32(v) => narrow_iter(v.len(), || v.iter().map(|&x| i64::from(x)), what)?,
             Values::I32(v) => narrow_iter(v.len(), || v.iter().map(|&x| i64::from(x)), what)?,
         })
@@ -241,6 +243,21 @@ fn narrow_iter<I: Iterator<Item = i64>>(
     } else {
         Scalars::F32(into(n, vals().map(|x| x as f32), what)?)
     })
+}
+
+/// The warning for 32-bit integers past float32's 24 bits of precision, which `s` (read from
+/// `elem`) holds rounded.
+pub(crate) fn rounding_note(elem: Elem, s: &Scalars) -> Option<String> {
+    const EXACT: f32 = (1 << 24) as f32;
+    match (elem, s) {
+        // A rounded value lands on 2^24 or past it, where float32 holds only even integers.
+        (Elem::U32 | Elem::I32, Scalars::F32(v)) if v.iter().any(|x| x.abs() >= EXACT) => Some(
+            "32-bit integers from 16777216 on are kept as float32, whose 24 bits of precision \
+             may round them"
+                .into(),
+        ),
+        _ => None,
+    }
 }
 
 fn range_of(vals: impl Iterator<Item = i64>) -> (i64, i64) {

@@ -187,7 +187,11 @@ fn read(path: &Path, max_voxels: u64) -> Result<Volume> {
             }
         }
     }
+    let rounded = super::elements::rounding_note(elem, &scalars);
     let mut vol = Volume::new(dims, spacing, scalars)?;
+    if let Some(w) = rounded {
+        vol = vol.with_metadata("warning", w);
+    }
     for f in data_files {
         vol = vol.with_source(f);
     }

@@ -238,6 +238,7 @@ fn read_from<R: Read>(mut src: R, max_voxels: u64, file_len: Option<u64>) -> Res
     }
     let scalars = values.finish("the voxels")?;
     debug_assert_eq!(scalars.len(), n);
+    let rounded = super::elements::rounding_note(elem, &scalars);
     let (scalars, scaling) = rescale(scalars, h.scl_slope, h.scl_inter)?;
 
     let mut notes = Vec::new();
@@ -303,6 +304,9 @@ fn read_from<R: Read>(mut src: R, max_voxels: u64, file_len: Option<u64>) -> Res
         )),
     }
     let mut vol = Volume::new(dims, spacing, scalars)?;
+    if let Some(w) = rounded {
+        vol = vol.with_metadata("warning", w);
+    }
     vol.real_world = true;
     vol = vol.with_metadata("datatype", format!("{ty:?}").to_lowercase());
     if let Some(s) = scaling {

@@ -172,7 +172,11 @@ fn read(path: &Path, max_voxels: u64) -> Result<Volume> {
             }
         }
     };
+    let rounded = super::elements::rounding_note(ty, &scalars);
     let mut vol = Volume::new(dims, spacing, scalars)?;
+    if let Some(w) = rounded {
+        vol = vol.with_metadata("warning", w);
+    }
     if let Some(f) = data_file {
         vol = vol.with_source(f);
     }
@@ -757,6 +761,19 @@ mod tests {
         let data: Vec<u8> = [70000i32, 3].iter().flat_map(|x| x.to_le_bytes()).collect();
         let v = read_nrrd_bytes(&nrrd(&h, &data), p, 1000).unwrap();
         assert!(matches!(v.scalars(), Scalars::F32(d) if d == &[70000.0, 3.0]));
+        let warned = |v: &Volume| {
+            v.metadata
+                .iter()
+                .any(|(k, m)| k == "warning" && m.contains("24 bits"))
+        };
+        assert!(!warned(&v), "{v:?}");
+        // Past 2^24 float32 rounds them, which is said.
+        let data: Vec<u8> = [16_777_217i32, 3]
+            .iter()
+            .flat_map(|x| x.to_le_bytes())
+            .collect();
+        let v = read_nrrd_bytes(&nrrd(&h, &data), p, 1000).unwrap();
+        assert!(warned(&v), "{v:?}");
         let h = "NRRD0004\ntype: signed char\ndimension: 3\nsizes: 2 1 1\nencoding: raw\n\n";
         let v = read_nrrd_bytes(&nrrd(h, &[0xff, 5]), p, 1000).unwrap();
         assert!(matches!(v.scalars(), Scalars::I16(d) if d == &[-1, 5]));

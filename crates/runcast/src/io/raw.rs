@@ -81,10 +81,30 @@ pub fn read_raw(path: &Path, spec: Option<&RawSpec>, max_voxels: u64) -> Result<
         * spec.scalar_type.size() as u128)
         .min(u64::MAX as u128) as u64;
     // Opened first, so that a named pipe is refused as one rather than as a file too short.
-    let len = super::open_file(path)
+    let meta = super::open_file(path)
         .and_then(|f| f.metadata())
-        .map_err(|e| Error::io(path, e))?
-        .len();
+        .map_err(|e| Error::io(path, e))?;
+    if !meta.is_file() {
+        return Err(Error::format(format!(
+            "{}: not a regular file ({}); a volume is read from a file",
+            path.display(),
+            if meta.is_dir() {
+                "a folder"
+            } else {
+                "a device or a pipe"
+            }
+        )));
+    }
+    if spec.dims.contains(&0) {
+        return Err(Error::format(format!(
+            "{}: dimensions {}x{}x{} contain a zero",
+            path.display(),
+            spec.dims[0],
+            spec.dims[1],
+            spec.dims[2]
+        )));
+    }
+    let len = meta.len();
     if need.checked_add(spec.header_bytes) != Some(len) {
         return Err(Error::format(format!(
             "{}: {}x{}x{} {} needs {} bytes{}, the file has {len}{}",
@@ -93,7 +113,11 @@ pub fn read_raw(path: &Path, spec: Option<&RawSpec>, max_voxels: u64) -> Result<
             spec.dims[1],
             spec.dims[2],
             spec.scalar_type.name(),
-            need,
+            if need == u64::MAX {
+                "more than 2^64".to_string()
+            } else {
+                need.to_string()
+            },
             if spec.header_bytes > 0 {
                 format!(" after {} header bytes", spec.header_bytes)
             } else {

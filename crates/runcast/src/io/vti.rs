@@ -230,7 +230,11 @@ fn parse(bytes: &[u8], max_voxels: u64) -> Result<Volume> {
         Some(_) => {}
         None => orientation = Some("Direction is degenerate; rendered in index order".to_string()),
     }
+    let rounded = super::elements::rounding_note(elem, &scalars);
     let mut vol = Volume::new(dims, spacing, scalars)?;
+    if let Some(w) = rounded {
+        vol = vol.with_metadata("warning", w);
+    }
     if let Some(name) = &array.name {
         vol = vol.with_metadata("array", name.clone());
     }
