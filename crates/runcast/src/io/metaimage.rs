@@ -319,6 +319,11 @@ fn read_stream(
         file_len - need
     } else {
         let skip = h.header_size as u64;
+        if skip > avail {
+            return Err(Error::format(format!(
+                "HeaderSize {skip} passes the end of {what}, which has {avail} bytes"
+            )));
+        }
         let expect = skip + need;
         let after = |skip: u64| {
             if skip > 0 {

@@ -123,6 +123,9 @@ fn read(path: &Path, max_voxels: u64) -> Result<Volume> {
     let scalars = match &h.data_file {
         Some(f) => {
             let f = f.trim();
+            if f.is_empty() {
+                return Err(Error::format("'data file' names no file"));
+            }
             if f.starts_with("LIST") || f.contains(' ') && f.contains('%') {
                 return Err(Error::Unsupported(
                     "NRRD multi-file data (LIST or pattern)".into(),
