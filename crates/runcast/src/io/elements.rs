@@ -208,7 +208,7 @@ impl ValueReader {
 }
 
 /// Fills `buf` from `r` as far as it goes; fewer bytes than asked means the end.
-fn fill(r: &mut dyn Read, buf: &mut [u8]) -> std::io::Result<usize> {
+pub(crate) fn fill(r: &mut dyn Read, buf: &mut [u8]) -> std::io::Result<usize> {
     let mut got = 0;
     while got < buf.len() {
         match r.read(&mut buf[got..]) {

@@ -40,28 +40,12 @@ pub fn read_nifti(path: &Path, max_voxels: u64) -> Result<Volume> {
     res.map_err(|e| prefix(path, e))
 }
 
+/// The crate's error in parsing the header (the data is read here).
 fn crate_error(e: NiftiError) -> Error {
     match e {
-        NiftiError::IncompatibleLength(got, expected) => Error::format(format!(
-            "data is truncated: {got} bytes, the header describes {expected}"
-        )),
-        NiftiError::Io(e) => Error::format(format!("cannot read the data: {e}")),
+        NiftiError::Io(e) => Error::format(format!("cannot read the header: {e}")),
         e => Error::format(format!("NIfTI: {e}")),
     }
-}
-
-/// Reads as many bytes as the source has, up to `buf.len()`.
-fn read_full<R: Read>(src: &mut R, buf: &mut [u8]) -> Result<usize> {
-    let mut n = 0;
-    while n < buf.len() {
-        match src.read(&mut buf[n..]) {
-            Ok(0) => break,
-            Ok(k) => n += k,
-            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
-            Err(e) => return Err(Error::format(format!("cannot read the header: {e}"))),
-        }
-    }
-    Ok(n)
 }
 
 /// What is read past a gzipped file's first volume to reach the stream's end, whose checksum
@@ -73,7 +57,8 @@ const GZIP_TAIL_BYTES: u64 = 512 << 20;
 /// `file_len`: the length of an uncompressed file (`None`: `src` inflates gzip data).
 fn read_from<R: Read>(mut src: R, max_voxels: u64, file_len: Option<u64>) -> Result<Volume> {
     let mut raw = [0u8; HEADER_BYTES];
-    let got = read_full(&mut src, &mut raw)?;
+    let got = super::elements::fill(&mut src, &mut raw)
+        .map_err(|e| Error::format(format!("cannot read the header: {e}")))?;
     if got < HEADER_BYTES {
         return Err(Error::format(format!(
             "header is truncated: {got} bytes, a NIfTI-1 header has {HEADER_BYTES}"
