@@ -21,6 +21,8 @@ const STORM: Duration = Duration::from_secs(10);
 /// Upper bounds: a ping answered, and a new page's first frame.
 const MAX_PING: Duration = Duration::from_secs(2);
 const MAX_FIRST_FRAME: Duration = Duration::from_secs(10);
+/// Upper bound of the peak memory's growth during the storm, in KiB: under 3x the measured.
+const MAX_GROWTH_KIB: u64 = 300 << 10;
 
 fn tf(version: u32, peak: f64) -> Message {
     let v = json!({"type": "tf", "version": version, "tf": {
@@ -139,6 +141,7 @@ async fn storm() {
     };
     let s = runcast_server::start(c).await.unwrap();
     assert!(s.addr.ip().is_loopback());
+    // The baseline: the volume and the server started, no page yet.
     let base_hwm = status_kib("VmHWM:");
 
     let mut clients = Vec::new();
@@ -244,8 +247,14 @@ async fn storm() {
     assert!(pings > 0 && fresh > 0, "probes did not run");
     assert!(max_ping < MAX_PING, "ping took {max_ping:?}");
     assert!(max_first < MAX_FIRST_FRAME, "new page took {max_first:?}");
-    // 20 pages of 128x128 over a 64^3 phantom: far below this unless something accumulates.
-    assert!(hwm < 2 << 20, "peak memory {hwm} KiB");
+    // 20 pages of 128x128 over a 64^3 phantom grow the peak by about 110 MiB over the
+    // server's own at start (measured); a per-page or per-frame buffer kept past its use would
+    // exceed this within the storm's 10000 changes.
+    let growth = hwm.saturating_sub(base_hwm);
+    assert!(
+        growth < MAX_GROWTH_KIB,
+        "peak memory grew by {growth} KiB over the {base_hwm} KiB after start"
+    );
 
     // After the storm the server still serves a new page promptly.
     let mut ws = connect(&s).await;
