@@ -655,6 +655,34 @@ mod tests {
         }
     }
 
+    /// A TF message valid in all but its size is refused for its size alone: at
+    /// the limit it parses.
+    #[test]
+    fn a_valid_message_over_the_size_limit_is_refused() {
+        // Names are not length-limited, so the name pads the message to any size.
+        let msg = |len: usize| {
+            let head = r#"{"type":"tf","version":9,"tf":{"opacity":[[0,0],[1,1]],"name":""#;
+            let tail = r#""}}"#;
+            let name = "x".repeat(len - head.len() - tail.len());
+            format!("{head}{name}{tail}")
+        };
+        let fits = msg(MAX_MESSAGE);
+        assert_eq!(fits.len(), MAX_MESSAGE);
+        assert!(matches!(
+            parse(&fits, 2048),
+            Ok(ClientMsg::Tf { version: 9, .. })
+        ));
+        let over = msg(MAX_MESSAGE + 1);
+        let e = parse(&over, 2048).unwrap_err();
+        assert_eq!(
+            e.message,
+            format!(
+                "message of {} bytes exceeds the limit of {MAX_MESSAGE}",
+                MAX_MESSAGE + 1
+            )
+        );
+    }
+
     #[test]
     fn parses_and_rejects() {
         let ok = r#"{"type":"tf","version":3,"tf":{"opacity":[[0,0],[1,1]]}}"#;

@@ -5,7 +5,7 @@ mod common;
 use common::{In, Ws, connect, connect_with, next};
 use futures_util::{SinkExt, StreamExt};
 use runcast_server::protocol::{
-    FLAG_PREVIEW, FrameHeader, KIND_PNG, KIND_RGBA, KIND_RGBA_RECT, ViewSettings,
+    FLAG_PREVIEW, FrameHeader, KIND_PNG, KIND_RGBA, KIND_RGBA_RECT, MAX_MESSAGE, ViewSettings,
 };
 use runcast_server::{Server, ServerConfig};
 use serde_json::{Value, json};
@@ -380,16 +380,26 @@ async fn malformed_messages_get_errors_and_the_socket_stays_usable() {
         r#"{"type":"camera","version":1,"camera":{"azimuth":"x"}}"#.into(),
         r#"{"type":"import","format":"slicer","text":"<VolumeProperty"}"#.into(),
         r#"{"type":"import","format":"exe","text":""}"#.into(),
-        format!(
-            r#"{{"type":"tf","version":1,"pad":"{}"}}"#,
-            "x".repeat(1_500_000)
-        ),
     ];
     for b in &bad {
         ws.send(Message::Text(b.clone().into())).await.unwrap();
         let e = next_error(&mut ws).await;
         assert!(e["message"].as_str().is_some_and(|m| !m.is_empty()), "{e}");
     }
+    // A valid TF but for its size (names have no length limit of their own): only the
+    // message size limit refuses it.
+    let huge = json!({"type": "tf", "version": 1, "tf": {
+        "name": "x".repeat(1_500_000), "opacity": [[0, 0], [255, 1]]
+    }})
+    .to_string();
+    ws.send(Message::Text(huge.into())).await.unwrap();
+    let e = next_error(&mut ws).await;
+    assert!(
+        e["message"]
+            .as_str()
+            .is_some_and(|m| m.ends_with(&format!("exceeds the limit of {MAX_MESSAGE}"))),
+        "{e}"
+    );
     ws.send(Message::Binary(vec![1, 2, 3].into()))
         .await
         .unwrap();
