@@ -787,25 +787,43 @@ async fn pages_that_go_during_the_handshake_give_their_place_back() {
     for _ in 0..12 {
         aborted_handshake(&s).await;
     }
-    // Their pages (if their handshake got through) and builds end soon; then a page connects.
-    let origin = format!("http://127.0.0.1:{}", s.addr.port());
-    let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
-    loop {
-        match connect_with(&s, &s.token, Some(&origin), None).await {
-            Ok(mut ws) => {
-                hello_and_first(&mut ws).await;
-                break;
-            }
-            Err(code) => {
-                assert_eq!(code, 503);
-                assert!(
-                    tokio::time::Instant::now() < deadline,
-                    "pages that went during the handshake kept their places"
-                );
-                tokio::time::sleep(Duration::from_millis(100)).await;
-            }
-        }
+    // Their pages (if their handshake got through) and builds end soon; then all four places
+    // are free again, and only four: one place kept for good would leave three.
+    let mut pages = Vec::new();
+    for _ in 0..4 {
+        let mut ws =
+            connect_when_free(&s, "pages that went during the handshake kept their places").await;
+        hello_and_first(&mut ws).await;
+        pages.push(ws);
     }
+    assert_refused(&s).await;
+    s.stop();
+}
+
+/// A page connecting now is refused with 503: every place is taken.
+async fn assert_refused(s: &Server) {
+    let origin = format!("http://127.0.0.1:{}", s.addr.port());
+    match connect_with(s, &s.token, Some(&origin), None).await {
+        Ok(_) => panic!("a page past max_sessions was let in"),
+        Err(code) => assert_eq!(code, 503),
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_page_past_the_limit_is_refused_until_one_goes() {
+    let mut c = config("phantom:shepp-logan:32");
+    c.limits.max_sessions = 1;
+    let s = runcast_server::start(c).await.unwrap();
+    let mut first = connect(&s).await;
+    hello_and_first(&mut first).await;
+    assert_refused(&s).await;
+    // Still refused a moment later: the place stays taken while its page is there.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    assert_refused(&s).await;
+    first.close(None).await.unwrap();
+    drop(first);
+    let mut ws = connect_when_free(&s, "a closed page kept its place").await;
+    hello_and_first(&mut ws).await;
     s.stop();
 }
 
@@ -834,12 +852,26 @@ async fn connect_when_free(s: &Server, why: &str) -> Ws {
     }
 }
 
+/// A page let in after a deaf one (connected at `t`) was closed: within a few times the
+/// impatient server's silence limit of 1 s, not whenever.
+fn assert_admitted_in_time(t: tokio::time::Instant) {
+    let waited = t.elapsed();
+    assert!(
+        waited < Duration::from_secs(5),
+        "the deaf page's place came back after {waited:?}"
+    );
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_page_that_never_reads_is_closed() {
     let s = impatient_server().await;
     // Never polled, so it never answers the server's pings.
+    let t = tokio::time::Instant::now();
     let _deaf = connect(&s).await;
+    // It holds the one place until the server gives up on it.
+    assert_refused(&s).await;
     let mut ws = connect_when_free(&s, "a page that never reads kept its place").await;
+    assert_admitted_in_time(t);
     hello_and_first(&mut ws).await;
     s.stop();
 }
@@ -862,7 +894,9 @@ async fn a_page_that_reads_stays_past_the_silence_limit() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_page_that_sends_but_never_reads_is_closed() {
     let s = impatient_server().await;
+    let t = tokio::time::Instant::now();
     let mut deaf = connect(&s).await;
+    assert_refused(&s).await;
     // Edits keep it heard from; the frames they ask for pile up unread until the server's
     // writes stall.
     let sender = tokio::spawn(async move {
@@ -875,6 +909,7 @@ async fn a_page_that_sends_but_never_reads_is_closed() {
         }
     });
     let mut ws = connect_when_free(&s, "a page that sends but never reads kept its place").await;
+    assert_admitted_in_time(t);
     hello_and_first(&mut ws).await;
     sender.abort();
     s.stop();
