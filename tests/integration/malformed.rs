@@ -1,7 +1,8 @@
 //! A corpus of malformed volumes, written here into a temp dir, each opened with `runcast info`:
-//! every one must fail with a one-line `runcast: error: ...` and a non-zero exit, never a panic,
-//! within a time bound and under an address-space cap (so an allocation for an unchecked
-//! declared size aborts the process and fails the test).
+//! every one must fail with a one-line `runcast: error: ...` (naming the reason where it
+//! matters, see [`EXPECTED`]) and a non-zero exit, never a panic, within a time bound and
+//! under an address-space cap (so an allocation for an unchecked declared size aborts the
+//! process and fails the test).
 
 use crate::tmp;
 use flate2::Compression;
@@ -13,8 +14,12 @@ use std::time::{Duration, Instant};
 
 const TIMEOUT: Duration = Duration::from_secs(20);
 /// Address-space cap of the child in KiB (`ulimit -v`): room for the binary, its threads and a
-/// volume within the limit the test passes, far below what a declared 1 GB-4 GB size would need.
+/// volume within the limit the test passes, below what a declared 4 GB size or the 4 GiB the
+/// compression bombs inflate to would need.
 const VMEM_KIB: u64 = 3 << 20;
+/// What the compression bombs inflate to: more than the cap, so a reader that inflated
+/// everything before comparing it with the declared size would be killed.
+const BOMB_BYTES: u64 = 4 << 30;
 /// The voxel limit passed to every run (8 Mi voxels).
 const MAX_VOXELS: &str = "8388608";
 
@@ -22,9 +27,45 @@ struct Case {
     name: &'static str,
     /// File (or folder) to open, relative to the corpus dir.
     path: PathBuf,
-    /// Extra arguments after the path.
+    /// Extra arguments after the path (`--max-voxels` here replaces the test's).
     args: Vec<&'static str>,
 }
+
+/// Part of the error of the cases whose reason matters (limits, bombs): failing for another
+/// reason, such as a check made earlier, leaves the check they are about untested.
+const EXPECTED: &[(&str, &str)] = &[
+    (
+        "raw of the wrong size, over the voxel limit",
+        "needs 10000000000000 bytes, the file has 16",
+    ),
+    (
+        "raw of the right size, over the voxel limit",
+        "8 voxels exceeds the limit of 4",
+    ),
+    ("nrrd sizes over the limit", "exceeds the limit of 8388608"),
+    ("mha dims over the limit", "exceeds the limit of 8388608"),
+    ("nii absurd dims", "exceeds the limit of 8388608"),
+    ("vti extent over the limit", "exceeds the limit of 8388608"),
+    // A reader that inflated all 4 GiB before comparing would be killed under the cap or
+    // fail "out of memory" (std's read_to_end); "more than 8" alone is said however many
+    // bytes were inflated.
+    (
+        "nrrd gzip bomb (4 GiB of zeros claiming 2x2x2)",
+        "compressed data holds more than 8 bytes, expected 8",
+    ),
+    // MetaImage refuses more compressed bytes than the declared size could need before it
+    // inflates anything, so a bomb past the cap never reaches the inflater; one small enough
+    // to pass that check does (inflated whole, its 32 MiB would fit under the cap: only the
+    // message tells here).
+    (
+        "mha zlib bomb (4 GiB claiming 2x2x2)",
+        "compressed bytes, far more than 8 bytes of data can need",
+    ),
+    (
+        "mha zlib bomb within the compressed size bound (32 MiB claiming 2x2x2)",
+        "compressed data holds more than 8 bytes, expected 8",
+    ),
+];
 
 fn gz(data: &[u8]) -> Vec<u8> {
     let mut e = GzEncoder::new(Vec::new(), Compression::default());
@@ -38,15 +79,45 @@ fn zlib(data: &[u8]) -> Vec<u8> {
     e.finish().unwrap()
 }
 
-/// `header` followed by `n` zero bytes, gzip-compressed, without holding the zeros in memory.
-fn gz_bomb(header: &[u8], n: usize) -> Vec<u8> {
-    let mut e = GzEncoder::new(Vec::new(), Compression::fast());
-    e.write_all(header).unwrap();
-    let zeros = vec![0u8; 1 << 20];
-    for _ in 0..n / zeros.len() {
-        e.write_all(&zeros).unwrap();
+/// A raw deflate stream of [`BOMB_BYTES`] zeros, made in a fraction of the time compressing
+/// them would take: 64 MiB of zeros are compressed once with a full flush (which ends byte
+/// aligned and refers to nothing before it), repeated, and ended by an empty final block.
+fn deflate_bomb() -> Vec<u8> {
+    let zeros = vec![0u8; 64 << 20];
+    // Best compression: 4 MB of file, where fast compression takes 20.
+    let mut c = flate2::Compress::new(Compression::best(), false);
+    let mut chunk = Vec::with_capacity(1 << 20);
+    c.compress_vec(&zeros, &mut chunk, flate2::FlushCompress::Full)
+        .unwrap();
+    assert_eq!(c.total_in(), zeros.len() as u64, "output room too small");
+    let mut out = chunk.repeat((BOMB_BYTES / zeros.len() as u64) as usize);
+    // BFINAL = 1, fixed Huffman codes, end of block.
+    out.extend([0x03, 0x00]);
+    out
+}
+
+/// [`BOMB_BYTES`] zeros as one gzip member, its checksum and length right.
+fn gz_bomb() -> Vec<u8> {
+    let mut crc = flate2::Crc::new();
+    let zeros = vec![0u8; 64 << 20];
+    for _ in 0..BOMB_BYTES / zeros.len() as u64 {
+        crc.update(&zeros);
     }
-    e.finish().unwrap()
+    let mut out = vec![0x1f, 0x8b, 8, 0, 0, 0, 0, 0, 0, 0xff];
+    out.extend(deflate_bomb());
+    out.extend(crc.sum().to_le_bytes());
+    out.extend((BOMB_BYTES as u32).to_le_bytes());
+    out
+}
+
+/// [`BOMB_BYTES`] zeros as a zlib stream, its checksum right.
+fn zlib_bomb() -> Vec<u8> {
+    let mut out = vec![0x78, 0x01];
+    out.extend(deflate_bomb());
+    // Adler-32 of zeros: A stays 1, B gains 1 a byte.
+    let adler = ((BOMB_BYTES % 65521) << 16 | 1) as u32;
+    out.extend(adler.to_be_bytes());
+    out
 }
 
 fn nrrd(head: &str, data: &[u8]) -> Vec<u8> {
@@ -276,7 +347,7 @@ fn corpus(dir: &Path) -> Vec<Case> {
         &[0u8; 16],
     );
     add(
-        "raw over the voxel limit",
+        "raw of the wrong size, over the voxel limit",
         "huge_100000x100000x1000_uint8.raw",
         &[0u8; 16],
     );
@@ -324,9 +395,9 @@ fn corpus(dir: &Path) -> Vec<Case> {
         &nrrd(&h3("uint8", "2 2", "raw"), &[0; 8]),
     );
     add(
-        "nrrd gzip bomb (1 GiB of zeros claiming 2x2x2)",
+        "nrrd gzip bomb (4 GiB of zeros claiming 2x2x2)",
         "bomb.nrrd",
-        &nrrd(&h3("uint8", "2 2 2", "gzip"), &gz_bomb(&[], 1 << 30)),
+        &nrrd(&h3("uint8", "2 2 2", "gzip"), &gz_bomb()),
     );
     add(
         "nrrd gzip short",
@@ -423,19 +494,20 @@ fn corpus(dir: &Path) -> Vec<Case> {
         ),
     );
     add(
-        "mha zlib bomb (1 GiB claiming 2x2x2)",
+        "mha zlib bomb (4 GiB claiming 2x2x2)",
         "bomb.mha",
+        // zlib, not gzip: MetaImage compresses with zlib.
         &mha(
             &format!("{}CompressedData = True\n", mh("MET_UCHAR", "2 2 2")),
-            &{
-                // zlib, not gzip: MetaImage compresses with zlib.
-                let mut e = ZlibEncoder::new(Vec::new(), Compression::fast());
-                let zeros = vec![0u8; 1 << 20];
-                for _ in 0..1024 {
-                    e.write_all(&zeros).unwrap();
-                }
-                e.finish().unwrap()
-            },
+            &zlib_bomb(),
+        ),
+    );
+    add(
+        "mha zlib bomb within the compressed size bound (32 MiB claiming 2x2x2)",
+        "smallbomb.mha",
+        &mha(
+            &format!("{}CompressedData = True\n", mh("MET_UCHAR", "2 2 2")),
+            &zlib(&vec![0u8; 32 << 20]),
         ),
     );
     add(
@@ -630,6 +702,13 @@ fn corpus(dir: &Path) -> Vec<Case> {
         path: d,
         args: vec![],
     });
+    let d = dir.join("raw-voxels");
+    write(&d, "x_2x2x2_uint8.raw", &[0u8; 8]);
+    cases.push(Case {
+        name: "raw of the right size, over the voxel limit",
+        path: d.join("x_2x2x2_uint8.raw"),
+        args: vec!["--max-voxels", "4"],
+    });
     let d = dir.join("raw-header-bytes");
     write(&d, "t.raw", &[0u8; 100]);
     cases.push(Case {
@@ -660,9 +739,12 @@ fn run_bounded(c: &Case) -> Result<(bool, String, Duration), String> {
     cmd.arg("-c")
         .arg(format!("ulimit -v {VMEM_KIB} && exec \"$0\" \"$@\""))
         .arg(env!("CARGO_BIN_EXE_runcast"))
-        .args(["info", c.path.to_str().unwrap(), "--max-voxels", MAX_VOXELS])
-        .args(&c.args)
-        .stdin(Stdio::null())
+        .args(["info", c.path.to_str().unwrap()])
+        .args(&c.args);
+    if !c.args.contains(&"--max-voxels") {
+        cmd.args(["--max-voxels", MAX_VOXELS]);
+    }
+    cmd.stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(Stdio::piped());
     let start = Instant::now();
@@ -695,6 +777,12 @@ fn malformed_files_fail_cleanly() {
     std::fs::create_dir_all(&dir).unwrap();
     let cases = corpus(&dir);
     assert!(cases.len() >= 30, "only {} cases", cases.len());
+    for (name, _) in EXPECTED {
+        assert!(
+            cases.iter().any(|c| c.name == *name),
+            "EXPECTED names no case {name:?}"
+        );
+    }
     // Two at a time: the machines running this have few cores.
     let mut failures = Vec::new();
     for pair in cases.chunks(2) {
@@ -714,7 +802,10 @@ fn malformed_files_fail_cleanly() {
                     } else if lines.len() != 1 || !lines[0].starts_with("runcast: error: ") {
                         Some(format!("not a one-line `runcast: error:`: {err:?}"))
                     } else {
-                        None
+                        EXPECTED
+                            .iter()
+                            .find(|(name, want)| *name == c.name && !err.contains(want))
+                            .map(|(_, want)| format!("expected {want:?} in {err:?}"))
                     }
                 }
             };
