@@ -126,56 +126,65 @@ fn render_phantom(strategy: Option<Strategy>, shaded: bool) -> Image {
     e.render(&lut, strategy, shaded.then_some(coef)).unwrap().0
 }
 
-fn read_png(p: &std::path::Path) -> Image {
+/// A PNG's size and 8-bit RGBA pixels.
+fn read_png(p: &std::path::Path) -> (u32, u32, Vec<u8>) {
     let dec = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(p).unwrap()));
     let mut r = dec.read_info().unwrap();
     let mut buf = vec![0; r.output_buffer_size().unwrap()];
     let info = r.next_frame(&mut buf).unwrap();
-    let mut img = Image::new(info.width, info.height);
-    for (px, c) in img.pixels.iter_mut().zip(buf.chunks_exact(4)) {
-        *px = [
-            c[0] as f32 / 255.0,
-            c[1] as f32 / 255.0,
-            c[2] as f32 / 255.0,
-            1.0,
-        ];
-    }
-    img
+    assert_eq!(info.color_type, png::ColorType::Rgba, "{}", p.display());
+    buf.truncate(info.buffer_size());
+    (info.width, info.height, buf)
 }
 
 /// Each renderer's phantom against its stored golden image (set RUNCAST_BLESS=1 to rewrite
-/// them), and against itself across runs: threads must not change a pixel. The engine's
+/// them), and on one thread against several: threads must not change a pixel. The engine's
 /// images come from a lossy run image, so a change to the codec, the shading or a strategy's
 /// compositing shows here too.
+/// Channels of a 128² image (of its 49152 colour channels) that may differ from its golden
+/// image at all.
+const MAX_OFF_CHANNELS: usize = 64;
+
 #[test]
 fn phantom_golden_images() {
-    for (name, strategy, shaded) in [
-        ("phantom-128", None, true),
-        ("phantom-128-exact", Some(Strategy::Exact), true),
-        ("phantom-128-table", Some(Strategy::Table), false),
+    let pool = |n| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build()
+            .unwrap()
+    };
+    // Four threads whatever the machine has, so the tiles are shared out even on one core.
+    let (one, many) = (pool(1), pool(4));
+    // Most levels a channel may be off by. Measured: 0 but for the exact strategy's, 2 in
+    // 12 channels since its image was blessed.
+    for (name, strategy, shaded, max_level) in [
+        ("phantom-128", None, true, 1),
+        ("phantom-128-exact", Some(Strategy::Exact), true, 3),
+        ("phantom-128-table", Some(Strategy::Table), false, 1),
     ] {
-        let a = render_phantom(strategy, shaded);
-        let b = render_phantom(strategy, shaded);
-        assert_eq!(a.max_diff(&b), 0.0, "{name}: not the same twice");
+        let a = many.install(|| render_phantom(strategy, shaded));
+        let b = one.install(|| render_phantom(strategy, shaded));
+        assert_eq!(a.max_diff(&b), 0.0, "{name}: one thread and four differ");
         let p = golden_path(name);
         if std::env::var_os("RUNCAST_BLESS").is_some() {
             a.save_png(&p, [0.0; 3]).unwrap();
         }
-        let golden = read_png(&p);
-        let mut opaque = a.clone();
+        let (w, h, golden) = read_png(&p);
+        assert_eq!((w, h), (a.width, a.height), "{name}: golden image's size");
         let rgba = a.to_rgba8([0.0; 3]);
-        for (px, c) in opaque.pixels.iter_mut().zip(rgba.chunks_exact(4)) {
-            *px = [
-                c[0] as f32 / 255.0,
-                c[1] as f32 / 255.0,
-                c[2] as f32 / 255.0,
-                1.0,
-            ];
-        }
-        let psnr = opaque.psnr(&golden);
+        let diffs: Vec<u8> = rgba
+            .iter()
+            .zip(&golden)
+            .map(|(x, y)| x.abs_diff(*y))
+            .collect();
+        let worst = diffs.iter().max().copied().unwrap_or(0);
+        let off = diffs.iter().filter(|&&d| d > 0).count();
+        // Rounding lands a few channels a level or two off; a change to the picture moves
+        // thousands of them (RUNCAST_BLESS=1 rewrites the image if the change was meant).
         assert!(
-            psnr >= 50.0,
-            "{name}: golden image differs: {psnr} dB (RUNCAST_BLESS=1 rewrites it)"
+            worst <= max_level && off <= MAX_OFF_CHANNELS,
+            "{name}: golden image differs by up to {worst}/255 in {off} channels \
+             (at most {max_level}/255 in {MAX_OFF_CHANNELS})"
         );
     }
 }
