@@ -13,6 +13,17 @@ fn runcast(args: &[&str]) -> (bool, String, String) {
     )
 }
 
+/// A PNG's size and 8-bit pixels (RGBA for the images `render` writes).
+fn decode_png(bytes: &[u8]) -> (u32, u32, Vec<u8>) {
+    let dec = png::Decoder::new(std::io::Cursor::new(bytes));
+    let mut r = dec.read_info().unwrap();
+    let mut buf = vec![0; r.output_buffer_size().unwrap()];
+    let info = r.next_frame(&mut buf).unwrap();
+    assert_eq!(info.color_type, png::ColorType::Rgba);
+    buf.truncate(info.buffer_size());
+    (info.width, info.height, buf)
+}
+
 /// Bad input: a clear one-line error and a non-zero exit, never a panic.
 fn fails_cleanly(args: &[&str], needle: &str) {
     let (ok, _, err) = runcast(args);
@@ -120,8 +131,20 @@ fn renders_the_phantom() {
         out.to_str().unwrap(),
     ]);
     assert!(ok, "{err}");
-    let bytes = std::fs::read(&out).unwrap();
-    assert_eq!(&bytes[1..4], b"PNG");
+    let (w, h, px) = decode_png(&std::fs::read(&out).unwrap());
+    assert_eq!((w, h), (96, 80));
+    // The phantom fills the middle of the view (984 of its 7680 pixels measured lit past
+    // 16/255); the corners are the black background.
+    let lit = px
+        .chunks_exact(4)
+        .filter(|p| p[..3].iter().any(|&c| c > 16))
+        .count();
+    assert!(
+        (600..=2000).contains(&lit),
+        "{lit} of {} pixels are lit",
+        w * h
+    );
+    assert_eq!(px[..4], [0, 0, 0, 255], "the corner is not the background");
 }
 
 /// Camera flags given beside a camera file replace its fields: the file's zoom with the
@@ -185,12 +208,22 @@ fn modes_render_from_the_volume_or_a_run_image_alike() {
             std::fs::read(&out).unwrap()
         };
         let (direct, exact) = (png("direct"), png("exact"));
-        assert_eq!(&direct[1..4], b"PNG");
         // Merge and intermix composite TF A and B from the exact cache: within 1/255 of
         // the walk, which a PNG level may show.
         if !matches!(mode, "merge" | "intermix") {
             assert_eq!(direct, exact, "{mode}");
         }
+        let ((dw, dh, d), (ew, eh, e)) = (decode_png(&direct), decode_png(&exact));
+        assert_eq!((dw, dh, ew, eh), (24, 20, 24, 20), "{mode}");
+        assert!(
+            d.chunks_exact(4).any(|p| p[..3] != [0; 3]),
+            "{mode}: a black image"
+        );
+        let worst = d.iter().zip(&e).map(|(x, y)| x.abs_diff(*y)).max();
+        assert!(
+            worst <= Some(1),
+            "{mode}: the volume's and the run image's differ by {worst:?}"
+        );
     }
 }
 
