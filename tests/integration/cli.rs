@@ -748,26 +748,103 @@ fn a_direction_of_huge_components_is_still_a_direction() {
     assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
 }
 
+/// The `hello` and the first full frame's size from the server at `url` (as `runcast view`
+/// prints it), by a WebSocket handshake and frame reading of its own: this test binary has no
+/// WebSocket client, and the server's frames are small, unmasked and unfragmented.
+fn hello_and_first_frame(url: &str) -> (serde_json::Value, (u32, u32)) {
+    use std::io::{Read, Write};
+    let (host, query) = url
+        .trim()
+        .strip_prefix("http://")
+        .and_then(|u| u.split_once("/?"))
+        .unwrap_or_else(|| panic!("not a page URL: {url}"));
+    let mut s = std::net::TcpStream::connect(host).unwrap();
+    s.set_read_timeout(Some(std::time::Duration::from_secs(60)))
+        .unwrap();
+    write!(
+        s,
+        "GET /ws?{query} HTTP/1.1\r\nHost: {host}\r\nOrigin: http://{host}\r\n\
+         Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Version: 13\r\n\
+         Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n\r\n"
+    )
+    .unwrap();
+    let mut head = Vec::new();
+    while !head.ends_with(b"\r\n\r\n") {
+        let mut b = [0u8];
+        s.read_exact(&mut b).unwrap();
+        head.push(b[0]);
+    }
+    let head = String::from_utf8_lossy(&head);
+    assert!(head.starts_with("HTTP/1.1 101"), "{head}");
+    let mut hello = None;
+    loop {
+        let mut h = [0u8; 2];
+        s.read_exact(&mut h).unwrap();
+        assert!(
+            h[0] & 0x80 != 0 && h[1] & 0x80 == 0,
+            "a fragmented or masked frame"
+        );
+        let len = match h[1] & 0x7f {
+            126 => {
+                let mut b = [0u8; 2];
+                s.read_exact(&mut b).unwrap();
+                u16::from_be_bytes(b) as usize
+            }
+            127 => {
+                let mut b = [0u8; 8];
+                s.read_exact(&mut b).unwrap();
+                u64::from_be_bytes(b) as usize
+            }
+            n => n as usize,
+        };
+        let mut payload = vec![0; len];
+        s.read_exact(&mut payload).unwrap();
+        match h[0] & 0x0f {
+            1 => hello = hello.or(Some(serde_json::from_slice(&payload).unwrap())),
+            // A frame's header: version, width and height (u32 LE), kind, flags (1: preview).
+            2 if payload[13] & 1 == 0 => {
+                let u = |i: usize| u32::from_le_bytes(payload[i..i + 4].try_into().unwrap());
+                return (hello.expect("a frame before the hello"), (u(4), u(8)));
+            }
+            _ => {}
+        }
+    }
+}
+
 #[test]
 fn view_starts_under_a_small_size_limit() {
     use std::io::BufRead;
-    // The first view (512²) is brought within --max-size instead of refused.
-    let mut child = Command::new(env!("CARGO_BIN_EXE_runcast"))
-        .args(["view", "phantom:shepp-logan:8", "--max-size", "64"])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .expect("run runcast");
-    let out = child.stdout.take().unwrap();
+    /// Ends the server however the test ends.
+    struct Child(std::process::Child);
+    impl Drop for Child {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let mut child = Child(
+        Command::new(env!("CARGO_BIN_EXE_runcast"))
+            .args(["view", "phantom:shepp-logan:8", "--max-size", "64"])
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .expect("run runcast"),
+    );
+    let out = child.0.stdout.take().unwrap();
     let (tx, rx) = std::sync::mpsc::channel();
     std::thread::spawn(move || {
         for line in std::io::BufReader::new(out).lines().map_while(Result::ok) {
             let _ = tx.send(line);
         }
     });
-    let line = rx.recv_timeout(std::time::Duration::from_secs(60));
-    let _ = child.kill();
-    let _ = child.wait();
-    let line = line.expect("runcast view printed nothing");
-    assert!(line.contains("http://127.0.0.1:"), "{line}");
+    let line = rx
+        .recv_timeout(std::time::Duration::from_secs(60))
+        .expect("runcast view printed nothing");
+    let url = line.split_whitespace().find(|w| w.starts_with("http://"));
+    let (hello, size) = hello_and_first_frame(url.unwrap_or_else(|| panic!("no URL in {line}")));
+    // The first view (512² by default) is brought within --max-size instead of refused.
+    let s = &hello["settings"];
+    assert_eq!((&s["width"], &s["height"]), (&64.into(), &64.into()), "{s}");
+    assert_eq!(hello["limits"]["max_side"], 64);
+    assert_eq!(size, (64, 64));
 }
