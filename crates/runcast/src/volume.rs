@@ -332,7 +332,15 @@ impl Volume {
 
     /// Per-block value ranges, computed once per volume.
     pub fn blocks(&self) -> &Blocks {
-        self.blocks.get_or_init(|| Blocks::build(self))
+        if let Some(b) = self.blocks.get() {
+            return b;
+        }
+        // Built outside the lock: the build runs on rayon, and a pool thread waiting in it
+        // steals other jobs, which may ask for the blocks too and would wait on a lock held
+        // by their own thread (twenty pages opening at once deadlocked so). Two threads that
+        // race build them twice; one result is kept.
+        let built = Blocks::build(self);
+        self.blocks.get_or_init(|| built)
     }
 
     pub fn dims(&self) -> [usize; 3] {
@@ -547,6 +555,40 @@ pub fn check_voxels(dims: [u64; 3], limit: u64) -> Result<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Pages each ask a shared pool of two threads for a fresh volume's blocks at once, as a
+    /// server's pages do. With the blocks built inside the cell's lock, the thread building
+    /// them took another page's job while it waited for its own part of the build and blocked
+    /// on the lock it held.
+    #[test]
+    fn blocks_asked_for_by_many_threads_on_one_pool_do_not_deadlock() {
+        use std::sync::{Arc, Barrier};
+        let pool = Arc::new(rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap());
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for round in 0..20 {
+                let n = 96;
+                let data = (0..n * n * n).map(|i| ((i + round) % 251) as u8).collect();
+                let vol = Arc::new(Volume::new([n; 3], [1.0; 3], Scalars::U8(data)).unwrap());
+                let go = Arc::new(Barrier::new(8));
+                let pages: Vec<_> = (0..8)
+                    .map(|_| {
+                        let (pool, vol, go) = (pool.clone(), vol.clone(), go.clone());
+                        std::thread::spawn(move || {
+                            go.wait();
+                            pool.install(|| vol.blocks().ranges.len())
+                        })
+                    })
+                    .collect();
+                for p in pages {
+                    assert_eq!(p.join().unwrap(), 12 * 12 * 12);
+                }
+            }
+            let _ = tx.send(());
+        });
+        rx.recv_timeout(std::time::Duration::from_secs(60))
+            .expect("asking for blocks from many threads on one pool deadlocked");
+    }
 
     #[test]
     fn voxel_counts_that_overflow_are_over_any_limit() {

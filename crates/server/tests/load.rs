@@ -10,6 +10,7 @@ use futures_util::{SinkExt, StreamExt};
 use runcast_server::ServerConfig;
 use runcast_server::protocol::{FLAG_PREVIEW, FrameHeader, ViewSettings};
 use serde_json::json;
+use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 use tokio_tungstenite::tungstenite::Message;
 
@@ -23,6 +24,33 @@ const MAX_PING: Duration = Duration::from_secs(2);
 const MAX_FIRST_FRAME: Duration = Duration::from_secs(10);
 /// Upper bound of the peak memory's growth during the storm, in KiB: under 3x the measured.
 const MAX_GROWTH_KIB: u64 = 300 << 10;
+
+/// What each client has sent and received so far, and what the probe is doing, so that a
+/// test that runs out of time says what it was waiting for.
+static SENT: [AtomicU32; CLIENTS as usize] = [const { AtomicU32::new(0) }; CLIENTS as usize];
+static SEEN: [AtomicU32; CLIENTS as usize] = [const { AtomicU32::new(0) }; CLIENTS as usize];
+static PONGED: [AtomicU32; CLIENTS as usize] = [const { AtomicU32::new(0) }; CLIENTS as usize];
+static PROBE: AtomicU32 = AtomicU32::new(0);
+const PROBE_STAGES: [&str; 5] = [
+    "connecting the clients",
+    "waiting for a pong",
+    "waiting for a fresh page's first frame",
+    "waiting for the clients to finish",
+    "waiting for the first frame after the storm",
+];
+
+fn progress() -> String {
+    let mut s = format!("probe: {}\n", PROBE_STAGES[PROBE.load(Ordering::Relaxed) as usize]);
+    for i in 0..CLIENTS as usize {
+        s += &format!(
+            "client {i}: sent {}, last full frame {}, end pong {}\n",
+            SENT[i].load(Ordering::Relaxed),
+            SEEN[i].load(Ordering::Relaxed),
+            PONGED[i].load(Ordering::Relaxed) == 1
+        );
+    }
+    s
+}
 
 fn tf(version: u32, peak: f64) -> Message {
     let v = json!({"type": "tf", "version": version, "tf": {
@@ -75,8 +103,10 @@ async fn client(mut ws: Ws, id: u32) -> Report {
             tick.tick().await;
             let peak = 0.05 + 0.9 * ((v + id) % 7) as f64 / 7.0;
             tx.send(tf(v, peak)).await.unwrap();
+            SENT[id as usize].store(v, Ordering::Relaxed);
         }
         tx.send(tf(last, 0.0)).await.unwrap();
+        SENT[id as usize].store(last, Ordering::Relaxed);
         tx.send(Message::Text(
             json!({"type": "ping", "id": "end"}).to_string().into(),
         ))
@@ -105,10 +135,14 @@ async fn client(mut ws: Ws, id: u32) -> Report {
                             h.version,
                             last_frame.as_ref().unwrap().0.version
                         );
+                        SEEN[id as usize].store(h.version, Ordering::Relaxed);
                         last_frame = Some((h, p));
                     }
                 }
-                In::Json(v) if v["type"] == "pong" && v["id"] == "end" => pong = true,
+                In::Json(v) if v["type"] == "pong" && v["id"] == "end" => {
+                    PONGED[id as usize].store(1, Ordering::Relaxed);
+                    pong = true
+                }
                 In::Json(v) => assert_ne!(v["type"], "error", "client {id}: error {v}"),
             }
         }
@@ -126,9 +160,12 @@ async fn client(mut ws: Ws, id: u32) -> Report {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn twenty_clients_thousand_changes_a_second() {
-    tokio::time::timeout(Duration::from_secs(60), storm())
+    if tokio::time::timeout(Duration::from_secs(60), storm())
         .await
-        .expect("the load test took more than 60 s");
+        .is_err()
+    {
+        panic!("the load test took more than 60 s; where it was:\n{}", progress());
+    }
 }
 
 async fn storm() {
@@ -162,6 +199,7 @@ async fn storm() {
     let (mut max_first, mut fresh) = (Duration::ZERO, 0);
     while start.elapsed() < STORM {
         tokio::time::sleep(Duration::from_millis(250)).await;
+        PROBE.store(1, Ordering::Relaxed);
         let t = Instant::now();
         let id = pings;
         probe
@@ -181,6 +219,7 @@ async fn storm() {
         max_ping = max_ping.max(t.elapsed());
         pings += 1;
         if pings % 8 == 0 {
+            PROBE.store(2, Ordering::Relaxed);
             let t = Instant::now();
             let mut ws = connect(&s).await;
             first_frame(&mut ws).await;
@@ -190,6 +229,7 @@ async fn storm() {
         }
     }
 
+    PROBE.store(3, Ordering::Relaxed);
     let mut reports = Vec::new();
     for t in tasks {
         reports.push(t.await.expect("client task"));
@@ -257,6 +297,7 @@ async fn storm() {
     );
 
     // After the storm the server still serves a new page promptly.
+    PROBE.store(4, Ordering::Relaxed);
     let mut ws = connect(&s).await;
     let t = first_frame(&mut ws).await;
     eprintln!(
