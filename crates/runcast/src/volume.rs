@@ -563,7 +563,12 @@ mod tests {
     #[test]
     fn blocks_asked_for_by_many_threads_on_one_pool_do_not_deadlock() {
         use std::sync::{Arc, Barrier};
-        let pool = Arc::new(rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap());
+        let pool = Arc::new(
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(2)
+                .build()
+                .unwrap(),
+        );
         let (tx, rx) = std::sync::mpsc::channel();
         std::thread::spawn(move || {
             for round in 0..20 {

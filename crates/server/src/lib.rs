@@ -312,6 +312,13 @@ pub async fn start(mut config: ServerConfig) -> Result<Server> {
         Some(tf) => tf,
         None => default_tf2(&config.volume),
     };
+    // Block ranges, which every page's previews and direct frames skip empty space by, are
+    // built here once: built lazily, twenty pages opening at once each built them again.
+    let vol = config.volume.clone();
+    let _ = tokio::task::spawn_blocking(move || {
+        vol.blocks();
+    })
+    .await;
     let hello = hello(&config, &initial_tf, &initial_tf2);
     let max_connections = config.limits.max_connections;
     let frame_memory = Arc::new(session::FrameMemory::new(
@@ -862,6 +869,7 @@ async fn page(app: Arc<App>, socket: WebSocket, slot: Arc<Slot>) {
             return;
         }
     };
+    let _end = PageEnd(mb.clone(), writer.abort_handle());
     let mut bucket = Bucket {
         tokens: app.limits.burst,
         last: Instant::now(),
@@ -986,6 +994,18 @@ async fn page(app: Arc<App>, socket: WebSocket, slot: Arc<Slot>) {
     drop(tx);
     // The worker's sender keeps the writer alive until it exits; don't wait on a dead peer.
     writer.abort();
+}
+
+/// Closes a page's mailbox and stops its writer however [`page`] ends, a panic or the task
+/// dropped at shutdown included: the worker would otherwise wait on its mailbox for good,
+/// holding the page's slot and memory.
+struct PageEnd(session::Mailbox, tokio::task::AbortHandle);
+
+impl Drop for PageEnd {
+    fn drop(&mut self) {
+        self.0.close();
+        self.1.abort();
+    }
 }
 
 fn import(format: ImportFormat, text: &str) -> Result<Vec<TransferFunction>> {

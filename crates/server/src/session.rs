@@ -945,24 +945,33 @@ fn rgba_frame(header: &FrameHeader, img: &Image, bg: [f32; 3]) -> Vec<u8> {
     out
 }
 
-/// `img` as 8-bit RGBA over `bg` into `out`, rows in parallel.
+/// `img` as 8-bit RGBA over `bg` into `out`: a preview's pixels on the worker's own thread,
+/// larger images' rows in parallel.
 fn rgba_into(out: &mut [u8], img: &Image, bg: [f32; 3]) {
     use rayon::prelude::*;
     let u = runcast::image::to_u8;
+    let convert = |row: &mut [u8], px: &[[f32; 4]]| {
+        for (o, p) in row.chunks_exact_mut(4).zip(px) {
+            let t = 1.0 - p[3];
+            o.copy_from_slice(&[
+                u(p[0] + t * bg[0]),
+                u(p[1] + t * bg[1]),
+                u(p[2] + t * bg[2]),
+                255,
+            ]);
+        }
+    };
+    // A job queued on the shared pool from outside waits behind the tiles of other pages'
+    // frames (a preview's 0.1 ms of work waited seconds behind a large frame), which a
+    // preview is there to get ahead of.
+    if img.pixels.len() <= (PREVIEW_SIDE * PREVIEW_SIDE) as usize {
+        convert(out, &img.pixels);
+        return;
+    }
     let w = img.width.max(1) as usize;
     out.par_chunks_mut(w * 4)
         .zip(img.pixels.par_chunks(w))
-        .for_each(|(row, px)| {
-            for (o, p) in row.chunks_exact_mut(4).zip(px) {
-                let t = 1.0 - p[3];
-                o.copy_from_slice(&[
-                    u(p[0] + t * bg[0]),
-                    u(p[1] + t * bg[1]),
-                    u(p[2] + t * bg[2]),
-                    255,
-                ]);
-            }
-        });
+        .for_each(|(row, px)| convert(row, px));
 }
 
 #[cfg(test)]
@@ -1403,21 +1412,24 @@ mod tests {
         assert_eq!((e.len(), e[4..12].to_vec()), (20, vec![0; 8]));
     }
 
+    /// A preview's size, converted on the worker's thread, and a larger one, in parallel.
     #[test]
     fn rgba_frame_matches_to_rgba8() {
-        let mut img = Image::new(37, 300);
-        for (i, p) in img.pixels.iter_mut().enumerate() {
-            let a = (i % 7) as f32 / 6.0;
-            *p = [a * 0.3, a * 0.9, a * (i % 3) as f32 / 2.0, a];
+        for (width, height) in [(37, 300), (301, 300)] {
+            let mut img = Image::new(width, height);
+            for (i, p) in img.pixels.iter_mut().enumerate() {
+                let a = (i % 7) as f32 / 6.0;
+                *p = [a * 0.3, a * 0.9, a * (i % 3) as f32 / 2.0, a];
+            }
+            let h = FrameHeader {
+                version: 3,
+                width,
+                height,
+                kind: KIND_RGBA,
+                flags: 0,
+            };
+            let bg = [0.1, 0.5, 1.0];
+            assert_eq!(rgba_frame(&h, &img, bg), h.encode(&img.to_rgba8(bg)));
         }
-        let h = FrameHeader {
-            version: 3,
-            width: 37,
-            height: 300,
-            kind: KIND_RGBA,
-            flags: 0,
-        };
-        let bg = [0.1, 0.5, 1.0];
-        assert_eq!(rgba_frame(&h, &img, bg), h.encode(&img.to_rgba8(bg)));
     }
 }

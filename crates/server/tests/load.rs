@@ -40,7 +40,10 @@ const PROBE_STAGES: [&str; 5] = [
 ];
 
 fn progress() -> String {
-    let mut s = format!("probe: {}\n", PROBE_STAGES[PROBE.load(Ordering::Relaxed) as usize]);
+    let mut s = format!(
+        "probe: {}\n",
+        PROBE_STAGES[PROBE.load(Ordering::Relaxed) as usize]
+    );
     for i in 0..CLIENTS as usize {
         s += &format!(
             "client {i}: sent {}, last full frame {}, end pong {}\n",
@@ -164,7 +167,10 @@ async fn twenty_clients_thousand_changes_a_second() {
         .await
         .is_err()
     {
-        panic!("the load test took more than 60 s; where it was:\n{}", progress());
+        panic!(
+            "the load test took more than 60 s; where it was:\n{}",
+            progress()
+        );
     }
 }
 
