@@ -667,7 +667,7 @@ impl Worker {
                 let res = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
                     let stats = src.rebuild(&key.camera, &opts, &progress, &gone, &room)?;
                     if !gone() {
-                        src.prepare(&tf, &frame);
+                        src.prepare(&tf, &frame, &gone);
                     }
                     Ok(stats)
                 }));

@@ -142,8 +142,14 @@ pub trait FrameSource: Send {
     /// Builds, right after `rebuild` and on the same thread, what frames with `settings` need
     /// before the first one, so that the page keeps its previews meanwhile instead of waiting
     /// on the first frame; `tf` is the TF when the build started. A failure is left for that
-    /// frame to report.
-    fn prepare(&mut self, _tf: &TransferFunction, _settings: &FrameSettings) {}
+    /// frame to report. It gives up between its steps once `gone()` says the page has left.
+    fn prepare(
+        &mut self,
+        _tf: &TransferFunction,
+        _settings: &FrameSettings,
+        _gone: &(dyn Fn() -> bool + Sync),
+    ) {
+    }
     /// Does work frames left for when the page waits for nothing (the engine's filtered
     /// streams, an X-ray page's exact cache, a two-level page's stretches), asking `stop`
     /// every few milliseconds whether an edit has come; returns whether work is left. Called
@@ -223,7 +229,12 @@ impl FrameSource for EngineSource {
         }
     }
 
-    fn prepare(&mut self, tf: &TransferFunction, settings: &FrameSettings) {
+    fn prepare(
+        &mut self,
+        tf: &TransferFunction,
+        settings: &FrameSettings,
+        gone: &(dyn Fn() -> bool + Sync),
+    ) {
         // A DVR frame under `tf` builds what the strategy needs (the exact cache takes about as
         // long as the run image); under the exact strategy, the idle work then makes the
         // stream without the pieces `tf` makes transparent, and a second frame every chunk's
@@ -233,7 +244,13 @@ impl FrameSource for EngineSource {
         // has nothing to prepare: each frame would be a full one, thrown away.
         if self.fallback.is_none() && matches!(settings.mode, Mode::Dvr | Mode::Xray) {
             let _ = self.render(tf, settings);
-            self.idle(&|| false);
+            if gone() {
+                return;
+            }
+            self.idle(gone);
+            if gone() {
+                return;
+            }
             let _ = self.render(tf, settings);
         }
     }
@@ -617,7 +634,7 @@ mod tests {
         let mut tight = source_within(4096);
         assert!(tight.engine.is_none() && tight.fallback.is_some());
         // Nothing to prepare: a frame would be a full one, thrown away.
-        tight.prepare(&tf, &settings(Mode::Dvr));
+        tight.prepare(&tf, &settings(Mode::Dvr), &|| false);
         assert!(tight.fallback.as_ref().is_some_and(|d| d.frame.is_none()));
         let (got, stats) = tight.render(&tf, &settings(Mode::Dvr)).expect("frame");
         assert_eq!(stats.strategy, None, "no engine strategy made it");
@@ -696,7 +713,7 @@ mod tests {
             "a rebuild alone builds no exact cache"
         );
         let tf = runcast::transfer::preset("grey").expect("preset");
-        src.prepare(&tf, &settings(Mode::Dvr));
+        src.prepare(&tf, &settings(Mode::Dvr), &|| false);
         let prepared = cache_bytes(&src);
         assert!(prepared > 0, "prepare builds the exact cache");
         let (_, stats) = src.render(&tf, &settings(Mode::Dvr)).expect("frame");
@@ -730,7 +747,12 @@ mod tests {
                 .as_ref()
                 .is_some_and(|mr| mr.engine().has_idle_work())
         };
-        src.prepare(&tf(0.3), &settings(Mode::Dvr));
+        // A page that has left stops prepare after its first frame: the idle work is left.
+        src.prepare(&tf(0.3), &settings(Mode::Dvr), &|| true);
+        assert!(cache_bytes(&src) > 0, "the first frame was drawn");
+        assert!(idle_work(&src), "a page that has gone gets no idle work done");
+        let mut src = source();
+        src.prepare(&tf(0.3), &settings(Mode::Dvr), &|| false);
         assert!(!idle_work(&src), "prepare does the idle work");
         src.render(&tf(0.5), &settings(Mode::Dvr)).expect("frame");
         assert!(
@@ -747,7 +769,7 @@ mod tests {
     fn prepare_leaves_other_modes_alone() {
         let mut src = source();
         let tf = runcast::transfer::preset("grey").expect("preset");
-        src.prepare(&tf, &settings(Mode::Mip { attenuated: false }));
+        src.prepare(&tf, &settings(Mode::Mip { attenuated: false }), &|| false);
         assert_eq!(cache_bytes(&src), 0);
     }
 }
