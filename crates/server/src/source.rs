@@ -750,7 +750,10 @@ mod tests {
         // A page that has left stops prepare after its first frame: the idle work is left.
         src.prepare(&tf(0.3), &settings(Mode::Dvr), &|| true);
         assert!(cache_bytes(&src) > 0, "the first frame was drawn");
-        assert!(idle_work(&src), "a page that has gone gets no idle work done");
+        assert!(
+            idle_work(&src),
+            "a page that has gone gets no idle work done"
+        );
         let mut src = source();
         src.prepare(&tf(0.3), &settings(Mode::Dvr), &|| false);
         assert!(!idle_work(&src), "prepare does the idle work");

@@ -449,6 +449,60 @@ async fn camera_drag_previews_then_rebuilds() {
     s.stop();
 }
 
+/// A page's preview is not held behind another page's frame: page A draws a 4096² frame
+/// from the volume (seconds here), and page B's preview of a camera drag, asked for while
+/// A's frame is drawn, is served in a fraction of A's drawing time (the server's own
+/// timings of both, so the machine's speed cancels out). Its RGBA conversion was once queued
+/// on the shared pool behind A's tiles, and was served 2.5 s late, once A's drawing ended.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_preview_does_not_wait_for_another_pages_frame() {
+    let mut c = config("phantom:shepp-logan:128");
+    c.source = runcast_server::direct_factory();
+    c.limits.max_side = 4096;
+    let s = runcast_server::start(c).await.unwrap();
+    let mut a = connect(&s).await;
+    hello_and_first(&mut a).await;
+    let mut b = connect(&s).await;
+    hello_and_first(&mut b).await;
+    // PNG: a 4096² RGBA frame is past the client's message limit. Its encoding comes after
+    // the drawing, which is all the shared pool is busy with.
+    let mut m = serde_json::to_value(ViewSettings {
+        width: 4096,
+        height: 4096,
+        png: true,
+        ..Default::default()
+    })
+    .unwrap();
+    m["type"] = "settings".into();
+    m["version"] = 1.into();
+    send(&mut a, m).await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    send(&mut b, json!({"type":"camera","version":1,"camera":{"azimuth":30,"elevation":10},"interactive":true})).await;
+    // The stats that follow a frame of version 1 (the full one, for A; the preview, for B).
+    async fn stats(ws: &mut Ws, preview: bool) -> Value {
+        loop {
+            if let In::Json(v) = next(ws).await
+                && v["type"] == "frame"
+                && v["version"] == 1
+                && v["preview"] == preview
+            {
+                return v;
+            }
+        }
+    }
+    let b_stats = stats(&mut b, true).await;
+    let a_stats = stats(&mut a, false).await;
+    assert_eq!(a_stats["width"], 4096);
+    let a_render = a_stats["render_ms"].as_f64().unwrap();
+    let b_server = b_stats["server_ms"].as_f64().unwrap();
+    assert!(
+        b_server < a_render / 2.0,
+        "page B's preview took {b_server:.0} ms to serve, beside page A's frame of \
+         {a_render:.0} ms"
+    );
+    s.stop();
+}
+
 /// A build for a view the page has already left stops: the view the page went back to is
 /// built once, and no build of the abandoned one is reported.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
