@@ -72,6 +72,14 @@ async fn send(ws: &mut Ws, v: Value) {
     ws.send(Message::Text(v.to_string().into())).await.unwrap();
 }
 
+/// A settings message of `version`.
+fn settings(version: u32, st: &ViewSettings) -> Value {
+    let mut m = serde_json::to_value(st).unwrap();
+    m["type"] = "settings".into();
+    m["version"] = version.into();
+    m
+}
+
 fn tf(version: u32, peak: f64) -> Value {
     json!({"type": "tf", "version": version, "tf": {
         "name": "t", "units": "data",
@@ -157,20 +165,14 @@ async fn hello_first_frame_and_versions() {
         png: true,
         ..Default::default()
     };
-    let mut m = serde_json::to_value(&st).unwrap();
-    m["type"] = "settings".into();
-    m["version"] = 4.into();
-    send(&mut ws, m).await;
+    send(&mut ws, settings(4, &st)).await;
     let (h, p, _) = full_frame(&mut ws, 4).await;
     assert_eq!(h.kind, KIND_PNG);
     assert_eq!(&p[1..4], b"PNG");
     // Shaded mode rebuilds and still answers.
     st.png = false;
     st.mode = runcast_server::protocol::Mode::Shaded;
-    let mut m = serde_json::to_value(&st).unwrap();
-    m["type"] = "settings".into();
-    m["version"] = 5.into();
-    send(&mut ws, m).await;
+    send(&mut ws, settings(5, &st)).await;
     let (_, p, _) = full_frame(&mut ws, 5).await;
     assert_ne!(p, last);
     s.stop();
@@ -182,16 +184,13 @@ async fn rectangle_frames_rebuild_the_full_frames() {
     let (mut a, mut b) = (connect(&s).await, connect(&s).await);
     hello_and_first(&mut a).await;
     hello_and_first(&mut b).await;
-    let mut m = serde_json::to_value(ViewSettings {
+    let partial = ViewSettings {
         width: SIDE,
         height: SIDE,
         partial_frames: true,
         ..Default::default()
-    })
-    .unwrap();
-    m["type"] = "settings".into();
-    m["version"] = 1.into();
-    send(&mut a, m).await;
+    };
+    send(&mut a, settings(1, &partial)).await;
     let (h, mut canvas, _) = full_frame(&mut a, 1).await;
     assert_eq!(h.kind, KIND_RGBA, "the first frame is whole");
     let mut rects = 0;
@@ -226,16 +225,7 @@ async fn rectangle_frames_rebuild_the_full_frames() {
     assert!(rects >= 4, "{rects} rectangle frames");
     // Settings that change nothing the server sees (a size changed and changed back, which
     // cleared the page's canvas): the next frame is whole.
-    let mut same = serde_json::to_value(ViewSettings {
-        width: SIDE,
-        height: SIDE,
-        partial_frames: true,
-        ..Default::default()
-    })
-    .unwrap();
-    same["type"] = "settings".into();
-    same["version"] = 7.into();
-    send(&mut a, same).await;
+    send(&mut a, settings(7, &partial)).await;
     let (h, _, _) = full_frame(&mut a, 7).await;
     assert_eq!(h.kind, KIND_RGBA, "a frame after settings is whole");
     s.stop();
@@ -272,14 +262,14 @@ async fn every_mode_returns_a_frame() {
         ("dvr", json!({})),
     ] {
         v += 1;
-        let mut m = serde_json::to_value(ViewSettings {
-            width: SIDE,
-            height: SIDE,
-            ..Default::default()
-        })
-        .unwrap();
-        m["type"] = "settings".into();
-        m["version"] = v.into();
+        let mut m = settings(
+            v,
+            &ViewSettings {
+                width: SIDE,
+                height: SIDE,
+                ..Default::default()
+            },
+        );
         m["mode"] = mode.into();
         for (k, x) in extra.as_object().unwrap() {
             m[k] = x.clone();
@@ -466,16 +456,13 @@ async fn a_preview_does_not_wait_for_another_pages_frame() {
     hello_and_first(&mut b).await;
     // PNG: a 4096² RGBA frame is past the client's message limit. Its encoding comes after
     // the drawing, which is all the shared pool is busy with.
-    let mut m = serde_json::to_value(ViewSettings {
+    let large = ViewSettings {
         width: 4096,
         height: 4096,
         png: true,
         ..Default::default()
-    })
-    .unwrap();
-    m["type"] = "settings".into();
-    m["version"] = 1.into();
-    send(&mut a, m).await;
+    };
+    send(&mut a, settings(1, &large)).await;
     tokio::time::sleep(Duration::from_millis(300)).await;
     send(&mut b, json!({"type":"camera","version":1,"camera":{"azimuth":30,"elevation":10},"interactive":true})).await;
     // The stats that follow a frame of version 1 (the full one, for A; the preview, for B).
@@ -512,20 +499,17 @@ async fn a_build_the_page_has_left_stops() {
         .unwrap();
     let mut ws = connect(&s).await;
     hello_and_first(&mut ws).await;
-    let settings = |version: u32, side: u32| {
-        let mut m = serde_json::to_value(ViewSettings {
+    let sized = |version: u32, side: u32| {
+        let st = ViewSettings {
             width: side,
             height: side,
             error_threshold: 0,
             ..Default::default()
-        })
-        .unwrap();
-        m["type"] = "settings".into();
-        m["version"] = version.into();
-        m
+        };
+        settings(version, &st)
     };
     // A large lossless view, long to build: once it is under way, back to the first size.
-    send(&mut ws, settings(1, 2048)).await;
+    send(&mut ws, sized(1, 2048)).await;
     loop {
         match next(&mut ws).await {
             In::Json(v) if v["type"] == "progress" && v["version"] == 1 => break,
@@ -533,7 +517,7 @@ async fn a_build_the_page_has_left_stops() {
             In::Frame(..) => {}
         }
     }
-    send(&mut ws, settings(2, SIDE)).await;
+    send(&mut ws, sized(2, SIDE)).await;
     let mut built = Vec::new();
     loop {
         match next(&mut ws).await {
@@ -705,9 +689,7 @@ async fn cache_memory_is_capped_and_views_are_still_drawn() {
     send(&mut ws, tf(1, 0.5)).await;
     // No run image fits: the edit's full frame is sampled from the volume, and says so; so
     // are the other modes' frames.
-    let mut mip = serde_json::to_value(view).unwrap();
-    mip["type"] = "settings".into();
-    mip["version"] = 2.into();
+    let mut mip = settings(2, &view);
     mip["mode"] = "mip".into();
     for version in [1, 2] {
         loop {
